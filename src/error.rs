@@ -1,0 +1,40 @@
+//! The library's error type. Every variant names the file or value that was wrong and what to do.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}:{line}: {msg}")]
+    Parse { path: PathBuf, line: usize, msg: String },
+    #[error("{path}: {msg}")]
+    Image { path: PathBuf, msg: String },
+    #[error("invalid option {name} = {value}: {msg}")]
+    InvalidOption { name: &'static str, value: String, msg: String },
+    #[error("{0}")]
+    Scene(String),
+    #[error("{0}")]
+    Model(String),
+    #[error("ONNX Runtime: {0}")]
+    Runtime(String),
+    #[error("fusion: {0}")]
+    Fusion(String),
+    #[error("{path}: could not write output: {msg}")]
+    Output { path: PathBuf, msg: String },
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io { path: path.into(), source }
+    }
+    pub fn parse(path: impl Into<PathBuf>, line: usize, msg: impl Into<String>) -> Self {
+        Error::Parse { path: path.into(), line, msg: msg.into() }
+    }
+}
