@@ -69,7 +69,9 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     elif isinstance(obj, dict) and all(isinstance(v, torch.Tensor) for v in obj.values()):
         sd = obj
     else:
-        raise CheckpointError(f"{p}: holds no state_dict (keys: {list(obj)[:8] if isinstance(obj, dict) else type(obj)})")
+        raise CheckpointError(
+            f"{p}: holds no state_dict (keys: {list(obj)[:8] if isinstance(obj, dict) else type(obj)})"
+        )
     out: dict[str, torch.Tensor] = {}
     for k, v in sd.items():
         if not isinstance(v, torch.Tensor):

@@ -7,8 +7,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .geometry import STAGE_SCALES, epipoles, homography_warp, nearest_half, projection, scale_intrinsics
-from .geometry import stage_hypotheses
+from .geometry import (
+    STAGE_SCALES,
+    epipoles,
+    homography_warp,
+    nearest_half,
+    projection,
+    scale_intrinsics,
+    stage_hypotheses,
+)
 from .model import CascadeConfig, CDSMVSNet, depth_and_confidence
 
 
@@ -94,18 +101,16 @@ def run_cascade(
             src_proj = torch.from_numpy(projection(scale_intrinsics(intrinsics[i], f), extrinsics[i]))
             hyp_i = hyp
             if training and gt_depth is not None:
-                gt_s = torch.nn.functional.interpolate(gt_depth.view(1, 1, hh, ww), size=(hs, ws), mode="nearest")
+                gt_s = torch.nn.functional.interpolate(
+                    gt_depth.view(1, 1, hh, ww), size=(hs, ws), mode="nearest"
+                )
                 hyp_i = torch.cat([hyp, gt_s.view(1, 1, hs, ws)], dim=1)
-            warped = homography_warp(
-                src_feat[i - 1 : i], src_proj.unsqueeze(0), ref_proj.unsqueeze(0), hyp_i
-            )
+            warped = homography_warp(src_feat[i - 1 : i], src_proj.unsqueeze(0), ref_proj.unsqueeze(0), hyp_i)
             warped_gt = None
             if hyp_i is not hyp:
                 warped_gt = warped[:, :, hyp.shape[1] :]
                 warped = warped[:, :, : hyp.shape[1]]
-            weighted, vis, sim = model.stage_net.pair(
-                s, ref_feat[i - 1 : i], warped, ref_curv[i - 1 : i]
-            )
+            weighted, vis, sim = model.stage_net.pair(s, ref_feat[i - 1 : i], warped, ref_curv[i - 1 : i])
             if warped_gt is not None:
                 sim_gt = (ref_feat[i - 1 : i].unsqueeze(2) * warped_gt).sum(dim=1)
                 sims.append((torch.cat([sim, sim_gt], dim=1), vis))
