@@ -94,7 +94,8 @@ def read_pfm(path: PathLike) -> np.ndarray:
         tokens.append(raw[start:pos].decode("ascii", errors="replace"))
     if pos >= len(raw):
         raise ValueError(f"{path}: PFM file has no data after the header")
-    pos += 1  # the single whitespace after the scale
+    # The single whitespace after the scale (a CRLF pair counts as one).
+    pos += 2 if raw[pos : pos + 2] == b"\r\n" else 1
     magic = tokens[0]
     if magic == "PF":
         channels = 3
@@ -206,9 +207,7 @@ def read_cam(path: PathLike) -> Cam:
             lineno, ln = entries[idx]
             nums = _numbers(path, lineno, ln)
             if len(values) + len(nums) > n_rows * n_cols:
-                raise ValueError(
-                    f"{path}:{lineno}: too many numbers for the {n_rows}x{n_cols} {what} matrix"
-                )
+                raise ValueError(f"{path}:{lineno}: too many numbers for the {n_rows}x{n_cols} {what} matrix")
             values.extend(nums)
             idx += 1
         return np.array(values, dtype=np.float64).reshape(n_rows, n_cols)
@@ -310,7 +309,7 @@ def depth_hypotheses(depth_min: float, interval: float, numdepth: int = 192) -> 
     stop = depth_min + interval * (numdepth - 0.5)
     values = np.arange(depth_min, stop, interval, dtype=np.float32)
     if values.shape[0] != numdepth:  # cannot happen for finite positive intervals; be explicit anyway
-        values = (np.float32(depth_min) + np.arange(numdepth, dtype=np.float32) * np.float32(interval))
+        values = np.float32(depth_min) + np.arange(numdepth, dtype=np.float32) * np.float32(interval)
     return values
 
 
@@ -337,9 +336,7 @@ def read_pair(path: PathLike) -> list[tuple[int, list[tuple[int, float]]]]:
     n_views = int(toks[0])
     if len(entries) < 1 + 2 * n_views:
         end = entries[-1][0] + 1
-        raise ValueError(
-            f"{path}:{end}: file ends after {(len(entries) - 1) // 2} of {n_views} views"
-        )
+        raise ValueError(f"{path}:{end}: file ends after {(len(entries) - 1) // 2} of {n_views} views")
     out: list[tuple[int, list[tuple[int, float]]]] = []
     for v in range(n_views):
         lineno, ln = entries[1 + 2 * v]

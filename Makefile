@@ -1,0 +1,62 @@
+# cdsmvs: the two commands a newcomer needs are `make demo` and `make test`.
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+SHARED ?= ../shared
+OFFICIAL_CKPT := $(SHARED)/weights/official/both_dtu_blended/cds_mvsnet.ckpt
+CARGO_FLAGS ?= --release
+
+.PHONY: demo test venv-runtime venv-dev build official-models rust-test python-test lint bench clean
+
+# ONNX Runtime only (what the engine needs at run time).
+$(VENV)/.runtime:
+	python3 -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q onnxruntime==1.31.1
+	touch $@
+
+# Everything for the Python side and the tests (CPU torch).
+$(VENV)/.dev: $(VENV)/.runtime python/pyproject.toml
+	$(PIP) install -q -e 'python/[dev]'
+	touch $@
+
+venv-runtime: $(VENV)/.runtime
+venv-dev: $(VENV)/.dev
+
+build:
+	cargo build $(CARGO_FLAGS)
+
+## make demo: build the engine and reconstruct the bundled example scene into fused.ply
+demo: $(VENV)/.runtime build
+	./target/release/cdsmvs-run examples/synthetic --out fused.ply --depth-dir out/demo_depth --max-size 640
+
+# The published weights exported to ONNX into a git-ignored folder (tests compare against them).
+build/official/manifest.json: $(VENV)/.dev
+	@if [ -f "$(OFFICIAL_CKPT)" ]; then \
+		$(PY) -m cdsmvs.export --checkpoint $(OFFICIAL_CKPT) --out build/official; \
+	else echo "skip: $(OFFICIAL_CKPT) not found, tests that need the published weights will skip"; fi
+
+official-models: build/official/manifest.json
+
+rust-test: $(VENV)/.dev official-models
+	cargo test $(CARGO_FLAGS) -- --test-threads=1
+
+python-test: $(VENV)/.dev
+	$(PY) -m pytest -q python/tests
+
+lint: $(VENV)/.dev
+	cargo fmt --check
+	cargo clippy $(CARGO_FLAGS) --all-targets -- -D warnings
+	$(VENV)/bin/ruff check python
+
+## make test: set up and run every test, Rust and Python
+test: lint rust-test python-test
+
+## make bench: the end-to-end comparison with the PyTorch reference and the criterion benches
+bench: $(VENV)/.dev build official-models
+	$(PY) scripts/bench_vs_pytorch.py $(SHARED)/data/dtu_scan24
+	cargo bench
+
+clean:
+	rm -rf build out fused.ply

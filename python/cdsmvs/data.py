@@ -1,0 +1,521 @@
+"""Training data sets in the MVSNet layouts: synthetic scenes (``cdsmvs.synth``), DTU training, BlendedMVS.
+
+Every loader returns, per sample (a reference view and its best ``num_views - 1`` source views):
+
+* ``imgs`` ``[V, 3, H, W]`` float32 RGB in [0, 1] (``value / 255``), view 0 the reference;
+* ``intrinsics`` ``[V, 3, 3]`` and ``extrinsics`` ``[V, 4, 4]`` (world-to-camera), float32, for the
+  returned image size;
+* ``depth_values`` ``[numdepth]`` float32 base hypotheses ``depth_min + k * depth_interval``;
+* ``depth_interval``, ``depth_min``, ``depth_max`` (floats; ``depth_max`` is the last hypothesis);
+* ``depth_gt`` ``[H, W]`` float32 ground-truth depth of the reference view at the image size and ``mask``
+  ``[H, W]`` bool (``depth_gt > 0``);
+* ``view_ids`` ``[V]`` int64 and ``scene`` (str).
+
+Geometry follows the spec: resizing an image to ``W x H`` scales row 0 of K by ``W / w0`` and row 1 by
+``H / h0``; depth maps are resized by nearest neighbour consistently with that (target pixel ``j`` takes
+source pixel ``round(j * w0 / W)``). Cropping at ``(x0, y0)`` subtracts the offset from the principal point.
+Random crops are drawn from ``(seed, epoch, index)`` (see :meth:`set_epoch`), so they are reproducible.
+
+Common options of all loaders: ``num_views`` (reference + sources; references with fewer listed sources
+are skipped and counted in ``skipped``), ``size = (W, H)`` (resize), ``crop = (W, H)`` (after resizing;
+centred, or random with ``random_crop``), ``numdepth``, ``interval_scale``, ``seed``,
+``random_sources`` (draw the sources at random from the best ``source_pool`` listed, instead of taking
+the best ``num_views - 1``) and ``use_depth_max_field`` (see :func:`cdsmvs.io.base_depth_range`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from .io import (
+    Cam,
+    base_depth_range,
+    depth_hypotheses,
+    load_image,
+    read_cam,
+    read_pair,
+    read_pfm,
+    resize_image,
+)
+
+PathLike = str | os.PathLike[str]
+SceneList = Sequence[str | int] | PathLike | None
+
+__all__ = [
+    "BlendedMVSDataset",
+    "DTUTrainDataset",
+    "MVSNetTrainDataset",
+    "crop_view",
+    "resize_depth_nearest",
+    "resize_view",
+]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Geometry-consistent image / depth transforms
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _nearest_index(n_out: int, n_in: int) -> np.ndarray:
+    """Source index per target index for a K-scaled nearest resize: ``round(j * n_in / n_out)``."""
+    idx = np.floor(np.arange(n_out, dtype=np.float64) * (n_in / n_out) + 0.5).astype(np.int64)
+    return np.clip(idx, 0, n_in - 1)
+
+
+def resize_depth_nearest(depth: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Nearest-neighbour resize of a depth map consistent with scaling K by ``w / w0``, ``h / h0``."""
+    h0, w0 = depth.shape[:2]
+    if (h0, w0) == (h, w):
+        return depth
+    return np.ascontiguousarray(depth[np.ix_(_nearest_index(h, h0), _nearest_index(w, w0))])
+
+
+def resize_view(img: np.ndarray, intrinsic: np.ndarray, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear image resize to ``w x h`` with K rows 0/1 scaled by ``w / w0`` and ``h / h0``."""
+    h0, w0 = img.shape[:2]
+    k = np.array(intrinsic, dtype=np.float64, copy=True)
+    if (h0, w0) == (h, w):
+        return img, k
+    k[0, :] *= w / w0
+    k[1, :] *= h / h0
+    return resize_image(img, w, h), k
+
+
+def crop_view(
+    img: np.ndarray, intrinsic: np.ndarray, x0: int, y0: int, w: int, h: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Crop ``img[y0:y0+h, x0:x0+w]`` and move the principal point accordingly."""
+    k = np.array(intrinsic, dtype=np.float64, copy=True)
+    k[0, 2] -= x0
+    k[1, 2] -= y0
+    return np.ascontiguousarray(img[y0 : y0 + h, x0 : x0 + w]), k
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Shared machinery
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Sample:
+    scene: str
+    ref: int
+    srcs: tuple[int, ...]  # all listed sources, best first
+    light: int = -1  # DTU lighting index
+
+
+def _scene_names(scenes: SceneList) -> list[str] | None:
+    """Scene names from a list, or a list file (one per line; blank lines and # comments skipped)."""
+    if scenes is None:
+        return None
+    if isinstance(scenes, str | os.PathLike):
+        path = Path(scenes)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: scene list file not found")
+        names = []
+        for line in path.read_text().splitlines():
+            line = line.split("#", 1)[0].strip()
+            if line:
+                names.append(line)
+        return names
+    return [str(s) for s in scenes]
+
+
+class _MVSDataset(Dataset[dict[str, object]]):
+    """Common loading, resizing, cropping and tensor packing; subclasses say where files are."""
+
+    def __init__(
+        self,
+        num_views: int,
+        size: tuple[int, int] | None,
+        crop: tuple[int, int] | None,
+        random_crop: bool,
+        numdepth: int,
+        interval_scale: float,
+        seed: int,
+        random_sources: bool,
+        use_depth_max_field: bool,
+        source_pool: int = 5,
+    ) -> None:
+        if num_views < 1:
+            raise ValueError(f"num_views must be >= 1, got {num_views}")
+        self.num_views = num_views
+        self.size = size
+        self.crop = crop
+        self.random_crop = random_crop
+        self.numdepth = numdepth
+        self.interval_scale = interval_scale
+        self.seed = seed
+        self.random_sources = random_sources
+        self.source_pool = source_pool
+        self.use_depth_max_field = use_depth_max_field
+        self.epoch = 0
+        self.samples: list[_Sample] = []
+        self.skipped = 0  # reference views without enough sources
+
+    # --- subclass hooks ---------------------------------------------------------------------------------
+
+    def _image_path(self, s: _Sample, view: int) -> Path:
+        raise NotImplementedError
+
+    def _cam(self, s: _Sample, view: int, image_size: tuple[int, int]) -> Cam:
+        """Camera of ``view`` with K for the image as stored (``image_size = (w, h)``)."""
+        raise NotImplementedError
+
+    def _depth(self, s: _Sample, image_size: tuple[int, int]) -> np.ndarray:
+        """Ground-truth depth of the reference view at the stored image size ``(w, h)``."""
+        raise NotImplementedError
+
+    # --- public -----------------------------------------------------------------------------------------
+
+    def set_epoch(self, epoch: int) -> None:
+        """Change the random crops / source draws (they depend on ``(seed, epoch, index)``)."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def _add_pairs(self, scene: str, pair_path: Path, light: int = -1) -> None:
+        for ref, srcs in read_pair(pair_path):
+            ids = tuple(sid for sid, _ in srcs)
+            if len(ids) < self.num_views - 1:
+                self.skipped += 1
+                continue
+            self.samples.append(_Sample(scene=scene, ref=ref, srcs=ids, light=light))
+
+    def __getitem__(self, index: int) -> dict[str, object]:
+        s = self.samples[index]
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        if self.random_sources:
+            pool = max(min(len(s.srcs), self.source_pool), self.num_views - 1)
+            pick = rng.choice(pool, self.num_views - 1, replace=False)
+            srcs = [s.srcs[int(k)] for k in pick]
+        else:
+            srcs = list(s.srcs[: self.num_views - 1])
+        views = [s.ref, *srcs]
+
+        imgs: list[np.ndarray] = []
+        ks: list[np.ndarray] = []
+        es: list[np.ndarray] = []
+        ref_cam: Cam | None = None
+        depth: np.ndarray | None = None
+        offset: tuple[int, int] | None = None
+        for i, v in enumerate(views):
+            img = load_image(self._image_path(s, v))
+            h0, w0 = img.shape[:2]
+            cam = self._cam(s, v, (w0, h0))
+            k = cam.intrinsic
+            if i == 0:
+                ref_cam = cam
+                depth = self._depth(s, (w0, h0)).astype(np.float32)
+                if depth.shape != (h0, w0):
+                    depth = resize_depth_nearest(depth, w0, h0)
+            if self.size is not None:
+                w, h = self.size
+                img, k = resize_view(img, k, w, h)
+                if i == 0 and depth is not None:
+                    depth = resize_depth_nearest(depth, w, h)
+            if self.crop is not None:
+                cw, ch = self.crop
+                ih, iw = img.shape[:2]
+                if cw > iw or ch > ih:
+                    raise ValueError(
+                        f"crop {cw}x{ch} larger than the image {iw}x{ih} ({self._image_path(s, v)})"
+                    )
+                if offset is None:
+                    if self.random_crop:
+                        offset = (int(rng.integers(0, iw - cw + 1)), int(rng.integers(0, ih - ch + 1)))
+                    else:
+                        offset = ((iw - cw) // 2, (ih - ch) // 2)
+                img, k = crop_view(img, k, offset[0], offset[1], cw, ch)
+                if i == 0 and depth is not None:
+                    depth = np.ascontiguousarray(
+                        depth[offset[1] : offset[1] + ch, offset[0] : offset[0] + cw]
+                    )
+            imgs.append(img)
+            ks.append(k)
+            es.append(cam.extrinsic)
+        assert ref_cam is not None and depth is not None
+        shapes = {im.shape for im in imgs}
+        if len(shapes) != 1:
+            raise ValueError(
+                f"{s.scene}: views {views} have different image sizes {sorted(shapes)}; pass size="
+            )
+        dmin, interval, dmax = base_depth_range(
+            ref_cam, self.numdepth, self.interval_scale, use_depth_max_field=self.use_depth_max_field
+        )
+        depth_gt = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))
+        return {
+            "imgs": torch.from_numpy(np.ascontiguousarray(np.stack(imgs).transpose(0, 3, 1, 2))),
+            "intrinsics": torch.from_numpy(np.stack(ks).astype(np.float32)),
+            "extrinsics": torch.from_numpy(np.stack(es).astype(np.float32)),
+            "depth_values": torch.from_numpy(depth_hypotheses(dmin, interval, self.numdepth)),
+            "depth_interval": float(interval),
+            "depth_min": float(dmin),
+            "depth_max": float(dmax),
+            "depth_gt": depth_gt,
+            "mask": depth_gt > 0,
+            "view_ids": torch.tensor(views, dtype=torch.int64),
+            "scene": s.scene,
+        }
+
+
+def _find_image(stem: Path) -> Path:
+    for ext in (".jpg", ".png", ".jpeg", ".JPG", ".PNG"):
+        p = stem.with_name(stem.name + ext)
+        if p.is_file():
+            return p
+    raise FileNotFoundError(f"{stem}.jpg/.png: image not found")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Synthetic / generic MVSNet training layout
+# ----------------------------------------------------------------------------------------------------------
+
+
+class MVSNetTrainDataset(_MVSDataset):
+    """Scenes in the MVSNet training layout (what ``python -m cdsmvs.synth`` writes).
+
+    ``root/SCENE/images/%08d.jpg|png``, ``root/SCENE/cams/%08d_cam.txt``, ``root/SCENE/depths/%08d.pfm``,
+    ``root/SCENE/pair.txt``. ``scenes``: names, or a list file; default all folders of ``root`` with a
+    ``pair.txt``. ``size = (W, H)`` resizes, ``crop = (W, H)`` crops after resizing (centred, or random with
+    ``random_crop``). Reference views with fewer than ``num_views - 1`` sources are skipped.
+    """
+
+    def __init__(
+        self,
+        root: PathLike,
+        num_views: int = 3,
+        size: tuple[int, int] | None = None,
+        crop: tuple[int, int] | None = None,
+        random_crop: bool = False,
+        numdepth: int = 192,
+        interval_scale: float = 1.0,
+        scenes: SceneList = None,
+        seed: int = 0,
+        random_sources: bool = False,
+        source_pool: int = 5,
+        use_depth_max_field: bool = False,
+    ) -> None:
+        super().__init__(
+            num_views,
+            size,
+            crop,
+            random_crop,
+            numdepth,
+            interval_scale,
+            seed,
+            random_sources,
+            use_depth_max_field,
+            source_pool,
+        )
+        self.root = Path(root)
+        names = _scene_names(scenes)
+        if names is None:
+            names = sorted(p.name for p in self.root.iterdir() if (p / "pair.txt").is_file())
+        self.scenes = names
+        for name in names:
+            pair = self.root / name / "pair.txt"
+            if not pair.is_file():
+                raise FileNotFoundError(f"{pair}: scene has no pair.txt")
+            self._add_pairs(name, pair)
+
+    def _image_path(self, s: _Sample, view: int) -> Path:
+        return _find_image(self.root / s.scene / "images" / f"{view:08d}")
+
+    def _cam(self, s: _Sample, view: int, image_size: tuple[int, int]) -> Cam:
+        return read_cam(self.root / s.scene / "cams" / f"{view:08d}_cam.txt")
+
+    def _depth(self, s: _Sample, image_size: tuple[int, int]) -> np.ndarray:
+        return read_pfm(self.root / s.scene / "depths" / f"{s.ref:08d}.pfm")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# DTU (MVSNet's preprocessed training set)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _auto_intrinsic_scale(k: np.ndarray, image_w: int) -> float:
+    """Power of two that brings K's principal point to the middle of an image ``image_w`` wide."""
+    cx = float(k[0, 2])
+    if cx <= 0:
+        return 1.0
+    ratio = image_w / (2.0 * cx)
+    return float(2.0 ** round(math.log2(ratio)))
+
+
+class DTUTrainDataset(_MVSDataset):
+    """MVSNet's DTU training set.
+
+    Layout: ``root/Rectified/scanN_train/rect_%03d_%d_r5000.png`` (view id + 1, lighting index 0-6),
+    ``root/Cameras/train/%08d_cam.txt`` (falls back to ``root/Cameras/``), ``root/Cameras/pair.txt``,
+    ``root/Depths/scanN_train/depth_map_%04d.pfm``; optionally ``root/Depths_raw/scanN/depth_map_%04d.pfm``
+    (full 1600x1200 depth: halved by nearest neighbour, then centre-cropped to the image size).
+
+    * ``scans``: scan numbers or names (``scan1`` / ``scan1_train``) or a list file; default all found.
+    * ``lights``: lighting indices to use (each one a separate sample); default ``0..6``.
+    * ``intrinsic_scale``: factor for rows 0-1 of the files' K (MVSNet's training cams are for the 160x128
+      depth maps, so 4 for the 640x512 images); ``None`` infers the power of two from the principal point.
+    * ``depth_source``: ``"train"`` (``Depths``), ``"raw"`` (``Depths_raw``) or ``"auto"`` (raw when present).
+    """
+
+    def __init__(
+        self,
+        root: PathLike,
+        num_views: int = 3,
+        scans: SceneList = None,
+        lights: Sequence[int] | None = None,
+        size: tuple[int, int] | None = None,
+        crop: tuple[int, int] | None = None,
+        random_crop: bool = False,
+        numdepth: int = 192,
+        interval_scale: float = 1.06,
+        seed: int = 0,
+        intrinsic_scale: float | None = None,
+        depth_source: str = "auto",
+        random_sources: bool = False,
+        source_pool: int = 5,
+        use_depth_max_field: bool = False,
+    ) -> None:
+        super().__init__(
+            num_views,
+            size,
+            crop,
+            random_crop,
+            numdepth,
+            interval_scale,
+            seed,
+            random_sources,
+            use_depth_max_field,
+            source_pool,
+        )
+        if depth_source not in ("auto", "train", "raw"):
+            raise ValueError(f"depth_source must be 'auto', 'train' or 'raw', got {depth_source!r}")
+        self.root = Path(root)
+        self.intrinsic_scale = intrinsic_scale
+        self.depth_source = depth_source
+        self.lights = list(range(7)) if lights is None else [int(v) for v in lights]
+        cam_dir = self.root / "Cameras" / "train"
+        self.cam_dir = cam_dir if cam_dir.is_dir() else self.root / "Cameras"
+        names = _scene_names(scans)
+        if names is None:
+            rect = self.root / "Rectified"
+            found = [
+                p.name[: -len("_train")] for p in rect.iterdir() if p.is_dir() and p.name.endswith("_train")
+            ]
+            names = sorted(found, key=_scan_sort_key)
+        self.scans = [_scan_name(n) for n in names]
+        pair = self.root / "Cameras" / "pair.txt"
+        for scan in self.scans:
+            for light in self.lights:
+                self._add_pairs(scan, pair, light)
+
+    def _image_path(self, s: _Sample, view: int) -> Path:
+        return self.root / "Rectified" / f"{s.scene}_train" / f"rect_{view + 1:03d}_{s.light}_r5000.png"
+
+    def _cam(self, s: _Sample, view: int, image_size: tuple[int, int]) -> Cam:
+        cam = read_cam(self.cam_dir / f"{view:08d}_cam.txt")
+        scale = self.intrinsic_scale
+        if scale is None:
+            scale = _auto_intrinsic_scale(cam.intrinsic, image_size[0])
+        if scale != 1.0:
+            cam.intrinsic = cam.intrinsic.copy()
+            cam.intrinsic[:2, :] *= scale
+        return cam
+
+    def _depth(self, s: _Sample, image_size: tuple[int, int]) -> np.ndarray:
+        raw = self.root / "Depths_raw" / s.scene / f"depth_map_{s.ref:04d}.pfm"
+        use_raw = self.depth_source == "raw" or (self.depth_source == "auto" and raw.is_file())
+        if use_raw:
+            d = read_pfm(raw)
+            w, h = image_size
+            d = d[0::2, 0::2]  # nearest halving (pixel 2j), consistent with K * 1/2
+            y0 = (d.shape[0] - h) // 2
+            x0 = (d.shape[1] - w) // 2
+            if y0 < 0 or x0 < 0:
+                raise ValueError(
+                    f"{raw}: halved raw depth {d.shape[1]}x{d.shape[0]} smaller than image {w}x{h}"
+                )
+            return np.ascontiguousarray(d[y0 : y0 + h, x0 : x0 + w])
+        return read_pfm(self.root / "Depths" / f"{s.scene}_train" / f"depth_map_{s.ref:04d}.pfm")
+
+
+def _scan_name(name: str) -> str:
+    n = str(name).strip()
+    if n.endswith("_train"):
+        n = n[: -len("_train")]
+    return n if n.startswith("scan") else f"scan{int(n)}"
+
+
+def _scan_sort_key(name: str) -> tuple[int, str]:
+    digits = "".join(ch for ch in name if ch.isdigit())
+    return (int(digits) if digits else 0, name)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# BlendedMVS
+# ----------------------------------------------------------------------------------------------------------
+
+
+class BlendedMVSDataset(_MVSDataset):
+    """BlendedMVS (low-res set): ``root/PID/blended_images/%08d.jpg``, ``root/PID/cams/%08d_cam.txt``,
+    ``root/PID/cams/pair.txt``, ``root/PID/rendered_depth_maps/%08d.pfm``.
+
+    ``scenes``: PIDs or a list file (e.g. BlendedMVS' ``training_list.txt``); default all folders with
+    ``cams/pair.txt``.
+    """
+
+    def __init__(
+        self,
+        root: PathLike,
+        num_views: int = 3,
+        scenes: SceneList = None,
+        size: tuple[int, int] | None = None,
+        crop: tuple[int, int] | None = None,
+        random_crop: bool = False,
+        numdepth: int = 192,
+        interval_scale: float = 1.0,
+        seed: int = 0,
+        random_sources: bool = False,
+        source_pool: int = 5,
+        use_depth_max_field: bool = False,
+    ) -> None:
+        super().__init__(
+            num_views,
+            size,
+            crop,
+            random_crop,
+            numdepth,
+            interval_scale,
+            seed,
+            random_sources,
+            use_depth_max_field,
+            source_pool,
+        )
+        self.root = Path(root)
+        names = _scene_names(scenes)
+        if names is None:
+            names = sorted(p.name for p in self.root.iterdir() if (p / "cams" / "pair.txt").is_file())
+        self.scenes = names
+        for name in names:
+            pair = self.root / name / "cams" / "pair.txt"
+            if not pair.is_file():
+                raise FileNotFoundError(f"{pair}: scene has no cams/pair.txt")
+            self._add_pairs(name, pair)
+
+    def _image_path(self, s: _Sample, view: int) -> Path:
+        return self.root / s.scene / "blended_images" / f"{view:08d}.jpg"
+
+    def _cam(self, s: _Sample, view: int, image_size: tuple[int, int]) -> Cam:
+        return read_cam(self.root / s.scene / "cams" / f"{view:08d}_cam.txt")
+
+    def _depth(self, s: _Sample, image_size: tuple[int, int]) -> np.ndarray:
+        return read_pfm(self.root / s.scene / "rendered_depth_maps" / f"{s.ref:08d}.pfm")

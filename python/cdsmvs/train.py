@@ -1,0 +1,303 @@
+"""Train CDS-MVSNet on the CPU with the paper's losses.
+
+``python -m cdsmvs.train --data DIR --out RUN [--resume]``
+
+Sampling is a pure function of ``(seed, step)``, so a resumed run continues exactly where the
+checkpoint left off (same next loss). Checkpoints and a JSON-lines metrics log go to ``RUN/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .checkpoint import load_model, read_state_dict
+from .losses import cascade_loss, depth_metrics
+from .model import CascadeConfig, CDSMVSNet
+from .pipeline import run_cascade
+
+
+@dataclass
+class TrainConfig:
+    data: str
+    out: str
+    steps: int = 2000
+    views: int = 3
+    crop: tuple[int, int] = (256, 192)  # W, H
+    optimizer: str = "adam"
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    steps_per_epoch: int = 250
+    lr_epochs: tuple[int, ...] = (5, 10, 15)
+    ckpt_every: int = 200
+    val_every: int = 500
+    val_scenes: int = 2
+    val_samples: int = 6
+    seed: int = 0
+    init: str | None = None
+    threads: int = 0
+    ndepths: tuple[int, int, int] = (48, 32, 8)
+    ratios: tuple[float, float, float] = (4.0, 2.0, 1.0)
+    numdepth: int = 192
+
+
+def temperature_at(epoch: int) -> float:
+    """The released schedule: ``10^-((epoch-1)/2)`` for epochs 1-4, then 0.01."""
+    if epoch <= 4:
+        return float(10.0 ** (-(epoch - 1) / 2.0))
+    return 0.01
+
+
+def lr_at(cfg: TrainConfig, epoch: int) -> float:
+    halvings = sum(1 for e in cfg.lr_epochs if epoch > e)
+    return cfg.lr * (0.5**halvings)
+
+
+def make_optimizer(cfg: TrainConfig, model: CDSMVSNet) -> torch.optim.Optimizer:
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+    if cfg.optimizer == "adam":
+        return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    raise ValueError(f"--optimizer must be sgd or adam, got {cfg.optimizer!r}")
+
+
+def forward_sample(
+    model: CDSMVSNet, sample: dict[str, Any], cfg: TrainConfig, temperature: float, training: bool
+) -> tuple[Any, torch.Tensor]:
+    cascade = CascadeConfig(ndepths=cfg.ndepths, ratios=cfg.ratios, temperature=temperature)
+    gt = torch.as_tensor(sample["depth_gt"], dtype=torch.float32)
+    res = run_cascade(
+        model,
+        torch.as_tensor(sample["imgs"], dtype=torch.float32),
+        np.asarray(sample["intrinsics"], dtype=np.float64),
+        np.asarray(sample["extrinsics"], dtype=np.float64),
+        float(sample["depth_min"]),
+        float(sample["depth_max"]),
+        float(sample["depth_interval"]),
+        cascade,
+        training=training,
+        gt_depth=gt if training else None,
+    )
+    return res, gt
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig) -> None:
+        from .data import MVSNetTrainDataset
+
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        root = Path(cfg.data)
+        if not root.is_dir():
+            raise FileNotFoundError(f"{root}: training data folder not found (make one with python -m cdsmvs.synth)")
+        scenes = sorted(p.name for p in root.iterdir() if (p / "pair.txt").is_file())
+        if len(scenes) < 1:
+            raise ValueError(f"{cfg.data}: no training scenes found (folders with pair.txt)")
+        nval = min(cfg.val_scenes, max(0, len(scenes) - 1))
+        common = dict(num_views=cfg.views, numdepth=cfg.numdepth, crop=cfg.crop, seed=cfg.seed)
+        self.train_set = MVSNetTrainDataset(
+            root, scenes=scenes[: len(scenes) - nval], random_crop=True, random_sources=True, **common
+        )
+        self.val_set = MVSNetTrainDataset(root, scenes=scenes[-nval:], **common) if nval else None
+        self.train_scenes = scenes[: len(scenes) - nval]
+        self.val_scenes = scenes[-nval:] if nval else []
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        self.model = CDSMVSNet()
+        if cfg.init:
+            self.model.load_state_dict(read_state_dict(cfg.init), strict=True)
+        self.opt = make_optimizer(cfg, self.model)
+        self.step = 0
+
+    # -- checkpoints ------------------------------------------------------------------------------
+    def checkpoint_path(self) -> Path:
+        return self.out / "last.ckpt"
+
+    def save(self) -> None:
+        tmp = self.out / "last.ckpt.tmp"
+        torch.save(
+            {
+                "state_dict": self.model.state_dict(),
+                "optimizer": self.opt.state_dict(),
+                "step": self.step,
+                "config": asdict(self.cfg),
+            },
+            tmp,
+        )
+        os.replace(tmp, self.checkpoint_path())
+
+    def resume(self) -> None:
+        p = self.checkpoint_path()
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: nothing to resume (train without --resume first)")
+        ck = torch.load(p, map_location="cpu", weights_only=False)
+        self.model.load_state_dict(ck["state_dict"], strict=True)
+        self.opt.load_state_dict(ck["optimizer"])
+        self.step = int(ck["step"])
+
+    # -- one step ---------------------------------------------------------------------------------
+    def sample_for(self, step: int) -> dict[str, Any]:
+        """The training sample of ``step``: a pure function of ``(seed, step)``."""
+        rng = np.random.default_rng([self.cfg.seed, step])
+        idx = int(rng.integers(0, len(self.train_set)))
+        self.train_set.set_epoch(step)
+        return self.train_set[idx]
+
+    def train_step(self) -> dict[str, Any]:
+        cfg = self.cfg
+        epoch = 1 + self.step // cfg.steps_per_epoch
+        for g in self.opt.param_groups:
+            g["lr"] = lr_at(cfg, epoch)
+        self.model.train()
+        sample = self.sample_for(self.step)
+        res, gt = forward_sample(self.model, sample, cfg, temperature_at(epoch), training=True)
+        terms = cascade_loss(res, gt, float(sample["depth_interval"]))
+        self.opt.zero_grad(set_to_none=True)
+        terms.total.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), 10.0)
+        self.opt.step()
+        self.step += 1
+        metrics = depth_metrics(res.refined[0].detach(), gt, float(sample["depth_interval"]))
+        return {
+            "step": self.step,
+            "epoch": epoch,
+            "loss": float(terms.total),
+            "depth": terms.depth,
+            "feature": terms.feature,
+            "curvature": terms.curvature,
+            "refine": terms.refine,
+            "abs_intervals": metrics.get("abs_intervals"),
+        }
+
+    def validate(self) -> dict[str, Any]:
+        if self.val_set is None:
+            return {}
+        self.model.eval()
+        agg: dict[str, list[float]] = {}
+        n = min(self.cfg.val_samples, len(self.val_set))
+        with torch.no_grad():
+            for i in range(n):
+                idx = i * len(self.val_set) // n
+                sample = self.val_set[idx]
+                res, gt = forward_sample(self.model, sample, self.cfg, 0.01, training=False)
+                iv = float(sample["depth_interval"])
+                outs = [(f"stage{s + 1}", st.depth[0]) for s, st in enumerate(res.stages)]
+                outs.append(("refined", res.refined[0]))
+                for name, pred in outs:
+                    g = gt if pred.shape == gt.shape else torch.nn.functional.interpolate(
+                        gt.view(1, 1, *gt.shape), size=pred.shape, mode="nearest"
+                    ).view(pred.shape)
+                    for k, v in depth_metrics(pred, g, iv).items():
+                        agg.setdefault(f"{name}/{k}", []).append(v)
+        return {k: float(np.mean(v)) for k, v in agg.items()}
+
+    def log(self, record: dict[str, Any]) -> None:
+        with open(self.out / "metrics.jsonl", "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+
+    def run(self, progress: bool = True) -> list[dict[str, Any]]:
+        history = []
+        t0 = time.perf_counter()
+        start = self.step
+        while self.step < self.cfg.steps:
+            rec = self.train_step()
+            rec["seconds"] = time.perf_counter() - t0
+            history.append(rec)
+            self.log({"kind": "train", **rec})
+            if progress:
+                done = self.step - start
+                rate = done / max(rec["seconds"], 1e-9)
+                eta = (self.cfg.steps - self.step) / max(rate, 1e-9)
+                width = 30
+                fill = int(width * self.step / self.cfg.steps)
+                sys.stderr.write(
+                    f"\r[{'#' * fill}{'.' * (width - fill)}] {self.step}/{self.cfg.steps} "
+                    f"loss {rec['loss']:.3f} refined err {rec['abs_intervals'] or math.nan:.2f} iv "
+                    f"{rate:.2f} it/s eta {eta / 60:.0f} min"
+                )
+                sys.stderr.flush()
+            if self.step % self.cfg.ckpt_every == 0 or self.step == self.cfg.steps:
+                self.save()
+            if self.cfg.val_every and (self.step % self.cfg.val_every == 0 or self.step == self.cfg.steps):
+                val = self.validate()
+                if val:
+                    self.log({"kind": "val", "step": self.step, **val})
+        if progress:
+            sys.stderr.write("\n")
+        return history
+
+
+def parse_wh(text: str) -> tuple[int, int]:
+    w, h = (int(v) for v in text.lower().split("x"))
+    if w % 64 or h % 64:
+        raise argparse.ArgumentTypeError(f"{text}: both sides must be multiples of 64")
+    return w, h
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m cdsmvs.train", description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True, help="folder of MVSNet-layout training scenes")
+    ap.add_argument("--out", required=True, help="run folder (checkpoints, metrics.jsonl)")
+    ap.add_argument("--resume", action="store_true", help="continue from RUN/last.ckpt")
+    ap.add_argument("--steps", type=int, default=TrainConfig.steps)
+    ap.add_argument("--views", type=int, default=TrainConfig.views)
+    ap.add_argument("--crop", type=parse_wh, default=TrainConfig.crop, help="training crop WxH")
+    ap.add_argument("--optimizer", choices=["adam", "sgd"], default=TrainConfig.optimizer)
+    ap.add_argument("--lr", type=float, default=TrainConfig.lr)
+    ap.add_argument("--weight-decay", type=float, default=TrainConfig.weight_decay)
+    ap.add_argument("--steps-per-epoch", type=int, default=TrainConfig.steps_per_epoch)
+    ap.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every)
+    ap.add_argument("--val-every", type=int, default=TrainConfig.val_every)
+    ap.add_argument("--val-scenes", type=int, default=TrainConfig.val_scenes)
+    ap.add_argument("--seed", type=int, default=TrainConfig.seed)
+    ap.add_argument("--init", default=None, help="start from a checkpoint (fine-tuning)")
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    a = ap.parse_args(argv)
+    cfg = TrainConfig(
+        data=a.data,
+        out=a.out,
+        steps=a.steps,
+        views=a.views,
+        crop=a.crop,
+        optimizer=a.optimizer,
+        lr=a.lr,
+        weight_decay=a.weight_decay,
+        steps_per_epoch=a.steps_per_epoch,
+        ckpt_every=a.ckpt_every,
+        val_every=a.val_every,
+        val_scenes=a.val_scenes,
+        seed=a.seed,
+        init=a.init,
+        threads=a.threads,
+    )
+    torch.manual_seed(cfg.seed)
+    trainer = Trainer(cfg)
+    if a.resume:
+        trainer.resume()
+        cfg_file = trainer.out / "config.json"
+    else:
+        cfg_file = trainer.out / "config.json"
+    cfg_file.write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+    trainer.run(progress=not a.quiet)
+    return 0
+
+
+def load_trained(run: str | Path) -> CDSMVSNet:
+    """The model of a run folder (``RUN/last.ckpt``)."""
+    return load_model(Path(run) / "last.ckpt")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
