@@ -1,1 +1,417 @@
-//! (module under construction)
+//! A COLMAP (3.8) dense workspace from our depth maps, so that `colmap stereo_fusion` can fuse the
+//! same depth maps as a peer:
+//!
+//! ```text
+//! DIR/images/NAME                          RGB image of each view (PNG)
+//! DIR/sparse/{cameras,images,points3D}.bin PINHOLE cameras, poses, and sparse points
+//! DIR/stereo/depth_maps/NAME.geometric.bin
+//! DIR/stereo/normal_maps/NAME.geometric.bin
+//! DIR/stereo/consistency_graphs/           (empty)
+//! DIR/stereo/fusion.cfg                    one image name a line
+//! DIR/stereo/patch-match.cfg               per image: its name, then its source names
+//! ```
+//!
+//! Array files (`.bin` depth and normal maps) are COLMAP's `mvs::Mat<float>` format: the ASCII
+//! header `width&height&channels&`, directly followed by `width*height*channels` float32
+//! little-endian values, element `(row, col, channel)` at index `channel*width*height + row*width +
+//! col` (each channel a row-major plane, channels one after another; read with numpy as
+//! `reshape((width, height, channels), order="F")`). Depth is z in the camera frame, 0 where there
+//! is none; normals are unit vectors in the camera frame (`R n_world`), facing the camera.
+//!
+//! COLMAP 3.8's fusion chooses the views it checks from each image by counting the sparse points
+//! that images share (`Model::GetMaxOverlappingImages`), so an empty `points3D.bin` would fuse
+//! nothing. The writer therefore makes sparse points from the depth maps themselves: a grid of about
+//! [`ColmapWorkspaceOptions::sparse_points_per_view`] pixels per view, each back-projected and
+//! tracked in every view whose depth at its projection agrees within 1 %.
+//!
+//! Pixel convention: COLMAP's fusion back-projects pixel `(col, row)` as the image point
+//! `(col, row)` with the workspace K, which is our convention too, so K is written unchanged.
+//! COLMAP's PINHOLE model has no skew: a camera with skew is refused.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::fusion::geometry::nearest_pixel;
+use crate::fusion::{prepare_views, resolve_others, FusionView, PreparedView};
+use crate::ply::write_atomically;
+
+/// How to write the workspace.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ColmapWorkspaceOptions {
+    /// Probability filter applied to the depth maps written (the rule of
+    /// [`crate::fusion::GipumaOptions::prob_thresholds`]); empty: depth maps as given.
+    pub prob_thresholds: Vec<f32>,
+    /// Source views of each view for `patch-match.cfg` (default: all other views).
+    pub pairs: Option<Vec<Vec<usize>>>,
+    /// About how many sparse points to make per view (at least one per view with depth).
+    pub sparse_points_per_view: usize,
+}
+
+impl Default for ColmapWorkspaceOptions {
+    fn default() -> Self {
+        Self { prob_thresholds: Vec::new(), pairs: None, sparse_points_per_view: 1000 }
+    }
+}
+
+/// What was written.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ColmapWorkspace {
+    pub root: PathBuf,
+    /// COLMAP image name of each view, in view order (see [`colmap_image_name`]).
+    pub image_names: Vec<String>,
+    pub num_sparse_points: usize,
+}
+
+/// A COLMAP array file's content.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ColmapArray {
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    /// `channel * width * height + row * width + col`.
+    pub data: Vec<f32>,
+}
+
+impl ColmapArray {
+    pub fn get(&self, row: usize, col: usize, channel: usize) -> f32 {
+        self.data[channel * self.width * self.height + row * self.width + col]
+    }
+}
+
+/// The image name a view gets in the workspace: the view name with path separators replaced by
+/// `_` and a known image extension replaced by `.png` (`.png` is appended otherwise).
+pub fn colmap_image_name(view_name: &str) -> String {
+    let flat: String = view_name.chars().map(|c| if c == '/' || c == '\\' { '_' } else { c }).collect();
+    let lower = flat.to_ascii_lowercase();
+    let stem = [".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp"]
+        .iter()
+        .find(|ext| lower.ends_with(*ext) && lower.len() > ext.len())
+        .map(|ext| &flat[..flat.len() - ext.len()])
+        .unwrap_or(&flat);
+    format!("{stem}.png")
+}
+
+/// Write a COLMAP array file (`data` in COLMAP order, see the module documentation).
+pub fn write_colmap_array(path: impl AsRef<Path>, width: usize, height: usize, channels: usize, data: &[f32]) -> Result<()> {
+    let path = path.as_ref();
+    if width == 0 || height == 0 || channels == 0 || data.len() != width * height * channels {
+        return Err(Error::Output {
+            path: path.to_path_buf(),
+            msg: format!("array of {} values does not match {width}x{height}x{channels}", data.len()),
+        });
+    }
+    write_atomically(path, |w| {
+        write!(w, "{width}&{height}&{channels}&")?;
+        let mut buf = Vec::with_capacity(width * 4);
+        for chunk in data.chunks(width) {
+            buf.clear();
+            for v in chunk {
+                buf.extend_from_slice(&v.to_le_bytes());
+            }
+            w.write_all(&buf)?;
+        }
+        Ok(())
+    })
+}
+
+/// Read a COLMAP array file.
+pub fn read_colmap_array(path: impl AsRef<Path>) -> Result<ColmapArray> {
+    let path = path.as_ref();
+    let bytes = fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bad = |msg: String| Error::parse(path, 1, msg);
+    let mut fields = [0usize; 3];
+    let mut pos = 0;
+    for (k, field) in fields.iter_mut().enumerate() {
+        let end = bytes[pos..]
+            .iter()
+            .take(24)
+            .position(|&b| b == b'&')
+            .ok_or_else(|| bad(format!("header field {} is not terminated by `&`", k + 1)))?;
+        let text = std::str::from_utf8(&bytes[pos..pos + end]).unwrap_or("");
+        *field = text.trim().parse().map_err(|_| bad(format!("header field {} `{text}` is not a size", k + 1)))?;
+        pos += end + 1;
+    }
+    let [width, height, channels] = fields;
+    let n = width
+        .checked_mul(height)
+        .and_then(|v| v.checked_mul(channels))
+        .ok_or_else(|| bad("size overflows".into()))?;
+    if bytes.len() - pos != n * 4 {
+        return Err(bad(format!("{width}x{height}x{channels} needs {} data bytes, file has {}", n * 4, bytes.len() - pos)));
+    }
+    let data = bytes[pos..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    Ok(ColmapArray { width, height, channels, data })
+}
+
+/// One sparse point before ids are assigned: position, colour and `(view, u, v)` observations.
+struct SparsePoint {
+    xyz: [f64; 3],
+    rgb: [u8; 3],
+    track: Vec<(usize, f64, f64)>,
+}
+
+fn sparse_points_of_view(r: usize, views: &[PreparedView<'_>], per_view: usize) -> Vec<SparsePoint> {
+    let v = &views[r];
+    let step = ((v.width * v.height) as f64 / per_view.max(1) as f64).sqrt().floor().max(1.0) as usize;
+    let mut out = Vec::new();
+    let mut y = step / 2;
+    while y < v.height {
+        let mut x = step / 2;
+        while x < v.width {
+            let idx = y * v.width + x;
+            let d = v.depth[idx];
+            if d > 0.0 {
+                let p = v.geom.back_project(x as f64, y as f64, d as f64);
+                let mut track = vec![(r, x as f64, y as f64)];
+                for (j, o) in views.iter().enumerate() {
+                    if j == r {
+                        continue;
+                    }
+                    let (u, vv, dp) = o.geom.project(&p);
+                    if dp <= 0.0 {
+                        continue;
+                    }
+                    if let Some((qx, qy)) = nearest_pixel(u, vv, o.width, o.height) {
+                        let dj = o.depth[qy * o.width + qx] as f64;
+                        if dj > 0.0 && ((dj - dp) / dp).abs() < 0.01 {
+                            track.push((j, u, vv));
+                        }
+                    }
+                }
+                if track.len() >= 2 {
+                    out.push(SparsePoint { xyz: p, rgb: v.color(idx), track });
+                }
+            }
+            x += step;
+        }
+        y += step;
+    }
+    out
+}
+
+fn rotation_of(i: usize, view: &FusionView) -> Result<Rotation3<f64>> {
+    let r: Matrix3<f64> = view.camera.rotation();
+    let det = r.determinant();
+    let ortho = (r.transpose() * r - Matrix3::identity()).norm();
+    if !(det > 0.0 && ortho < 1e-3) {
+        return Err(Error::Fusion(format!(
+            "view {i} ({}): extrinsic rotation is not a rotation (det {det:.6}, |R^T R - I| = {ortho:.2e})",
+            view.name
+        )));
+    }
+    Ok(Rotation3::from_matrix(&r))
+}
+
+fn out_err(path: &Path, e: impl std::fmt::Display) -> Error {
+    Error::Output { path: path.to_path_buf(), msg: e.to_string() }
+}
+
+fn write_bin(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomically(path, |w| w.write_all(bytes))
+}
+
+/// Write a COLMAP 3.8 dense workspace of `views` under `dir` (see the module documentation).
+pub fn write_colmap_workspace(dir: impl AsRef<Path>, views: &[FusionView], opts: &ColmapWorkspaceOptions) -> Result<ColmapWorkspace> {
+    let root = dir.as_ref().to_path_buf();
+    let prepared = prepare_views(views, &opts.prob_thresholds)?;
+    let sources = resolve_others(views.len(), opts.pairs.as_deref())?;
+    let names: Vec<String> = views.iter().map(|v| colmap_image_name(&v.name)).collect();
+    {
+        let mut sorted = names.clone();
+        sorted.sort();
+        if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
+            return Err(Error::Fusion(format!("two views map to the COLMAP image name {}", w[0])));
+        }
+    }
+    let mut rotations = Vec::with_capacity(views.len());
+    for (i, v) in views.iter().enumerate() {
+        let k = &v.camera.k;
+        if k[(0, 1)] != 0.0 || k[(1, 0)] != 0.0 || k[(2, 0)] != 0.0 || k[(2, 1)] != 0.0 || k[(2, 2)] != 1.0 {
+            return Err(Error::Fusion(format!(
+                "view {i} ({}): K is not of the PINHOLE form [[fx,0,cx],[0,fy,cy],[0,0,1]]",
+                v.name
+            )));
+        }
+        rotations.push(rotation_of(i, v)?);
+    }
+
+    let images_dir = root.join("images");
+    let sparse_dir = root.join("sparse");
+    let stereo_dir = root.join("stereo");
+    for d in [
+        &images_dir,
+        &sparse_dir,
+        &stereo_dir.join("depth_maps"),
+        &stereo_dir.join("normal_maps"),
+        &stereo_dir.join("consistency_graphs"),
+    ] {
+        fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+    }
+
+    // Images, depth maps and normal maps, views in parallel.
+    prepared.par_iter().enumerate().try_for_each(|(i, p)| -> Result<()> {
+        let (w, h) = (p.width, p.height);
+        let img_path = images_dir.join(&names[i]);
+        let tmp = images_dir.join(format!(".{}.tmp.png", names[i]));
+        image::save_buffer_with_format(&tmp, &p.colors, w as u32, h as u32, image::ExtendedColorType::Rgb8, image::ImageFormat::Png)
+            .map_err(|e| out_err(&img_path, e))?;
+        fs::rename(&tmp, &img_path).map_err(|e| Error::io(&img_path, e))?;
+
+        let name = &names[i];
+        write_colmap_array(stereo_dir.join("depth_maps").join(format!("{name}.geometric.bin")), w, h, 1, &p.depth)?;
+        let r = rotations[i].matrix();
+        let plane = w * h;
+        let mut nm = vec![0.0f32; plane * 3];
+        for idx in 0..plane {
+            let n = p.normal(idx);
+            let c = r * Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+            nm[idx] = c.x as f32;
+            nm[plane + idx] = c.y as f32;
+            nm[2 * plane + idx] = c.z as f32;
+        }
+        write_colmap_array(stereo_dir.join("normal_maps").join(format!("{name}.geometric.bin")), w, h, 3, &nm)
+    })?;
+
+    // Sparse points from the depth maps (computed in parallel, numbered in view order).
+    let per_view: Vec<Vec<SparsePoint>> =
+        (0..prepared.len()).into_par_iter().map(|r| sparse_points_of_view(r, &prepared, opts.sparse_points_per_view)).collect();
+    let mut points2d: Vec<Vec<(f64, f64, u64)>> = vec![Vec::new(); views.len()];
+    let mut p3d = Vec::new();
+    let mut next_id = 1u64;
+    let mut tracks_total = 0usize;
+    for pts in &per_view {
+        for sp in pts {
+            let id = next_id;
+            next_id += 1;
+            let mut track = Vec::with_capacity(sp.track.len());
+            for &(j, u, v) in &sp.track {
+                let idx = points2d[j].len() as u32;
+                points2d[j].push((u, v, id));
+                track.push(((j + 1) as u32, idx));
+            }
+            tracks_total += track.len();
+            p3d.push((id, sp, track));
+        }
+    }
+
+    // cameras.bin: one PINHOLE camera per image.
+    let mut buf = Vec::new();
+    buf.extend_from_slice(&(views.len() as u64).to_le_bytes());
+    for (i, p) in prepared.iter().enumerate() {
+        let k = &views[i].camera.k;
+        buf.extend_from_slice(&((i + 1) as u32).to_le_bytes());
+        buf.extend_from_slice(&1i32.to_le_bytes()); // PINHOLE
+        buf.extend_from_slice(&(p.width as u64).to_le_bytes());
+        buf.extend_from_slice(&(p.height as u64).to_le_bytes());
+        for v in [k[(0, 0)], k[(1, 1)], k[(0, 2)], k[(1, 2)]] {
+            buf.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    write_bin(&sparse_dir.join("cameras.bin"), &buf)?;
+
+    // images.bin.
+    let mut buf = Vec::new();
+    buf.extend_from_slice(&(views.len() as u64).to_le_bytes());
+    for (i, v) in views.iter().enumerate() {
+        let q = UnitQuaternion::from_rotation_matrix(&rotations[i]);
+        let t = v.camera.translation();
+        buf.extend_from_slice(&((i + 1) as u32).to_le_bytes());
+        for c in [q.w, q.i, q.j, q.k, t.x, t.y, t.z] {
+            buf.extend_from_slice(&c.to_le_bytes());
+        }
+        buf.extend_from_slice(&((i + 1) as u32).to_le_bytes());
+        buf.extend_from_slice(names[i].as_bytes());
+        buf.push(0);
+        buf.extend_from_slice(&(points2d[i].len() as u64).to_le_bytes());
+        for &(x, y, id) in &points2d[i] {
+            buf.extend_from_slice(&x.to_le_bytes());
+            buf.extend_from_slice(&y.to_le_bytes());
+            buf.extend_from_slice(&id.to_le_bytes());
+        }
+    }
+    write_bin(&sparse_dir.join("images.bin"), &buf)?;
+
+    // points3D.bin.
+    let mut buf = Vec::with_capacity(p3d.len() * 64 + tracks_total * 8 + 8);
+    buf.extend_from_slice(&(p3d.len() as u64).to_le_bytes());
+    for (id, sp, track) in &p3d {
+        buf.extend_from_slice(&id.to_le_bytes());
+        for c in sp.xyz {
+            buf.extend_from_slice(&c.to_le_bytes());
+        }
+        buf.extend_from_slice(&sp.rgb);
+        buf.extend_from_slice(&0.5f64.to_le_bytes()); // reprojection error (unknown)
+        buf.extend_from_slice(&(track.len() as u64).to_le_bytes());
+        for &(image_id, idx) in track {
+            buf.extend_from_slice(&image_id.to_le_bytes());
+            buf.extend_from_slice(&idx.to_le_bytes());
+        }
+    }
+    write_bin(&sparse_dir.join("points3D.bin"), &buf)?;
+
+    // fusion.cfg and patch-match.cfg.
+    let mut fusion_cfg = String::new();
+    let mut pm_cfg = String::new();
+    for (i, name) in names.iter().enumerate() {
+        fusion_cfg.push_str(name);
+        fusion_cfg.push('\n');
+        pm_cfg.push_str(name);
+        pm_cfg.push('\n');
+        let src: Vec<&str> = sources[i].iter().map(|&j| names[j].as_str()).collect();
+        pm_cfg.push_str(&src.join(", "));
+        pm_cfg.push('\n');
+    }
+    write_bin(&stereo_dir.join("fusion.cfg"), fusion_cfg.as_bytes())?;
+    write_bin(&stereo_dir.join("patch-match.cfg"), pm_cfg.as_bytes())?;
+
+    tracing::info!(
+        root = %root.display(),
+        images = views.len(),
+        sparse_points = p3d.len(),
+        "COLMAP workspace written"
+    );
+    Ok(ColmapWorkspace { root, image_names: names, num_sparse_points: p3d.len() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn image_names() {
+        assert_eq!(colmap_image_name("00000003"), "00000003.png");
+        assert_eq!(colmap_image_name("00000003.jpg"), "00000003.png");
+        assert_eq!(colmap_image_name("scan1/rect_001.PNG"), "scan1_rect_001.png");
+        assert_eq!(colmap_image_name(".png"), ".png.png");
+    }
+
+    #[test]
+    fn array_round_trip_and_layout() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.bin");
+        // 3 wide, 2 high, 2 channels: value = 100*c + 10*row + col.
+        let mut data = vec![0.0f32; 12];
+        for c in 0..2 {
+            for row in 0..2 {
+                for col in 0..3 {
+                    data[c * 6 + row * 3 + col] = (100 * c + 10 * row + col) as f32;
+                }
+            }
+        }
+        write_colmap_array(&path, 3, 2, 2, &data).unwrap();
+        let bytes = fs::read(&path).unwrap();
+        assert!(bytes.starts_with(b"3&2&2&"));
+        assert_eq!(bytes.len(), 6 + 12 * 4);
+        // Second float of the data: row 0, col 1, channel 0.
+        assert_eq!(f32::from_le_bytes(bytes[10..14].try_into().unwrap()), 1.0);
+        let a = read_colmap_array(&path).unwrap();
+        assert_eq!((a.width, a.height, a.channels), (3, 2, 2));
+        assert_eq!(a.get(1, 2, 1), 112.0);
+        assert!(write_colmap_array(&path, 3, 2, 1, &data).is_err());
+    }
+}

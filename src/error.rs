@@ -26,6 +26,9 @@ pub enum Error {
     Fusion(String),
     #[error("{path}: could not write output: {msg}")]
     Output { path: PathBuf, msg: String },
+    /// Arrays whose shapes do not fit together (a caller or model output of the wrong size).
+    #[error("shape mismatch: {0}")]
+    Shape(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

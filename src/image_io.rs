@@ -1,1 +1,267 @@
-//! (module under construction)
+//! Image loading and the resampling the network inputs need: OpenCV-style bilinear resize,
+//! nearest 2x downsampling, zero padding, and the choice of the network input size.
+
+use std::path::Path;
+
+use ndarray::{Array3, Axis};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+
+fn img_err(path: &Path, e: impl std::fmt::Display) -> Error {
+    Error::Image {
+        path: path.to_path_buf(),
+        msg: format!("{e}; is it a readable JPEG or PNG?"),
+    }
+}
+
+fn open_image(path: &Path) -> Result<image::DynamicImage> {
+    let reader = image::ImageReader::open(path)
+        .map_err(|e| Error::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?;
+    reader.decode().map_err(|e| img_err(path, e))
+}
+
+/// Width and height from the image header, without decoding the pixels.
+pub fn image_size(path: &Path) -> Result<(u32, u32)> {
+    let reader = image::ImageReader::open(path)
+        .map_err(|e| Error::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?;
+    reader.into_dimensions().map_err(|e| img_err(path, e))
+}
+
+/// Loads an image as 8-bit RGB `[H, W, 3]`. Grey is replicated, alpha dropped; 16-bit and float
+/// images are converted to 8 bits (16-bit: `round(v / 257)`) with a warning.
+pub fn load_rgb8(path: &Path) -> Result<Array3<u8>> {
+    use image::DynamicImage as D;
+    let img = open_image(path)?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let raw: Vec<u8> = match img {
+        D::ImageLuma8(_) | D::ImageLumaA8(_) | D::ImageRgb8(_) | D::ImageRgba8(_) => {
+            img.into_rgb8().into_raw()
+        }
+        D::ImageLuma16(_) | D::ImageLumaA16(_) | D::ImageRgb16(_) | D::ImageRgba16(_) => {
+            tracing::warn!(
+                "{}: 16-bit image converted to 8 bits (v / 257, rounded)",
+                path.display()
+            );
+            img.into_rgb16()
+                .into_raw()
+                .into_iter()
+                .map(|v| ((u32::from(v) + 128) / 257) as u8)
+                .collect()
+        }
+        other => {
+            tracing::warn!(
+                "{}: {:?} image converted to 8-bit RGB",
+                path.display(),
+                other.color()
+            );
+            other.into_rgb8().into_raw()
+        }
+    };
+    Array3::from_shape_vec((h, w, 3), raw).map_err(|e| img_err(path, e))
+}
+
+/// Loads an image as float RGB `[3, H, W]` with values `v / 255` (see [`load_rgb8`]).
+pub fn load_rgb(path: &Path) -> Result<Array3<f32>> {
+    Ok(rgb8_to_chw(&load_rgb8(path)?))
+}
+
+/// `[H, W, 3]` bytes to `[3, H, W]` floats `v / 255`.
+pub fn rgb8_to_chw(img: &Array3<u8>) -> Array3<f32> {
+    let (h, w, c) = img.dim();
+    let mut out = Array3::<f32>::zeros((c, h, w));
+    for k in 0..c {
+        let src = img.index_axis(Axis(2), k);
+        out.index_axis_mut(Axis(0), k)
+            .zip_mut_with(&src, |o, &v| *o = f32::from(v) / 255.0);
+    }
+    out
+}
+
+/// Bilinear resize of `[C, H, W]` to `[C, out_h, out_w]` with OpenCV `INTER_LINEAR` semantics on
+/// float images: half-pixel centres (`src = (dst + 0.5) * in / out - 0.5`), no antialiasing,
+/// coordinates clamped to the first and last pixel. Horizontal pass first, then vertical, like OpenCV.
+pub fn resize_bilinear(img: &Array3<f32>, out_h: usize, out_w: usize) -> Array3<f32> {
+    let (c, h, w) = img.dim();
+    let mut out = Array3::<f32>::zeros((c, out_h, out_w));
+    if c == 0 || h == 0 || w == 0 || out_h == 0 || out_w == 0 {
+        return out;
+    }
+    let src = img.as_standard_layout();
+    let src = src.as_slice().unwrap_or(&[]);
+    let xt = cv_taps(w, out_w);
+    let yt = cv_taps(h, out_h);
+    let out_slice = out.as_slice_mut().unwrap_or(&mut []);
+    out_slice
+        .par_chunks_mut(out_w)
+        .enumerate()
+        .for_each(|(r, row)| {
+            let (k, y) = (r / out_h, r % out_h);
+            let (y0, y1, b1) = yt[y];
+            let b0 = 1.0 - b1;
+            let plane = &src[k * h * w..(k + 1) * h * w];
+            let s0 = &plane[y0 * w..(y0 + 1) * w];
+            let s1 = &plane[y1 * w..(y1 + 1) * w];
+            for (o, &(x0, x1, a1)) in row.iter_mut().zip(xt.iter()) {
+                let a0 = 1.0 - a1;
+                let h0 = s0[x0] * a0 + s0[x1] * a1;
+                let h1 = s1[x0] * a0 + s1[x1] * a1;
+                *o = h0 * b0 + h1 * b1;
+            }
+        });
+    out
+}
+
+/// OpenCV's linear taps: (left index, right index, weight of the right one).
+fn cv_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
+    // OpenCV derives the scale as 1 / (out / in) in double.
+    let scale = 1.0 / (n_out as f64 / n_in as f64);
+    (0..n_out)
+        .map(|d| {
+            let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
+            let s = f.floor();
+            let mut a = f - s;
+            let mut i = s as i64;
+            if i < 0 {
+                i = 0;
+                a = 0.0;
+            }
+            if i >= n_in as i64 - 1 {
+                i = n_in as i64 - 1;
+                a = 0.0;
+            }
+            let i = i as usize;
+            (i, (i + 1).min(n_in - 1), a)
+        })
+        .collect()
+}
+
+/// Nearest 2x downsampling `[C, H, W]` to `[C, H/2, W/2]`: output pixel `(i, j)` is input `(2i, 2j)`.
+pub fn downsample_nearest2(img: &Array3<f32>) -> Array3<f32> {
+    let (c, h, w) = img.dim();
+    Array3::from_shape_fn((c, h / 2, w / 2), |(k, i, j)| img[[k, 2 * i, 2 * j]])
+}
+
+/// Zero-pads `[C, H, W]` at the bottom and right up to multiples of `m` (intrinsics unchanged).
+pub fn pad_to_multiple(img: &Array3<f32>, m: usize) -> Array3<f32> {
+    let m = m.max(1);
+    let (c, h, w) = img.dim();
+    let (ph, pw) = (h.div_ceil(m) * m, w.div_ceil(m) * m);
+    let mut out = Array3::<f32>::zeros((c, ph, pw));
+    out.slice_mut(ndarray::s![.., ..h, ..w]).assign(img);
+    out
+}
+
+/// The network input size for an image and the factors its intrinsics are scaled by.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NetworkSize {
+    /// Network input width, a multiple of 64.
+    pub width: u32,
+    /// Network input height, a multiple of 64.
+    pub height: u32,
+    /// `width / w0`: factor for row 0 of K.
+    pub scale_x: f64,
+    /// `height / h0`: factor for row 1 of K.
+    pub scale_y: f64,
+}
+
+/// Chooses the network input size for an image of `w x h`. With `exact = Some((width, height))`
+/// that size is used (both must be multiples of 64). Otherwise the image is scaled down (never up)
+/// so its long side is at most `max_size`, and each side is rounded down to a multiple of 64 (at
+/// least 64). The aspect ratio may change slightly; `scale_x`/`scale_y` account for it.
+pub fn network_size(
+    w: u32,
+    h: u32,
+    max_size: Option<u32>,
+    exact: Option<(u32, u32)>,
+) -> Result<NetworkSize> {
+    if w == 0 || h == 0 {
+        return Err(Error::InvalidOption {
+            name: "image size",
+            value: format!("{w}x{h}"),
+            msg: "the image is empty".into(),
+        });
+    }
+    let (nw, nh) = match exact {
+        Some((ew, eh)) => {
+            if ew == 0 || eh == 0 || ew % 64 != 0 || eh % 64 != 0 {
+                return Err(Error::InvalidOption {
+                    name: "network size",
+                    value: format!("{ew}x{eh}"),
+                    msg: "width and height must be positive multiples of 64 (e.g. 1536x1152)"
+                        .into(),
+                });
+            }
+            (ew, eh)
+        }
+        None => {
+            let s = match max_size {
+                Some(0) => {
+                    return Err(Error::InvalidOption {
+                        name: "max size",
+                        value: "0".into(),
+                        msg: "must be at least 64".into(),
+                    })
+                }
+                Some(m) => (f64::from(m) / f64::from(w.max(h))).min(1.0),
+                None => 1.0,
+            };
+            // The epsilon keeps exact products (e.g. 0.5 * 1600) from rounding down by one.
+            let round64 = |v: u32| ((((f64::from(v) * s) + 1e-6).floor() as u32) / 64 * 64).max(64);
+            (round64(w), round64(h))
+        }
+    };
+    Ok(NetworkSize {
+        width: nw,
+        height: nh,
+        scale_x: f64::from(nw) / f64::from(w),
+        scale_y: f64::from(nh) / f64::from(h),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn network_sizes() {
+        let s = network_size(1600, 1200, None, None).unwrap();
+        assert_eq!((s.width, s.height), (1600, 1152));
+        assert!((s.scale_y - 0.96).abs() < 1e-12);
+        let s = network_size(1600, 1200, Some(800), None).unwrap();
+        assert_eq!((s.width, s.height), (768, 576));
+        let s = network_size(1600, 1200, None, Some((1536, 1152))).unwrap();
+        assert_eq!((s.scale_x, s.scale_y), (0.96, 0.96));
+        assert!(network_size(1600, 1200, None, Some((1530, 1152))).is_err());
+        let s = network_size(40, 30, Some(2000), None).unwrap();
+        assert_eq!((s.width, s.height), (64, 64));
+    }
+
+    #[test]
+    fn resize_identity_and_2x() {
+        let img = Array3::from_shape_fn((2, 4, 6), |(c, y, x)| (c * 100 + y * 10 + x) as f32);
+        assert_eq!(resize_bilinear(&img, 4, 6), img);
+        let half = resize_bilinear(&img, 2, 3);
+        // A 2x downscale averages 2x2 blocks.
+        assert_eq!(half[[1, 1, 2]], 129.5);
+        let up = resize_bilinear(&img, 8, 12);
+        assert_eq!(up[[0, 0, 0]], 0.0);
+        assert_eq!(up[[0, 7, 11]], 35.0);
+    }
+
+    #[test]
+    fn nearest_and_pad() {
+        let img = Array3::from_shape_fn((1, 4, 4), |(_, y, x)| (y * 4 + x) as f32);
+        let d = downsample_nearest2(&img);
+        assert_eq!(d.as_slice().unwrap(), &[0.0, 2.0, 8.0, 10.0]);
+        let p = pad_to_multiple(&img, 3);
+        assert_eq!(p.dim(), (1, 6, 6));
+        assert_eq!(p[[0, 3, 3]], 15.0);
+        assert_eq!(p[[0, 5, 5]], 0.0);
+        assert_eq!(p[[0, 4, 0]], 0.0);
+    }
+}

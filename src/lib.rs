@@ -16,6 +16,7 @@ pub mod fusion;
 pub mod image_io;
 pub mod models;
 pub mod normals;
+pub mod pipeline;
 pub mod ply;
 pub mod runtime;
 pub mod scene;

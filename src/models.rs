@@ -1,1 +1,152 @@
-//! (module under construction)
+//! The exported graphs and their manifest (`manifest.json`, written by `python -m cdsmvs.export`).
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+
+use crate::error::{Error, Result};
+
+/// Graph keys the engine needs.
+pub const REQUIRED_GRAPHS: [&str; 8] = [
+    "feature",
+    "stage1_pair",
+    "stage1_reg",
+    "stage2_pair",
+    "stage2_reg",
+    "stage3_pair",
+    "stage3_reg",
+    "refine",
+];
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct TensorSpec {
+    pub name: String,
+    pub shape: Vec<serde_json::Value>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct GraphSpec {
+    pub file: String,
+    pub sha256: String,
+    pub inputs: Vec<TensorSpec>,
+    pub outputs: Vec<TensorSpec>,
+}
+
+/// The manifest of an export folder.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub version: u32,
+    pub checkpoint: String,
+    pub temperature: f64,
+    pub channels: Vec<usize>,
+    pub ndepths: Vec<usize>,
+    pub interval_ratios: Vec<f64>,
+    pub graphs: BTreeMap<String, GraphSpec>,
+    /// Training record of our own models (data, steps, validation metrics), when present.
+    #[serde(default)]
+    pub training: Option<serde_json::Value>,
+}
+
+/// A checked export folder: every graph present with the recorded checksum.
+#[derive(Debug, Clone)]
+pub struct ModelSet {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+}
+
+fn sha256_file(path: &Path) -> Result<String> {
+    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(|e| Error::io(path, e))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+impl ModelSet {
+    /// Read `dir/manifest.json` and verify every graph the engine needs.
+    pub fn open(dir: impl AsRef<Path>) -> Result<Self> {
+        let dir = dir.as_ref().to_path_buf();
+        let mpath = dir.join("manifest.json");
+        let text = std::fs::read_to_string(&mpath).map_err(|e| {
+            Error::Model(format!(
+                "{}: {e}; --models must name a folder written by `python -m cdsmvs.export`",
+                mpath.display()
+            ))
+        })?;
+        let manifest: Manifest = serde_json::from_str(&text)
+            .map_err(|e| Error::Model(format!("{}: not a cdsmvs manifest: {e}", mpath.display())))?;
+        if manifest.format != "cdsmvs-onnx" {
+            return Err(Error::Model(format!(
+                "{}: format is {:?}, expected \"cdsmvs-onnx\"",
+                mpath.display(),
+                manifest.format
+            )));
+        }
+        if manifest.channels != [32, 16, 8] {
+            return Err(Error::Model(format!(
+                "{}: channels {:?} are not CDS-MVSNet's [32, 16, 8]",
+                mpath.display(),
+                manifest.channels
+            )));
+        }
+        for key in REQUIRED_GRAPHS {
+            let g = manifest.graphs.get(key).ok_or_else(|| {
+                Error::Model(format!("{}: graph {key:?} is missing; re-export the models", mpath.display()))
+            })?;
+            let path = dir.join(&g.file);
+            if !path.is_file() {
+                return Err(Error::Model(format!(
+                    "{}: graph file listed in {} is missing; re-export the models",
+                    path.display(),
+                    mpath.display()
+                )));
+            }
+            let sum = sha256_file(&path)?;
+            if sum != g.sha256 {
+                return Err(Error::Model(format!(
+                    "{}: checksum {sum} does not match the manifest ({}); the file was changed or \
+                     belongs to another export — re-export the models",
+                    path.display(),
+                    g.sha256
+                )));
+            }
+        }
+        Ok(Self { dir, manifest })
+    }
+
+    /// Path of one graph.
+    pub fn graph_path(&self, key: &str) -> Result<PathBuf> {
+        self.manifest
+            .graphs
+            .get(key)
+            .map(|g| self.dir.join(&g.file))
+            .ok_or_else(|| Error::Model(format!("{}: no graph {key:?}", self.dir.display())))
+    }
+
+    /// The project's own models: `CDSMVS_MODELS`, then `models/` beside the executable's
+    /// project folder, then the source checkout's `models/`.
+    pub fn default_dir() -> PathBuf {
+        if let Some(p) = std::env::var_os("CDSMVS_MODELS") {
+            return PathBuf::from(p);
+        }
+        if let Ok(exe) = std::env::current_exe() {
+            for anc in exe.ancestors().skip(1) {
+                let cand = anc.join("models").join("manifest.json");
+                if cand.is_file() {
+                    return anc.join("models");
+                }
+            }
+        }
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models")
+    }
+}

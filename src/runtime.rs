@@ -1,1 +1,168 @@
-//! (module under construction)
+//! Finding and starting ONNX Runtime, and opening sessions on the exported graphs.
+//!
+//! The library is loaded at run time (`ort`'s `load-dynamic`): from `ORT_DYLIB_PATH`, then the
+//! project's virtualenv (`onnxruntime` pip wheel), then the usual system library folders.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use ort::environment::Environment;
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::Session;
+
+use crate::error::{Error, Result};
+
+/// The ONNX Runtime release the graphs and the `ort` API level are built for.
+pub const ORT_VERSION: &str = "1.31.1";
+
+/// What to run when ONNX Runtime cannot be found.
+pub const ORT_FIX: &str = "python3 -m venv .venv && .venv/bin/pip install onnxruntime==1.31.1 \
+(in the cdsmvs folder), or set ORT_DYLIB_PATH=/path/to/libonnxruntime.so.1.31.1";
+
+static ENVIRONMENT: OnceLock<std::result::Result<(PathBuf, Environment), String>> = OnceLock::new();
+
+fn lib_names() -> &'static [&'static str] {
+    if cfg!(target_os = "macos") {
+        &["libonnxruntime.dylib", "libonnxruntime.1.31.1.dylib"]
+    } else if cfg!(windows) {
+        &["onnxruntime.dll"]
+    } else {
+        &["libonnxruntime.so.1.31.1", "libonnxruntime.so.1", "libonnxruntime.so"]
+    }
+}
+
+/// `site-packages/onnxruntime/capi/<lib>` inside a virtualenv folder.
+fn in_venv(venv: &Path) -> Option<PathBuf> {
+    let lib = venv.join("lib");
+    let entries = std::fs::read_dir(&lib).ok()?;
+    let mut pythons: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("python")))
+        .collect();
+    pythons.sort();
+    for py in pythons {
+        let capi = py.join("site-packages").join("onnxruntime").join("capi");
+        for name in lib_names() {
+            let p = capi.join(name);
+            if p.is_file() {
+                return Some(p);
+            }
+        }
+    }
+    None
+}
+
+/// Folders whose `.venv` counts as "the project's virtualenv": the working directory, the
+/// executable's folder and their ancestors, and this crate's source folder.
+fn venv_candidates() -> Vec<PathBuf> {
+    let mut roots: Vec<PathBuf> = Vec::new();
+    if let Ok(v) = std::env::var("VIRTUAL_ENV") {
+        roots.push(PathBuf::from(v));
+    }
+    let mut starts = Vec::new();
+    if let Ok(cwd) = std::env::current_dir() {
+        starts.push(cwd);
+    }
+    if let Ok(exe) = std::env::current_exe() {
+        if let Some(dir) = exe.parent() {
+            starts.push(dir.to_path_buf());
+        }
+    }
+    starts.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
+    for s in starts {
+        for anc in s.ancestors() {
+            roots.push(anc.join(".venv"));
+        }
+    }
+    roots
+}
+
+/// Locate the ONNX Runtime shared library (explicit path, `ORT_DYLIB_PATH`, virtualenv, system).
+pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
+    if let Some(p) = explicit {
+        return if p.is_file() {
+            Ok(p.to_path_buf())
+        } else {
+            Err(Error::Runtime(format!("{} does not exist; {ORT_FIX}", p.display())))
+        };
+    }
+    if let Some(v) = std::env::var_os("ORT_DYLIB_PATH") {
+        let p = PathBuf::from(v);
+        return if p.is_file() {
+            Ok(p)
+        } else {
+            Err(Error::Runtime(format!(
+                "ORT_DYLIB_PATH={} does not name a file; {ORT_FIX}",
+                p.display()
+            )))
+        };
+    }
+    for venv in venv_candidates() {
+        if let Some(p) = in_venv(&venv) {
+            return Ok(p);
+        }
+    }
+    let mut dirs: Vec<PathBuf> = std::env::var("LD_LIBRARY_PATH")
+        .map(|v| v.split(':').filter(|s| !s.is_empty()).map(PathBuf::from).collect())
+        .unwrap_or_default();
+    for d in ["/usr/local/lib", "/usr/lib", "/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/opt/onnxruntime/lib"] {
+        dirs.push(PathBuf::from(d));
+    }
+    for d in dirs {
+        for name in lib_names() {
+            let p = d.join(name);
+            if p.is_file() {
+                return Ok(p);
+            }
+        }
+    }
+    Err(Error::Runtime(format!("ONNX Runtime {ORT_VERSION} was not found; {ORT_FIX}")))
+}
+
+/// Load ONNX Runtime once per process and return its environment (later calls reuse it).
+pub fn environment(explicit: Option<&Path>) -> Result<&'static Environment> {
+    let res = ENVIRONMENT.get_or_init(|| {
+        let path = find_onnxruntime(explicit).map_err(|e| e.to_string())?;
+        let builder = ort::init_from(&path).map_err(|e| {
+            format!("could not load {}: {e}; {ORT_FIX}", path.display())
+        })?;
+        let env = builder
+            .with_name("cdsmvs")
+            .build()
+            .map_err(|e| format!("could not start ONNX Runtime from {}: {e}", path.display()))?;
+        tracing::debug!(path = %path.display(), "ONNX Runtime loaded");
+        Ok((path, env))
+    });
+    match res {
+        Ok((_, env)) => Ok(env),
+        Err(msg) => Err(Error::Runtime(msg.clone())),
+    }
+}
+
+/// The library file the process loaded, once [`environment`] succeeded.
+pub fn loaded_library() -> Option<&'static Path> {
+    ENVIRONMENT.get().and_then(|r| r.as_ref().ok()).map(|(p, _)| p.as_path())
+}
+
+/// How sessions are configured.
+#[derive(Debug, Clone, Copy)]
+pub struct SessionOptions {
+    /// Intra-op threads (0: one per core).
+    pub threads: usize,
+}
+
+/// Open one graph with full graph optimisation and the requested thread count.
+pub fn open_session(env: &Environment, path: &Path, opts: SessionOptions) -> Result<Session> {
+    let fail = |e: String| Error::Model(format!("{}: could not be opened by ONNX Runtime: {e}", path.display()));
+    let threads = if opts.threads == 0 { rayon::current_num_threads() } else { opts.threads };
+    Session::builder(env)
+        .map_err(|e| fail(e.to_string()))?
+        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .map_err(|e| fail(e.to_string()))?
+        .with_intra_threads(threads)
+        .map_err(|e| fail(e.to_string()))?
+        .with_inter_threads(1)
+        .map_err(|e| fail(e.to_string()))?
+        .commit_from_file(path)
+        .map_err(|e| fail(e.to_string()))
+}

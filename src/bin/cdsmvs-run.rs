@@ -1,1 +1,284 @@
-fn main() {}
+//! `cdsmvs-run SCENE --out fused.ply`: depth maps for every view of a scene, then one fused cloud.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use cdsmvs::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
+use cdsmvs::engine::{Engine, EngineOptions, Resolution};
+use cdsmvs::fusion::{fuse, parse_prob_thresholds, ConsistencyOptions, FusionMethod, FusionView, GipumaOptions};
+use cdsmvs::models::ModelSet;
+use cdsmvs::pipeline::{fusion_view, median_depth, write_depth_outputs};
+use cdsmvs::ply::{write_ply, PlyFormat};
+use cdsmvs::scene::Scene;
+use clap::{Parser, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Fusion {
+    /// Gipuma / fusibile: disparity-space check against every other view, used-pixel marking.
+    Gipuma,
+    /// MVSNet-style geometric consistency: reprojection and relative depth checks.
+    Consistency,
+}
+
+/// CDS-MVSNet multi-view stereo: calibrated photographs to depth maps to a fused point cloud.
+#[derive(Debug, Parser)]
+#[command(name = "cdsmvs-run", version, about, long_about = None)]
+struct Cli {
+    /// Scene folder in the MVSNet layout: images/, cams/*_cam.txt and pair.txt.
+    scene: PathBuf,
+    /// Where to write the fused point cloud (PLY with normals and colours).
+    #[arg(long, default_value = "fused.ply")]
+    out: PathBuf,
+    /// Also write each view's depth (PFM and EXR), confidences and a colourised depth PNG here.
+    #[arg(long)]
+    depth_dir: Option<PathBuf>,
+    /// Folder of exported ONNX graphs with manifest.json [default: the project's models/].
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Views per depth map, the reference included.
+    #[arg(long, default_value_t = 5)]
+    views: usize,
+    /// Number of base depth hypotheses spanning each view's depth range.
+    #[arg(long, default_value_t = 192)]
+    numdepth: u32,
+    /// Hypotheses per cascade stage, coarse to fine (each a multiple of 8).
+    #[arg(long, default_value = "48,32,8")]
+    ndepths: String,
+    /// Hypothesis spacing per stage in base intervals (stage 1 spans the whole range).
+    #[arg(long, default_value = "4,1.5,0.75")]
+    ratios: String,
+    /// Factor on the cam files' depth interval (DTU's evaluation uses 1.06).
+    #[arg(long, default_value_t = 1.0)]
+    interval_scale: f64,
+    /// Exact network input size WxH (multiples of 64); overrides --max-size.
+    #[arg(long)]
+    size: Option<String>,
+    /// Scale images down so the long side is at most this, then to multiples of 64.
+    #[arg(long, default_value_t = 1600)]
+    max_size: u32,
+    /// Keep the pixels: pad to multiples of 64 instead of resizing (still scaled down past --max-size).
+    #[arg(long)]
+    pad: bool,
+    /// Threads for ONNX Runtime and the Rust side (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Softmax temperature of the dynamic convolutions (must match the exported graphs).
+    #[arg(long, default_value_t = 0.01)]
+    temperature: f64,
+    /// Only these reference views (comma-separated view indices); default all.
+    #[arg(long)]
+    refs: Option<String>,
+    /// Fusion method.
+    #[arg(long, value_enum, default_value_t = Fusion::Gipuma)]
+    fusion: Fusion,
+    /// Per-stage confidence a pixel needs to be fused (one value or three, comma-separated).
+    #[arg(long, default_value = "0,0,0")]
+    prob_thresholds: String,
+    /// Gipuma: largest disparity difference (pixels, f*baseline/depth) for two views to agree.
+    #[arg(long, default_value_t = 0.1)]
+    disp_thresh: f32,
+    /// Gipuma: other views that must agree for a point to be kept.
+    #[arg(long, default_value_t = 2)]
+    num_consistent: usize,
+    /// Gipuma: largest angle between normals (degrees) for two views to agree; off by default.
+    #[arg(long)]
+    normal_thresh: Option<f32>,
+    /// Consistency: largest reprojection error in pixels.
+    #[arg(long, default_value_t = 1.0)]
+    reproj_px: f32,
+    /// Consistency: largest relative depth difference.
+    #[arg(long, default_value_t = 0.01)]
+    rel_depth: f32,
+    /// Consistency: source views that must agree.
+    #[arg(long, default_value_t = 3)]
+    min_views: usize,
+    /// Write the PLY as ASCII instead of binary little-endian.
+    #[arg(long)]
+    ascii: bool,
+    /// Also write a COLMAP dense workspace (depth and normal maps in COLMAP's .bin format) here.
+    #[arg(long)]
+    colmap_workspace: Option<PathBuf>,
+    /// The ONNX Runtime library to load [default: ORT_DYLIB_PATH, the project's .venv, system paths].
+    #[arg(long)]
+    ort_library: Option<PathBuf>,
+    /// More log output (-v info, -vv debug); RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count)]
+    verbose: u8,
+    /// No progress bar or summary.
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+fn parse_list<T: std::str::FromStr, const N: usize>(name: &str, text: &str) -> Result<[T; N]> {
+    let vals: Vec<T> = text
+        .split(',')
+        .map(|s| s.trim().parse::<T>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("--{name} {text:?}: expected {N} comma-separated numbers"))?;
+    vals.try_into().map_err(|_| anyhow::anyhow!("--{name} {text:?}: expected exactly {N} values"))
+}
+
+fn parse_size(text: &str) -> Result<(u32, u32)> {
+    let (w, h) = text
+        .to_ascii_lowercase()
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.trim().parse::<u32>().ok()?, h.trim().parse::<u32>().ok()?)))
+        .with_context(|| format!("--size {text:?}: expected WxH, e.g. 640x512"))?;
+    Ok((w, h))
+}
+
+fn init_logging(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let resolution = match (&cli.size, cli.pad) {
+        (Some(_), true) => bail!("--size and --pad exclude each other: --size resizes, --pad keeps the pixels"),
+        (Some(s), false) => {
+            let (w, h) = parse_size(s)?;
+            Resolution::Exact(w, h)
+        }
+        (None, true) => Resolution::Pad { max_size: Some(cli.max_size) },
+        (None, false) => Resolution::MaxSize(cli.max_size),
+    };
+    let options = EngineOptions {
+        views: cli.views,
+        numdepth: cli.numdepth,
+        ndepths: parse_list("ndepths", &cli.ndepths)?,
+        ratios: parse_list("ratios", &cli.ratios)?,
+        interval_scale: cli.interval_scale,
+        resolution,
+        threads: cli.threads,
+        temperature: cli.temperature,
+        ort_library: cli.ort_library.clone(),
+    };
+    options.validate()?;
+    let prob_thresholds = parse_prob_thresholds(&cli.prob_thresholds)?;
+    let method = match cli.fusion {
+        Fusion::Gipuma => FusionMethod::Gipuma(GipumaOptions {
+            prob_thresholds: prob_thresholds.clone(),
+            disp_thresh: cli.disp_thresh,
+            num_consistent: cli.num_consistent,
+            normal_thresh_deg: cli.normal_thresh,
+        }),
+        Fusion::Consistency => FusionMethod::Consistency(ConsistencyOptions {
+            prob_thresholds: prob_thresholds.clone(),
+            min_views: cli.min_views,
+            reproj_px: cli.reproj_px,
+            rel_depth: cli.rel_depth,
+        }),
+    };
+    method.validate()?;
+    if cli.threads > 0 {
+        rayon::ThreadPoolBuilder::new().num_threads(cli.threads).build_global().ok();
+    }
+    if let Some(parent) = cli.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        if !parent.is_dir() {
+            bail!("--out {}: folder {} does not exist", cli.out.display(), parent.display());
+        }
+    }
+
+    let scene = Scene::open_mvsnet(&cli.scene)?;
+    let refs: Vec<usize> = match &cli.refs {
+        None => (0..scene.views.len()).collect(),
+        Some(text) => {
+            let mut v = Vec::new();
+            for t in text.split(',') {
+                let i: usize = t.trim().parse().with_context(|| format!("--refs {text:?}: {t:?} is not a view index"))?;
+                if i >= scene.views.len() {
+                    bail!("--refs: view index {i} is out of range (the scene has {} views)", scene.views.len());
+                }
+                v.push(i);
+            }
+            v
+        }
+    };
+    let models_dir = cli.models.clone().unwrap_or_else(ModelSet::default_dir);
+    let models = ModelSet::open(&models_dir)?;
+    tracing::info!(models = %models_dir.display(), checkpoint = %models.manifest.checkpoint, "models");
+    let engine = Engine::new(models, options)?;
+
+    let t0 = Instant::now();
+    let bar = if cli.quiet { ProgressBar::hidden() } else { ProgressBar::new(refs.len() as u64) };
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} depth maps [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let mut views: Vec<FusionView> = Vec::with_capacity(refs.len());
+    let mut fused_index = Vec::with_capacity(refs.len());
+    for &r in &refs {
+        let name = scene.views[r].name.clone();
+        bar.set_message(name.clone());
+        let problem = match engine.problem(&scene, r) {
+            Ok(p) => p,
+            Err(cdsmvs::Error::Scene(msg)) if scene.pairs.get(r).is_none_or(|p| p.is_empty()) => {
+                tracing::warn!("skipping view {name}: {msg}");
+                bar.inc(1);
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let est = engine.estimate(&problem)?;
+        tracing::info!(
+            view = %name,
+            seconds = est.timings.total,
+            median_depth = median_depth(&est.depth).unwrap_or(0.0),
+            "depth map"
+        );
+        if let Some(dir) = &cli.depth_dir {
+            write_depth_outputs(dir, &name, &est)?;
+        }
+        views.push(fusion_view(&scene, &problem, &est));
+        fused_index.push(r);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if views.is_empty() {
+        bail!("no view of {} could be estimated (every view lacks source views)", cli.scene.display());
+    }
+    let depth_secs = t0.elapsed().as_secs_f64();
+
+    // Pairs for fusion in the fused views' own numbering: all other fused views (fusibile's rule).
+    let cloud = fuse(&views, None, &method)?;
+    let format = if cli.ascii { PlyFormat::Ascii } else { PlyFormat::BinaryLittleEndian };
+    write_ply(&cli.out, &cloud, format)?;
+    if let Some(ws) = &cli.colmap_workspace {
+        let opts = ColmapWorkspaceOptions { prob_thresholds, ..Default::default() };
+        write_colmap_workspace(ws, &views, &opts)?;
+    }
+    if !cli.quiet {
+        eprint!("{}", cloud.summary);
+        eprintln!(
+            "{} depth maps in {:.1} s ({:.2} s each), {} points written to {}",
+            views.len(),
+            depth_secs,
+            depth_secs / views.len() as f64,
+            cloud.len(),
+            cli.out.display()
+        );
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(cli.verbose);
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

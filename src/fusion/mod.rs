@@ -1,1 +1,436 @@
-//! (module under construction)
+//! Depth maps to one point cloud.
+//!
+//! Two methods, both parallel with rayon and deterministic (the same input gives the same cloud,
+//! bit for bit, whatever the number of threads):
+//!
+//! - [`fuse_gipuma`]: Gipuma-style fusion with fusibile's semantics (spec section 7): disparity-space
+//!   depth check, optional normal check, averaging, `num_consistent`, used-pixel marking across
+//!   views, reference views in order. See [`gipuma`] for the exact rules and the determinism argument.
+//! - [`fuse_consistency`]: MVSNet / Vis-MVSNet geometric-consistency fusion. See [`consistency`].
+//!
+//! The problem is a slice of [`FusionView`]s (one per view, each at its depth-map resolution) plus
+//! optional source lists; the result is a [`FusedCloud`] with a [`FusionSummary`]. Views without
+//! normal maps get normals estimated from their (filtered) depth ([`crate::normals`]).
+
+use std::borrow::Cow;
+use std::fmt;
+use std::time::Duration;
+
+use ndarray::{Array2, Array3};
+
+use crate::camera::Camera;
+use crate::error::{Error, Result};
+
+pub mod consistency;
+pub(crate) mod geometry;
+pub mod gipuma;
+pub mod options;
+pub mod synthetic;
+
+pub use consistency::fuse_consistency;
+pub use gipuma::fuse_gipuma;
+pub use options::{parse_prob_thresholds, ConsistencyOptions, FusionMethod, GipumaOptions};
+
+use geometry::ViewGeometry;
+
+/// One view's input to fusion, everything at the depth-map resolution `[H, W]`.
+#[derive(Debug, Clone)]
+pub struct FusionView {
+    /// Camera at the depth-map resolution.
+    pub camera: Camera,
+    /// Depth (z in the camera frame) `[H, W]`; `<= 0` or not finite means no depth.
+    pub depth: Array2<f32>,
+    /// Per-stage confidence maps, each resized to `[H, W]` by the caller; may be empty (no filter).
+    pub confidence: Vec<Array2<f32>>,
+    /// Colours `[H, W, 3]`, RGB.
+    pub colors: Array3<u8>,
+    /// World-frame unit normals `[H, W, 3]`; `None`: estimated from the depth map.
+    pub normals: Option<Array3<f32>>,
+    /// Name of the view (used in messages and by the COLMAP workspace writer).
+    pub name: String,
+}
+
+/// Where a fused point came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct PointOrigin {
+    /// Index of the reference view.
+    pub view: u32,
+    /// Reference pixel.
+    pub x: u32,
+    pub y: u32,
+    /// Number of other views that agreed (the reference itself not counted).
+    pub num_consistent: u32,
+}
+
+/// Per-view statistics of one fusion run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewSummary {
+    pub name: String,
+    /// Pixels with a depth after the probability filter.
+    pub valid_pixels: usize,
+    /// Valid pixels skipped as reference because an earlier reference view had used them (Gipuma).
+    pub skipped_used: usize,
+    /// Points kept with this view as the reference.
+    pub kept: usize,
+}
+
+impl ViewSummary {
+    /// `kept / valid_pixels` (0 for a view without valid pixels).
+    pub fn kept_fraction(&self) -> f32 {
+        if self.valid_pixels == 0 {
+            0.0
+        } else {
+            (self.kept as f64 / self.valid_pixels as f64) as f32
+        }
+    }
+}
+
+/// What a fusion run did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FusionSummary {
+    /// `gipuma` or `consistency`.
+    pub method: &'static str,
+    pub num_points: usize,
+    pub views: Vec<ViewSummary>,
+    /// Wall time of the fusion call.
+    pub elapsed: Duration,
+}
+
+impl fmt::Display for FusionSummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "{} fusion: {} points from {} views in {:.3} s",
+            self.method,
+            self.num_points,
+            self.views.len(),
+            self.elapsed.as_secs_f64()
+        )?;
+        for (i, v) in self.views.iter().enumerate() {
+            writeln!(
+                f,
+                "  view {i:>4} {:<24} valid {:>9}  used-skipped {:>9}  kept {:>9} ({:5.1} %)",
+                v.name,
+                v.valid_pixels,
+                v.skipped_used,
+                v.kept,
+                100.0 * v.kept_fraction()
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// The fused point cloud. `points`, `normals`, `colors` and `origins` have one entry per point.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FusedCloud {
+    pub points: Vec<[f32; 3]>,
+    /// Unit normals (the zero vector where none could be estimated).
+    pub normals: Vec<[f32; 3]>,
+    pub colors: Vec<[u8; 3]>,
+    pub origins: Vec<PointOrigin>,
+    /// Per view: [`ViewSummary::kept_fraction`].
+    pub per_view_kept: Vec<f32>,
+    pub summary: FusionSummary,
+}
+
+impl FusedCloud {
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    pub(crate) fn empty(method: &'static str) -> Self {
+        Self {
+            points: Vec::new(),
+            normals: Vec::new(),
+            colors: Vec::new(),
+            origins: Vec::new(),
+            per_view_kept: Vec::new(),
+            summary: FusionSummary { method, num_points: 0, views: Vec::new(), elapsed: Duration::ZERO },
+        }
+    }
+
+    pub(crate) fn append(&mut self, part: PointBatch) {
+        self.points.extend(part.points);
+        self.normals.extend(part.normals);
+        self.colors.extend(part.colors);
+        self.origins.extend(part.origins);
+    }
+
+    pub(crate) fn finish(&mut self, views: Vec<ViewSummary>, elapsed: Duration) {
+        self.per_view_kept = views.iter().map(ViewSummary::kept_fraction).collect();
+        self.summary.num_points = self.points.len();
+        self.summary.views = views;
+        self.summary.elapsed = elapsed;
+    }
+}
+
+/// Side of the square tiles a reference view is cut into for parallel work.
+pub const TILE: usize = 16;
+
+/// A rectangle `[x0, x1) x [y0, y1)` of a reference view.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Tile {
+    pub x0: usize,
+    pub y0: usize,
+    pub x1: usize,
+    pub y1: usize,
+}
+
+/// The tiles of a `width x height` view in raster order.
+pub(crate) fn tiles(width: usize, height: usize) -> Vec<Tile> {
+    let mut out = Vec::with_capacity(width.div_ceil(TILE) * height.div_ceil(TILE));
+    for y0 in (0..height).step_by(TILE) {
+        for x0 in (0..width).step_by(TILE) {
+            out.push(Tile { x0, y0, x1: (x0 + TILE).min(width), y1: (y0 + TILE).min(height) });
+        }
+    }
+    out
+}
+
+/// Points produced by one piece of work (a tile of a reference view), in pixel order.
+#[derive(Debug, Default)]
+pub(crate) struct PointBatch {
+    pub points: Vec<[f32; 3]>,
+    pub normals: Vec<[f32; 3]>,
+    pub colors: Vec<[u8; 3]>,
+    pub origins: Vec<PointOrigin>,
+    pub valid: usize,
+    pub skipped_used: usize,
+}
+
+impl PointBatch {
+    /// Push the average of `count + 1` accumulated pixels.
+    #[inline]
+    pub fn push_mean(&mut self, acc: &Accumulator, origin: PointOrigin) {
+        let n = acc.pixels as f64;
+        self.points.push([(acc.pos[0] / n) as f32, (acc.pos[1] / n) as f32, (acc.pos[2] / n) as f32]);
+        let len = (acc.normal[0] * acc.normal[0] + acc.normal[1] * acc.normal[1] + acc.normal[2] * acc.normal[2]).sqrt();
+        if len > 0.0 && len.is_finite() {
+            self.normals.push([(acc.normal[0] / len) as f32, (acc.normal[1] / len) as f32, (acc.normal[2] / len) as f32]);
+        } else {
+            self.normals.push([0.0; 3]);
+        }
+        let half = acc.pixels / 2;
+        let c = |s: u32| ((s + half) / acc.pixels).min(255) as u8;
+        self.colors.push([c(acc.color[0]), c(acc.color[1]), c(acc.color[2])]);
+        self.origins.push(origin);
+    }
+}
+
+/// Running sums of the pixels that make one fused point.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Accumulator {
+    pub pos: [f64; 3],
+    pub normal: [f64; 3],
+    pub color: [u32; 3],
+    pub pixels: u32,
+}
+
+impl Accumulator {
+    pub fn zero() -> Self {
+        Self { pos: [0.0; 3], normal: [0.0; 3], color: [0; 3], pixels: 0 }
+    }
+
+    #[inline(always)]
+    pub fn new(view: &PreparedView<'_>, idx: usize, pos: [f64; 3]) -> Self {
+        let mut a = Self::zero();
+        a.add(view, idx, pos);
+        a
+    }
+
+    #[inline(always)]
+    pub fn add(&mut self, view: &PreparedView<'_>, idx: usize, pos: [f64; 3]) {
+        let n = view.normal(idx);
+        let c = view.color(idx);
+        for k in 0..3 {
+            self.pos[k] += pos[k];
+            self.normal[k] += n[k] as f64;
+            self.color[k] += c[k] as u32;
+        }
+        self.pixels += 1;
+    }
+}
+
+/// A view checked, filtered and flattened for the fusion loops (row-major slices).
+pub(crate) struct PreparedView<'a> {
+    pub geom: ViewGeometry,
+    pub width: usize,
+    pub height: usize,
+    /// Depth after the probability filter; invalid pixels hold 0.
+    pub depth: Cow<'a, [f32]>,
+    /// World-frame normals, `3 * width * height`.
+    pub normals: Cow<'a, [f32]>,
+    /// RGB, `3 * width * height`.
+    pub colors: Cow<'a, [u8]>,
+}
+
+impl PreparedView<'_> {
+    #[inline(always)]
+    pub fn normal(&self, idx: usize) -> [f32; 3] {
+        let n = &self.normals[idx * 3..idx * 3 + 3];
+        [n[0], n[1], n[2]]
+    }
+
+    #[inline(always)]
+    pub fn color(&self, idx: usize) -> [u8; 3] {
+        let c = &self.colors[idx * 3..idx * 3 + 3];
+        [c[0], c[1], c[2]]
+    }
+}
+
+fn view_err(i: usize, v: &FusionView, msg: impl fmt::Display) -> Error {
+    Error::Fusion(format!("view {i} ({}): {msg}", v.name))
+}
+
+fn contiguous<'a, T: Clone, D: ndarray::Dimension>(a: &'a ndarray::Array<T, D>) -> Cow<'a, [T]> {
+    match a.as_slice() {
+        Some(s) => Cow::Borrowed(s),
+        None => Cow::Owned(a.iter().cloned().collect()),
+    }
+}
+
+/// Check shapes and cameras, apply the per-stage probability filter, estimate missing normals.
+///
+/// Filter rule: with thresholds `t` and confidence maps `c_s`, a depth is kept when
+/// `c_s > t_s` for every stage `s` (strictly; `t` of length 1 applies to every stage; an empty `t`
+/// or a view without confidence maps is not filtered). Depths `<= 0` or not finite become 0.
+pub(crate) fn prepare_views<'a>(views: &'a [FusionView], prob_thresholds: &[f32]) -> Result<Vec<PreparedView<'a>>> {
+    if views.is_empty() {
+        return Err(Error::Fusion("no views to fuse".into()));
+    }
+    let mut out = Vec::with_capacity(views.len());
+    for (i, v) in views.iter().enumerate() {
+        let (h, w) = v.depth.dim();
+        if w == 0 || h == 0 {
+            return Err(view_err(i, v, "empty depth map"));
+        }
+        if w > u32::MAX as usize || h > u32::MAX as usize {
+            return Err(view_err(i, v, "depth map too large"));
+        }
+        if v.colors.dim() != (h, w, 3) {
+            return Err(view_err(i, v, format!("colours have shape {:?}, expected [{h}, {w}, 3]", v.colors.shape())));
+        }
+        if let Some(n) = &v.normals {
+            if n.dim() != (h, w, 3) {
+                return Err(view_err(i, v, format!("normals have shape {:?}, expected [{h}, {w}, 3]", n.shape())));
+            }
+        }
+        for (s, c) in v.confidence.iter().enumerate() {
+            if c.dim() != (h, w) {
+                return Err(view_err(
+                    i,
+                    v,
+                    format!("confidence map of stage {} has shape {:?}, expected [{h}, {w}]", s + 1, c.shape()),
+                ));
+            }
+        }
+        let filter = !v.confidence.is_empty() && !prob_thresholds.is_empty();
+        if filter && prob_thresholds.len() != 1 && prob_thresholds.len() != v.confidence.len() {
+            return Err(view_err(
+                i,
+                v,
+                format!(
+                    "{} probability thresholds for {} confidence maps (give one per stage, or a single value)",
+                    prob_thresholds.len(),
+                    v.confidence.len()
+                ),
+            ));
+        }
+        let geom = ViewGeometry::new(&v.camera)
+            .filter(|g| g.fx.is_finite() && g.fx > 0.0)
+            .ok_or_else(|| view_err(i, v, "camera intrinsics are singular or not finite (need K[0][0] > 0)"))?;
+
+        let raw = contiguous(&v.depth);
+        let needs_copy = filter || raw.iter().any(|&d| !(d > 0.0 && d.is_finite()) && d != 0.0);
+        let depth: Cow<'_, [f32]> = if needs_copy {
+            let confs: Vec<Cow<'_, [f32]>> = if filter { v.confidence.iter().map(contiguous).collect() } else { Vec::new() };
+            let mut d: Vec<f32> = raw.into_owned();
+            for (idx, value) in d.iter_mut().enumerate() {
+                let mut keep = *value > 0.0 && value.is_finite();
+                if keep && filter {
+                    for (s, c) in confs.iter().enumerate() {
+                        let t = prob_thresholds[if prob_thresholds.len() == 1 { 0 } else { s }];
+                        // `!(c > t)` also rejects NaN confidences.
+                        if !(c[idx] > t) {
+                            keep = false;
+                            break;
+                        }
+                    }
+                }
+                if !keep {
+                    *value = 0.0;
+                }
+            }
+            Cow::Owned(d)
+        } else {
+            raw
+        };
+        let normals = match &v.normals {
+            Some(n) => contiguous(n),
+            None => Cow::Owned(crate::normals::normals_from_slice(&geom, &depth, w, h)),
+        };
+        let colors = contiguous(&v.colors);
+        out.push(PreparedView { geom, width: w, height: h, depth, normals, colors });
+    }
+    Ok(out)
+}
+
+/// The other views checked for each reference view: all other views in index order, or
+/// `pairs[r]` (validated: one list per view, indices in range, no self, no duplicates).
+pub(crate) fn resolve_others(n: usize, pairs: Option<&[Vec<usize>]>) -> Result<Vec<Vec<usize>>> {
+    match pairs {
+        None => Ok((0..n).map(|r| (0..n).filter(|&j| j != r).collect()).collect()),
+        Some(p) => {
+            if p.len() != n {
+                return Err(Error::Fusion(format!("{} source lists for {n} views (need one per view)", p.len())));
+            }
+            let mut out = Vec::with_capacity(n);
+            for (r, list) in p.iter().enumerate() {
+                let mut seen = vec![false; n];
+                for &j in list {
+                    if j >= n {
+                        return Err(Error::Fusion(format!("view {r}: source view {j} does not exist ({n} views)")));
+                    }
+                    if j == r {
+                        return Err(Error::Fusion(format!("view {r}: lists itself as a source view")));
+                    }
+                    if seen[j] {
+                        return Err(Error::Fusion(format!("view {r}: source view {j} listed twice")));
+                    }
+                    seen[j] = true;
+                }
+                out.push(list.clone());
+            }
+            Ok(out)
+        }
+    }
+}
+
+/// Run the given method (see [`fuse_gipuma`] and [`fuse_consistency`]).
+pub fn fuse(views: &[FusionView], pairs: Option<&[Vec<usize>]>, method: &FusionMethod) -> Result<FusedCloud> {
+    match method {
+        FusionMethod::Gipuma(o) => fuse_gipuma(views, pairs, o),
+        FusionMethod::Consistency(o) => fuse_consistency(views, pairs, o),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn others_default_and_pairs() {
+        assert_eq!(resolve_others(3, None).unwrap(), vec![vec![1, 2], vec![0, 2], vec![0, 1]]);
+        let p = vec![vec![2], vec![0], vec![1, 0]];
+        assert_eq!(resolve_others(3, Some(&p)).unwrap(), p);
+        assert!(resolve_others(3, Some(&p[..2])).is_err());
+        assert!(resolve_others(2, Some(&[vec![0], vec![0]])).unwrap_err().to_string().contains("itself"));
+        assert!(resolve_others(2, Some(&[vec![5], vec![0]])).is_err());
+        assert!(resolve_others(3, Some(&[vec![1, 1], vec![0], vec![0]])).unwrap_err().to_string().contains("twice"));
+    }
+}

@@ -1,8 +1,13 @@
 //! Scenes: calibrated views and, per reference view, its ranked source views.
 
-use std::path::PathBuf;
+pub mod cam_file;
+pub mod mvsnet;
+pub mod pair;
+
+use std::path::{Path, PathBuf};
 
 use crate::camera::{Camera, DepthRange};
+use crate::error::Result;
 
 /// One calibrated photograph.
 #[derive(Debug, Clone)]
@@ -27,4 +32,12 @@ pub struct Scene {
     pub views: Vec<View>,
     /// `pairs[i]` lists (view index, score) of the sources of view `i`, best first.
     pub pairs: Vec<Vec<(usize, f32)>>,
+}
+
+impl Scene {
+    /// Opens an MVSNet-layout scene (`images/`, `cams/<stem>_cam.txt`, `pair.txt`); see
+    /// [`mvsnet::open`]. Without `pair.txt` the sources are ranked by camera geometry.
+    pub fn open_mvsnet(root: impl AsRef<Path>) -> Result<Scene> {
+        mvsnet::open(root.as_ref())
+    }
 }
