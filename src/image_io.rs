@@ -23,6 +23,33 @@ fn open_image(path: &Path) -> Result<image::DynamicImage> {
     reader.decode().map_err(|e| img_err(path, e))
 }
 
+fn is_jpeg(path: &Path) -> bool {
+    let mut magic = [0u8; 3];
+    std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))
+        .is_ok()
+        && magic == [0xFF, 0xD8, 0xFF]
+}
+
+/// JPEG through libjpeg-turbo's decoder (as bundled by mozjpeg): the decoder OpenCV and PIL use,
+/// so our pixels equal the reference pipeline's bit for bit (zune-jpeg differs by up to 4 levels).
+fn decode_jpeg(path: &Path) -> Result<Array3<u8>> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let decoded = std::panic::catch_unwind(|| -> std::io::Result<(usize, usize, Vec<u8>)> {
+        let d = mozjpeg::Decompress::new_mem(&bytes)?;
+        let mut img = d.rgb()?;
+        let (w, h) = (img.width(), img.height());
+        let px: Vec<[u8; 3]> = img.read_scanlines()?;
+        img.finish()?;
+        Ok((w, h, px.into_iter().flatten().collect()))
+    });
+    match decoded {
+        Ok(Ok((w, h, raw))) => Array3::from_shape_vec((h, w, 3), raw).map_err(|e| img_err(path, e)),
+        Ok(Err(e)) => Err(img_err(path, e)),
+        Err(_) => Err(img_err(path, "corrupt JPEG data")),
+    }
+}
+
 /// Width and height from the image header, without decoding the pixels.
 pub fn image_size(path: &Path) -> Result<(u32, u32)> {
     let reader = image::ImageReader::open(path)
@@ -36,6 +63,9 @@ pub fn image_size(path: &Path) -> Result<(u32, u32)> {
 /// images are converted to 8 bits (16-bit: `round(v / 257)`) with a warning.
 pub fn load_rgb8(path: &Path) -> Result<Array3<u8>> {
     use image::DynamicImage as D;
+    if is_jpeg(path) {
+        return decode_jpeg(path);
+    }
     let img = open_image(path)?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     let raw: Vec<u8> = match img {
