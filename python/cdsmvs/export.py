@@ -246,15 +246,39 @@ def export_all(
     return manifest
 
 
+def training_record(run: Path, checkpoint: Path) -> dict[str, Any]:
+    """What the manifest says about a model we trained: data, steps, settings, last validation."""
+    cfg = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {}
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    last_val: dict[str, Any] = {}
+    metrics = run / "metrics.jsonl"
+    if metrics.is_file():
+        for line in metrics.read_text().splitlines():
+            rec = json.loads(line)
+            if rec.get("kind") == "val":
+                last_val = rec
+    return {
+        "run": run.name,
+        "data": cfg.get("data"),
+        "steps": int(ck.get("step", 0)) if isinstance(ck, dict) else None,
+        "config": cfg,
+        "validation": last_val,
+        "initialisation": "random" if not cfg.get("init") else cfg.get("init"),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cdsmvs.export", description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True, help="published or cdsmvs checkpoint")
     ap.add_argument("--out", required=True, help="output folder for the graphs and manifest.json")
     ap.add_argument("--temperature", type=float, default=DEFAULT_TEMPERATURE)
     ap.add_argument("--extra", default=None, help="JSON file merged into the manifest (training record)")
+    ap.add_argument("--run", default=None, help="training run folder: record its config and metrics")
     a = ap.parse_args(argv)
     model = load_model(a.checkpoint)
-    extra = json.loads(Path(a.extra).read_text()) if a.extra else None
+    extra = json.loads(Path(a.extra).read_text()) if a.extra else {}
+    if a.run:
+        extra["training"] = training_record(Path(a.run), Path(a.checkpoint))
     m = export_all(
         model, a.out, checkpoint=os.path.basename(a.checkpoint), temperature=a.temperature, extra=extra
     )
