@@ -33,6 +33,7 @@ class TrainConfig:
     out: str
     steps: int = 2000
     views: int = 3
+    batch_size: int = 2
     crop: tuple[int, int] = (256, 192)  # W, H
     optimizer: str = "adam"
     lr: float = 1e-3
@@ -71,19 +72,29 @@ def make_optimizer(cfg: TrainConfig, model: CDSMVSNet) -> torch.optim.Optimizer:
     raise ValueError(f"--optimizer must be sgd or adam, got {cfg.optimizer!r}")
 
 
-def forward_sample(
-    model: CDSMVSNet, sample: dict[str, Any], cfg: TrainConfig, temperature: float, training: bool
+def stack_samples(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    """Batch samples of equal size (tensors stacked, scalars listed)."""
+    out: dict[str, Any] = {}
+    for key in ("imgs", "intrinsics", "extrinsics", "depth_gt"):
+        out[key] = torch.stack([torch.as_tensor(s[key]) for s in samples])
+    for key in ("depth_min", "depth_max", "depth_interval"):
+        out[key] = [float(s[key]) for s in samples]
+    return out
+
+
+def forward_batch(
+    model: CDSMVSNet, batch: dict[str, Any], cfg: TrainConfig, temperature: float, training: bool
 ) -> tuple[Any, torch.Tensor]:
     cascade = CascadeConfig(ndepths=cfg.ndepths, ratios=cfg.ratios, temperature=temperature)
-    gt = torch.as_tensor(sample["depth_gt"], dtype=torch.float32)
+    gt = batch["depth_gt"].to(torch.float32)
     res = run_cascade(
         model,
-        torch.as_tensor(sample["imgs"], dtype=torch.float32),
-        np.asarray(sample["intrinsics"], dtype=np.float64),
-        np.asarray(sample["extrinsics"], dtype=np.float64),
-        float(sample["depth_min"]),
-        float(sample["depth_max"]),
-        float(sample["depth_interval"]),
+        batch["imgs"].to(torch.float32),
+        batch["intrinsics"].numpy().astype(np.float64),
+        batch["extrinsics"].numpy().astype(np.float64),
+        batch["depth_min"],
+        batch["depth_max"],
+        batch["depth_interval"],
         cascade,
         training=training,
         gt_depth=gt if training else None,
@@ -148,11 +159,11 @@ class Trainer:
 
     # -- one step ---------------------------------------------------------------------------------
     def sample_for(self, step: int) -> dict[str, Any]:
-        """The training sample of ``step``: a pure function of ``(seed, step)``."""
+        """The training batch of ``step``: a pure function of ``(seed, step)``."""
         rng = np.random.default_rng([self.cfg.seed, step])
-        idx = int(rng.integers(0, len(self.train_set)))
+        idx = rng.integers(0, len(self.train_set), size=self.cfg.batch_size)
         self.train_set.set_epoch(step)
-        return self.train_set[idx]
+        return stack_samples([self.train_set[int(i)] for i in idx])
 
     def train_step(self) -> dict[str, Any]:
         cfg = self.cfg
@@ -161,14 +172,14 @@ class Trainer:
             g["lr"] = lr_at(cfg, epoch)
         self.model.train()
         sample = self.sample_for(self.step)
-        res, gt = forward_sample(self.model, sample, cfg, temperature_at(epoch), training=True)
-        terms = cascade_loss(res, gt, float(sample["depth_interval"]))
+        res, gt = forward_batch(self.model, sample, cfg, temperature_at(epoch), training=True)
+        terms = cascade_loss(res, gt, torch.tensor(sample["depth_interval"]))
         self.opt.zero_grad(set_to_none=True)
         terms.total.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), 10.0)
         self.opt.step()
         self.step += 1
-        metrics = depth_metrics(res.refined[0].detach(), gt, float(sample["depth_interval"]))
+        metrics = depth_metrics(res.refined[0].detach(), gt[0], float(sample["depth_interval"][0]))
         return {
             "step": self.step,
             "epoch": epoch,
@@ -189,9 +200,10 @@ class Trainer:
         with torch.no_grad():
             for i in range(n):
                 idx = i * len(self.val_set) // n
-                sample = self.val_set[idx]
-                res, gt = forward_sample(self.model, sample, self.cfg, 0.01, training=False)
-                iv = float(sample["depth_interval"])
+                sample = stack_samples([self.val_set[idx]])
+                res, gt = forward_batch(self.model, sample, self.cfg, 0.01, training=False)
+                gt = gt[0]
+                iv = float(sample["depth_interval"][0])
                 outs = [(f"stage{s + 1}", st.depth[0]) for s, st in enumerate(res.stages)]
                 outs.append(("refined", res.refined[0]))
                 for name, pred in outs:
@@ -252,6 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true", help="continue from RUN/last.ckpt")
     ap.add_argument("--steps", type=int, default=TrainConfig.steps)
     ap.add_argument("--views", type=int, default=TrainConfig.views)
+    ap.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
     ap.add_argument("--crop", type=parse_wh, default=TrainConfig.crop, help="training crop WxH")
     ap.add_argument("--optimizer", choices=["adam", "sgd"], default=TrainConfig.optimizer)
     ap.add_argument("--lr", type=float, default=TrainConfig.lr)
@@ -270,6 +283,7 @@ def main(argv: list[str] | None = None) -> int:
         out=a.out,
         steps=a.steps,
         views=a.views,
+        batch_size=a.batch_size,
         crop=a.crop,
         optimizer=a.optimizer,
         lr=a.lr,
