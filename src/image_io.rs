@@ -35,6 +35,11 @@ fn is_jpeg(path: &Path) -> bool {
 /// so our pixels equal the reference pipeline's bit for bit (zune-jpeg differs by up to 4 levels).
 fn decode_jpeg(path: &Path) -> Result<Array3<u8>> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    // libjpeg fills a truncated file with grey and only warns; a missing end marker is an error here.
+    let tail = &bytes[bytes.len().saturating_sub(4096)..];
+    if !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
+        return Err(img_err(path, "truncated JPEG (no end-of-image marker)"));
+    }
     let decoded = std::panic::catch_unwind(|| -> std::io::Result<(usize, usize, Vec<u8>)> {
         let d = mozjpeg::Decompress::new_mem(&bytes)?;
         let mut img = d.rgb()?;
