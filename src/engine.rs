@@ -22,7 +22,7 @@ use crate::image_io::{downsample_nearest2, load_rgb, network_size, pad_to_multip
 use crate::models::ModelSet;
 use crate::runtime::{environment, open_session, SessionOptions};
 use crate::scene::Scene;
-use crate::warp::warp_source;
+use crate::warp::{accumulate_cost, pair_entropy, pixel_major, warp_source, CostSource, PaddedPixels, WarpMatrix};
 
 /// How images are brought to the network's size (both sides multiples of 64).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -181,16 +181,91 @@ impl DepthEstimate {
     }
 }
 
-struct Graphs {
+/// How the engine runs, beyond [`EngineOptions`]: ONNX Runtime session settings and which graphs
+/// it uses. [`Engine::new`] takes [`Tuning::from_env`].
+#[derive(Debug, Clone, Copy)]
+pub struct Tuning {
+    /// Session settings (the thread count comes from [`EngineOptions::threads`]).
+    pub session: SessionOptions,
+    /// Use the per-pair graphs (`feature`, `stageN_pair`, `stageN_reg`) even when the export has
+    /// the fused variants of [`crate::models::FAST_GRAPHS`].
+    pub legacy_graphs: bool,
+    /// Pairs per feature-network call (0: all pairs of the view in one call). Fewer pairs hold
+    /// less memory at large sizes; the reference's shared first layer is then recomputed per call.
+    pub feature_pairs: usize,
+}
+
+impl Default for Tuning {
+    fn default() -> Self {
+        Self { session: SessionOptions::default(), legacy_graphs: false, feature_pairs: 0 }
+    }
+}
+
+impl Tuning {
+    /// The defaults, overridden by `CDSMVS_ORT_SPIN=1`, `CDSMVS_ORT_ARENA=1`, `CDSMVS_ORT_LEVEL=2`,
+    /// `CDSMVS_LEGACY_GRAPHS=1` and `CDSMVS_FEATURE_PAIRS=N` (for experiments and benchmarks).
+    pub fn from_env() -> Self {
+        let flag = |k: &str| std::env::var(k).ok().map(|v| v == "1" || v.eq_ignore_ascii_case("true"));
+        let mut t = Self::default();
+        if let Some(v) = flag("CDSMVS_ORT_SPIN") {
+            t.session.spinning = v;
+        }
+        if let Some(v) = flag("CDSMVS_ORT_ARENA") {
+            t.session.memory_arena = v;
+        }
+        if let Ok(v) = std::env::var("CDSMVS_ORT_LEVEL") {
+            t.session.full_optimisation = v.trim() != "2";
+        }
+        if let Some(v) = flag("CDSMVS_LEGACY_GRAPHS") {
+            t.legacy_graphs = v;
+        }
+        if let Some(n) = std::env::var("CDSMVS_FEATURE_PAIRS").ok().and_then(|v| v.trim().parse().ok()) {
+            t.feature_pairs = n;
+        }
+        t
+    }
+}
+
+/// The per-pair graphs of every export.
+struct LegacyGraphs {
     feature: Mutex<Session>,
     pair: [Mutex<Session>; 3],
     reg: [Mutex<Session>; 3],
+}
+
+/// The fused variants (see [`crate::models::FAST_GRAPHS`]).
+struct FastGraphs {
+    feature_view: Mutex<Session>,
+    vis: [Mutex<Session>; 3],
+    cost_reg: [Mutex<Session>; 3],
+}
+
+enum StageGraphs {
+    Legacy(LegacyGraphs),
+    Fast(FastGraphs),
+}
+
+struct Graphs {
+    stages: StageGraphs,
     refine: Mutex<Session>,
+}
+
+/// One stage's features of a view, laid out for the fused kernels.
+#[derive(Default)]
+struct StageFeatures {
+    size: (usize, usize),
+    /// Per pair, the reference's features `[H * W][C]`.
+    refs: Vec<Vec<f32>>,
+    /// Per pair, the source's padded pixel-major features.
+    srcs: Vec<PaddedPixels>,
+    /// `|NC|` of the reference copies, `[P][H * W]`.
+    curvature: Vec<f32>,
 }
 
 /// CDS-MVSNet on ONNX Runtime. Cheap to share across threads; graph calls are serialised.
 pub struct Engine {
     options: EngineOptions,
+    tuning: Tuning,
     models: ModelSet,
     graphs: Graphs,
 }
@@ -212,8 +287,14 @@ fn stage_projection(cam: &Camera, f: f64) -> Matrix4<f64> {
 type FeatureMaps = Vec<(Array4<f32>, Array4<f32>)>;
 
 impl Engine {
-    /// Load ONNX Runtime and open every graph of `models`.
+    /// Load ONNX Runtime and open the graphs of `models` the engine uses, tuned by
+    /// [`Tuning::from_env`].
     pub fn new(models: ModelSet, options: EngineOptions) -> Result<Self> {
+        Self::with_tuning(models, options, Tuning::from_env())
+    }
+
+    /// [`Engine::new`] with explicit [`Tuning`].
+    pub fn with_tuning(models: ModelSet, options: EngineOptions, tuning: Tuning) -> Result<Self> {
         options.validate()?;
         let baked = models.manifest.temperature;
         if (baked - options.temperature).abs() > 1e-12 * baked.abs().max(1.0) {
@@ -229,18 +310,43 @@ impl Engine {
             ));
         }
         let env = environment(options.ort_library.as_deref())?;
-        let so = SessionOptions { threads: options.threads };
+        let so = SessionOptions { threads: options.threads, ..tuning.session };
         let open = |key: &str| -> Result<Mutex<Session>> {
             Ok(Mutex::new(open_session(env, &models.graph_path(key)?, so)?))
         };
-        let graphs = Graphs {
-            feature: open("feature")?,
-            pair: [open("stage1_pair")?, open("stage2_pair")?, open("stage3_pair")?],
-            reg: [open("stage1_reg")?, open("stage2_reg")?, open("stage3_reg")?],
-            refine: open("refine")?,
+        let stages = if models.has_fast_graphs() && !tuning.legacy_graphs {
+            StageGraphs::Fast(FastGraphs {
+                feature_view: open("feature_view")?,
+                vis: [open("stage1_vis")?, open("stage2_vis")?, open("stage3_vis")?],
+                cost_reg: [open("stage1_cost_reg")?, open("stage2_cost_reg")?, open("stage3_cost_reg")?],
+            })
+        } else {
+            if !tuning.legacy_graphs {
+                tracing::info!(
+                    models = %models.dir.display(),
+                    "the export lacks the fused graphs; using the slower per-pair graphs (re-export to get them)"
+                );
+            }
+            StageGraphs::Legacy(LegacyGraphs {
+                feature: open("feature")?,
+                pair: [open("stage1_pair")?, open("stage2_pair")?, open("stage3_pair")?],
+                reg: [open("stage1_reg")?, open("stage2_reg")?, open("stage3_reg")?],
+            })
         };
-        Ok(Self { options, models, graphs })
+        let graphs = Graphs { stages, refine: open("refine")? };
+        Ok(Self { options, tuning, models, graphs })
     }
+
+    /// The tuning the engine was opened with.
+    pub fn tuning(&self) -> &Tuning {
+        &self.tuning
+    }
+
+    /// Whether the fused graph variants are in use.
+    pub fn uses_fast_graphs(&self) -> bool {
+        matches!(self.graphs.stages, StageGraphs::Fast(_))
+    }
+
 
     pub fn options(&self) -> &EngineOptions {
         &self.options
@@ -316,8 +422,8 @@ impl Engine {
         Ok(DepthProblem { images, cameras, range, reference, view_indices: indices, content_size })
     }
 
-    fn run_features(&self, batch: &Array4<f32>, epipoles: &Array2<f32>) -> Result<FeatureMaps> {
-        let mut sess = lock(&self.graphs.feature);
+    fn run_features(&self, g: &LegacyGraphs, batch: &Array4<f32>, epipoles: &Array2<f32>) -> Result<FeatureMaps> {
+        let mut sess = lock(&g.feature);
         let outputs = sess
             .run(ort::inputs![
                 "image" => TensorRef::from_array_view(batch.view()).map_err(ort_err("feature input"))?,
@@ -333,29 +439,12 @@ impl Engine {
         Ok(maps)
     }
 
-    /// Estimate the depth of `problem`'s reference view.
-    pub fn estimate(&self, problem: &DepthProblem) -> Result<DepthEstimate> {
-        let t_all = Instant::now();
-        let mut timings = Timings::default();
+    /// Stages 1-3 through the per-pair graphs (exports without the fused variants).
+    fn stages_legacy(&self, g: &LegacyGraphs, problem: &DepthProblem, timings: &mut Timings) -> Result<Vec<StageOutput>> {
         let v = problem.images.len();
-        if v < 2 || problem.cameras.len() != v {
-            return Err(Error::Scene("a depth problem needs a reference and at least one source".into()));
-        }
         let (_, hh, ww) = problem.images[0].dim();
-        if hh % 64 != 0 || ww % 64 != 0 {
-            return Err(invalid("image size", format!("{ww}x{hh}"), "network input sides must be multiples of 64"));
-        }
-        for (i, img) in problem.images.iter().enumerate() {
-            if img.dim() != (3, hh, ww) {
-                return Err(Error::Scene(format!(
-                    "view {i} of the problem is {:?}, the reference is [3, {hh}, {ww}]; resize all views alike",
-                    img.dim()
-                )));
-            }
-        }
         let (h, w) = (hh / 2, ww / 2);
         let npairs = v - 1;
-
         // Features of every pair in one batch: reference copies first, then the sources.
         let t = Instant::now();
         let halves: Vec<Array3<f32>> = problem.images.iter().map(downsample_nearest2).collect();
@@ -368,7 +457,7 @@ impl Engine {
             epis.row_mut(i).assign(&ndarray::arr1(&e.reference.to_f32()));
             epis.row_mut(npairs + i).assign(&ndarray::arr1(&e.source.to_f32()));
         }
-        let feats = self.run_features(&batch, &epis)?;
+        let feats = self.run_features(g, &batch, &epis)?;
         timings.features += t.elapsed().as_secs_f64();
 
         let range = problem.range;
@@ -407,7 +496,7 @@ impl Engine {
                 let t = Instant::now();
                 let ref_feat = fmap.slice(s![i..i + 1, .., .., ..]);
                 let ref_curv = cmap.slice(s![i..i + 1, .., .., ..]);
-                let mut sess = lock(&self.graphs.pair[s]);
+                let mut sess = lock(&g.pair[s]);
                 let outputs = sess
                     .run(ort::inputs![
                         "ref_feature" => TensorRef::from_array_view(ref_feat).map_err(ort_err("pair input"))?,
@@ -434,7 +523,7 @@ impl Engine {
             drop(warped);
 
             let t = Instant::now();
-            let mut sess = lock(&self.graphs.reg[s]);
+            let mut sess = lock(&g.reg[s]);
             let outputs = sess
                 .run(ort::inputs![
                     "volume" => TensorRef::from_array_view(([1usize, c, d, hs, ws], &volume[..]))
@@ -450,6 +539,201 @@ impl Engine {
             timings.regularisation += t.elapsed().as_secs_f64();
             stages.push(StageOutput { depth, confidence });
         }
+
+        Ok(stages)
+    }
+
+    /// The feature network on all pairs of the view (`feature_view`, in chunks of
+    /// [`Tuning::feature_pairs`]), converted to the layouts the fused kernels read.
+    fn features_fast(&self, g: &FastGraphs, problem: &DepthProblem, timings: &mut Timings) -> Result<Vec<StageFeatures>> {
+        let t = Instant::now();
+        let npairs = problem.images.len() - 1;
+        let ref_half = downsample_nearest2(&problem.images[0]);
+        let (_, h, w) = ref_half.dim();
+        let epis: Vec<_> = (0..npairs).map(|i| half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1])).collect();
+        let chunk = if self.tuning.feature_pairs == 0 { npairs } else { self.tuning.feature_pairs.min(npairs) };
+        let mut stages: Vec<StageFeatures> = (0..3).map(|_| StageFeatures::default()).collect();
+        let ref_in = ref_half.view().insert_axis(Axis(0));
+        for first in (0..npairs).step_by(chunk) {
+            let n = chunk.min(npairs - first);
+            let mut srcs = Array4::<f32>::zeros((n, 3, h, w));
+            let mut ep = Array2::<f32>::zeros((2 * n, 3));
+            for j in 0..n {
+                let i = first + j;
+                srcs.index_axis_mut(Axis(0), j).assign(&downsample_nearest2(&problem.images[i + 1]));
+                ep.row_mut(j).assign(&ndarray::arr1(&epis[i].reference.to_f32()));
+                ep.row_mut(n + j).assign(&ndarray::arr1(&epis[i].source.to_f32()));
+            }
+            let mut sess = lock(&g.feature_view);
+            let outputs = sess
+                .run(ort::inputs![
+                    "ref_image" => TensorRef::from_array_view(ref_in).map_err(ort_err("feature input"))?,
+                    "src_images" => TensorRef::from_array_view(srcs.view()).map_err(ort_err("feature input"))?,
+                    "epipole" => TensorRef::from_array_view(ep.view()).map_err(ort_err("feature input"))?,
+                ])
+                .map_err(ort_err("feature graph"))?;
+            for (s, st) in stages.iter_mut().enumerate() {
+                let f = view4(outputs[format!("feature{}", s + 1).as_str()].try_extract_array::<f32>(), "feature")?;
+                let c = view4(outputs[format!("curvature{}", s + 1).as_str()].try_extract_array::<f32>(), "curvature")?;
+                let (nn, _, hs, ws) = f.dim();
+                if nn != 2 * n || c.dim() != (n, 1, hs, ws) {
+                    return Err(Error::Model(format!(
+                        "feature graph returned {:?} features and {:?} curvatures for {n} pairs",
+                        f.dim(),
+                        c.dim()
+                    )));
+                }
+                st.size = (hs, ws);
+                for j in 0..n {
+                    st.refs.push(pixel_major(f.index_axis(Axis(0), j)));
+                    st.srcs.push(PaddedPixels::from_chw(f.index_axis(Axis(0), n + j)));
+                    st.curvature.extend(c.index_axis(Axis(0), j).iter().copied());
+                }
+            }
+        }
+        timings.features += t.elapsed().as_secs_f64();
+        Ok(stages)
+    }
+
+    /// Stages 1-3 through the fused graphs: the engine warps, forms each pair's similarity
+    /// entropy and the visibility-weighted cost volume itself; the graphs are the visibility
+    /// networks (all pairs in one call) and the 3D U-Nets.
+    fn stages_fast(&self, g: &FastGraphs, problem: &DepthProblem, timings: &mut Timings) -> Result<Vec<StageOutput>> {
+        let (_, hh, ww) = problem.images[0].dim();
+        let npairs = problem.images.len() - 1;
+        let feats = self.features_fast(g, problem, timings)?;
+        let range = problem.range;
+        let scales = [0.125, 0.25, 0.5];
+        let mut stages: Vec<StageOutput> = Vec::with_capacity(3);
+        for (s, mut sf) in feats.into_iter().enumerate() {
+            let t = Instant::now();
+            let (hs, ws) = sf.size;
+            let hw = hs * ws;
+            let c = sf.srcs.first().map_or(0, |p| p.dim().0);
+            let d = self.options.ndepths[s];
+            let prev = stages.last().map(|st| st.depth.view());
+            let hyp = stage_hypotheses(&range, s + 1, prev, d, self.options.ratios[s], hh, ww)?;
+            if hyp.dim() != (d, hs, ws) {
+                return Err(Error::Model(format!(
+                    "stage {} features are {hs}x{ws} but the hypotheses are {:?}; the graphs do not fit the engine",
+                    s + 1,
+                    hyp.dim()
+                )));
+            }
+            let ref_proj = stage_projection(&problem.cameras[0], scales[s]);
+            let inv_ref = ref_proj.try_inverse().ok_or_else(|| {
+                Error::Scene(format!("reference camera of view {} is singular", problem.reference))
+            })?;
+            let mats: Vec<WarpMatrix> = (0..npairs)
+                .map(|i| WarpMatrix::from_matrix(&(stage_projection(&problem.cameras[i + 1], scales[s]) * inv_ref)))
+                .collect();
+            let mut entropy = vec![0f32; npairs * hw];
+            for (i, e) in entropy.chunks_mut(hw).enumerate() {
+                pair_entropy(&sf.srcs[i], &sf.refs[i], &mats[i], hyp.view(), e)?;
+            }
+            timings.warp += t.elapsed().as_secs_f64();
+
+            let t = Instant::now();
+            let vis: Vec<f32> = {
+                let mut sess = lock(&g.vis[s]);
+                let outputs = sess
+                    .run(ort::inputs![
+                        "entropy" => TensorRef::from_array_view(([npairs, 1, hs, ws], &entropy[..]))
+                            .map_err(ort_err("visibility input"))?,
+                        "ref_curvature" => TensorRef::from_array_view(([npairs, 1, hs, ws], &sf.curvature[..]))
+                            .map_err(ort_err("visibility input"))?,
+                    ])
+                    .map_err(ort_err("visibility graph"))?;
+                let (_, vis) = outputs["vis"].try_extract_tensor::<f32>().map_err(ort_err("visibility output"))?;
+                if vis.len() != npairs * hw {
+                    return Err(Error::Model(format!("stage {} visibility graph returned {} values", s + 1, vis.len())));
+                }
+                vis.to_vec()
+            };
+            drop(entropy);
+            timings.pair_graphs += t.elapsed().as_secs_f64();
+
+            let t = Instant::now();
+            // weights_i = ref_i * vis_i / (sum_j vis_j + 1e-6), in place of the reference features.
+            let mut inv = vis[..hw].to_vec();
+            for i in 1..npairs {
+                for (a, b) in inv.iter_mut().zip(&vis[i * hw..(i + 1) * hw]) {
+                    *a += *b;
+                }
+            }
+            for a in inv.iter_mut() {
+                *a = 1.0 / (*a + 1e-6);
+            }
+            for (i, r) in sf.refs.iter_mut().enumerate() {
+                let vi = &vis[i * hw..(i + 1) * hw];
+                r.par_chunks_mut(c * ws).enumerate().for_each(|(y, row)| {
+                    for (x, px) in row.chunks_exact_mut(c).enumerate() {
+                        let p = y * ws + x;
+                        let k = vi[p] * inv[p];
+                        for v in px {
+                            *v *= k;
+                        }
+                    }
+                });
+            }
+            let sources: Vec<CostSource<'_>> = (0..npairs)
+                .map(|i| CostSource { src: &sf.srcs[i], m: mats[i], weights: &sf.refs[i] })
+                .collect();
+            let mut cost = vec![0f32; c * d * hw];
+            accumulate_cost(&sources, hyp.view(), &mut cost)?;
+            drop(sources);
+            drop(sf);
+            timings.warp += t.elapsed().as_secs_f64();
+
+            let t = Instant::now();
+            let logits: Vec<f32> = {
+                let mut sess = lock(&g.cost_reg[s]);
+                let outputs = sess
+                    .run(ort::inputs![
+                        "cost" => TensorRef::from_array_view(([1usize, c, d, hs, ws], &cost[..]))
+                            .map_err(ort_err("regularisation input"))?,
+                    ])
+                    .map_err(ort_err("regularisation graph"))?;
+                drop(std::mem::take(&mut cost));
+                let (_, l) = outputs["logits"].try_extract_tensor::<f32>().map_err(ort_err("regularisation output"))?;
+                if l.len() != d * hw {
+                    return Err(Error::Model(format!("stage {} regularisation returned {} logits", s + 1, l.len())));
+                }
+                l.to_vec()
+            };
+            let hyp_std = hyp.as_standard_layout();
+            let (depth, confidence) = depth_and_confidence(&logits, hyp_std.as_slice().unwrap_or(&[]), d, hs, ws)?;
+            timings.regularisation += t.elapsed().as_secs_f64();
+            stages.push(StageOutput { depth, confidence });
+        }
+        Ok(stages)
+    }
+
+    /// Estimate the depth of `problem`'s reference view.
+    pub fn estimate(&self, problem: &DepthProblem) -> Result<DepthEstimate> {
+        let t_all = Instant::now();
+        let mut timings = Timings::default();
+        let v = problem.images.len();
+        if v < 2 || problem.cameras.len() != v {
+            return Err(Error::Scene("a depth problem needs a reference and at least one source".into()));
+        }
+        let (_, hh, ww) = problem.images[0].dim();
+        if hh % 64 != 0 || ww % 64 != 0 {
+            return Err(invalid("image size", format!("{ww}x{hh}"), "network input sides must be multiples of 64"));
+        }
+        for (i, img) in problem.images.iter().enumerate() {
+            if img.dim() != (3, hh, ww) {
+                return Err(Error::Scene(format!(
+                    "view {i} of the problem is {:?}, the reference is [3, {hh}, {ww}]; resize all views alike",
+                    img.dim()
+                )));
+            }
+        }
+        let stages = match &self.graphs.stages {
+            StageGraphs::Legacy(g) => self.stages_legacy(g, problem, &mut timings)?,
+            StageGraphs::Fast(g) => self.stages_fast(g, problem, &mut timings)?,
+        };
+        let range = problem.range;
 
         let t = Instant::now();
         let image = problem.images[0].view().insert_axis(Axis(0));
@@ -492,6 +776,66 @@ impl Engine {
             timings,
         })
     }
+}
+
+fn view4<'a>(r: ort::Result<ArrayViewD<'a, f32>>, what: &str) -> Result<ndarray::ArrayView4<'a, f32>> {
+    let a = r.map_err(|e| Error::Runtime(format!("{what} output: {e}")))?;
+    a.into_dimensionality::<ndarray::Ix4>()
+        .map_err(|e| Error::Model(format!("{what} output has an unexpected shape: {e}")))
+}
+
+/// Soft-argmax depth and the four-hypothesis confidence (spec section 4) from the U-Net's
+/// logits `[D, H, W]` and the hypotheses `[D, H, W]`.
+fn depth_and_confidence(
+    logits: &[f32],
+    hyp: &[f32],
+    d: usize,
+    h: usize,
+    w: usize,
+) -> Result<(Array2<f32>, Array2<f32>)> {
+    let hw = h * w;
+    if logits.len() != d * hw || hyp.len() != d * hw || d == 0 {
+        return Err(Error::Shape(format!(
+            "depth from {} logits and {} hypotheses; [D={d}, H={h}, W={w}] needs {} each",
+            logits.len(),
+            hyp.len(),
+            d * hw
+        )));
+    }
+    let mut depth = vec![0f32; hw];
+    let mut conf = vec![0f32; hw];
+    const BLOCK: usize = 256;
+    depth.par_chunks_mut(BLOCK).zip(conf.par_chunks_mut(BLOCK)).enumerate().for_each_init(
+        || vec![0f32; d],
+        |prob, (b, (dep, cf))| {
+            for (i, (o_d, o_c)) in dep.iter_mut().zip(cf.iter_mut()).enumerate() {
+                let p = b * BLOCK + i;
+                let mut m = f32::NEG_INFINITY;
+                for k in 0..d {
+                    m = m.max(logits[k * hw + p]);
+                }
+                let mut z = 0f32;
+                for (k, pr) in prob.iter_mut().enumerate() {
+                    *pr = (logits[k * hw + p] - m).exp();
+                    z += *pr;
+                }
+                let (mut dsum, mut ksum) = (0f32, 0f32);
+                for (k, pr) in prob.iter_mut().enumerate() {
+                    *pr /= z;
+                    dsum += *pr * hyp[k * hw + p];
+                    ksum += *pr * k as f32;
+                }
+                let j = (ksum.floor().max(0.0) as usize).min(d - 1);
+                let lo = j.saturating_sub(1);
+                let hi = (j + 2).min(d - 1);
+                *o_d = dsum;
+                *o_c = prob[lo..=hi].iter().sum();
+            }
+        },
+    );
+    let depth = Array2::from_shape_vec((h, w), depth).map_err(|e| Error::Shape(e.to_string()))?;
+    let conf = Array2::from_shape_vec((h, w), conf).map_err(|e| Error::Shape(e.to_string()))?;
+    Ok((depth, conf))
 }
 
 fn to_array4(r: ort::Result<ArrayViewD<'_, f32>>, what: &str) -> Result<Array4<f32>> {

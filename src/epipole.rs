@@ -15,8 +15,11 @@ pub const INFINITY_RATIO: f64 = 1e-9;
 /// A homogeneous epipole: `w = 1` with `(x, y)` in pixels, or `w = 0` with `(x, y)` a unit direction.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Epipole {
+    /// Pixel x (finite) or direction x (at infinity).
     pub x: f64,
+    /// Pixel y (finite) or direction y (at infinity).
     pub y: f64,
+    /// 1 for a finite epipole, 0 at infinity.
     pub w: f64,
 }
 

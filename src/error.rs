@@ -14,6 +14,9 @@ pub enum Error {
     Parse { path: PathBuf, line: usize, msg: String },
     #[error("{path}: {msg}")]
     Image { path: PathBuf, msg: String },
+    /// A binary file that does not decode (truncated, wrong kind of file, impossible values).
+    #[error("{path}: at byte {offset}: {msg}")]
+    Corrupt { path: PathBuf, offset: usize, msg: String },
     #[error("invalid option {name} = {value}: {msg}")]
     InvalidOption { name: &'static str, value: String, msg: String },
     #[error("{0}")]

@@ -21,6 +21,21 @@ pub const REQUIRED_GRAPHS: [&str; 8] = [
     "refine",
 ];
 
+/// Graph variants the engine prefers when an export has them (`python -m cdsmvs.export` writes
+/// them since manifest version 2): the feature network on all pairs of a reference view with the
+/// reference's first layer shared, each stage's visibility network alone (the engine computes the
+/// similarity entropy while warping) and each stage's 3D U-Net on the finished cost volume. Older
+/// exports without them still run through the graphs of [`REQUIRED_GRAPHS`], more slowly.
+pub const FAST_GRAPHS: [&str; 7] = [
+    "feature_view",
+    "stage1_vis",
+    "stage1_cost_reg",
+    "stage2_vis",
+    "stage2_cost_reg",
+    "stage3_vis",
+    "stage3_cost_reg",
+];
+
 #[derive(Debug, Clone, Deserialize)]
 pub struct TensorSpec {
     pub name: String,
@@ -99,8 +114,9 @@ impl ModelSet {
                 manifest.channels
             )));
         }
-        for key in REQUIRED_GRAPHS {
-            let g = manifest.graphs.get(key).ok_or_else(|| {
+        let optional = FAST_GRAPHS.iter().filter(|k| manifest.graphs.contains_key(**k));
+        for key in REQUIRED_GRAPHS.iter().chain(optional) {
+            let g = manifest.graphs.get(*key).ok_or_else(|| {
                 Error::Model(format!("{}: graph {key:?} is missing; re-export the models", mpath.display()))
             })?;
             let path = dir.join(&g.file);
@@ -122,6 +138,11 @@ impl ModelSet {
             }
         }
         Ok(Self { dir, manifest })
+    }
+
+    /// Whether the export has every graph of [`FAST_GRAPHS`] (checked by [`ModelSet::open`]).
+    pub fn has_fast_graphs(&self) -> bool {
+        FAST_GRAPHS.iter().all(|k| self.manifest.graphs.contains_key(*k))
     }
 
     /// Path of one graph.

@@ -16,13 +16,17 @@ use crate::fusion::geometry::ViewGeometry;
 
 /// World-frame normals `[H, W, 3]` of a depth map `[H, W]` (depth `<= 0` or not finite: no depth).
 pub fn estimate_normals(camera: &Camera, depth: &Array2<f32>) -> Result<Array3<f32>> {
-    let geom = ViewGeometry::new(camera)
-        .ok_or_else(|| Error::Fusion("normal estimation: camera intrinsics are singular or not finite".into()))?;
+    let geom = ViewGeometry::new(camera).ok_or_else(|| {
+        Error::Fusion("normal estimation: camera intrinsics are singular or not finite".into())
+    })?;
     let (h, w) = depth.dim();
     let std = depth.as_standard_layout();
-    let slice = std.as_slice().ok_or_else(|| Error::Fusion("normal estimation: depth map is not contiguous".into()))?;
+    let slice = std
+        .as_slice()
+        .ok_or_else(|| Error::Fusion("normal estimation: depth map is not contiguous".into()))?;
     let data = normals_from_slice(&geom, slice, w, h);
-    Array3::from_shape_vec((h, w, 3), data).map_err(|e| Error::Fusion(format!("normal estimation: {e}")))
+    Array3::from_shape_vec((h, w, 3), data)
+        .map_err(|e| Error::Fusion(format!("normal estimation: {e}")))
 }
 
 /// Rotate world-frame normals `[H, W, 3]` into the camera frame (`n_cam = R n_world`), the frame of
@@ -48,7 +52,12 @@ fn valid(d: f32) -> bool {
 }
 
 /// Row-major `[h * w * 3]` normals of a row-major `[h * w]` depth slice (rows in parallel).
-pub(crate) fn normals_from_slice(geom: &ViewGeometry, depth: &[f32], w: usize, h: usize) -> Vec<f32> {
+pub(crate) fn normals_from_slice(
+    geom: &ViewGeometry,
+    depth: &[f32],
+    w: usize,
+    h: usize,
+) -> Vec<f32> {
     let mut out = vec![0.0f32; w * h * 3];
     if w == 0 || h == 0 {
         return out;
@@ -83,7 +92,14 @@ fn pick(d: f32, plus: Option<f32>, minus: Option<f32>) -> Option<(i64, f32)> {
 
 /// Normal of pixel `(x, y)`; zero when it cannot be estimated.
 #[inline]
-pub(crate) fn normal_at(geom: &ViewGeometry, depth: &[f32], w: usize, h: usize, x: usize, y: usize) -> [f32; 3] {
+pub(crate) fn normal_at(
+    geom: &ViewGeometry,
+    depth: &[f32],
+    w: usize,
+    h: usize,
+    x: usize,
+    y: usize,
+) -> [f32; 3] {
     let i = y * w + x;
     let d = depth[i];
     if !valid(d) {
@@ -102,14 +118,22 @@ pub(crate) fn normal_at(geom: &ViewGeometry, depth: &[f32], w: usize, h: usize, 
     let pv = geom.back_project(xf, yf + dy as f64, dv as f64);
     let a = [ph[0] - p[0], ph[1] - p[1], ph[2] - p[2]];
     let b = [pv[0] - p[0], pv[1] - p[1], pv[2] - p[2]];
-    let mut n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+    let mut n = [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ];
     let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
     if !(len > 0.0 && len.is_finite()) {
         return [0.0; 3];
     }
     let c = geom.center;
     let to_cam = [c[0] - p[0], c[1] - p[1], c[2] - p[2]];
-    let s = if n[0] * to_cam[0] + n[1] * to_cam[1] + n[2] * to_cam[2] < 0.0 { -1.0 / len } else { 1.0 / len };
+    let s = if n[0] * to_cam[0] + n[1] * to_cam[1] + n[2] * to_cam[2] < 0.0 {
+        -1.0 / len
+    } else {
+        1.0 / len
+    };
     for v in &mut n {
         *v *= s;
     }
@@ -122,7 +146,10 @@ mod tests {
     use nalgebra::{Matrix3, Matrix4, Vector3};
 
     fn camera() -> Camera {
-        Camera::new(Matrix3::new(50.0, 0.0, 16.0, 0.0, 50.0, 12.0, 0.0, 0.0, 1.0), Matrix4::identity())
+        Camera::new(
+            Matrix3::new(50.0, 0.0, 16.0, 0.0, 50.0, 12.0, 0.0, 0.0, 1.0),
+            Matrix4::identity(),
+        )
     }
 
     /// Depth of the plane `n . X = c` seen by the identity camera.
@@ -142,7 +169,11 @@ mod tests {
         let normals = estimate_normals(&cam, &depth).unwrap();
         for y in 0..24 {
             for x in 0..32 {
-                let m = Vector3::new(normals[[y, x, 0]] as f64, normals[[y, x, 1]] as f64, normals[[y, x, 2]] as f64);
+                let m = Vector3::new(
+                    normals[[y, x, 0]] as f64,
+                    normals[[y, x, 1]] as f64,
+                    normals[[y, x, 2]] as f64,
+                );
                 assert!((m - n).norm() < 1e-4, "({x},{y}) {m:?} vs {n:?}");
             }
         }
@@ -161,7 +192,10 @@ mod tests {
         assert_eq!(normals[[1, 1, 0]], 0.0);
         assert_eq!(normals[[1, 1, 2]], 0.0);
         let z = normals[[2, 3, 2]];
-        assert!((z + 1.0).abs() < 1e-6, "fronto-parallel plane faces the camera: {z}");
+        assert!(
+            (z + 1.0).abs() < 1e-6,
+            "fronto-parallel plane faces the camera: {z}"
+        );
         // Isolated pixel: no neighbours at all.
         let mut iso = Array2::zeros((3, 3));
         iso[[1, 1]] = 1.0f32;

@@ -149,19 +149,43 @@ pub fn loaded_library() -> Option<&'static Path> {
 pub struct SessionOptions {
     /// Intra-op threads (0: one per core).
     pub threads: usize,
+    /// Let idle intra-op threads spin between parallel sections. Off by default: between graph
+    /// calls the engine's own threads (warping, accumulation) need the cores, and on a shared
+    /// machine spinning threads take time from whatever else runs.
+    pub spinning: bool,
+    /// ONNX Runtime's CPU memory arena. Off by default: every session keeps its arena's high-water
+    /// mark for its lifetime, so with one arena per graph the process holds the sum of all
+    /// graphs' peaks; without it each call's buffers go back to the allocator.
+    pub memory_arena: bool,
+    /// Full graph optimisation (ONNX Runtime level 3, including the NCHWc layout); `false`
+    /// stops at the extended level.
+    pub full_optimisation: bool,
 }
 
-/// Open one graph with full graph optimisation and the requested thread count.
+impl Default for SessionOptions {
+    fn default() -> Self {
+        Self { threads: 0, spinning: false, memory_arena: false, full_optimisation: true }
+    }
+}
+
+/// Open one graph with the requested optimisation level, thread count and memory settings.
 pub fn open_session(env: &Environment, path: &Path, opts: SessionOptions) -> Result<Session> {
     let fail = |e: String| Error::Model(format!("{}: could not be opened by ONNX Runtime: {e}", path.display()));
     let threads = if opts.threads == 0 { rayon::current_num_threads() } else { opts.threads };
+    let level = if opts.full_optimisation { GraphOptimizationLevel::Level3 } else { GraphOptimizationLevel::Level2 };
     Session::builder(env)
         .map_err(|e| fail(e.to_string()))?
-        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .with_execution_providers([ort::ep::CPU::default().with_arena_allocator(opts.memory_arena).build()])
+        .map_err(|e| fail(e.to_string()))?
+        .with_optimization_level(level)
         .map_err(|e| fail(e.to_string()))?
         .with_intra_threads(threads)
         .map_err(|e| fail(e.to_string()))?
         .with_inter_threads(1)
+        .map_err(|e| fail(e.to_string()))?
+        .with_intra_op_spinning(opts.spinning)
+        .map_err(|e| fail(e.to_string()))?
+        .with_inter_op_spinning(false)
         .map_err(|e| fail(e.to_string()))?
         .commit_from_file(path)
         .map_err(|e| fail(e.to_string()))

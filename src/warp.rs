@@ -31,7 +31,9 @@ pub fn stage_projection(camera: &Camera, stage: usize) -> Result<Matrix4<f64>> {
 /// `M = P_src @ inverse(P_ref)` split into its rotation-like 3x3 part and translation, in f32.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WarpMatrix {
+    /// `M[:3, :3]`, applied to `(x, y, 1)` and scaled by the depth.
     pub rot: [[f32; 3]; 3],
+    /// `M[:3, 3]`.
     pub trans: [f32; 3],
 }
 
@@ -212,6 +214,419 @@ pub fn warp(src: ArrayView3<f32>, hyp: ArrayView3<f32>, m: &WarpMatrix) -> Resul
     let mut out = vec![0f32; c * d * h * w];
     warp_into(src, hyp, m, &mut out)?;
     Array4::from_shape_vec((c, d, h, w), out).map_err(|e| Error::Shape(e.to_string()))
+}
+
+
+// ------------------------------------------------------------------------------------------------
+// Fused kernels of the engine: the similarity entropy of each pair and the visibility-weighted
+// cost volume, computed while warping. Features are kept pixel-major (`[pixel][C]`) so the four
+// bilinear taps of a sample each read C contiguous values and the channel loops vectorise.
+// ------------------------------------------------------------------------------------------------
+
+/// Feature maps of one image in pixel-major order with a one-pixel zero border:
+/// `[(H + 2) * (W + 2)][C]`, ready for [`pair_entropy`] and [`accumulate_cost`].
+#[derive(Debug, Clone)]
+pub struct PaddedPixels {
+    channels: usize,
+    height: usize,
+    width: usize,
+    data: Vec<f32>,
+}
+
+impl PaddedPixels {
+    /// From `[C, H, W]` (any strides).
+    pub fn from_chw(src: ArrayView3<f32>) -> Self {
+        let (c, h, w) = src.dim();
+        let wp = w + 2;
+        let mut data = vec![0f32; (h + 2) * wp * c];
+        data.par_chunks_mut(wp * c).enumerate().for_each(|(yp, row)| {
+            if yp == 0 || yp > h {
+                return;
+            }
+            let y = yp - 1;
+            for ch in 0..c {
+                let plane = src.index_axis(ndarray::Axis(0), ch);
+                let line = plane.row(y);
+                for (x, v) in line.iter().enumerate() {
+                    row[(x + 1) * c + ch] = *v;
+                }
+            }
+        });
+        Self { channels: c, height: h, width: w, data }
+    }
+
+    /// `(C, H, W)` of the unpadded map.
+    pub fn dim(&self) -> (usize, usize, usize) {
+        (self.channels, self.height, self.width)
+    }
+}
+
+/// `[H * W][C]` pixel-major copy of a `[C, H, W]` map (any strides).
+pub fn pixel_major(src: ArrayView3<f32>) -> Vec<f32> {
+    let (c, h, w) = src.dim();
+    let mut out = vec![0f32; h * w * c];
+    out.par_chunks_mut(w * c).enumerate().for_each(|(y, row)| {
+        for ch in 0..c {
+            for (x, v) in src.index_axis(ndarray::Axis(0), ch).row(y).iter().enumerate() {
+                row[x * c + ch] = *v;
+            }
+        }
+    });
+    out
+}
+
+/// The bilinear sample of a pixel-major padded map at `t`: `nw, ne, sw, se` weighted in
+/// grid_sample's order.
+#[inline(always)]
+fn sample<const C: usize>(src: &[f32], row: usize, t: &Taps) -> [f32; C] {
+    let b = t.base as usize * C;
+    let top = &src[b..b + 2 * C];
+    let bot = &src[b + row..b + row + 2 * C];
+    let mut v = [0f32; C];
+    for c in 0..C {
+        v[c] = t.wt[0] * top[c] + t.wt[1] * top[C + c] + t.wt[2] * bot[c] + t.wt[3] * bot[C + c];
+    }
+    v
+}
+
+/// `sum_c a[c] * b[c]` in eight lanes (vectorises; the order differs from a sequential sum only
+/// by rounding).
+#[inline(always)]
+fn dot<const C: usize>(a: &[f32], b: &[f32; C]) -> f32 {
+    let a = &a[..C];
+    if C % 8 != 0 {
+        return a.iter().zip(b).map(|(x, y)| x * y).sum();
+    }
+    let mut lanes = [0f32; 8];
+    for c in (0..C).step_by(8) {
+        for l in 0..8 {
+            lanes[l] += a[c + l] * b[c + l];
+        }
+    }
+    ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5])) + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7]))
+}
+
+/// Entropy `-sum_D p log p` of `softmax_D(sims)` (log-softmax as torch computes it).
+#[inline(always)]
+fn entropy_of(sims: &mut [f32]) -> f32 {
+    let m = sims.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut z = 0f32;
+    for s in sims.iter_mut() {
+        *s -= m;
+        z += s.exp();
+    }
+    let lz = z.ln();
+    let mut e = 0f32;
+    for s in sims.iter() {
+        let lp = s - lz;
+        e -= lp.exp() * lp;
+    }
+    e
+}
+
+struct EntropyJob<'a> {
+    src: &'a [f32],
+    refp: &'a [f32],
+    m: &'a WarpMatrix,
+    hyp: &'a [f32],
+    d: usize,
+    h: usize,
+    w: usize,
+    hs: usize,
+    ws: usize,
+}
+
+#[inline(always)]
+fn entropy_rows_impl<const C: usize>(job: &EntropyJob<'_>, y0: usize, out: &mut [f32], sims: &mut Vec<f32>) {
+    let (d, h, w) = (job.d, job.h, job.w);
+    let row = (job.ws + 2) * C;
+    let m = &job.m.rot;
+    let tr = &job.m.trans;
+    sims.resize(d, 0.0);
+    for (i, o) in out.iter_mut().enumerate() {
+        let (x, y) = ((i % w) as f32, (y0 + i / w) as f32);
+        let p = y0 * w + i;
+        let r0 = m[0][0] * x + m[0][1] * y + m[0][2];
+        let r1 = m[1][0] * x + m[1][1] * y + m[1][2];
+        let r2 = m[2][0] * x + m[2][1] * y + m[2][2];
+        let rf = &job.refp[p * C..p * C + C];
+        for (k, s) in sims.iter_mut().enumerate() {
+            let dep = job.hyp[k * h * w + p];
+            let z = r2 * dep + tr[2] + 1e-6;
+            let t = taps((r0 * dep + tr[0]) / z, (r1 * dep + tr[1]) / z, job.ws, job.hs);
+            *s = dot::<C>(rf, &sample::<C>(job.src, row, &t));
+        }
+        *o = entropy_of(sims);
+    }
+}
+
+fn entropy_rows_dyn(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], sims: &mut Vec<f32>) {
+    let (d, h, w) = (job.d, job.h, job.w);
+    let row = (job.ws + 2) * c;
+    sims.resize(d, 0.0);
+    for (i, o) in out.iter_mut().enumerate() {
+        let (x, y) = ((i % w) as f32, (y0 + i / w) as f32);
+        let p = y0 * w + i;
+        let rf = &job.refp[p * c..p * c + c];
+        for (k, s) in sims.iter_mut().enumerate() {
+            let (px, py) = job.m.project(x, y, job.hyp[k * h * w + p]);
+            let t = taps(px, py, job.ws, job.hs);
+            let b = t.base as usize * c;
+            let mut acc = 0f32;
+            for ch in 0..c {
+                let v = t.wt[0] * job.src[b + ch]
+                    + t.wt[1] * job.src[b + c + ch]
+                    + t.wt[2] * job.src[b + row + ch]
+                    + t.wt[3] * job.src[b + row + c + ch];
+                acc += rf[ch] * v;
+            }
+            *s = acc;
+        }
+        *o = entropy_of(sims);
+    }
+}
+
+macro_rules! simd_variants {
+    ($generic:ident, $avx2:ident, ($($arg:ident: $ty:ty),*)) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn $avx2<const C: usize>($($arg: $ty),*) {
+            $generic::<C>($($arg),*)
+        }
+    };
+}
+
+simd_variants!(entropy_rows_impl, entropy_rows_avx2, (job: &EntropyJob<'_>, y0: usize, out: &mut [f32], sims: &mut Vec<f32>));
+
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+fn entropy_rows(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], sims: &mut Vec<f32>, avx2: bool) {
+    macro_rules! go {
+        ($c:literal) => {{
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
+                unsafe { entropy_rows_avx2::<$c>(job, y0, out, sims) };
+                return;
+            }
+            let _ = avx2;
+            entropy_rows_impl::<$c>(job, y0, out, sims)
+        }};
+    }
+    match c {
+        8 => go!(8),
+        16 => go!(16),
+        32 => go!(32),
+        _ => entropy_rows_dyn(job, c, y0, out, sims),
+    }
+}
+
+fn check_hyp<'a>(hyp: &'a ArrayView3<'a, f32>, h: usize, w: usize) -> Result<&'a [f32]> {
+    let (_, hh, ww) = hyp.dim();
+    if (hh, ww) != (h, w) {
+        return Err(Error::Shape(format!("hypotheses are {hh}x{ww}, the reference map is {h}x{w}")));
+    }
+    hyp.as_slice().ok_or_else(|| Error::Shape("warp hypotheses are not contiguous".into()))
+}
+
+/// Per reference pixel, the entropy over the hypotheses of the softmax of the similarity
+/// `sum_C ref * warp(src)` (spec section 4): `src` is the source's padded map, `ref_pixels` the
+/// reference's `[H * W][C]` features, `hyp` `[D, H, W]`. Writes `H * W` values into `out`.
+pub fn pair_entropy(
+    src: &PaddedPixels,
+    ref_pixels: &[f32],
+    m: &WarpMatrix,
+    hyp: ArrayView3<f32>,
+    out: &mut [f32],
+) -> Result<()> {
+    let (d, h, w) = hyp.dim();
+    let c = src.channels;
+    if ref_pixels.len() != h * w * c || out.len() != h * w {
+        return Err(Error::Shape(format!(
+            "pair entropy: reference holds {} values and the output {}; [C={c}, H={h}, W={w}] needs {} and {}",
+            ref_pixels.len(),
+            out.len(),
+            h * w * c,
+            h * w
+        )));
+    }
+    if d == 0 || h * w == 0 {
+        out.fill(0.0);
+        return Ok(());
+    }
+    let hyp_std = hyp.as_standard_layout();
+    let hyp_view = hyp_std.view();
+    let hyp = check_hyp(&hyp_view, h, w)?;
+    let job = EntropyJob { src: &src.data, refp: ref_pixels, m, hyp, d, h, w, hs: src.height, ws: src.width };
+    let avx2 = has_avx2();
+    let rows = (256 / w).clamp(1, h);
+    out.par_chunks_mut(rows * w).enumerate().for_each_init(Vec::new, |sims, (b, o)| {
+        entropy_rows(&job, c, b * rows, o, sims, avx2);
+    });
+    Ok(())
+}
+
+/// One source of [`accumulate_cost`]: its padded map, warp matrix and per-pixel weights
+/// `[H * W][C]` (the reference feature times the pair's normalised visibility).
+pub struct CostSource<'a> {
+    pub src: &'a PaddedPixels,
+    pub m: WarpMatrix,
+    pub weights: &'a [f32],
+}
+
+struct CostJob<'a> {
+    sources: &'a [CostSource<'a>],
+    hyp: &'a [f32],
+    h: usize,
+    w: usize,
+}
+
+#[inline(always)]
+fn cost_block_impl<const C: usize>(job: &CostJob<'_>, k: usize, p0: usize, tile: &mut Vec<f32>, outs: &mut [&mut [f32]]) {
+    let (h, w) = (job.h, job.w);
+    let n = outs.first().map_or(0, |o| o.len());
+    tile.clear();
+    tile.resize(n * C, 0.0);
+    let depth = &job.hyp[k * h * w + p0..k * h * w + p0 + n];
+    for s in job.sources {
+        let row = (s.src.width + 2) * C;
+        let (m, tr) = (&s.m.rot, &s.m.trans);
+        for (i, t) in tile.chunks_exact_mut(C).enumerate() {
+            let p = p0 + i;
+            let (x, y) = ((p % w) as f32, (p / w) as f32);
+            let dep = depth[i];
+            let z = (m[2][0] * x + m[2][1] * y + m[2][2]) * dep + tr[2] + 1e-6;
+            let px = ((m[0][0] * x + m[0][1] * y + m[0][2]) * dep + tr[0]) / z;
+            let py = ((m[1][0] * x + m[1][1] * y + m[1][2]) * dep + tr[1]) / z;
+            let tp = taps(px, py, s.src.width, s.src.height);
+            if tp.wt == [0.0; 4] {
+                continue;
+            }
+            let v = sample::<C>(&s.src.data, row, &tp);
+            let wt = &s.weights[p * C..p * C + C];
+            for c in 0..C {
+                t[c] += wt[c] * v[c];
+            }
+        }
+    }
+    for (c, o) in outs.iter_mut().enumerate() {
+        for (i, v) in o.iter_mut().enumerate() {
+            *v = tile[i * C + c];
+        }
+    }
+}
+
+fn cost_block_dyn(job: &CostJob<'_>, c: usize, k: usize, p0: usize, tile: &mut Vec<f32>, outs: &mut [&mut [f32]]) {
+    let (h, w) = (job.h, job.w);
+    let n = outs.first().map_or(0, |o| o.len());
+    tile.clear();
+    tile.resize(n * c, 0.0);
+    for s in job.sources {
+        let row = (s.src.width + 2) * c;
+        for i in 0..n {
+            let p = p0 + i;
+            let (px, py) = s.m.project((p % w) as f32, (p / w) as f32, job.hyp[k * h * w + p]);
+            let tp = taps(px, py, s.src.width, s.src.height);
+            let b = tp.base as usize * c;
+            let d = &s.src.data;
+            for ch in 0..c {
+                let v = tp.wt[0] * d[b + ch]
+                    + tp.wt[1] * d[b + c + ch]
+                    + tp.wt[2] * d[b + row + ch]
+                    + tp.wt[3] * d[b + row + c + ch];
+                tile[i * c + ch] += s.weights[p * c + ch] * v;
+            }
+        }
+    }
+    for (ch, o) in outs.iter_mut().enumerate() {
+        for (i, v) in o.iter_mut().enumerate() {
+            *v = tile[i * c + ch];
+        }
+    }
+}
+
+simd_variants!(cost_block_impl, cost_block_avx2, (job: &CostJob<'_>, k: usize, p0: usize, tile: &mut Vec<f32>, outs: &mut [&mut [f32]]));
+
+/// The cost volume `sum_i weights_i * warp(src_i)` `[C, D, H, W]` (row-major) over the sources,
+/// written into `out` (every value is overwritten). With `weights_i = ref_i * vis_i /
+/// (sum_j vis_j + 1e-6)` this is the spec's `volume / (vis_sum + 1e-6)`. Parallel over
+/// hypotheses and blocks of pixels; each block accumulates every source before it is stored.
+pub fn accumulate_cost(sources: &[CostSource<'_>], hyp: ArrayView3<f32>, out: &mut [f32]) -> Result<()> {
+    let (d, h, w) = hyp.dim();
+    let Some(first) = sources.first() else {
+        out.fill(0.0);
+        return Ok(());
+    };
+    let c = first.src.channels;
+    let need = c * d * h * w;
+    if out.len() != need {
+        return Err(Error::Shape(format!(
+            "cost volume holds {} values; [C={c}, D={d}, H={h}, W={w}] needs {need}",
+            out.len()
+        )));
+    }
+    for s in sources {
+        if s.src.channels != c || s.weights.len() != h * w * c {
+            return Err(Error::Shape(format!(
+                "cost source has {} channels and {} weights; expected {c} and {}",
+                s.src.channels,
+                s.weights.len(),
+                h * w * c
+            )));
+        }
+        if (s.src.height + 2) * (s.src.width + 2) > u32::MAX as usize {
+            return Err(Error::Shape("source feature map is too large".into()));
+        }
+    }
+    if need == 0 {
+        return Ok(());
+    }
+    let hyp_std = hyp.as_standard_layout();
+    let hyp_view = hyp_std.view();
+    let hyp = check_hyp(&hyp_view, h, w)?;
+    let job = CostJob { sources, hyp, h, w };
+    let avx2 = has_avx2();
+    let block = 512.min(h * w);
+    let blocks = (h * w).div_ceil(block);
+    let mut tasks: Vec<Vec<&mut [f32]>> = (0..d * blocks).map(|_| Vec::with_capacity(c)).collect();
+    for chan in out.chunks_mut(d * h * w) {
+        for (k, plane) in chan.chunks_mut(h * w).enumerate() {
+            for (b, blk) in plane.chunks_mut(block).enumerate() {
+                tasks[k * blocks + b].push(blk);
+            }
+        }
+    }
+    tasks.into_par_iter().enumerate().for_each_init(Vec::new, |tile, (t, mut outs)| {
+        let (k, b) = (t / blocks, t % blocks);
+        macro_rules! go {
+            ($c:literal) => {{
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
+                    unsafe { cost_block_avx2::<$c>(&job, k, b * block, tile, &mut outs) };
+                    return;
+                }
+                let _ = avx2;
+                cost_block_impl::<$c>(&job, k, b * block, tile, &mut outs)
+            }};
+        }
+        match c {
+            8 => go!(8),
+            16 => go!(16),
+            32 => go!(32),
+            _ => cost_block_dyn(&job, c, k, b * block, tile, &mut outs),
+        }
+    });
+    Ok(())
 }
 
 #[cfg(test)]

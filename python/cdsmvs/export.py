@@ -19,14 +19,22 @@ from typing import Any
 import onnx
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from .checkpoint import load_model
-from .model import DEFAULT_TEMPERATURE, CDSMVSNet, depth_and_confidence
+from .model import (
+    DEFAULT_TEMPERATURE,
+    CDSMVSNet,
+    CostRegNet,
+    DynamicConv,
+    depth_and_confidence,
+    direction_field,
+)
 
 OPSET = 17
 # onnxruntime 1.31 reads IR versions up to 11; the onnx package may write newer ones.
 IR_VERSION = 8
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2
 CHANNELS = (32, 16, 8)
 NDEPTHS = (48, 32, 8)
 RATIOS = (4.0, 1.5, 0.75)
@@ -42,6 +50,197 @@ class FeatureGraph(nn.Module):
         out = self.feature(image, epipole, self.temperature)
         f, c = out.features, out.curvatures
         return f[0], c[0], f[1], c[1], f[2], c[2]
+
+
+# ----------------------------------------------------------------------------------------------
+# Graph variants the engine prefers: the same maths arranged for ONNX Runtime on the CPU.
+# ----------------------------------------------------------------------------------------------
+
+
+def _direction_products(epipole: torch.Tensor, height: int, width: int, level: int) -> torch.Tensor:
+    """``cat(u*u, 2*u*v, v*v)`` of the level's direction field, ``[N, 3, H, W]``."""
+    d = direction_field(epipole, height, width, level)
+    u, v = d[:, 0:1], d[:, 1:2]
+    return torch.cat([u * u, 2.0 * u * v, v * v], dim=1)
+
+
+class FastDynamicConv(nn.Module):
+    """:class:`DynamicConv` with each kernel size's attention and feature convolutions merged.
+
+    ``convs[k]`` and ``att_convs[k]`` read the same input with the same kernel, so one convolution
+    with ``3 + cout`` outputs computes both (ONNX Runtime pads output channels to blocks of 16, so
+    the 3-channel attention convolution alone costs as much as the feature one). The softmax over
+    the K kernels at temperature ``T`` is written out per pixel (ONNX Runtime's channel-axis softmax
+    transposes the whole tensor twice), with ``1/T`` folded into the last 1x1 convolution.
+    """
+
+    def __init__(self, dc: DynamicConv, temperature: float) -> None:
+        super().__init__()
+        self.k = len(dc.kernel_sizes)
+        self.cout = dc.convs[0].out_channels
+        self.merged = nn.ModuleList()
+        for att, conv in zip(dc.att_convs, dc.convs, strict=True):
+            ks = conv.kernel_size[0]
+            m = nn.Conv2d(conv.in_channels, 3 + self.cout, ks, padding=(ks - 1) // 2, bias=True)
+            with torch.no_grad():
+                m.weight.copy_(torch.cat([att.weight, conv.weight], dim=0))
+                bias = torch.zeros(3 + self.cout)
+                if conv.bias is not None:
+                    bias[3:] = conv.bias
+                m.bias.copy_(bias)
+            self.merged.append(m)
+        first, bn, _, last = dc.att_weights
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        self.hidden = nn.Conv2d(self.k, 4, 1, bias=True)
+        with torch.no_grad():
+            self.hidden.weight.copy_(first.weight * scale.view(4, 1, 1, 1))
+            self.hidden.bias.copy_(bn.bias - bn.running_mean * scale)
+        w = last.weight.detach() / temperature  # [K, 4, 1, 1]
+        if self.k == 2:
+            # softmax of two logits: w0 = sigmoid(l0 - l1)
+            w = w[0:1] - w[1:2]
+        self.logits = nn.Conv2d(4, w.shape[0], 1, bias=False)
+        with torch.no_grad():
+            self.logits.weight.copy_(w)
+
+    def branches(self, x: torch.Tensor, dirs: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Per kernel: curvature ``[N,1,H,W]`` and feature branch ``[N,cout,H,W]``.
+
+        ``x`` may have batch 1 against ``dirs`` of batch N (a shared input): the curvatures broadcast.
+        """
+        curvs, outs = [], []
+        for m in self.merged:
+            a, o = torch.split(m(x), [3, self.cout], dim=1)
+            curvs.append((a * dirs).sum(dim=1, keepdim=True))
+            outs.append(o)
+        return curvs, outs
+
+    def weights(self, curv: torch.Tensor) -> list[torch.Tensor]:
+        """The K softmax weights ``[N,1,H,W]`` of the curvatures ``[N,K,H,W]``."""
+        z = self.logits(torch.relu(self.hidden(curv)))
+        if self.k == 2:
+            w0 = torch.sigmoid(z)
+            return [w0, torch.sigmoid(-z)]
+        e = torch.exp(z - z.amax(dim=1, keepdim=True))
+        w = e / e.sum(dim=1, keepdim=True)
+        return list(torch.split(w, 1, dim=1))
+
+    def forward(self, x: torch.Tensor, dirs: torch.Tensor, with_nc: bool = False) -> tuple[torch.Tensor, ...]:
+        curvs, outs = self.branches(x, dirs)
+        ws = self.weights(torch.cat(curvs, dim=1))
+        out = ws[0] * outs[0]
+        for w, o in zip(ws[1:], outs[1:], strict=True):
+            out = out + w * o
+        if not with_nc:
+            return (out,)
+        nc = ws[0] * curvs[0]
+        for w, c in zip(ws[1:], curvs[1:], strict=True):
+            nc = nc + w * c
+        return out, nc
+
+
+def _block(y: torch.Tensor) -> torch.Tensor:
+    return F.leaky_relu(F.instance_norm(y), 0.1)
+
+
+class FeatureViewGraph(nn.Module):
+    """The feature network on all pairs of one reference view in one call.
+
+    Inputs: ``ref_image [1,3,h,w]``, ``src_images [P,3,h,w]`` (half resolution) and ``epipole
+    [2P,3]`` (the reference's epipole of each pair, then each source's). Outputs as
+    :class:`FeatureGraph` for the batch ``[ref x P, sources]`` except that the curvatures are the
+    reference copies' only (``[P,1,...]``). The first layer's convolutions on the reference image
+    are computed once and shared by the P pairs (only its epipole-dependent weighting differs).
+    """
+
+    def __init__(self, model: CDSMVSNet, temperature: float) -> None:
+        super().__init__()
+        f = model.feature
+        t = temperature
+        self.conv00 = FastDynamicConv(f.conv00.conv, t)
+        self.conv01 = FastDynamicConv(f.conv01.conv, t)
+        self.downsample1 = f.downsample1
+        self.conv10 = FastDynamicConv(f.conv10.conv, t)
+        self.conv11 = FastDynamicConv(f.conv11.conv, t)
+        self.downsample2 = f.downsample2
+        self.conv20 = FastDynamicConv(f.conv20.conv, t)
+        self.conv21 = FastDynamicConv(f.conv21.conv, t)
+        self.out1 = FastDynamicConv(f.out1, t)
+        self.inner1 = f.inner1
+        self.out2 = FastDynamicConv(f.out2, t)
+        self.inner2 = f.inner2
+        self.out3 = FastDynamicConv(f.out3, t)
+
+    def forward(
+        self, ref_image: torch.Tensor, src_images: torch.Tensor, epipole: torch.Tensor
+    ) -> tuple[torch.Tensor, ...]:
+        h, w = ref_image.shape[-2:]
+        p = src_images.shape[0]
+        d0 = _direction_products(epipole, h, w, 0)
+        d1 = _direction_products(epipole, (h + 1) // 2, (w + 1) // 2, 1)
+        d2 = _direction_products(epipole, (h + 3) // 4, (w + 3) // 4, 2)
+
+        c = self.conv00
+        cr, orf = c.branches(ref_image, d0[:p])
+        cs, osr = c.branches(src_images, d0[p:])
+        ws = c.weights(torch.cat([torch.cat(cr, dim=1), torch.cat(cs, dim=1)], dim=0))
+        wr = [x[:p] for x in ws]
+        wsr = [x[p:] for x in ws]
+        yr = wr[0] * orf[0]
+        ys = wsr[0] * osr[0]
+        for k in range(1, c.k):
+            yr = yr + wr[k] * orf[k]
+            ys = ys + wsr[k] * osr[k]
+        x = _block(torch.cat([yr, ys], dim=0))
+
+        (y,) = self.conv01(x, d0)
+        c01 = _block(y)
+        x = self.downsample1(c01)
+        (y,) = self.conv10(x, d1)
+        x = _block(y)
+        (y,) = self.conv11(x, d1)
+        c11 = _block(y)
+        x = self.downsample2(c11)
+        (y,) = self.conv20(x, d2)
+        x = _block(y)
+        (y,) = self.conv21(x, d2)
+        c21 = _block(y)
+
+        f1, nc1 = self.out1(c21, d2, True)
+        f1 = torch.tanh(F.instance_norm(f1))
+        x = self.inner1(torch.cat([F.interpolate(c21, scale_factor=2.0, mode="nearest"), c11], dim=1))
+        f2, nc2 = self.out2(x, d1, True)
+        f2 = torch.tanh(F.instance_norm(f2))
+        x = self.inner2(torch.cat([F.interpolate(f2, scale_factor=2.0, mode="nearest"), c01], dim=1))
+        f3, nc3 = self.out3(x, d0, True)
+        f3 = torch.tanh(F.instance_norm(f3))
+        return f1, nc1[:p].abs(), f2, nc2[:p].abs(), f3, nc3[:p].abs()
+
+
+class VisGraph(nn.Module):
+    """``Vis_s``: the visibility of each pair from its entropy and the reference's ``|NC|``."""
+
+    def __init__(self, model: CDSMVSNet, stage: int) -> None:
+        super().__init__()
+        self.vis = model.stage_net.vis[stage]
+
+    def forward(self, entropy: torch.Tensor, ref_curvature: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.vis(torch.cat([entropy, ref_curvature], dim=1)))
+
+
+class CostRegGraph(nn.Module):
+    """The stage's 3D U-Net on the finished cost volume; returns the logits ``[N,D,H,W]``.
+
+    The engine forms ``cost = volume / (vis_sum + 1e-6)`` while it accumulates and takes the
+    softmax, depth and confidence from the logits itself.
+    """
+
+    def __init__(self, model: CDSMVSNet, stage: int) -> None:
+        super().__init__()
+        self.reg: CostRegNet = model.cost_regularization[stage]
+
+    def forward(self, cost: torch.Tensor) -> torch.Tensor:
+        return self.reg(cost)
 
 
 class PairGraph(nn.Module):
@@ -163,6 +362,25 @@ def export_all(
         },
     )
     record("feature", "feature.onnx")
+    pairs = 2
+    epi_view = torch.tensor(
+        [[-500.0, 300.0, 1.0], [0.6, 0.8, 0.0], [900.0, -40.0, 1.0], [150.0, 70.0, 1.0]]
+    )
+    _export(
+        FeatureViewGraph(model, temperature),
+        (torch.rand(1, 3, h, w), torch.rand(pairs, 3, h, w), epi_view),
+        out / "feature_view.onnx",
+        ["ref_image", "src_images", "epipole"],
+        ["feature1", "curvature1", "feature2", "curvature2", "feature3", "curvature3"],
+        {
+            "ref_image": {2: "H", 3: "W"},
+            "src_images": {0: "P", 2: "H", 3: "W"},
+            "epipole": {0: "N"},
+            **{f"feature{s}": {0: "N", 2: f"H{s}", 3: f"W{s}"} for s in (1, 2, 3)},
+            **{f"curvature{s}": {0: "P", 2: f"H{s}", 3: f"W{s}"} for s in (1, 2, 3)},
+        },
+    )
+    record("feature_view", "feature_view.onnx")
     for s in range(3):
         c, d = CHANNELS[s], NDEPTHS[s]
         hs, ws = 16, 24
@@ -202,6 +420,26 @@ def export_all(
             },
         )
         record(f"stage{s + 1}_reg", name)
+        name = f"stage{s + 1}_vis.onnx"
+        _export(
+            VisGraph(model, s),
+            (torch.rand(3, 1, hs, ws) * 3, torch.rand(3, 1, hs, ws)),
+            out / name,
+            ["entropy", "ref_curvature"],
+            ["vis"],
+            {"entropy": img_axes, "ref_curvature": img_axes, "vis": img_axes},
+        )
+        record(f"stage{s + 1}_vis", name)
+        name = f"stage{s + 1}_cost_reg.onnx"
+        _export(
+            CostRegGraph(model, s),
+            (torch.randn(1, c, d, hs, ws),),
+            out / name,
+            ["cost"],
+            ["logits"],
+            {"cost": vol_axes, "logits": {0: "N", 1: "D", 2: "H", 3: "W"}},
+        )
+        record(f"stage{s + 1}_cost_reg", name)
     _export(
         RefineGraph(model),
         (

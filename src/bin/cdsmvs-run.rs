@@ -188,7 +188,7 @@ fn run(cli: Cli) -> Result<()> {
         }
     }
 
-    let scene = Scene::open_mvsnet(&cli.scene)?;
+    let scene = Scene::open(&cli.scene, &cdsmvs::scene::SceneOptions { numdepth: cli.numdepth, ..Default::default() })?;
     let refs: Vec<usize> = match &cli.refs {
         None => (0..scene.views.len()).collect(),
         Some(text) => {

@@ -31,7 +31,10 @@ use rayon::prelude::*;
 
 use super::geometry::nearest_pixel;
 use super::options::ConsistencyOptions;
-use super::{prepare_views, resolve_others, tiles, Accumulator, Tile, FusedCloud, FusionView, PointBatch, PointOrigin, PreparedView, ViewSummary};
+use super::{
+    prepare_views, resolve_others, tiles, Accumulator, FusedCloud, FusionView, PointBatch,
+    PointOrigin, PreparedView, Tile, ViewSummary,
+};
 use crate::error::Result;
 
 /// Consistency fusion of `views` (see the module documentation for the exact rules).
@@ -42,7 +45,7 @@ pub fn fuse_consistency(
 ) -> Result<FusedCloud> {
     opts.validate()?;
     let start = Instant::now();
-    let prepared = prepare_views(views, &opts.prob_thresholds)?;
+    let prepared = prepare_views(views, &opts.prob_thresholds, false)?;
     let others = resolve_others(views.len(), pairs)?;
     let reproj = opts.reproj_px as f64;
     let rel = opts.rel_depth as f64;
@@ -55,7 +58,12 @@ pub fn fuse_consistency(
             .into_par_iter()
             .map(|tile| consistency_tile(r, refv, &sources, tile, reproj, rel, opts.min_views))
             .collect();
-        let mut summary = ViewSummary { name: views[r].name.clone(), valid_pixels: 0, skipped_used: 0, kept: 0 };
+        let mut summary = ViewSummary {
+            name: views[r].name.clone(),
+            valid_pixels: 0,
+            skipped_used: 0,
+            kept: 0,
+        };
         for row in rows {
             summary.valid_pixels += row.valid;
             summary.kept += row.points.len();
@@ -65,7 +73,11 @@ pub fn fuse_consistency(
         summaries.push(summary);
     }
     cloud.finish(summaries, start.elapsed());
-    tracing::info!(points = cloud.len(), seconds = cloud.summary.elapsed.as_secs_f64(), "consistency fusion done");
+    tracing::info!(
+        points = cloud.len(),
+        seconds = cloud.summary.elapsed.as_secs_f64(),
+        "consistency fusion done"
+    );
     Ok(cloud)
 }
 
@@ -108,7 +120,8 @@ fn consistency_tile(
                 continue;
             }
             let (du, dv) = (ur - xf, vr - yf);
-            if !(du * du + dv * dv < reproj2) || !((dr - d).abs() / d < rel) {
+            let agrees = du * du + dv * dv < reproj2 && (dr - d).abs() / d < rel;
+            if !agrees {
                 continue;
             }
             // The point averaged is the nearest pixel's own back-projection (a point of the depth
@@ -120,14 +133,23 @@ fn consistency_tile(
             let q = qy * s.width + qx;
             let pq = s.geom.back_project(qx as f64, qy as f64, s.depth[q] as f64);
             let (_, _, dq) = refv.geom.project(&pq);
-            if !((dq - d).abs() / d < rel) {
+            let close = (dq - d).abs() / d < rel;
+            if !close {
                 continue;
             }
             acc.add(s, q, pq);
             count += 1;
         }
         if count >= min_views {
-            out.push_mean(&acc, PointOrigin { view: r as u32, x: x as u32, y: y as u32, num_consistent: count as u32 });
+            out.push_mean(
+                &acc,
+                PointOrigin {
+                    view: r as u32,
+                    x: x as u32,
+                    y: y as u32,
+                    num_consistent: count as u32,
+                },
+            );
         }
     }
     out

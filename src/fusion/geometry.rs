@@ -26,7 +26,12 @@ pub(crate) struct ViewGeometry {
 impl ViewGeometry {
     /// `None` when K is singular or an entry of K or the extrinsic is not finite.
     pub fn new(camera: &Camera) -> Option<Self> {
-        if camera.k.iter().chain(camera.extrinsic.iter()).any(|v| !v.is_finite()) {
+        if camera
+            .k
+            .iter()
+            .chain(camera.extrinsic.iter())
+            .any(|v| !v.is_finite())
+        {
             return None;
         }
         let kinv = camera.k.try_inverse()?;
@@ -49,8 +54,16 @@ impl ViewGeometry {
             proj[i][3] = kt[i];
         }
         let zrow = [r[(2, 0)], r[(2, 1)], r[(2, 2)], t[2]];
-        let standard_k = camera.k[(2, 0)] == 0.0 && camera.k[(2, 1)] == 0.0 && camera.k[(2, 2)] == 1.0;
-        Some(Self { ray, center: [c.x, c.y, c.z], proj, zrow, standard_k, fx: camera.k[(0, 0)] })
+        let standard_k =
+            camera.k[(2, 0)] == 0.0 && camera.k[(2, 1)] == 0.0 && camera.k[(2, 2)] == 1.0;
+        Some(Self {
+            ray,
+            center: [c.x, c.y, c.z],
+            proj,
+            zrow,
+            standard_k,
+            fx: camera.k[(0, 0)],
+        })
     }
 
     /// World point seen at pixel `(x, y)` with depth `d`.
@@ -116,7 +129,8 @@ mod tests {
         let r = nalgebra::Rotation3::from_euler_angles(0.1, -0.2, 0.3).into_inner();
         let mut e = Matrix4::identity();
         e.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-        e.fixed_view_mut::<3, 1>(0, 3).copy_from(&Vector3::new(0.3, -0.1, 2.0));
+        e.fixed_view_mut::<3, 1>(0, 3)
+            .copy_from(&Vector3::new(0.3, -0.1, 2.0));
         Camera::new(k, e)
     }
 

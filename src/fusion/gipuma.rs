@@ -14,7 +14,7 @@
 //!    Whether `q` is already used does not matter.
 //! 3. With `n` agreeing views, the point is kept when `n >= num_consistent`: its position is the
 //!    mean of `X` and the back-projections of the agreeing pixels `q` (each at its own depth `d_j`),
-//!    its colour the rounded mean colour and its normal the normalised sum of their normals. Every
+//!    its colour the rounded mean colour and its normal the reference pixel's normal. Every
 //!    agreeing pixel `q` of every view `j` is then marked used, so it is never a reference pixel
 //!    when `j`'s turn comes. A rejected point marks nothing.
 //!
@@ -32,7 +32,7 @@
 //! threads. The pass of `r + 1` starts after every write of the pass of `r` has finished (rayon's
 //! join gives the needed happens-before).
 //!
-//! The work items are tiles of [`super::TILE`] x [`super::TILE`] pixels (compact footprints in the
+//! The work items are tiles of [`super::TILE_W`] x [`super::TILE_H`] pixels (compact footprints in the
 //! other views keep their depth maps in cache); points are emitted tile by tile in raster order of
 //! the tiles, and in raster order within a tile. The disparity test is evaluated as
 //! `f*b*|d_j - d_proj| < disp_thresh * d_proj * d_j` (the same inequality without divisions).
@@ -44,25 +44,71 @@ use rayon::prelude::*;
 
 use super::geometry::nearest_pixel;
 use super::options::GipumaOptions;
-use super::{prepare_views, resolve_others, tiles, Accumulator, Tile, TILE, FusedCloud, FusionView, PointBatch, PointOrigin, PreparedView, ViewSummary};
+use super::{
+    prepare_views, resolve_others, tiles, FusedCloud, FusionView, PointBatch, PointOrigin,
+    PreparedView, Tile, ViewSummary, TILE,
+};
 use crate::error::Result;
 
 /// One other view checked from the current reference view.
 struct Link<'a> {
     other: &'a PreparedView<'a>,
+    /// The other view's depth and colour packed per pixel (see [`pack_texels`]).
+    texels: &'a [u64],
     used: &'a [AtomicBool],
     /// `f * b`: reference focal length times baseline.
     fb: f64,
+}
+
+/// Depth (f32 bits, low 32 bits) and RGB (bits 32..56) of every pixel, so that a check reads one
+/// cache line of the other view instead of two.
+fn pack_texels(v: &PreparedView<'_>) -> Vec<u64> {
+    let mut out = vec![0u64; v.width * v.height];
+    out.par_chunks_mut(v.width)
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (x, t) in row.iter_mut().enumerate() {
+                let i = y * v.width + x;
+                let c = v.color(i);
+                *t = v.depth[i].to_bits() as u64
+                    | (c[0] as u64) << 32
+                    | (c[1] as u64) << 40
+                    | (c[2] as u64) << 48;
+            }
+        });
+    out
+}
+
+#[inline(always)]
+fn texel_depth(t: u64) -> f32 {
+    f32::from_bits(t as u32)
+}
+
+#[inline(always)]
+fn texel_color(t: u64) -> [u32; 3] {
+    [
+        (t >> 32) as u32 & 0xff,
+        (t >> 40) as u32 & 0xff,
+        (t >> 48) as u32 & 0xff,
+    ]
 }
 
 /// Gipuma-style fusion of `views` (see the module documentation for the exact rules).
 ///
 /// `pairs[r]`, when given, restricts the views checked from reference view `r` (fusibile checks
 /// every other view, the default).
-pub fn fuse_gipuma(views: &[FusionView], pairs: Option<&[Vec<usize>]>, opts: &GipumaOptions) -> Result<FusedCloud> {
+pub fn fuse_gipuma(
+    views: &[FusionView],
+    pairs: Option<&[Vec<usize>]>,
+    opts: &GipumaOptions,
+) -> Result<FusedCloud> {
     opts.validate()?;
     let start = Instant::now();
-    let prepared = prepare_views(views, &opts.prob_thresholds)?;
+    let prepared = prepare_views(
+        views,
+        &opts.prob_thresholds,
+        opts.normal_thresh_deg.is_some(),
+    )?;
     let others = resolve_others(views.len(), pairs)?;
     let max_others = others.iter().map(Vec::len).max().unwrap_or(0);
     if opts.num_consistent > max_others {
@@ -72,10 +118,23 @@ pub fn fuse_gipuma(views: &[FusionView], pairs: Option<&[Vec<usize>]>, opts: &Gi
             "num_consistent exceeds the number of other views: no point can be kept"
         );
     }
-    let cos_normal = opts.normal_thresh_deg.map(|deg| (deg as f64).to_radians().cos());
-    let disp_thresh = opts.disp_thresh as f64;
-    let used: Vec<Vec<AtomicBool>> =
-        prepared.iter().map(|p| (0..p.width * p.height).map(|_| AtomicBool::new(false)).collect()).collect();
+    let params = Params {
+        disp_thresh: opts.disp_thresh as f64,
+        cos_normal: opts
+            .normal_thresh_deg
+            .map(|deg| (deg as f64).to_radians().cos()),
+        num_consistent: opts.num_consistent,
+    };
+    let texels: Vec<Vec<u64>> = prepared.iter().map(pack_texels).collect();
+    let used: Vec<Vec<AtomicBool>> = prepared
+        .iter()
+        .map(|p| {
+            (0..p.width * p.height)
+                .into_par_iter()
+                .map(|_| AtomicBool::new(false))
+                .collect()
+        })
+        .collect();
 
     let mut cloud = FusedCloud::empty("gipuma");
     let mut summaries = Vec::with_capacity(views.len());
@@ -83,20 +142,34 @@ pub fn fuse_gipuma(views: &[FusionView], pairs: Option<&[Vec<usize>]>, opts: &Gi
         let t0 = Instant::now();
         let links: Vec<Link<'_>> = others[r]
             .iter()
-            .map(|&j| Link { other: &prepared[j], used: &used[j], fb: refv.geom.fx * refv.geom.baseline(&prepared[j].geom) })
+            .map(|&j| Link {
+                other: &prepared[j],
+                texels: &texels[j],
+                used: &used[j],
+                fb: refv.geom.fx * refv.geom.baseline(&prepared[j].geom),
+            })
             .collect();
         let used_r = &used[r];
-        let params = Params { disp_thresh, cos_normal, num_consistent: opts.num_consistent };
-        let rows: Vec<PointBatch> = tiles(refv.width, refv.height)
+        let parts: Vec<PointBatch> = tiles(refv.width, refv.height)
             .into_par_iter()
-            .map_init(|| Scratch::new(links.len()), |scratch, tile| fuse_tile(r, refv, used_r, &links, tile, &params, scratch))
+            .map_init(
+                || Scratch::new(links.len()),
+                |scratch, tile| {
+                    fuse_tile(r, refv, &texels[r], used_r, &links, tile, &params, scratch)
+                },
+            )
             .collect();
-        let mut summary = ViewSummary { name: views[r].name.clone(), valid_pixels: 0, skipped_used: 0, kept: 0 };
-        for row in rows {
-            summary.valid_pixels += row.valid;
-            summary.skipped_used += row.skipped_used;
-            summary.kept += row.points.len();
-            cloud.append(row);
+        let mut summary = ViewSummary {
+            name: views[r].name.clone(),
+            valid_pixels: 0,
+            skipped_used: 0,
+            kept: 0,
+        };
+        for part in parts {
+            summary.valid_pixels += part.valid;
+            summary.skipped_used += part.skipped_used;
+            summary.kept += part.points.len();
+            cloud.append(part);
         }
         tracing::debug!(
             view = r,
@@ -110,7 +183,11 @@ pub fn fuse_gipuma(views: &[FusionView], pairs: Option<&[Vec<usize>]>, opts: &Gi
         summaries.push(summary);
     }
     cloud.finish(summaries, start.elapsed());
-    tracing::info!(points = cloud.len(), seconds = cloud.summary.elapsed.as_secs_f64(), "gipuma fusion done");
+    tracing::info!(
+        points = cloud.len(),
+        seconds = cloud.summary.elapsed.as_secs_f64(),
+        "gipuma fusion done"
+    );
     Ok(cloud)
 }
 
@@ -120,34 +197,72 @@ struct Params {
     num_consistent: usize,
 }
 
-/// Per-thread buffers of [`fuse_tile`], indexed by the pixel's position `k` in the tile.
+/// Running sums of one candidate point: position, colour, pixels (the reference included).
+#[derive(Debug, Clone, Copy, Default)]
+struct Sums {
+    pos: [f64; 3],
+    color: [u32; 3],
+    pixels: u32,
+}
+
+impl Sums {
+    #[inline(always)]
+    fn add(&mut self, p: &[f64; 3], c: [u32; 3]) {
+        for k in 0..3 {
+            self.pos[k] += p[k];
+            self.color[k] += c[k];
+        }
+        self.pixels += 1;
+    }
+}
+
+/// A projection of a candidate into the other view whose nearest pixel is inside it.
+#[derive(Debug, Clone, Copy)]
+struct Hit {
+    k: u16,
+    qx: u32,
+    qy: u32,
+    d_proj: f64,
+}
+
+/// Per-thread buffers of [`fuse_tile`], indexed by the candidate's position `k` in the tile.
 struct Scratch {
     /// Tile positions of the pixels that are reference candidates (depth, not used), raster order.
     active: Vec<u16>,
     pos: Vec<[f64; 3]>,
-    acc: Vec<Accumulator>,
+    sums: Vec<Sums>,
+    hits: Vec<Hit>,
+    gathered: Vec<u64>,
     /// Per link: `(k, q)` for each candidate that view agrees with, `q` its pixel in that view.
     agree: Vec<Vec<(u16, u32)>>,
 }
 
 impl Scratch {
     fn new(links: usize) -> Self {
-        let n = TILE * TILE;
+        let n = TILE;
         Self {
             active: Vec::with_capacity(n),
             pos: vec![[0.0; 3]; n],
-            acc: vec![Accumulator::zero(); n],
+            sums: vec![Sums::default(); n],
+            hits: Vec::with_capacity(n),
+            gathered: Vec::with_capacity(n),
             agree: (0..links).map(|_| Vec::with_capacity(n)).collect(),
         }
     }
 }
 
-/// Fuse the candidates of one tile. Views are the outer loop (the tile's footprint in one view
-/// stays in cache while all candidates are checked against it); each candidate still receives the
-/// contributions of the views in list order, so sums are those of the per-pixel loop.
+/// Fuse the candidates of one tile.
+///
+/// Views are the outer loop, so the tile's footprint in one view stays in cache while all
+/// candidates are checked against it, and for each view the projections are computed first and
+/// the other view's texels then gathered in one branch-free loop (independent loads overlap).
+/// Each candidate still receives the contributions of the views in list order, so its sums are
+/// those of a pixel-by-pixel loop.
+#[allow(clippy::too_many_arguments)]
 fn fuse_tile(
     r: usize,
     refv: &PreparedView<'_>,
+    ref_texels: &[u64],
     used_r: &[AtomicBool],
     links: &[Link<'_>],
     tile: Tile,
@@ -157,12 +272,12 @@ fn fuse_tile(
     let mut out = PointBatch::default();
     let w = refv.width;
     let tw = tile.x1 - tile.x0;
-    let ref_depth: &[f32] = &refv.depth;
     s.active.clear();
     for y in tile.y0..tile.y1 {
         for x in tile.x0..tile.x1 {
             let idx = y * w + x;
-            let d = ref_depth[idx];
+            let t = ref_texels[idx];
+            let d = texel_depth(t);
             if d <= 0.0 {
                 continue;
             }
@@ -174,7 +289,8 @@ fn fuse_tile(
             let k = (y - tile.y0) * tw + (x - tile.x0);
             let p = refv.geom.back_project(x as f64, y as f64, d as f64);
             s.pos[k] = p;
-            s.acc[k] = Accumulator::new(refv, idx, p);
+            s.sums[k] = Sums::default();
+            s.sums[k].add(&p, texel_color(t));
             s.active.push(k as u16);
         }
     }
@@ -184,52 +300,82 @@ fn fuse_tile(
     let idx_of = |k: usize| (tile.y0 + k / tw) * w + tile.x0 + k % tw;
     for (li, link) in links.iter().enumerate() {
         let o = link.other;
-        let depth: &[f32] = &o.depth;
-        let agree = &mut s.agree[li];
-        agree.clear();
+        s.hits.clear();
         for &k in &s.active {
-            let k = k as usize;
-            let p = &s.pos[k];
-            let (u, v, d_proj) = o.geom.project(p);
+            let (u, v, d_proj) = o.geom.project(&s.pos[k as usize]);
             if d_proj <= 0.0 {
                 continue;
             }
-            let Some((qx, qy)) = nearest_pixel(u, v, o.width, o.height) else {
-                continue;
-            };
-            let q = qy * o.width + qx;
-            let d_j = depth[q];
+            if let Some((qx, qy)) = nearest_pixel(u, v, o.width, o.height) {
+                s.hits.push(Hit {
+                    k,
+                    qx: qx as u32,
+                    qy: qy as u32,
+                    d_proj,
+                });
+            }
+        }
+        s.gathered.clear();
+        s.gathered.extend(s.hits.iter().map(|h| {
+            link.texels
+                .get(h.qy as usize * o.width + h.qx as usize)
+                .copied()
+                .unwrap_or(0)
+        }));
+        let agree = &mut s.agree[li];
+        agree.clear();
+        for (h, &t) in s.hits.iter().zip(&s.gathered) {
+            let d_j = texel_depth(t);
             if d_j <= 0.0 {
                 continue;
             }
             let d_j = d_j as f64;
+            let d_proj = h.d_proj;
             // |f*b/d_proj - f*b/d_j| < t, multiplied through by d_proj * d_j > 0.
             if link.fb * (d_j - d_proj).abs() >= params.disp_thresh * d_proj * d_j {
                 continue;
             }
+            let q = h.qy as usize * o.width + h.qx as usize;
+            let k = h.k as usize;
             if let Some(cos_t) = params.cos_normal {
                 if !normals_agree(&refv.normal(idx_of(k)), &o.normal(q), cos_t) {
                     continue;
                 }
             }
-            let pj = o.geom.back_project(qx as f64, qy as f64, d_j);
-            s.acc[k].add(o, q, pj);
-            agree.push((k as u16, q as u32));
+            let pj = o.geom.back_project(h.qx as f64, h.qy as f64, d_j);
+            s.sums[k].add(&pj, texel_color(t));
+            agree.push((h.k, q as u32));
         }
     }
-    let keep = |acc: &Accumulator| (acc.pixels as usize - 1) >= params.num_consistent;
+    let keep = |sums: &Sums| (sums.pixels as usize - 1) >= params.num_consistent;
     for &k in &s.active {
         let k = k as usize;
-        let acc = &s.acc[k];
-        if keep(acc) {
-            let (x, y) = (tile.x0 + k % tw, tile.y0 + k / tw);
-            let origin = PointOrigin { view: r as u32, x: x as u32, y: y as u32, num_consistent: acc.pixels - 1 };
-            out.push_mean(acc, origin);
+        let sums = &s.sums[k];
+        if !keep(sums) {
+            continue;
         }
+        let (x, y) = (tile.x0 + k % tw, tile.y0 + k / tw);
+        let n = sums.pixels as f64;
+        out.points.push([
+            (sums.pos[0] / n) as f32,
+            (sums.pos[1] / n) as f32,
+            (sums.pos[2] / n) as f32,
+        ]);
+        out.normals.push(refv.normal(idx_of(k)));
+        let half = sums.pixels / 2;
+        let c = |v: u32| ((v + half) / sums.pixels).min(255) as u8;
+        out.colors
+            .push([c(sums.color[0]), c(sums.color[1]), c(sums.color[2])]);
+        out.origins.push(PointOrigin {
+            view: r as u32,
+            x: x as u32,
+            y: y as u32,
+            num_consistent: sums.pixels - 1,
+        });
     }
     for (li, link) in links.iter().enumerate() {
         for &(k, q) in &s.agree[li] {
-            if keep(&s.acc[k as usize]) {
+            if keep(&s.sums[k as usize]) {
                 // Only views j != r are written; see the module documentation.
                 link.used[q as usize].store(true, Ordering::Relaxed);
             }
@@ -242,7 +388,9 @@ fn fuse_tile(
 #[inline(always)]
 fn normals_agree(a: &[f32; 3], b: &[f32; 3], cos_t: f64) -> bool {
     let dot = a[0] as f64 * b[0] as f64 + a[1] as f64 * b[1] as f64 + a[2] as f64 * b[2] as f64;
-    let na = (a[0] as f64 * a[0] as f64 + a[1] as f64 * a[1] as f64 + a[2] as f64 * a[2] as f64).sqrt();
-    let nb = (b[0] as f64 * b[0] as f64 + b[1] as f64 * b[1] as f64 + b[2] as f64 * b[2] as f64).sqrt();
+    let na =
+        (a[0] as f64 * a[0] as f64 + a[1] as f64 * a[1] as f64 + a[2] as f64 * a[2] as f64).sqrt();
+    let nb =
+        (b[0] as f64 * b[0] as f64 + b[1] as f64 * b[1] as f64 + b[2] as f64 * b[2] as f64).sqrt();
     na > 0.0 && nb > 0.0 && dot > cos_t * na * nb
 }

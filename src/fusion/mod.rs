@@ -17,6 +17,7 @@ use std::fmt;
 use std::time::Duration;
 
 use ndarray::{Array2, Array3};
+use rayon::prelude::*;
 
 use crate::camera::Camera;
 use crate::error::{Error, Result};
@@ -150,7 +151,12 @@ impl FusedCloud {
             colors: Vec::new(),
             origins: Vec::new(),
             per_view_kept: Vec::new(),
-            summary: FusionSummary { method, num_points: 0, views: Vec::new(), elapsed: Duration::ZERO },
+            summary: FusionSummary {
+                method,
+                num_points: 0,
+                views: Vec::new(),
+                elapsed: Duration::ZERO,
+            },
         }
     }
 
@@ -169,8 +175,11 @@ impl FusedCloud {
     }
 }
 
-/// Side of the square tiles a reference view is cut into for parallel work.
-pub const TILE: usize = 16;
+/// Width and height of the tiles a reference view is cut into for parallel work.
+pub const TILE_W: usize = 16;
+pub const TILE_H: usize = 16;
+/// Pixels of a tile.
+pub const TILE: usize = TILE_W * TILE_H;
 
 /// A rectangle `[x0, x1) x [y0, y1)` of a reference view.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -183,10 +192,16 @@ pub(crate) struct Tile {
 
 /// The tiles of a `width x height` view in raster order.
 pub(crate) fn tiles(width: usize, height: usize) -> Vec<Tile> {
-    let mut out = Vec::with_capacity(width.div_ceil(TILE) * height.div_ceil(TILE));
-    for y0 in (0..height).step_by(TILE) {
-        for x0 in (0..width).step_by(TILE) {
-            out.push(Tile { x0, y0, x1: (x0 + TILE).min(width), y1: (y0 + TILE).min(height) });
+    let (tw, th) = (TILE_W, TILE_H);
+    let mut out = Vec::with_capacity(width.div_ceil(tw) * height.div_ceil(th));
+    for y0 in (0..height).step_by(th) {
+        for x0 in (0..width).step_by(tw) {
+            out.push(Tile {
+                x0,
+                y0,
+                x1: (x0 + tw).min(width),
+                y1: (y0 + th).min(height),
+            });
         }
     }
     out
@@ -208,16 +223,28 @@ impl PointBatch {
     #[inline]
     pub fn push_mean(&mut self, acc: &Accumulator, origin: PointOrigin) {
         let n = acc.pixels as f64;
-        self.points.push([(acc.pos[0] / n) as f32, (acc.pos[1] / n) as f32, (acc.pos[2] / n) as f32]);
-        let len = (acc.normal[0] * acc.normal[0] + acc.normal[1] * acc.normal[1] + acc.normal[2] * acc.normal[2]).sqrt();
+        self.points.push([
+            (acc.pos[0] / n) as f32,
+            (acc.pos[1] / n) as f32,
+            (acc.pos[2] / n) as f32,
+        ]);
+        let len = (acc.normal[0] * acc.normal[0]
+            + acc.normal[1] * acc.normal[1]
+            + acc.normal[2] * acc.normal[2])
+            .sqrt();
         if len > 0.0 && len.is_finite() {
-            self.normals.push([(acc.normal[0] / len) as f32, (acc.normal[1] / len) as f32, (acc.normal[2] / len) as f32]);
+            self.normals.push([
+                (acc.normal[0] / len) as f32,
+                (acc.normal[1] / len) as f32,
+                (acc.normal[2] / len) as f32,
+            ]);
         } else {
             self.normals.push([0.0; 3]);
         }
         let half = acc.pixels / 2;
         let c = |s: u32| ((s + half) / acc.pixels).min(255) as u8;
-        self.colors.push([c(acc.color[0]), c(acc.color[1]), c(acc.color[2])]);
+        self.colors
+            .push([c(acc.color[0]), c(acc.color[1]), c(acc.color[2])]);
         self.origins.push(origin);
     }
 }
@@ -233,7 +260,12 @@ pub(crate) struct Accumulator {
 
 impl Accumulator {
     pub fn zero() -> Self {
-        Self { pos: [0.0; 3], normal: [0.0; 3], color: [0; 3], pixels: 0 }
+        Self {
+            pos: [0.0; 3],
+            normal: [0.0; 3],
+            color: [0; 3],
+            pixels: 0,
+        }
     }
 
     #[inline(always)]
@@ -263,17 +295,31 @@ pub(crate) struct PreparedView<'a> {
     pub height: usize,
     /// Depth after the probability filter; invalid pixels hold 0.
     pub depth: Cow<'a, [f32]>,
-    /// World-frame normals, `3 * width * height`.
-    pub normals: Cow<'a, [f32]>,
+    /// World-frame normals, `3 * width * height`; `None`: estimated pixel by pixel when asked for.
+    pub normals: Option<Cow<'a, [f32]>>,
     /// RGB, `3 * width * height`.
     pub colors: Cow<'a, [u8]>,
 }
 
 impl PreparedView<'_> {
+    /// Normal of pixel `idx` (given, precomputed, or estimated now from the filtered depth; the
+    /// same value either way).
     #[inline(always)]
     pub fn normal(&self, idx: usize) -> [f32; 3] {
-        let n = &self.normals[idx * 3..idx * 3 + 3];
-        [n[0], n[1], n[2]]
+        match &self.normals {
+            Some(n) => {
+                let n = &n[idx * 3..idx * 3 + 3];
+                [n[0], n[1], n[2]]
+            }
+            None => crate::normals::normal_at(
+                &self.geom,
+                &self.depth,
+                self.width,
+                self.height,
+                idx % self.width,
+                idx / self.width,
+            ),
+        }
     }
 
     #[inline(always)]
@@ -294,113 +340,176 @@ fn contiguous<'a, T: Clone, D: ndarray::Dimension>(a: &'a ndarray::Array<T, D>) 
     }
 }
 
-/// Check shapes and cameras, apply the per-stage probability filter, estimate missing normals.
+/// Check shapes and cameras, apply the per-stage probability filter and, with
+/// `precompute_normals`, estimate the normal maps of views that have none (otherwise their normals
+/// are estimated when asked for). Views are prepared in parallel.
 ///
 /// Filter rule: with thresholds `t` and confidence maps `c_s`, a depth is kept when
 /// `c_s > t_s` for every stage `s` (strictly; `t` of length 1 applies to every stage; an empty `t`
 /// or a view without confidence maps is not filtered). Depths `<= 0` or not finite become 0.
-pub(crate) fn prepare_views<'a>(views: &'a [FusionView], prob_thresholds: &[f32]) -> Result<Vec<PreparedView<'a>>> {
+pub(crate) fn prepare_views<'a>(
+    views: &'a [FusionView],
+    prob_thresholds: &[f32],
+    precompute_normals: bool,
+) -> Result<Vec<PreparedView<'a>>> {
     if views.is_empty() {
         return Err(Error::Fusion("no views to fuse".into()));
     }
-    let mut out = Vec::with_capacity(views.len());
-    for (i, v) in views.iter().enumerate() {
-        let (h, w) = v.depth.dim();
-        if w == 0 || h == 0 {
-            return Err(view_err(i, v, "empty depth map"));
+    views
+        .par_iter()
+        .enumerate()
+        .map(|(i, v)| prepare_view(i, v, prob_thresholds, precompute_normals))
+        .collect()
+}
+
+fn prepare_view<'a>(
+    i: usize,
+    v: &'a FusionView,
+    prob_thresholds: &[f32],
+    precompute_normals: bool,
+) -> Result<PreparedView<'a>> {
+    let (h, w) = v.depth.dim();
+    if w == 0 || h == 0 {
+        return Err(view_err(i, v, "empty depth map"));
+    }
+    if w > u32::MAX as usize || h > u32::MAX as usize {
+        return Err(view_err(i, v, "depth map too large"));
+    }
+    if v.colors.dim() != (h, w, 3) {
+        return Err(view_err(
+            i,
+            v,
+            format!(
+                "colours have shape {:?}, expected [{h}, {w}, 3]",
+                v.colors.shape()
+            ),
+        ));
+    }
+    if let Some(n) = &v.normals {
+        if n.dim() != (h, w, 3) {
+            return Err(view_err(
+                i,
+                v,
+                format!("normals have shape {:?}, expected [{h}, {w}, 3]", n.shape()),
+            ));
         }
-        if w > u32::MAX as usize || h > u32::MAX as usize {
-            return Err(view_err(i, v, "depth map too large"));
-        }
-        if v.colors.dim() != (h, w, 3) {
-            return Err(view_err(i, v, format!("colours have shape {:?}, expected [{h}, {w}, 3]", v.colors.shape())));
-        }
-        if let Some(n) = &v.normals {
-            if n.dim() != (h, w, 3) {
-                return Err(view_err(i, v, format!("normals have shape {:?}, expected [{h}, {w}, 3]", n.shape())));
-            }
-        }
-        for (s, c) in v.confidence.iter().enumerate() {
-            if c.dim() != (h, w) {
-                return Err(view_err(
-                    i,
-                    v,
-                    format!("confidence map of stage {} has shape {:?}, expected [{h}, {w}]", s + 1, c.shape()),
-                ));
-            }
-        }
-        let filter = !v.confidence.is_empty() && !prob_thresholds.is_empty();
-        if filter && prob_thresholds.len() != 1 && prob_thresholds.len() != v.confidence.len() {
+    }
+    for (s, c) in v.confidence.iter().enumerate() {
+        if c.dim() != (h, w) {
             return Err(view_err(
                 i,
                 v,
                 format!(
-                    "{} probability thresholds for {} confidence maps (give one per stage, or a single value)",
-                    prob_thresholds.len(),
-                    v.confidence.len()
+                    "confidence map of stage {} has shape {:?}, expected [{h}, {w}]",
+                    s + 1,
+                    c.shape()
                 ),
             ));
         }
-        let geom = ViewGeometry::new(&v.camera)
-            .filter(|g| g.fx.is_finite() && g.fx > 0.0)
-            .ok_or_else(|| view_err(i, v, "camera intrinsics are singular or not finite (need K[0][0] > 0)"))?;
+    }
+    let filter = !v.confidence.is_empty() && !prob_thresholds.is_empty();
+    if filter && prob_thresholds.len() != 1 && prob_thresholds.len() != v.confidence.len() {
+        return Err(view_err(
+            i,
+            v,
+            format!(
+                "{} probability thresholds for {} confidence maps (give one per stage, or a single value)",
+                prob_thresholds.len(),
+                v.confidence.len()
+            ),
+        ));
+    }
+    let geom = ViewGeometry::new(&v.camera)
+        .filter(|g| g.fx.is_finite() && g.fx > 0.0)
+        .ok_or_else(|| {
+            view_err(
+                i,
+                v,
+                "camera intrinsics are singular or not finite (need K[0][0] > 0)",
+            )
+        })?;
 
-        let raw = contiguous(&v.depth);
-        let needs_copy = filter || raw.iter().any(|&d| !(d > 0.0 && d.is_finite()) && d != 0.0);
-        let depth: Cow<'_, [f32]> = if needs_copy {
-            let confs: Vec<Cow<'_, [f32]>> = if filter { v.confidence.iter().map(contiguous).collect() } else { Vec::new() };
-            let mut d: Vec<f32> = raw.into_owned();
-            for (idx, value) in d.iter_mut().enumerate() {
-                let mut keep = *value > 0.0 && value.is_finite();
-                if keep && filter {
-                    for (s, c) in confs.iter().enumerate() {
-                        let t = prob_thresholds[if prob_thresholds.len() == 1 { 0 } else { s }];
-                        // `!(c > t)` also rejects NaN confidences.
-                        if !(c[idx] > t) {
-                            keep = false;
-                            break;
-                        }
+    let raw = contiguous(&v.depth);
+    let is_valid = |d: f32| d > 0.0 && d.is_finite();
+    let needs_copy = filter || raw.par_iter().any(|&d| !is_valid(d) && d != 0.0);
+    let depth: Cow<'_, [f32]> = if needs_copy {
+        let confs: Vec<Cow<'_, [f32]>> = if filter {
+            v.confidence.iter().map(contiguous).collect()
+        } else {
+            Vec::new()
+        };
+        let mut d: Vec<f32> = raw.into_owned();
+        d.par_iter_mut().enumerate().for_each(|(idx, value)| {
+            let mut keep = is_valid(*value);
+            if keep && filter {
+                for (s, c) in confs.iter().enumerate() {
+                    let t = prob_thresholds[if prob_thresholds.len() == 1 { 0 } else { s }];
+                    // `!(c > t)` also rejects NaN confidences.
+                    let above = c[idx] > t;
+                    if !above {
+                        keep = false;
+                        break;
                     }
                 }
-                if !keep {
-                    *value = 0.0;
-                }
             }
-            Cow::Owned(d)
-        } else {
-            raw
-        };
-        let normals = match &v.normals {
-            Some(n) => contiguous(n),
-            None => Cow::Owned(crate::normals::normals_from_slice(&geom, &depth, w, h)),
-        };
-        let colors = contiguous(&v.colors);
-        out.push(PreparedView { geom, width: w, height: h, depth, normals, colors });
-    }
-    Ok(out)
+            if !keep {
+                *value = 0.0;
+            }
+        });
+        Cow::Owned(d)
+    } else {
+        raw
+    };
+    let normals = match &v.normals {
+        Some(n) => Some(contiguous(n)),
+        None if precompute_normals => Some(Cow::Owned(crate::normals::normals_from_slice(
+            &geom, &depth, w, h,
+        ))),
+        None => None,
+    };
+    let colors = contiguous(&v.colors);
+    Ok(PreparedView {
+        geom,
+        width: w,
+        height: h,
+        depth,
+        normals,
+        colors,
+    })
 }
 
 /// The other views checked for each reference view: all other views in index order, or
 /// `pairs[r]` (validated: one list per view, indices in range, no self, no duplicates).
 pub(crate) fn resolve_others(n: usize, pairs: Option<&[Vec<usize>]>) -> Result<Vec<Vec<usize>>> {
     match pairs {
-        None => Ok((0..n).map(|r| (0..n).filter(|&j| j != r).collect()).collect()),
+        None => Ok((0..n)
+            .map(|r| (0..n).filter(|&j| j != r).collect())
+            .collect()),
         Some(p) => {
             if p.len() != n {
-                return Err(Error::Fusion(format!("{} source lists for {n} views (need one per view)", p.len())));
+                return Err(Error::Fusion(format!(
+                    "{} source lists for {n} views (need one per view)",
+                    p.len()
+                )));
             }
             let mut out = Vec::with_capacity(n);
             for (r, list) in p.iter().enumerate() {
                 let mut seen = vec![false; n];
                 for &j in list {
                     if j >= n {
-                        return Err(Error::Fusion(format!("view {r}: source view {j} does not exist ({n} views)")));
+                        return Err(Error::Fusion(format!(
+                            "view {r}: source view {j} does not exist ({n} views)"
+                        )));
                     }
                     if j == r {
-                        return Err(Error::Fusion(format!("view {r}: lists itself as a source view")));
+                        return Err(Error::Fusion(format!(
+                            "view {r}: lists itself as a source view"
+                        )));
                     }
                     if seen[j] {
-                        return Err(Error::Fusion(format!("view {r}: source view {j} listed twice")));
+                        return Err(Error::Fusion(format!(
+                            "view {r}: source view {j} listed twice"
+                        )));
                     }
                     seen[j] = true;
                 }
@@ -412,7 +521,11 @@ pub(crate) fn resolve_others(n: usize, pairs: Option<&[Vec<usize>]>) -> Result<V
 }
 
 /// Run the given method (see [`fuse_gipuma`] and [`fuse_consistency`]).
-pub fn fuse(views: &[FusionView], pairs: Option<&[Vec<usize>]>, method: &FusionMethod) -> Result<FusedCloud> {
+pub fn fuse(
+    views: &[FusionView],
+    pairs: Option<&[Vec<usize>]>,
+    method: &FusionMethod,
+) -> Result<FusedCloud> {
     match method {
         FusionMethod::Gipuma(o) => fuse_gipuma(views, pairs, o),
         FusionMethod::Consistency(o) => fuse_consistency(views, pairs, o),
@@ -425,12 +538,21 @@ mod tests {
 
     #[test]
     fn others_default_and_pairs() {
-        assert_eq!(resolve_others(3, None).unwrap(), vec![vec![1, 2], vec![0, 2], vec![0, 1]]);
+        assert_eq!(
+            resolve_others(3, None).unwrap(),
+            vec![vec![1, 2], vec![0, 2], vec![0, 1]]
+        );
         let p = vec![vec![2], vec![0], vec![1, 0]];
         assert_eq!(resolve_others(3, Some(&p)).unwrap(), p);
         assert!(resolve_others(3, Some(&p[..2])).is_err());
-        assert!(resolve_others(2, Some(&[vec![0], vec![0]])).unwrap_err().to_string().contains("itself"));
+        assert!(resolve_others(2, Some(&[vec![0], vec![0]]))
+            .unwrap_err()
+            .to_string()
+            .contains("itself"));
         assert!(resolve_others(2, Some(&[vec![5], vec![0]])).is_err());
-        assert!(resolve_others(3, Some(&[vec![1, 1], vec![0], vec![0]])).unwrap_err().to_string().contains("twice"));
+        assert!(resolve_others(3, Some(&[vec![1, 1], vec![0], vec![0]]))
+            .unwrap_err()
+            .to_string()
+            .contains("twice"));
     }
 }

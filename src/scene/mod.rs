@@ -1,20 +1,29 @@
 //! Scenes: calibrated views and, per reference view, its ranked source views.
 
 pub mod cam_file;
+pub mod colmap;
+pub mod detect;
+pub mod middlebury;
 pub mod mvsnet;
 pub mod pair;
+pub mod view_selection;
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+pub use detect::{detect, SceneKind};
+pub use view_selection::SelectionParams;
+
 use crate::camera::{Camera, DepthRange};
-use crate::error::Result;
+use crate::error::{Error, Result};
 
 /// One calibrated photograph.
 #[derive(Debug, Clone)]
 pub struct View {
     /// Position of the view in `Scene::views`.
     pub index: usize,
-    /// Identifier as the scene names it (MVSNet: the numeric id; COLMAP: the image name).
+    /// Identifier as the scene names it (MVSNet: the numeric id; COLMAP and Middlebury: the image
+    /// name without its extension, `/` replaced by `_`; see [`unique_view_names`]).
     pub name: String,
     pub image_path: PathBuf,
     /// Camera for the image at its stored size `width x height`.
@@ -34,7 +43,126 @@ pub struct Scene {
     pub pairs: Vec<Vec<(usize, f32)>>,
 }
 
+/// How [`Scene::open`] reads scenes that do not carry depth ranges and view selection (COLMAP,
+/// Middlebury). MVSNet folders are read as they are.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneOptions {
+    /// Read the path as this kind instead of detecting it.
+    pub kind: Option<SceneKind>,
+    /// Base depth hypotheses: computed ranges are split into this many intervals (`--numdepth`).
+    pub numdepth: u32,
+    /// Sources kept per view, best first (the engine uses the first `views - 1`).
+    pub max_sources: usize,
+    /// View selection score.
+    pub selection: SelectionParams,
+    /// COLMAP: percentile (in percent) of a view's sparse point depths taken as its near end (and
+    /// `100 - p` as its far end).
+    pub depth_percentile: f64,
+    /// COLMAP: the range is widened to `near * (1 - m) .. far * (1 + m)`.
+    pub depth_margin: f64,
+    /// COLMAP: the folder the model's image names are relative to (default: found next to the model).
+    pub image_dir: Option<PathBuf>,
+    /// Middlebury: use the README's bounding box for the depth ranges (else the frustum overlap).
+    pub use_bounding_box: bool,
+    /// Middlebury: the box is enlarged by this fraction of its size on each side first.
+    pub bbox_margin: f64,
+}
+
+impl Default for SceneOptions {
+    fn default() -> Self {
+        Self {
+            kind: None,
+            numdepth: crate::cascade::DEFAULT_NUM_DEPTH,
+            max_sources: mvsnet::GEOMETRIC_SOURCES,
+            selection: SelectionParams::default(),
+            depth_percentile: 1.0,
+            depth_margin: 0.25,
+            image_dir: None,
+            use_bounding_box: true,
+            bbox_margin: 0.05,
+        }
+    }
+}
+
+impl SceneOptions {
+    /// Checks the values; the error names the option and what is accepted.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |name: &'static str, value: String, msg: &str| {
+            Err(Error::InvalidOption { name, value, msg: msg.into() })
+        };
+        if self.numdepth == 0 {
+            return bad("numdepth", "0".into(), "needs at least one depth interval (default 192)");
+        }
+        if self.max_sources == 0 {
+            return bad("max_sources", "0".into(), "keep at least one source view per view (default 10)");
+        }
+        if !(0.0..50.0).contains(&self.depth_percentile) {
+            return bad("depth_percentile", self.depth_percentile.to_string(), "must be in [0, 50) percent (default 1)");
+        }
+        if !(0.0..1.0).contains(&self.depth_margin) {
+            return bad("depth_margin", self.depth_margin.to_string(), "must be in [0, 1) (default 0.25)");
+        }
+        if !(self.bbox_margin.is_finite() && self.bbox_margin > -0.5) {
+            return bad("bbox_margin", self.bbox_margin.to_string(), "must be a number above -0.5 (default 0.05)");
+        }
+        let s = &self.selection;
+        if !(s.theta0_deg.is_finite() && s.sigma1_deg > 0.0 && s.sigma2_deg > 0.0) {
+            return bad(
+                "selection",
+                format!("{s:?}"),
+                "theta0 must be finite and both sigmas positive (MVSNet: 5, 1, 10 degrees)",
+            );
+        }
+        Ok(())
+    }
+}
+
+/// View names from image file names: the name without its extension, with `/` and `\\` replaced by
+/// `_`. Names that would collide keep their extension, and a `_N` suffix if they still collide.
+pub fn unique_view_names<'a>(image_names: impl IntoIterator<Item = &'a str>) -> Vec<String> {
+    let flat = |s: &str| s.chars().map(|c| if c == '/' || c == '\\' { '_' } else { c }).collect::<String>();
+    let full: Vec<String> = image_names.into_iter().map(flat).collect();
+    let stem = |s: &str| match s.rfind('.') {
+        Some(i) if i > 0 && !s[i..].contains('_') => s[..i].to_string(),
+        _ => s.to_string(),
+    };
+    let mut count: HashMap<String, usize> = HashMap::new();
+    for f in &full {
+        *count.entry(stem(f)).or_default() += 1;
+    }
+    let mut names: Vec<String> =
+        full.iter().map(|f| if count[&stem(f)] == 1 { stem(f) } else { f.clone() }).collect();
+    let mut seen: HashMap<String, usize> = HashMap::new();
+    for n in &mut names {
+        let k = seen.entry(n.clone()).or_default();
+        *k += 1;
+        if *k > 1 {
+            *n = format!("{n}_{k}");
+        }
+    }
+    names
+}
+
 impl Scene {
+    /// Opens the scene at `path`, detecting its kind ([`detect`]) unless `options.kind` names it:
+    /// an MVSNet folder ([`mvsnet::open`], `pair.txt` kept), a COLMAP model ([`colmap::open`]) or a
+    /// Middlebury folder ([`middlebury::open`]).
+    pub fn open(path: impl AsRef<Path>, options: &SceneOptions) -> Result<Scene> {
+        let path = path.as_ref();
+        options.validate()?;
+        let kind = match options.kind {
+            Some(k) => k,
+            None => detect(path)?,
+        };
+        tracing::info!(scene = %path.display(), ?kind, "opening scene");
+        match kind {
+            SceneKind::Mvsnet => mvsnet::open(path),
+            SceneKind::Colmap if path.is_file() => colmap::open(path.parent().unwrap_or(Path::new(".")), options),
+            SceneKind::Colmap => colmap::open(path, options),
+            SceneKind::Middlebury => middlebury::open(path, options),
+        }
+    }
+
     /// Opens an MVSNet-layout scene (`images/`, `cams/<stem>_cam.txt`, `pair.txt`); see
     /// [`mvsnet::open`]. Without `pair.txt` the sources are ranked by camera geometry.
     pub fn open_mvsnet(root: impl AsRef<Path>) -> Result<Scene> {

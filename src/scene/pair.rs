@@ -21,6 +21,7 @@ pub struct PairEntry {
 /// The parsed contents of a `pair.txt`.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct PairList {
+    /// One entry per reference view, in file order.
     pub entries: Vec<PairEntry>,
 }
 

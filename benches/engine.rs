@@ -1,0 +1,290 @@
+//! Micro-benchmarks of the depth estimator on the DTU scene with the published weights: one
+//! stage's warping kernels, the hypothesis schedule, each ONNX Runtime call, and a printed
+//! breakdown of whole estimates (fused graphs and the per-pair graphs).
+//!
+//! `cargo bench --bench engine` (needs `build/official`, `make official-models`, and
+//! `../shared/data/dtu_scan24`; skips otherwise). `CDSMVS_BENCH_SIZE=WxH` (default 640x512),
+//! `CDSMVS_BENCH_THREADS` (default 2); criterion's filter selects groups, e.g.
+//! `cargo bench --bench engine -- warp`.
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use cdsmvs::cascade::stage_hypotheses;
+use cdsmvs::engine::{DepthProblem, Engine, EngineOptions, Resolution, Timings, Tuning};
+use cdsmvs::models::ModelSet;
+use cdsmvs::runtime::{environment, open_session, SessionOptions};
+use cdsmvs::scene::Scene;
+use cdsmvs::warp::{
+    accumulate_cost, pair_entropy, pixel_major, warp_into, CostSource, PaddedPixels, WarpMatrix,
+};
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use ndarray::{Array, Array3, Array4, ArrayD, IxDyn};
+use ort::session::Session;
+use ort::value::TensorRef;
+
+const CHANNELS: [usize; 3] = [32, 16, 8];
+const NDEPTHS: [usize; 3] = [48, 32, 8];
+const SCALES: [usize; 3] = [8, 4, 2];
+
+struct Setup {
+    models: ModelSet,
+    problem: DepthProblem,
+    threads: usize,
+    size: (usize, usize),
+}
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn bench_size() -> (u32, u32) {
+    std::env::var("CDSMVS_BENCH_SIZE")
+        .ok()
+        .and_then(|s| {
+            let (w, h) = s.split_once('x')?;
+            Some((w.trim().parse().ok()?, h.trim().parse().ok()?))
+        })
+        .unwrap_or((640, 512))
+}
+
+fn setup() -> Option<&'static Setup> {
+    static SETUP: OnceLock<Option<Setup>> = OnceLock::new();
+    SETUP
+        .get_or_init(|| {
+            let models_dir = root().join("build/official");
+            let scene_dir = root().join("../shared/data/dtu_scan24");
+            if !models_dir.join("manifest.json").is_file() || !scene_dir.join("pair.txt").is_file() {
+                eprintln!(
+                    "skipping the engine benches: {} or {} is missing (make official-models)",
+                    models_dir.display(),
+                    scene_dir.display()
+                );
+                return None;
+            }
+            let threads = std::env::var("CDSMVS_BENCH_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
+            rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
+            let (w, h) = bench_size();
+            let models = ModelSet::open(&models_dir).expect("models");
+            let scene = Scene::open_mvsnet(&scene_dir).expect("scene");
+            let opts = EngineOptions {
+                resolution: Resolution::Exact(w, h),
+                interval_scale: 1.06,
+                threads,
+                ..Default::default()
+            };
+            let engine = Engine::with_tuning(models.clone(), opts, Tuning { legacy_graphs: true, ..Tuning::default() })
+                .expect("engine");
+            let problem = engine.problem(&scene, 1).expect("problem");
+            Some(Setup { models, problem, threads, size: (h as usize, w as usize) })
+        })
+        .as_ref()
+}
+
+fn engine(s: &Setup, legacy: bool) -> Option<Engine> {
+    if !legacy && !s.models.has_fast_graphs() {
+        eprintln!("build/official has no fused graphs; re-export with `make official-models`");
+        return None;
+    }
+    let (h, w) = s.size;
+    let opts = EngineOptions {
+        resolution: Resolution::Exact(w as u32, h as u32),
+        interval_scale: 1.06,
+        threads: s.threads,
+        ..Default::default()
+    };
+    let tuning = Tuning { legacy_graphs: legacy, ..Tuning::from_env() };
+    Some(Engine::with_tuning(s.models.clone(), opts, tuning).expect("engine"))
+}
+
+fn print_timings(label: &str, t: &Timings) {
+    eprintln!(
+        "{label}: total {:.3} s = features {:.3} + warp {:.3} + pair/vis graphs {:.3} + regularisation {:.3} + refine {:.3} (other {:.3})",
+        t.total,
+        t.features,
+        t.warp,
+        t.pair_graphs,
+        t.regularisation,
+        t.refine,
+        t.total - t.features - t.warp - t.pair_graphs - t.regularisation - t.refine
+    );
+}
+
+/// Whole estimates, with the per-part breakdown of the median run printed.
+fn bench_estimate(c: &mut Criterion) {
+    let Some(s) = setup() else { return };
+    let mut g = c.benchmark_group("estimate");
+    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(5));
+    for legacy in [false, true] {
+        let Some(e) = engine(s, legacy) else { continue };
+        let name = if legacy { "per_pair_graphs" } else { "fused_graphs" };
+        let mut runs: Vec<Timings> = (0..4).map(|_| e.estimate(&s.problem).expect("estimate").timings).collect();
+        runs.remove(0);
+        runs.sort_by(|a, b| a.total.total_cmp(&b.total));
+        let (h, w) = s.size;
+        print_timings(&format!("{name} {w}x{h} (median of 3 after a warm-up)"), &runs[1]);
+        g.bench_function(name, |b| b.iter(|| e.estimate(&s.problem).expect("estimate")));
+    }
+    g.finish();
+}
+
+fn stage_dims(s: &Setup, stage: usize) -> (usize, usize, usize, usize) {
+    let (h, w) = s.size;
+    (CHANNELS[stage], NDEPTHS[stage], h / SCALES[stage], w / SCALES[stage])
+}
+
+fn smooth(c: usize, h: usize, w: usize, seed: f32) -> Array3<f32> {
+    Array3::from_shape_fn((c, h, w), |(k, y, x)| ((x as f32 * 0.07 + seed) * (k + 1) as f32 + y as f32 * 0.05).sin().tanh())
+}
+
+/// One stage's warping for the four sources: the entropy pass, the cost accumulation, and the
+/// plain warp of the per-pair path for comparison.
+fn bench_warp(c: &mut Criterion) {
+    let Some(s) = setup() else { return };
+    let p = &s.problem;
+    let (hh, ww) = s.size;
+    let mut g = c.benchmark_group("warp");
+    g.sample_size(10).warm_up_time(Duration::from_millis(200)).measurement_time(Duration::from_secs(3));
+    let mut prev = None;
+    for stage in 0..3 {
+        let (ch, d, hs, ws) = stage_dims(s, stage);
+        let hyp = stage_hypotheses(&p.range, stage + 1, prev.as_ref().map(|a: &ndarray::Array2<f32>| a.view()), d, [4.0, 1.5, 0.75][stage], hh, ww)
+            .expect("hypotheses");
+        prev = Some(hyp.index_axis(ndarray::Axis(0), d / 2).to_owned());
+        let mats: Vec<WarpMatrix> = (1..p.cameras.len())
+            .map(|i| WarpMatrix::for_stage(&p.cameras[0], &p.cameras[i], stage + 1).expect("matrix"))
+            .collect();
+        let srcs: Vec<PaddedPixels> =
+            (0..mats.len()).map(|i| PaddedPixels::from_chw(smooth(ch, hs, ws, i as f32).view())).collect();
+        let refs: Vec<Vec<f32>> = (0..mats.len()).map(|i| pixel_major(smooth(ch, hs, ws, 9.0 + i as f32).view())).collect();
+        let mut ent = vec![0f32; hs * ws];
+        g.bench_function(BenchmarkId::new("entropy_one_source", stage + 1), |b| {
+            b.iter(|| pair_entropy(&srcs[0], &refs[0], &mats[0], hyp.view(), &mut ent).expect("entropy"))
+        });
+        let sources: Vec<CostSource<'_>> =
+            (0..mats.len()).map(|i| CostSource { src: &srcs[i], m: mats[i], weights: &refs[i] }).collect();
+        let mut cost = vec![0f32; ch * d * hs * ws];
+        g.bench_function(BenchmarkId::new("cost_all_sources", stage + 1), |b| {
+            b.iter(|| accumulate_cost(&sources, hyp.view(), &mut cost).expect("cost"))
+        });
+        let plain = smooth(ch, hs, ws, 0.0);
+        g.bench_function(BenchmarkId::new("per_pair_warp_one_source", stage + 1), |b| {
+            b.iter(|| warp_into(plain.view(), hyp.view(), &mats[0], &mut cost).expect("warp"))
+        });
+    }
+    g.finish();
+}
+
+/// The depth-hypothesis schedule of each stage.
+fn bench_hypotheses(c: &mut Criterion) {
+    let Some(s) = setup() else { return };
+    let (hh, ww) = s.size;
+    let range = s.problem.range;
+    let mut g = c.benchmark_group("hypotheses");
+    g.sample_size(20).measurement_time(Duration::from_secs(2));
+    let prev: Vec<ndarray::Array2<f32>> = (0..3)
+        .map(|st| ndarray::Array2::from_elem((hh / SCALES[st], ww / SCALES[st]), range.depth_min as f32 + 300.0))
+        .collect();
+    for stage in 0..3 {
+        let p = if stage == 0 { None } else { Some(prev[stage - 1].view()) };
+        g.bench_function(BenchmarkId::from_parameter(stage + 1), |b| {
+            b.iter(|| stage_hypotheses(&range, stage + 1, p, NDEPTHS[stage], [4.0, 1.5, 0.75][stage], hh, ww).expect("hyp"))
+        });
+    }
+    g.finish();
+}
+
+fn session(s: &Setup, key: &str) -> Option<Session> {
+    let path = s.models.graph_path(key).ok()?;
+    let env = environment(None).expect("onnxruntime");
+    let opts = SessionOptions { threads: s.threads, ..Tuning::from_env().session };
+    Some(open_session(env, &path, opts).expect("session"))
+}
+
+fn rand_array(shape: &[usize], lo: f32, hi: f32) -> ArrayD<f32> {
+    let mut state = 0x2545_f491_u32;
+    Array::from_shape_fn(IxDyn(shape), |_| {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        lo + (hi - lo) * (state as f32 / u32::MAX as f32)
+    })
+}
+
+fn run(sess: &mut Session, inputs: &[(&str, &ArrayD<f32>)]) {
+    let values: Vec<(String, ort::session::SessionInputValue<'_>)> = inputs
+        .iter()
+        .map(|(n, a)| (n.to_string(), TensorRef::from_array_view(a.view()).expect("input").into()))
+        .collect();
+    sess.run(values).expect("run");
+}
+
+/// Each ONNX Runtime call of an estimate at the bench size, with inputs of the right shapes.
+fn bench_ort(c: &mut Criterion) {
+    let Some(s) = setup() else { return };
+    let (hh, ww) = s.size;
+    let (h, w) = (hh / 2, ww / 2);
+    let pairs = s.problem.images.len() - 1;
+    let mut g = c.benchmark_group("ort");
+    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(4));
+    let epi = {
+        let mut e = rand_array(&[2 * pairs, 3], -900.0, 900.0);
+        for i in 0..2 * pairs {
+            e[[i, 2]] = 1.0;
+        }
+        e
+    };
+    if let Some(mut sess) = session(s, "feature_view") {
+        let r = rand_array(&[1, 3, h, w], 0.0, 1.0);
+        let src = rand_array(&[pairs, 3, h, w], 0.0, 1.0);
+        g.bench_function("feature_view_all_pairs", |b| {
+            b.iter(|| run(&mut sess, &[("ref_image", &r), ("src_images", &src), ("epipole", &epi)]))
+        });
+    }
+    if let Some(mut sess) = session(s, "feature") {
+        let img = rand_array(&[2 * pairs, 3, h, w], 0.0, 1.0);
+        g.bench_function("feature_per_pair_batch", |b| b.iter(|| run(&mut sess, &[("image", &img), ("epipole", &epi)])));
+    }
+    for st in 0..3 {
+        let (ch, d, hs, ws) = stage_dims(s, st);
+        if let Some(mut sess) = session(s, &format!("stage{}_vis", st + 1)) {
+            let e = rand_array(&[pairs, 1, hs, ws], 0.0, 3.0);
+            let cv = rand_array(&[pairs, 1, hs, ws], 0.0, 1.0);
+            g.bench_function(BenchmarkId::new("vis_all_pairs", st + 1), |b| {
+                b.iter(|| run(&mut sess, &[("entropy", &e), ("ref_curvature", &cv)]))
+            });
+        }
+        if let Some(mut sess) = session(s, &format!("stage{}_cost_reg", st + 1)) {
+            let cost = rand_array(&[1, ch, d, hs, ws], -0.3, 0.3);
+            g.bench_function(BenchmarkId::new("cost_reg", st + 1), |b| b.iter(|| run(&mut sess, &[("cost", &cost)])));
+        }
+        if let Some(mut sess) = session(s, &format!("stage{}_pair", st + 1)) {
+            let rf = rand_array(&[1, ch, hs, ws], -1.0, 1.0);
+            let wp = rand_array(&[1, ch, d, hs, ws], -1.0, 1.0);
+            let cv = rand_array(&[1, 1, hs, ws], 0.0, 1.0);
+            g.bench_function(BenchmarkId::new("per_pair_pair", st + 1), |b| {
+                b.iter(|| run(&mut sess, &[("ref_feature", &rf), ("warped", &wp), ("ref_curvature", &cv)]))
+            });
+        }
+        if let Some(mut sess) = session(s, &format!("stage{}_reg", st + 1)) {
+            let vol = rand_array(&[1, ch, d, hs, ws], -0.3, 0.3);
+            let vs = rand_array(&[1, 1, hs, ws], 1.0, 4.0);
+            let hyp = rand_array(&[1, d, hs, ws], 500.0, 900.0);
+            g.bench_function(BenchmarkId::new("per_pair_reg", st + 1), |b| {
+                b.iter(|| run(&mut sess, &[("volume", &vol), ("vis_sum", &vs), ("hypotheses", &hyp)]))
+            });
+        }
+    }
+    if let Some(mut sess) = session(s, "refine") {
+        let img = rand_array(&[1, 3, hh, ww], 0.0, 1.0);
+        let dep = rand_array(&[1, h, w], 500.0, 900.0);
+        let dr = Array4::from_shape_vec((1, 3, 1, 1), vec![425.0f32, 931.15, 2.65]).expect("range").into_dyn();
+        let dr = dr.into_shape_with_order(IxDyn(&[1, 3])).expect("range");
+        g.bench_function("refine", |b| b.iter(|| run(&mut sess, &[("image", &img), ("depth", &dep), ("depth_range", &dr)])));
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_estimate, bench_warp, bench_hypotheses, bench_ort);
+criterion_main!(benches);

@@ -1,0 +1,246 @@
+#!/usr/bin/env python3
+"""End-to-end benchmark: the PyTorch reference pipeline against the Rust engine, in one run.
+
+``scripts/bench_vs_pytorch.py [SCENE] [--views 5 --size 640x512 --refs 4 --threads 2]``
+
+Both sides get the same scene, reference views, weights (the published checkpoint and its ONNX
+export in ``build/official``), interval scale and thread count. Each runs as its own process under
+``/usr/bin/time -v`` (peak RSS measured from outside; falls back to polling ``/proc/PID/status``
+``VmHWM`` when ``time`` is missing). Prints one JSON line:
+
+- ``torch_s``/``rust_s``: median seconds per depth map over the reference views after the first
+  (warm-up). The reference times each view from loading its images to the depth map
+  (``timings.json``); for the engine the same span is the gap between consecutive "depth map" log
+  lines (loading, network, writing outputs), and ``rust_estimate_s`` is the estimate alone.
+- ``torch_rss_mb``/``rust_rss_mb``: peak resident set size of each process.
+- ``time_ratio`` = rust/torch, ``rss_ratio`` = rust/torch.
+- ``parity``: max, 99th and 99.9th percentile of |depth difference| in depth intervals, over all
+  pixels of all reference views.
+- ``loadavg``: ``/proc/loadavg`` before, between and after the two runs.
+
+Run from the repository root (``make bench`` does); paths default relative to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "python"))
+
+from cdsmvs.io import base_depth_range, read_cam, read_pfm  # noqa: E402
+
+DEFAULT_SCENE = ROOT / "../shared/data/dtu_scan24"
+DEFAULT_CKPT = ROOT / "../shared/weights/official/both_dtu_blended/cds_mvsnet.ckpt"
+TIME = "/usr/bin/time"
+
+
+def loadavg() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[0:3])
+    except OSError:
+        return "?"
+
+
+def _vm_hwm_kb(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def run_measured(cmd: list[str], env: dict[str, str], log: Path) -> tuple[float, int, str]:
+    """Run ``cmd``; returns (wall seconds, peak RSS in kB, stderr text)."""
+    use_time = os.access(TIME, os.X_OK)
+    full = [TIME, "-v", *cmd] if use_time else cmd
+    t0 = time.perf_counter()
+    with open(log, "w") as err:
+        proc = subprocess.Popen(full, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        peak = 0
+        if not use_time:
+            while proc.poll() is None:
+                peak = max(peak, _vm_hwm_kb(proc.pid) or 0)
+                time.sleep(0.05)
+        rc = proc.wait()
+    wall = time.perf_counter() - t0
+    text = log.read_text()
+    if rc != 0:
+        sys.stderr.write(text[-4000:])
+        raise SystemExit(f"error: {' '.join(cmd[:3])} ... exited with {rc} (log {log})")
+    if use_time:
+        m = re.search(r"Maximum resident set size \(kbytes\): (\d+)", text)
+        if not m:
+            raise SystemExit(f"error: no peak RSS in {log}")
+        peak = int(m.group(1))
+    return wall, peak, text
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_TS = re.compile(r"^(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d(?:\.\d+)?)Z?\s")
+
+
+def _timestamp(line: str) -> float | None:
+    m = _TS.match(line)
+    if not m:
+        return None
+    from datetime import datetime, timezone
+
+    s = m.group(1)
+    if "." in s:
+        head, frac = s.split(".")
+        s = f"{head}.{frac[:6]}"
+        fmt = "%Y-%m-%dT%H:%M:%S.%f"
+    else:
+        fmt = "%Y-%m-%dT%H:%M:%S"
+    return datetime.strptime(s, fmt).replace(tzinfo=timezone.utc).timestamp()
+
+
+def engine_view_times(log: str) -> tuple[dict[str, float], dict[str, float]]:
+    """Per view: (estimate seconds from the log, wall seconds since the previous log line)."""
+    est: dict[str, float] = {}
+    wall: dict[str, float] = {}
+    prev: float | None = None
+    for line in _ANSI.sub("", log).splitlines():
+        ts = _timestamp(line)
+        if "depth map" in line and "seconds=" in line:
+            view = re.search(r"view=(\S+)", line)
+            secs = re.search(r"seconds=([0-9.eE+-]+)", line)
+            if view and secs:
+                name = view.group(1)
+                est[name] = float(secs.group(1))
+                if ts is not None and prev is not None:
+                    wall[name] = ts - prev
+        if ts is not None and ("depth map" in line or "models" in line):
+            prev = ts
+    return est, wall
+
+
+def percentiles(err: np.ndarray) -> dict[str, float]:
+    return {
+        "max": float(err.max()),
+        "p99": float(np.percentile(err, 99)),
+        "p99_9": float(np.percentile(err, 99.9)),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scene", nargs="?", type=Path, default=DEFAULT_SCENE)
+    ap.add_argument("--views", type=int, default=5)
+    ap.add_argument("--size", default="640x512", help="network size WxH (multiples of 64)")
+    ap.add_argument("--refs", default="4", help="a count N (views 0..N-1) or a comma list of view ids")
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--interval-scale", type=float, default=1.06)
+    ap.add_argument("--checkpoint", type=Path, default=DEFAULT_CKPT)
+    ap.add_argument("--models", type=Path, default=ROOT / "build/official")
+    ap.add_argument("--engine", type=Path, default=ROOT / "target/release/cdsmvs-run")
+    ap.add_argument("--python", default=str(ROOT / ".venv/bin/python"))
+    ap.add_argument("--keep", type=Path, default=None, help="keep both sides' outputs here")
+    ap.add_argument("--only", choices=["torch", "rust"], default=None, help="run one side only")
+    a = ap.parse_args(argv)
+
+    refs = [int(r) for r in a.refs.split(",") if r] if "," in a.refs else list(range(int(a.refs)))
+    if not refs:
+        raise SystemExit("error: --refs names no view")
+    ref_text = ",".join(str(r) for r in refs)
+    for p, what in ((a.scene / "pair.txt", "scene"), (a.checkpoint, "checkpoint")):
+        if not p.is_file():
+            raise SystemExit(f"error: {what} file {p} not found")
+    if a.only != "torch" and not a.engine.is_file():
+        raise SystemExit(f"error: {a.engine} not found; run `cargo build --release`")
+    if a.only != "torch" and not (a.models / "manifest.json").is_file():
+        raise SystemExit(f"error: {a.models}/manifest.json not found; run `make official-models`")
+
+    tmp_ctx = tempfile.TemporaryDirectory(prefix="cdsmvs-bench-") if a.keep is None else None
+    work = Path(tmp_ctx.name) if tmp_ctx else a.keep
+    work.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    threads = str(a.threads)
+    # The same thread count everywhere either side could spawn threads.
+    env.update(OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads, RAYON_NUM_THREADS=threads)
+    result: dict[str, object] = {
+        "scene": str(a.scene.resolve()),
+        "size": a.size,
+        "views": a.views,
+        "refs": refs,
+        "threads": a.threads,
+    }
+    loads = [loadavg()]
+
+    torch_times: dict[str, float] = {}
+    if a.only != "rust":
+        tout = work / "torch"
+        cmd = [
+            a.python, "-m", "cdsmvs.reference", str(a.scene), "--out", str(tout), "--size", a.size,
+            "--views", str(a.views), "--refs", ref_text, "--checkpoint", str(a.checkpoint),
+            "--threads", threads, "--interval-scale", str(a.interval_scale),
+        ]  # fmt: skip
+        tenv = dict(env, PYTHONPATH=str(ROOT / "python") + os.pathsep + env.get("PYTHONPATH", ""))
+        wall, rss, _ = run_measured(cmd, tenv, work / "torch.log")
+        torch_times = json.loads((tout / "timings.json").read_text())["seconds_per_view"]
+        tt = [torch_times[f"{r:08d}"] for r in refs]
+        result["torch_s"] = statistics.median(tt[1:] if len(tt) > 1 else tt)
+        result["torch_rss_mb"] = rss / 1024
+        result["torch_wall_s"] = wall
+        result["torch_per_view_s"] = tt
+        loads.append(loadavg())
+
+    if a.only != "torch":
+        rout = work / "rust"
+        cmd = [
+            str(a.engine), str(a.scene), "--models", str(a.models), "--size", a.size,
+            "--views", str(a.views), "--refs", ref_text, "--depth-dir", str(rout),
+            "--out", str(work / "fused.ply"), "--interval-scale", str(a.interval_scale),
+            "--threads", threads, "-q",
+        ]  # fmt: skip
+        renv = dict(env, RUST_LOG="cdsmvs=info,cdsmvs_run=info", NO_COLOR="1")
+        wall, rss, log = run_measured(cmd, renv, work / "rust.log")
+        est, gaps = engine_view_times(log)
+        names = [str(r) for r in refs]
+        if any(n not in est for n in names):
+            raise SystemExit(f"error: the engine log {work / 'rust.log'} lacks per-view timings")
+        ee = [est[n] for n in names]
+        gg = [gaps.get(n, est[n]) for n in names]
+        result["rust_s"] = statistics.median(gg[1:] if len(gg) > 1 else gg)
+        result["rust_estimate_s"] = statistics.median(ee[1:] if len(ee) > 1 else ee)
+        result["rust_rss_mb"] = rss / 1024
+        result["rust_wall_s"] = wall
+        result["rust_per_view_s"] = gg
+        loads.append(loadavg())
+
+    if a.only is None:
+        result["time_ratio"] = result["rust_s"] / result["torch_s"]  # type: ignore[operator]
+        result["rss_ratio"] = result["rust_rss_mb"] / result["torch_rss_mb"]  # type: ignore[operator]
+        errs = []
+        for r in refs:
+            cam = read_cam(a.scene / "cams" / f"{r:08d}_cam.txt")
+            _, interval, _ = base_depth_range(cam, 192, a.interval_scale)
+            ours = read_pfm(work / "rust" / f"{r}.pfm")
+            theirs = read_pfm(work / "torch" / "depth_est" / f"{r:08d}.pfm")
+            if ours.shape != theirs.shape:
+                raise SystemExit(f"error: view {r}: depth maps are {ours.shape} and {theirs.shape}")
+            errs.append((np.abs(ours.astype(np.float64) - theirs) / interval).ravel())
+        result["parity"] = percentiles(np.concatenate(errs))
+    result["loadavg"] = loads
+    print(json.dumps(result))
+    if tmp_ctx:
+        tmp_ctx.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

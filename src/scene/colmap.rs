@@ -1,0 +1,988 @@
+//! COLMAP sparse models as scenes: `cameras`, `images` and `points3D` in COLMAP's text (`.txt`)
+//! or binary (`.bin`) format, plus the folder of the images they name.
+//!
+//! Accepted layouts (see [`locate`]):
+//!
+//! ```text
+//! MODEL/{cameras,images,points3D}.{bin,txt}    a model folder; images in MODEL/images, MODEL/../images
+//!                                              or MODEL/../../images (COLMAP's project layout)
+//! WS/sparse/{cameras,...}.bin + WS/images/     COLMAP's undistorted dense workspace (image_undistorter)
+//! PROJECT/sparse/0/... + PROJECT/images/       a mapper project (sparse/0 unless it is the only one)
+//! PROJECT/dense/0/{sparse,images}/             an automatic_reconstructor project (preferred over sparse/)
+//! ```
+//!
+//! Cameras must be pinhole (`PINHOLE`, `SIMPLE_PINHOLE`, or a model whose distortion parameters are
+//! all zero); anything else is refused with the `colmap image_undistorter` command that fixes it.
+//! K is taken as COLMAP stores it, with no half-pixel shift: COLMAP's own dense stereo, the
+//! colmap2mvsnet convention and [`crate::colmap_workspace`] all use the pixel `(col, row)` as the
+//! image point `(col, row)`, so a workspace written by `--colmap-workspace` reopens with the same
+//! cameras.
+//!
+//! Depth range of a view: the depths (camera z) of the sparse points it observes, from the
+//! [`SceneOptions::depth_percentile`]-th to the `(100 - p)`-th percentile, widened by
+//! [`SceneOptions::depth_margin`] (`min = near (1 - m)`, `max = far (1 + m)`; 1 % and 0.25 by default,
+//! the colmap2mvsnet convention), split into [`SceneOptions::numdepth`] intervals. A view that
+//! observes no point is an error naming the image (its range cannot be known). A model with no
+//! points at all falls back, with a warning, to ranges from the overlap of the view frustums and
+//! to view selection from the camera geometry.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3, Matrix4, Quaternion, UnitQuaternion, Vector3};
+
+use super::view_selection::{frustum_depth_ranges, pairs_from_cameras, pairs_from_points, range_from_depths};
+use super::{unique_view_names, Scene, SceneOptions, View};
+use crate::camera::Camera;
+use crate::error::{Error, Result};
+use crate::image_io::image_size;
+
+/// COLMAP's camera models, with their ids and parameter counts (`colmap/sensor/models.h`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum CameraModel {
+    SimplePinhole,
+    Pinhole,
+    SimpleRadial,
+    Radial,
+    OpenCv,
+    OpenCvFisheye,
+    FullOpenCv,
+    Fov,
+    SimpleRadialFisheye,
+    RadialFisheye,
+    ThinPrismFisheye,
+    RadTanThinPrismFisheye,
+}
+
+const MODELS: [(CameraModel, i32, &str, usize); 12] = [
+    (CameraModel::SimplePinhole, 0, "SIMPLE_PINHOLE", 3),
+    (CameraModel::Pinhole, 1, "PINHOLE", 4),
+    (CameraModel::SimpleRadial, 2, "SIMPLE_RADIAL", 4),
+    (CameraModel::Radial, 3, "RADIAL", 5),
+    (CameraModel::OpenCv, 4, "OPENCV", 8),
+    (CameraModel::OpenCvFisheye, 5, "OPENCV_FISHEYE", 8),
+    (CameraModel::FullOpenCv, 6, "FULL_OPENCV", 12),
+    (CameraModel::Fov, 7, "FOV", 5),
+    (CameraModel::SimpleRadialFisheye, 8, "SIMPLE_RADIAL_FISHEYE", 4),
+    (CameraModel::RadialFisheye, 9, "RADIAL_FISHEYE", 5),
+    (CameraModel::ThinPrismFisheye, 10, "THIN_PRISM_FISHEYE", 12),
+    (CameraModel::RadTanThinPrismFisheye, 11, "RAD_TAN_THIN_PRISM_FISHEYE", 16),
+];
+
+impl CameraModel {
+    /// The model of a `cameras.bin` model id.
+    pub fn from_id(id: i32) -> Option<Self> {
+        MODELS.iter().find(|m| m.1 == id).map(|m| m.0)
+    }
+
+    /// The model of a `cameras.txt` model name (`PINHOLE`, ...).
+    pub fn from_name(name: &str) -> Option<Self> {
+        MODELS.iter().find(|m| m.2 == name).map(|m| m.0)
+    }
+
+    fn entry(self) -> &'static (CameraModel, i32, &'static str, usize) {
+        // Every variant is listed in MODELS.
+        MODELS.iter().find(|m| m.0 == self).unwrap_or(&MODELS[1])
+    }
+
+    pub fn id(self) -> i32 {
+        self.entry().1
+    }
+
+    pub fn name(self) -> &'static str {
+        self.entry().2
+    }
+
+    /// Number of parameters COLMAP stores for the model.
+    pub fn num_params(self) -> usize {
+        self.entry().3
+    }
+
+    /// Index of the first distortion parameter (the ones before are focal lengths and principal point).
+    fn first_distortion(self) -> usize {
+        match self {
+            CameraModel::SimplePinhole | CameraModel::SimpleRadial | CameraModel::Radial => 3,
+            CameraModel::SimpleRadialFisheye | CameraModel::RadialFisheye => 3,
+            _ => 4,
+        }
+    }
+
+    /// Fisheye models are not pinhole even with zero distortion.
+    fn is_fisheye(self) -> bool {
+        matches!(
+            self,
+            CameraModel::OpenCvFisheye
+                | CameraModel::SimpleRadialFisheye
+                | CameraModel::RadialFisheye
+                | CameraModel::ThinPrismFisheye
+                | CameraModel::RadTanThinPrismFisheye
+        )
+    }
+}
+
+/// One camera (intrinsics) of a model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ColmapCamera {
+    pub id: u32,
+    pub model: CameraModel,
+    pub width: u64,
+    pub height: u64,
+    /// The model's parameters in COLMAP's order (`PINHOLE`: fx fy cx cy).
+    pub params: Vec<f64>,
+}
+
+impl ColmapCamera {
+    /// The pinhole K of the camera, or `None` when the model distorts (non-zero distortion or fisheye).
+    pub fn pinhole_k(&self) -> Option<Matrix3<f64>> {
+        if self.model.is_fisheye() || self.params.len() != self.model.num_params() {
+            return None;
+        }
+        let p = &self.params;
+        if p[self.model.first_distortion()..].iter().any(|&d| d != 0.0) {
+            return None;
+        }
+        let (fx, fy, cx, cy) = if self.model.first_distortion() == 3 {
+            (p[0], p[0], p[1], p[2])
+        } else {
+            (p[0], p[1], p[2], p[3])
+        };
+        Some(Matrix3::new(fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0))
+    }
+}
+
+/// A keypoint of an image and the 3D point it observes, if any.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Point2D {
+    pub xy: [f64; 2],
+    pub point3d_id: Option<u64>,
+}
+
+/// One registered image: its pose (world to camera) and keypoints.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ColmapImage {
+    pub id: u32,
+    /// Rotation world to camera as a quaternion `(w, x, y, z)`.
+    pub qvec: [f64; 4],
+    /// Translation world to camera.
+    pub tvec: [f64; 3],
+    pub camera_id: u32,
+    /// File name relative to the image folder (may contain `/`).
+    pub name: String,
+    pub points2d: Vec<Point2D>,
+}
+
+impl ColmapImage {
+    /// The world-to-camera 4x4 of the image (the quaternion is normalised first).
+    pub fn extrinsic(&self) -> Matrix4<f64> {
+        let [w, x, y, z] = self.qvec;
+        let r = UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)).to_rotation_matrix();
+        let mut e = Matrix4::identity();
+        e.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+        e.fixed_view_mut::<3, 1>(0, 3).copy_from(&Vector3::from(self.tvec));
+        e
+    }
+}
+
+/// An element of a 3D point's track: the image and the index of its keypoint there.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TrackElement {
+    pub image_id: u32,
+    pub point2d_idx: u32,
+}
+
+/// A triangulated sparse point.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ColmapPoint3D {
+    pub id: u64,
+    pub xyz: [f64; 3],
+    pub rgb: [u8; 3],
+    pub error: f64,
+    pub track: Vec<TrackElement>,
+}
+
+/// Which files a model folder holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelFormat {
+    Text,
+    Binary,
+}
+
+/// A COLMAP sparse model, keyed by COLMAP's ids.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ColmapModel {
+    pub cameras: BTreeMap<u32, ColmapCamera>,
+    pub images: BTreeMap<u32, ColmapImage>,
+    pub points: BTreeMap<u64, ColmapPoint3D>,
+}
+
+const INVALID_POINT3D: u64 = u64::MAX;
+
+// ---------------------------------------------------------------------------------------------
+// Binary format
+
+struct BinReader<'a> {
+    path: &'a Path,
+    bytes: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> BinReader<'a> {
+    fn new(path: &'a Path, bytes: &'a [u8]) -> Self {
+        Self { path, bytes, pos: 0 }
+    }
+
+    fn corrupt(&self, offset: usize, msg: impl Into<String>) -> Error {
+        Error::Corrupt { path: self.path.to_path_buf(), offset, msg: msg.into() }
+    }
+
+    fn take<const N: usize>(&mut self, what: &str) -> Result<[u8; N]> {
+        let left = self.bytes.len() - self.pos;
+        if left < N {
+            return Err(self.corrupt(
+                self.pos,
+                format!(
+                    "the file ends inside {what} ({left} byte(s) left, {N} needed); it is truncated or not a \
+                     COLMAP binary model: re-export it with `colmap model_converter --output_type BIN`"
+                ),
+            ));
+        }
+        let mut out = [0u8; N];
+        out.copy_from_slice(&self.bytes[self.pos..self.pos + N]);
+        self.pos += N;
+        Ok(out)
+    }
+
+    fn u8(&mut self, what: &str) -> Result<u8> {
+        Ok(self.take::<1>(what)?[0])
+    }
+    fn u32(&mut self, what: &str) -> Result<u32> {
+        Ok(u32::from_le_bytes(self.take(what)?))
+    }
+    fn i32(&mut self, what: &str) -> Result<i32> {
+        Ok(i32::from_le_bytes(self.take(what)?))
+    }
+    fn u64(&mut self, what: &str) -> Result<u64> {
+        Ok(u64::from_le_bytes(self.take(what)?))
+    }
+    fn f64(&mut self, what: &str) -> Result<f64> {
+        Ok(f64::from_le_bytes(self.take(what)?))
+    }
+
+    /// A record count, checked against the bytes left (each record needs at least `min_size`).
+    fn count(&mut self, what: &str, min_size: usize) -> Result<usize> {
+        let at = self.pos;
+        let n = self.u64(what)?;
+        let left = (self.bytes.len() - self.pos) as u64;
+        if n.checked_mul(min_size as u64).is_none_or(|need| need > left) {
+            return Err(self.corrupt(
+                at,
+                format!(
+                    "{what} is {n}, but only {left} byte(s) follow (each needs at least {min_size}); the file is \
+                     truncated or not a COLMAP binary model"
+                ),
+            ));
+        }
+        Ok(n as usize)
+    }
+
+    fn cstr(&mut self, what: &str) -> Result<String> {
+        let at = self.pos;
+        let Some(len) = self.bytes[self.pos..].iter().position(|&b| b == 0) else {
+            return Err(self.corrupt(at, format!("{what} has no terminating NUL byte; the file is truncated")));
+        };
+        let raw = &self.bytes[self.pos..self.pos + len];
+        self.pos += len + 1;
+        String::from_utf8(raw.to_vec()).map_err(|_| self.corrupt(at, format!("{what} is not valid UTF-8")))
+    }
+
+    fn finish(&self) -> Result<()> {
+        if self.pos != self.bytes.len() {
+            return Err(self.corrupt(
+                self.pos,
+                format!(
+                    "{} byte(s) follow the last record; the file is corrupt or not a COLMAP binary model",
+                    self.bytes.len() - self.pos
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| Error::io(path, e))
+}
+
+/// Reads `cameras.bin`.
+pub fn read_cameras_bin(path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
+    let bytes = read_bytes(path)?;
+    let mut r = BinReader::new(path, &bytes);
+    let n = r.count("the camera count", 24)?;
+    let mut out = BTreeMap::new();
+    for _ in 0..n {
+        let at = r.pos;
+        let id = r.u32("a camera id")?;
+        let model_at = r.pos;
+        let model_id = r.i32("a camera model id")?;
+        let model = CameraModel::from_id(model_id).ok_or_else(|| {
+            r.corrupt(model_at, format!("camera {id} has model id {model_id}, which COLMAP does not define (0..=11)"))
+        })?;
+        let width = r.u64("a camera width")?;
+        let height = r.u64("a camera height")?;
+        let params =
+            (0..model.num_params()).map(|_| r.f64("camera parameters")).collect::<Result<Vec<f64>>>()?;
+        if out.insert(id, ColmapCamera { id, model, width, height, params }).is_some() {
+            return Err(r.corrupt(at, format!("camera id {id} appears twice")));
+        }
+    }
+    r.finish()?;
+    Ok(out)
+}
+
+/// Reads `images.bin`.
+pub fn read_images_bin(path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
+    let bytes = read_bytes(path)?;
+    let mut r = BinReader::new(path, &bytes);
+    let n = r.count("the image count", 73)?;
+    let mut out = BTreeMap::new();
+    for _ in 0..n {
+        let at = r.pos;
+        let id = r.u32("an image id")?;
+        let mut qvec = [0.0; 4];
+        for q in &mut qvec {
+            *q = r.f64("an image rotation")?;
+        }
+        let mut tvec = [0.0; 3];
+        for t in &mut tvec {
+            *t = r.f64("an image translation")?;
+        }
+        let camera_id = r.u32("an image's camera id")?;
+        let name = r.cstr("an image name")?;
+        let np = r.count(&format!("the keypoint count of image {id} ({name})"), 24)?;
+        let mut points2d = Vec::with_capacity(np);
+        for _ in 0..np {
+            let x = r.f64("a keypoint")?;
+            let y = r.f64("a keypoint")?;
+            let pid = r.u64("a keypoint's 3D point id")?;
+            points2d.push(Point2D { xy: [x, y], point3d_id: (pid != INVALID_POINT3D).then_some(pid) });
+        }
+        if out.insert(id, ColmapImage { id, qvec, tvec, camera_id, name, points2d }).is_some() {
+            return Err(r.corrupt(at, format!("image id {id} appears twice")));
+        }
+    }
+    r.finish()?;
+    Ok(out)
+}
+
+/// Reads `points3D.bin`.
+pub fn read_points3d_bin(path: &Path) -> Result<BTreeMap<u64, ColmapPoint3D>> {
+    let bytes = read_bytes(path)?;
+    let mut r = BinReader::new(path, &bytes);
+    let n = r.count("the point count", 51)?;
+    let mut out = BTreeMap::new();
+    for _ in 0..n {
+        let at = r.pos;
+        let id = r.u64("a point id")?;
+        let mut xyz = [0.0; 3];
+        for v in &mut xyz {
+            *v = r.f64("a point position")?;
+        }
+        let mut rgb = [0u8; 3];
+        for c in &mut rgb {
+            *c = r.u8("a point colour")?;
+        }
+        let error = r.f64("a point error")?;
+        let nt = r.count(&format!("the track length of point {id}"), 8)?;
+        let mut track = Vec::with_capacity(nt);
+        for _ in 0..nt {
+            let image_id = r.u32("a track element")?;
+            let point2d_idx = r.u32("a track element")?;
+            track.push(TrackElement { image_id, point2d_idx });
+        }
+        if out.insert(id, ColmapPoint3D { id, xyz, rgb, error, track }).is_some() {
+            return Err(r.corrupt(at, format!("point id {id} appears twice")));
+        }
+    }
+    r.finish()?;
+    Ok(out)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Text format
+
+/// Lines of a text file with their 1-based numbers, trimmed.
+fn numbered_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
+    text.lines().enumerate().map(|(i, l)| (i + 1, l.trim()))
+}
+
+fn is_data(line: &str) -> bool {
+    !line.is_empty() && !line.starts_with('#')
+}
+
+fn field<T: std::str::FromStr>(tok: Option<&str>, path: &Path, line: usize, what: &str) -> Result<T> {
+    let Some(tok) = tok else {
+        return Err(Error::parse(path, line, format!("the line ends before {what}")));
+    };
+    tok.parse::<T>().map_err(|_| Error::parse(path, line, format!("expected {what}, found `{tok}`")))
+}
+
+fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
+}
+
+/// Reads `cameras.txt` (`CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]` per line, `#` comments).
+pub fn read_cameras_text(path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
+    let text = read_text(path)?;
+    let mut out = BTreeMap::new();
+    for (ln, line) in numbered_lines(&text).filter(|(_, l)| is_data(l)) {
+        let mut t = line.split_whitespace();
+        let id: u32 = field(t.next(), path, ln, "a camera id")?;
+        let name: String = field(t.next(), path, ln, "a camera model name")?;
+        let model = CameraModel::from_name(&name).ok_or_else(|| {
+            let known: Vec<&str> = MODELS.iter().map(|m| m.2).collect();
+            Error::parse(path, ln, format!("unknown camera model `{name}`; COLMAP's are {}", known.join(", ")))
+        })?;
+        let width: u64 = field(t.next(), path, ln, "the image width")?;
+        let height: u64 = field(t.next(), path, ln, "the image height")?;
+        let params: Vec<f64> = t
+            .map(|s| s.parse::<f64>().map_err(|_| Error::parse(path, ln, format!("expected a parameter, found `{s}`"))))
+            .collect::<Result<_>>()?;
+        if params.len() != model.num_params() {
+            return Err(Error::parse(
+                path,
+                ln,
+                format!("camera {id}: the {name} model has {} parameters, the line gives {}", model.num_params(), params.len()),
+            ));
+        }
+        if out.insert(id, ColmapCamera { id, model, width, height, params }).is_some() {
+            return Err(Error::parse(path, ln, format!("camera id {id} appears twice")));
+        }
+    }
+    Ok(out)
+}
+
+/// Splits off the first `n` whitespace-separated fields; the rest of the line (trimmed) follows.
+fn split_fields(line: &str, n: usize) -> (Vec<&str>, &str) {
+    let mut fields = Vec::with_capacity(n);
+    let mut rest = line.trim_start();
+    while fields.len() < n && !rest.is_empty() {
+        let end = rest.find(char::is_whitespace).unwrap_or(rest.len());
+        fields.push(&rest[..end]);
+        rest = rest[end..].trim_start();
+    }
+    (fields, rest.trim_end())
+}
+
+/// Reads `images.txt`: per image a line `IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME` and the
+/// line after it `X Y POINT3D_ID ...` (possibly empty; `-1` for keypoints without a 3D point).
+pub fn read_images_text(path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
+    let text = read_text(path)?;
+    let mut lines = numbered_lines(&text);
+    let mut out = BTreeMap::new();
+    while let Some((ln, line)) = lines.next() {
+        if !is_data(line) {
+            continue;
+        }
+        let (f, name) = split_fields(line, 9);
+        let mut t = f.iter().copied();
+        let id: u32 = field(t.next(), path, ln, "an image id")?;
+        let mut qvec = [0.0; 4];
+        for q in &mut qvec {
+            *q = field(t.next(), path, ln, "a quaternion component (QW QX QY QZ)")?;
+        }
+        let mut tvec = [0.0; 3];
+        for v in &mut tvec {
+            *v = field(t.next(), path, ln, "a translation component (TX TY TZ)")?;
+        }
+        let camera_id: u32 = field(t.next(), path, ln, "the camera id")?;
+        if name.is_empty() {
+            return Err(Error::parse(path, ln, format!("image {id}: the line ends before the image name")));
+        }
+        let mut points2d = Vec::new();
+        if let Some((pln, pline)) = lines.next() {
+            if pline.starts_with('#') {
+                return Err(Error::parse(
+                    path,
+                    pln,
+                    format!("expected the keypoint line (X Y POINT3D_ID ...) of image {id}, found a comment"),
+                ));
+            }
+            let toks: Vec<&str> = pline.split_whitespace().collect();
+            if toks.len() % 3 != 0 {
+                return Err(Error::parse(
+                    path,
+                    pln,
+                    format!("image {id}: keypoints come in triples X Y POINT3D_ID, found {} fields", toks.len()),
+                ));
+            }
+            points2d.reserve(toks.len() / 3);
+            for c in toks.chunks(3) {
+                let x: f64 = field(Some(c[0]), path, pln, "a keypoint x")?;
+                let y: f64 = field(Some(c[1]), path, pln, "a keypoint y")?;
+                let pid: i64 = field(Some(c[2]), path, pln, "a 3D point id (or -1)")?;
+                let point3d_id = match pid {
+                    -1 => None,
+                    p if p >= 0 => Some(p as u64),
+                    p => return Err(Error::parse(path, pln, format!("invalid 3D point id {p} (ids are >= 0, or -1 for none)"))),
+                };
+                points2d.push(Point2D { xy: [x, y], point3d_id });
+            }
+        }
+        let image = ColmapImage { id, qvec, tvec, camera_id, name: name.to_string(), points2d };
+        if out.insert(id, image).is_some() {
+            return Err(Error::parse(path, ln, format!("image id {id} appears twice")));
+        }
+    }
+    Ok(out)
+}
+
+/// Reads `points3D.txt` (`POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID, POINT2D_IDX)`).
+pub fn read_points3d_text(path: &Path) -> Result<BTreeMap<u64, ColmapPoint3D>> {
+    let text = read_text(path)?;
+    let mut out = BTreeMap::new();
+    for (ln, line) in numbered_lines(&text).filter(|(_, l)| is_data(l)) {
+        let mut t = line.split_whitespace();
+        let id: u64 = field(t.next(), path, ln, "a point id")?;
+        let mut xyz = [0.0; 3];
+        for v in &mut xyz {
+            *v = field(t.next(), path, ln, "a coordinate (X Y Z)")?;
+        }
+        let mut rgb = [0u8; 3];
+        for c in &mut rgb {
+            *c = field(t.next(), path, ln, "a colour component (R G B, 0..255)")?;
+        }
+        let error: f64 = field(t.next(), path, ln, "the reprojection error")?;
+        let rest: Vec<&str> = t.collect();
+        if rest.len() % 2 != 0 {
+            return Err(Error::parse(
+                path,
+                ln,
+                format!("point {id}: the track comes in pairs IMAGE_ID POINT2D_IDX, found {} fields", rest.len()),
+            ));
+        }
+        let mut track = Vec::with_capacity(rest.len() / 2);
+        for c in rest.chunks(2) {
+            let image_id: u32 = field(Some(c[0]), path, ln, "a track image id")?;
+            let point2d_idx: u32 = field(Some(c[1]), path, ln, "a track keypoint index")?;
+            track.push(TrackElement { image_id, point2d_idx });
+        }
+        if out.insert(id, ColmapPoint3D { id, xyz, rgb, error, track }).is_some() {
+            return Err(Error::parse(path, ln, format!("point id {id} appears twice")));
+        }
+    }
+    Ok(out)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Whole models
+
+/// The format of the model in `dir`: binary when `cameras.bin` and `images.bin` are there (COLMAP's
+/// default), else text when `cameras.txt` and `images.txt` are.
+pub fn model_format(dir: &Path) -> Option<ModelFormat> {
+    let has = |f: &str| dir.join(f).is_file();
+    if has("cameras.bin") && has("images.bin") {
+        Some(ModelFormat::Binary)
+    } else if has("cameras.txt") && has("images.txt") {
+        Some(ModelFormat::Text)
+    } else {
+        None
+    }
+}
+
+impl ColmapModel {
+    /// Reads the model in `dir` (binary preferred when both are present) and checks that its ids
+    /// refer to each other. A missing `points3D` file reads as a model without points (warning).
+    pub fn read(dir: &Path) -> Result<Self> {
+        let format = model_format(dir).ok_or_else(|| {
+            Error::Scene(format!(
+                "{}: no COLMAP model here (expected cameras.bin + images.bin or cameras.txt + images.txt)",
+                dir.display()
+            ))
+        })?;
+        Self::read_format(dir, format)
+    }
+
+    /// Reads the model in `dir` in the given format.
+    pub fn read_format(dir: &Path, format: ModelFormat) -> Result<Self> {
+        let ext = match format {
+            ModelFormat::Binary => "bin",
+            ModelFormat::Text => "txt",
+        };
+        let file = |stem: &str| dir.join(format!("{stem}.{ext}"));
+        let (cameras, images) = match format {
+            ModelFormat::Binary => (read_cameras_bin(&file("cameras"))?, read_images_bin(&file("images"))?),
+            ModelFormat::Text => (read_cameras_text(&file("cameras"))?, read_images_text(&file("images"))?),
+        };
+        let points_path = file("points3D");
+        let points = if points_path.is_file() {
+            match format {
+                ModelFormat::Binary => read_points3d_bin(&points_path)?,
+                ModelFormat::Text => read_points3d_text(&points_path)?,
+            }
+        } else {
+            tracing::warn!("{}: missing; reading the model without sparse points", points_path.display());
+            BTreeMap::new()
+        };
+        let model = ColmapModel { cameras, images, points };
+        model.check(dir, ext)?;
+        Ok(model)
+    }
+
+    fn check(&self, dir: &Path, ext: &str) -> Result<()> {
+        let images_path = dir.join(format!("images.{ext}"));
+        for im in self.images.values() {
+            if !self.cameras.contains_key(&im.camera_id) {
+                return Err(Error::Scene(format!(
+                    "{}: image {} ({}) uses camera {}, which cameras.{ext} does not define; the model is inconsistent",
+                    images_path.display(),
+                    im.id,
+                    im.name,
+                    im.camera_id
+                )));
+            }
+        }
+        let points_path = dir.join(format!("points3D.{ext}"));
+        for p in self.points.values() {
+            if let Some(e) = p.track.iter().find(|e| !self.images.contains_key(&e.image_id)) {
+                return Err(Error::Scene(format!(
+                    "{}: point {} is seen by image {}, which images.{ext} does not define; the model is inconsistent",
+                    points_path.display(),
+                    p.id,
+                    e.image_id
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes `cameras.bin`, `images.bin` and `points3D.bin` into `dir` (created if needed).
+    pub fn write_binary(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let mut b = Vec::new();
+        b.extend((self.cameras.len() as u64).to_le_bytes());
+        for c in self.cameras.values() {
+            b.extend(c.id.to_le_bytes());
+            b.extend(c.model.id().to_le_bytes());
+            b.extend(c.width.to_le_bytes());
+            b.extend(c.height.to_le_bytes());
+            for p in &c.params {
+                b.extend(p.to_le_bytes());
+            }
+        }
+        write_file(&dir.join("cameras.bin"), &b)?;
+
+        let mut b = Vec::new();
+        b.extend((self.images.len() as u64).to_le_bytes());
+        for im in self.images.values() {
+            b.extend(im.id.to_le_bytes());
+            for v in im.qvec.iter().chain(&im.tvec) {
+                b.extend(v.to_le_bytes());
+            }
+            b.extend(im.camera_id.to_le_bytes());
+            b.extend(im.name.as_bytes());
+            b.push(0);
+            b.extend((im.points2d.len() as u64).to_le_bytes());
+            for p in &im.points2d {
+                b.extend(p.xy[0].to_le_bytes());
+                b.extend(p.xy[1].to_le_bytes());
+                b.extend(p.point3d_id.unwrap_or(INVALID_POINT3D).to_le_bytes());
+            }
+        }
+        write_file(&dir.join("images.bin"), &b)?;
+
+        let mut b = Vec::new();
+        b.extend((self.points.len() as u64).to_le_bytes());
+        for p in self.points.values() {
+            b.extend(p.id.to_le_bytes());
+            for v in &p.xyz {
+                b.extend(v.to_le_bytes());
+            }
+            b.extend(p.rgb);
+            b.extend(p.error.to_le_bytes());
+            b.extend((p.track.len() as u64).to_le_bytes());
+            for e in &p.track {
+                b.extend(e.image_id.to_le_bytes());
+                b.extend(e.point2d_idx.to_le_bytes());
+            }
+        }
+        write_file(&dir.join("points3D.bin"), &b)
+    }
+
+    /// Writes `cameras.txt`, `images.txt` and `points3D.txt` into `dir` (created if needed), with
+    /// numbers that read back exactly.
+    pub fn write_text(&self, dir: &Path) -> Result<()> {
+        use std::fmt::Write as _;
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let mut s = String::from("# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n");
+        let _ = writeln!(s, "# Number of cameras: {}", self.cameras.len());
+        for c in self.cameras.values() {
+            let _ = write!(s, "{} {} {} {}", c.id, c.model.name(), c.width, c.height);
+            for p in &c.params {
+                let _ = write!(s, " {p:?}");
+            }
+            s.push('\n');
+        }
+        write_file(&dir.join("cameras.txt"), s.as_bytes())?;
+
+        let mut s = String::from(
+            "# Image list with two lines of data per image:\n#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n#   POINTS2D[] as (X, Y, POINT3D_ID)\n",
+        );
+        let _ = writeln!(s, "# Number of images: {}", self.images.len());
+        for im in self.images.values() {
+            let [qw, qx, qy, qz] = im.qvec;
+            let [tx, ty, tz] = im.tvec;
+            let _ = writeln!(s, "{} {qw:?} {qx:?} {qy:?} {qz:?} {tx:?} {ty:?} {tz:?} {} {}", im.id, im.camera_id, im.name);
+            let pts: Vec<String> = im
+                .points2d
+                .iter()
+                .map(|p| format!("{:?} {:?} {}", p.xy[0], p.xy[1], p.point3d_id.map_or(-1, |i| i as i64)))
+                .collect();
+            s.push_str(&pts.join(" "));
+            s.push('\n');
+        }
+        write_file(&dir.join("images.txt"), s.as_bytes())?;
+
+        let mut s = String::from(
+            "# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n",
+        );
+        let _ = writeln!(s, "# Number of points: {}", self.points.len());
+        for p in self.points.values() {
+            let [x, y, z] = p.xyz;
+            let [r, g, b] = p.rgb;
+            let _ = write!(s, "{} {x:?} {y:?} {z:?} {r} {g} {b} {:?}", p.id, p.error);
+            for e in &p.track {
+                let _ = write!(s, " {} {}", e.image_id, e.point2d_idx);
+            }
+            s.push('\n');
+        }
+        write_file(&dir.join("points3D.txt"), s.as_bytes())
+    }
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    crate::depth_io::write_atomic(path, |w| w.write_all(bytes).map_err(|e| Error::io(path, e)))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Layout and scene
+
+/// Where a COLMAP scene's model and images are.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ColmapLayout {
+    /// Folder with `cameras.*`, `images.*`, `points3D.*`.
+    pub model_dir: PathBuf,
+    /// Folder the image names are relative to.
+    pub image_dir: PathBuf,
+    pub format: ModelFormat,
+}
+
+/// Numbered model folders under `dir` (`0`, `1`, ...) that hold a model, in numeric order.
+fn numbered_models(dir: &Path, inner: &str) -> Vec<PathBuf> {
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    let mut found: Vec<(u64, PathBuf)> = rd
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let n: u64 = e.file_name().to_str()?.parse().ok()?;
+            let p = e.path().join(inner);
+            model_format(&p).is_some().then_some((n, e.path()))
+        })
+        .collect();
+    found.sort();
+    found.into_iter().map(|(_, p)| p).collect()
+}
+
+fn pick_numbered(parent: &Path, found: Vec<PathBuf>) -> Option<PathBuf> {
+    let first = found.first()?.clone();
+    if found.len() > 1 {
+        tracing::warn!(
+            "{}: {} reconstructions ({}); using {} — pass another one's folder as the scene to use it instead",
+            parent.display(),
+            found.len(),
+            found.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).collect::<Vec<_>>().join(", "),
+            first.display()
+        );
+    }
+    Some(first)
+}
+
+/// Finds the model and image folders of a COLMAP scene at `path` (see the module documentation),
+/// or `None` when `path` holds none. `image_dir` overrides the image folder.
+pub fn locate(path: &Path, image_dir: Option<&Path>) -> Option<ColmapLayout> {
+    let (model_dir, default_images): (PathBuf, Vec<PathBuf>) = if model_format(path).is_some() {
+        let mut cands = vec![path.join("images")];
+        if let Some(p) = path.parent() {
+            cands.push(p.join("images"));
+            if let Some(pp) = p.parent() {
+                cands.push(pp.join("images"));
+            }
+        }
+        (path.to_path_buf(), cands)
+    } else if model_format(&path.join("sparse")).is_some() {
+        (path.join("sparse"), vec![path.join("images")])
+    } else if let Some(dense) = pick_numbered(&path.join("dense"), numbered_models(&path.join("dense"), "sparse")) {
+        (dense.join("sparse"), vec![dense.join("images")])
+    } else if let Some(model) = pick_numbered(&path.join("sparse"), numbered_models(&path.join("sparse"), "")) {
+        (model, vec![path.join("images")])
+    } else {
+        return None;
+    };
+    let image_dir = match image_dir {
+        Some(d) => d.to_path_buf(),
+        None => default_images.iter().find(|d| d.is_dir()).cloned().unwrap_or_else(|| default_images[0].clone()),
+    };
+    let format = model_format(&model_dir)?;
+    Some(ColmapLayout { model_dir, image_dir, format })
+}
+
+/// Opens a COLMAP scene at `path` (see [`locate`] for the layouts).
+pub fn open(path: &Path, opts: &SceneOptions) -> Result<Scene> {
+    let layout = locate(path, opts.image_dir.as_deref()).ok_or_else(|| {
+        Error::Scene(format!(
+            "{}: no COLMAP model found (expected cameras/images/points3D .bin or .txt here, in sparse/, sparse/0/ or dense/0/sparse/)",
+            path.display()
+        ))
+    })?;
+    tracing::info!(model = %layout.model_dir.display(), images = %layout.image_dir.display(), "COLMAP model");
+    if !layout.image_dir.is_dir() {
+        return Err(Error::Scene(format!(
+            "{}: the image folder of the COLMAP model {} does not exist; put the images there (COLMAP's --image_path), \
+             or set SceneOptions::image_dir",
+            layout.image_dir.display(),
+            layout.model_dir.display()
+        )));
+    }
+    let model = ColmapModel::read_format(&layout.model_dir, layout.format)?;
+    scene_from_model(&model, &layout, path, opts)
+}
+
+/// Builds the scene of a model read from `layout`: views in image-name order, depth ranges from the
+/// sparse points, sources by the MVSNet score (or by camera geometry without points).
+pub fn scene_from_model(model: &ColmapModel, layout: &ColmapLayout, root: &Path, opts: &SceneOptions) -> Result<Scene> {
+    opts.validate()?;
+    let ext = match layout.format {
+        ModelFormat::Binary => "bin",
+        ModelFormat::Text => "txt",
+    };
+    let cameras_path = layout.model_dir.join(format!("cameras.{ext}"));
+    let images_path = layout.model_dir.join(format!("images.{ext}"));
+    if model.images.is_empty() {
+        return Err(Error::Scene(format!("{}: the model has no registered image", images_path.display())));
+    }
+    let mut images: Vec<&ColmapImage> = model.images.values().collect();
+    images.sort_by(|a, b| a.name.cmp(&b.name));
+    let names = unique_view_names(images.iter().map(|im| im.name.as_str()));
+
+    let mut views = Vec::with_capacity(images.len());
+    for (index, im) in images.iter().enumerate() {
+        let cam = &model.cameras[&im.camera_id];
+        let k = cam.pinhole_k().ok_or_else(|| {
+            Error::Scene(format!(
+                "{}: camera {} (used by image {}) is a {} camera with parameters {:?}; cdsmvs needs undistorted pinhole \
+                 images: run `colmap image_undistorter --image_path {} --input_path {} --output_path DENSE` and open DENSE",
+                cameras_path.display(),
+                cam.id,
+                im.name,
+                cam.model.name(),
+                cam.params,
+                layout.image_dir.display(),
+                layout.model_dir.display()
+            ))
+        })?;
+        let image_path = layout.image_dir.join(&im.name);
+        if !image_path.is_file() {
+            return Err(Error::Scene(format!(
+                "{}: image {} ({}) is missing: expected {}; put the model's images in {} or remove the image from the \
+                 model (`colmap image_deleter`)",
+                images_path.display(),
+                im.id,
+                im.name,
+                image_path.display(),
+                layout.image_dir.display()
+            )));
+        }
+        let (width, height) = image_size(&image_path)?;
+        let mut camera = Camera::new(k, im.extrinsic());
+        if (u64::from(width), u64::from(height)) != (cam.width, cam.height) {
+            let (sx, sy) = (f64::from(width) / cam.width as f64, f64::from(height) / cam.height as f64);
+            if (sx / sy - 1.0).abs() > 0.01 {
+                return Err(Error::Scene(format!(
+                    "{}: is {width}x{height}, but camera {} of the model is {}x{} (another aspect ratio); use the images \
+                     the model was made from",
+                    image_path.display(),
+                    cam.id,
+                    cam.width,
+                    cam.height
+                )));
+            }
+            tracing::warn!(
+                "{}: is {width}x{height}, camera {} is {}x{}; intrinsics scaled to the image",
+                image_path.display(),
+                cam.id,
+                cam.width,
+                cam.height
+            );
+            camera = camera.scaled(sx, sy);
+        }
+        views.push(View { index, name: names[index].clone(), image_path, camera, width, height, depth: None });
+    }
+
+    let index_of: HashMap<u32, usize> = images.iter().enumerate().map(|(i, im)| (im.id, i)).collect();
+    let points: Vec<(Vector3<f64>, Vec<usize>)> = model
+        .points
+        .values()
+        .map(|p| {
+            let mut seen = HashSet::new();
+            let track = p.track.iter().filter_map(|e| index_of.get(&e.image_id).copied()).filter(|&v| seen.insert(v)).collect();
+            (Vector3::from(p.xyz), track)
+        })
+        .collect();
+
+    let pairs = if points.is_empty() {
+        tracing::warn!(
+            "{}: the model has no sparse points; depth ranges come from the overlap of the view frustums and source views \
+             from the camera geometry (triangulate points with `colmap point_triangulator` for better ones)",
+            layout.model_dir.display()
+        );
+        let ranges = frustum_depth_ranges(&views, opts.numdepth);
+        for (v, r) in views.iter_mut().zip(ranges) {
+            v.depth = r;
+        }
+        pairs_from_cameras(&views, None, &opts.selection, opts.max_sources)
+    } else {
+        let mut depths: Vec<Vec<f64>> = vec![Vec::new(); views.len()];
+        for (x, track) in &points {
+            for &v in track {
+                let (_, _, z) = views[v].camera.project(x);
+                if z.is_finite() && z > 0.0 {
+                    depths[v].push(z);
+                }
+            }
+        }
+        for (v, d) in views.iter_mut().zip(depths) {
+            let n = d.len();
+            v.depth = range_from_depths(d, opts);
+            if v.depth.is_none() {
+                return Err(Error::Scene(format!(
+                    "{}: image {} observes no sparse point in front of it, so its depth range cannot be computed; remove \
+                     it from the model (`colmap image_deleter`) or re-triangulate (`colmap point_triangulator`)",
+                    images_path.display(),
+                    images[v.index].name
+                )));
+            }
+            if n < 10 {
+                tracing::warn!("image {}: depth range from only {n} sparse point(s)", images[v.index].name);
+            }
+        }
+        let centres: Vec<Vector3<f64>> = views.iter().map(|v| v.camera.center()).collect();
+        pairs_from_points(&centres, &points, &opts.selection, opts.max_sources)
+    };
+    for (v, p) in views.iter().zip(&pairs) {
+        if p.is_empty() {
+            tracing::warn!("image {}: no usable source view (it shares no sparse point with another image); it will be skipped", v.name);
+        }
+    }
+    Ok(Scene { root: root.to_path_buf(), views, pairs })
+}
