@@ -4,6 +4,39 @@
 //! point cloud. The network runs stage by stage as exported ONNX graphs; everything between the
 //! calls (camera maths, epipoles, homography warping, the cascade schedule, filtering, fusion) is
 //! done here in Rust.
+//!
+//! The pieces, COLMAP-style: [`Scene`] (views, cameras, source lists) goes into an [`engine::Engine`]
+//! built from a checked [`models::ModelSet`] and self-validating [`engine::EngineOptions`]; each
+//! reference view becomes an [`engine::DepthProblem`] and then an [`engine::DepthEstimate`];
+//! [`fusion::fuse`] turns the estimates into one [`fusion::FusedCloud`], written by [`ply::write_ply`].
+//! The library never prints or exits; every failure is an [`Error`] that names the file or value.
+//!
+//! ```
+//! use cdsmvs::engine::{Engine, EngineOptions, Resolution};
+//! use cdsmvs::fusion::{fuse, FusionMethod, GipumaOptions};
+//! use cdsmvs::models::ModelSet;
+//! use cdsmvs::pipeline::fusion_view;
+//! use cdsmvs::Scene;
+//!
+//! # fn main() -> cdsmvs::Result<()> {
+//! let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+//! let scene = Scene::open_mvsnet(root.join("examples/synthetic"))?;
+//! let options = EngineOptions { views: 3, resolution: Resolution::Exact(320, 256), ..Default::default() };
+//! let engine = Engine::new(ModelSet::open(root.join("models"))?, options)?;
+//!
+//! let mut views = Vec::new();
+//! for reference in 0..3 {
+//!     let problem = engine.problem(&scene, reference)?;
+//!     let estimate = engine.estimate(&problem)?;
+//!     assert_eq!(estimate.depth.dim(), (256, 320));
+//!     views.push(fusion_view(&scene, &problem, &estimate));
+//! }
+//! let options = GipumaOptions { num_consistent: 1, ..Default::default() };
+//! let cloud = fuse(&views, None, &FusionMethod::Gipuma(options))?;
+//! println!("{} points", cloud.len());
+//! # Ok(())
+//! # }
+//! ```
 
 pub mod camera;
 pub mod cascade;
