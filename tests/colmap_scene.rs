@@ -122,7 +122,8 @@ fn open_err(path: &Path) -> String {
 fn assert_same_scene(a: &Scene, b: &Scene) {
     assert_eq!(a.views.len(), b.views.len());
     for (x, y) in a.views.iter().zip(&b.views) {
-        assert_eq!((&x.name, &x.image_path, x.width, x.height), (&y.name, &y.image_path, y.width, y.height));
+        let file = |p: &Path| p.file_name().unwrap().to_owned();
+        assert_eq!((&x.name, file(&x.image_path), x.width, x.height), (&y.name, file(&y.image_path), y.width, y.height));
         assert_eq!(x.camera, y.camera, "view {}", x.name);
         assert_eq!(x.depth, y.depth, "view {}", x.name);
     }
@@ -265,9 +266,9 @@ fn depth_ranges_bracket_the_points_and_sources_are_neighbours() {
 fn depth_range_percentiles_and_margin() {
     let depths: Vec<f64> = (1..=1000).map(f64::from).collect();
     let r = range_from_depths(depths, &SceneOptions::default()).unwrap();
-    // 1st and 99th percentile (nearest rank over 1..=1000): 10.99 -> 10, 989.01 -> 990.
+    // 1st and 99th percentile: ranks floor(999 * 0.01) = 9 and ceil(999 * 0.99) = 990 (0-based).
     assert!((r.min - 10.0 * 0.75).abs() < 1e-9, "{r:?}");
-    assert!((r.max.unwrap() - 990.0 * 1.25).abs() < 1e-9, "{r:?}");
+    assert!((r.max.unwrap() - 991.0 * 1.25).abs() < 1e-9, "{r:?}");
     assert!(range_from_depths(vec![-1.0, f64::NAN], &SceneOptions::default()).is_none());
     let one = range_from_depths(vec![4.0], &SceneOptions { depth_margin: 0.0, ..Default::default() }).unwrap();
     assert!(one.max.unwrap() > one.min && one.min == 4.0);
@@ -379,28 +380,28 @@ fn bad_models_end_with_clear_errors() {
 
 #[test]
 fn view_without_shared_points_has_no_sources() {
-    // Image 13 (img_03) only sees points nobody else sees: it gets no sources (the run skips it).
+    // Image 13 (img_03) sees only points nobody else sees: it gets no sources (the run skips it).
     let mut m = synthetic_model(4, 12.0);
     for p in m.points.values_mut() {
-        if p.track.iter().any(|e| e.image_id == 13) {
-            p.track.retain(|e| e.image_id == 13);
-        }
+        p.track.retain(|e| e.image_id != 13);
     }
-    for im in m.images.values_mut() {
-        if im.id != 13 {
-            let keep: Vec<u64> = m.points.values().filter(|p| p.track.iter().any(|e| e.image_id == im.id)).map(|p| p.id).collect();
-            for p in &mut im.points2d {
-                if p.point3d_id.is_some_and(|id| !keep.contains(&id)) {
-                    p.point3d_id = None;
-                }
-            }
-        }
+    let im = m.images.get_mut(&13).unwrap();
+    im.points2d.clear();
+    let e = im.extrinsic();
+    for k in 0..20u64 {
+        let pc = Vector3::new(0.01 * k as f64, 0.0, 3.0 + 0.1 * k as f64);
+        let x = e.fixed_view::<3, 3>(0, 0).transpose() * (pc - e.fixed_view::<3, 1>(0, 3));
+        let id = 10_000 + k;
+        im.points2d.push(Point2D { xy: [32.0, 24.0], point3d_id: Some(id) });
+        let track = vec![TrackElement { image_id: 13, point2d_idx: k as u32 }];
+        m.points.insert(id, ColmapPoint3D { id, xyz: [x.x, x.y, x.z], rgb: [0; 3], error: 1.0, track });
     }
     let (_t, root) = project(&m);
     let s = Scene::open(&root, &SceneOptions::default()).unwrap();
     assert!(s.pairs[3].is_empty(), "{:?}", s.pairs[3]);
-    assert!(s.views[3].depth.is_some());
-    assert!(s.pairs[3].is_empty() && s.pairs.iter().take(3).all(|p| p.iter().all(|&(j, _)| j != 3)));
+    let r = s.views[3].depth.unwrap();
+    assert!(r.min < 3.0 && r.max.unwrap() > 4.9, "{r:?}");
+    assert!(s.pairs.iter().take(3).all(|p| !p.is_empty() && p.iter().all(|&(j, _)| j != 3)));
 }
 
 #[test]

@@ -2,26 +2,11 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
-
 use cdsmvs::cascade::BaseRange;
 use cdsmvs::engine::{DepthProblem, Engine, EngineOptions};
 use cdsmvs::models::ModelSet;
-use common::{fixture_camera, shared_file, Npz};
+use common::{fixture_camera, official_models, shared_file, Npz};
 use ndarray::{s, Array3};
-
-/// The published weights exported by `make official-models` into `build/official`.
-fn official_models() -> Option<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("build/official");
-    if dir.join("manifest.json").is_file() {
-        return Some(dir);
-    }
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("{} is missing: run `make official-models` (CI=true requires it)", dir.display());
-    }
-    eprintln!("skipping: {} not found (run `make official-models`)", dir.display());
-    None
-}
 
 fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -30,38 +15,73 @@ fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
 }
 
 fn check_fixture(name: &str) {
-    let (Some(models), Some(path)) = (official_models(), shared_file(&format!("fixtures/official/{name}"))) else {
+    let (Some(models), Some(path)) = (
+        official_models(),
+        shared_file(&format!("fixtures/official/{name}")),
+    ) else {
         return;
     };
     let npz = Npz::open(&path);
     let images = npz.f32("images");
     let v = images.shape()[0];
     let problem = DepthProblem {
-        images: (0..v).map(|i| images.slice(s![i, .., .., ..]).to_owned().into_dimensionality().unwrap()).collect::<Vec<Array3<f32>>>(),
+        images: (0..v)
+            .map(|i| {
+                images
+                    .slice(s![i, .., .., ..])
+                    .to_owned()
+                    .into_dimensionality()
+                    .unwrap()
+            })
+            .collect::<Vec<Array3<f32>>>(),
         cameras: (0..v).map(|i| fixture_camera(&npz, i)).collect(),
         range: {
             let dv = npz.get("depth_values");
             let n = dv.len();
-            BaseRange { depth_min: dv[[0]], interval: dv[[1]] - dv[[0]], depth_max: dv[[n - 1]], num: n as u32 }
+            BaseRange {
+                depth_min: dv[[0]],
+                interval: dv[[1]] - dv[[0]],
+                depth_max: dv[[n - 1]],
+                num: n as u32,
+            }
         },
         reference: 0,
         view_indices: (0..v).collect(),
         content_size: None,
     };
-    let engine = Engine::new(ModelSet::open(&models).unwrap(), EngineOptions { threads: 2, ..Default::default() }).unwrap();
+    let engine = Engine::new(
+        ModelSet::open(&models).unwrap(),
+        EngineOptions {
+            threads: 2,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let est = engine.estimate(&problem).unwrap();
     let iv = problem.range.interval;
     let want = npz.get("depth");
     assert_eq!(est.depth.dim(), (want.shape()[0], want.shape()[1]));
-    let err: Vec<f64> = est.depth.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs() / iv).collect();
+    let err: Vec<f64> = est
+        .depth
+        .iter()
+        .zip(want.iter())
+        .map(|(a, b)| (f64::from(*a) - b).abs() / iv)
+        .collect();
     let (p99, p999) = (percentile(err.clone(), 99.0), percentile(err, 99.9));
     eprintln!("{name}: refined depth |error| p99 {p99:.5} p99.9 {p999:.5} intervals");
-    assert!(p99 <= 0.01 && p999 <= 0.05, "{name}: p99 {p99} p99.9 {p999}");
+    assert!(
+        p99 <= 0.01 && p999 <= 0.05,
+        "{name}: p99 {p99} p99.9 {p999}"
+    );
     for s in 0..3 {
         let want = npz.get(&format!("stage{}_confidence", s + 1));
         let got = &est.stages[s].confidence;
         assert_eq!(got.len(), want.len());
-        let err: Vec<f64> = got.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs()).collect();
+        let err: Vec<f64> = got
+            .iter()
+            .zip(want.iter())
+            .map(|(a, b)| (f64::from(*a) - b).abs())
+            .collect();
         let p = percentile(err, 99.9);
         eprintln!("{name}: stage {} confidence p99.9 {p:.2e}", s + 1);
         assert!(p <= 5e-3, "{name} stage {} confidence p99.9 {p}", s + 1);

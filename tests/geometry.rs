@@ -1,9 +1,7 @@
 //! Geometry against independent implementations and the published model's fixture: resizing,
 //! epipoles, the cascade schedule and homography warping.
 
-use std::collections::HashMap;
-use std::io::Read;
-use std::path::{Path, PathBuf};
+mod common;
 
 use cdsmvs::camera::{Camera, DepthRange};
 use cdsmvs::cascade::{self, BaseRange};
@@ -11,170 +9,14 @@ use cdsmvs::epipole::{half_res_epipoles, Epipole};
 use cdsmvs::image_io::{downsample_nearest2, load_rgb, resize_bilinear};
 use cdsmvs::warp::{self, WarpMatrix};
 use cdsmvs::Scene;
+use common::{fixture_camera, shared_file, Npz};
 use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
-use ndarray::{Array2, Array3, ArrayD, IxDyn};
-
-/// A file under `../shared`, or `None` (with a one-line reason) when it is absent. Under `CI=true`
-/// an absent file fails the test.
-fn shared_file(rel: &str) -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared")
-        .join(rel);
-    if p.exists() {
-        return Some(p);
-    }
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("{} is missing (CI=true requires ../shared)", p.display());
-    }
-    eprintln!("skipping: {} not found", p.display());
-    None
-}
+use ndarray::{Array2, Array3, ArrayD};
 
 const FIXTURE: &str = "fixtures/official/dtu_scan24_ref0_320x256_v3.npz";
 
-// ---- A small reader for numpy .npz (a zip of .npy files, here deflated) ----
-
-fn u16_at(b: &[u8], o: usize) -> usize {
-    u16::from_le_bytes([b[o], b[o + 1]]) as usize
-}
-fn u32_at(b: &[u8], o: usize) -> usize {
-    u32::from_le_bytes(b[o..o + 4].try_into().unwrap()) as usize
-}
-fn u64_at(b: &[u8], o: usize) -> usize {
-    u64::from_le_bytes(b[o..o + 8].try_into().unwrap()) as usize
-}
-
-/// All members of a zip archive by name, decompressed. Handles stored and deflated members and the
-/// zip64 extra fields numpy writes.
-fn read_zip(bytes: &[u8]) -> HashMap<String, Vec<u8>> {
-    let eocd = (0..bytes.len() - 21)
-        .rev()
-        .find(|&i| u32_at(bytes, i) == 0x0605_4b50)
-        .expect("no zip end record");
-    let (mut count, mut cd) = (u16_at(bytes, eocd + 10), u32_at(bytes, eocd + 16));
-    if cd == 0xFFFF_FFFF || count == 0xFFFF {
-        let loc = eocd - 20;
-        assert_eq!(u32_at(bytes, loc), 0x0706_4b50, "zip64 locator");
-        let z = u64_at(bytes, loc + 8);
-        count = u64_at(bytes, z + 32);
-        cd = u64_at(bytes, z + 48);
-    }
-    let mut out = HashMap::new();
-    let mut p = cd;
-    for _ in 0..count {
-        assert_eq!(u32_at(bytes, p), 0x0201_4b50, "central directory entry");
-        let method = u16_at(bytes, p + 10);
-        let mut csize = u32_at(bytes, p + 20);
-        let mut usize_ = u32_at(bytes, p + 24);
-        let (nlen, xlen, clen) = (
-            u16_at(bytes, p + 28),
-            u16_at(bytes, p + 30),
-            u16_at(bytes, p + 32),
-        );
-        let mut off = u32_at(bytes, p + 42);
-        let name = String::from_utf8_lossy(&bytes[p + 46..p + 46 + nlen]).into_owned();
-        // zip64 extra: the 0xFFFFFFFF fields follow in the order usize, csize, offset.
-        let mut e = p + 46 + nlen;
-        let end = e + xlen;
-        while e + 4 <= end {
-            let (id, len) = (u16_at(bytes, e), u16_at(bytes, e + 2));
-            if id == 1 {
-                let mut q = e + 4;
-                for field in [&mut usize_, &mut csize, &mut off] {
-                    if *field == 0xFFFF_FFFF {
-                        *field = u64_at(bytes, q);
-                        q += 8;
-                    }
-                }
-            }
-            e += 4 + len;
-        }
-        assert_eq!(u32_at(bytes, off), 0x0403_4b50, "local header");
-        let data = off + 30 + u16_at(bytes, off + 26) + u16_at(bytes, off + 28);
-        let raw = &bytes[data..data + csize];
-        let content = match method {
-            0 => raw.to_vec(),
-            8 => {
-                let mut v = Vec::with_capacity(usize_);
-                flate2::read::DeflateDecoder::new(raw)
-                    .read_to_end(&mut v)
-                    .unwrap();
-                v
-            }
-            m => panic!("zip method {m}"),
-        };
-        assert_eq!(content.len(), usize_);
-        out.insert(name, content);
-        p += 46 + nlen + xlen + clen;
-    }
-    out
-}
-
-/// A little-endian, C-order .npy array as f64 (f4, f8 and i8 are enough here).
-fn parse_npy(b: &[u8]) -> ArrayD<f64> {
-    assert_eq!(&b[..6], b"\x93NUMPY");
-    let (hlen, start) = if b[6] == 1 {
-        (u16_at(b, 8), 10)
-    } else {
-        (u32_at(b, 8), 12)
-    };
-    let header = std::str::from_utf8(&b[start..start + hlen]).unwrap();
-    let field = |key: &str| {
-        let i = header.find(key).unwrap() + key.len();
-        header[i..].trim_start_matches([':', ' ']).to_string()
-    };
-    let descr = field("'descr'");
-    let descr = &descr[1..4];
-    assert!(field("'fortran_order'").starts_with("False"));
-    let shape_s = field("'shape'");
-    let shape: Vec<usize> = shape_s[1..shape_s.find(')').unwrap()]
-        .split(',')
-        .filter(|s| !s.trim().is_empty())
-        .map(|s| s.trim().parse().unwrap())
-        .collect();
-    let data = &b[start + hlen..];
-    let vals: Vec<f64> = match descr {
-        "<f4" => data
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
-            .collect(),
-        "<f8" => data
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-            .collect(),
-        "<i8" => data
-            .chunks_exact(8)
-            .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64)
-            .collect(),
-        d => panic!("npy dtype {d}"),
-    };
-    ArrayD::from_shape_vec(IxDyn(&shape), vals).unwrap()
-}
-
-struct Npz(HashMap<String, Vec<u8>>);
-
-impl Npz {
-    fn open(p: &Path) -> Npz {
-        Npz(read_zip(&std::fs::read(p).unwrap()))
-    }
-    fn get(&self, name: &str) -> ArrayD<f64> {
-        parse_npy(&self.0[&format!("{name}.npy")])
-    }
-    fn f32(&self, name: &str) -> ArrayD<f32> {
-        self.get(name).mapv(|v| v as f32)
-    }
-}
-
 fn fixture() -> Option<Npz> {
     shared_file(FIXTURE).map(|p| Npz::open(&p))
-}
-
-fn fixture_camera(npz: &Npz, i: usize) -> Camera {
-    let k = npz.get("intrinsics");
-    let e = npz.get("extrinsics");
-    let k = Matrix3::from_fn(|r, c| k[[i, r, c]]);
-    let e = Matrix4::from_fn(|r, c| e[[i, r, c]]);
-    Camera::new(k, e)
 }
 
 // ---- A tiny deterministic generator ----

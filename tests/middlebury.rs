@@ -1,7 +1,7 @@
 //! Middlebury scenes (`*_par.txt` + README bounding box): parsing, depth ranges from the box or
 //! the frustum overlap, view selection from the camera geometry, and `cdsmvs-run` on templeRing
-//! and dino (with the published weights in `build/official`; skipped without them, failed under
-//! `CI=true`).
+//! and dino (with the published weights in `build/official`; skipped without them or without
+//! `../shared`, failed under `CI=true`).
 
 mod common;
 
@@ -116,8 +116,8 @@ fn official_models() -> Option<PathBuf> {
     None
 }
 
-/// Runs `cdsmvs-run` on a scene and returns the fused points.
-fn run(scene: &Path, models: &Path, refs: &str, out: &Path) -> Vec<[f32; 3]> {
+/// Runs `cdsmvs-run` on a scene and returns the fused points and colours.
+fn run(scene: &Path, models: &Path, refs: &str, out: &Path) -> cdsmvs::ply::PlyData {
     let t = std::time::Instant::now();
     let o = Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
         .arg(scene)
@@ -130,9 +130,13 @@ fn run(scene: &Path, models: &Path, refs: &str, out: &Path) -> Vec<[f32; 3]> {
     assert!(o.status.success(), "cdsmvs-run {} failed:\n{err}", scene.display());
     let cloud = cdsmvs::ply::read_ply(out).unwrap();
     eprintln!("{}: {} fused points in {:.1} s", scene.display(), cloud.points.len(), t.elapsed().as_secs_f64());
-    cloud.points
+    cloud
 }
 
+/// Six neighbouring views of each object with the default fusion. The fused cloud also holds the
+/// dark backdrop (a curtain behind the temple, the black cloth), a real surface outside the box;
+/// the object's own points are told apart as the README's silhouette recipe does: colour above
+/// 0.19 of full scale (mean of RGB). At least 95 % of the temple's points must lie inside its box.
 #[test]
 fn temple_and_dino_fuse_inside_their_boxes() {
     let (Some(temple), Some(dino)) = (shared_dir("data/middlebury/templeRing"), shared_dir("data/middlebury/dino")) else {
@@ -143,15 +147,29 @@ fn temple_and_dino_fuse_inside_their_boxes() {
     for (name, dir, bx, refs, need) in
         [("templeRing", &temple, TEMPLE_BOX, "6,7,8,9,10,11", 0.95), ("dino", &dino, DINO_BOX, "20,21,22,23,24,25", 0.0)]
     {
-        let pts = run(dir, &models, refs, &tmp.path().join(format!("{name}.ply")));
+        let cloud = run(dir, &models, refs, &tmp.path().join(format!("{name}.ply")));
+        let pts = &cloud.points;
         assert!(pts.len() > 1000, "{name}: only {} fused points", pts.len());
+        let colors = cloud.colors.as_ref().expect("the fused cloud has colours");
+        let object: Vec<bool> =
+            colors.iter().map(|c| (f64::from(c[0]) + f64::from(c[1]) + f64::from(c[2])) / 3.0 > 0.19 * 255.0).collect();
         let b = bbox(bx);
-        let inside = |b: &BoundingBox| {
-            pts.iter().filter(|p| b.contains(&Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))).count() as f64
-                / pts.len() as f64
+        let frac = |b: &BoundingBox, only_object: bool| {
+            let sel: Vec<&[f32; 3]> = pts.iter().zip(&object).filter(|(_, &o)| o || !only_object).map(|(p, _)| p).collect();
+            sel.iter().filter(|p| b.contains(&Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))).count() as f64
+                / sel.len().max(1) as f64
         };
-        let (strict, loose) = (inside(&b), inside(&b.expanded(0.05)));
-        eprintln!("{name}: {:.2} % of the fused points inside the published box, {:.2} % inside it grown by 5 %", 100.0 * strict, 100.0 * loose);
-        assert!(strict >= need, "{name}: only {:.2} % of the points inside the box", 100.0 * strict);
+        let n_object = object.iter().filter(|&&o| o).count();
+        eprintln!(
+            "{name}: inside the published box: {:.2} % of all {} points ({:.2} % with the box grown 5 %), {:.2} % of the {} object points",
+            100.0 * frac(&b, false),
+            pts.len(),
+            100.0 * frac(&b.expanded(0.05), false),
+            100.0 * frac(&b, true),
+            n_object
+        );
+        assert!(n_object > pts.len() / 2, "{name}: most fused points are dark background");
+        assert!(frac(&b, true) >= need, "{name}: only {:.2} % of the object's points inside the box", 100.0 * frac(&b, true));
+        assert!(frac(&b, false) >= need * 0.8, "{name}: only {:.2} % of all points inside the box", 100.0 * frac(&b, false));
     }
 }

@@ -3,29 +3,16 @@
 
 use std::path::{Path, PathBuf};
 
+mod common;
+
 use cdsmvs::camera::{Camera, DepthRange};
 use cdsmvs::image_io::{load_rgb, load_rgb8};
 use cdsmvs::scene::cam_file::{read_cam_file, write_cam_file};
 use cdsmvs::scene::mvsnet::geometric_pairs;
 use cdsmvs::scene::pair::read_pair_file;
 use cdsmvs::Scene;
+use common::shared_file;
 use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
-
-/// A file under `../shared`, or `None` (with a one-line reason) when it is absent. Under `CI=true`
-/// an absent file fails the test.
-fn shared_file(rel: &str) -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared")
-        .join(rel);
-    if p.exists() {
-        return Some(p);
-    }
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("{} is missing (CI=true requires ../shared)", p.display());
-    }
-    eprintln!("skipping: {} not found", p.display());
-    None
-}
 
 const CAM: &str =
     "extrinsic\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n\nintrinsic\n100 0 32\n0 100 24\n0 0 1\n\n";

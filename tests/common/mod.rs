@@ -162,5 +162,28 @@ impl Npz {
 pub fn fixture_camera(npz: &Npz, i: usize) -> Camera {
     let k = npz.get("intrinsics");
     let e = npz.get("extrinsics");
-    Camera::new(Matrix3::from_fn(|r, c| k[[i, r, c]]), Matrix4::from_fn(|r, c| e[[i, r, c]]))
+    Camera::new(
+        Matrix3::from_fn(|r, c| k[[i, r, c]]),
+        Matrix4::from_fn(|r, c| e[[i, r, c]]),
+    )
+}
+
+/// The published weights exported by `make official-models` into `build/official`; `None` (with a
+/// one-line reason) when absent, a failure under `CI=true`.
+pub fn official_models() -> Option<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("build/official");
+    if dir.join("manifest.json").is_file() {
+        return Some(dir);
+    }
+    if std::env::var("CI").as_deref() == Ok("true") {
+        panic!(
+            "{} is missing: run `make official-models` (CI=true requires it)",
+            dir.display()
+        );
+    }
+    eprintln!(
+        "skipping: {} not found (run `make official-models`)",
+        dir.display()
+    );
+    None
 }
