@@ -84,6 +84,7 @@ def run_depths(
 ) -> dict[int, np.ndarray]:
     """Depth maps of the reference views, by the Rust engine (``models``) or the PyTorch reference."""
     ref_list = ",".join(str(r) for r in refs)
+    out.mkdir(parents=True, exist_ok=True)
     if models is not None:
         exe = REPO / "target" / "release" / "cdsmvs-run"
         if not exe.is_file():
