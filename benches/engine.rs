@@ -111,8 +111,17 @@ fn print_timings(label: &str, t: &Timings) {
     );
 }
 
+/// Whether a command-line filter (criterion's positional argument) can select `group`.
+fn wanted(group: &str) -> bool {
+    let filters: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    filters.is_empty() || filters.iter().any(|f| group.contains(f.as_str()) || f.starts_with(group))
+}
+
 /// Whole estimates, with the per-part breakdown of the median run printed.
 fn bench_estimate(c: &mut Criterion) {
+    if !wanted("estimate") {
+        return;
+    }
     let Some(s) = setup() else { return };
     let mut g = c.benchmark_group("estimate");
     g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(5));

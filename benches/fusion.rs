@@ -3,45 +3,26 @@
 //!
 //! - `gipuma/49x1600x1200`: Gipuma fusion, DTU settings, every other view checked. Target < 10 s on
 //!   the 2-core machine.
-//! - `consistency/49x800x600/10src`: consistency fusion with 10 source views per reference.
+//! - `consistency/49x400x300/10src`: consistency fusion with 10 source views per reference.
 //!
 //! Sample size is criterion's minimum (10) with flat sampling, so one run takes a few minutes.
 
 use std::time::Duration;
 
 use cdsmvs::fusion::synthetic::{cap_cameras, intrinsics, render_view, RenderOptions, Surface};
-use cdsmvs::fusion::{
-    fuse_consistency, fuse_gipuma, ConsistencyOptions, FusionView, GipumaOptions,
-};
+use cdsmvs::fusion::{fuse_consistency, fuse_gipuma, ConsistencyOptions, FusionView, GipumaOptions};
 use criterion::{criterion_group, criterion_main, Criterion, SamplingMode};
 use nalgebra::Vector3;
 
 fn scene(w: usize, h: usize) -> Vec<FusionView> {
     let surfaces = [
-        Surface::Plane {
-            point: Vector3::zeros(),
-            normal: Vector3::new(0.0, 0.0, 1.0),
-        },
-        Surface::Sphere {
-            center: Vector3::new(0.0, 0.0, 0.3),
-            radius: 1.0,
-        },
+        Surface::Plane { point: Vector3::zeros(), normal: Vector3::new(0.0, 0.0, 1.0) },
+        Surface::Sphere { center: Vector3::new(0.0, 0.0, 0.3), radius: 1.0 },
     ];
     let s = w as f64 / 1600.0;
     let k = intrinsics(2892.0 * s, w as f64 / 2.0, h as f64 / 2.0);
-    let cams = cap_cameras(
-        k,
-        Vector3::zeros(),
-        6.0,
-        30.0,
-        &[40.0, 47.0, 54.0, 61.0, 68.0, 75.0, 82.0],
-        7,
-    );
-    let opts = RenderOptions {
-        depth_noise: 0.0,
-        seed: 3,
-        analytic_normals: false,
-    };
+    let cams = cap_cameras(k, Vector3::zeros(), 6.0, 30.0, &[40.0, 47.0, 54.0, 61.0, 68.0, 75.0, 82.0], 7);
+    let opts = RenderOptions { depth_noise: 0.0, seed: 3, analytic_normals: false };
     cams.iter()
         .enumerate()
         .map(|(i, c)| render_view(&format!("{i:08}"), i as u64, c, w, h, &surfaces, &opts))
@@ -52,17 +33,11 @@ fn bench_fusion(c: &mut Criterion) {
     let views = scene(1600, 1200);
     let opts = GipumaOptions::default();
     let once = fuse_gipuma(&views, None, &opts).expect("gipuma fusion");
-    eprintln!(
-        "{}",
-        once.summary.to_string().lines().next().unwrap_or_default()
-    );
+    eprintln!("{}", once.summary.to_string().lines().next().unwrap_or_default());
     drop(once);
 
     let mut group = c.benchmark_group("gipuma");
-    group
-        .sampling_mode(SamplingMode::Flat)
-        .sample_size(10)
-        .warm_up_time(Duration::from_secs(1));
+    group.sampling_mode(SamplingMode::Flat).sample_size(10).warm_up_time(Duration::from_secs(1));
     group.measurement_time(Duration::from_secs(60));
     group.bench_function("49x1600x1200", |b| {
         b.iter(|| fuse_gipuma(&views, None, &opts).expect("gipuma fusion"))
@@ -70,30 +45,23 @@ fn bench_fusion(c: &mut Criterion) {
     group.finish();
     drop(views);
 
-    let views = scene(800, 600);
+    let views = scene(400, 300);
     let n = views.len();
     // The 10 nearest views on the cap (by camera centre) as sources.
     let centers: Vec<Vector3<f64>> = views.iter().map(|v| v.camera.center()).collect();
     let pairs: Vec<Vec<usize>> = (0..n)
         .map(|r| {
             let mut o: Vec<usize> = (0..n).filter(|&j| j != r).collect();
-            o.sort_by(|&a, &b| {
-                (centers[a] - centers[r])
-                    .norm()
-                    .total_cmp(&(centers[b] - centers[r]).norm())
-            });
+            o.sort_by(|&a, &b| (centers[a] - centers[r]).norm().total_cmp(&(centers[b] - centers[r]).norm()));
             o.truncate(10);
             o
         })
         .collect();
     let copts = ConsistencyOptions::default();
     let mut group = c.benchmark_group("consistency");
-    group
-        .sampling_mode(SamplingMode::Flat)
-        .sample_size(10)
-        .warm_up_time(Duration::from_secs(1));
+    group.sampling_mode(SamplingMode::Flat).sample_size(10).warm_up_time(Duration::from_secs(1));
     group.measurement_time(Duration::from_secs(20));
-    group.bench_function("49x800x600/10src", |b| {
+    group.bench_function("49x400x300/10src", |b| {
         b.iter(|| fuse_consistency(&views, Some(&pairs), &copts).expect("consistency fusion"))
     });
     group.finish();

@@ -54,11 +54,7 @@ pub struct ColmapWorkspaceOptions {
 
 impl Default for ColmapWorkspaceOptions {
     fn default() -> Self {
-        Self {
-            prob_thresholds: Vec::new(),
-            pairs: None,
-            sparse_points_per_view: 1000,
-        }
+        Self { prob_thresholds: Vec::new(), pairs: None, sparse_points_per_view: 1000 }
     }
 }
 
@@ -90,10 +86,7 @@ impl ColmapArray {
 /// The image name a view gets in the workspace: the view name with path separators replaced by
 /// `_` and a known image extension replaced by `.png` (`.png` is appended otherwise).
 pub fn colmap_image_name(view_name: &str) -> String {
-    let flat: String = view_name
-        .chars()
-        .map(|c| if c == '/' || c == '\\' { '_' } else { c })
-        .collect();
+    let flat: String = view_name.chars().map(|c| if c == '/' || c == '\\' { '_' } else { c }).collect();
     let lower = flat.to_ascii_lowercase();
     let stem = [".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp"]
         .iter()
@@ -115,10 +108,7 @@ pub fn write_colmap_array(
     if width == 0 || height == 0 || channels == 0 || data.len() != width * height * channels {
         return Err(Error::Output {
             path: path.to_path_buf(),
-            msg: format!(
-                "array of {} values does not match {width}x{height}x{channels}",
-                data.len()
-            ),
+            msg: format!("array of {} values does not match {width}x{height}x{channels}", data.len()),
         });
     }
     write_atomically(path, |w| {
@@ -149,10 +139,8 @@ pub fn read_colmap_array(path: impl AsRef<Path>) -> Result<ColmapArray> {
             .position(|&b| b == b'&')
             .ok_or_else(|| bad(format!("header field {} is not terminated by `&`", k + 1)))?;
         let text = std::str::from_utf8(&bytes[pos..pos + end]).unwrap_or("");
-        *field = text
-            .trim()
-            .parse()
-            .map_err(|_| bad(format!("header field {} `{text}` is not a size", k + 1)))?;
+        *field =
+            text.trim().parse().map_err(|_| bad(format!("header field {} `{text}` is not a size", k + 1)))?;
         pos += end + 1;
     }
     let [width, height, channels] = fields;
@@ -167,16 +155,8 @@ pub fn read_colmap_array(path: impl AsRef<Path>) -> Result<ColmapArray> {
             bytes.len() - pos
         )));
     }
-    let data = bytes[pos..]
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
-    Ok(ColmapArray {
-        width,
-        height,
-        channels,
-        data,
-    })
+    let data = bytes[pos..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    Ok(ColmapArray { width, height, channels, data })
 }
 
 /// One sparse point before ids are assigned: position, colour and `(view, u, v)` observations.
@@ -186,16 +166,9 @@ struct SparsePoint {
     track: Vec<(usize, f64, f64)>,
 }
 
-fn sparse_points_of_view(
-    r: usize,
-    views: &[PreparedView<'_>],
-    per_view: usize,
-) -> Vec<SparsePoint> {
+fn sparse_points_of_view(r: usize, views: &[PreparedView<'_>], per_view: usize) -> Vec<SparsePoint> {
     let v = &views[r];
-    let step = ((v.width * v.height) as f64 / per_view.max(1) as f64)
-        .sqrt()
-        .floor()
-        .max(1.0) as usize;
+    let step = ((v.width * v.height) as f64 / per_view.max(1) as f64).sqrt().floor().max(1.0) as usize;
     let mut out = Vec::new();
     let mut y = step / 2;
     while y < v.height {
@@ -222,11 +195,7 @@ fn sparse_points_of_view(
                     }
                 }
                 if track.len() >= 2 {
-                    out.push(SparsePoint {
-                        xyz: p,
-                        rgb: v.color(idx),
-                        track,
-                    });
+                    out.push(SparsePoint { xyz: p, rgb: v.color(idx), track });
                 }
             }
             x += step;
@@ -250,10 +219,7 @@ fn rotation_of(i: usize, view: &FusionView) -> Result<Rotation3<f64>> {
 }
 
 fn out_err(path: &Path, e: impl std::fmt::Display) -> Error {
-    Error::Output {
-        path: path.to_path_buf(),
-        msg: e.to_string(),
-    }
+    Error::Output { path: path.to_path_buf(), msg: e.to_string() }
 }
 
 fn write_bin(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -274,21 +240,13 @@ pub fn write_colmap_workspace(
         let mut sorted = names.clone();
         sorted.sort();
         if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
-            return Err(Error::Fusion(format!(
-                "two views map to the COLMAP image name {}",
-                w[0]
-            )));
+            return Err(Error::Fusion(format!("two views map to the COLMAP image name {}", w[0])));
         }
     }
     let mut rotations = Vec::with_capacity(views.len());
     for (i, v) in views.iter().enumerate() {
         let k = &v.camera.k;
-        if k[(0, 1)] != 0.0
-            || k[(1, 0)] != 0.0
-            || k[(2, 0)] != 0.0
-            || k[(2, 1)] != 0.0
-            || k[(2, 2)] != 1.0
-        {
+        if k[(0, 1)] != 0.0 || k[(1, 0)] != 0.0 || k[(2, 0)] != 0.0 || k[(2, 1)] != 0.0 || k[(2, 2)] != 1.0 {
             return Err(Error::Fusion(format!(
                 "view {i} ({}): K is not of the PINHOLE form [[fx,0,cx],[0,fy,cy],[0,0,1]]",
                 v.name
@@ -311,54 +269,41 @@ pub fn write_colmap_workspace(
     }
 
     // Images, depth maps and normal maps, views in parallel.
-    prepared
-        .par_iter()
-        .enumerate()
-        .try_for_each(|(i, p)| -> Result<()> {
-            let (w, h) = (p.width, p.height);
-            let img_path = images_dir.join(&names[i]);
-            let tmp = images_dir.join(format!(".{}.tmp.png", names[i]));
-            image::save_buffer_with_format(
-                &tmp,
-                &p.colors,
-                w as u32,
-                h as u32,
-                image::ExtendedColorType::Rgb8,
-                image::ImageFormat::Png,
-            )
-            .map_err(|e| out_err(&img_path, e))?;
-            fs::rename(&tmp, &img_path).map_err(|e| Error::io(&img_path, e))?;
+    prepared.par_iter().enumerate().try_for_each(|(i, p)| -> Result<()> {
+        let (w, h) = (p.width, p.height);
+        let img_path = images_dir.join(&names[i]);
+        let tmp = images_dir.join(format!(".{}.tmp.png", names[i]));
+        image::save_buffer_with_format(
+            &tmp,
+            &p.colors,
+            w as u32,
+            h as u32,
+            image::ExtendedColorType::Rgb8,
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| out_err(&img_path, e))?;
+        fs::rename(&tmp, &img_path).map_err(|e| Error::io(&img_path, e))?;
 
-            let name = &names[i];
-            write_colmap_array(
-                stereo_dir
-                    .join("depth_maps")
-                    .join(format!("{name}.geometric.bin")),
-                w,
-                h,
-                1,
-                &p.depth,
-            )?;
-            let r = rotations[i].matrix();
-            let plane = w * h;
-            let mut nm = vec![0.0f32; plane * 3];
-            for idx in 0..plane {
-                let n = p.normal(idx);
-                let c = r * Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
-                nm[idx] = c.x as f32;
-                nm[plane + idx] = c.y as f32;
-                nm[2 * plane + idx] = c.z as f32;
-            }
-            write_colmap_array(
-                stereo_dir
-                    .join("normal_maps")
-                    .join(format!("{name}.geometric.bin")),
-                w,
-                h,
-                3,
-                &nm,
-            )
-        })?;
+        let name = &names[i];
+        write_colmap_array(
+            stereo_dir.join("depth_maps").join(format!("{name}.geometric.bin")),
+            w,
+            h,
+            1,
+            &p.depth,
+        )?;
+        let r = rotations[i].matrix();
+        let plane = w * h;
+        let mut nm = vec![0.0f32; plane * 3];
+        for idx in 0..plane {
+            let n = p.normal(idx);
+            let c = r * Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+            nm[idx] = c.x as f32;
+            nm[plane + idx] = c.y as f32;
+            nm[2 * plane + idx] = c.z as f32;
+        }
+        write_colmap_array(stereo_dir.join("normal_maps").join(format!("{name}.geometric.bin")), w, h, 3, &nm)
+    })?;
 
     // Sparse points from the depth maps (computed in parallel, numbered in view order).
     let per_view: Vec<Vec<SparsePoint>> = (0..prepared.len())
@@ -460,11 +405,7 @@ pub fn write_colmap_workspace(
         sparse_points = p3d.len(),
         "COLMAP workspace written"
     );
-    Ok(ColmapWorkspace {
-        root,
-        image_names: names,
-        num_sparse_points: p3d.len(),
-    })
+    Ok(ColmapWorkspace { root, image_names: names, num_sparse_points: p3d.len() })
 }
 
 #[cfg(test)]
@@ -475,10 +416,7 @@ mod tests {
     fn image_names() {
         assert_eq!(colmap_image_name("00000003"), "00000003.png");
         assert_eq!(colmap_image_name("00000003.jpg"), "00000003.png");
-        assert_eq!(
-            colmap_image_name("scan1/rect_001.PNG"),
-            "scan1_rect_001.png"
-        );
+        assert_eq!(colmap_image_name("scan1/rect_001.PNG"), "scan1_rect_001.png");
         assert_eq!(colmap_image_name(".png"), ".png.png");
     }
 

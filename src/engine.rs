@@ -18,11 +18,15 @@ use crate::camera::Camera;
 use crate::cascade::{stage_hypotheses, BaseRange};
 use crate::epipole::half_res_epipoles;
 use crate::error::{Error, Result};
-use crate::image_io::{downsample_nearest2, load_rgb, network_size, pad_to_multiple, resize_bilinear};
+use crate::image_io::{
+    downsample_nearest2, load_rgb, network_size, pad_to_multiple, resize_bilinear,
+};
 use crate::models::ModelSet;
 use crate::runtime::{environment, open_session, SessionOptions};
 use crate::scene::Scene;
-use crate::warp::{accumulate_cost, pair_entropy, pixel_major, warp_source, CostSource, PaddedPixels, WarpMatrix};
+use crate::warp::{
+    accumulate_cost, pair_entropy, pixel_major, warp_source, CostSource, PaddedPixels, WarpMatrix,
+};
 
 /// How images are brought to the network's size (both sides multiples of 64).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -76,39 +80,66 @@ impl Default for EngineOptions {
 }
 
 fn invalid(name: &'static str, value: impl ToString, msg: impl Into<String>) -> Error {
-    Error::InvalidOption { name, value: value.to_string(), msg: msg.into() }
+    Error::InvalidOption {
+        name,
+        value: value.to_string(),
+        msg: msg.into(),
+    }
 }
 
 impl EngineOptions {
     /// Check every option; the error names the option, its value and what is accepted.
     pub fn validate(&self) -> Result<()> {
         if self.views < 2 {
-            return Err(invalid("views", self.views, "needs the reference and at least one source view"));
+            return Err(invalid(
+                "views",
+                self.views,
+                "needs the reference and at least one source view",
+            ));
         }
         if self.numdepth < 2 {
-            return Err(invalid("numdepth", self.numdepth, "needs at least 2 base hypotheses (default 192)"));
+            return Err(invalid(
+                "numdepth",
+                self.numdepth,
+                "needs at least 2 base hypotheses (default 192)",
+            ));
         }
         for (s, &d) in self.ndepths.iter().enumerate() {
             if d == 0 || d % 8 != 0 {
                 return Err(invalid(
                     "ndepths",
                     format!("{:?}", self.ndepths),
-                    format!("stage {} has {d} hypotheses; each stage needs a positive multiple of 8", s + 1),
+                    format!(
+                        "stage {} has {d} hypotheses; each stage needs a positive multiple of 8",
+                        s + 1
+                    ),
                 ));
             }
         }
         if self.ratios.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
-            return Err(invalid("ratios", format!("{:?}", self.ratios), "interval ratios must be positive"));
+            return Err(invalid(
+                "ratios",
+                format!("{:?}", self.ratios),
+                "interval ratios must be positive",
+            ));
         }
         if !(self.interval_scale.is_finite() && self.interval_scale > 0.0) {
-            return Err(invalid("interval_scale", self.interval_scale, "must be a positive number"));
+            return Err(invalid(
+                "interval_scale",
+                self.interval_scale,
+                "must be a positive number",
+            ));
         }
         match self.resolution {
             Resolution::MaxSize(m) if m < 64 => {
                 return Err(invalid("max_size", m, "must be at least 64 pixels"));
             }
             Resolution::Exact(w, h) if w == 0 || h == 0 || w % 64 != 0 || h % 64 != 0 => {
-                return Err(invalid("size", format!("{w}x{h}"), "both sides must be positive multiples of 64"));
+                return Err(invalid(
+                    "size",
+                    format!("{w}x{h}"),
+                    "both sides must be positive multiples of 64",
+                ));
             }
             Resolution::Pad { max_size: Some(m) } if m < 64 => {
                 return Err(invalid("max_size", m, "must be at least 64 pixels"));
@@ -116,7 +147,11 @@ impl EngineOptions {
             _ => {}
         }
         if !(self.temperature.is_finite() && self.temperature > 0.0) {
-            return Err(invalid("temperature", self.temperature, "must be positive (default 0.01)"));
+            return Err(invalid(
+                "temperature",
+                self.temperature,
+                "must be positive (default 0.01)",
+            ));
         }
         Ok(())
     }
@@ -177,7 +212,9 @@ impl DepthEstimate {
         let (h, w) = self.depth.dim();
         let c = &self.stages[s].confidence;
         let (ch, cw) = c.dim();
-        Array2::from_shape_fn((h, w), |(y, x)| c[[(y * ch / h).min(ch - 1), (x * cw / w).min(cw - 1)]])
+        Array2::from_shape_fn((h, w), |(y, x)| {
+            c[[(y * ch / h).min(ch - 1), (x * cw / w).min(cw - 1)]]
+        })
     }
 }
 
@@ -197,15 +234,24 @@ pub struct Tuning {
 
 impl Default for Tuning {
     fn default() -> Self {
-        Self { session: SessionOptions::default(), legacy_graphs: false, feature_pairs: 0 }
+        Self {
+            session: SessionOptions::default(),
+            legacy_graphs: false,
+            feature_pairs: 0,
+        }
     }
 }
 
 impl Tuning {
-    /// The defaults, overridden by `CDSMVS_ORT_SPIN=1`, `CDSMVS_ORT_ARENA=1`, `CDSMVS_ORT_LEVEL=2`,
+    /// The defaults, overridden by `CDSMVS_ORT_SPIN=1`, `CDSMVS_ORT_ARENA=1`, `CDSMVS_ORT_SHARED_ARENA=0`,
+    /// `CDSMVS_ORT_LEVEL=2`,
     /// `CDSMVS_LEGACY_GRAPHS=1` and `CDSMVS_FEATURE_PAIRS=N` (for experiments and benchmarks).
     pub fn from_env() -> Self {
-        let flag = |k: &str| std::env::var(k).ok().map(|v| v == "1" || v.eq_ignore_ascii_case("true"));
+        let flag = |k: &str| {
+            std::env::var(k)
+                .ok()
+                .map(|v| v == "1" || v.eq_ignore_ascii_case("true"))
+        };
         let mut t = Self::default();
         if let Some(v) = flag("CDSMVS_ORT_SPIN") {
             t.session.spinning = v;
@@ -213,13 +259,19 @@ impl Tuning {
         if let Some(v) = flag("CDSMVS_ORT_ARENA") {
             t.session.memory_arena = v;
         }
+        if let Some(v) = flag("CDSMVS_ORT_SHARED_ARENA") {
+            t.session.shared_arena = v;
+        }
         if let Ok(v) = std::env::var("CDSMVS_ORT_LEVEL") {
             t.session.full_optimisation = v.trim() != "2";
         }
         if let Some(v) = flag("CDSMVS_LEGACY_GRAPHS") {
             t.legacy_graphs = v;
         }
-        if let Some(n) = std::env::var("CDSMVS_FEATURE_PAIRS").ok().and_then(|v| v.trim().parse().ok()) {
+        if let Some(n) = std::env::var("CDSMVS_FEATURE_PAIRS")
+            .ok()
+            .and_then(|v| v.trim().parse().ok())
+        {
             t.feature_pairs = n;
         }
         t
@@ -310,15 +362,26 @@ impl Engine {
             ));
         }
         let env = environment(options.ort_library.as_deref())?;
-        let so = SessionOptions { threads: options.threads, ..tuning.session };
+        let so = SessionOptions {
+            threads: options.threads,
+            ..tuning.session
+        };
         let open = |key: &str| -> Result<Mutex<Session>> {
             Ok(Mutex::new(open_session(env, &models.graph_path(key)?, so)?))
         };
         let stages = if models.has_fast_graphs() && !tuning.legacy_graphs {
             StageGraphs::Fast(FastGraphs {
                 feature_view: open("feature_view")?,
-                vis: [open("stage1_vis")?, open("stage2_vis")?, open("stage3_vis")?],
-                cost_reg: [open("stage1_cost_reg")?, open("stage2_cost_reg")?, open("stage3_cost_reg")?],
+                vis: [
+                    open("stage1_vis")?,
+                    open("stage2_vis")?,
+                    open("stage3_vis")?,
+                ],
+                cost_reg: [
+                    open("stage1_cost_reg")?,
+                    open("stage2_cost_reg")?,
+                    open("stage3_cost_reg")?,
+                ],
             })
         } else {
             if !tuning.legacy_graphs {
@@ -329,12 +392,28 @@ impl Engine {
             }
             StageGraphs::Legacy(LegacyGraphs {
                 feature: open("feature")?,
-                pair: [open("stage1_pair")?, open("stage2_pair")?, open("stage3_pair")?],
-                reg: [open("stage1_reg")?, open("stage2_reg")?, open("stage3_reg")?],
+                pair: [
+                    open("stage1_pair")?,
+                    open("stage2_pair")?,
+                    open("stage3_pair")?,
+                ],
+                reg: [
+                    open("stage1_reg")?,
+                    open("stage2_reg")?,
+                    open("stage3_reg")?,
+                ],
             })
         };
-        let graphs = Graphs { stages, refine: open("refine")? };
-        Ok(Self { options, tuning, models, graphs })
+        let graphs = Graphs {
+            stages,
+            refine: open("refine")?,
+        };
+        Ok(Self {
+            options,
+            tuning,
+            models,
+            graphs,
+        })
     }
 
     /// The tuning the engine was opened with.
@@ -346,7 +425,6 @@ impl Engine {
     pub fn uses_fast_graphs(&self) -> bool {
         matches!(self.graphs.stages, StageGraphs::Fast(_))
     }
-
 
     pub fn options(&self) -> &EngineOptions {
         &self.options
@@ -372,20 +450,36 @@ impl Engine {
         let sources: Vec<usize> = scene
             .pairs
             .get(reference)
-            .map(|p| p.iter().map(|(i, _)| *i).take(self.options.views - 1).collect())
+            .map(|p| {
+                p.iter()
+                    .map(|(i, _)| *i)
+                    .take(self.options.views - 1)
+                    .collect()
+            })
             .unwrap_or_default();
         if sources.is_empty() {
-            return Err(Error::Scene(format!("view {} has no source views to match against", view.name)));
+            return Err(Error::Scene(format!(
+                "view {} has no source views to match against",
+                view.name
+            )));
         }
         let mut indices = vec![reference];
         indices.extend(sources);
         let ref_view = &scene.views[reference];
         let (size, pad) = match self.options.resolution {
-            Resolution::MaxSize(m) => (network_size(ref_view.width, ref_view.height, Some(m), None)?, false),
-            Resolution::Exact(w, h) => (network_size(ref_view.width, ref_view.height, None, Some((w, h)))?, false),
+            Resolution::MaxSize(m) => (
+                network_size(ref_view.width, ref_view.height, Some(m), None)?,
+                false,
+            ),
+            Resolution::Exact(w, h) => (
+                network_size(ref_view.width, ref_view.height, None, Some((w, h)))?,
+                false,
+            ),
             Resolution::Pad { max_size } => {
                 let s = max_size
-                    .map(|m| (f64::from(m) / f64::from(ref_view.width.max(ref_view.height))).min(1.0))
+                    .map(|m| {
+                        (f64::from(m) / f64::from(ref_view.width.max(ref_view.height))).min(1.0)
+                    })
                     .unwrap_or(1.0);
                 let w = ((f64::from(ref_view.width) * s).round() as u32).max(1);
                 let h = ((f64::from(ref_view.height) * s).round() as u32).max(1);
@@ -405,8 +499,14 @@ impl Engine {
                 let img = load_rgb(&v.image_path)?;
                 let (_, h0, w0) = img.dim();
                 let (tw, th) = (size.width as usize, size.height as usize);
-                let img = if (h0, w0) == (th, tw) { img } else { resize_bilinear(&img, th, tw) };
-                let cam = v.camera.scaled(tw as f64 / w0 as f64, th as f64 / h0 as f64);
+                let img = if (h0, w0) == (th, tw) {
+                    img
+                } else {
+                    resize_bilinear(&img, th, tw)
+                };
+                let cam = v
+                    .camera
+                    .scaled(tw as f64 / w0 as f64, th as f64 / h0 as f64);
                 let img = if pad { pad_to_multiple(&img, 64) } else { img };
                 Ok((img, cam))
             })
@@ -419,10 +519,22 @@ impl Engine {
             cameras.push(c);
         }
         let content_size = pad.then_some((size.width as usize, size.height as usize));
-        Ok(DepthProblem { images, cameras, range, reference, view_indices: indices, content_size })
+        Ok(DepthProblem {
+            images,
+            cameras,
+            range,
+            reference,
+            view_indices: indices,
+            content_size,
+        })
     }
 
-    fn run_features(&self, g: &LegacyGraphs, batch: &Array4<f32>, epipoles: &Array2<f32>) -> Result<FeatureMaps> {
+    fn run_features(
+        &self,
+        g: &LegacyGraphs,
+        batch: &Array4<f32>,
+        epipoles: &Array2<f32>,
+    ) -> Result<FeatureMaps> {
         let mut sess = lock(&g.feature);
         let outputs = sess
             .run(ort::inputs![
@@ -432,15 +544,26 @@ impl Engine {
             .map_err(ort_err("feature graph"))?;
         let mut maps = Vec::with_capacity(3);
         for s in 1..=3 {
-            let f = to_array4(outputs[format!("feature{s}").as_str()].try_extract_array::<f32>(), "feature")?;
-            let c = to_array4(outputs[format!("curvature{s}").as_str()].try_extract_array::<f32>(), "curvature")?;
+            let f = to_array4(
+                outputs[format!("feature{s}").as_str()].try_extract_array::<f32>(),
+                "feature",
+            )?;
+            let c = to_array4(
+                outputs[format!("curvature{s}").as_str()].try_extract_array::<f32>(),
+                "curvature",
+            )?;
             maps.push((f, c));
         }
         Ok(maps)
     }
 
     /// Stages 1-3 through the per-pair graphs (exports without the fused variants).
-    fn stages_legacy(&self, g: &LegacyGraphs, problem: &DepthProblem, timings: &mut Timings) -> Result<Vec<StageOutput>> {
+    fn stages_legacy(
+        &self,
+        g: &LegacyGraphs,
+        problem: &DepthProblem,
+        timings: &mut Timings,
+    ) -> Result<Vec<StageOutput>> {
         let v = problem.images.len();
         let (_, hh, ww) = problem.images[0].dim();
         let (h, w) = (hh / 2, ww / 2);
@@ -453,9 +576,13 @@ impl Engine {
         for i in 0..npairs {
             let e = half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1]);
             batch.index_axis_mut(Axis(0), i).assign(&halves[0]);
-            batch.index_axis_mut(Axis(0), npairs + i).assign(&halves[i + 1]);
-            epis.row_mut(i).assign(&ndarray::arr1(&e.reference.to_f32()));
-            epis.row_mut(npairs + i).assign(&ndarray::arr1(&e.source.to_f32()));
+            batch
+                .index_axis_mut(Axis(0), npairs + i)
+                .assign(&halves[i + 1]);
+            epis.row_mut(i)
+                .assign(&ndarray::arr1(&e.reference.to_f32()));
+            epis.row_mut(npairs + i)
+                .assign(&ndarray::arr1(&e.source.to_f32()));
         }
         let feats = self.run_features(g, &batch, &epis)?;
         timings.features += t.elapsed().as_secs_f64();
@@ -463,8 +590,10 @@ impl Engine {
         let range = problem.range;
         let mut stages: Vec<StageOutput> = Vec::with_capacity(3);
         let scales = [0.125, 0.25, 0.5];
-        let ref_projections: Vec<Matrix4<f64>> =
-            scales.iter().map(|&f| stage_projection(&problem.cameras[0], f)).collect();
+        let ref_projections: Vec<Matrix4<f64>> = scales
+            .iter()
+            .map(|&f| stage_projection(&problem.cameras[0], f))
+            .collect();
         for s in 0..3 {
             let (fmap, cmap) = &feats[s];
             let (_, c, hs, ws) = fmap.dim();
@@ -483,7 +612,10 @@ impl Engine {
             let mut vis_sum = vec![0f32; hs * ws];
             let mut warped = vec![0f32; n];
             let inv_ref = ref_projections[s].try_inverse().ok_or_else(|| {
-                Error::Scene(format!("reference camera of view {} is singular", problem.reference))
+                Error::Scene(format!(
+                    "reference camera of view {} is singular",
+                    problem.reference
+                ))
             })?;
             for i in 0..npairs {
                 let t = Instant::now();
@@ -505,16 +637,26 @@ impl Engine {
                         "ref_curvature" => TensorRef::from_array_view(ref_curv).map_err(ort_err("pair input"))?,
                     ])
                     .map_err(ort_err("pair graph"))?;
-                let (_, weighted) = outputs["weighted"].try_extract_tensor::<f32>().map_err(ort_err("pair output"))?;
-                let (_, vis) = outputs["vis"].try_extract_tensor::<f32>().map_err(ort_err("pair output"))?;
+                let (_, weighted) = outputs["weighted"]
+                    .try_extract_tensor::<f32>()
+                    .map_err(ort_err("pair output"))?;
+                let (_, vis) = outputs["vis"]
+                    .try_extract_tensor::<f32>()
+                    .map_err(ort_err("pair output"))?;
                 if weighted.len() != n || vis.len() != hs * ws {
-                    return Err(Error::Model(format!("stage {} pair graph returned unexpected sizes", s + 1)));
+                    return Err(Error::Model(format!(
+                        "stage {} pair graph returned unexpected sizes",
+                        s + 1
+                    )));
                 }
-                volume.par_chunks_mut(1 << 16).zip(weighted.par_chunks(1 << 16)).for_each(|(a, b)| {
-                    for (x, y) in a.iter_mut().zip(b) {
-                        *x += *y;
-                    }
-                });
+                volume
+                    .par_chunks_mut(1 << 16)
+                    .zip(weighted.par_chunks(1 << 16))
+                    .for_each(|(a, b)| {
+                        for (x, y) in a.iter_mut().zip(b) {
+                            *x += *y;
+                        }
+                    });
                 for (x, y) in vis_sum.iter_mut().zip(vis) {
                     *x += *y;
                 }
@@ -535,7 +677,12 @@ impl Engine {
                 ])
                 .map_err(ort_err("regularisation graph"))?;
             let depth = to_array2(outputs["depth"].try_extract_array::<f32>(), hs, ws, "depth")?;
-            let confidence = to_array2(outputs["confidence"].try_extract_array::<f32>(), hs, ws, "confidence")?;
+            let confidence = to_array2(
+                outputs["confidence"].try_extract_array::<f32>(),
+                hs,
+                ws,
+                "confidence",
+            )?;
             timings.regularisation += t.elapsed().as_secs_f64();
             stages.push(StageOutput { depth, confidence });
         }
@@ -545,13 +692,24 @@ impl Engine {
 
     /// The feature network on all pairs of the view (`feature_view`, in chunks of
     /// [`Tuning::feature_pairs`]), converted to the layouts the fused kernels read.
-    fn features_fast(&self, g: &FastGraphs, problem: &DepthProblem, timings: &mut Timings) -> Result<Vec<StageFeatures>> {
+    fn features_fast(
+        &self,
+        g: &FastGraphs,
+        problem: &DepthProblem,
+        timings: &mut Timings,
+    ) -> Result<Vec<StageFeatures>> {
         let t = Instant::now();
         let npairs = problem.images.len() - 1;
         let ref_half = downsample_nearest2(&problem.images[0]);
         let (_, h, w) = ref_half.dim();
-        let epis: Vec<_> = (0..npairs).map(|i| half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1])).collect();
-        let chunk = if self.tuning.feature_pairs == 0 { npairs } else { self.tuning.feature_pairs.min(npairs) };
+        let epis: Vec<_> = (0..npairs)
+            .map(|i| half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1]))
+            .collect();
+        let chunk = if self.tuning.feature_pairs == 0 {
+            npairs
+        } else {
+            self.tuning.feature_pairs.min(npairs)
+        };
         let mut stages: Vec<StageFeatures> = (0..3).map(|_| StageFeatures::default()).collect();
         let ref_in = ref_half.view().insert_axis(Axis(0));
         for first in (0..npairs).step_by(chunk) {
@@ -560,9 +718,12 @@ impl Engine {
             let mut ep = Array2::<f32>::zeros((2 * n, 3));
             for j in 0..n {
                 let i = first + j;
-                srcs.index_axis_mut(Axis(0), j).assign(&downsample_nearest2(&problem.images[i + 1]));
-                ep.row_mut(j).assign(&ndarray::arr1(&epis[i].reference.to_f32()));
-                ep.row_mut(n + j).assign(&ndarray::arr1(&epis[i].source.to_f32()));
+                srcs.index_axis_mut(Axis(0), j)
+                    .assign(&downsample_nearest2(&problem.images[i + 1]));
+                ep.row_mut(j)
+                    .assign(&ndarray::arr1(&epis[i].reference.to_f32()));
+                ep.row_mut(n + j)
+                    .assign(&ndarray::arr1(&epis[i].source.to_f32()));
             }
             let mut sess = lock(&g.feature_view);
             let outputs = sess
@@ -573,8 +734,14 @@ impl Engine {
                 ])
                 .map_err(ort_err("feature graph"))?;
             for (s, st) in stages.iter_mut().enumerate() {
-                let f = view4(outputs[format!("feature{}", s + 1).as_str()].try_extract_array::<f32>(), "feature")?;
-                let c = view4(outputs[format!("curvature{}", s + 1).as_str()].try_extract_array::<f32>(), "curvature")?;
+                let f = view4(
+                    outputs[format!("feature{}", s + 1).as_str()].try_extract_array::<f32>(),
+                    "feature",
+                )?;
+                let c = view4(
+                    outputs[format!("curvature{}", s + 1).as_str()].try_extract_array::<f32>(),
+                    "curvature",
+                )?;
                 let (nn, _, hs, ws) = f.dim();
                 if nn != 2 * n || c.dim() != (n, 1, hs, ws) {
                     return Err(Error::Model(format!(
@@ -586,8 +753,10 @@ impl Engine {
                 st.size = (hs, ws);
                 for j in 0..n {
                     st.refs.push(pixel_major(f.index_axis(Axis(0), j)));
-                    st.srcs.push(PaddedPixels::from_chw(f.index_axis(Axis(0), n + j)));
-                    st.curvature.extend(c.index_axis(Axis(0), j).iter().copied());
+                    st.srcs
+                        .push(PaddedPixels::from_chw(f.index_axis(Axis(0), n + j)));
+                    st.curvature
+                        .extend(c.index_axis(Axis(0), j).iter().copied());
                 }
             }
         }
@@ -598,7 +767,12 @@ impl Engine {
     /// Stages 1-3 through the fused graphs: the engine warps, forms each pair's similarity
     /// entropy and the visibility-weighted cost volume itself; the graphs are the visibility
     /// networks (all pairs in one call) and the 3D U-Nets.
-    fn stages_fast(&self, g: &FastGraphs, problem: &DepthProblem, timings: &mut Timings) -> Result<Vec<StageOutput>> {
+    fn stages_fast(
+        &self,
+        g: &FastGraphs,
+        problem: &DepthProblem,
+        timings: &mut Timings,
+    ) -> Result<Vec<StageOutput>> {
         let (_, hh, ww) = problem.images[0].dim();
         let npairs = problem.images.len() - 1;
         let feats = self.features_fast(g, problem, timings)?;
@@ -622,10 +796,17 @@ impl Engine {
             }
             let ref_proj = stage_projection(&problem.cameras[0], scales[s]);
             let inv_ref = ref_proj.try_inverse().ok_or_else(|| {
-                Error::Scene(format!("reference camera of view {} is singular", problem.reference))
+                Error::Scene(format!(
+                    "reference camera of view {} is singular",
+                    problem.reference
+                ))
             })?;
             let mats: Vec<WarpMatrix> = (0..npairs)
-                .map(|i| WarpMatrix::from_matrix(&(stage_projection(&problem.cameras[i + 1], scales[s]) * inv_ref)))
+                .map(|i| {
+                    WarpMatrix::from_matrix(
+                        &(stage_projection(&problem.cameras[i + 1], scales[s]) * inv_ref),
+                    )
+                })
                 .collect();
             let mut entropy = vec![0f32; npairs * hw];
             for (i, e) in entropy.chunks_mut(hw).enumerate() {
@@ -644,9 +825,15 @@ impl Engine {
                             .map_err(ort_err("visibility input"))?,
                     ])
                     .map_err(ort_err("visibility graph"))?;
-                let (_, vis) = outputs["vis"].try_extract_tensor::<f32>().map_err(ort_err("visibility output"))?;
+                let (_, vis) = outputs["vis"]
+                    .try_extract_tensor::<f32>()
+                    .map_err(ort_err("visibility output"))?;
                 if vis.len() != npairs * hw {
-                    return Err(Error::Model(format!("stage {} visibility graph returned {} values", s + 1, vis.len())));
+                    return Err(Error::Model(format!(
+                        "stage {} visibility graph returned {} values",
+                        s + 1,
+                        vis.len()
+                    )));
                 }
                 vis.to_vec()
             };
@@ -677,7 +864,11 @@ impl Engine {
                 });
             }
             let sources: Vec<CostSource<'_>> = (0..npairs)
-                .map(|i| CostSource { src: &sf.srcs[i], m: mats[i], weights: &sf.refs[i] })
+                .map(|i| CostSource {
+                    src: &sf.srcs[i],
+                    m: mats[i],
+                    weights: &sf.refs[i],
+                })
                 .collect();
             let mut cost = vec![0f32; c * d * hw];
             accumulate_cost(&sources, hyp.view(), &mut cost)?;
@@ -695,14 +886,21 @@ impl Engine {
                     ])
                     .map_err(ort_err("regularisation graph"))?;
                 drop(std::mem::take(&mut cost));
-                let (_, l) = outputs["logits"].try_extract_tensor::<f32>().map_err(ort_err("regularisation output"))?;
+                let (_, l) = outputs["logits"]
+                    .try_extract_tensor::<f32>()
+                    .map_err(ort_err("regularisation output"))?;
                 if l.len() != d * hw {
-                    return Err(Error::Model(format!("stage {} regularisation returned {} logits", s + 1, l.len())));
+                    return Err(Error::Model(format!(
+                        "stage {} regularisation returned {} logits",
+                        s + 1,
+                        l.len()
+                    )));
                 }
                 l.to_vec()
             };
             let hyp_std = hyp.as_standard_layout();
-            let (depth, confidence) = depth_and_confidence(&logits, hyp_std.as_slice().unwrap_or(&[]), d, hs, ws)?;
+            let (depth, confidence) =
+                depth_and_confidence(&logits, hyp_std.as_slice().unwrap_or(&[]), d, hs, ws)?;
             timings.regularisation += t.elapsed().as_secs_f64();
             stages.push(StageOutput { depth, confidence });
         }
@@ -715,11 +913,17 @@ impl Engine {
         let mut timings = Timings::default();
         let v = problem.images.len();
         if v < 2 || problem.cameras.len() != v {
-            return Err(Error::Scene("a depth problem needs a reference and at least one source".into()));
+            return Err(Error::Scene(
+                "a depth problem needs a reference and at least one source".into(),
+            ));
         }
         let (_, hh, ww) = problem.images[0].dim();
         if hh % 64 != 0 || ww % 64 != 0 {
-            return Err(invalid("image size", format!("{ww}x{hh}"), "network input sides must be multiples of 64"));
+            return Err(invalid(
+                "image size",
+                format!("{ww}x{hh}"),
+                "network input sides must be multiples of 64",
+            ));
         }
         for (i, img) in problem.images.iter().enumerate() {
             if img.dim() != (3, hh, ww) {
@@ -738,7 +942,11 @@ impl Engine {
         let t = Instant::now();
         let image = problem.images[0].view().insert_axis(Axis(0));
         let stage3 = stages[2].depth.view().insert_axis(Axis(0));
-        let dr = [range.min_f32(), range.max_f32(), range.hypothesis_interval()];
+        let dr = [
+            range.min_f32(),
+            range.max_f32(),
+            range.hypothesis_interval(),
+        ];
         let refined = {
             let mut sess = lock(&self.graphs.refine);
             let outputs = sess
@@ -748,19 +956,31 @@ impl Engine {
                     "depth_range" => TensorRef::from_array_view(([1usize, 3], &dr[..])).map_err(ort_err("refine input"))?,
                 ])
                 .map_err(ort_err("refine graph"))?;
-            to_array2(outputs["refined"].try_extract_array::<f32>(), hh, ww, "refined depth")?
+            to_array2(
+                outputs["refined"].try_extract_array::<f32>(),
+                hh,
+                ww,
+                "refined depth",
+            )?
         };
         timings.refine += t.elapsed().as_secs_f64();
 
         let (depth, stages) = match problem.content_size {
             Some((cw, ch)) => {
                 let crop = |a: &Array2<f32>, f: usize| {
-                    a.slice(s![..ch.div_ceil(f).min(a.nrows()), ..cw.div_ceil(f).min(a.ncols())]).to_owned()
+                    a.slice(s![
+                        ..ch.div_ceil(f).min(a.nrows()),
+                        ..cw.div_ceil(f).min(a.ncols())
+                    ])
+                    .to_owned()
                 };
                 let st = stages
                     .iter()
                     .zip([8usize, 4, 2])
-                    .map(|(o, f)| StageOutput { depth: crop(&o.depth, f), confidence: crop(&o.confidence, f) })
+                    .map(|(o, f)| StageOutput {
+                        depth: crop(&o.depth, f),
+                        confidence: crop(&o.confidence, f),
+                    })
                     .collect();
                 (crop(&refined, 1), st)
             }
@@ -778,7 +998,10 @@ impl Engine {
     }
 }
 
-fn view4<'a>(r: ort::Result<ArrayViewD<'a, f32>>, what: &str) -> Result<ndarray::ArrayView4<'a, f32>> {
+fn view4<'a>(
+    r: ort::Result<ArrayViewD<'a, f32>>,
+    what: &str,
+) -> Result<ndarray::ArrayView4<'a, f32>> {
     let a = r.map_err(|e| Error::Runtime(format!("{what} output: {e}")))?;
     a.into_dimensionality::<ndarray::Ix4>()
         .map_err(|e| Error::Model(format!("{what} output has an unexpected shape: {e}")))
@@ -805,34 +1028,38 @@ fn depth_and_confidence(
     let mut depth = vec![0f32; hw];
     let mut conf = vec![0f32; hw];
     const BLOCK: usize = 256;
-    depth.par_chunks_mut(BLOCK).zip(conf.par_chunks_mut(BLOCK)).enumerate().for_each_init(
-        || vec![0f32; d],
-        |prob, (b, (dep, cf))| {
-            for (i, (o_d, o_c)) in dep.iter_mut().zip(cf.iter_mut()).enumerate() {
-                let p = b * BLOCK + i;
-                let mut m = f32::NEG_INFINITY;
-                for k in 0..d {
-                    m = m.max(logits[k * hw + p]);
+    depth
+        .par_chunks_mut(BLOCK)
+        .zip(conf.par_chunks_mut(BLOCK))
+        .enumerate()
+        .for_each_init(
+            || vec![0f32; d],
+            |prob, (b, (dep, cf))| {
+                for (i, (o_d, o_c)) in dep.iter_mut().zip(cf.iter_mut()).enumerate() {
+                    let p = b * BLOCK + i;
+                    let mut m = f32::NEG_INFINITY;
+                    for k in 0..d {
+                        m = m.max(logits[k * hw + p]);
+                    }
+                    let mut z = 0f32;
+                    for (k, pr) in prob.iter_mut().enumerate() {
+                        *pr = (logits[k * hw + p] - m).exp();
+                        z += *pr;
+                    }
+                    let (mut dsum, mut ksum) = (0f32, 0f32);
+                    for (k, pr) in prob.iter_mut().enumerate() {
+                        *pr /= z;
+                        dsum += *pr * hyp[k * hw + p];
+                        ksum += *pr * k as f32;
+                    }
+                    let j = (ksum.floor().max(0.0) as usize).min(d - 1);
+                    let lo = j.saturating_sub(1);
+                    let hi = (j + 2).min(d - 1);
+                    *o_d = dsum;
+                    *o_c = prob[lo..=hi].iter().sum();
                 }
-                let mut z = 0f32;
-                for (k, pr) in prob.iter_mut().enumerate() {
-                    *pr = (logits[k * hw + p] - m).exp();
-                    z += *pr;
-                }
-                let (mut dsum, mut ksum) = (0f32, 0f32);
-                for (k, pr) in prob.iter_mut().enumerate() {
-                    *pr /= z;
-                    dsum += *pr * hyp[k * hw + p];
-                    ksum += *pr * k as f32;
-                }
-                let j = (ksum.floor().max(0.0) as usize).min(d - 1);
-                let lo = j.saturating_sub(1);
-                let hi = (j + 2).min(d - 1);
-                *o_d = dsum;
-                *o_c = prob[lo..=hi].iter().sum();
-            }
-        },
-    );
+            },
+        );
     let depth = Array2::from_shape_vec((h, w), depth).map_err(|e| Error::Shape(e.to_string()))?;
     let conf = Array2::from_shape_vec((h, w), conf).map_err(|e| Error::Shape(e.to_string()))?;
     Ok((depth, conf))
@@ -845,10 +1072,18 @@ fn to_array4(r: ort::Result<ArrayViewD<'_, f32>>, what: &str) -> Result<Array4<f
         .map_err(|e| Error::Model(format!("{what} output has an unexpected shape: {e}")))
 }
 
-fn to_array2(r: ort::Result<ArrayViewD<'_, f32>>, h: usize, w: usize, what: &str) -> Result<Array2<f32>> {
+fn to_array2(
+    r: ort::Result<ArrayViewD<'_, f32>>,
+    h: usize,
+    w: usize,
+    what: &str,
+) -> Result<Array2<f32>> {
     let a = r.map_err(|e| Error::Runtime(format!("{what} output: {e}")))?;
     if a.len() != h * w {
-        return Err(Error::Model(format!("{what} output has shape {:?}, expected [1, {h}, {w}]", a.shape())));
+        return Err(Error::Model(format!(
+            "{what} output has shape {:?}, expected [1, {h}, {w}]",
+            a.shape()
+        )));
     }
     let v: Vec<f32> = a.iter().copied().collect();
     Array2::from_shape_vec((h, w), v).map_err(|e| Error::Model(format!("{what}: {e}")))

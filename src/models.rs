@@ -98,8 +98,9 @@ impl ModelSet {
                 mpath.display()
             ))
         })?;
-        let manifest: Manifest = serde_json::from_str(&text)
-            .map_err(|e| Error::Model(format!("{}: not a cdsmvs manifest: {e}", mpath.display())))?;
+        let manifest: Manifest = serde_json::from_str(&text).map_err(|e| {
+            Error::Model(format!("{}: not a cdsmvs manifest: {e}", mpath.display()))
+        })?;
         if manifest.format != "cdsmvs-onnx" {
             return Err(Error::Model(format!(
                 "{}: format is {:?}, expected \"cdsmvs-onnx\"",
@@ -114,10 +115,15 @@ impl ModelSet {
                 manifest.channels
             )));
         }
-        let optional = FAST_GRAPHS.iter().filter(|k| manifest.graphs.contains_key(**k));
+        let optional = FAST_GRAPHS
+            .iter()
+            .filter(|k| manifest.graphs.contains_key(**k));
         for key in REQUIRED_GRAPHS.iter().chain(optional) {
             let g = manifest.graphs.get(*key).ok_or_else(|| {
-                Error::Model(format!("{}: graph {key:?} is missing; re-export the models", mpath.display()))
+                Error::Model(format!(
+                    "{}: graph {key:?} is missing; re-export the models",
+                    mpath.display()
+                ))
             })?;
             let path = dir.join(&g.file);
             if !path.is_file() {
@@ -142,7 +148,9 @@ impl ModelSet {
 
     /// Whether the export has every graph of [`FAST_GRAPHS`] (checked by [`ModelSet::open`]).
     pub fn has_fast_graphs(&self) -> bool {
-        FAST_GRAPHS.iter().all(|k| self.manifest.graphs.contains_key(*k))
+        FAST_GRAPHS
+            .iter()
+            .all(|k| self.manifest.graphs.contains_key(*k))
     }
 
     /// Path of one graph.

@@ -25,8 +25,7 @@ pub fn estimate_normals(camera: &Camera, depth: &Array2<f32>) -> Result<Array3<f
         .as_slice()
         .ok_or_else(|| Error::Fusion("normal estimation: depth map is not contiguous".into()))?;
     let data = normals_from_slice(&geom, slice, w, h);
-    Array3::from_shape_vec((h, w, 3), data)
-        .map_err(|e| Error::Fusion(format!("normal estimation: {e}")))
+    Array3::from_shape_vec((h, w, 3), data).map_err(|e| Error::Fusion(format!("normal estimation: {e}")))
 }
 
 /// Rotate world-frame normals `[H, W, 3]` into the camera frame (`n_cam = R n_world`), the frame of
@@ -52,12 +51,7 @@ fn valid(d: f32) -> bool {
 }
 
 /// Row-major `[h * w * 3]` normals of a row-major `[h * w]` depth slice (rows in parallel).
-pub(crate) fn normals_from_slice(
-    geom: &ViewGeometry,
-    depth: &[f32],
-    w: usize,
-    h: usize,
-) -> Vec<f32> {
+pub(crate) fn normals_from_slice(geom: &ViewGeometry, depth: &[f32], w: usize, h: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; w * h * 3];
     if w == 0 || h == 0 {
         return out;
@@ -118,22 +112,14 @@ pub(crate) fn normal_at(
     let pv = geom.back_project(xf, yf + dy as f64, dv as f64);
     let a = [ph[0] - p[0], ph[1] - p[1], ph[2] - p[2]];
     let b = [pv[0] - p[0], pv[1] - p[1], pv[2] - p[2]];
-    let mut n = [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ];
+    let mut n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
     let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
     if !(len > 0.0 && len.is_finite()) {
         return [0.0; 3];
     }
     let c = geom.center;
     let to_cam = [c[0] - p[0], c[1] - p[1], c[2] - p[2]];
-    let s = if n[0] * to_cam[0] + n[1] * to_cam[1] + n[2] * to_cam[2] < 0.0 {
-        -1.0 / len
-    } else {
-        1.0 / len
-    };
+    let s = if n[0] * to_cam[0] + n[1] * to_cam[1] + n[2] * to_cam[2] < 0.0 { -1.0 / len } else { 1.0 / len };
     for v in &mut n {
         *v *= s;
     }
@@ -146,10 +132,7 @@ mod tests {
     use nalgebra::{Matrix3, Matrix4, Vector3};
 
     fn camera() -> Camera {
-        Camera::new(
-            Matrix3::new(50.0, 0.0, 16.0, 0.0, 50.0, 12.0, 0.0, 0.0, 1.0),
-            Matrix4::identity(),
-        )
+        Camera::new(Matrix3::new(50.0, 0.0, 16.0, 0.0, 50.0, 12.0, 0.0, 0.0, 1.0), Matrix4::identity())
     }
 
     /// Depth of the plane `n . X = c` seen by the identity camera.
@@ -192,10 +175,7 @@ mod tests {
         assert_eq!(normals[[1, 1, 0]], 0.0);
         assert_eq!(normals[[1, 1, 2]], 0.0);
         let z = normals[[2, 3, 2]];
-        assert!(
-            (z + 1.0).abs() < 1e-6,
-            "fronto-parallel plane faces the camera: {z}"
-        );
+        assert!((z + 1.0).abs() < 1e-6, "fronto-parallel plane faces the camera: {z}");
         // Isolated pixel: no neighbours at all.
         let mut iso = Array2::zeros((3, 3));
         iso[[1, 1]] = 1.0f32;

@@ -105,21 +105,14 @@ pub(crate) fn write_atomically(
 ) -> Result<()> {
     let name = path
         .file_name()
-        .ok_or_else(|| Error::Output {
-            path: path.to_path_buf(),
-            msg: "not a file path".into(),
-        })?
+        .ok_or_else(|| Error::Output { path: path.to_path_buf(), msg: "not a file path".into() })?
         .to_string_lossy()
         .into_owned();
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    let unique = format!(
-        "{}-{}",
-        std::process::id(),
-        TEMP_COUNTER.fetch_add(1, Ordering::Relaxed)
-    );
+    let unique = format!("{}-{}", std::process::id(), TEMP_COUNTER.fetch_add(1, Ordering::Relaxed));
     let tmp = dir.join(format!(".{name}.{unique}.tmp"));
     let result = (|| -> std::io::Result<()> {
         let file = fs::File::create(&tmp)?;
@@ -192,11 +185,7 @@ impl ScalarType {
             ($t:ty, $n:expr) => {{
                 let mut a = [0u8; $n];
                 a.copy_from_slice(&b[..$n]);
-                (if enc == Encoding::Be {
-                    <$t>::from_be_bytes(a)
-                } else {
-                    <$t>::from_le_bytes(a)
-                }) as f64
+                (if enc == Encoding::Be { <$t>::from_be_bytes(a) } else { <$t>::from_le_bytes(a) }) as f64
             }};
         }
         match self {
@@ -235,9 +224,7 @@ fn parse_ply(bytes: &[u8]) -> std::result::Result<PlyData, (usize, String)> {
             .iter()
             .position(|&b| b == b'\n')
             .ok_or((lines.len() + 1, "header has no end_header line".to_string()))?;
-        let line = String::from_utf8_lossy(&bytes[pos..pos + end])
-            .trim_end_matches('\r')
-            .to_string();
+        let line = String::from_utf8_lossy(&bytes[pos..pos + end]).trim_end_matches('\r').to_string();
         pos += end + 1;
         let done = line.trim() == "end_header";
         lines.push(line);
@@ -264,29 +251,19 @@ fn parse_ply(bytes: &[u8]) -> std::result::Result<PlyData, (usize, String)> {
                 });
             }
             Some("element") => {
-                let (Some(name), Some(count)) =
-                    (f.get(1), f.get(2).and_then(|c| c.parse::<usize>().ok()))
+                let (Some(name), Some(count)) = (f.get(1), f.get(2).and_then(|c| c.parse::<usize>().ok()))
                 else {
                     return Err((lineno, format!("malformed element line `{line}`")));
                 };
-                elements.push(Element {
-                    name: name.to_string(),
-                    count,
-                    props: Vec::new(),
-                    has_list: false,
-                });
+                elements.push(Element { name: name.to_string(), count, props: Vec::new(), has_list: false });
             }
             Some("property") => {
-                let el = elements
-                    .last_mut()
-                    .ok_or((lineno, "property before any element".to_string()))?;
+                let el = elements.last_mut().ok_or((lineno, "property before any element".to_string()))?;
                 if f.get(1) == Some(&"list") {
                     el.has_list = true;
                     continue;
                 }
-                let (Some(ty), Some(name)) =
-                    (f.get(1).and_then(|t| ScalarType::parse(t)), f.get(2))
-                else {
+                let (Some(ty), Some(name)) = (f.get(1).and_then(|t| ScalarType::parse(t)), f.get(2)) else {
                     return Err((lineno, format!("malformed property line `{line}`")));
                 };
                 el.props.push((name.to_string(), ty));
@@ -302,10 +279,7 @@ fn parse_ply(bytes: &[u8]) -> std::result::Result<PlyData, (usize, String)> {
         .ok_or((header_lines, "no vertex element".to_string()))?;
     let vertex = &elements[vi];
     if vertex.has_list {
-        return Err((
-            header_lines,
-            "list properties in the vertex element are not supported".into(),
-        ));
+        return Err((header_lines, "list properties in the vertex element are not supported".into()));
     }
     let find = |n: &str| vertex.props.iter().position(|(p, _)| p == n);
     let (Some(ix), Some(iy), Some(iz)) = (find("x"), find("y"), find("z")) else {
@@ -328,14 +302,9 @@ fn parse_ply(bytes: &[u8]) -> std::result::Result<PlyData, (usize, String)> {
         colors: cidx.map(|_| Vec::with_capacity(n.min(1 << 24))),
     };
     let emit = |values: &[f64], out: &mut PlyData| {
-        out.points
-            .push([values[ix] as f32, values[iy] as f32, values[iz] as f32]);
+        out.points.push([values[ix] as f32, values[iy] as f32, values[iz] as f32]);
         if let (Some(ni), Some(v)) = (nidx, out.normals.as_mut()) {
-            v.push([
-                values[ni[0]] as f32,
-                values[ni[1]] as f32,
-                values[ni[2]] as f32,
-            ]);
+            v.push([values[ni[0]] as f32, values[ni[1]] as f32, values[ni[2]] as f32]);
         }
         if let (Some(ci), Some(v)) = (cidx, out.colors.as_mut()) {
             let c = |x: f64| x.round().clamp(0.0, 255.0) as u8;
@@ -345,32 +314,23 @@ fn parse_ply(bytes: &[u8]) -> std::result::Result<PlyData, (usize, String)> {
     match encoding {
         Encoding::Ascii => {
             let text = String::from_utf8_lossy(&bytes[pos..]);
-            let mut rows = text
-                .lines()
-                .enumerate()
-                .filter(|(_, l)| !l.trim().is_empty());
+            let mut rows = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
             // Skip the rows of elements before the vertex element (one row per item).
             for e in &elements[..vi] {
                 for _ in 0..e.count {
-                    rows.next()
-                        .ok_or((header_lines, format!("file ends inside element {}", e.name)))?;
+                    rows.next().ok_or((header_lines, format!("file ends inside element {}", e.name)))?;
                 }
             }
             for k in 0..n {
-                let (li, row) = rows
-                    .next()
-                    .ok_or((header_lines, format!("file ends after {k} of {n} vertices")))?;
+                let (li, row) =
+                    rows.next().ok_or((header_lines, format!("file ends after {k} of {n} vertices")))?;
                 let mut it = row.split_whitespace();
                 for (slot, (name, _)) in values.iter_mut().zip(&vertex.props) {
-                    let tok = it.next().ok_or((
-                        header_lines + li + 1,
-                        format!("vertex {k} lacks property {name}"),
-                    ))?;
+                    let tok = it
+                        .next()
+                        .ok_or((header_lines + li + 1, format!("vertex {k} lacks property {name}")))?;
                     *slot = tok.parse::<f64>().map_err(|_| {
-                        (
-                            header_lines + li + 1,
-                            format!("vertex {k}: `{tok}` is not a number"),
-                        )
+                        (header_lines + li + 1, format!("vertex {k}: `{tok}` is not a number"))
                     })?;
                 }
                 emit(&values, &mut out);
@@ -391,9 +351,7 @@ fn parse_ply(bytes: &[u8]) -> std::result::Result<PlyData, (usize, String)> {
                     .ok_or((header_lines, format!("file ends inside element {}", e.name)))?;
             }
             let stride: usize = vertex.props.iter().map(|(_, t)| t.size()).sum();
-            let needed = stride
-                .checked_mul(n)
-                .ok_or((header_lines, "vertex count too large".to_string()))?;
+            let needed = stride.checked_mul(n).ok_or((header_lines, "vertex count too large".to_string()))?;
             if bytes.len() - pos < needed {
                 return Err((
                     header_lines,
@@ -427,10 +385,7 @@ mod tests {
             property double y\nproperty double z\nproperty uchar alpha\nproperty uchar red\n\
             property uchar green\nproperty uchar blue\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n"
             .to_vec();
-        for (p, c) in [
-            ([1.0f64, 2.0, 3.0], [10u8, 20, 30]),
-            ([-1.5, 0.25, 8.0], [1, 2, 3]),
-        ] {
+        for (p, c) in [([1.0f64, 2.0, 3.0], [10u8, 20, 30]), ([-1.5, 0.25, 8.0], [1, 2, 3])] {
             for v in p {
                 bytes.extend_from_slice(&v.to_be_bytes());
             }

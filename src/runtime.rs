@@ -27,7 +27,11 @@ fn lib_names() -> &'static [&'static str] {
     } else if cfg!(windows) {
         &["onnxruntime.dll"]
     } else {
-        &["libonnxruntime.so.1.31.1", "libonnxruntime.so.1", "libonnxruntime.so"]
+        &[
+            "libonnxruntime.so.1.31.1",
+            "libonnxruntime.so.1",
+            "libonnxruntime.so",
+        ]
     }
 }
 
@@ -37,7 +41,11 @@ fn in_venv(venv: &Path) -> Option<PathBuf> {
     let entries = std::fs::read_dir(&lib).ok()?;
     let mut pythons: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("python")))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("python"))
+        })
         .collect();
     pythons.sort();
     for py in pythons {
@@ -83,7 +91,10 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
         return if p.is_file() {
             Ok(p.to_path_buf())
         } else {
-            Err(Error::Runtime(format!("{} does not exist; {ORT_FIX}", p.display())))
+            Err(Error::Runtime(format!(
+                "{} does not exist; {ORT_FIX}",
+                p.display()
+            )))
         };
     }
     if let Some(v) = std::env::var_os("ORT_DYLIB_PATH") {
@@ -103,9 +114,20 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
         }
     }
     let mut dirs: Vec<PathBuf> = std::env::var("LD_LIBRARY_PATH")
-        .map(|v| v.split(':').filter(|s| !s.is_empty()).map(PathBuf::from).collect())
+        .map(|v| {
+            v.split(':')
+                .filter(|s| !s.is_empty())
+                .map(PathBuf::from)
+                .collect()
+        })
         .unwrap_or_default();
-    for d in ["/usr/local/lib", "/usr/lib", "/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/opt/onnxruntime/lib"] {
+    for d in [
+        "/usr/local/lib",
+        "/usr/lib",
+        "/usr/lib/x86_64-linux-gnu",
+        "/usr/lib64",
+        "/opt/onnxruntime/lib",
+    ] {
         dirs.push(PathBuf::from(d));
     }
     for d in dirs {
@@ -116,16 +138,17 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
             }
         }
     }
-    Err(Error::Runtime(format!("ONNX Runtime {ORT_VERSION} was not found; {ORT_FIX}")))
+    Err(Error::Runtime(format!(
+        "ONNX Runtime {ORT_VERSION} was not found; {ORT_FIX}"
+    )))
 }
 
 /// Load ONNX Runtime once per process and return its environment (later calls reuse it).
 pub fn environment(explicit: Option<&Path>) -> Result<&'static Environment> {
     let res = ENVIRONMENT.get_or_init(|| {
         let path = find_onnxruntime(explicit).map_err(|e| e.to_string())?;
-        let builder = ort::init_from(&path).map_err(|e| {
-            format!("could not load {}: {e}; {ORT_FIX}", path.display())
-        })?;
+        let builder = ort::init_from(&path)
+            .map_err(|e| format!("could not load {}: {e}; {ORT_FIX}", path.display()))?;
         let env = builder
             .with_name("cdsmvs")
             .build()
@@ -141,7 +164,10 @@ pub fn environment(explicit: Option<&Path>) -> Result<&'static Environment> {
 
 /// The library file the process loaded, once [`environment`] succeeded.
 pub fn loaded_library() -> Option<&'static Path> {
-    ENVIRONMENT.get().and_then(|r| r.as_ref().ok()).map(|(p, _)| p.as_path())
+    ENVIRONMENT
+        .get()
+        .and_then(|r| r.as_ref().ok())
+        .map(|(p, _)| p.as_path())
 }
 
 /// How sessions are configured.
@@ -153,29 +179,126 @@ pub struct SessionOptions {
     /// calls the engine's own threads (warping, accumulation) need the cores, and on a shared
     /// machine spinning threads take time from whatever else runs.
     pub spinning: bool,
-    /// ONNX Runtime's CPU memory arena. Off by default: every session keeps its arena's high-water
-    /// mark for its lifetime, so with one arena per graph the process holds the sum of all
-    /// graphs' peaks; without it each call's buffers go back to the allocator.
+    /// A CPU memory arena per session (ignored with `shared_arena`). Off by default: every
+    /// session keeps its arena's high-water mark for its lifetime, so with one arena per graph
+    /// the process holds the sum of all graphs' peaks.
     pub memory_arena: bool,
     /// Full graph optimisation (ONNX Runtime level 3, including the NCHWc layout); `false`
     /// stops at the extended level.
     pub full_optimisation: bool,
+    /// Allocate from one memory arena shared by all sessions of the process (registered with the
+    /// environment). The arena keeps its pages between calls, so buffers are not faulted in and
+    /// zeroed by the kernel on every call, and as the graphs run one at a time it holds about
+    /// the largest single call's memory rather than the sum over graphs.
+    pub shared_arena: bool,
 }
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        Self { threads: 0, spinning: false, memory_arena: false, full_optimisation: true }
+        Self {
+            threads: 0,
+            spinning: false,
+            memory_arena: false,
+            full_optimisation: true,
+            shared_arena: true,
+        }
     }
+}
+
+static SHARED_ARENA: OnceLock<std::result::Result<(), String>> = OnceLock::new();
+
+/// `Err(message)` of a non-null ONNX Runtime status (released here).
+///
+/// # Safety
+/// `status` is null or a status returned by the loaded ONNX Runtime.
+unsafe fn status_result(status: ort::sys::OrtStatusPtr) -> std::result::Result<(), String> {
+    let status = status.0;
+    if status.is_null() {
+        return Ok(());
+    }
+    let api = ort::api();
+    // SAFETY: a non-null status from the runtime carries a NUL-terminated message.
+    let msg = unsafe {
+        let m = std::ffi::CStr::from_ptr((api.GetErrorMessage)(status))
+            .to_string_lossy()
+            .into_owned();
+        (api.ReleaseStatus)(status);
+        m
+    };
+    Err(msg)
+}
+
+/// Register a CPU arena allocator with the environment once per process (see
+/// [`SessionOptions::shared_arena`]); it grows by exactly what is requested.
+pub fn register_shared_arena(env: &Environment) -> Result<()> {
+    use ort::AsPointer;
+    let res = SHARED_ARENA.get_or_init(|| {
+        let info = ort::memory::MemoryInfo::new(
+            ort::memory::AllocationDevice::CPU,
+            0,
+            ort::memory::AllocatorType::Arena,
+            ort::memory::MemoryType::Default,
+        )
+        .map_err(|e| e.to_string())?;
+        let api = ort::api();
+        let keys = [
+            c"arena_extend_strategy".as_ptr(),
+            c"max_dead_bytes_per_chunk".as_ptr(),
+        ];
+        // kSameAsRequested; split chunks that would leave more than 4 MiB unused.
+        let values: [usize; 2] = [1, 4 << 20];
+        let mut cfg: *mut ort::sys::OrtArenaCfg = std::ptr::null_mut();
+        // SAFETY: the key and value arrays outlive the calls; the environment copies the
+        // settings, so `cfg` is released right after registering; `env` and `info` are live.
+        unsafe {
+            status_result((api.CreateArenaCfgV2)(
+                keys.as_ptr(),
+                values.as_ptr(),
+                keys.len(),
+                &mut cfg,
+            ))?;
+            let r = status_result((api.CreateAndRegisterAllocator)(
+                env.ptr() as *mut _,
+                info.ptr(),
+                cfg,
+            ));
+            (api.ReleaseArenaCfg)(cfg);
+            r
+        }
+    });
+    res.clone()
+        .map_err(|e| Error::Runtime(format!("could not register the shared memory arena: {e}")))
 }
 
 /// Open one graph with the requested optimisation level, thread count and memory settings.
 pub fn open_session(env: &Environment, path: &Path, opts: SessionOptions) -> Result<Session> {
-    let fail = |e: String| Error::Model(format!("{}: could not be opened by ONNX Runtime: {e}", path.display()));
-    let threads = if opts.threads == 0 { rayon::current_num_threads() } else { opts.threads };
-    let level = if opts.full_optimisation { GraphOptimizationLevel::Level3 } else { GraphOptimizationLevel::Level2 };
-    Session::builder(env)
-        .map_err(|e| fail(e.to_string()))?
-        .with_execution_providers([ort::ep::CPU::default().with_arena_allocator(opts.memory_arena).build()])
+    let fail = |e: String| {
+        Error::Model(format!(
+            "{}: could not be opened by ONNX Runtime: {e}",
+            path.display()
+        ))
+    };
+    let threads = if opts.threads == 0 {
+        rayon::current_num_threads()
+    } else {
+        opts.threads
+    };
+    let level = if opts.full_optimisation {
+        GraphOptimizationLevel::Level3
+    } else {
+        GraphOptimizationLevel::Level2
+    };
+    let mut builder = Session::builder(env).map_err(|e| fail(e.to_string()))?;
+    if opts.shared_arena {
+        register_shared_arena(env)?;
+        builder = builder
+            .with_env_allocators()
+            .map_err(|e| fail(e.to_string()))?;
+    }
+    builder
+        .with_execution_providers([ort::ep::CPU::default()
+            .with_arena_allocator(opts.memory_arena || opts.shared_arena)
+            .build()])
         .map_err(|e| fail(e.to_string()))?
         .with_optimization_level(level)
         .map_err(|e| fail(e.to_string()))?

@@ -216,7 +216,6 @@ pub fn warp(src: ArrayView3<f32>, hyp: ArrayView3<f32>, m: &WarpMatrix) -> Resul
     Array4::from_shape_vec((c, d, h, w), out).map_err(|e| Error::Shape(e.to_string()))
 }
 
-
 // ------------------------------------------------------------------------------------------------
 // Fused kernels of the engine: the similarity entropy of each pair and the visibility-weighted
 // cost volume, computed while warping. Features are kept pixel-major (`[pixel][C]`) so the four
@@ -239,20 +238,27 @@ impl PaddedPixels {
         let (c, h, w) = src.dim();
         let wp = w + 2;
         let mut data = vec![0f32; (h + 2) * wp * c];
-        data.par_chunks_mut(wp * c).enumerate().for_each(|(yp, row)| {
-            if yp == 0 || yp > h {
-                return;
-            }
-            let y = yp - 1;
-            for ch in 0..c {
-                let plane = src.index_axis(ndarray::Axis(0), ch);
-                let line = plane.row(y);
-                for (x, v) in line.iter().enumerate() {
-                    row[(x + 1) * c + ch] = *v;
+        data.par_chunks_mut(wp * c)
+            .enumerate()
+            .for_each(|(yp, row)| {
+                if yp == 0 || yp > h {
+                    return;
                 }
-            }
-        });
-        Self { channels: c, height: h, width: w, data }
+                let y = yp - 1;
+                for ch in 0..c {
+                    let plane = src.index_axis(ndarray::Axis(0), ch);
+                    let line = plane.row(y);
+                    for (x, v) in line.iter().enumerate() {
+                        row[(x + 1) * c + ch] = *v;
+                    }
+                }
+            });
+        Self {
+            channels: c,
+            height: h,
+            width: w,
+            data,
+        }
     }
 
     /// `(C, H, W)` of the unpadded map.
@@ -267,7 +273,12 @@ pub fn pixel_major(src: ArrayView3<f32>) -> Vec<f32> {
     let mut out = vec![0f32; h * w * c];
     out.par_chunks_mut(w * c).enumerate().for_each(|(y, row)| {
         for ch in 0..c {
-            for (x, v) in src.index_axis(ndarray::Axis(0), ch).row(y).iter().enumerate() {
+            for (x, v) in src
+                .index_axis(ndarray::Axis(0), ch)
+                .row(y)
+                .iter()
+                .enumerate()
+            {
                 row[x * c + ch] = *v;
             }
         }
@@ -303,10 +314,12 @@ fn dot<const C: usize>(a: &[f32], b: &[f32; C]) -> f32 {
             lanes[l] += a[c + l] * b[c + l];
         }
     }
-    ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5])) + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7]))
+    ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5]))
+        + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7]))
 }
 
-/// Entropy `-sum_D p log p` of `softmax_D(sims)` (log-softmax as torch computes it).
+/// Entropy `-sum_D p log p` of `softmax_D(sims)` with `log p` the log-softmax (as torch forms it);
+/// `sims` is overwritten.
 #[inline(always)]
 fn entropy_of(sims: &mut [f32]) -> f32 {
     let m = sims.iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -316,10 +329,11 @@ fn entropy_of(sims: &mut [f32]) -> f32 {
         z += s.exp();
     }
     let lz = z.ln();
+    let inv = 1.0 / z;
     let mut e = 0f32;
     for s in sims.iter() {
         let lp = s - lz;
-        e -= lp.exp() * lp;
+        e -= (s.exp() * inv) * lp;
     }
     e
 }
@@ -337,7 +351,12 @@ struct EntropyJob<'a> {
 }
 
 #[inline(always)]
-fn entropy_rows_impl<const C: usize>(job: &EntropyJob<'_>, y0: usize, out: &mut [f32], sims: &mut Vec<f32>) {
+fn entropy_rows_impl<const C: usize>(
+    job: &EntropyJob<'_>,
+    y0: usize,
+    out: &mut [f32],
+    sims: &mut Vec<f32>,
+) {
     let (d, h, w) = (job.d, job.h, job.w);
     let row = (job.ws + 2) * C;
     let m = &job.m.rot;
@@ -353,14 +372,25 @@ fn entropy_rows_impl<const C: usize>(job: &EntropyJob<'_>, y0: usize, out: &mut 
         for (k, s) in sims.iter_mut().enumerate() {
             let dep = job.hyp[k * h * w + p];
             let z = r2 * dep + tr[2] + 1e-6;
-            let t = taps((r0 * dep + tr[0]) / z, (r1 * dep + tr[1]) / z, job.ws, job.hs);
+            let t = taps(
+                (r0 * dep + tr[0]) / z,
+                (r1 * dep + tr[1]) / z,
+                job.ws,
+                job.hs,
+            );
             *s = dot::<C>(rf, &sample::<C>(job.src, row, &t));
         }
         *o = entropy_of(sims);
     }
 }
 
-fn entropy_rows_dyn(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], sims: &mut Vec<f32>) {
+fn entropy_rows_dyn(
+    job: &EntropyJob<'_>,
+    c: usize,
+    y0: usize,
+    out: &mut [f32],
+    sims: &mut Vec<f32>,
+) {
     let (d, h, w) = (job.d, job.h, job.w);
     let row = (job.ws + 2) * c;
     sims.resize(d, 0.0);
@@ -386,17 +416,152 @@ fn entropy_rows_dyn(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], 
     }
 }
 
-macro_rules! simd_variants {
-    ($generic:ident, $avx2:ident, ($($arg:ident: $ty:ty),*)) => {
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn $avx2<const C: usize>($($arg: $ty),*) {
-            $generic::<C>($($arg),*)
-        }
-    };
-}
+/// AVX2 + FMA versions of the fused kernels: per sample, the four taps are `C / 8` vectors each.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
 
-simd_variants!(entropy_rows_impl, entropy_rows_avx2, (job: &EntropyJob<'_>, y0: usize, out: &mut [f32], sims: &mut Vec<f32>));
+    use super::{entropy_of, taps, CostJob, EntropyJob};
+
+    /// The bilinear sample of lanes `l..l + 8` at padded pixel `base` (`row` floats per padded
+    /// row): `nw, ne, sw, se` in grid_sample's order.
+    #[inline(always)]
+    unsafe fn bilerp(b: *const f32, c: usize, row: usize, l: usize, w: &[__m256; 4]) -> __m256 {
+        let v = _mm256_mul_ps(w[0], _mm256_loadu_ps(b.add(l)));
+        let v = _mm256_fmadd_ps(w[1], _mm256_loadu_ps(b.add(c + l)), v);
+        let v = _mm256_fmadd_ps(w[2], _mm256_loadu_ps(b.add(row + l)), v);
+        _mm256_fmadd_ps(w[3], _mm256_loadu_ps(b.add(row + c + l)), v)
+    }
+
+    #[inline(always)]
+    unsafe fn hsum(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
+        _mm_cvtss_f32(s)
+    }
+
+    /// # Safety
+    /// The CPU must support AVX2 and FMA; `C` is a multiple of 8 (at most 32) and the job's
+    /// buffers have the sizes [`super::pair_entropy`] checks.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn entropy_rows<const C: usize>(
+        job: &EntropyJob<'_>,
+        y0: usize,
+        out: &mut [f32],
+        sims: &mut Vec<f32>,
+    ) {
+        let (d, h, w) = (job.d, job.h, job.w);
+        let row = (job.ws + 2) * C;
+        let m = &job.m.rot;
+        let tr = &job.m.trans;
+        sims.resize(d, 0.0);
+        let src = job.src.as_ptr();
+        let (mut x, mut y) = (0usize, y0);
+        for (i, o) in out.iter_mut().enumerate() {
+            let p = y0 * w + i;
+            let (xf, yf) = (x as f32, y as f32);
+            let r0 = m[0][0] * xf + m[0][1] * yf + m[0][2];
+            let r1 = m[1][0] * xf + m[1][1] * yf + m[1][2];
+            let r2 = m[2][0] * xf + m[2][1] * yf + m[2][2];
+            let rp = job.refp.as_ptr().add(p * C);
+            let mut rv = [_mm256_setzero_ps(); 4];
+            for (l, r) in rv.iter_mut().enumerate().take(C / 8) {
+                *r = _mm256_loadu_ps(rp.add(8 * l));
+            }
+            for (k, s) in sims.iter_mut().enumerate() {
+                let dep = *job.hyp.get_unchecked(k * h * w + p);
+                let z = r2 * dep + tr[2] + 1e-6;
+                let t = taps(
+                    (r0 * dep + tr[0]) / z,
+                    (r1 * dep + tr[1]) / z,
+                    job.ws,
+                    job.hs,
+                );
+                let wv = [
+                    _mm256_set1_ps(t.wt[0]),
+                    _mm256_set1_ps(t.wt[1]),
+                    _mm256_set1_ps(t.wt[2]),
+                    _mm256_set1_ps(t.wt[3]),
+                ];
+                let b = src.add(t.base as usize * C);
+                let mut acc = _mm256_mul_ps(rv[0], bilerp(b, C, row, 0, &wv));
+                for (l, r) in rv.iter().enumerate().take(C / 8).skip(1) {
+                    acc = _mm256_fmadd_ps(*r, bilerp(b, C, row, 8 * l, &wv), acc);
+                }
+                *s = hsum(acc);
+            }
+            *o = entropy_of(sims);
+            x += 1;
+            if x == w {
+                x = 0;
+                y += 1;
+            }
+        }
+    }
+
+    /// # Safety
+    /// As [`entropy_rows`], for the buffers [`super::accumulate_cost`] checks.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn cost_block<const C: usize>(
+        job: &CostJob<'_>,
+        k: usize,
+        p0: usize,
+        tile: &mut Vec<f32>,
+        outs: &mut [&mut [f32]],
+    ) {
+        let (h, w) = (job.h, job.w);
+        let n = outs[k].len();
+        tile.clear();
+        tile.resize(n * C, 0.0);
+        let tp = tile.as_mut_ptr();
+        let depth = job.hyp.as_ptr().add(k * h * w + p0);
+        for s in job.sources {
+            let row = (s.src.width + 2) * C;
+            let src = s.src.data.as_ptr();
+            let wts = s.weights.as_ptr();
+            let (m, tr) = (&s.m.rot, &s.m.trans);
+            let (mut x, mut y) = (p0 % w, p0 / w);
+            for i in 0..n {
+                let (xf, yf) = (x as f32, y as f32);
+                x += 1;
+                if x == w {
+                    x = 0;
+                    y += 1;
+                }
+                let dep = *depth.add(i);
+                let z = (m[2][0] * xf + m[2][1] * yf + m[2][2]) * dep + tr[2] + 1e-6;
+                let px = ((m[0][0] * xf + m[0][1] * yf + m[0][2]) * dep + tr[0]) / z;
+                let py = ((m[1][0] * xf + m[1][1] * yf + m[1][2]) * dep + tr[1]) / z;
+                let t = taps(px, py, s.src.width, s.src.height);
+                if t.wt == [0.0; 4] {
+                    continue;
+                }
+                let wv = [
+                    _mm256_set1_ps(t.wt[0]),
+                    _mm256_set1_ps(t.wt[1]),
+                    _mm256_set1_ps(t.wt[2]),
+                    _mm256_set1_ps(t.wt[3]),
+                ];
+                let b = src.add(t.base as usize * C);
+                let wt = wts.add((p0 + i) * C);
+                let acc = tp.add(i * C);
+                for l in (0..C).step_by(8) {
+                    let v = bilerp(b, C, row, l, &wv);
+                    _mm256_storeu_ps(
+                        acc.add(l),
+                        _mm256_fmadd_ps(_mm256_loadu_ps(wt.add(l)), v, _mm256_loadu_ps(acc.add(l))),
+                    );
+                }
+            }
+        }
+        for c in 0..C {
+            for (i, v) in outs[c * job.d + k].iter_mut().enumerate() {
+                *v = *tile.get_unchecked(i * C + c);
+            }
+        }
+    }
+}
 
 fn has_avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -409,13 +574,20 @@ fn has_avx2() -> bool {
     }
 }
 
-fn entropy_rows(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], sims: &mut Vec<f32>, avx2: bool) {
+fn entropy_rows(
+    job: &EntropyJob<'_>,
+    c: usize,
+    y0: usize,
+    out: &mut [f32],
+    sims: &mut Vec<f32>,
+    avx2: bool,
+) {
     macro_rules! go {
         ($c:literal) => {{
             #[cfg(target_arch = "x86_64")]
             if avx2 {
                 // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
-                unsafe { entropy_rows_avx2::<$c>(job, y0, out, sims) };
+                unsafe { avx2::entropy_rows::<$c>(job, y0, out, sims) };
                 return;
             }
             let _ = avx2;
@@ -433,9 +605,12 @@ fn entropy_rows(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], sims
 fn check_hyp<'a>(hyp: &'a ArrayView3<'a, f32>, h: usize, w: usize) -> Result<&'a [f32]> {
     let (_, hh, ww) = hyp.dim();
     if (hh, ww) != (h, w) {
-        return Err(Error::Shape(format!("hypotheses are {hh}x{ww}, the reference map is {h}x{w}")));
+        return Err(Error::Shape(format!(
+            "hypotheses are {hh}x{ww}, the reference map is {h}x{w}"
+        )));
     }
-    hyp.as_slice().ok_or_else(|| Error::Shape("warp hypotheses are not contiguous".into()))
+    hyp.as_slice()
+        .ok_or_else(|| Error::Shape("warp hypotheses are not contiguous".into()))
 }
 
 /// Per reference pixel, the entropy over the hypotheses of the softmax of the similarity
@@ -466,12 +641,24 @@ pub fn pair_entropy(
     let hyp_std = hyp.as_standard_layout();
     let hyp_view = hyp_std.view();
     let hyp = check_hyp(&hyp_view, h, w)?;
-    let job = EntropyJob { src: &src.data, refp: ref_pixels, m, hyp, d, h, w, hs: src.height, ws: src.width };
+    let job = EntropyJob {
+        src: &src.data,
+        refp: ref_pixels,
+        m,
+        hyp,
+        d,
+        h,
+        w,
+        hs: src.height,
+        ws: src.width,
+    };
     let avx2 = has_avx2();
     let rows = (256 / w).clamp(1, h);
-    out.par_chunks_mut(rows * w).enumerate().for_each_init(Vec::new, |sims, (b, o)| {
-        entropy_rows(&job, c, b * rows, o, sims, avx2);
-    });
+    out.par_chunks_mut(rows * w)
+        .enumerate()
+        .for_each_init(Vec::new, |sims, (b, o)| {
+            entropy_rows(&job, c, b * rows, o, sims, avx2);
+        });
     Ok(())
 }
 
@@ -486,14 +673,21 @@ pub struct CostSource<'a> {
 struct CostJob<'a> {
     sources: &'a [CostSource<'a>],
     hyp: &'a [f32],
+    d: usize,
     h: usize,
     w: usize,
 }
 
 #[inline(always)]
-fn cost_block_impl<const C: usize>(job: &CostJob<'_>, k: usize, p0: usize, tile: &mut Vec<f32>, outs: &mut [&mut [f32]]) {
+fn cost_block_impl<const C: usize>(
+    job: &CostJob<'_>,
+    k: usize,
+    p0: usize,
+    tile: &mut Vec<f32>,
+    outs: &mut [&mut [f32]],
+) {
     let (h, w) = (job.h, job.w);
-    let n = outs.first().map_or(0, |o| o.len());
+    let n = outs[k].len();
     tile.clear();
     tile.resize(n * C, 0.0);
     let depth = &job.hyp[k * h * w + p0..k * h * w + p0 + n];
@@ -518,23 +712,31 @@ fn cost_block_impl<const C: usize>(job: &CostJob<'_>, k: usize, p0: usize, tile:
             }
         }
     }
-    for (c, o) in outs.iter_mut().enumerate() {
-        for (i, v) in o.iter_mut().enumerate() {
+    for c in 0..C {
+        for (i, v) in outs[c * job.d + k].iter_mut().enumerate() {
             *v = tile[i * C + c];
         }
     }
 }
 
-fn cost_block_dyn(job: &CostJob<'_>, c: usize, k: usize, p0: usize, tile: &mut Vec<f32>, outs: &mut [&mut [f32]]) {
+fn cost_block_dyn(
+    job: &CostJob<'_>,
+    c: usize,
+    k: usize,
+    p0: usize,
+    tile: &mut Vec<f32>,
+    outs: &mut [&mut [f32]],
+) {
     let (h, w) = (job.h, job.w);
-    let n = outs.first().map_or(0, |o| o.len());
+    let n = outs[k].len();
     tile.clear();
     tile.resize(n * c, 0.0);
     for s in job.sources {
         let row = (s.src.width + 2) * c;
         for i in 0..n {
             let p = p0 + i;
-            let (px, py) = s.m.project((p % w) as f32, (p / w) as f32, job.hyp[k * h * w + p]);
+            let (px, py) =
+                s.m.project((p % w) as f32, (p / w) as f32, job.hyp[k * h * w + p]);
             let tp = taps(px, py, s.src.width, s.src.height);
             let b = tp.base as usize * c;
             let d = &s.src.data;
@@ -547,20 +749,22 @@ fn cost_block_dyn(job: &CostJob<'_>, c: usize, k: usize, p0: usize, tile: &mut V
             }
         }
     }
-    for (ch, o) in outs.iter_mut().enumerate() {
-        for (i, v) in o.iter_mut().enumerate() {
+    for ch in 0..c {
+        for (i, v) in outs[ch * job.d + k].iter_mut().enumerate() {
             *v = tile[i * c + ch];
         }
     }
 }
 
-simd_variants!(cost_block_impl, cost_block_avx2, (job: &CostJob<'_>, k: usize, p0: usize, tile: &mut Vec<f32>, outs: &mut [&mut [f32]]));
-
 /// The cost volume `sum_i weights_i * warp(src_i)` `[C, D, H, W]` (row-major) over the sources,
 /// written into `out` (every value is overwritten). With `weights_i = ref_i * vis_i /
 /// (sum_j vis_j + 1e-6)` this is the spec's `volume / (vis_sum + 1e-6)`. Parallel over
 /// hypotheses and blocks of pixels; each block accumulates every source before it is stored.
-pub fn accumulate_cost(sources: &[CostSource<'_>], hyp: ArrayView3<f32>, out: &mut [f32]) -> Result<()> {
+pub fn accumulate_cost(
+    sources: &[CostSource<'_>],
+    hyp: ArrayView3<f32>,
+    out: &mut [f32],
+) -> Result<()> {
     let (d, h, w) = hyp.dim();
     let Some(first) = sources.first() else {
         out.fill(0.0);
@@ -593,37 +797,40 @@ pub fn accumulate_cost(sources: &[CostSource<'_>], hyp: ArrayView3<f32>, out: &m
     let hyp_std = hyp.as_standard_layout();
     let hyp_view = hyp_std.view();
     let hyp = check_hyp(&hyp_view, h, w)?;
-    let job = CostJob { sources, hyp, h, w };
+    let job = CostJob { sources, hyp, d, h, w };
     let avx2 = has_avx2();
-    let block = 512.min(h * w);
+    // Tasks are blocks of reference pixels; each runs every hypothesis and source, so the band
+    // of each source it samples stays in cache from one hypothesis to the next.
+    let block = 256.min(h * w);
     let blocks = (h * w).div_ceil(block);
-    let mut tasks: Vec<Vec<&mut [f32]>> = (0..d * blocks).map(|_| Vec::with_capacity(c)).collect();
+    let mut tasks: Vec<Vec<&mut [f32]>> = (0..blocks).map(|_| Vec::with_capacity(c * d)).collect();
     for chan in out.chunks_mut(d * h * w) {
-        for (k, plane) in chan.chunks_mut(h * w).enumerate() {
+        for plane in chan.chunks_mut(h * w) {
             for (b, blk) in plane.chunks_mut(block).enumerate() {
-                tasks[k * blocks + b].push(blk);
+                tasks[b].push(blk);
             }
         }
     }
-    tasks.into_par_iter().enumerate().for_each_init(Vec::new, |tile, (t, mut outs)| {
-        let (k, b) = (t / blocks, t % blocks);
-        macro_rules! go {
-            ($c:literal) => {{
-                #[cfg(target_arch = "x86_64")]
-                if avx2 {
-                    // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
-                    unsafe { cost_block_avx2::<$c>(&job, k, b * block, tile, &mut outs) };
-                    return;
-                }
-                let _ = avx2;
-                cost_block_impl::<$c>(&job, k, b * block, tile, &mut outs)
-            }};
-        }
-        match c {
-            8 => go!(8),
-            16 => go!(16),
-            32 => go!(32),
-            _ => cost_block_dyn(&job, c, k, b * block, tile, &mut outs),
+    tasks.into_par_iter().enumerate().for_each_init(Vec::new, |tile, (b, mut outs)| {
+        for k in 0..d {
+            macro_rules! go {
+                ($c:literal) => {{
+                    #[cfg(target_arch = "x86_64")]
+                    if avx2 {
+                        // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
+                        unsafe { avx2::cost_block::<$c>(&job, k, b * block, tile, &mut outs) };
+                        continue;
+                    }
+                    let _ = avx2;
+                    cost_block_impl::<$c>(&job, k, b * block, tile, &mut outs)
+                }};
+            }
+            match c {
+                8 => go!(8),
+                16 => go!(16),
+                32 => go!(32),
+                _ => cost_block_dyn(&job, c, k, b * block, tile, &mut outs),
+            }
         }
     });
     Ok(())

@@ -20,11 +20,7 @@ const INTERVAL: f64 = 0.02;
 
 fn find_on_path(name: &str) -> Option<PathBuf> {
     std::env::var_os("PATH")
-        .map(|p| {
-            std::env::split_paths(&p)
-                .map(|d| d.join(name))
-                .find(|c| c.is_file())
-        })
+        .map(|p| std::env::split_paths(&p).map(|d| d.join(name)).find(|c| c.is_file()))
         .unwrap_or(None)
 }
 
@@ -35,9 +31,7 @@ fn colmap() -> Option<PathBuf> {
             panic!("colmap is not on PATH under CI=true (.ci/run installs it with apt-get install colmap)")
         }
         None => {
-            eprintln!(
-                "skipping colmap_peer: `colmap` is not on PATH (apt-get install colmap to run it)"
-            );
+            eprintln!("skipping colmap_peer: `colmap` is not on PATH (apt-get install colmap to run it)");
             None
         }
     }
@@ -48,27 +42,14 @@ fn run_fusion(colmap: &Path, workspace: &Path, out: &Path) {
         .env("QT_QPA_PLATFORM", "offscreen")
         .args(["stereo_fusion", "--workspace_path"])
         .arg(workspace)
-        .args([
-            "--workspace_format",
-            "COLMAP",
-            "--input_type",
-            "geometric",
-            "--output_path",
-        ])
+        .args(["--workspace_format", "COLMAP", "--input_type", "geometric", "--output_path"])
         .arg(out)
         .args(["--StereoFusion.num_threads", "2"])
         .output()
         .expect("run colmap");
-    let log = format!(
-        "{}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    assert!(
-        output.status.success(),
-        "colmap stereo_fusion failed ({}):\n{log}",
-        output.status
-    );
+    let log =
+        format!("{}\n{}", String::from_utf8_lossy(&output.stdout), String::from_utf8_lossy(&output.stderr));
+    assert!(output.status.success(), "colmap stereo_fusion failed ({}):\n{log}", output.status);
     assert!(out.is_file(), "colmap wrote no {}:\n{log}", out.display());
 }
 
@@ -77,10 +58,7 @@ fn colmap_stereo_fusion_reads_our_workspace() {
     let Some(colmap) = colmap() else {
         return;
     };
-    let sphere = Surface::Sphere {
-        center: Vector3::zeros(),
-        radius: 1.0,
-    };
+    let sphere = Surface::Sphere { center: Vector3::zeros(), radius: 1.0 };
     let (w, h) = (160usize, 120usize);
     let k = intrinsics(200.0, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
     let cams = cap_cameras(k, Vector3::zeros(), 5.0, 20.0, &[70.0], 5);
@@ -88,30 +66,17 @@ fn colmap_stereo_fusion_reads_our_workspace() {
         .iter()
         .enumerate()
         .map(|(i, c)| {
-            render_view(
-                &format!("{i:08}"),
-                i as u64,
-                c,
-                w,
-                h,
-                &[sphere],
-                &RenderOptions::default(),
-            )
+            render_view(&format!("{i:08}"), i as u64, c, w, h, &[sphere], &RenderOptions::default())
         })
         .collect();
     let dir = tempfile::tempdir().unwrap();
-    let ws =
-        write_colmap_workspace(dir.path(), &views, &ColmapWorkspaceOptions::default()).unwrap();
+    let ws = write_colmap_workspace(dir.path(), &views, &ColmapWorkspaceOptions::default()).unwrap();
     assert!(ws.num_sparse_points > 0);
     let out = dir.path().join("fused.ply");
     run_fusion(&colmap, dir.path(), &out);
 
     let peer = read_ply(&out).unwrap();
-    assert!(
-        peer.points.len() > 1000,
-        "COLMAP fused only {} points",
-        peer.points.len()
-    );
+    assert!(peer.points.len() > 1000, "COLMAP fused only {} points", peer.points.len());
     let normals = peer.normals.expect("COLMAP writes normals");
     let colors = peer.colors.expect("COLMAP writes colours");
 
@@ -125,20 +90,10 @@ fn colmap_stereo_fusion_reads_our_workspace() {
         let off = (v.norm() - 1.0).abs();
         assert!(off < INTERVAL, "COLMAP point {i} is {off} from the sphere");
         within_half += (off < 0.5 * INTERVAL) as usize;
-        let n = Vector3::new(
-            normals[i][0] as f64,
-            normals[i][1] as f64,
-            normals[i][2] as f64,
-        );
-        assert!(
-            n.dot(&v.normalize()) > 10f64.to_radians().cos(),
-            "normal of point {i}: {n:?} at {v:?}"
-        );
+        let n = Vector3::new(normals[i][0] as f64, normals[i][1] as f64, normals[i][2] as f64);
+        assert!(n.dot(&v.normalize()) > 10f64.to_radians().cos(), "normal of point {i}: {n:?} at {v:?}");
         let t = texture_color(&v);
-        color_err += (0..3)
-            .map(|c| (colors[i][c] as f64 - t[c] as f64).abs())
-            .sum::<f64>()
-            / 3.0;
+        color_err += (0..3).map(|c| (colors[i][c] as f64 - t[c] as f64).abs()).sum::<f64>() / 3.0;
         // Our cloud covers the same surface (except grazing parts, where the disparity check of
         // Gipuma fusion is stricter than COLMAP's): a point of ours within two pixel footprints.
         let nearest = ours
@@ -149,18 +104,8 @@ fn colmap_stereo_fusion_reads_our_workspace() {
         covered += (nearest < 0.05) as usize;
     }
     let n = peer.points.len();
-    assert!(
-        within_half * 100 >= n * 95,
-        "only {within_half} of {n} COLMAP points within half an interval"
-    );
-    assert!(
-        covered * 100 >= n * 95,
-        "only {covered} of {n} COLMAP points near a point of ours"
-    );
+    assert!(within_half * 100 >= n * 95, "only {within_half} of {n} COLMAP points within half an interval");
+    assert!(covered * 100 >= n * 95, "only {covered} of {n} COLMAP points near a point of ours");
     // Colours come from our PNGs in RGB order (a swapped channel order would be far off).
-    assert!(
-        color_err / (n as f64) < 8.0,
-        "mean colour error {}",
-        color_err / n as f64
-    );
+    assert!(color_err / (n as f64) < 8.0, "mean colour error {}", color_err / n as f64);
 }

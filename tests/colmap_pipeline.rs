@@ -65,7 +65,12 @@ fn run_colmap(args: &[&str], log: &Path) {
         .expect("colmap could not be started");
     let text = format!("{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     std::fs::write(log, &text).unwrap();
-    assert!(out.status.success(), "colmap {} failed:\n{}", args.join(" "), &text[text.len().saturating_sub(3000)..]);
+    assert!(
+        out.status.success(),
+        "colmap {} failed:\n{}",
+        args.join(" "),
+        &text[text.len().saturating_sub(3000)..]
+    );
 }
 
 struct Fixture {
@@ -120,7 +125,15 @@ fn build_fixture() -> Option<Fixture> {
         &project.join("exhaustive_matcher.log"),
     );
     run_colmap(
-        &["mapper", "--database_path", db_s, "--image_path", img_s, "--output_path", sparse.to_str().unwrap()],
+        &[
+            "mapper",
+            "--database_path",
+            db_s,
+            "--image_path",
+            img_s,
+            "--output_path",
+            sparse.to_str().unwrap(),
+        ],
         &project.join("mapper.log"),
     );
     let colmap_seconds = t.elapsed().as_secs_f64();
@@ -145,9 +158,15 @@ fn view_selection_from_sparse_points_agrees_with_dtu_pairs() {
     let v0 = view_of(&scene, "00000000");
     let top: Vec<u32> =
         scene.pairs[v0.index].iter().take(4).map(|&(j, _)| scene.views[j].name.parse().unwrap()).collect();
-    eprintln!("view 0: sources {:?}", scene.pairs[v0.index].iter().map(|&(j, s)| (scene.views[j].name.clone(), s)).collect::<Vec<_>>());
+    eprintln!(
+        "view 0: sources {:?}",
+        scene.pairs[v0.index].iter().map(|&(j, s)| (scene.views[j].name.clone(), s)).collect::<Vec<_>>()
+    );
     for s in &top {
-        assert!([1, 9, 10, 11, 12, 2].contains(s), "view 0's top 4 sources {top:?} are not all among DTU's 1 9 10 11 12 2");
+        assert!(
+            [1, 9, 10, 11, 12, 2].contains(s),
+            "view 0's top 4 sources {top:?} are not all among DTU's 1 9 10 11 12 2"
+        );
     }
     assert_eq!(top.len(), 4);
     // Every view of this compact set has sources, and depth ranges bracket the sparse depths.
@@ -195,11 +214,53 @@ fn text_and_binary_exports_open_as_identical_scenes() {
     assert!(m.views.iter().zip(&b.views).all(|(x, y)| x.camera == y.camera && x.depth == y.depth));
 }
 
+#[test]
+fn undistorted_dense_workspace_opens_with_the_same_cameras() {
+    let Some(f) = fixture() else { return };
+    let dense = f.project.join("dense");
+    let _ = std::fs::remove_dir_all(&dense);
+    run_colmap(
+        &[
+            "image_undistorter",
+            "--image_path",
+            f.project.join("images").to_str().unwrap(),
+            "--input_path",
+            f.project.join("sparse/0").to_str().unwrap(),
+            "--output_path",
+            dense.to_str().unwrap(),
+        ],
+        &f.project.join("image_undistorter.log"),
+    );
+    let ws = Scene::open(&dense, &SceneOptions::default()).unwrap();
+    let sparse = Scene::open(f.project.join("sparse/0"), &SceneOptions::default()).unwrap();
+    assert_eq!(ws.views.len(), sparse.views.len());
+    for (x, y) in ws.views.iter().zip(&sparse.views) {
+        assert!(x.image_path.starts_with(dense.join("images")), "{}", x.image_path.display());
+        assert_eq!(x.name, y.name);
+        assert!((x.camera.extrinsic - y.camera.extrinsic).abs().max() < 1e-9, "view {}", x.name);
+        // A PINHOLE model undistorts to itself, up to the size COLMAP picks.
+        let (sx, sy) = (f64::from(x.width) / f64::from(y.width), f64::from(x.height) / f64::from(y.height));
+        let k = y.camera.scaled(sx, sy).k;
+        assert!((x.camera.k - k).abs().max() < 2.0, "view {}: {} vs {}", x.name, x.camera.k, k);
+    }
+    assert_eq!(ws.pairs, sparse.pairs);
+}
+
 fn run_engine(scene: &Path, models: &Path, refs: &str, out: &Path, depth_dir: &Path) -> (f64, String) {
     let t = Instant::now();
     let o = Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
         .arg(scene)
-        .args(["--models", models.to_str().unwrap(), "--max-size", "640", "--views", "3", "--refs", refs, "--quiet"])
+        .args([
+            "--models",
+            models.to_str().unwrap(),
+            "--max-size",
+            "640",
+            "--views",
+            "3",
+            "--refs",
+            refs,
+            "--quiet",
+        ])
         .arg("--out")
         .arg(out)
         .arg("--depth-dir")
@@ -231,7 +292,8 @@ fn local_std(g: &Array2<f64>, r: usize) -> Array2<f64> {
         }
     }
     Array2::from_shape_fn((h, w), |(y, x)| {
-        let (y0, y1, x0, x1) = (y.saturating_sub(r), (y + r + 1).min(h), x.saturating_sub(r), (x + r + 1).min(w));
+        let (y0, y1, x0, x1) =
+            (y.saturating_sub(r), (y + r + 1).min(h), x.saturating_sub(r), (x + r + 1).min(w));
         let n = ((y1 - y0) * (x1 - x0)) as f64;
         let sum = |s: &Array2<f64>| s[[y1, x1]] - s[[y0, x1]] - s[[y1, x0]] + s[[y0, x0]];
         let m = sum(&s1) / n;
@@ -246,7 +308,9 @@ fn percentile(v: &[f64], p: f64) -> f64 {
 #[test]
 fn engine_depth_on_colmap_scene_matches_mvsnet_layout_up_to_scale() {
     let Some(f) = fixture() else { return };
-    let Some(models) = official_models() else { return };
+    let Some(models) = official_models() else {
+        return;
+    };
     let colmap_scene = Scene::open(&f.project, &SceneOptions::default()).unwrap();
 
     // The MVSNet layout of the same 800x600 images: DTU's cameras scaled by 1/2, DTU's depth line,
@@ -256,7 +320,8 @@ fn engine_depth_on_colmap_scene_matches_mvsnet_layout_up_to_scale() {
     std::fs::create_dir_all(mvs.join("images")).unwrap();
     for id in DTU_VIEWS {
         let name = format!("{id:08}");
-        std::fs::copy(f.project.join(format!("images/{name}.jpg")), mvs.join(format!("images/{name}.jpg"))).unwrap();
+        std::fs::copy(f.project.join(format!("images/{name}.jpg")), mvs.join(format!("images/{name}.jpg")))
+            .unwrap();
         let (cam, depth) = read_cam_file(&f.dtu.join(format!("cams/{name}_cam.txt"))).unwrap();
         let k = cam.scaled(0.5, 0.5).k;
         let e = cam.extrinsic;
@@ -285,7 +350,9 @@ fn engine_depth_on_colmap_scene_matches_mvsnet_layout_up_to_scale() {
     let mvs_scene = Scene::open(&mvs, &SceneOptions::default()).unwrap();
     let v0c = view_of(&colmap_scene, "00000000").index;
     let v0m = view_of(&mvs_scene, "0").index;
-    let names = |s: &Scene, i: usize| s.pairs[i].iter().take(2).map(|&(j, _)| s.views[j].name.parse::<u32>().unwrap()).collect::<Vec<_>>();
+    let names = |s: &Scene, i: usize| {
+        s.pairs[i].iter().take(2).map(|&(j, _)| s.views[j].name.parse::<u32>().unwrap()).collect::<Vec<_>>()
+    };
     assert_eq!(names(&colmap_scene, v0c), names(&mvs_scene, v0m));
 
     // Views 0, 1 and 2 by DTU id (COLMAP names are zero-padded, MVSNet names are the ids).
@@ -296,7 +363,8 @@ fn engine_depth_on_colmap_scene_matches_mvsnet_layout_up_to_scale() {
             .join(",")
     };
     let out_c = f.project.join("fused_colmap.ply");
-    let (secs_c, _) = run_engine(&f.project, &models, &refs(&colmap_scene), &out_c, &f.project.join("depth_colmap"));
+    let (secs_c, _) =
+        run_engine(&f.project, &models, &refs(&colmap_scene), &out_c, &f.project.join("depth_colmap"));
     let out_m = f.project.join("fused_mvsnet.ply");
     let (secs_m, _) = run_engine(&mvs, &models, &refs(&mvs_scene), &out_m, &f.project.join("depth_mvsnet"));
     let cloud = cdsmvs::ply::read_ply(&out_c).unwrap();
@@ -305,7 +373,11 @@ fn engine_depth_on_colmap_scene_matches_mvsnet_layout_up_to_scale() {
         cloud.points.len(),
         f.colmap_seconds
     );
-    assert!(cloud.points.len() > 500, "fused cloud of the COLMAP scene has only {} points", cloud.points.len());
+    assert!(
+        cloud.points.len() > 500,
+        "fused cloud of the COLMAP scene has only {} points",
+        cloud.points.len()
+    );
 
     let dc = read_pfm(&f.project.join("depth_colmap/00000000.pfm")).unwrap();
     let dm = read_pfm(&f.project.join("depth_mvsnet/0.pfm")).unwrap();
@@ -329,7 +401,12 @@ fn engine_depth_on_colmap_scene_matches_mvsnet_layout_up_to_scale() {
         }
     }
     ratios.sort_by(f64::total_cmp);
-    assert!(ratios.len() > h * w / 5, "only {} of {} pixels are valid in both depth maps", ratios.len(), h * w);
+    assert!(
+        ratios.len() > h * w / 5,
+        "only {} of {} pixels are valid in both depth maps",
+        ratios.len(),
+        h * w
+    );
     let med = percentile(&ratios, 0.5);
     let spread = (percentile(&ratios, 0.9) - percentile(&ratios, 0.1)) / med;
     eprintln!(

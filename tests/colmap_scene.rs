@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use cdsmvs::scene::colmap::{
-    read_images_bin, CameraModel, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint3D, ModelFormat, Point2D,
-    TrackElement,
+    read_images_bin, CameraModel, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint3D, ModelFormat,
+    Point2D, TrackElement,
 };
 use cdsmvs::scene::view_selection::{pairs_from_cameras, range_from_depths, SelectionParams};
 use cdsmvs::scene::{detect, unique_view_names, Scene, SceneKind, SceneOptions};
@@ -45,11 +45,18 @@ fn synthetic_model(n: usize, step_deg: f64) -> ColmapModel {
     let mut m = ColmapModel::default();
     m.cameras.insert(
         1,
-        ColmapCamera { id: 1, model: CameraModel::Pinhole, width: W.into(), height: H.into(), params: vec![F, F, 32.0, 24.0] },
+        ColmapCamera {
+            id: 1,
+            model: CameraModel::Pinhole,
+            width: W.into(),
+            height: H.into(),
+            params: vec![F, F, 32.0, 24.0],
+        },
     );
     let mut rng = Lcg(7);
-    let pts: Vec<Vector3<f64>> =
-        (0..300).map(|_| Vector3::new(rng.next() * 2.0 - 1.0, rng.next() * 2.0 - 1.0, rng.next() * 2.0 - 1.0)).collect();
+    let pts: Vec<Vector3<f64>> = (0..300)
+        .map(|_| Vector3::new(rng.next() * 2.0 - 1.0, rng.next() * 2.0 - 1.0, rng.next() * 2.0 - 1.0))
+        .collect();
     for i in 0..n {
         let a = (i as f64 * step_deg).to_radians();
         let c = Vector3::new(5.0 * a.cos(), 5.0 * a.sin(), 1.0);
@@ -85,7 +92,10 @@ fn synthetic_model(n: usize, step_deg: f64) -> ColmapModel {
         if let Some(im) = m.images.values_mut().next() {
             im.points2d.push(Point2D { xy: [1.5, 2.5], point3d_id: None });
         }
-        m.points.insert(pid, ColmapPoint3D { id: pid, xyz: [p.x, p.y, p.z], rgb: [200, 100, 50], error: 0.5, track });
+        m.points.insert(
+            pid,
+            ColmapPoint3D { id: pid, xyz: [p.x, p.y, p.z], rgb: [200, 100, 50], error: 0.5, track },
+        );
     }
     m
 }
@@ -123,7 +133,10 @@ fn assert_same_scene(a: &Scene, b: &Scene) {
     assert_eq!(a.views.len(), b.views.len());
     for (x, y) in a.views.iter().zip(&b.views) {
         let file = |p: &Path| p.file_name().unwrap().to_owned();
-        assert_eq!((&x.name, file(&x.image_path), x.width, x.height), (&y.name, file(&y.image_path), y.width, y.height));
+        assert_eq!(
+            (&x.name, file(&x.image_path), x.width, x.height),
+            (&y.name, file(&y.image_path), y.width, y.height)
+        );
         assert_eq!(x.camera, y.camera, "view {}", x.name);
         assert_eq!(x.depth, y.depth, "view {}", x.name);
     }
@@ -189,7 +202,10 @@ fn models_rewritten_by_colmap_read_identically() {
             }
             assert_eq!(a.tvec, b.tvec);
         }
-        scenes.push(Scene::open(&out, &SceneOptions { image_dir: Some(root.join("images")), ..Default::default() }).unwrap());
+        scenes.push(
+            Scene::open(&out, &SceneOptions { image_dir: Some(root.join("images")), ..Default::default() })
+                .unwrap(),
+        );
     }
     assert_same_scene(&scenes[0], &scenes[1]);
     for (x, y) in scenes[0].views.iter().zip(&reference.views) {
@@ -230,7 +246,10 @@ fn layouts_are_detected() {
     let e = Scene::open(&ex, &SceneOptions::default()).unwrap();
     let o = Scene::open_mvsnet(&ex).unwrap();
     assert_eq!(e.pairs, o.pairs);
-    assert_eq!(e.views.iter().map(|v| &v.camera).collect::<Vec<_>>(), o.views.iter().map(|v| &v.camera).collect::<Vec<_>>());
+    assert_eq!(
+        e.views.iter().map(|v| &v.camera).collect::<Vec<_>>(),
+        o.views.iter().map(|v| &v.camera).collect::<Vec<_>>()
+    );
     // Nothing recognisable.
     let empty = tempfile::tempdir().unwrap();
     std::fs::create_dir(empty.path().join("images")).unwrap();
@@ -270,7 +289,8 @@ fn depth_range_percentiles_and_margin() {
     assert!((r.min - 10.0 * 0.75).abs() < 1e-9, "{r:?}");
     assert!((r.max.unwrap() - 991.0 * 1.25).abs() < 1e-9, "{r:?}");
     assert!(range_from_depths(vec![-1.0, f64::NAN], &SceneOptions::default()).is_none());
-    let one = range_from_depths(vec![4.0], &SceneOptions { depth_margin: 0.0, ..Default::default() }).unwrap();
+    let one =
+        range_from_depths(vec![4.0], &SceneOptions { depth_margin: 0.0, ..Default::default() }).unwrap();
     assert!(one.max.unwrap() > one.min && one.min == 4.0);
 }
 
@@ -311,7 +331,10 @@ fn bad_models_end_with_clear_errors() {
     d.cameras.get_mut(&1).unwrap().params = vec![F, F, 32.0, 24.0, 0.1, 0.0, 0.0, 0.0];
     let (_t, root) = project(&d);
     let msg = open_err(&root);
-    assert!(msg.contains("OPENCV") && msg.contains("colmap image_undistorter") && msg.contains("cameras.bin"), "{msg}");
+    assert!(
+        msg.contains("OPENCV") && msg.contains("colmap image_undistorter") && msg.contains("cameras.bin"),
+        "{msg}"
+    );
     // ... but a distortion model with all-zero distortion is a pinhole camera.
     d.cameras.get_mut(&1).unwrap().params = vec![F, F, 32.0, 24.0, 0.0, 0.0, 0.0, 0.0];
     let (_t, root) = project(&d);
@@ -402,6 +425,27 @@ fn view_without_shared_points_has_no_sources() {
     let r = s.views[3].depth.unwrap();
     assert!(r.min < 3.0 && r.max.unwrap() > 4.9, "{r:?}");
     assert!(s.pairs.iter().take(3).all(|p| !p.is_empty() && p.iter().all(|&(j, _)| j != 3)));
+
+    // cdsmvs-run skips it with a warning and fuses the others (needs the published weights).
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("build/official");
+    if !models.join("manifest.json").is_file() {
+        if std::env::var("CI").as_deref() == Ok("true") {
+            panic!("{} is missing: run `make official-models` (CI=true requires it)", models.display());
+        }
+        eprintln!("skipping the cdsmvs-run part: {} not found", models.display());
+        return;
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
+        .arg(&root)
+        .args(["--models", models.to_str().unwrap(), "--size", "64x64", "--views", "3", "--quiet"])
+        .arg("--out")
+        .arg(root.join("fused.ply"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("img_03") && err.contains("no usable source view"), "{err}");
+    assert!(root.join("fused.ply").is_file());
 }
 
 #[test]
@@ -413,11 +457,16 @@ fn unique_names() {
 
 #[test]
 fn geometric_view_selection_on_dtu_matches_its_pairs() {
-    let Some(dtu) = shared_file("data/dtu_scan24") else { return };
+    let Some(dtu) = shared_file("data/dtu_scan24") else {
+        return;
+    };
     let scene = Scene::open_mvsnet(&dtu).unwrap();
     let pairs = pairs_from_cameras(&scene.views, None, &SelectionParams::default(), 10);
     let top: Vec<&str> = pairs[0].iter().take(4).map(|&(j, _)| scene.views[j].name.as_str()).collect();
-    eprintln!("DTU view 0 by camera geometry: {:?}", pairs[0].iter().map(|&(j, s)| (scene.views[j].name.as_str(), s)).collect::<Vec<_>>());
+    eprintln!(
+        "DTU view 0 by camera geometry: {:?}",
+        pairs[0].iter().map(|&(j, s)| (scene.views[j].name.as_str(), s)).collect::<Vec<_>>()
+    );
     assert!(top.iter().all(|n| ["1", "9", "10", "11", "12", "2"].contains(n)), "{top:?}");
     // Most views share most of their top 4 with DTU's pair.txt.
     let mut agree = 0;
@@ -434,7 +483,14 @@ fn geometric_view_selection_on_dtu_matches_its_pairs() {
 fn camera_from_quaternion_is_world_to_camera() {
     // 90 degrees about z: qw = qz = sqrt(1/2); the quaternion rotates world into camera coordinates.
     let h = std::f64::consts::FRAC_1_SQRT_2;
-    let im = ColmapImage { id: 1, qvec: [h, 0.0, 0.0, h], tvec: [0.0, 0.0, 2.0], camera_id: 1, name: "a".into(), points2d: vec![] };
+    let im = ColmapImage {
+        id: 1,
+        qvec: [h, 0.0, 0.0, h],
+        tvec: [0.0, 0.0, 2.0],
+        camera_id: 1,
+        name: "a".into(),
+        points2d: vec![],
+    };
     let c = Camera::new(Matrix3::identity(), im.extrinsic());
     let r = c.rotation();
     assert!((r - Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)).abs().max() < 1e-15);

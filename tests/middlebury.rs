@@ -35,7 +35,9 @@ fn parses_par_files_and_bounding_boxes() {
     assert!(msg.starts_with("x_par.txt:1:") && msg.contains("declares 2"), "{msg}");
     let msg = parse_par(&format!("1\n{}\n", &line[..line.len() - 4]), p).unwrap_err().to_string();
     assert!(msg.starts_with("x_par.txt:2:") && msg.contains("22 fields"), "{msg}");
-    let msg = parse_par(&format!("1\n{}\n", line.replace(" 1 0 0 0 1 0 0 0 1 ", " 1 0 0 0 2 0 0 0 1 ")), p).unwrap_err().to_string();
+    let msg = parse_par(&format!("1\n{}\n", line.replace(" 1 0 0 0 1 0 0 0 1 ", " 1 0 0 0 2 0 0 0 1 ")), p)
+        .unwrap_err()
+        .to_string();
     assert!(msg.contains("not a rotation"), "{msg}");
     let msg = parse_par(&format!("{line}\n{line}\n"), p).unwrap_err().to_string();
     assert!(msg.contains("second time"), "{msg}");
@@ -52,7 +54,9 @@ fn shared_dir(rel: &str) -> Option<PathBuf> {
 
 #[test]
 fn real_folders_open_with_box_ranges_and_ring_neighbours() {
-    let (Some(temple), Some(dino)) = (shared_dir("data/middlebury/templeRing"), shared_dir("data/middlebury/dino")) else {
+    let (Some(temple), Some(dino)) =
+        (shared_dir("data/middlebury/templeRing"), shared_dir("data/middlebury/dino"))
+    else {
         return;
     };
     assert_eq!(detect(&temple).unwrap(), SceneKind::Middlebury);
@@ -95,11 +99,21 @@ fn real_folders_open_with_box_ranges_and_ring_neighbours() {
         for v in &s.views {
             let r = v.depth.unwrap();
             let z = v.camera.project(&centre).2;
-            assert!(r.min < z && z < r.max.unwrap(), "{}: view {}: centre depth {z} outside {r:?}", dir.display(), v.name);
+            assert!(
+                r.min < z && z < r.max.unwrap(),
+                "{}: view {}: centre depth {z} outside {r:?}",
+                dir.display(),
+                v.name
+            );
             widths.push((r.max.unwrap() - r.min) / z);
         }
         widths.sort_by(f64::total_cmp);
-        eprintln!("{}: frustum-overlap ranges span {:.2} .. {:.2} of the centre depth", dir.display(), widths[0], widths[widths.len() - 1]);
+        eprintln!(
+            "{}: frustum-overlap ranges span {:.2} .. {:.2} of the centre depth",
+            dir.display(),
+            widths[0],
+            widths[widths.len() - 1]
+        );
         assert!(widths[widths.len() / 2] < 2.0);
     }
 }
@@ -129,7 +143,12 @@ fn run(scene: &Path, models: &Path, refs: &str, out: &Path) -> cdsmvs::ply::PlyD
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "cdsmvs-run {} failed:\n{err}", scene.display());
     let cloud = cdsmvs::ply::read_ply(out).unwrap();
-    eprintln!("{}: {} fused points in {:.1} s", scene.display(), cloud.points.len(), t.elapsed().as_secs_f64());
+    eprintln!(
+        "{}: {} fused points in {:.1} s",
+        scene.display(),
+        cloud.points.len(),
+        t.elapsed().as_secs_f64()
+    );
     cloud
 }
 
@@ -139,24 +158,34 @@ fn run(scene: &Path, models: &Path, refs: &str, out: &Path) -> cdsmvs::ply::PlyD
 /// 0.19 of full scale (mean of RGB). At least 95 % of the temple's points must lie inside its box.
 #[test]
 fn temple_and_dino_fuse_inside_their_boxes() {
-    let (Some(temple), Some(dino)) = (shared_dir("data/middlebury/templeRing"), shared_dir("data/middlebury/dino")) else {
+    let (Some(temple), Some(dino)) =
+        (shared_dir("data/middlebury/templeRing"), shared_dir("data/middlebury/dino"))
+    else {
         return;
     };
-    let Some(models) = official_models() else { return };
+    let Some(models) = official_models() else {
+        return;
+    };
     let tmp = tempfile::tempdir().unwrap();
-    for (name, dir, bx, refs, need) in
-        [("templeRing", &temple, TEMPLE_BOX, "6,7,8,9,10,11", 0.95), ("dino", &dino, DINO_BOX, "20,21,22,23,24,25", 0.0)]
-    {
+    for (name, dir, bx, refs, need) in [
+        ("templeRing", &temple, TEMPLE_BOX, "6,7,8,9,10,11", 0.95),
+        ("dino", &dino, DINO_BOX, "20,21,22,23,24,25", 0.0),
+    ] {
         let cloud = run(dir, &models, refs, &tmp.path().join(format!("{name}.ply")));
         let pts = &cloud.points;
         assert!(pts.len() > 1000, "{name}: only {} fused points", pts.len());
         let colors = cloud.colors.as_ref().expect("the fused cloud has colours");
-        let object: Vec<bool> =
-            colors.iter().map(|c| (f64::from(c[0]) + f64::from(c[1]) + f64::from(c[2])) / 3.0 > 0.19 * 255.0).collect();
+        let object: Vec<bool> = colors
+            .iter()
+            .map(|c| (f64::from(c[0]) + f64::from(c[1]) + f64::from(c[2])) / 3.0 > 0.19 * 255.0)
+            .collect();
         let b = bbox(bx);
         let frac = |b: &BoundingBox, only_object: bool| {
-            let sel: Vec<&[f32; 3]> = pts.iter().zip(&object).filter(|(_, &o)| o || !only_object).map(|(p, _)| p).collect();
-            sel.iter().filter(|p| b.contains(&Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))).count() as f64
+            let sel: Vec<&[f32; 3]> =
+                pts.iter().zip(&object).filter(|(_, &o)| o || !only_object).map(|(p, _)| p).collect();
+            sel.iter()
+                .filter(|p| b.contains(&Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))))
+                .count() as f64
                 / sel.len().max(1) as f64
         };
         let n_object = object.iter().filter(|&&o| o).count();
@@ -169,7 +198,15 @@ fn temple_and_dino_fuse_inside_their_boxes() {
             n_object
         );
         assert!(n_object > pts.len() / 2, "{name}: most fused points are dark background");
-        assert!(frac(&b, true) >= need, "{name}: only {:.2} % of the object's points inside the box", 100.0 * frac(&b, true));
-        assert!(frac(&b, false) >= need * 0.8, "{name}: only {:.2} % of all points inside the box", 100.0 * frac(&b, false));
+        assert!(
+            frac(&b, true) >= need,
+            "{name}: only {:.2} % of the object's points inside the box",
+            100.0 * frac(&b, true)
+        );
+        assert!(
+            frac(&b, false) >= need * 0.8,
+            "{name}: only {:.2} % of all points inside the box",
+            100.0 * frac(&b, false)
+        );
     }
 }

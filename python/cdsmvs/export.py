@@ -139,18 +139,53 @@ class FastDynamicConv(nn.Module):
         return out, nc
 
 
+def _instance_norm(x: torch.Tensor) -> torch.Tensor:
+    """``F.instance_norm(x)`` (no affine, eps 1e-5) with torch's accuracy on large maps.
+
+    ONNX Runtime's InstanceNormalization sums a whole plane in float32 lanes: at 768x576 its
+    statistics are ~40x less accurate than torch's, and at temperature 0.01 the dynamic
+    convolutions amplify that into different kernel choices. Row means, then the mean of the rows
+    (two short sums), and a centred second pass keep the error at torch's level.
+    """
+    mean = x.mean(dim=3, keepdim=True).mean(dim=2, keepdim=True)
+    xc = x - mean
+    var = (xc * xc).mean(dim=3, keepdim=True).mean(dim=2, keepdim=True)
+    return xc / torch.sqrt(var + 1e-5)
+
+
 def _block(y: torch.Tensor) -> torch.Tensor:
-    return F.leaky_relu(F.instance_norm(y), 0.1)
+    return F.leaky_relu(_instance_norm(y), 0.1)
 
 
-class FeatureViewGraph(nn.Module):
-    """The feature network on all pairs of one reference view in one call.
+def _conv_block(block: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """A :class:`ConvBlock` (conv -> instance norm -> LeakyReLU) with :func:`_instance_norm`."""
+    return _block(block.conv(x))
 
-    Inputs: ``ref_image [1,3,h,w]``, ``src_images [P,3,h,w]`` (half resolution) and ``epipole
-    [2P,3]`` (the reference's epipole of each pair, then each source's). Outputs as
-    :class:`FeatureGraph` for the batch ``[ref x P, sources]`` except that the curvatures are the
-    reference copies' only (``[P,1,...]``). The first layer's convolutions on the reference image
-    are computed once and shared by the P pairs (only its epipole-dependent weighting differs).
+
+class FeatureStemGraph(nn.Module):
+    """The first layer's convolutions on half-resolution images (``image [N,3,h,w]``).
+
+    Returns per kernel size of ``conv00`` its merged attention and feature branches
+    ``[N, 3 + 8, h, w]`` (``branch0``, ``branch1``, ``branch2``). They depend on the image alone, so
+    the engine computes the reference's once and shares it between all pairs of the view: only
+    the epipole-dependent weighting, in :class:`FeatureTailGraph`, differs per pair.
+    """
+
+    def __init__(self, model: CDSMVSNet, temperature: float) -> None:
+        super().__init__()
+        self.conv00 = FastDynamicConv(model.feature.conv00.conv, temperature)
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return tuple(m(image) for m in self.conv00.merged)
+
+
+class FeatureTailGraph(nn.Module):
+    """The rest of the feature network from :class:`FeatureStemGraph`'s branches.
+
+    Inputs: ``branch0..2 [B,11,h,w]`` and ``epipole [N,3]`` (half-resolution homogeneous) with
+    ``B = N`` (one image each) or ``B = 1`` (one image shared by N pairs: the reference). Outputs as
+    :class:`FeatureGraph` for the N images. Instance normalisation is :func:`_instance_norm`, for
+    torch's accuracy at large sizes.
     """
 
     def __init__(self, model: CDSMVSNet, temperature: float) -> None:
@@ -172,49 +207,49 @@ class FeatureViewGraph(nn.Module):
         self.out3 = FastDynamicConv(f.out3, t)
 
     def forward(
-        self, ref_image: torch.Tensor, src_images: torch.Tensor, epipole: torch.Tensor
+        self, branch0: torch.Tensor, branch1: torch.Tensor, branch2: torch.Tensor, epipole: torch.Tensor
     ) -> tuple[torch.Tensor, ...]:
-        h, w = ref_image.shape[-2:]
-        p = src_images.shape[0]
+        h, w = branch0.shape[-2:]
         d0 = _direction_products(epipole, h, w, 0)
         d1 = _direction_products(epipole, (h + 1) // 2, (w + 1) // 2, 1)
         d2 = _direction_products(epipole, (h + 3) // 4, (w + 3) // 4, 2)
 
         c = self.conv00
-        cr, orf = c.branches(ref_image, d0[:p])
-        cs, osr = c.branches(src_images, d0[p:])
-        ws = c.weights(torch.cat([torch.cat(cr, dim=1), torch.cat(cs, dim=1)], dim=0))
-        wr = [x[:p] for x in ws]
-        wsr = [x[p:] for x in ws]
-        yr = wr[0] * orf[0]
-        ys = wsr[0] * osr[0]
+        curvs, outs = [], []
+        for y in (branch0, branch1, branch2):
+            a, o = torch.split(y, [3, c.cout], dim=1)
+            curvs.append((a * d0).sum(dim=1, keepdim=True))
+            outs.append(o)
+        ws = c.weights(torch.cat(curvs, dim=1))
+        y = ws[0] * outs[0]
         for k in range(1, c.k):
-            yr = yr + wr[k] * orf[k]
-            ys = ys + wsr[k] * osr[k]
-        x = _block(torch.cat([yr, ys], dim=0))
+            y = y + ws[k] * outs[k]
+        x = _block(y)
 
         (y,) = self.conv01(x, d0)
         c01 = _block(y)
-        x = self.downsample1(c01)
+        x = _conv_block(self.downsample1, c01)
         (y,) = self.conv10(x, d1)
         x = _block(y)
         (y,) = self.conv11(x, d1)
         c11 = _block(y)
-        x = self.downsample2(c11)
+        x = _conv_block(self.downsample2, c11)
         (y,) = self.conv20(x, d2)
         x = _block(y)
         (y,) = self.conv21(x, d2)
         c21 = _block(y)
 
         f1, nc1 = self.out1(c21, d2, True)
-        f1 = torch.tanh(F.instance_norm(f1))
-        x = self.inner1(torch.cat([F.interpolate(c21, scale_factor=2.0, mode="nearest"), c11], dim=1))
+        f1 = torch.tanh(_instance_norm(f1))
+        up = F.interpolate(c21, scale_factor=2.0, mode="nearest")
+        x = _conv_block(self.inner1, torch.cat([up, c11], dim=1))
         f2, nc2 = self.out2(x, d1, True)
-        f2 = torch.tanh(F.instance_norm(f2))
-        x = self.inner2(torch.cat([F.interpolate(f2, scale_factor=2.0, mode="nearest"), c01], dim=1))
+        f2 = torch.tanh(_instance_norm(f2))
+        up = F.interpolate(f2, scale_factor=2.0, mode="nearest")
+        x = _conv_block(self.inner2, torch.cat([up, c01], dim=1))
         f3, nc3 = self.out3(x, d0, True)
-        f3 = torch.tanh(F.instance_norm(f3))
-        return f1, nc1[:p].abs(), f2, nc2[:p].abs(), f3, nc3[:p].abs()
+        f3 = torch.tanh(_instance_norm(f3))
+        return f1, nc1.abs(), f2, nc2.abs(), f3, nc3.abs()
 
 
 class VisGraph(nn.Module):
@@ -362,25 +397,31 @@ def export_all(
         },
     )
     record("feature", "feature.onnx")
-    pairs = 2
-    epi_view = torch.tensor(
-        [[-500.0, 300.0, 1.0], [0.6, 0.8, 0.0], [900.0, -40.0, 1.0], [150.0, 70.0, 1.0]]
-    )
+    stem = FeatureStemGraph(model, temperature)
     _export(
-        FeatureViewGraph(model, temperature),
-        (torch.rand(1, 3, h, w), torch.rand(pairs, 3, h, w), epi_view),
-        out / "feature_view.onnx",
-        ["ref_image", "src_images", "epipole"],
+        stem,
+        (img,),
+        out / "feature_stem.onnx",
+        ["image"],
+        ["branch0", "branch1", "branch2"],
+        {"image": {0: "N", 2: "H", 3: "W"}, **{f"branch{k}": {0: "N", 2: "H", 3: "W"} for k in range(3)}},
+    )
+    record("feature_stem", "feature_stem.onnx")
+    branches = stem(img)
+    _export(
+        FeatureTailGraph(model, temperature),
+        (*branches, epi),
+        out / "feature_tail.onnx",
+        ["branch0", "branch1", "branch2", "epipole"],
         ["feature1", "curvature1", "feature2", "curvature2", "feature3", "curvature3"],
         {
-            "ref_image": {2: "H", 3: "W"},
-            "src_images": {0: "P", 2: "H", 3: "W"},
+            **{f"branch{k}": {0: "B", 2: "H", 3: "W"} for k in range(3)},
             "epipole": {0: "N"},
             **{f"feature{s}": {0: "N", 2: f"H{s}", 3: f"W{s}"} for s in (1, 2, 3)},
-            **{f"curvature{s}": {0: "P", 2: f"H{s}", 3: f"W{s}"} for s in (1, 2, 3)},
+            **{f"curvature{s}": {0: "N", 2: f"H{s}", 3: f"W{s}"} for s in (1, 2, 3)},
         },
     )
-    record("feature_view", "feature_view.onnx")
+    record("feature_tail", "feature_tail.onnx")
     for s in range(3):
         c, d = CHANNELS[s], NDEPTHS[s]
         hs, ws = 16, 24

@@ -20,8 +20,8 @@
 //! edge (which can pass a 1 % test) never moves a fused point off the surfaces.
 //!
 //! The pixel is kept when at least `min_views` sources agree; the point is the mean of `X` and the
-//! agreeing `X_q`, its colour and normal the mean over `p` and the agreeing `q` (normal
-//! renormalised). Tiles of the reference view are processed in parallel and concatenated in raster
+//! agreeing `X_q`, its colour the rounded mean over `p` and the agreeing `q`, its normal that of
+//! `p` (as in Gipuma fusion). Tiles of the reference view are processed in parallel and concatenated in raster
 //! order of the tiles (raster order within a tile), so the output does not depend on the number of
 //! threads.
 
@@ -32,8 +32,8 @@ use rayon::prelude::*;
 use super::geometry::nearest_pixel;
 use super::options::ConsistencyOptions;
 use super::{
-    prepare_views, resolve_others, tiles, Accumulator, FusedCloud, FusionView, PointBatch,
-    PointOrigin, PreparedView, Tile, ViewSummary,
+    prepare_views, resolve_others, tiles, FusedCloud, FusionView, PointBatch, PointOrigin, PreparedView,
+    Sums, Tile, ViewSummary,
 };
 use crate::error::Result;
 
@@ -54,20 +54,16 @@ pub fn fuse_consistency(
     let mut summaries = Vec::with_capacity(views.len());
     for (r, refv) in prepared.iter().enumerate() {
         let sources: Vec<&PreparedView<'_>> = others[r].iter().map(|&j| &prepared[j]).collect();
-        let rows: Vec<PointBatch> = tiles(refv.width, refv.height)
+        let parts: Vec<PointBatch> = tiles(refv.width, refv.height)
             .into_par_iter()
             .map(|tile| consistency_tile(r, refv, &sources, tile, reproj, rel, opts.min_views))
             .collect();
-        let mut summary = ViewSummary {
-            name: views[r].name.clone(),
-            valid_pixels: 0,
-            skipped_used: 0,
-            kept: 0,
-        };
-        for row in rows {
-            summary.valid_pixels += row.valid;
-            summary.kept += row.points.len();
-            cloud.append(row);
+        let mut summary =
+            ViewSummary { name: views[r].name.clone(), valid_pixels: 0, skipped_used: 0, kept: 0 };
+        for part in parts {
+            summary.valid_pixels += part.valid;
+            summary.kept += part.points.len();
+            cloud.append(part);
         }
         tracing::debug!(view = r, name = %summary.name, valid = summary.valid_pixels, kept = summary.kept, "consistency: view fused");
         summaries.push(summary);
@@ -104,7 +100,8 @@ fn consistency_tile(
         let d = d as f64;
         let xf = x as f64;
         let p = refv.geom.back_project(xf, yf, d);
-        let mut acc = Accumulator::new(refv, idx, p);
+        let mut acc = Sums::default();
+        acc.add(&p, color(refv, idx));
         let mut count = 0usize;
         for s in sources {
             let (u, v, d_proj) = s.geom.project(&p);
@@ -132,27 +129,29 @@ fn consistency_tile(
             };
             let q = qy * s.width + qx;
             let pq = s.geom.back_project(qx as f64, qy as f64, s.depth[q] as f64);
-            let (_, _, dq) = refv.geom.project(&pq);
+            let dq = refv.geom.depth_of(&pq);
             let close = (dq - d).abs() / d < rel;
             if !close {
                 continue;
             }
-            acc.add(s, q, pq);
+            acc.add(&pq, color(s, q));
             count += 1;
         }
         if count >= min_views {
             out.push_mean(
                 &acc,
-                PointOrigin {
-                    view: r as u32,
-                    x: x as u32,
-                    y: y as u32,
-                    num_consistent: count as u32,
-                },
+                refv.normal(idx),
+                PointOrigin { view: r as u32, x: x as u32, y: y as u32, num_consistent: count as u32 },
             );
         }
     }
     out
+}
+
+#[inline(always)]
+fn color(v: &PreparedView<'_>, idx: usize) -> [u32; 3] {
+    let c = v.color(idx);
+    [c[0] as u32, c[1] as u32, c[2] as u32]
 }
 
 /// Depth of `view` at the image point `(u, v)` (bilinear, or nearest at holes and borders).

@@ -26,12 +26,7 @@ pub(crate) struct ViewGeometry {
 impl ViewGeometry {
     /// `None` when K is singular or an entry of K or the extrinsic is not finite.
     pub fn new(camera: &Camera) -> Option<Self> {
-        if camera
-            .k
-            .iter()
-            .chain(camera.extrinsic.iter())
-            .any(|v| !v.is_finite())
-        {
+        if camera.k.iter().chain(camera.extrinsic.iter()).any(|v| !v.is_finite()) {
             return None;
         }
         let kinv = camera.k.try_inverse()?;
@@ -54,16 +49,8 @@ impl ViewGeometry {
             proj[i][3] = kt[i];
         }
         let zrow = [r[(2, 0)], r[(2, 1)], r[(2, 2)], t[2]];
-        let standard_k =
-            camera.k[(2, 0)] == 0.0 && camera.k[(2, 1)] == 0.0 && camera.k[(2, 2)] == 1.0;
-        Some(Self {
-            ray,
-            center: [c.x, c.y, c.z],
-            proj,
-            zrow,
-            standard_k,
-            fx: camera.k[(0, 0)],
-        })
+        let standard_k = camera.k[(2, 0)] == 0.0 && camera.k[(2, 1)] == 0.0 && camera.k[(2, 2)] == 1.0;
+        Some(Self { ray, center: [c.x, c.y, c.z], proj, zrow, standard_k, fx: camera.k[(0, 0)] })
     }
 
     /// World point seen at pixel `(x, y)` with depth `d`.
@@ -85,14 +72,16 @@ impl ViewGeometry {
         let hx = m[0][0] * p[0] + m[0][1] * p[1] + m[0][2] * p[2] + m[0][3];
         let hy = m[1][0] * p[0] + m[1][1] * p[1] + m[1][2] * p[2] + m[1][3];
         let hw = m[2][0] * p[0] + m[2][1] * p[1] + m[2][2] * p[2] + m[2][3];
-        let depth = if self.standard_k {
-            hw
-        } else {
-            let z = &self.zrow;
-            z[0] * p[0] + z[1] * p[1] + z[2] * p[2] + z[3]
-        };
+        let depth = if self.standard_k { hw } else { self.depth_of(p) };
         let inv = 1.0 / hw;
         (hx * inv, hy * inv, depth)
+    }
+
+    /// Depth (z in the camera frame) of a world point.
+    #[inline(always)]
+    pub fn depth_of(&self, p: &[f64; 3]) -> f64 {
+        let z = &self.zrow;
+        z[0] * p[0] + z[1] * p[1] + z[2] * p[2] + z[3]
     }
 
     /// Distance between the two camera centres.
@@ -129,8 +118,7 @@ mod tests {
         let r = nalgebra::Rotation3::from_euler_angles(0.1, -0.2, 0.3).into_inner();
         let mut e = Matrix4::identity();
         e.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-        e.fixed_view_mut::<3, 1>(0, 3)
-            .copy_from(&Vector3::new(0.3, -0.1, 2.0));
+        e.fixed_view_mut::<3, 1>(0, 3).copy_from(&Vector3::new(0.3, -0.1, 2.0));
         Camera::new(k, e)
     }
 
@@ -147,6 +135,7 @@ mod tests {
         let (u2, v2, d2) = cam.project(&q);
         assert!((u - u2).abs() < 1e-9 && (v - v2).abs() < 1e-9 && (d - d2).abs() < 1e-12);
         assert!((u - 100.0).abs() < 1e-9 && (v - 50.0).abs() < 1e-9 && (d - 3.5).abs() < 1e-12);
+        assert!((g.depth_of(&p) - 3.5).abs() < 1e-12);
     }
 
     #[test]

@@ -21,20 +21,26 @@
 //! # Parallelism and determinism
 //!
 //! Within the pass of reference view `r`, the only marks read are those of view `r` (step "not
-//! marked used"), and the only marks written are those of views `j != r`. Marks are only ever set,
-//! never cleared. So during `r`'s pass the marks of `r` are exactly those left by the passes of
-//! views `0..r` (the immutable snapshot of `r`'s marks at the start of the pass), every pixel's
-//! result is a pure function of that snapshot and the depth maps, and the marks written form a set
-//! union whose value does not depend on the order of the writes. Pixels of `r` are therefore
-//! processed in parallel, writing marks of other views with relaxed atomic stores while they run,
-//! and the per-tile point lists are concatenated in a fixed order. The cloud (point order included) and
-//! the marks after each pass equal those of a sequential pixel-by-pixel run, for any number of
-//! threads. The pass of `r + 1` starts after every write of the pass of `r` has finished (rayon's
-//! join gives the needed happens-before).
+//! marked used"), and the only marks written are those of views `j != r`; marks are only ever set,
+//! never cleared. So during `r`'s pass the marks of `r` never change: they are the snapshot left by
+//! the passes of views `0..r`. Every pixel's result (kept or not, position, colour, normal, count,
+//! the pixels it marks) is therefore a pure function of that snapshot and the depth maps, and the
+//! marks written during the pass form a set union whose value does not depend on the order of the
+//! writes. This is exactly the "compute against an immutable snapshot of the used masks, then
+//! apply the marks" scheme, with the marks applied while the pass runs instead of afterwards, which
+//! gives the same result because nothing reads them before the pass ends.
 //!
-//! The work items are tiles of [`super::TILE_W`] x [`super::TILE_H`] pixels (compact footprints in the
-//! other views keep their depth maps in cache); points are emitted tile by tile in raster order of
-//! the tiles, and in raster order within a tile. The disparity test is evaluated as
+//! Consequently the pixels of `r` are processed in parallel (rayon, tiles of [`super::TILE_W`] x
+//! [`super::TILE_H`] pixels), marks of other views are set with relaxed atomic stores, and the
+//! per-tile point lists are concatenated in a fixed order: tiles in raster order, pixels in raster
+//! order within a tile. The points (values and order) and the marks after every pass are the same
+//! for any number of threads, and equal, point for point, those of a sequential run that visits the
+//! pixels in that order (a plain raster-order run gives the same points, in a different order).
+//! The pass of `r + 1` starts after every write of the pass of `r` has finished (the end of rayon's
+//! parallel collect gives the needed happens-before).
+//!
+//! Tiles keep the footprint of the work in each other view compact (cache-friendly); within a tile
+//! the other views are the outer loop. The disparity test is evaluated as
 //! `f*b*|d_j - d_proj| < disp_thresh * d_proj * d_j` (the same inequality without divisions).
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -45,8 +51,8 @@ use rayon::prelude::*;
 use super::geometry::nearest_pixel;
 use super::options::GipumaOptions;
 use super::{
-    prepare_views, resolve_others, tiles, FusedCloud, FusionView, PointBatch, PointOrigin,
-    PreparedView, Tile, ViewSummary, TILE,
+    prepare_views, resolve_others, tiles, FusedCloud, FusionView, PointBatch, PointOrigin, PreparedView,
+    Sums, Tile, ViewSummary, TILE,
 };
 use crate::error::Result;
 
@@ -64,18 +70,14 @@ struct Link<'a> {
 /// cache line of the other view instead of two.
 fn pack_texels(v: &PreparedView<'_>) -> Vec<u64> {
     let mut out = vec![0u64; v.width * v.height];
-    out.par_chunks_mut(v.width)
-        .enumerate()
-        .for_each(|(y, row)| {
-            for (x, t) in row.iter_mut().enumerate() {
-                let i = y * v.width + x;
-                let c = v.color(i);
-                *t = v.depth[i].to_bits() as u64
-                    | (c[0] as u64) << 32
-                    | (c[1] as u64) << 40
-                    | (c[2] as u64) << 48;
-            }
-        });
+    out.par_chunks_mut(v.width).enumerate().for_each(|(y, row)| {
+        for (x, t) in row.iter_mut().enumerate() {
+            let i = y * v.width + x;
+            let c = v.color(i);
+            *t =
+                v.depth[i].to_bits() as u64 | (c[0] as u64) << 32 | (c[1] as u64) << 40 | (c[2] as u64) << 48;
+        }
+    });
     out
 }
 
@@ -86,11 +88,7 @@ fn texel_depth(t: u64) -> f32 {
 
 #[inline(always)]
 fn texel_color(t: u64) -> [u32; 3] {
-    [
-        (t >> 32) as u32 & 0xff,
-        (t >> 40) as u32 & 0xff,
-        (t >> 48) as u32 & 0xff,
-    ]
+    [(t >> 32) as u32 & 0xff, (t >> 40) as u32 & 0xff, (t >> 48) as u32 & 0xff]
 }
 
 /// Gipuma-style fusion of `views` (see the module documentation for the exact rules).
@@ -104,11 +102,7 @@ pub fn fuse_gipuma(
 ) -> Result<FusedCloud> {
     opts.validate()?;
     let start = Instant::now();
-    let prepared = prepare_views(
-        views,
-        &opts.prob_thresholds,
-        opts.normal_thresh_deg.is_some(),
-    )?;
+    let prepared = prepare_views(views, &opts.prob_thresholds, opts.normal_thresh_deg.is_some())?;
     let others = resolve_others(views.len(), pairs)?;
     let max_others = others.iter().map(Vec::len).max().unwrap_or(0);
     if opts.num_consistent > max_others {
@@ -120,20 +114,13 @@ pub fn fuse_gipuma(
     }
     let params = Params {
         disp_thresh: opts.disp_thresh as f64,
-        cos_normal: opts
-            .normal_thresh_deg
-            .map(|deg| (deg as f64).to_radians().cos()),
+        cos_normal: opts.normal_thresh_deg.map(|deg| (deg as f64).to_radians().cos()),
         num_consistent: opts.num_consistent,
     };
     let texels: Vec<Vec<u64>> = prepared.iter().map(pack_texels).collect();
     let used: Vec<Vec<AtomicBool>> = prepared
         .iter()
-        .map(|p| {
-            (0..p.width * p.height)
-                .into_par_iter()
-                .map(|_| AtomicBool::new(false))
-                .collect()
-        })
+        .map(|p| (0..p.width * p.height).into_par_iter().map(|_| AtomicBool::new(false)).collect())
         .collect();
 
     let mut cloud = FusedCloud::empty("gipuma");
@@ -154,17 +141,11 @@ pub fn fuse_gipuma(
             .into_par_iter()
             .map_init(
                 || Scratch::new(links.len()),
-                |scratch, tile| {
-                    fuse_tile(r, refv, &texels[r], used_r, &links, tile, &params, scratch)
-                },
+                |scratch, tile| fuse_tile(r, refv, &texels[r], used_r, &links, tile, &params, scratch),
             )
             .collect();
-        let mut summary = ViewSummary {
-            name: views[r].name.clone(),
-            valid_pixels: 0,
-            skipped_used: 0,
-            kept: 0,
-        };
+        let mut summary =
+            ViewSummary { name: views[r].name.clone(), valid_pixels: 0, skipped_used: 0, kept: 0 };
         for part in parts {
             summary.valid_pixels += part.valid;
             summary.skipped_used += part.skipped_used;
@@ -183,11 +164,7 @@ pub fn fuse_gipuma(
         summaries.push(summary);
     }
     cloud.finish(summaries, start.elapsed());
-    tracing::info!(
-        points = cloud.len(),
-        seconds = cloud.summary.elapsed.as_secs_f64(),
-        "gipuma fusion done"
-    );
+    tracing::info!(points = cloud.len(), seconds = cloud.summary.elapsed.as_secs_f64(), "gipuma fusion done");
     Ok(cloud)
 }
 
@@ -195,25 +172,6 @@ struct Params {
     disp_thresh: f64,
     cos_normal: Option<f64>,
     num_consistent: usize,
-}
-
-/// Running sums of one candidate point: position, colour, pixels (the reference included).
-#[derive(Debug, Clone, Copy, Default)]
-struct Sums {
-    pos: [f64; 3],
-    color: [u32; 3],
-    pixels: u32,
-}
-
-impl Sums {
-    #[inline(always)]
-    fn add(&mut self, p: &[f64; 3], c: [u32; 3]) {
-        for k in 0..3 {
-            self.pos[k] += p[k];
-            self.color[k] += c[k];
-        }
-        self.pixels += 1;
-    }
 }
 
 /// A projection of a candidate into the other view whose nearest pixel is inside it.
@@ -307,21 +265,15 @@ fn fuse_tile(
                 continue;
             }
             if let Some((qx, qy)) = nearest_pixel(u, v, o.width, o.height) {
-                s.hits.push(Hit {
-                    k,
-                    qx: qx as u32,
-                    qy: qy as u32,
-                    d_proj,
-                });
+                s.hits.push(Hit { k, qx: qx as u32, qy: qy as u32, d_proj });
             }
         }
         s.gathered.clear();
-        s.gathered.extend(s.hits.iter().map(|h| {
-            link.texels
-                .get(h.qy as usize * o.width + h.qx as usize)
-                .copied()
-                .unwrap_or(0)
-        }));
+        s.gathered.extend(
+            s.hits
+                .iter()
+                .map(|h| link.texels.get(h.qy as usize * o.width + h.qx as usize).copied().unwrap_or(0)),
+        );
         let agree = &mut s.agree[li];
         agree.clear();
         for (h, &t) in s.hits.iter().zip(&s.gathered) {
@@ -355,23 +307,9 @@ fn fuse_tile(
             continue;
         }
         let (x, y) = (tile.x0 + k % tw, tile.y0 + k / tw);
-        let n = sums.pixels as f64;
-        out.points.push([
-            (sums.pos[0] / n) as f32,
-            (sums.pos[1] / n) as f32,
-            (sums.pos[2] / n) as f32,
-        ]);
-        out.normals.push(refv.normal(idx_of(k)));
-        let half = sums.pixels / 2;
-        let c = |v: u32| ((v + half) / sums.pixels).min(255) as u8;
-        out.colors
-            .push([c(sums.color[0]), c(sums.color[1]), c(sums.color[2])]);
-        out.origins.push(PointOrigin {
-            view: r as u32,
-            x: x as u32,
-            y: y as u32,
-            num_consistent: sums.pixels - 1,
-        });
+        let origin =
+            PointOrigin { view: r as u32, x: x as u32, y: y as u32, num_consistent: sums.pixels - 1 };
+        out.push_mean(sums, refv.normal(idx_of(k)), origin);
     }
     for (li, link) in links.iter().enumerate() {
         for &(k, q) in &s.agree[li] {
@@ -388,9 +326,7 @@ fn fuse_tile(
 #[inline(always)]
 fn normals_agree(a: &[f32; 3], b: &[f32; 3], cos_t: f64) -> bool {
     let dot = a[0] as f64 * b[0] as f64 + a[1] as f64 * b[1] as f64 + a[2] as f64 * b[2] as f64;
-    let na =
-        (a[0] as f64 * a[0] as f64 + a[1] as f64 * a[1] as f64 + a[2] as f64 * a[2] as f64).sqrt();
-    let nb =
-        (b[0] as f64 * b[0] as f64 + b[1] as f64 * b[1] as f64 + b[2] as f64 * b[2] as f64).sqrt();
+    let na = (a[0] as f64 * a[0] as f64 + a[1] as f64 * a[1] as f64 + a[2] as f64 * a[2] as f64).sqrt();
+    let nb = (b[0] as f64 * b[0] as f64 + b[1] as f64 * b[1] as f64 + b[2] as f64 * b[2] as f64).sqrt();
     na > 0.0 && nb > 0.0 && dot > cos_t * na * nb
 }

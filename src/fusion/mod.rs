@@ -151,12 +151,7 @@ impl FusedCloud {
             colors: Vec::new(),
             origins: Vec::new(),
             per_view_kept: Vec::new(),
-            summary: FusionSummary {
-                method,
-                num_points: 0,
-                views: Vec::new(),
-                elapsed: Duration::ZERO,
-            },
+            summary: FusionSummary { method, num_points: 0, views: Vec::new(), elapsed: Duration::ZERO },
         }
     }
 
@@ -196,12 +191,7 @@ pub(crate) fn tiles(width: usize, height: usize) -> Vec<Tile> {
     let mut out = Vec::with_capacity(width.div_ceil(tw) * height.div_ceil(th));
     for y0 in (0..height).step_by(th) {
         for x0 in (0..width).step_by(tw) {
-            out.push(Tile {
-                x0,
-                y0,
-                x1: (x0 + tw).min(width),
-                y1: (y0 + th).min(height),
-            });
+            out.push(Tile { x0, y0, x1: (x0 + tw).min(width), y1: (y0 + th).min(height) });
         }
     }
     out
@@ -219,70 +209,34 @@ pub(crate) struct PointBatch {
 }
 
 impl PointBatch {
-    /// Push the average of `count + 1` accumulated pixels.
+    /// Push the mean of the accumulated pixels, with the given normal.
     #[inline]
-    pub fn push_mean(&mut self, acc: &Accumulator, origin: PointOrigin) {
-        let n = acc.pixels as f64;
-        self.points.push([
-            (acc.pos[0] / n) as f32,
-            (acc.pos[1] / n) as f32,
-            (acc.pos[2] / n) as f32,
-        ]);
-        let len = (acc.normal[0] * acc.normal[0]
-            + acc.normal[1] * acc.normal[1]
-            + acc.normal[2] * acc.normal[2])
-            .sqrt();
-        if len > 0.0 && len.is_finite() {
-            self.normals.push([
-                (acc.normal[0] / len) as f32,
-                (acc.normal[1] / len) as f32,
-                (acc.normal[2] / len) as f32,
-            ]);
-        } else {
-            self.normals.push([0.0; 3]);
-        }
-        let half = acc.pixels / 2;
-        let c = |s: u32| ((s + half) / acc.pixels).min(255) as u8;
-        self.colors
-            .push([c(acc.color[0]), c(acc.color[1]), c(acc.color[2])]);
+    pub fn push_mean(&mut self, sums: &Sums, normal: [f32; 3], origin: PointOrigin) {
+        let n = sums.pixels as f64;
+        self.points.push([(sums.pos[0] / n) as f32, (sums.pos[1] / n) as f32, (sums.pos[2] / n) as f32]);
+        self.normals.push(normal);
+        let half = sums.pixels / 2;
+        let c = |v: u32| ((v + half) / sums.pixels).min(255) as u8;
+        self.colors.push([c(sums.color[0]), c(sums.color[1]), c(sums.color[2])]);
         self.origins.push(origin);
     }
 }
 
-/// Running sums of the pixels that make one fused point.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct Accumulator {
+/// Running sums of the pixels that make one fused point: position, colour, pixel count (the
+/// reference pixel included).
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Sums {
     pub pos: [f64; 3],
-    pub normal: [f64; 3],
     pub color: [u32; 3],
     pub pixels: u32,
 }
 
-impl Accumulator {
-    pub fn zero() -> Self {
-        Self {
-            pos: [0.0; 3],
-            normal: [0.0; 3],
-            color: [0; 3],
-            pixels: 0,
-        }
-    }
-
+impl Sums {
     #[inline(always)]
-    pub fn new(view: &PreparedView<'_>, idx: usize, pos: [f64; 3]) -> Self {
-        let mut a = Self::zero();
-        a.add(view, idx, pos);
-        a
-    }
-
-    #[inline(always)]
-    pub fn add(&mut self, view: &PreparedView<'_>, idx: usize, pos: [f64; 3]) {
-        let n = view.normal(idx);
-        let c = view.color(idx);
+    pub fn add(&mut self, p: &[f64; 3], c: [u32; 3]) {
         for k in 0..3 {
-            self.pos[k] += pos[k];
-            self.normal[k] += n[k] as f64;
-            self.color[k] += c[k] as u32;
+            self.pos[k] += p[k];
+            self.color[k] += c[k];
         }
         self.pixels += 1;
     }
@@ -379,10 +333,7 @@ fn prepare_view<'a>(
         return Err(view_err(
             i,
             v,
-            format!(
-                "colours have shape {:?}, expected [{h}, {w}, 3]",
-                v.colors.shape()
-            ),
+            format!("colours have shape {:?}, expected [{h}, {w}, 3]", v.colors.shape()),
         ));
     }
     if let Some(n) = &v.normals {
@@ -399,11 +350,7 @@ fn prepare_view<'a>(
             return Err(view_err(
                 i,
                 v,
-                format!(
-                    "confidence map of stage {} has shape {:?}, expected [{h}, {w}]",
-                    s + 1,
-                    c.shape()
-                ),
+                format!("confidence map of stage {} has shape {:?}, expected [{h}, {w}]", s + 1, c.shape()),
             ));
         }
     }
@@ -421,23 +368,14 @@ fn prepare_view<'a>(
     }
     let geom = ViewGeometry::new(&v.camera)
         .filter(|g| g.fx.is_finite() && g.fx > 0.0)
-        .ok_or_else(|| {
-            view_err(
-                i,
-                v,
-                "camera intrinsics are singular or not finite (need K[0][0] > 0)",
-            )
-        })?;
+        .ok_or_else(|| view_err(i, v, "camera intrinsics are singular or not finite (need K[0][0] > 0)"))?;
 
     let raw = contiguous(&v.depth);
     let is_valid = |d: f32| d > 0.0 && d.is_finite();
     let needs_copy = filter || raw.par_iter().any(|&d| !is_valid(d) && d != 0.0);
     let depth: Cow<'_, [f32]> = if needs_copy {
-        let confs: Vec<Cow<'_, [f32]>> = if filter {
-            v.confidence.iter().map(contiguous).collect()
-        } else {
-            Vec::new()
-        };
+        let confs: Vec<Cow<'_, [f32]>> =
+            if filter { v.confidence.iter().map(contiguous).collect() } else { Vec::new() };
         let mut d: Vec<f32> = raw.into_owned();
         d.par_iter_mut().enumerate().for_each(|(idx, value)| {
             let mut keep = is_valid(*value);
@@ -462,29 +400,20 @@ fn prepare_view<'a>(
     };
     let normals = match &v.normals {
         Some(n) => Some(contiguous(n)),
-        None if precompute_normals => Some(Cow::Owned(crate::normals::normals_from_slice(
-            &geom, &depth, w, h,
-        ))),
+        None if precompute_normals => {
+            Some(Cow::Owned(crate::normals::normals_from_slice(&geom, &depth, w, h)))
+        }
         None => None,
     };
     let colors = contiguous(&v.colors);
-    Ok(PreparedView {
-        geom,
-        width: w,
-        height: h,
-        depth,
-        normals,
-        colors,
-    })
+    Ok(PreparedView { geom, width: w, height: h, depth, normals, colors })
 }
 
 /// The other views checked for each reference view: all other views in index order, or
 /// `pairs[r]` (validated: one list per view, indices in range, no self, no duplicates).
 pub(crate) fn resolve_others(n: usize, pairs: Option<&[Vec<usize>]>) -> Result<Vec<Vec<usize>>> {
     match pairs {
-        None => Ok((0..n)
-            .map(|r| (0..n).filter(|&j| j != r).collect())
-            .collect()),
+        None => Ok((0..n).map(|r| (0..n).filter(|&j| j != r).collect()).collect()),
         Some(p) => {
             if p.len() != n {
                 return Err(Error::Fusion(format!(
@@ -502,14 +431,10 @@ pub(crate) fn resolve_others(n: usize, pairs: Option<&[Vec<usize>]>) -> Result<V
                         )));
                     }
                     if j == r {
-                        return Err(Error::Fusion(format!(
-                            "view {r}: lists itself as a source view"
-                        )));
+                        return Err(Error::Fusion(format!("view {r}: lists itself as a source view")));
                     }
                     if seen[j] {
-                        return Err(Error::Fusion(format!(
-                            "view {r}: source view {j} listed twice"
-                        )));
+                        return Err(Error::Fusion(format!("view {r}: source view {j} listed twice")));
                     }
                     seen[j] = true;
                 }
@@ -521,11 +446,7 @@ pub(crate) fn resolve_others(n: usize, pairs: Option<&[Vec<usize>]>) -> Result<V
 }
 
 /// Run the given method (see [`fuse_gipuma`] and [`fuse_consistency`]).
-pub fn fuse(
-    views: &[FusionView],
-    pairs: Option<&[Vec<usize>]>,
-    method: &FusionMethod,
-) -> Result<FusedCloud> {
+pub fn fuse(views: &[FusionView], pairs: Option<&[Vec<usize>]>, method: &FusionMethod) -> Result<FusedCloud> {
     match method {
         FusionMethod::Gipuma(o) => fuse_gipuma(views, pairs, o),
         FusionMethod::Consistency(o) => fuse_consistency(views, pairs, o),
@@ -538,17 +459,11 @@ mod tests {
 
     #[test]
     fn others_default_and_pairs() {
-        assert_eq!(
-            resolve_others(3, None).unwrap(),
-            vec![vec![1, 2], vec![0, 2], vec![0, 1]]
-        );
+        assert_eq!(resolve_others(3, None).unwrap(), vec![vec![1, 2], vec![0, 2], vec![0, 1]]);
         let p = vec![vec![2], vec![0], vec![1, 0]];
         assert_eq!(resolve_others(3, Some(&p)).unwrap(), p);
         assert!(resolve_others(3, Some(&p[..2])).is_err());
-        assert!(resolve_others(2, Some(&[vec![0], vec![0]]))
-            .unwrap_err()
-            .to_string()
-            .contains("itself"));
+        assert!(resolve_others(2, Some(&[vec![0], vec![0]])).unwrap_err().to_string().contains("itself"));
         assert!(resolve_others(2, Some(&[vec![5], vec![0]])).is_err());
         assert!(resolve_others(3, Some(&[vec![1, 1], vec![0], vec![0]]))
             .unwrap_err()

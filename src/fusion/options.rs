@@ -32,40 +32,22 @@ impl Default for GipumaOptions {
 impl GipumaOptions {
     /// Published DTU setting (spec section 6): `0,0,0 / 0.1 / 2 / off`.
     pub fn dtu() -> Self {
-        Self {
-            prob_thresholds: vec![0.0; 3],
-            disp_thresh: 0.1,
-            num_consistent: 2,
-            normal_thresh_deg: None,
-        }
+        Self { prob_thresholds: vec![0.0; 3], disp_thresh: 0.1, num_consistent: 2, normal_thresh_deg: None }
     }
 
     /// A Tanks and Temples setting from the range of spec section 6 (0.8 per stage, 0.25, 4).
     pub fn tanks_and_temples() -> Self {
-        Self {
-            prob_thresholds: vec![0.8; 3],
-            disp_thresh: 0.25,
-            num_consistent: 4,
-            normal_thresh_deg: None,
-        }
+        Self { prob_thresholds: vec![0.8; 3], disp_thresh: 0.25, num_consistent: 4, normal_thresh_deg: None }
     }
 
     pub fn validate(&self) -> Result<()> {
         validate_prob_thresholds(&self.prob_thresholds)?;
         if !(self.disp_thresh.is_finite() && self.disp_thresh > 0.0) {
-            return Err(invalid(
-                "--disp-thresh",
-                self.disp_thresh,
-                "must be a finite number of pixels > 0",
-            ));
+            return Err(invalid("--disp-thresh", self.disp_thresh, "must be a finite number of pixels > 0"));
         }
         if let Some(deg) = self.normal_thresh_deg {
             if !(deg.is_finite() && deg > 0.0 && deg <= 180.0) {
-                return Err(invalid(
-                    "--normal-thresh",
-                    deg,
-                    "must be an angle in degrees in (0, 180]",
-                ));
+                return Err(invalid("--normal-thresh", deg, "must be an angle in degrees in (0, 180]"));
             }
         }
         Ok(())
@@ -89,12 +71,7 @@ pub struct ConsistencyOptions {
 
 impl Default for ConsistencyOptions {
     fn default() -> Self {
-        Self {
-            prob_thresholds: vec![0.0; 3],
-            min_views: 3,
-            reproj_px: 1.0,
-            rel_depth: 0.01,
-        }
+        Self { prob_thresholds: vec![0.0; 3], min_views: 3, reproj_px: 1.0, rel_depth: 0.01 }
     }
 }
 
@@ -102,18 +79,10 @@ impl ConsistencyOptions {
     pub fn validate(&self) -> Result<()> {
         validate_prob_thresholds(&self.prob_thresholds)?;
         if !(self.reproj_px.is_finite() && self.reproj_px > 0.0) {
-            return Err(invalid(
-                "--reproj-px",
-                self.reproj_px,
-                "must be a finite number of pixels > 0",
-            ));
+            return Err(invalid("--reproj-px", self.reproj_px, "must be a finite number of pixels > 0"));
         }
         if !(self.rel_depth.is_finite() && self.rel_depth > 0.0) {
-            return Err(invalid(
-                "--rel-depth",
-                self.rel_depth,
-                "must be a finite relative difference > 0",
-            ));
+            return Err(invalid("--rel-depth", self.rel_depth, "must be a finite relative difference > 0"));
         }
         Ok(())
     }
@@ -169,9 +138,7 @@ pub fn parse_prob_thresholds(text: &str) -> Result<Vec<f32>> {
         let v: f32 = field.parse().map_err(|_| Error::InvalidOption {
             name: "--prob-thresholds",
             value: text.to_string(),
-            msg: format!(
-                "`{field}` is not a number; expected comma-separated values such as 0.8,0.8,0.8"
-            ),
+            msg: format!("`{field}` is not a number; expected comma-separated values such as 0.8,0.8,0.8"),
         })?;
         out.push(v);
     }
@@ -185,10 +152,7 @@ fn validate_prob_thresholds(values: &[f32]) -> Result<()> {
             return Err(Error::InvalidOption {
                 name: "--prob-thresholds",
                 value: join(values),
-                msg: format!(
-                    "stage {} threshold {v} must be a probability in [0, 1]",
-                    stage + 1
-                ),
+                msg: format!("stage {} threshold {v} must be a probability in [0, 1]", stage + 1),
             });
         }
     }
@@ -196,19 +160,11 @@ fn validate_prob_thresholds(values: &[f32]) -> Result<()> {
 }
 
 fn join(values: &[f32]) -> String {
-    values
-        .iter()
-        .map(|v| v.to_string())
-        .collect::<Vec<_>>()
-        .join(",")
+    values.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",")
 }
 
 fn invalid(name: &'static str, value: f32, msg: &str) -> Error {
-    Error::InvalidOption {
-        name,
-        value: value.to_string(),
-        msg: msg.to_string(),
-    }
+    Error::InvalidOption { name, value: value.to_string(), msg: msg.to_string() }
 }
 
 #[cfg(test)]
@@ -229,62 +185,27 @@ mod tests {
 
     #[test]
     fn errors_name_option_and_value() {
-        let o = GipumaOptions {
-            disp_thresh: -0.5,
-            ..Default::default()
-        };
+        let o = GipumaOptions { disp_thresh: -0.5, ..Default::default() };
         let msg = o.validate().unwrap_err().to_string();
-        assert!(
-            msg.contains("--disp-thresh") && msg.contains("-0.5"),
-            "{msg}"
-        );
+        assert!(msg.contains("--disp-thresh") && msg.contains("-0.5"), "{msg}");
 
-        let o = GipumaOptions {
-            normal_thresh_deg: Some(200.0),
-            ..Default::default()
-        };
+        let o = GipumaOptions { normal_thresh_deg: Some(200.0), ..Default::default() };
         let msg = o.validate().unwrap_err().to_string();
-        assert!(
-            msg.contains("--normal-thresh") && msg.contains("200"),
-            "{msg}"
-        );
+        assert!(msg.contains("--normal-thresh") && msg.contains("200"), "{msg}");
 
-        let o = GipumaOptions {
-            prob_thresholds: vec![0.5, 1.5],
-            ..Default::default()
-        };
+        let o = GipumaOptions { prob_thresholds: vec![0.5, 1.5], ..Default::default() };
         let msg = o.validate().unwrap_err().to_string();
-        assert!(
-            msg.contains("--prob-thresholds") && msg.contains("1.5"),
-            "{msg}"
-        );
+        assert!(msg.contains("--prob-thresholds") && msg.contains("1.5"), "{msg}");
 
-        let o = ConsistencyOptions {
-            reproj_px: f32::NAN,
-            ..Default::default()
-        };
-        assert!(o
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("--reproj-px"));
-        let o = ConsistencyOptions {
-            rel_depth: 0.0,
-            ..Default::default()
-        };
-        assert!(o
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("--rel-depth"));
+        let o = ConsistencyOptions { reproj_px: f32::NAN, ..Default::default() };
+        assert!(o.validate().unwrap_err().to_string().contains("--reproj-px"));
+        let o = ConsistencyOptions { rel_depth: 0.0, ..Default::default() };
+        assert!(o.validate().unwrap_err().to_string().contains("--rel-depth"));
     }
 
     #[test]
     fn parse_thresholds() {
-        assert_eq!(
-            parse_prob_thresholds("0.8, 0.7,0.6").unwrap(),
-            vec![0.8, 0.7, 0.6]
-        );
+        assert_eq!(parse_prob_thresholds("0.8, 0.7,0.6").unwrap(), vec![0.8, 0.7, 0.6]);
         assert_eq!(parse_prob_thresholds("0.5").unwrap(), vec![0.5]);
         assert!(parse_prob_thresholds("").unwrap().is_empty());
         let msg = parse_prob_thresholds("0.8,x").unwrap_err().to_string();
@@ -295,10 +216,7 @@ mod tests {
     #[test]
     fn method_names() {
         assert_eq!(FusionMethod::from_name("Gipuma").unwrap().name(), "gipuma");
-        assert_eq!(
-            FusionMethod::from_name("consistency").unwrap().name(),
-            "consistency"
-        );
+        assert_eq!(FusionMethod::from_name("consistency").unwrap().name(), "consistency");
         assert!(FusionMethod::from_name("colmap").is_err());
     }
 }

@@ -33,11 +33,7 @@ impl Surface {
     }
 
     /// Nearest hit `t > 0` of the ray `origin + t * dir`, with the unit surface normal there.
-    pub fn intersect(
-        &self,
-        origin: &Vector3<f64>,
-        dir: &Vector3<f64>,
-    ) -> Option<(f64, Vector3<f64>)> {
+    pub fn intersect(&self, origin: &Vector3<f64>, dir: &Vector3<f64>) -> Option<(f64, Vector3<f64>)> {
         match *self {
             Surface::Plane { point, normal } => {
                 let n = normal.normalize();
@@ -76,10 +72,7 @@ impl Surface {
 
 /// Distance of `p` to the nearest of `surfaces`.
 pub fn distance_to_surfaces(surfaces: &[Surface], p: &Vector3<f64>) -> f64 {
-    surfaces
-        .iter()
-        .map(|s| s.distance(p))
-        .fold(f64::INFINITY, f64::min)
+    surfaces.iter().map(|s| s.distance(p)).fold(f64::INFINITY, f64::min)
 }
 
 /// `[[f, 0, cx], [0, f, cy], [0, 0, 1]]`.
@@ -88,12 +81,7 @@ pub fn intrinsics(f: f64, cx: f64, cy: f64) -> Matrix3<f64> {
 }
 
 /// A camera at `eye` looking at `target`; image y points along `-up` as far as possible.
-pub fn look_at(
-    k: Matrix3<f64>,
-    eye: Vector3<f64>,
-    target: Vector3<f64>,
-    up: Vector3<f64>,
-) -> Camera {
+pub fn look_at(k: Matrix3<f64>, eye: Vector3<f64>, target: Vector3<f64>, up: Vector3<f64>) -> Camera {
     let z = (target - eye).normalize();
     let x = z.cross(&up).normalize();
     let y = z.cross(&x);
@@ -108,16 +96,11 @@ pub fn look_at(
 /// A colour that varies smoothly over world space.
 pub fn texture_color(p: &Vector3<f64>) -> [u8; 3] {
     let c = |v: f64| (127.5 + 120.0 * v.sin()).round().clamp(0.0, 255.0) as u8;
-    [
-        c(3.0 * p.x + 0.5),
-        c(2.0 * p.y - 1.0),
-        c(2.5 * p.z + 0.3 * p.x),
-    ]
+    [c(3.0 * p.x + 0.5), c(2.0 * p.y - 1.0), c(2.5 * p.z + 0.3 * p.x)]
 }
 
 fn hash_noise(seed: u64, view: u64, idx: u64) -> f64 {
-    let mut z =
-        seed ^ view.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ idx.wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+    let mut z = seed ^ view.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ idx.wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^= z >> 31;
@@ -136,11 +119,7 @@ pub struct RenderOptions {
 
 impl Default for RenderOptions {
     fn default() -> Self {
-        Self {
-            depth_noise: 0.0,
-            seed: 1,
-            analytic_normals: false,
-        }
+        Self { depth_noise: 0.0, seed: 1, analytic_normals: false }
     }
 }
 

@@ -288,7 +288,9 @@ impl<'a> BinReader<'a> {
     fn cstr(&mut self, what: &str) -> Result<String> {
         let at = self.pos;
         let Some(len) = self.bytes[self.pos..].iter().position(|&b| b == 0) else {
-            return Err(self.corrupt(at, format!("{what} has no terminating NUL byte; the file is truncated")));
+            return Err(
+                self.corrupt(at, format!("{what} has no terminating NUL byte; the file is truncated"))
+            );
         };
         let raw = &self.bytes[self.pos..self.pos + len];
         self.pos += len + 1;
@@ -325,7 +327,10 @@ pub fn read_cameras_bin(path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
         let model_at = r.pos;
         let model_id = r.i32("a camera model id")?;
         let model = CameraModel::from_id(model_id).ok_or_else(|| {
-            r.corrupt(model_at, format!("camera {id} has model id {model_id}, which COLMAP does not define (0..=11)"))
+            r.corrupt(
+                model_at,
+                format!("camera {id} has model id {model_id}, which COLMAP does not define (0..=11)"),
+            )
         })?;
         let width = r.u64("a camera width")?;
         let height = r.u64("a camera height")?;
@@ -440,18 +445,29 @@ pub fn read_cameras_text(path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
         let name: String = field(t.next(), path, ln, "a camera model name")?;
         let model = CameraModel::from_name(&name).ok_or_else(|| {
             let known: Vec<&str> = MODELS.iter().map(|m| m.2).collect();
-            Error::parse(path, ln, format!("unknown camera model `{name}`; COLMAP's are {}", known.join(", ")))
+            Error::parse(
+                path,
+                ln,
+                format!("unknown camera model `{name}`; COLMAP's are {}", known.join(", ")),
+            )
         })?;
         let width: u64 = field(t.next(), path, ln, "the image width")?;
         let height: u64 = field(t.next(), path, ln, "the image height")?;
         let params: Vec<f64> = t
-            .map(|s| s.parse::<f64>().map_err(|_| Error::parse(path, ln, format!("expected a parameter, found `{s}`"))))
+            .map(|s| {
+                s.parse::<f64>()
+                    .map_err(|_| Error::parse(path, ln, format!("expected a parameter, found `{s}`")))
+            })
             .collect::<Result<_>>()?;
         if params.len() != model.num_params() {
             return Err(Error::parse(
                 path,
                 ln,
-                format!("camera {id}: the {name} model has {} parameters, the line gives {}", model.num_params(), params.len()),
+                format!(
+                    "camera {id}: the {name} model has {} parameters, the line gives {}",
+                    model.num_params(),
+                    params.len()
+                ),
             ));
         }
         if out.insert(id, ColmapCamera { id, model, width, height, params }).is_some() {
@@ -508,11 +524,14 @@ pub fn read_images_text(path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
                 ));
             }
             let toks: Vec<&str> = pline.split_whitespace().collect();
-            if toks.len() % 3 != 0 {
+            if !toks.len().is_multiple_of(3) {
                 return Err(Error::parse(
                     path,
                     pln,
-                    format!("image {id}: keypoints come in triples X Y POINT3D_ID, found {} fields", toks.len()),
+                    format!(
+                        "image {id}: keypoints come in triples X Y POINT3D_ID, found {} fields",
+                        toks.len()
+                    ),
                 ));
             }
             points2d.reserve(toks.len() / 3);
@@ -523,7 +542,13 @@ pub fn read_images_text(path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
                 let point3d_id = match pid {
                     -1 => None,
                     p if p >= 0 => Some(p as u64),
-                    p => return Err(Error::parse(path, pln, format!("invalid 3D point id {p} (ids are >= 0, or -1 for none)"))),
+                    p => {
+                        return Err(Error::parse(
+                            path,
+                            pln,
+                            format!("invalid 3D point id {p} (ids are >= 0, or -1 for none)"),
+                        ))
+                    }
                 };
                 points2d.push(Point2D { xy: [x, y], point3d_id });
             }
@@ -553,11 +578,14 @@ pub fn read_points3d_text(path: &Path) -> Result<BTreeMap<u64, ColmapPoint3D>> {
         }
         let error: f64 = field(t.next(), path, ln, "the reprojection error")?;
         let rest: Vec<&str> = t.collect();
-        if rest.len() % 2 != 0 {
+        if !rest.len().is_multiple_of(2) {
             return Err(Error::parse(
                 path,
                 ln,
-                format!("point {id}: the track comes in pairs IMAGE_ID POINT2D_IDX, found {} fields", rest.len()),
+                format!(
+                    "point {id}: the track comes in pairs IMAGE_ID POINT2D_IDX, found {} fields",
+                    rest.len()
+                ),
             ));
         }
         let mut track = Vec::with_capacity(rest.len() / 2);
@@ -731,7 +759,11 @@ impl ColmapModel {
         for im in self.images.values() {
             let [qw, qx, qy, qz] = im.qvec;
             let [tx, ty, tz] = im.tvec;
-            let _ = writeln!(s, "{} {qw:?} {qx:?} {qy:?} {qz:?} {tx:?} {ty:?} {tz:?} {} {}", im.id, im.camera_id, im.name);
+            let _ = writeln!(
+                s,
+                "{} {qw:?} {qx:?} {qy:?} {qz:?} {tx:?} {ty:?} {tz:?} {} {}",
+                im.id, im.camera_id, im.name
+            );
             let pts: Vec<String> = im
                 .points2d
                 .iter()
@@ -822,16 +854,21 @@ pub fn locate(path: &Path, image_dir: Option<&Path>) -> Option<ColmapLayout> {
         (path.to_path_buf(), cands)
     } else if model_format(&path.join("sparse")).is_some() {
         (path.join("sparse"), vec![path.join("images")])
-    } else if let Some(dense) = pick_numbered(&path.join("dense"), numbered_models(&path.join("dense"), "sparse")) {
+    } else if let Some(dense) =
+        pick_numbered(&path.join("dense"), numbered_models(&path.join("dense"), "sparse"))
+    {
         (dense.join("sparse"), vec![dense.join("images")])
-    } else if let Some(model) = pick_numbered(&path.join("sparse"), numbered_models(&path.join("sparse"), "")) {
+    } else if let Some(model) = pick_numbered(&path.join("sparse"), numbered_models(&path.join("sparse"), ""))
+    {
         (model, vec![path.join("images")])
     } else {
         return None;
     };
     let image_dir = match image_dir {
         Some(d) => d.to_path_buf(),
-        None => default_images.iter().find(|d| d.is_dir()).cloned().unwrap_or_else(|| default_images[0].clone()),
+        None => {
+            default_images.iter().find(|d| d.is_dir()).cloned().unwrap_or_else(|| default_images[0].clone())
+        }
     };
     let format = model_format(&model_dir)?;
     Some(ColmapLayout { model_dir, image_dir, format })
@@ -860,7 +897,12 @@ pub fn open(path: &Path, opts: &SceneOptions) -> Result<Scene> {
 
 /// Builds the scene of a model read from `layout`: views in image-name order, depth ranges from the
 /// sparse points, sources by the MVSNet score (or by camera geometry without points).
-pub fn scene_from_model(model: &ColmapModel, layout: &ColmapLayout, root: &Path, opts: &SceneOptions) -> Result<Scene> {
+pub fn scene_from_model(
+    model: &ColmapModel,
+    layout: &ColmapLayout,
+    root: &Path,
+    opts: &SceneOptions,
+) -> Result<Scene> {
     opts.validate()?;
     let ext = match layout.format {
         ModelFormat::Binary => "bin",
@@ -926,7 +968,15 @@ pub fn scene_from_model(model: &ColmapModel, layout: &ColmapLayout, root: &Path,
             );
             camera = camera.scaled(sx, sy);
         }
-        views.push(View { index, name: names[index].clone(), image_path, camera, width, height, depth: None });
+        views.push(View {
+            index,
+            name: names[index].clone(),
+            image_path,
+            camera,
+            width,
+            height,
+            depth: None,
+        });
     }
 
     let index_of: HashMap<u32, usize> = images.iter().enumerate().map(|(i, im)| (im.id, i)).collect();
@@ -935,7 +985,12 @@ pub fn scene_from_model(model: &ColmapModel, layout: &ColmapLayout, root: &Path,
         .values()
         .map(|p| {
             let mut seen = HashSet::new();
-            let track = p.track.iter().filter_map(|e| index_of.get(&e.image_id).copied()).filter(|&v| seen.insert(v)).collect();
+            let track = p
+                .track
+                .iter()
+                .filter_map(|e| index_of.get(&e.image_id).copied())
+                .filter(|&v| seen.insert(v))
+                .collect();
             (Vector3::from(p.xyz), track)
         })
         .collect();

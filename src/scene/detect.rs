@@ -16,7 +16,8 @@ pub enum SceneKind {
     Middlebury,
 }
 
-const COLMAP_FILES: [&str; 6] = ["cameras.txt", "images.txt", "points3D.txt", "cameras.bin", "images.bin", "points3D.bin"];
+const COLMAP_FILES: [&str; 6] =
+    ["cameras.txt", "images.txt", "points3D.txt", "cameras.bin", "images.bin", "points3D.bin"];
 
 /// Detects the kind of scene at `path`. The MVSNet layout wins when `cams/` and `images/` are both
 /// there; then a COLMAP model (in the folder, `sparse/`, `sparse/N/` or `dense/N/sparse/`); then a

@@ -71,7 +71,8 @@ pub fn read_par_file(path: &Path) -> Result<Vec<ParEntry>> {
 
 /// Parses the text of a `_par.txt` file; `path` is only used in messages.
 pub fn parse_par(text: &str, path: &Path) -> Result<Vec<ParEntry>> {
-    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty()).peekable();
+    let mut lines =
+        text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty()).peekable();
     let mut declared = None;
     if let Some(&(ln, first)) = lines.peek() {
         let toks: Vec<&str> = first.split_whitespace().collect();
@@ -100,11 +101,9 @@ pub fn parse_par(text: &str, path: &Path) -> Result<Vec<ParEntry>> {
         }
         let mut v = [0.0f64; 21];
         for (k, t) in toks[1..].iter().enumerate() {
-            v[k] = t
-                .parse::<f64>()
-                .ok()
-                .filter(|x| x.is_finite())
-                .ok_or_else(|| Error::parse(path, ln, format!("field {}: expected a number, found `{t}`", k + 2)))?;
+            v[k] = t.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| {
+                Error::parse(path, ln, format!("field {}: expected a number, found `{t}`", k + 2))
+            })?;
         }
         let k = Matrix3::from_row_slice(&v[0..9]);
         let r = Matrix3::from_row_slice(&v[9..18]);
@@ -114,15 +113,27 @@ pub fn parse_par(text: &str, path: &Path) -> Result<Vec<ParEntry>> {
             return Err(Error::parse(
                 path,
                 ln,
-                format!("the rotation of {} is not a rotation (|R^T R - I| = {ortho:.2e}, det {:.3})", toks[0], r.determinant()),
+                format!(
+                    "the rotation of {} is not a rotation (|R^T R - I| = {ortho:.2e}, det {:.3})",
+                    toks[0],
+                    r.determinant()
+                ),
             ));
         }
         if k[(0, 0)] <= 0.0 || k[(1, 1)] <= 0.0 || k[(2, 2)] == 0.0 {
-            return Err(Error::parse(path, ln, format!("the intrinsics of {} have no positive focal lengths", toks[0])));
+            return Err(Error::parse(
+                path,
+                ln,
+                format!("the intrinsics of {} have no positive focal lengths", toks[0]),
+            ));
         }
         let k = k / k[(2, 2)];
         if let Some(prev) = out.iter().find(|e| e.name == toks[0]) {
-            return Err(Error::parse(path, ln, format!("{} is listed a second time (first at line {})", toks[0], prev.line)));
+            return Err(Error::parse(
+                path,
+                ln,
+                format!("{} is listed a second time (first at line {})", toks[0], prev.line),
+            ));
         }
         let mut e = Matrix4::identity();
         e.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
@@ -131,7 +142,11 @@ pub fn parse_par(text: &str, path: &Path) -> Result<Vec<ParEntry>> {
     }
     if let Some((ln, n)) = declared {
         if n != out.len() {
-            return Err(Error::parse(path, ln, format!("the file declares {n} cameras but lists {}", out.len())));
+            return Err(Error::parse(
+                path,
+                ln,
+                format!("the file declares {n} cameras but lists {}", out.len()),
+            ));
         }
     }
     if out.is_empty() {
@@ -148,7 +163,11 @@ pub fn parse_bounding_box(text: &str) -> Option<BoundingBox> {
     while let Some(open) = rest.find('(') {
         let after = &rest[open + 1..];
         let Some(close) = after.find(')') else { break };
-        let nums: Vec<f64> = after[..close].split([' ', ',', '\t']).filter(|s| !s.is_empty()).map_while(|s| s.parse().ok()).collect();
+        let nums: Vec<f64> = after[..close]
+            .split([' ', ',', '\t'])
+            .filter(|s| !s.is_empty())
+            .map_while(|s| s.parse().ok())
+            .collect();
         let fields = after[..close].split([' ', ',', '\t']).filter(|s| !s.is_empty()).count();
         if nums.len() == 3 && fields == 3 && nums.iter().all(|v: &f64| v.is_finite()) {
             triples.push(Vector3::new(nums[0], nums[1], nums[2]));
@@ -168,7 +187,12 @@ pub fn find_readme(dir: &Path) -> Option<PathBuf> {
         .ok()?
         .filter_map(|e| e.ok())
         .map(|e| e.path())
-        .filter(|p| p.is_file() && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.to_ascii_lowercase().starts_with("readme")))
+        .filter(|p| {
+            p.is_file()
+                && p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.to_ascii_lowercase().starts_with("readme"))
+        })
         .collect();
     found.sort();
     found.into_iter().next()
@@ -176,7 +200,9 @@ pub fn find_readme(dir: &Path) -> Option<PathBuf> {
 
 /// The bounding box given by the README of `dir`, if there is one.
 pub fn read_bounding_box(dir: &Path) -> Result<Option<BoundingBox>> {
-    let Some(readme) = find_readme(dir) else { return Ok(None) };
+    let Some(readme) = find_readme(dir) else {
+        return Ok(None);
+    };
     let text = std::fs::read(&readme).map_err(|e| Error::io(&readme, e))?;
     let text = String::from_utf8_lossy(&text);
     let b = parse_bounding_box(&text);
@@ -191,11 +217,15 @@ pub fn read_bounding_box(dir: &Path) -> Result<Option<BoundingBox>> {
 
 /// The `*_par.txt` files of `dir`, sorted.
 pub fn par_files(dir: &Path) -> Vec<PathBuf> {
-    let Ok(rd) = std::fs::read_dir(dir) else { return Vec::new() };
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
     let mut v: Vec<PathBuf> = rd
         .filter_map(|e| e.ok())
         .map(|e| e.path())
-        .filter(|p| p.is_file() && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.ends_with("_par.txt")))
+        .filter(|p| {
+            p.is_file() && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.ends_with("_par.txt"))
+        })
         .collect();
     v.sort();
     v
@@ -210,14 +240,22 @@ pub fn open(path: &Path, opts: &SceneOptions) -> Result<Scene> {
         let found = par_files(path);
         match found.len() {
             0 => {
-                return Err(Error::Scene(format!("{}: no *_par.txt camera file; not a Middlebury scene", path.display())))
+                return Err(Error::Scene(format!(
+                    "{}: no *_par.txt camera file; not a Middlebury scene",
+                    path.display()
+                )))
             }
             1 => found[0].clone(),
             _ => {
                 return Err(Error::Scene(format!(
                     "{}: several camera files ({}); pass the one to use as the scene",
                     path.display(),
-                    found.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).collect::<Vec<_>>().join(", ")
+                    found
+                        .iter()
+                        .filter_map(|p| p.file_name())
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 )))
             }
         }
@@ -234,7 +272,11 @@ pub fn open(path: &Path, opts: &SceneOptions) -> Result<Scene> {
         )));
     }
     if present.len() < total {
-        tracing::info!("{}: {} of {total} cameras have their image in the folder; using those", par.display(), present.len());
+        tracing::info!(
+            "{}: {} of {total} cameras have their image in the folder; using those",
+            par.display(),
+            present.len()
+        );
     }
     let names = unique_view_names(present.iter().map(|e| e.name.as_str()));
     let mut views = Vec::with_capacity(present.len());
@@ -249,7 +291,15 @@ pub fn open(path: &Path, opts: &SceneOptions) -> Result<Scene> {
                 e.line
             );
         }
-        views.push(View { index, name: names[index].clone(), image_path, camera: e.camera.clone(), width, height, depth: None });
+        views.push(View {
+            index,
+            name: names[index].clone(),
+            image_path,
+            camera: e.camera.clone(),
+            width,
+            height,
+            depth: None,
+        });
     }
 
     let bbox = if opts.use_bounding_box { read_bounding_box(&dir)? } else { None };
@@ -270,7 +320,10 @@ pub fn open(path: &Path, opts: &SceneOptions) -> Result<Scene> {
             }
         }
         None => {
-            tracing::info!("{}: no bounding box; depth ranges from the overlap of the view frustums", dir.display());
+            tracing::info!(
+                "{}: no bounding box; depth ranges from the overlap of the view frustums",
+                dir.display()
+            );
             need_frustum.extend(0..views.len());
         }
     }
@@ -279,7 +332,10 @@ pub fn open(path: &Path, opts: &SceneOptions) -> Result<Scene> {
         for &i in &need_frustum {
             views[i].depth = ranges[i];
             if ranges[i].is_none() {
-                tracing::warn!("view {}: no other view sees its frustum; it has no depth range and will be skipped", views[i].name);
+                tracing::warn!(
+                    "view {}: no other view sees its frustum; it has no depth range and will be skipped",
+                    views[i].name
+                );
             }
         }
     }

@@ -97,13 +97,21 @@ impl SceneOptions {
             return bad("max_sources", "0".into(), "keep at least one source view per view (default 10)");
         }
         if !(0.0..50.0).contains(&self.depth_percentile) {
-            return bad("depth_percentile", self.depth_percentile.to_string(), "must be in [0, 50) percent (default 1)");
+            return bad(
+                "depth_percentile",
+                self.depth_percentile.to_string(),
+                "must be in [0, 50) percent (default 1)",
+            );
         }
         if !(0.0..1.0).contains(&self.depth_margin) {
             return bad("depth_margin", self.depth_margin.to_string(), "must be in [0, 1) (default 0.25)");
         }
         if !(self.bbox_margin.is_finite() && self.bbox_margin > -0.5) {
-            return bad("bbox_margin", self.bbox_margin.to_string(), "must be a number above -0.5 (default 0.05)");
+            return bad(
+                "bbox_margin",
+                self.bbox_margin.to_string(),
+                "must be a number above -0.5 (default 0.05)",
+            );
         }
         let s = &self.selection;
         if !(s.theta0_deg.is_finite() && s.sigma1_deg > 0.0 && s.sigma2_deg > 0.0) {
@@ -144,7 +152,7 @@ pub fn unique_view_names<'a>(image_names: impl IntoIterator<Item = &'a str>) -> 
 }
 
 impl Scene {
-    /// Opens the scene at `path`, detecting its kind ([`detect`]) unless `options.kind` names it:
+    /// Opens the scene at `path`, detecting its kind ([`detect()`]) unless `options.kind` names it:
     /// an MVSNet folder ([`mvsnet::open`], `pair.txt` kept), a COLMAP model ([`colmap::open`]) or a
     /// Middlebury folder ([`middlebury::open`]).
     pub fn open(path: impl AsRef<Path>, options: &SceneOptions) -> Result<Scene> {
@@ -157,7 +165,9 @@ impl Scene {
         tracing::info!(scene = %path.display(), ?kind, "opening scene");
         match kind {
             SceneKind::Mvsnet => mvsnet::open(path),
-            SceneKind::Colmap if path.is_file() => colmap::open(path.parent().unwrap_or(Path::new(".")), options),
+            SceneKind::Colmap if path.is_file() => {
+                colmap::open(path.parent().unwrap_or(Path::new(".")), options)
+            }
             SceneKind::Colmap => colmap::open(path, options),
             SceneKind::Middlebury => middlebury::open(path, options),
         }

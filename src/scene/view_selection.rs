@@ -110,14 +110,14 @@ pub fn axes_focus(views: &[View]) -> Option<Vector3<f64>> {
     x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
-fn mid_depth(r: &DepthRange) -> f64 {
-    let max = r.max.unwrap_or(r.min + f64::from(r.num.unwrap_or(crate::cascade::DEFAULT_NUM_DEPTH)) * r.interval);
-    0.5 * (r.min + max)
+fn range_max(r: &DepthRange) -> f64 {
+    r.max.unwrap_or(r.min + f64::from(r.num.unwrap_or(crate::cascade::DEFAULT_NUM_DEPTH)) * r.interval)
 }
 
 /// View selection from the cameras alone. Each view `i` looks at a point `X_i`: `centre` when
-/// given (e.g. a bounding box centre), else the middle of its depth range on its optical axis, else
-/// the point of its axis nearest to where all axes meet. A source `j` scores
+/// given (e.g. a bounding box centre), else the point of its optical axis nearest to where all axes
+/// meet (when that lies in front and inside the view's depth range, if it has one), else the point
+/// of its axis at the geometric mean of its depth range, else at the mean camera spacing. A source `j` scores
 /// `G(angle at X_i) * (1 + a_i . a_j) / 2 * min(d_i, d_j) / max(d_i, d_j)` (axes `a`, distances `d`
 /// to `X_i`) when `X_i` lies in front of both and inside `j`'s image; others are not listed.
 pub fn pairs_from_cameras(
@@ -141,16 +141,17 @@ pub fn pairs_from_cameras(
             let x = match centre {
                 Some(c) => c,
                 None => {
-                    let d = vi
-                        .depth
-                        .map(|r| mid_depth(&r))
-                        .or_else(|| focus.map(|f| (f - ci).dot(&axes[i])).filter(|&d| d > 0.0))
+                    let range = vi.depth.map(|r| (r.min, range_max(&r)));
+                    let d = focus
+                        .map(|f| (f - ci).dot(&axes[i]))
+                        .filter(|&d| d > 0.0 && range.is_none_or(|(lo, hi)| lo <= d && d <= hi))
+                        .or_else(|| range.map(|(lo, hi)| (lo.max(f64::MIN_POSITIVE) * hi).sqrt()))
                         .unwrap_or(spread.max(f64::MIN_POSITIVE));
                     ci + axes[i] * d
                 }
             };
             let (_, _, zi) = vi.camera.project(&x);
-            if !(zi > 0.0) {
+            if zi.is_nan() || zi <= 0.0 {
                 return Vec::new();
             }
             let di = (ci - x).norm();
@@ -160,7 +161,8 @@ pub fn pairs_from_cameras(
                     return None;
                 }
                 let (u, v, z) = vj.camera.project(&x);
-                let inside = z > 0.0 && u >= 0.0 && v >= 0.0 && u < f64::from(vj.width) && v < f64::from(vj.height);
+                let inside =
+                    z > 0.0 && u >= 0.0 && v >= 0.0 && u < f64::from(vj.width) && v < f64::from(vj.height);
                 if !inside {
                     return None;
                 }
@@ -204,14 +206,15 @@ pub fn range_from_depths(mut depths: Vec<f64>, opts: &SceneOptions) -> Option<De
     Some(range_between(near, far, opts.numdepth))
 }
 
-/// Depth ranges from the overlap of the view frustums. Along the rays of a 9x9 grid of pixels of
+/// Depth ranges from the overlap of the view frustums. Along the rays of a 7x7 grid of pixels of
 /// view `i`, depths are sampled log-spaced over six decades around the camera spacing; each sample
-/// counts the other views that see it (in front, inside the image). The range spans the samples
-/// seen by at least half of the best count, one sample wider on each side. `None` for a view whose
-/// rays no other view sees.
+/// counts the other views that see it (in front, inside the image; with more than 48 views, the 48
+/// with the nearest centres). The range spans the samples seen by at least half of the best count,
+/// one sample wider on each side. `None` for a view whose rays no other view sees.
 pub fn frustum_depth_ranges(views: &[View], numdepth: u32) -> Vec<Option<DepthRange>> {
-    const GRID: usize = 9;
-    const SAMPLES: usize = 241;
+    const GRID: usize = 7;
+    const SAMPLES: usize = 181;
+    const MAX_OTHERS: usize = 48;
     let centres: Vec<Vector3<f64>> = views.iter().map(|v| v.camera.center()).collect();
     let mut dists: Vec<f64> = Vec::new();
     for (a, ca) in centres.iter().enumerate() {
@@ -227,27 +230,40 @@ pub fn frustum_depth_ranges(views: &[View], numdepth: u32) -> Vec<Option<DepthRa
     let (lo, hi) = (scale * 1e-3, scale * 1e3);
     let step = (hi / lo).powf(1.0 / (SAMPLES - 1) as f64);
     let depths: Vec<f64> = (0..SAMPLES).map(|k| lo * step.powi(k as i32)).collect();
+    // 3x4 projections K [R t].
+    let proj: Vec<nalgebra::Matrix3x4<f64>> =
+        views.iter().map(|v| v.camera.k * v.camera.extrinsic.fixed_view::<3, 4>(0, 0)).collect();
 
     views
         .par_iter()
         .enumerate()
         .map(|(i, vi)| {
+            let mut others: Vec<usize> = (0..views.len()).filter(|&j| j != i).collect();
+            if others.len() > MAX_OTHERS {
+                others.sort_by(|&a, &b| {
+                    (centres[a] - centres[i]).norm().total_cmp(&(centres[b] - centres[i]).norm())
+                });
+                others.truncate(MAX_OTHERS);
+            }
+            let kinv = vi.camera.k.try_inverse()?;
+            let rt = vi.camera.rotation().transpose();
             let mut counts = vec![0usize; SAMPLES];
             for gy in 0..GRID {
                 for gx in 0..GRID {
                     let px = (gx as f64 + 0.5) / GRID as f64 * f64::from(vi.width);
                     let py = (gy as f64 + 0.5) / GRID as f64 * f64::from(vi.height);
+                    // World point at depth d: centre + d * dir.
+                    let dir = rt * (kinv * Vector3::new(px, py, 1.0));
                     for (k, &d) in depths.iter().enumerate() {
-                        let x = vi.camera.back_project(px, py, d);
-                        let seen = views
+                        let x = centres[i] + dir * d;
+                        let xh = nalgebra::Vector4::new(x.x, x.y, x.z, 1.0);
+                        let seen = others
                             .iter()
-                            .enumerate()
-                            .filter(|&(j, vj)| {
-                                if j == i {
-                                    return false;
-                                }
-                                let (u, v, z) = vj.camera.project(&x);
-                                z > 0.0 && u >= 0.0 && v >= 0.0 && u < f64::from(vj.width) && v < f64::from(vj.height)
+                            .filter(|&&j| {
+                                let p = proj[j] * xh;
+                                let z = p.z;
+                                let (w, h) = (f64::from(views[j].width), f64::from(views[j].height));
+                                z > 0.0 && p.x >= 0.0 && p.y >= 0.0 && p.x < w * z && p.y < h * z
                             })
                             .count();
                         counts[k] = counts[k].max(seen);
