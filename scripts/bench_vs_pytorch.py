@@ -32,6 +32,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -97,8 +98,6 @@ def _timestamp(line: str) -> float | None:
     m = _TS.match(line)
     if not m:
         return None
-    from datetime import datetime, timezone
-
     s = m.group(1)
     if "." in s:
         head, frac = s.split(".")

@@ -246,7 +246,11 @@ pub fn write_colmap_workspace(
     let mut rotations = Vec::with_capacity(views.len());
     for (i, v) in views.iter().enumerate() {
         let k = &v.camera.k;
-        if k[(0, 1)] != 0.0 || k[(1, 0)] != 0.0 || k[(2, 0)] != 0.0 || k[(2, 1)] != 0.0 || k[(2, 2)] != 1.0 {
+        // PINHOLE has no skew; a skew that moves no pixel by more than 0.01 px (DTU's cams carry
+        // about 1e-4 px) is dropped, anything larger is an error.
+        let (_, h) = v.depth.dim();
+        let skew_px = k[(0, 1)].abs() * h as f64 / k[(1, 1)].abs().max(f64::MIN_POSITIVE);
+        if skew_px > 0.01 || k[(1, 0)] != 0.0 || k[(2, 0)] != 0.0 || k[(2, 1)] != 0.0 || k[(2, 2)] != 1.0 {
             return Err(Error::Fusion(format!(
                 "view {i} ({}): K is not of the PINHOLE form [[fx,0,cx],[0,fy,cy],[0,0,1]]",
                 v.name

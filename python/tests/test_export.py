@@ -12,8 +12,18 @@ import torch
 from conftest import OFFICIAL
 
 from cdsmvs.checkpoint import load_model
-from cdsmvs.export import FeatureGraph, PairGraph, RefineGraph, RegGraph, export_all
-from cdsmvs.model import CDSMVSNet
+from cdsmvs.export import (
+    CostRegGraph,
+    FeatureGraph,
+    FeatureStemGraph,
+    FeatureTailGraph,
+    PairGraph,
+    RefineGraph,
+    RegGraph,
+    VisGraph,
+    export_all,
+)
+from cdsmvs.model import CDSMVSNet, depth_and_confidence
 from cdsmvs.onnx_runner import GraphSet
 
 
@@ -31,7 +41,9 @@ def test_manifest_describes_graphs(exported: tuple[CDSMVSNet, Path]) -> None:
     m = json.loads((out / "manifest.json").read_text())
     assert m["ndepths"] == [48, 32, 8] and m["interval_ratios"] == [4.0, 1.5, 0.75]
     assert m["temperature"] == 0.01 and m["channels"] == [32, 16, 8]
-    expected = {"feature", "refine"} | {f"stage{s}_{k}" for s in (1, 2, 3) for k in ("pair", "reg")}
+    expected = {"feature", "refine", "feature_stem", "feature_tail"} | {
+        f"stage{s}_{k}" for s in (1, 2, 3) for k in ("pair", "reg", "vis", "cost_reg")
+    }
     assert set(m["graphs"]) == expected
     for g in m["graphs"].values():
         assert hashlib.sha256((out / g["file"]).read_bytes()).hexdigest() == g["sha256"]
@@ -89,3 +101,77 @@ def test_graphs_match_pytorch(exported: tuple[CDSMVSNet, Path], size: tuple[int,
         (b,) = g.run("refine", image=im.numpy(), depth=dp.numpy(), depth_range=dr.numpy())
         err = np.abs(a - b) / 2.65
         assert np.percentile(err, 99) <= 0.01 and np.percentile(err, 99.9) <= 0.05
+
+
+def _pairs_batch(h: int, w: int, p: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A reference, ``p`` sources and their epipoles (reference's per pair, then the sources')."""
+    ref = torch.rand(1, 3, h, w)
+    src = torch.rand(p, 3, h, w)
+    epi = torch.randn(2 * p, 3) * 800
+    epi[:, 2] = 1.0
+    epi[1] = torch.tensor([0.6, 0.8, 0.0])  # an epipole at infinity
+    return ref, src, epi
+
+
+def test_fused_graph_variants_match_the_model_in_pytorch(exported: tuple[CDSMVSNet, Path]) -> None:
+    """The export-only rearrangements (merged convolutions, written-out softmax, two-level
+    instance norm, shared reference stem) compute the model's maths."""
+    model, _ = exported
+    torch.manual_seed(2)
+    p, h, w = 3, 64, 96
+    with torch.no_grad():
+        ref, src, epi = _pairs_batch(h, w, p)
+        want = FeatureGraph(model, 0.01)(torch.cat([ref.expand(p, -1, -1, -1), src]), epi)
+        stem, tail = FeatureStemGraph(model, 0.01), FeatureTailGraph(model, 0.01)
+        got_ref = tail(*stem(ref), epi[:p])
+        got_src = tail(*stem(src), epi[p:])
+        for i, (a, r, s) in enumerate(zip(want, got_ref, got_src, strict=True)):
+            b = torch.cat([r, s])
+            assert a.shape == b.shape, (i, a.shape, b.shape)
+            assert frac_close(a.numpy(), b.numpy(), 1e-4) >= 0.999, i
+        for s, c in enumerate((32, 16, 8)):
+            rf = torch.tanh(torch.randn(2, c, 8, 12))
+            wp = torch.tanh(torch.randn(2, c, 8, 8, 12))
+            cv = torch.rand(2, 1, 8, 12)
+            _, vis, sim = model.stage_net.pair(s, rf, wp, cv)
+            logp = torch.log_softmax(sim, dim=1)
+            entropy = -(logp.exp() * logp).sum(dim=1, keepdim=True)
+            assert torch.allclose(VisGraph(model, s)(entropy, cv), vis, atol=1e-6)
+            vol = torch.randn(1, c, 8, 8, 16)
+            assert torch.allclose(CostRegGraph(model, s)(vol), model.cost_regularization[s](vol))
+
+
+@pytest.mark.parametrize("size", [(128, 192), (192, 320)])
+def test_fused_graphs_match_pytorch(exported: tuple[CDSMVSNet, Path], size: tuple[int, int]) -> None:
+    model, out = exported
+    g = GraphSet(out, threads=2)
+    torch.manual_seed(3)
+    h, w = size
+    p = 2
+    with torch.no_grad():
+        ref, src, epi = _pairs_batch(h, w, p)
+        want = FeatureGraph(model, 0.01)(torch.cat([ref.expand(p, -1, -1, -1), src]), epi)
+        b_ref = g.run("feature_stem", image=ref.numpy())
+        b_src = g.run("feature_stem", image=src.numpy())
+        names = ("branch0", "branch1", "branch2")
+        got_ref = g.run("feature_tail", **dict(zip(names, b_ref, strict=True)), epipole=epi[:p].numpy())
+        got_src = g.run("feature_tail", **dict(zip(names, b_src, strict=True)), epipole=epi[p:].numpy())
+        for a, r, s in zip(want, got_ref, got_src, strict=True):
+            b = np.concatenate([r, s])
+            assert a.shape == b.shape
+            assert frac_close(a.numpy(), b, 1e-4) >= 0.999
+        for s, (c, d) in enumerate(zip((32, 16, 8), (48, 32, 8), strict=True)):
+            hs, ws = h // 2 ** (3 - s), w // 2 ** (3 - s)
+            ent = torch.rand(3, 1, hs, ws) * 3
+            cv = torch.rand(3, 1, hs, ws)
+            (vis,) = g.run(f"stage{s + 1}_vis", entropy=ent.numpy(), ref_curvature=cv.numpy())
+            assert frac_close(VisGraph(model, s)(ent, cv).numpy(), vis, 1e-5) >= 0.999
+            iv = 2.65
+            hyp = (425 + iv * 4 * torch.arange(d, dtype=torch.float32)).view(1, d, 1, 1).expand(1, d, hs, ws)
+            cost = torch.randn(1, c, d, hs, ws) * 0.3
+            (logits,) = g.run(f"stage{s + 1}_cost_reg", cost=cost.numpy())
+            dep, conf, _ = depth_and_confidence(model.cost_regularization[s](cost), hyp)
+            dep_o, conf_o, _ = depth_and_confidence(torch.from_numpy(logits), hyp)
+            err = np.abs(dep.numpy() - dep_o.numpy()) / iv
+            assert np.percentile(err, 99) <= 0.01 and np.percentile(err, 99.9) <= 0.05
+            assert np.percentile(np.abs(conf.numpy() - conf_o.numpy()), 99.9) <= 5e-3
