@@ -47,10 +47,7 @@ impl Camera {
             k[(0, c)] *= sx;
             k[(1, c)] *= sy;
         }
-        Self {
-            k,
-            extrinsic: self.extrinsic,
-        }
+        Self { k, extrinsic: self.extrinsic }
     }
 
     /// 4x4 projection `[[K, 0], [0, 1]] @ E`.

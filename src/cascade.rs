@@ -62,12 +62,7 @@ impl BaseRange {
                 range.min
             )));
         }
-        let mut b = BaseRange {
-            depth_min: range.min,
-            interval,
-            depth_max: range.min,
-            num: numdepth,
-        };
+        let mut b = BaseRange { depth_min: range.min, interval, depth_max: range.min, num: numdepth };
         b.depth_max = f64::from(*b.values().last().unwrap_or(&(range.min as f32)));
         Ok(b)
     }
@@ -109,11 +104,7 @@ impl BaseRange {
 /// every pixel of the `h x w` stage grid. Returns `[num, h, w]`.
 pub fn stage1_hypotheses(base: &BaseRange, num: usize, h: usize, w: usize) -> Array3<f32> {
     let (lo, hi) = (base.min_f32(), base.max_f32());
-    let step = if num > 1 {
-        (hi - lo) / (num - 1) as f32
-    } else {
-        0.0
-    };
+    let step = if num > 1 { (hi - lo) / (num - 1) as f32 } else { 0.0 };
     Array3::from_shape_fn((num, h, w), |(k, _, _)| lo + k as f32 * step)
 }
 
@@ -137,18 +128,15 @@ pub fn refined_hypotheses(
     // The published order: start = cur - half * iv, then start + k * iv.
     let half = ((num.max(1) - 1) / 2) as f32;
     let mut out = Array3::<f32>::zeros((num, out_h, out_w));
-    out.outer_iter_mut()
-        .into_par_iter()
-        .enumerate()
-        .for_each(|(k, mut plane)| {
-            let hyp = cur.mapv(|c| ((c - half * iv) + k as f32 * iv).clamp(lo, hi));
-            let hyp = if (half_h, half_w) == (out_h, out_w) {
-                hyp
-            } else {
-                resize_bilinear_align_false(hyp.view(), out_h, out_w)
-            };
-            plane.assign(&hyp);
-        });
+    out.outer_iter_mut().into_par_iter().enumerate().for_each(|(k, mut plane)| {
+        let hyp = cur.mapv(|c| ((c - half * iv) + k as f32 * iv).clamp(lo, hi));
+        let hyp = if (half_h, half_w) == (out_h, out_w) {
+            hyp
+        } else {
+            resize_bilinear_align_false(hyp.view(), out_h, out_w)
+        };
+        plane.assign(&hyp);
+    });
     out
 }
 
@@ -180,31 +168,15 @@ pub fn stage_hypotheses(
         return Ok(stage1_hypotheses(base, num, h, w));
     }
     let prev = prev_depth.ok_or_else(|| {
-        Error::Shape(format!(
-            "stage {stage} hypotheses need the depth of stage {}",
-            stage - 1
-        ))
+        Error::Shape(format!("stage {stage} hypotheses need the depth of stage {}", stage - 1))
     })?;
-    Ok(refined_hypotheses(
-        base,
-        prev,
-        num,
-        ratio,
-        net_h / 2,
-        net_w / 2,
-        h,
-        w,
-    ))
+    Ok(refined_hypotheses(base, prev, num, ratio, net_h / 2, net_w / 2, h, w))
 }
 
 /// Bilinear resize with PyTorch `interpolate(..., mode="bilinear", align_corners=False)` semantics
 /// on f32: `src = (dst + 0.5) * in / out - 0.5` (ratio in f32), negative sources clamped to 0, the
 /// right neighbour clamped to the last pixel. Bit-exact with PyTorch's CPU kernel on FMA hardware.
-pub fn resize_bilinear_align_false(
-    img: ArrayView2<f32>,
-    out_h: usize,
-    out_w: usize,
-) -> Array2<f32> {
+pub fn resize_bilinear_align_false(img: ArrayView2<f32>, out_h: usize, out_w: usize) -> Array2<f32> {
     let (h, w) = img.dim();
     if h == 0 || w == 0 || out_h == 0 || out_w == 0 {
         return Array2::zeros((out_h, out_w));
@@ -212,20 +184,17 @@ pub fn resize_bilinear_align_false(
     let xt = torch_taps(w, out_w);
     let yt = torch_taps(h, out_h);
     let mut out = Array2::<f32>::zeros((out_h, out_w));
-    out.outer_iter_mut()
-        .into_par_iter()
-        .enumerate()
-        .for_each(|(y, mut row)| {
-            let (y0, y1, h0, h1) = yt[y];
-            for (x, o) in row.iter_mut().enumerate() {
-                let (x0, x1, w0, w1) = xt[x];
-                // PyTorch's kernel evaluates `a * wa + b * wb` as fma(a, wa, b * wb) (compiled with FMA
-                // contraction); mul_add reproduces its results bit for bit.
-                let t0 = img[[y0, x0]].mul_add(w0, img[[y0, x1]] * w1);
-                let t1 = img[[y1, x0]].mul_add(w0, img[[y1, x1]] * w1);
-                *o = t0.mul_add(h0, t1 * h1);
-            }
-        });
+    out.outer_iter_mut().into_par_iter().enumerate().for_each(|(y, mut row)| {
+        let (y0, y1, h0, h1) = yt[y];
+        for (x, o) in row.iter_mut().enumerate() {
+            let (x0, x1, w0, w1) = xt[x];
+            // PyTorch's kernel evaluates `a * wa + b * wb` as fma(a, wa, b * wb) (compiled with FMA
+            // contraction); mul_add reproduces its results bit for bit.
+            let t0 = img[[y0, x0]].mul_add(w0, img[[y0, x1]] * w1);
+            let t1 = img[[y1, x0]].mul_add(w0, img[[y1, x1]] * w1);
+            *o = t0.mul_add(h0, t1 * h1);
+        }
+    });
     out
 }
 
@@ -248,12 +217,7 @@ mod tests {
     use super::*;
 
     fn dtu() -> BaseRange {
-        let r = DepthRange {
-            min: 425.0,
-            interval: 2.5,
-            max: None,
-            num: None,
-        };
+        let r = DepthRange { min: 425.0, interval: 2.5, max: None, num: None };
         BaseRange::from(&r, DEFAULT_NUM_DEPTH, 1.06).unwrap()
     }
 
@@ -271,12 +235,7 @@ mod tests {
 
     #[test]
     fn base_range_three_fields() {
-        let r = DepthRange {
-            min: 400.0,
-            interval: 2.5,
-            max: Some(400.0 + 2.5 * 200.0),
-            num: Some(200),
-        };
+        let r = DepthRange { min: 400.0, interval: 2.5, max: Some(400.0 + 2.5 * 200.0), num: Some(200) };
         let b = BaseRange::from(&r, 100, 1.0).unwrap();
         assert!((b.interval - 5.0).abs() < 1e-12);
         assert!((b.depth_max - (400.0 + 99.0 * 5.0)).abs() < 1e-3);

@@ -14,10 +14,7 @@ use crate::error::{Error, Result};
 static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
 
 fn tmp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
     path.with_file_name(format!(".{name}.tmp.{}.{n}", std::process::id()))
 }
@@ -33,9 +30,7 @@ where
         let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
         let mut w = BufWriter::new(file);
         write(&mut w)?;
-        let file = w
-            .into_inner()
-            .map_err(|e| Error::io(&tmp, e.into_error()))?;
+        let file = w.into_inner().map_err(|e| Error::io(&tmp, e.into_error()))?;
         file.sync_all().map_err(|e| Error::io(&tmp, e))?;
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
     })();
@@ -46,10 +41,7 @@ where
 }
 
 fn bad(path: &Path, msg: impl Into<String>) -> Error {
-    Error::Image {
-        path: path.to_path_buf(),
-        msg: msg.into(),
-    }
+    Error::Image { path: path.to_path_buf(), msg: msg.into() }
 }
 
 /// Reads a single-channel PFM (`Pf`). Little- and big-endian files are accepted (the sign of the
@@ -84,24 +76,13 @@ pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<Array2<f32>> {
     match tokens[0].as_str() {
         "Pf" => {}
         "PF" => {
-            return Err(bad(
-                path,
-                "colour PFM (PF); a depth map must be single-channel (Pf)",
-            ));
+            return Err(bad(path, "colour PFM (PF); a depth map must be single-channel (Pf)"));
         }
-        t => {
-            return Err(bad(
-                path,
-                format!("not a PFM file (magic `{t}`, expected `Pf`)"),
-            ))
-        }
+        t => return Err(bad(path, format!("not a PFM file (magic `{t}`, expected `Pf`)"))),
     }
     let parse_dim = |t: &str| t.parse::<usize>().ok().filter(|&v| v > 0 && v < 1 << 20);
     let (Some(w), Some(h)) = (parse_dim(&tokens[1]), parse_dim(&tokens[2])) else {
-        return Err(bad(
-            path,
-            format!("bad PFM size `{} {}`", tokens[1], tokens[2]),
-        ));
+        return Err(bad(path, format!("bad PFM size `{} {}`", tokens[1], tokens[2])));
     };
     let scale: f32 = tokens[3]
         .parse()
@@ -114,10 +95,7 @@ pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<Array2<f32>> {
     if data.len() < need {
         return Err(bad(
             path,
-            format!(
-                "PFM data truncated: {w}x{h} needs {need} bytes, the file has {}",
-                data.len()
-            ),
+            format!("PFM data truncated: {w}x{h} needs {need} bytes, the file has {}", data.len()),
         ));
     }
     let mut out = Array2::<f32>::zeros((h, w));
@@ -125,11 +103,7 @@ pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<Array2<f32>> {
         let y = h - 1 - row_from_bottom;
         for (x, b) in chunk.chunks_exact(4).enumerate() {
             let b = [b[0], b[1], b[2], b[3]];
-            out[[y, x]] = if little {
-                f32::from_le_bytes(b)
-            } else {
-                f32::from_be_bytes(b)
-            };
+            out[[y, x]] = if little { f32::from_le_bytes(b) } else { f32::from_be_bytes(b) };
         }
     }
     Ok(out)
@@ -174,31 +148,18 @@ pub fn write_exr(path: &Path, depth: ArrayView2<f32>, channel: ExrChannel) -> Re
     let ch = AnyChannel::new(name, FlatSamples::F32(samples));
     let mut list = SmallVec::new();
     list.push(ch);
-    let layer = Layer::new(
-        (w, h),
-        LayerAttributes::named("depth"),
-        Encoding::FAST_LOSSLESS,
-        AnyChannels::sort(list),
-    );
+    let layer =
+        Layer::new((w, h), LayerAttributes::named("depth"), Encoding::FAST_LOSSLESS, AnyChannels::sort(list));
     let image = Image::from_layer(layer);
     write_atomic(path, |f| {
         image
             .write()
             .to_buffered(f)
-            .map_err(|e| crate::error::Error::Output {
-                path: path.to_path_buf(),
-                msg: e.to_string(),
-            })
+            .map_err(|e| crate::error::Error::Output { path: path.to_path_buf(), msg: e.to_string() })
     })
 }
 
-fn write_png(
-    path: &Path,
-    bytes: &[u8],
-    w: usize,
-    h: usize,
-    color: image::ExtendedColorType,
-) -> Result<()> {
+fn write_png(path: &Path, bytes: &[u8], w: usize, h: usize, color: image::ExtendedColorType) -> Result<()> {
     use image::ImageEncoder;
     let (w32, h32) = (
         u32::try_from(w).map_err(|_| bad(path, "image too wide"))?,
@@ -207,10 +168,7 @@ fn write_png(
     write_atomic(path, |f| {
         image::codecs::png::PngEncoder::new(f)
             .write_image(bytes, w32, h32, color)
-            .map_err(|e| crate::error::Error::Output {
-                path: path.to_path_buf(),
-                msg: e.to_string(),
-            })
+            .map_err(|e| crate::error::Error::Output { path: path.to_path_buf(), msg: e.to_string() })
     })
 }
 
@@ -231,11 +189,7 @@ pub fn write_depth_png16(path: &Path, depth: ArrayView2<f32>, scale: f32) -> Res
     let (h, w) = depth.dim();
     let mut bytes = Vec::with_capacity(w * h * 2);
     for &d in depth.iter() {
-        let v = if valid(d) {
-            (d * scale).round().clamp(1.0, 65535.0) as u16
-        } else {
-            0
-        };
+        let v = if valid(d) { (d * scale).round().clamp(1.0, 65535.0) as u16 } else { 0 };
         bytes.extend_from_slice(&v.to_ne_bytes());
     }
     write_png(path, &bytes, w, h, image::ExtendedColorType::L16)
@@ -256,11 +210,7 @@ const VIRIDIS: [[f32; 3]; 9] = [
 
 /// Colour of `t` in `[0, 1]` on the viridis map.
 pub fn viridis(t: f32) -> [u8; 3] {
-    let t = if t.is_finite() {
-        t.clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
+    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 };
     let f = t * (VIRIDIS.len() - 1) as f32;
     let i = (f.floor() as usize).min(VIRIDIS.len() - 2);
     let a = f - i as f32;
@@ -298,11 +248,7 @@ pub fn colourise_depth(depth: ArrayView2<f32>, range: Option<(f32, f32)>) -> Arr
 }
 
 /// Writes a colourised 8-bit RGB depth PNG (see [`colourise_depth`]).
-pub fn write_depth_colour_png(
-    path: &Path,
-    depth: ArrayView2<f32>,
-    range: Option<(f32, f32)>,
-) -> Result<()> {
+pub fn write_depth_colour_png(path: &Path, depth: ArrayView2<f32>, range: Option<(f32, f32)>) -> Result<()> {
     let rgb = colourise_depth(depth, range);
     let (h, w, _) = rgb.dim();
     let bytes: Vec<u8> = rgb.iter().copied().collect();
@@ -314,13 +260,7 @@ pub fn write_confidence_png(path: &Path, confidence: ArrayView2<f32>) -> Result<
     let (h, w) = confidence.dim();
     let bytes: Vec<u8> = confidence
         .iter()
-        .map(|&c| {
-            if c.is_finite() {
-                (c.clamp(0.0, 1.0) * 255.0).round() as u8
-            } else {
-                0
-            }
-        })
+        .map(|&c| if c.is_finite() { (c.clamp(0.0, 1.0) * 255.0).round() as u8 } else { 0 })
         .collect();
     write_png(path, &bytes, w, h, image::ExtendedColorType::L8)
 }
@@ -354,15 +294,10 @@ mod tests {
         let mut bytes = b"Pf 1 1 1.0\n".to_vec();
         bytes.extend_from_slice(&7.5f32.to_be_bytes());
         assert_eq!(parse_pfm(&bytes, Path::new("b.pfm")).unwrap()[[0, 0]], 7.5);
-        let e = parse_pfm(b"Pf\n4 4\n-1\n\0\0", Path::new("t.pfm"))
-            .unwrap_err()
-            .to_string();
+        let e = parse_pfm(b"Pf\n4 4\n-1\n\0\0", Path::new("t.pfm")).unwrap_err().to_string();
         assert!(e.starts_with("t.pfm:") && e.contains("truncated"), "{e}");
         assert!(parse_pfm(b"P6\n1 1\n255\n\0\0\0", Path::new("x")).is_err());
-        assert!(read_pfm(Path::new("/nonexistent/x.pfm"))
-            .unwrap_err()
-            .to_string()
-            .contains("x.pfm"));
+        assert!(read_pfm(Path::new("/nonexistent/x.pfm")).unwrap_err().to_string().contains("x.pfm"));
     }
 
     #[test]

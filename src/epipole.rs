@@ -30,23 +30,11 @@ impl Epipole {
         let xy = p.x.hypot(p.y);
         let finite = p.iter().all(|v| v.is_finite());
         if finite && p.z.abs() > INFINITY_RATIO * xy && p.z != 0.0 {
-            Epipole {
-                x: p.x / p.z,
-                y: p.y / p.z,
-                w: 1.0,
-            }
+            Epipole { x: p.x / p.z, y: p.y / p.z, w: 1.0 }
         } else if finite && xy > 0.0 {
-            Epipole {
-                x: p.x / xy,
-                y: p.y / xy,
-                w: 0.0,
-            }
+            Epipole { x: p.x / xy, y: p.y / xy, w: 0.0 }
         } else {
-            Epipole {
-                x: 1.0,
-                y: 0.0,
-                w: 0.0,
-            }
+            Epipole { x: 1.0, y: 0.0, w: 0.0 }
         }
     }
 
@@ -59,11 +47,7 @@ impl Epipole {
     /// is unchanged.
     pub fn scaled(&self, s: f64) -> Self {
         if self.is_finite() {
-            Epipole {
-                x: self.x * s,
-                y: self.y * s,
-                w: 1.0,
-            }
+            Epipole { x: self.x * s, y: self.y * s, w: 1.0 }
         } else {
             *self
         }
@@ -126,34 +110,13 @@ mod tests {
     #[test]
     fn forward_translation_is_the_principal_point() {
         let p = half_res_epipoles(&cam([0.0, 0.0, 0.0]), &cam([0.0, 0.0, -2.0]));
-        assert_eq!(
-            p.reference,
-            Epipole {
-                x: 16.0,
-                y: 12.0,
-                w: 1.0
-            }
-        );
-        assert_eq!(
-            p.reference.scaled(0.5),
-            Epipole {
-                x: 8.0,
-                y: 6.0,
-                w: 1.0
-            }
-        );
+        assert_eq!(p.reference, Epipole { x: 16.0, y: 12.0, w: 1.0 });
+        assert_eq!(p.reference.scaled(0.5), Epipole { x: 8.0, y: 6.0, w: 1.0 });
     }
 
     #[test]
     fn coincident_centres_do_not_fail() {
         let p = half_res_epipoles(&cam([0.0, 0.0, 0.0]), &cam([0.0, 0.0, 0.0]));
-        assert_eq!(
-            p.reference,
-            Epipole {
-                x: 1.0,
-                y: 0.0,
-                w: 0.0
-            }
-        );
+        assert_eq!(p.reference, Epipole { x: 1.0, y: 0.0, w: 0.0 });
     }
 }

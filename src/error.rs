@@ -11,26 +11,14 @@ pub enum Error {
         source: std::io::Error,
     },
     #[error("{path}:{line}: {msg}")]
-    Parse {
-        path: PathBuf,
-        line: usize,
-        msg: String,
-    },
+    Parse { path: PathBuf, line: usize, msg: String },
     #[error("{path}: {msg}")]
     Image { path: PathBuf, msg: String },
     /// A binary file that does not decode (truncated, wrong kind of file, impossible values).
     #[error("{path}: at byte {offset}: {msg}")]
-    Corrupt {
-        path: PathBuf,
-        offset: usize,
-        msg: String,
-    },
+    Corrupt { path: PathBuf, offset: usize, msg: String },
     #[error("invalid option {name} = {value}: {msg}")]
-    InvalidOption {
-        name: &'static str,
-        value: String,
-        msg: String,
-    },
+    InvalidOption { name: &'static str, value: String, msg: String },
     #[error("{0}")]
     Scene(String),
     #[error("{0}")]
@@ -50,16 +38,9 @@ pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io {
-            path: path.into(),
-            source,
-        }
+        Error::Io { path: path.into(), source }
     }
     pub fn parse(path: impl Into<PathBuf>, line: usize, msg: impl Into<String>) -> Self {
-        Error::Parse {
-            path: path.into(),
-            line,
-            msg: msg.into(),
-        }
+        Error::Parse { path: path.into(), line, msg: msg.into() }
     }
 }

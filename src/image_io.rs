@@ -9,10 +9,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 
 fn img_err(path: &Path, e: impl std::fmt::Display) -> Error {
-    Error::Image {
-        path: path.to_path_buf(),
-        msg: format!("{e}; is it a readable JPEG or PNG?"),
-    }
+    Error::Image { path: path.to_path_buf(), msg: format!("{e}; is it a readable JPEG or PNG?") }
 }
 
 fn open_image(path: &Path) -> Result<image::DynamicImage> {
@@ -25,9 +22,7 @@ fn open_image(path: &Path) -> Result<image::DynamicImage> {
 
 fn is_jpeg(path: &Path) -> bool {
     let mut magic = [0u8; 3];
-    std::fs::File::open(path)
-        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))
-        .is_ok()
+    std::fs::File::open(path).and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic)).is_ok()
         && magic == [0xFF, 0xD8, 0xFF]
 }
 
@@ -78,22 +73,11 @@ pub fn load_rgb8(path: &Path) -> Result<Array3<u8>> {
             img.into_rgb8().into_raw()
         }
         D::ImageLuma16(_) | D::ImageLumaA16(_) | D::ImageRgb16(_) | D::ImageRgba16(_) => {
-            tracing::warn!(
-                "{}: 16-bit image converted to 8 bits (v / 257, rounded)",
-                path.display()
-            );
-            img.into_rgb16()
-                .into_raw()
-                .into_iter()
-                .map(|v| ((u32::from(v) + 128) / 257) as u8)
-                .collect()
+            tracing::warn!("{}: 16-bit image converted to 8 bits (v / 257, rounded)", path.display());
+            img.into_rgb16().into_raw().into_iter().map(|v| ((u32::from(v) + 128) / 257) as u8).collect()
         }
         other => {
-            tracing::warn!(
-                "{}: {:?} image converted to 8-bit RGB",
-                path.display(),
-                other.color()
-            );
+            tracing::warn!("{}: {:?} image converted to 8-bit RGB", path.display(), other.color());
             other.into_rgb8().into_raw()
         }
     };
@@ -111,8 +95,7 @@ pub fn rgb8_to_chw(img: &Array3<u8>) -> Array3<f32> {
     let mut out = Array3::<f32>::zeros((c, h, w));
     for k in 0..c {
         let src = img.index_axis(Axis(2), k);
-        out.index_axis_mut(Axis(0), k)
-            .zip_mut_with(&src, |o, &v| *o = f32::from(v) / 255.0);
+        out.index_axis_mut(Axis(0), k).zip_mut_with(&src, |o, &v| *o = f32::from(v) / 255.0);
     }
     out
 }
@@ -131,23 +114,20 @@ pub fn resize_bilinear(img: &Array3<f32>, out_h: usize, out_w: usize) -> Array3<
     let xt = cv_taps(w, out_w);
     let yt = cv_taps(h, out_h);
     let out_slice = out.as_slice_mut().unwrap_or(&mut []);
-    out_slice
-        .par_chunks_mut(out_w)
-        .enumerate()
-        .for_each(|(r, row)| {
-            let (k, y) = (r / out_h, r % out_h);
-            let (y0, y1, b1) = yt[y];
-            let b0 = 1.0 - b1;
-            let plane = &src[k * h * w..(k + 1) * h * w];
-            let s0 = &plane[y0 * w..(y0 + 1) * w];
-            let s1 = &plane[y1 * w..(y1 + 1) * w];
-            for (o, &(x0, x1, a1)) in row.iter_mut().zip(xt.iter()) {
-                let a0 = 1.0 - a1;
-                let h0 = s0[x0] * a0 + s0[x1] * a1;
-                let h1 = s1[x0] * a0 + s1[x1] * a1;
-                *o = h0 * b0 + h1 * b1;
-            }
-        });
+    out_slice.par_chunks_mut(out_w).enumerate().for_each(|(r, row)| {
+        let (k, y) = (r / out_h, r % out_h);
+        let (y0, y1, b1) = yt[y];
+        let b0 = 1.0 - b1;
+        let plane = &src[k * h * w..(k + 1) * h * w];
+        let s0 = &plane[y0 * w..(y0 + 1) * w];
+        let s1 = &plane[y1 * w..(y1 + 1) * w];
+        for (o, &(x0, x1, a1)) in row.iter_mut().zip(xt.iter()) {
+            let a0 = 1.0 - a1;
+            let h0 = s0[x0] * a0 + s0[x1] * a1;
+            let h1 = s1[x0] * a0 + s1[x1] * a1;
+            *o = h0 * b0 + h1 * b1;
+        }
+    });
     out
 }
 
@@ -208,12 +188,7 @@ pub struct NetworkSize {
 /// that size is used (both must be multiples of 64). Otherwise the image is scaled down (never up)
 /// so its long side is at most `max_size`, and each side is rounded down to a multiple of 64 (at
 /// least 64). The aspect ratio may change slightly; `scale_x`/`scale_y` account for it.
-pub fn network_size(
-    w: u32,
-    h: u32,
-    max_size: Option<u32>,
-    exact: Option<(u32, u32)>,
-) -> Result<NetworkSize> {
+pub fn network_size(w: u32, h: u32, max_size: Option<u32>, exact: Option<(u32, u32)>) -> Result<NetworkSize> {
     if w == 0 || h == 0 {
         return Err(Error::InvalidOption {
             name: "image size",
@@ -227,8 +202,7 @@ pub fn network_size(
                 return Err(Error::InvalidOption {
                     name: "network size",
                     value: format!("{ew}x{eh}"),
-                    msg: "width and height must be positive multiples of 64 (e.g. 1536x1152)"
-                        .into(),
+                    msg: "width and height must be positive multiples of 64 (e.g. 1536x1152)".into(),
                 });
             }
             (ew, eh)

@@ -4,9 +4,7 @@ use std::path::{Path, PathBuf};
 
 use ndarray::{Array2, Array3};
 
-use crate::depth_io::{
-    write_confidence_png, write_depth_colour_png, write_exr, write_pfm, ExrChannel,
-};
+use crate::depth_io::{write_confidence_png, write_depth_colour_png, write_exr, write_pfm, ExrChannel};
 use crate::engine::{DepthEstimate, DepthProblem, Engine};
 use crate::error::{Error, Result};
 use crate::fusion::FusionView;
@@ -16,9 +14,7 @@ use crate::scene::Scene;
 /// cropped to `(h, w)`.
 pub fn reference_colors(problem: &DepthProblem, h: usize, w: usize) -> Array3<u8> {
     let img = &problem.images[0];
-    Array3::from_shape_fn((h, w, 3), |(y, x, c)| {
-        (img[[c, y, x]] * 255.0).round().clamp(0.0, 255.0) as u8
-    })
+    Array3::from_shape_fn((h, w, 3), |(y, x, c)| (img[[c, y, x]] * 255.0).round().clamp(0.0, 255.0) as u8)
 }
 
 /// The fusion input of one estimate: refined depth, its camera, the stage confidences at the
@@ -28,9 +24,7 @@ pub fn fusion_view(scene: &Scene, problem: &DepthProblem, est: &DepthEstimate) -
     FusionView {
         camera: est.camera.clone(),
         depth: est.depth.clone(),
-        confidence: (0..est.stages.len())
-            .map(|s| est.confidence_full(s))
-            .collect(),
+        confidence: (0..est.stages.len()).map(|s| est.confidence_full(s)).collect(),
         colors: reference_colors(problem, h, w),
         normals: None,
         name: scene.views[est.reference].name.clone(),
@@ -64,17 +58,9 @@ pub fn write_depth_outputs(dir: &Path, name: &str, est: &DepthEstimate) -> Resul
         confidence.push(p);
     }
     if let Some(last) = est.stages.last() {
-        write_confidence_png(
-            &dir.join(format!("{name}_conf.png")),
-            last.confidence.view(),
-        )?;
+        write_confidence_png(&dir.join(format!("{name}_conf.png")), last.confidence.view())?;
     }
-    Ok(DepthFiles {
-        pfm,
-        exr,
-        png,
-        confidence,
-    })
+    Ok(DepthFiles { pfm, exr, png, confidence })
 }
 
 /// Estimate one reference view of a scene (load, resize, run the network).
@@ -90,11 +76,7 @@ pub fn estimate_view(
 
 /// Median of the valid (positive, finite) values of a depth map, for summaries.
 pub fn median_depth(depth: &Array2<f32>) -> Option<f32> {
-    let mut v: Vec<f32> = depth
-        .iter()
-        .copied()
-        .filter(|d| d.is_finite() && *d > 0.0)
-        .collect();
+    let mut v: Vec<f32> = depth.iter().copied().filter(|d| d.is_finite() && *d > 0.0).collect();
     if v.is_empty() {
         return None;
     }

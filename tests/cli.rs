@@ -24,10 +24,7 @@ fn stderr(o: &Output) -> String {
 fn fails(cmd: &mut Command) -> String {
     let o = cmd.output().expect("run cdsmvs-run");
     let err = stderr(&o);
-    assert!(
-        !o.status.success(),
-        "expected failure, got success; stderr:\n{err}"
-    );
+    assert!(!o.status.success(), "expected failure, got success; stderr:\n{err}");
     assert!(!err.contains("panicked"), "panic:\n{err}");
     let error_lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
     assert_eq!(error_lines.len(), 1, "expected one error line:\n{err}");
@@ -41,16 +38,10 @@ fn scene_copy(dir: &Path, n: usize) -> PathBuf {
     std::fs::create_dir_all(s.join("cams")).unwrap();
     for i in 0..n {
         let name = format!("{i:08}");
-        std::fs::copy(
-            example().join(format!("images/{name}.jpg")),
-            s.join(format!("images/{name}.jpg")),
-        )
-        .unwrap();
-        std::fs::copy(
-            example().join(format!("cams/{name}_cam.txt")),
-            s.join(format!("cams/{name}_cam.txt")),
-        )
-        .unwrap();
+        std::fs::copy(example().join(format!("images/{name}.jpg")), s.join(format!("images/{name}.jpg")))
+            .unwrap();
+        std::fs::copy(example().join(format!("cams/{name}_cam.txt")), s.join(format!("cams/{name}_cam.txt")))
+            .unwrap();
     }
     s
 }
@@ -62,9 +53,7 @@ fn example_scene_produces_cloud_and_depth_maps() {
     let depth = tmp.path().join("depth");
     let o = bin()
         .arg(example())
-        .args([
-            "--size", "320x256", "--refs", "0,1,2,3", "--views", "4", "-q",
-        ])
+        .args(["--size", "320x256", "--refs", "0,1,2,3", "--views", "4", "-q"])
         .arg("--out")
         .arg(&out)
         .arg("--depth-dir")
@@ -96,11 +85,7 @@ fn example_scene_produces_cloud_and_depth_maps() {
 
 #[test]
 fn missing_scene_is_named() {
-    let err = fails(
-        bin()
-            .arg("/nonexistent/scene")
-            .args(["--out", "/tmp/x.ply"]),
-    );
+    let err = fails(bin().arg("/nonexistent/scene").args(["--out", "/tmp/x.ply"]));
     assert!(err.contains("/nonexistent/scene"), "{err}");
 }
 
@@ -133,13 +118,7 @@ fn corrupt_image_is_named() {
     let img = s.join("images/00000001.jpg");
     let bytes = std::fs::read(&img).unwrap();
     std::fs::write(&img, &bytes[..bytes.len() / 3]).unwrap();
-    let err = fails(
-        bin()
-            .arg(&s)
-            .args(["--size", "320x256"])
-            .arg("--out")
-            .arg(tmp.path().join("o.ply")),
-    );
+    let err = fails(bin().arg(&s).args(["--size", "320x256"]).arg("--out").arg(tmp.path().join("o.ply")));
     assert!(err.contains("00000001.jpg"), "{err}");
 }
 
@@ -153,17 +132,7 @@ fn sixteen_bit_png_is_converted() {
     img.save(s.join("images/00000000.png")).unwrap();
     let o = bin()
         .arg(&s)
-        .args([
-            "--size",
-            "320x256",
-            "--refs",
-            "0",
-            "--views",
-            "3",
-            "--num-consistent",
-            "1",
-            "-q",
-        ])
+        .args(["--size", "320x256", "--refs", "0", "--views", "3", "--num-consistent", "1", "-q"])
         .arg("--out")
         .arg(tmp.path().join("o.ply"))
         .output()
@@ -182,11 +151,7 @@ fn bad_options_are_explained() {
     assert!(err.contains("views"), "{err}");
     let err = fails(bin().arg(example()).args(["--prob-thresholds", "abc"]));
     assert!(err.contains("prob"), "{err}");
-    let err = fails(
-        bin()
-            .arg(example())
-            .args(["--out", "/nonexistent/dir/x.ply"]),
-    );
+    let err = fails(bin().arg(example()).args(["--out", "/nonexistent/dir/x.ply"]));
     assert!(err.contains("/nonexistent/dir"), "{err}");
     let err = fails(bin().arg(example()).args(["--temperature", "0.5"]));
     assert!(err.contains("temperature"), "{err}");
@@ -209,10 +174,7 @@ fn missing_or_tampered_models_are_reported() {
     bytes[n - 10] ^= 0x55;
     std::fs::write(models.join("refine.onnx"), bytes).unwrap();
     let err = fails(bin().arg(example()).arg("--models").arg(&models));
-    assert!(
-        err.contains("refine.onnx") && err.contains("checksum"),
-        "{err}"
-    );
+    assert!(err.contains("refine.onnx") && err.contains("checksum"), "{err}");
 
     std::fs::remove_file(models.join("stage2_reg.onnx")).unwrap();
     let err = fails(bin().arg(example()).arg("--models").arg(&models));
@@ -222,10 +184,7 @@ fn missing_or_tampered_models_are_reported() {
 #[test]
 fn missing_onnxruntime_says_how_to_fix() {
     let err = fails(
-        bin()
-            .arg(example())
-            .args(["--refs", "0"])
-            .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so"),
+        bin().arg(example()).args(["--refs", "0"]).env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so"),
     );
     assert!(err.contains("pip install onnxruntime==1.31.1"), "{err}");
 }

@@ -15,10 +15,8 @@ fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
 }
 
 fn check_fixture(name: &str) {
-    let (Some(models), Some(path)) = (
-        official_models(),
-        shared_file(&format!("fixtures/official/{name}")),
-    ) else {
+    let (Some(models), Some(path)) = (official_models(), shared_file(&format!("fixtures/official/{name}")))
+    else {
         return;
     };
     let npz = Npz::open(&path);
@@ -26,13 +24,7 @@ fn check_fixture(name: &str) {
     let v = images.shape()[0];
     let problem = DepthProblem {
         images: (0..v)
-            .map(|i| {
-                images
-                    .slice(s![i, .., .., ..])
-                    .to_owned()
-                    .into_dimensionality()
-                    .unwrap()
-            })
+            .map(|i| images.slice(s![i, .., .., ..]).to_owned().into_dimensionality().unwrap())
             .collect::<Vec<Array3<f32>>>(),
         cameras: (0..v).map(|i| fixture_camera(&npz, i)).collect(),
         range: {
@@ -49,39 +41,23 @@ fn check_fixture(name: &str) {
         view_indices: (0..v).collect(),
         content_size: None,
     };
-    let engine = Engine::new(
-        ModelSet::open(&models).unwrap(),
-        EngineOptions {
-            threads: 2,
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let engine =
+        Engine::new(ModelSet::open(&models).unwrap(), EngineOptions { threads: 2, ..Default::default() })
+            .unwrap();
     let est = engine.estimate(&problem).unwrap();
     let iv = problem.range.interval;
     let want = npz.get("depth");
     assert_eq!(est.depth.dim(), (want.shape()[0], want.shape()[1]));
-    let err: Vec<f64> = est
-        .depth
-        .iter()
-        .zip(want.iter())
-        .map(|(a, b)| (f64::from(*a) - b).abs() / iv)
-        .collect();
+    let err: Vec<f64> =
+        est.depth.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs() / iv).collect();
     let (p99, p999) = (percentile(err.clone(), 99.0), percentile(err, 99.9));
     eprintln!("{name}: refined depth |error| p99 {p99:.5} p99.9 {p999:.5} intervals");
-    assert!(
-        p99 <= 0.01 && p999 <= 0.05,
-        "{name}: p99 {p99} p99.9 {p999}"
-    );
+    assert!(p99 <= 0.01 && p999 <= 0.05, "{name}: p99 {p99} p99.9 {p999}");
     for s in 0..3 {
         let want = npz.get(&format!("stage{}_confidence", s + 1));
         let got = &est.stages[s].confidence;
         assert_eq!(got.len(), want.len());
-        let err: Vec<f64> = got
-            .iter()
-            .zip(want.iter())
-            .map(|(a, b)| (f64::from(*a) - b).abs())
-            .collect();
+        let err: Vec<f64> = got.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs()).collect();
         let p = percentile(err, 99.9);
         eprintln!("{name}: stage {} confidence p99.9 {p:.2e}", s + 1);
         assert!(p <= 5e-3, "{name} stage {} confidence p99.9 {p}", s + 1);

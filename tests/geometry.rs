@@ -24,10 +24,7 @@ fn fixture() -> Option<Npz> {
 struct Lcg(u64);
 impl Lcg {
     fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         (self.0 >> 11) as f64 / (1u64 << 53) as f64
     }
 }
@@ -47,8 +44,8 @@ fn naive_resize(img: &Array3<f32>, oh: usize, ow: usize) -> Array3<f32> {
         let (y0, y1, b) = coord(y, h, oh);
         let (x0, x1, a) = coord(x, w, ow);
         let v = |yy: usize, xx: usize| img[[k, yy, xx]] as f64;
-        ((1.0 - b) * ((1.0 - a) * v(y0, x0) + a * v(y0, x1))
-            + b * ((1.0 - a) * v(y1, x0) + a * v(y1, x1))) as f32
+        ((1.0 - b) * ((1.0 - a) * v(y0, x0) + a * v(y0, x1)) + b * ((1.0 - a) * v(y1, x0) + a * v(y1, x1)))
+            as f32
     })
 }
 
@@ -59,21 +56,14 @@ fn resize_matches_naive_implementation() {
     for (oh, ow) in [(37, 53), (12, 20), (64, 128), (25, 11), (1, 1), (74, 106)] {
         let a = resize_bilinear(&img, oh, ow);
         let b = naive_resize(&img, oh, ow);
-        let err = a
-            .iter()
-            .zip(b.iter())
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0f32, f32::max);
+        let err = a.iter().zip(b.iter()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         assert!(err < 2e-6, "{oh}x{ow}: {err}");
     }
 }
 
 #[test]
 fn resize_of_dtu_image_matches_fixture_input() {
-    let (Some(npz), Some(img)) = (
-        fixture(),
-        shared_file("data/dtu_scan24/images/00000000.jpg"),
-    ) else {
+    let (Some(npz), Some(img)) = (fixture(), shared_file("data/dtu_scan24/images/00000000.jpg")) else {
         return;
     };
     let want = npz.f32("images");
@@ -130,14 +120,8 @@ fn epipole_at_infinity_for_sideways_translation() {
 
 #[test]
 fn finite_epipole_is_the_projection_of_the_other_centre() {
-    let a = camera_at(
-        Rotation3::from_euler_angles(0.0, 0.1, 0.0),
-        Vector3::new(0.0, 0.0, 0.0),
-    );
-    let b = camera_at(
-        Rotation3::from_euler_angles(0.05, -0.3, 0.1),
-        Vector3::new(2.0, 0.5, 1.0),
-    );
+    let a = camera_at(Rotation3::from_euler_angles(0.0, 0.1, 0.0), Vector3::new(0.0, 0.0, 0.0));
+    let b = camera_at(Rotation3::from_euler_angles(0.05, -0.3, 0.1), Vector3::new(2.0, 0.5, 1.0));
     let p = half_res_epipoles(&a, &b);
     let (x, y, _) = a.scaled(0.5, 0.5).project(&b.center());
     assert_eq!(p.reference.w, 1.0);
@@ -146,14 +130,7 @@ fn finite_epipole_is_the_projection_of_the_other_centre() {
     assert!((p.source.x - x).abs() < 1e-9 && (p.source.y - y).abs() < 1e-9);
     // Small but non-zero depth of the other centre stays finite.
     let near = Epipole::from_homogeneous(Vector3::new(10.0, 5.0, 1e-6));
-    assert_eq!(
-        near,
-        Epipole {
-            x: 1e7,
-            y: 5e6,
-            w: 1.0
-        }
-    );
+    assert_eq!(near, Epipole { x: 1e7, y: 5e6, w: 1.0 });
 }
 
 fn close(a: f64, b: f64, rel: f64) -> bool {
@@ -169,14 +146,8 @@ fn fixture_epipoles() {
         let r = npz.get(&format!("{pair}_ref_epipole"));
         let s = npz.get(&format!("{pair}_src_epipole"));
         // The published code intersects epipolar lines in f32: agreement to ~1e-6 relative.
-        assert!(
-            close(p.reference.x, r[0], 1e-5) && close(p.reference.y, r[1], 1e-5),
-            "{pair} {p:?} {r}"
-        );
-        assert!(
-            close(p.source.x, s[0], 1e-5) && close(p.source.y, s[1], 1e-5),
-            "{pair} {p:?} {s}"
-        );
+        assert!(close(p.reference.x, r[0], 1e-5) && close(p.reference.y, r[1], 1e-5), "{pair} {p:?} {r}");
+        assert!(close(p.source.x, s[0], 1e-5) && close(p.source.y, s[1], 1e-5), "{pair} {p:?} {s}");
     }
 
     // The same from the scene's own cam files scaled to the fixture's 320x256.
@@ -185,11 +156,7 @@ fn fixture_epipoles() {
     };
     let scene = Scene::open_mvsnet(&root).unwrap();
     let views = npz.get("views");
-    let cam = |i: usize| {
-        scene.views[views[i] as usize]
-            .camera
-            .scaled(320.0 / 1600.0, 256.0 / 1200.0)
-    };
+    let cam = |i: usize| scene.views[views[i] as usize].camera.scaled(320.0 / 1600.0, 256.0 / 1200.0);
     let k = npz.get("intrinsics");
     for r in 0..2 {
         for c in 0..3 {
@@ -198,21 +165,13 @@ fn fixture_epipoles() {
     }
     let p = half_res_epipoles(&cam(0), &cam(1));
     let r = npz.get("pair1_ref_epipole");
-    assert!(
-        close(p.reference.x, r[0], 1e-5) && close(p.reference.y, r[1], 1e-5),
-        "{p:?} {r}"
-    );
+    assert!(close(p.reference.x, r[0], 1e-5) && close(p.reference.y, r[1], 1e-5), "{p:?} {r}");
 }
 
 // ---- Cascade schedule ----
 
 fn dtu_base() -> BaseRange {
-    let r = DepthRange {
-        min: 425.0,
-        interval: 2.5,
-        max: None,
-        num: None,
-    };
+    let r = DepthRange { min: 425.0, interval: 2.5, max: None, num: None };
     BaseRange::from(&r, 192, 1.06).unwrap()
 }
 
@@ -297,23 +256,16 @@ fn warp_matches_naive_implementation() {
         cam.k = k;
         cam
     };
-    let rc = mk(
-        Rotation3::from_euler_angles(0.02, 0.05, 0.0),
-        Vector3::zeros(),
-    );
-    let sc = mk(
-        Rotation3::from_euler_angles(-0.03, -0.1, 0.02),
-        Vector3::new(0.6, 0.1, 0.05),
-    );
+    let rc = mk(Rotation3::from_euler_angles(0.02, 0.05, 0.0), Vector3::zeros());
+    let sc = mk(Rotation3::from_euler_angles(-0.03, -0.1, 0.02), Vector3::new(0.6, 0.1, 0.05));
     let m = sc.projection() * rc.projection().try_inverse().unwrap();
     // Smooth features so f32 vs f64 coordinates make no visible difference; source smaller than reference.
     let src = Array3::from_shape_fn((5, 30, 36), |(c, y, x)| {
         (x as f32 * 0.3 + c as f32).sin() + (y as f32 * 0.2).cos()
     });
     let mut rng = Lcg(3);
-    let hyp = Array3::from_shape_fn((6, 31, 40), |(k, _, _)| {
-        (3.0 + k as f64 * 0.7 + rng.next() * 0.5) as f32
-    });
+    let hyp =
+        Array3::from_shape_fn((6, 31, 40), |(k, _, _)| (3.0 + k as f64 * 0.7 + rng.next() * 0.5) as f32);
     let want = naive_warp(&src, &hyp, &m);
     let mut got = vec![f32::NAN; want.len()];
     warp::warp_source(src.view(), &m, hyp.view(), &mut got).unwrap();
@@ -324,10 +276,7 @@ fn warp_matches_naive_implementation() {
         nonzero += usize::from(*b != 0.0);
     }
     assert!(max < 1e-4, "max difference {max}");
-    assert!(
-        nonzero > want.len() / 2,
-        "the test should sample mostly inside the source"
-    );
+    assert!(nonzero > want.len() / 2, "the test should sample mostly inside the source");
     assert!(nonzero < want.len(), "and partly outside");
     // The matrix route and the camera route agree.
     let wm = WarpMatrix::new(&rc.projection(), &sc.projection()).unwrap();
@@ -356,20 +305,11 @@ fn warp_fronto_parallel_shift() {
             for x in 0..w {
                 let v2 = out[[c, 0, y, x]];
                 let want2 = if x >= 2 { src[[c, y, x - 2]] } else { 0.0 };
-                assert!(
-                    (v2 - want2).abs() < 2e-2,
-                    "shift 2 at ({c},{y},{x}): {v2} vs {want2}"
-                );
+                assert!((v2 - want2).abs() < 2e-2, "shift 2 at ({c},{y},{x}): {v2} vs {want2}");
                 let vh = out[[c, 1, y, x]];
-                let want_h = if x >= 1 {
-                    0.5 * (src[[c, y, x]] + src[[c, y, x - 1]])
-                } else {
-                    0.5 * src[[c, y, 0]]
-                };
-                assert!(
-                    (vh - want_h).abs() < 2e-2,
-                    "shift 0.5 at ({c},{y},{x}): {vh} vs {want_h}"
-                );
+                let want_h =
+                    if x >= 1 { 0.5 * (src[[c, y, x]] + src[[c, y, x - 1]]) } else { 0.5 * src[[c, y, 0]] };
+                assert!((vh - want_h).abs() < 2e-2, "shift 0.5 at ({c},{y},{x}): {vh} vs {want_h}");
             }
         }
     }

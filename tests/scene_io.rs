@@ -14,8 +14,7 @@ use cdsmvs::Scene;
 use common::shared_file;
 use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
 
-const CAM: &str =
-    "extrinsic\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n\nintrinsic\n100 0 32\n0 100 24\n0 0 1\n\n";
+const CAM: &str = "extrinsic\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n\nintrinsic\n100 0 32\n0 100 24\n0 0 1\n\n";
 
 fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     let p = dir.join(name);
@@ -30,50 +29,20 @@ fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
 fn cam_file_depth_line_variants() {
     let dir = tempfile::tempdir().unwrap();
     let cases: [(&str, Option<DepthRange>); 5] = [
-        (
-            "425 2.5",
-            Some(DepthRange {
-                min: 425.0,
-                interval: 2.5,
-                max: None,
-                num: None,
-            }),
-        ),
-        (
-            "425 2.5 192",
-            Some(DepthRange {
-                min: 425.0,
-                interval: 2.5,
-                max: Some(905.0),
-                num: Some(192),
-            }),
-        ),
+        ("425 2.5", Some(DepthRange { min: 425.0, interval: 2.5, max: None, num: None })),
+        ("425 2.5 192", Some(DepthRange { min: 425.0, interval: 2.5, max: Some(905.0), num: Some(192) })),
         (
             "425 2.5 192 933.8",
-            Some(DepthRange {
-                min: 425.0,
-                interval: 2.5,
-                max: Some(933.8),
-                num: Some(192),
-            }),
+            Some(DepthRange { min: 425.0, interval: 2.5, max: Some(933.8), num: Some(192) }),
         ),
         (
             "   425\t 2.5   192.0  ",
-            Some(DepthRange {
-                min: 425.0,
-                interval: 2.5,
-                max: Some(905.0),
-                num: Some(192),
-            }),
+            Some(DepthRange { min: 425.0, interval: 2.5, max: Some(905.0), num: Some(192) }),
         ),
         ("", None),
     ];
     for (i, (line, want)) in cases.iter().enumerate() {
-        let p = write(
-            dir.path(),
-            &format!("{i}_cam.txt"),
-            &format!("{CAM}{line}\n"),
-        );
+        let p = write(dir.path(), &format!("{i}_cam.txt"), &format!("{CAM}{line}\n"));
         let (cam, depth) = read_cam_file(&p).unwrap();
         assert_eq!(&depth, want, "{line}");
         assert_eq!(cam.k[(0, 2)], 32.0);
@@ -99,9 +68,7 @@ fn cam_file_blank_lines_and_errors() {
     let e = read_cam_file(&p).unwrap_err().to_string();
     assert!(e.contains("five_cam.txt:12:"), "{e}");
     // A missing file names the file.
-    let e = read_cam_file(&dir.path().join("none_cam.txt"))
-        .unwrap_err()
-        .to_string();
+    let e = read_cam_file(&dir.path().join("none_cam.txt")).unwrap_err().to_string();
     assert!(e.contains("none_cam.txt"), "{e}");
 }
 
@@ -112,18 +79,8 @@ fn cam_file_writer_round_trips() {
     let mut e = Matrix4::identity();
     e.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
     e[(0, 3)] = -191.019608;
-    let cam = Camera::new(
-        Matrix3::new(
-            2892.33057, 0.1, 823.2, 0.0, 2883.17554, 619.07, 0.0, 0.0, 1.0,
-        ),
-        e,
-    );
-    let d = DepthRange {
-        min: 425.0,
-        interval: 2.5,
-        max: Some(905.0),
-        num: Some(192),
-    };
+    let cam = Camera::new(Matrix3::new(2892.33057, 0.1, 823.2, 0.0, 2883.17554, 619.07, 0.0, 0.0, 1.0), e);
+    let d = DepthRange { min: 425.0, interval: 2.5, max: Some(905.0), num: Some(192) };
     let p = dir.path().join("x_cam.txt");
     write_cam_file(&p, &cam, Some(&d)).unwrap();
     assert_eq!(read_cam_file(&p).unwrap(), (cam, Some(d)));
@@ -132,17 +89,10 @@ fn cam_file_writer_round_trips() {
 #[test]
 fn pair_file_variants() {
     let dir = tempfile::tempdir().unwrap();
-    let p = write(
-        dir.path(),
-        "pair.txt",
-        "3\n\n0\n2 1 0.9 2 0.5\n1\n3 1 2 0\n  2  \n0\n\n",
-    );
+    let p = write(dir.path(), "pair.txt", "3\n\n0\n2 1 0.9 2 0.5\n1\n3 1 2 0\n  2  \n0\n\n");
     let l = read_pair_file(&p).unwrap();
     assert_eq!(l.entries[0].sources, vec![(1, 0.9), (2, 0.5)]);
-    assert_eq!(
-        l.entries[1].sources.iter().map(|s| s.0).collect::<Vec<_>>(),
-        vec![2, 0]
-    );
+    assert_eq!(l.entries[1].sources.iter().map(|s| s.0).collect::<Vec<_>>(), vec![2, 0]);
     assert!(l.entries[2].sources.is_empty());
     let p = write(dir.path(), "bad.txt", "2\n0\n1 1 0.9\n1\n2 0 zz 2 0.1\n");
     let e = read_pair_file(&p).unwrap_err().to_string();
@@ -161,10 +111,7 @@ fn look_at(centre: Vector3<f64>) -> Camera {
     let mut e = Matrix4::identity();
     e.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
     e.fixed_view_mut::<3, 1>(0, 3).copy_from(&(-(r * centre)));
-    Camera::new(
-        Matrix3::new(60.0, 0.0, 32.0, 0.0, 60.0, 24.0, 0.0, 0.0, 1.0),
-        e,
-    )
+    Camera::new(Matrix3::new(60.0, 0.0, 32.0, 0.0, 60.0, 24.0, 0.0, 0.0, 1.0), e)
 }
 
 fn save_png(p: &Path, w: u32, h: u32) {
@@ -179,18 +126,8 @@ fn synthetic_scene(dir: &Path, stems: &[&str], pair: Option<&str>) {
     for (i, stem) in stems.iter().enumerate() {
         let a = (i as f64 - 2.0) * 0.15;
         let cam = look_at(Vector3::new(10.0 * a.sin(), 0.0, -10.0 * a.cos()));
-        let d = DepthRange {
-            min: 5.0,
-            interval: 0.05,
-            max: None,
-            num: None,
-        };
-        write_cam_file(
-            &dir.join("cams").join(format!("{stem}_cam.txt")),
-            &cam,
-            Some(&d),
-        )
-        .unwrap();
+        let d = DepthRange { min: 5.0, interval: 0.05, max: None, num: None };
+        write_cam_file(&dir.join("cams").join(format!("{stem}_cam.txt")), &cam, Some(&d)).unwrap();
         let (w, h) = if i % 2 == 0 { (64, 48) } else { (80, 48) };
         save_png(&dir.join("images").join(format!("{stem}.png")), w, h);
     }
@@ -229,11 +166,7 @@ fn synthetic_mvsnet_scene() {
 #[test]
 fn non_numeric_stems_and_missing_files() {
     let dir = tempfile::tempdir().unwrap();
-    synthetic_scene(
-        dir.path(),
-        &["left", "mid", "right"],
-        Some("3\n0\n1 1 1.0\n1\n1 2 1.0\n2\n1 0 1.0\n"),
-    );
+    synthetic_scene(dir.path(), &["left", "mid", "right"], Some("3\n0\n1 1 1.0\n1\n1 2 1.0\n2\n1 0 1.0\n"));
     let scene = Scene::open_mvsnet(dir.path()).unwrap();
     let names: Vec<&str> = scene.views.iter().map(|v| v.name.as_str()).collect();
     assert_eq!(names, ["left", "mid", "right"]);
@@ -242,10 +175,7 @@ fn non_numeric_stems_and_missing_files() {
     // An image without a camera file.
     save_png(&dir.path().join("images/extra.png"), 8, 8);
     let e = Scene::open_mvsnet(dir.path()).unwrap_err().to_string();
-    assert!(
-        e.contains("extra.png") && e.contains("no camera file"),
-        "{e}"
-    );
+    assert!(e.contains("extra.png") && e.contains("no camera file"), "{e}");
     std::fs::remove_file(dir.path().join("images/extra.png")).unwrap();
 
     // A camera file without an image.
@@ -254,9 +184,7 @@ fn non_numeric_stems_and_missing_files() {
     assert!(e.contains("mid_cam.txt") && e.contains("no image"), "{e}");
 
     // Not a scene at all.
-    let e = Scene::open_mvsnet(dir.path().join("nope"))
-        .unwrap_err()
-        .to_string();
+    let e = Scene::open_mvsnet(dir.path().join("nope")).unwrap_err().to_string();
     assert!(e.contains("nope"), "{e}");
 }
 
@@ -264,11 +192,7 @@ fn non_numeric_stems_and_missing_files() {
 fn numeric_stems_match_across_padding() {
     let dir = tempfile::tempdir().unwrap();
     synthetic_scene(dir.path(), &["00000000", "00000001"], None);
-    std::fs::rename(
-        dir.path().join("images/00000001.png"),
-        dir.path().join("images/1.png"),
-    )
-    .unwrap();
+    std::fs::rename(dir.path().join("images/00000001.png"), dir.path().join("images/1.png")).unwrap();
     let scene = Scene::open_mvsnet(dir.path()).unwrap();
     assert!(scene.views[1].image_path.ends_with("images/1.png"));
     assert_eq!(scene.pairs[0][0].0, 1);
@@ -285,15 +209,7 @@ fn dtu_scan24() {
         assert_eq!(v.index, i);
         assert_eq!(v.name, i.to_string());
         assert_eq!((v.width, v.height), (1600, 1200));
-        assert_eq!(
-            v.depth,
-            Some(DepthRange {
-                min: 425.0,
-                interval: 2.5,
-                max: None,
-                num: None
-            })
-        );
+        assert_eq!(v.depth, Some(DepthRange { min: 425.0, interval: 2.5, max: None, num: None }));
         assert!(v.image_path.ends_with(format!("images/{i:08}.jpg")));
         assert_eq!(scene.pairs[i].len(), 10);
         assert!(scene.pairs[i].iter().all(|&(j, _)| j != i));
@@ -313,10 +229,7 @@ fn dtu_scan24() {
         hits += g.iter().take(5).filter(|s| shipped.contains(&s.0)).count();
         total += 5;
     }
-    assert!(
-        hits * 10 >= total * 7,
-        "only {hits} of {total} geometric top-5 sources are in pair.txt"
-    );
+    assert!(hits * 10 >= total * 7, "only {hits} of {total} geometric top-5 sources are in pair.txt");
 }
 
 #[test]
@@ -330,29 +243,17 @@ fn image_loading_conversions() {
         .save(&p16)
         .unwrap();
     let a = load_rgb8(&p16).unwrap();
-    let want: Vec<u8> = vals
-        .iter()
-        .map(|&v| (v as f64 / 257.0).round() as u8)
-        .collect();
+    let want: Vec<u8> = vals.iter().map(|&v| (v as f64 / 257.0).round() as u8).collect();
     assert_eq!(a.iter().copied().collect::<Vec<_>>(), want);
     // Grey replicated, alpha dropped.
     let pg = dir.path().join("g.png");
-    image::GrayImage::from_raw(2, 1, vec![10, 200])
-        .unwrap()
-        .save(&pg)
-        .unwrap();
+    image::GrayImage::from_raw(2, 1, vec![10, 200]).unwrap().save(&pg).unwrap();
     let g = load_rgb(&pg).unwrap();
     assert_eq!(g.dim(), (3, 1, 2));
     assert_eq!(g[[2, 0, 1]], 200.0 / 255.0);
     let pa = dir.path().join("rgba.png");
-    image::RgbaImage::from_raw(1, 1, vec![1, 2, 3, 0])
-        .unwrap()
-        .save(&pa)
-        .unwrap();
-    assert_eq!(
-        load_rgb8(&pa).unwrap().iter().copied().collect::<Vec<_>>(),
-        vec![1, 2, 3]
-    );
+    image::RgbaImage::from_raw(1, 1, vec![1, 2, 3, 0]).unwrap().save(&pa).unwrap();
+    assert_eq!(load_rgb8(&pa).unwrap().iter().copied().collect::<Vec<_>>(), vec![1, 2, 3]);
     // Errors name the file.
     let bad = write(dir.path(), "bad.jpg", "not an image");
     let e = load_rgb(&bad).unwrap_err().to_string();

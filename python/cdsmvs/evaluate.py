@@ -89,8 +89,25 @@ def run_depths(
         exe = REPO / "target" / "release" / "cdsmvs-run"
         if not exe.is_file():
             raise SystemExit(f"{exe} not found: build it with `cargo build --release`")
-        cmd = [str(exe), str(scene), "--models", models, "--size", size, "--views", str(views), "--refs",
-               ref_list, "--depth-dir", str(out), "--out", str(out / "fused.ply"), "--num-consistent", "1", "-q"]
+        cmd = [
+            str(exe),
+            str(scene),
+            "--models",
+            models,
+            "--size",
+            size,
+            "--views",
+            str(views),
+            "--refs",
+            ref_list,
+            "--depth-dir",
+            str(out),
+            "--out",
+            str(out / "fused.ply"),
+            "--num-consistent",
+            "1",
+            "-q",
+        ]
         subprocess.run(cmd, check=True)
         return {r: read_pfm(out / f"{r}.pfm") for r in refs}
     from .reference import main as reference_main
@@ -122,7 +139,9 @@ def eval_synthetic(root: Path, args: argparse.Namespace, work: Path) -> dict[str
 def eval_demon(root: Path, args: argparse.Namespace, work: Path) -> dict[str, float]:
     scene = work / "demon_scene"
     refs = demon_to_mvsnet(root, scene)
-    depths = run_depths(scene, [r for r, _, _ in refs], work / "demon_out", args.models, args.checkpoint, args.size, 2)
+    depths = run_depths(
+        scene, [r for r, _, _ in refs], work / "demon_out", args.models, args.checkpoint, args.size, 2
+    )
     parts = []
     for r, gt_path, interval in refs:
         pred = depths[r]
@@ -165,8 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.table:
         for name, res in rows:
             print(
-                f"| {label} | {name} | {int(res['depth_maps'])} | {res['abs_rel']:.3f} | {res['delta_1.25']:.3f} "
-                f"| {res['prec_2']:.3f} | {res['prec_4']:.3f} | {res['prec_8']:.3f} |"
+                f"| {label} | {name} | {int(res['depth_maps'])} | {res['abs_rel']:.3f} "
+                f"| {res['delta_1.25']:.3f} | {res['prec_2']:.3f} | {res['prec_4']:.3f} | {res['prec_8']:.3f} |"
             )
     sys.stdout.flush()
     return 0

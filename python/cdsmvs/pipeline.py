@@ -47,7 +47,9 @@ def pair_epipoles(intrinsics: np.ndarray, extrinsics: np.ndarray) -> list[tuple[
     ]
 
 
-def _as_batch(x: float | Sequence[float] | np.ndarray | torch.Tensor, b: int, dtype: torch.dtype) -> torch.Tensor:
+def _as_batch(
+    x: float | Sequence[float] | np.ndarray | torch.Tensor, b: int, dtype: torch.dtype
+) -> torch.Tensor:
     t = torch.as_tensor(np.asarray(x, dtype=np.float64)).to(dtype).reshape(-1)
     if t.numel() == 1 and b > 1:
         t = t.expand(b)
@@ -131,7 +133,10 @@ def run_cascade(
         for i in range(p):
             src_proj = torch.from_numpy(
                 np.stack(
-                    [projection(scale_intrinsics(intrinsics[k, i + 1], f), extrinsics[k, i + 1]) for k in range(b)]
+                    [
+                        projection(scale_intrinsics(intrinsics[k, i + 1], f), extrinsics[k, i + 1])
+                        for k in range(b)
+                    ]
                 )
             )
             warped = homography_warp(src_feat[:, i], src_proj, ref_proj, hyp_w)

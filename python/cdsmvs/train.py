@@ -111,7 +111,9 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         root = Path(cfg.data)
         if not root.is_dir():
-            raise FileNotFoundError(f"{root}: training data folder not found (make one with python -m cdsmvs.synth)")
+            raise FileNotFoundError(
+                f"{root}: training data folder not found (make one with python -m cdsmvs.synth)"
+            )
         scenes = sorted(p.name for p in root.iterdir() if (p / "pair.txt").is_file())
         if len(scenes) < 1:
             raise ValueError(f"{cfg.data}: no training scenes found (folders with pair.txt)")
@@ -207,9 +209,13 @@ class Trainer:
                 outs = [(f"stage{s + 1}", st.depth[0]) for s, st in enumerate(res.stages)]
                 outs.append(("refined", res.refined[0]))
                 for name, pred in outs:
-                    g = gt if pred.shape == gt.shape else torch.nn.functional.interpolate(
-                        gt.view(1, 1, *gt.shape), size=pred.shape, mode="nearest"
-                    ).view(pred.shape)
+                    g = (
+                        gt
+                        if pred.shape == gt.shape
+                        else torch.nn.functional.interpolate(
+                            gt.view(1, 1, *gt.shape), size=pred.shape, mode="nearest"
+                        ).view(pred.shape)
+                    )
                     for k, v in depth_metrics(pred, g, iv).items():
                         agg.setdefault(f"{name}/{k}", []).append(v)
         return {k: float(np.mean(v)) for k, v in agg.items()}

@@ -34,8 +34,19 @@ def test_all_dtu_views_fuse_into_a_readable_cloud(tmp_path: Path) -> None:
     need(OFFICIAL_MODELS / "manifest.json", "make official-models")
     out = tmp_path / "scan24.ply"
     subprocess.run(
-        [str(EXE), str(scene), "--models", str(OFFICIAL_MODELS), "--max-size", "640", "--interval-scale", "1.06",
-         "--out", str(out), "-q"],
+        [
+            str(EXE),
+            str(scene),
+            "--models",
+            str(OFFICIAL_MODELS),
+            "--max-size",
+            "640",
+            "--interval-scale",
+            "1.06",
+            "--out",
+            str(out),
+            "-q",
+        ],
         check=True,
     )
     ply = PlyData.read(str(out))
@@ -58,14 +69,43 @@ def test_engine_from_jpegs_matches_reference(tmp_path: Path) -> None:
     need(OFFICIAL_MODELS / "manifest.json", "make official-models")
     refs = "0,30"
     subprocess.run(
-        [str(EXE), str(scene), "--models", str(OFFICIAL_MODELS), "--size", "640x512", "--interval-scale", "1.06",
-         "--refs", refs, "--depth-dir", str(tmp_path / "rust"), "--out", str(tmp_path / "x.ply"), "-q"],
+        [
+            str(EXE),
+            str(scene),
+            "--models",
+            str(OFFICIAL_MODELS),
+            "--size",
+            "640x512",
+            "--interval-scale",
+            "1.06",
+            "--refs",
+            refs,
+            "--depth-dir",
+            str(tmp_path / "rust"),
+            "--out",
+            str(tmp_path / "x.ply"),
+            "-q",
+        ],
         check=True,
     )
-    assert reference_main(
-        [str(scene), "--out", str(tmp_path / "torch"), "--size", "640x512", "--refs", refs,
-         "--interval-scale", "1.06", "--checkpoint", str(ckpt)]
-    ) == 0
+    assert (
+        reference_main(
+            [
+                str(scene),
+                "--out",
+                str(tmp_path / "torch"),
+                "--size",
+                "640x512",
+                "--refs",
+                refs,
+                "--interval-scale",
+                "1.06",
+                "--checkpoint",
+                str(ckpt),
+            ]
+        )
+        == 0
+    )
     interval = 2.65
     for r in (0, 30):
         ours = read_pfm(tmp_path / "rust" / f"{r}.pfm")

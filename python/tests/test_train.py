@@ -9,7 +9,7 @@ import torch
 
 from cdsmvs.losses import cascade_loss
 from cdsmvs.synth import generate
-from cdsmvs.train import Trainer, TrainConfig, forward_batch, temperature_at
+from cdsmvs.train import TrainConfig, Trainer, forward_batch, temperature_at
 
 
 @pytest.fixture(scope="module")

@@ -120,8 +120,7 @@ fn parse_list<T: std::str::FromStr, const N: usize>(name: &str, text: &str) -> R
         .map(|s| s.trim().parse::<T>())
         .collect::<std::result::Result<_, _>>()
         .map_err(|_| anyhow::anyhow!("--{name} {text:?}: expected {N} comma-separated numbers"))?;
-    vals.try_into()
-        .map_err(|_| anyhow::anyhow!("--{name} {text:?}: expected exactly {N} values"))
+    vals.try_into().map_err(|_| anyhow::anyhow!("--{name} {text:?}: expected exactly {N} values"))
 }
 
 fn parse_size(text: &str) -> Result<(u32, u32)> {
@@ -141,10 +140,7 @@ fn init_logging(verbose: u8) {
     };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .try_init();
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -156,9 +152,7 @@ fn run(cli: Cli) -> Result<()> {
             let (w, h) = parse_size(s)?;
             Resolution::Exact(w, h)
         }
-        (None, true) => Resolution::Pad {
-            max_size: Some(cli.max_size),
-        },
+        (None, true) => Resolution::Pad { max_size: Some(cli.max_size) },
         (None, false) => Resolution::MaxSize(cli.max_size),
     };
     let options = EngineOptions {
@@ -190,27 +184,17 @@ fn run(cli: Cli) -> Result<()> {
     };
     method.validate()?;
     if cli.threads > 0 {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(cli.threads)
-            .build_global()
-            .ok();
+        rayon::ThreadPoolBuilder::new().num_threads(cli.threads).build_global().ok();
     }
     if let Some(parent) = cli.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         if !parent.is_dir() {
-            bail!(
-                "--out {}: folder {} does not exist",
-                cli.out.display(),
-                parent.display()
-            );
+            bail!("--out {}: folder {} does not exist", cli.out.display(), parent.display());
         }
     }
 
     let scene = Scene::open(
         &cli.scene,
-        &cdsmvs::scene::SceneOptions {
-            numdepth: cli.numdepth,
-            ..Default::default()
-        },
+        &cdsmvs::scene::SceneOptions { numdepth: cli.numdepth, ..Default::default() },
     )?;
     let refs: Vec<usize> = match &cli.refs {
         None => (0..scene.views.len()).collect(),
@@ -238,11 +222,7 @@ fn run(cli: Cli) -> Result<()> {
     let engine = Engine::new(models, options)?;
 
     let t0 = Instant::now();
-    let bar = if cli.quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(refs.len() as u64)
-    };
+    let bar = if cli.quiet { ProgressBar::hidden() } else { ProgressBar::new(refs.len() as u64) };
     bar.set_style(
         ProgressStyle::with_template(
             "{spinner} depth maps [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})",
@@ -280,26 +260,16 @@ fn run(cli: Cli) -> Result<()> {
     }
     bar.finish_and_clear();
     if views.is_empty() {
-        bail!(
-            "no view of {} could be estimated (every view lacks source views)",
-            cli.scene.display()
-        );
+        bail!("no view of {} could be estimated (every view lacks source views)", cli.scene.display());
     }
     let depth_secs = t0.elapsed().as_secs_f64();
 
     // Pairs for fusion in the fused views' own numbering: all other fused views (fusibile's rule).
     let cloud = fuse(&views, None, &method)?;
-    let format = if cli.ascii {
-        PlyFormat::Ascii
-    } else {
-        PlyFormat::BinaryLittleEndian
-    };
+    let format = if cli.ascii { PlyFormat::Ascii } else { PlyFormat::BinaryLittleEndian };
     write_ply(&cli.out, &cloud, format)?;
     if let Some(ws) = &cli.colmap_workspace {
-        let opts = ColmapWorkspaceOptions {
-            prob_thresholds,
-            ..Default::default()
-        };
+        let opts = ColmapWorkspaceOptions { prob_thresholds, ..Default::default() };
         write_colmap_workspace(ws, &views, &opts)?;
     }
     if !cli.quiet {

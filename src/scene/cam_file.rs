@@ -39,10 +39,7 @@ pub fn parse_cam(text: &str, path: &Path) -> Result<(Camera, Option<DepthRange>)
     }
     if ext.len() == 16 {
         let bottom = [e[(3, 0)], e[(3, 1)], e[(3, 2)], e[(3, 3)]];
-        let ok = bottom
-            .iter()
-            .zip([0.0, 0.0, 0.0, 1.0])
-            .all(|(a, b)| (a - b).abs() < 1e-6);
+        let ok = bottom.iter().zip([0.0, 0.0, 0.0, 1.0]).all(|(a, b)| (a - b).abs() < 1e-6);
         if !ok {
             return Err(Error::parse(
                 path,
@@ -75,10 +72,7 @@ pub fn parse_cam(text: &str, path: &Path) -> Result<(Camera, Option<DepthRange>)
         }
     };
     if let Some((line, _)) = lines.get(pos) {
-        tracing::debug!(
-            "{}:{line}: ignoring text after the depth line",
-            path.display()
-        );
+        tracing::debug!("{}:{line}: ignoring text after the depth line", path.display());
     }
 
     let camera = Camera::new(k, e);
@@ -105,11 +99,9 @@ fn expect_keyword(
             *pos += 1;
             Ok(())
         }
-        Some((line, toks)) => Err(Error::parse(
-            path,
-            *line,
-            format!("expected the line `{word}`, found `{}`", toks.join(" ")),
-        )),
+        Some((line, toks)) => {
+            Err(Error::parse(path, *line, format!("expected the line `{word}`, found `{}`", toks.join(" "))))
+        }
         None => Err(Error::parse(
             path,
             last_line,
@@ -135,10 +127,7 @@ fn read_numbers(
             return Err(Error::parse(
                 path,
                 last_line,
-                format!(
-                    "the file ends inside the {what} matrix ({} of {want} numbers)",
-                    out.len()
-                ),
+                format!("the file ends inside the {what} matrix ({} of {want} numbers)", out.len()),
             ));
         };
         let is_keyword = toks.len() == 1 && toks[0].chars().all(|c| c.is_ascii_alphabetic());
@@ -201,18 +190,10 @@ fn parse_depth_line(toks: &[&str], line: usize, path: &Path) -> Result<DepthRang
     }
     let (min, interval) = (v[0], v[1]);
     if min < 0.0 {
-        return Err(Error::parse(
-            path,
-            line,
-            format!("depth_min {min} is negative"),
-        ));
+        return Err(Error::parse(path, line, format!("depth_min {min} is negative")));
     }
     if interval <= 0.0 {
-        return Err(Error::parse(
-            path,
-            line,
-            format!("depth_interval {interval} must be positive"),
-        ));
+        return Err(Error::parse(path, line, format!("depth_interval {interval} must be positive")));
     }
     let (num, max) = match v.len() {
         2 => (None, None),
@@ -227,11 +208,7 @@ fn parse_depth_line(toks: &[&str], line: usize, path: &Path) -> Result<DepthRang
                 ));
             }
             let n = n as u32;
-            let max = if v.len() == 4 {
-                v[3]
-            } else {
-                min + f64::from(n) * interval
-            };
+            let max = if v.len() == 4 { v[3] } else { min + f64::from(n) * interval };
             if max <= min {
                 return Err(Error::parse(
                     path,
@@ -242,21 +219,14 @@ fn parse_depth_line(toks: &[&str], line: usize, path: &Path) -> Result<DepthRang
             (Some(n), Some(max))
         }
     };
-    Ok(DepthRange {
-        min,
-        interval,
-        max,
-        num,
-    })
+    Ok(DepthRange { min, interval, max, num })
 }
 
 /// Formats a camera (and depth range) in the MVSNet cam-file layout.
 pub fn format_cam(camera: &Camera, depth: Option<&DepthRange>) -> String {
     let mut s = String::from("extrinsic\n");
     for r in 0..4 {
-        let row: Vec<String> = (0..4)
-            .map(|c| format!("{}", camera.extrinsic[(r, c)]))
-            .collect();
+        let row: Vec<String> = (0..4).map(|c| format!("{}", camera.extrinsic[(r, c)])).collect();
         s.push_str(&row.join(" "));
         s.push('\n');
     }
@@ -287,9 +257,7 @@ pub fn format_cam(camera: &Camera, depth: Option<&DepthRange>) -> String {
 /// Writes a camera file atomically (temporary file in the same folder, then rename).
 pub fn write_cam_file(path: &Path, camera: &Camera, depth: Option<&DepthRange>) -> Result<()> {
     let text = format_cam(camera, depth);
-    crate::depth_io::write_atomic(path, |w| {
-        w.write_all(text.as_bytes()).map_err(|e| Error::io(path, e))
-    })
+    crate::depth_io::write_atomic(path, |w| w.write_all(text.as_bytes()).map_err(|e| Error::io(path, e)))
 }
 
 #[cfg(test)]
@@ -310,15 +278,7 @@ mod tests {
         let (cam, d) = parse_cam(DTU, p()).unwrap();
         assert_eq!(cam.k[(0, 2)], 823.205505);
         assert_eq!(cam.extrinsic[(0, 3)], -191.019608);
-        assert_eq!(
-            d,
-            Some(DepthRange {
-                min: 425.0,
-                interval: 2.5,
-                max: None,
-                num: None
-            })
-        );
+        assert_eq!(d, Some(DepthRange { min: 425.0, interval: 2.5, max: None, num: None }));
     }
 
     #[test]
@@ -370,12 +330,7 @@ mod tests {
         let (cam2, d2) = parse_cam(&s, p()).unwrap();
         assert_eq!(cam, cam2);
         assert_eq!(d, d2);
-        let full = DepthRange {
-            min: 1.0,
-            interval: 0.5,
-            max: Some(9.0),
-            num: Some(16),
-        };
+        let full = DepthRange { min: 1.0, interval: 0.5, max: Some(9.0), num: Some(16) };
         let (_, d3) = parse_cam(&format_cam(&cam, Some(&full)), p()).unwrap();
         assert_eq!(d3, Some(full));
     }

@@ -35,9 +35,7 @@ fn list_dir(dir: &Path) -> Result<Vec<PathBuf>> {
 }
 
 fn file_name(p: &Path) -> String {
-    p.file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default()
+    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
 }
 
 /// Opens an MVSNet scene folder. Every camera file needs an image and every image a camera file;
@@ -62,17 +60,10 @@ pub fn open(root: &Path) -> Result<Scene> {
 
     let mut cams: Vec<(String, PathBuf)> = list_dir(&cams_dir)?
         .into_iter()
-        .filter_map(|p| {
-            file_name(&p)
-                .strip_suffix("_cam.txt")
-                .map(|s| (s.to_string(), p.clone()))
-        })
+        .filter_map(|p| file_name(&p).strip_suffix("_cam.txt").map(|s| (s.to_string(), p.clone())))
         .collect();
     if cams.is_empty() {
-        return Err(Error::Scene(format!(
-            "{}: no camera files (<stem>_cam.txt)",
-            cams_dir.display()
-        )));
+        return Err(Error::Scene(format!("{}: no camera files (<stem>_cam.txt)", cams_dir.display())));
     }
     let ids: Option<Vec<u32>> = cams.iter().map(|(s, _)| s.parse::<u32>().ok()).collect();
     let numeric = ids.is_some();
@@ -93,17 +84,11 @@ pub fn open(root: &Path) -> Result<Scene> {
     // Images by stem (and by numeric value of the stem).
     let mut by_stem: HashMap<String, Vec<PathBuf>> = HashMap::new();
     for p in list_dir(&images_dir)? {
-        let ext = p
-            .extension()
-            .map(|e| e.to_string_lossy().to_ascii_lowercase())
-            .unwrap_or_default();
+        let ext = p.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
         if !IMAGE_EXTS.contains(&ext.as_str()) {
             continue;
         }
-        let stem = p
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
+        let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         by_stem.entry(stem).or_default().push(p);
     }
     let mut by_id: HashMap<u32, Vec<String>> = HashMap::new();
@@ -120,8 +105,7 @@ pub fn open(root: &Path) -> Result<Scene> {
         let img_stem = if by_stem.contains_key(stem) {
             Some(stem.clone())
         } else {
-            id.and_then(|id| by_id.get(&id))
-                .and_then(|v| (v.len() == 1).then(|| v[0].clone()))
+            id.and_then(|id| by_id.get(&id)).and_then(|v| (v.len() == 1).then(|| v[0].clone()))
         };
         let Some(img_stem) = img_stem else {
             return Err(Error::Scene(format!(
@@ -160,11 +144,8 @@ pub fn open(root: &Path) -> Result<Scene> {
             depth,
         });
     }
-    let mut orphans: Vec<&PathBuf> = by_stem
-        .iter()
-        .filter(|(s, _)| !used.contains(*s))
-        .flat_map(|(_, p)| p.iter())
-        .collect();
+    let mut orphans: Vec<&PathBuf> =
+        by_stem.iter().filter(|(s, _)| !used.contains(*s)).flat_map(|(_, p)| p.iter()).collect();
     orphans.sort();
     if let Some(first) = orphans.first() {
         return Err(Error::Scene(format!(
@@ -197,11 +178,7 @@ pub fn open(root: &Path) -> Result<Scene> {
         geometric_pairs(&views, GEOMETRIC_SOURCES)
     };
 
-    Ok(Scene {
-        root: root.to_path_buf(),
-        views,
-        pairs,
-    })
+    Ok(Scene { root: root.to_path_buf(), views, pairs })
 }
 
 /// Ranks the sources of every view from the cameras alone, best first, at most `max_sources`.
@@ -212,10 +189,8 @@ pub fn open(root: &Path) -> Result<Scene> {
 /// times the agreement of the optical axes; sources that do not see `X` are scored down.
 pub fn geometric_pairs(views: &[View], max_sources: usize) -> Vec<Vec<(usize, f32)>> {
     let centres: Vec<Vector3<f64>> = views.iter().map(|v| v.camera.center()).collect();
-    let axes: Vec<Vector3<f64>> = views
-        .iter()
-        .map(|v| v.camera.rotation().row(2).transpose().normalize())
-        .collect();
+    let axes: Vec<Vector3<f64>> =
+        views.iter().map(|v| v.camera.rotation().row(2).transpose().normalize()).collect();
 
     // Least-squares point nearest to all optical axes.
     let mut a = Matrix3::zeros();
@@ -225,10 +200,7 @@ pub fn geometric_pairs(views: &[View], max_sources: usize) -> Vec<Vec<(usize, f3
         a += p;
         b += p * c;
     }
-    let focus = a
-        .try_inverse()
-        .map(|inv| inv * b)
-        .filter(|p| p.iter().all(|v| v.is_finite()));
+    let focus = a.try_inverse().map(|inv| inv * b).filter(|p| p.iter().all(|v| v.is_finite()));
 
     views
         .iter()
@@ -238,9 +210,8 @@ pub fn geometric_pairs(views: &[View], max_sources: usize) -> Vec<Vec<(usize, f3
             let depth = vi
                 .depth
                 .map(|r| {
-                    let max = r.max.unwrap_or(
-                        r.min + f64::from(crate::cascade::DEFAULT_NUM_DEPTH) * r.interval,
-                    );
+                    let max =
+                        r.max.unwrap_or(r.min + f64::from(crate::cascade::DEFAULT_NUM_DEPTH) * r.interval);
                     0.5 * (r.min + max)
                 })
                 .or_else(|| focus.map(|f| (f - ci).dot(&axes[i])).filter(|&d| d > 0.0))
@@ -259,10 +230,7 @@ pub fn geometric_pairs(views: &[View], max_sources: usize) -> Vec<Vec<(usize, f3
                     if ni == 0.0 || nj == 0.0 {
                         return None;
                     }
-                    let theta = (ri.dot(&rj) / (ni * nj))
-                        .clamp(-1.0, 1.0)
-                        .acos()
-                        .to_degrees();
+                    let theta = (ri.dot(&rj) / (ni * nj)).clamp(-1.0, 1.0).acos().to_degrees();
                     let sigma = if theta <= 5.0 { 1.0 } else { 10.0 };
                     let mut s = (-(theta - 5.0).powi(2) / (2.0 * sigma * sigma)).exp();
                     s *= 0.5 * (1.0 + axes[i].dot(&axes[j]));

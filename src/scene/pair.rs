@@ -41,11 +41,7 @@ pub fn parse_pair(text: &str, path: &Path) -> Result<PairList> {
     let last_line = text.lines().count().max(1);
 
     let Some((line, toks)) = lines.next() else {
-        return Err(Error::parse(
-            path,
-            1,
-            "empty pair file; expected the number of views",
-        ));
+        return Err(Error::parse(path, 1, "empty pair file; expected the number of views"));
     };
     let count = single_int(&toks, line, path, "the number of views")?;
 
@@ -73,48 +69,30 @@ pub fn parse_pair(text: &str, path: &Path) -> Result<PairList> {
         entries.push(PairEntry { reference, sources });
     }
     if let Some((line, _)) = lines.next() {
-        tracing::warn!(
-            "{}:{line}: ignoring text after the {count} views the file declares",
-            path.display()
-        );
+        tracing::warn!("{}:{line}: ignoring text after the {count} views the file declares", path.display());
     }
     Ok(PairList { entries })
 }
 
 fn single_int(toks: &[&str], line: usize, path: &Path, what: &str) -> Result<u32> {
     match toks {
-        [t] => t.parse::<u32>().map_err(|_| {
-            Error::parse(
-                path,
-                line,
-                format!("expected {what} (a whole number), found `{t}`"),
-            )
-        }),
+        [t] => t
+            .parse::<u32>()
+            .map_err(|_| Error::parse(path, line, format!("expected {what} (a whole number), found `{t}`"))),
         _ => Err(Error::parse(
             path,
             line,
-            format!(
-                "expected {what} alone on the line, found `{}`",
-                toks.join(" ")
-            ),
+            format!("expected {what} alone on the line, found `{}`", toks.join(" ")),
         )),
     }
 }
 
-fn parse_sources(
-    toks: &[&str],
-    line: usize,
-    path: &Path,
-    reference: u32,
-) -> Result<Vec<(u32, f32)>> {
+fn parse_sources(toks: &[&str], line: usize, path: &Path, reference: u32) -> Result<Vec<(u32, f32)>> {
     let n: usize = toks[0].parse().map_err(|_| {
         Error::parse(
             path,
             line,
-            format!(
-                "expected the source count of view {reference}, found `{}`",
-                toks[0]
-            ),
+            format!("expected the source count of view {reference}, found `{}`", toks[0]),
         )
     })?;
     let rest = &toks[1..];
@@ -143,33 +121,21 @@ fn parse_sources(
                 .parse::<f32>()
                 .ok()
                 .filter(|v| v.is_finite())
-                .ok_or_else(|| {
-                    Error::parse(path, line, format!("expected a score, found `{s}`"))
-                })?;
+                .ok_or_else(|| Error::parse(path, line, format!("expected a score, found `{s}`")))?;
             (rest[2 * k], score)
         } else {
             // Without scores, keep the order meaningful: descending from 1.
             (rest[k], (n - k) as f32 / n as f32)
         };
-        let id = id_tok.parse::<u32>().map_err(|_| {
-            Error::parse(
-                path,
-                line,
-                format!("expected a source view id, found `{id_tok}`"),
-            )
-        })?;
+        let id = id_tok
+            .parse::<u32>()
+            .map_err(|_| Error::parse(path, line, format!("expected a source view id, found `{id_tok}`")))?;
         if id == reference {
-            tracing::debug!(
-                "{}:{line}: view {id} lists itself as a source; dropped",
-                path.display()
-            );
+            tracing::debug!("{}:{line}: view {id} lists itself as a source; dropped", path.display());
             continue;
         }
         if !used.insert(id) {
-            tracing::warn!(
-                "{}:{line}: source {id} listed twice; the first is kept",
-                path.display()
-            );
+            tracing::warn!("{}:{line}: source {id} listed twice; the first is kept", path.display());
             continue;
         }
         out.push((id, score));
@@ -229,9 +195,7 @@ pub fn format_pair(list: &PairList) -> String {
 /// Writes a `pair.txt` atomically.
 pub fn write_pair_file(path: &Path, list: &PairList) -> Result<()> {
     let text = format_pair(list);
-    crate::depth_io::write_atomic(path, |w| {
-        w.write_all(text.as_bytes()).map_err(|e| Error::io(path, e))
-    })
+    crate::depth_io::write_atomic(path, |w| w.write_all(text.as_bytes()).map_err(|e| Error::io(path, e)))
 }
 
 #[cfg(test)]
@@ -253,17 +217,12 @@ mod tests {
         assert_eq!(ids, vec![0, 2]);
         assert!(l.entries[1].sources[0].1 > l.entries[1].sources[1].1);
         assert!(l.entries[2].sources.is_empty());
-        assert_eq!(
-            parse_pair(&format_pair(&l), p()).unwrap().entries[0],
-            l.entries[0]
-        );
+        assert_eq!(parse_pair(&format_pair(&l), p()).unwrap().entries[0], l.entries[0]);
     }
 
     #[test]
     fn errors_name_the_line() {
-        let e = parse_pair("2\n0\n2 1 0.5 2\n", p())
-            .unwrap_err()
-            .to_string();
+        let e = parse_pair("2\n0\n2 1 0.5 2\n", p()).unwrap_err().to_string();
         assert!(e.starts_with("pair.txt:3:"), "{e}");
         let e = parse_pair("2\n0\n1 1 0.5\n", p()).unwrap_err().to_string();
         assert!(e.contains("declares 2 views"), "{e}");

@@ -12,9 +12,7 @@ use ndarray::{ArrayD, IxDyn};
 /// A file under `../shared`, or `None` (with a one-line reason) when it is absent. Under `CI=true`
 /// an absent file fails the test.
 pub fn shared_file(rel: &str) -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared")
-        .join(rel);
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared").join(rel);
     if p.exists() {
         return Some(p);
     }
@@ -40,10 +38,8 @@ fn u64_at(b: &[u8], o: usize) -> usize {
 /// All members of a zip archive by name, decompressed. Handles stored and deflated members and the
 /// zip64 extra fields numpy writes.
 pub fn read_zip(bytes: &[u8]) -> HashMap<String, Vec<u8>> {
-    let eocd = (0..bytes.len() - 21)
-        .rev()
-        .find(|&i| u32_at(bytes, i) == 0x0605_4b50)
-        .expect("no zip end record");
+    let eocd =
+        (0..bytes.len() - 21).rev().find(|&i| u32_at(bytes, i) == 0x0605_4b50).expect("no zip end record");
     let (mut count, mut cd) = (u16_at(bytes, eocd + 10), u32_at(bytes, eocd + 16));
     if cd == 0xFFFF_FFFF || count == 0xFFFF {
         let loc = eocd - 20;
@@ -59,11 +55,7 @@ pub fn read_zip(bytes: &[u8]) -> HashMap<String, Vec<u8>> {
         let method = u16_at(bytes, p + 10);
         let mut csize = u32_at(bytes, p + 20);
         let mut usize_ = u32_at(bytes, p + 24);
-        let (nlen, xlen, clen) = (
-            u16_at(bytes, p + 28),
-            u16_at(bytes, p + 30),
-            u16_at(bytes, p + 32),
-        );
+        let (nlen, xlen, clen) = (u16_at(bytes, p + 28), u16_at(bytes, p + 30), u16_at(bytes, p + 32));
         let mut off = u32_at(bytes, p + 42);
         let name = String::from_utf8_lossy(&bytes[p + 46..p + 46 + nlen]).into_owned();
         // zip64 extra: the 0xFFFFFFFF fields follow in the order usize, csize, offset.
@@ -89,9 +81,7 @@ pub fn read_zip(bytes: &[u8]) -> HashMap<String, Vec<u8>> {
             0 => raw.to_vec(),
             8 => {
                 let mut v = Vec::with_capacity(usize_);
-                flate2::read::DeflateDecoder::new(raw)
-                    .read_to_end(&mut v)
-                    .unwrap();
+                flate2::read::DeflateDecoder::new(raw).read_to_end(&mut v).unwrap();
                 v
             }
             m => panic!("zip method {m}"),
@@ -106,11 +96,7 @@ pub fn read_zip(bytes: &[u8]) -> HashMap<String, Vec<u8>> {
 /// A little-endian, C-order .npy array as f64 (f4, f8 and i8 are enough here).
 pub fn parse_npy(b: &[u8]) -> ArrayD<f64> {
     assert_eq!(&b[..6], b"\x93NUMPY");
-    let (hlen, start) = if b[6] == 1 {
-        (u16_at(b, 8), 10)
-    } else {
-        (u32_at(b, 8), 12)
-    };
+    let (hlen, start) = if b[6] == 1 { (u16_at(b, 8), 10) } else { (u32_at(b, 8), 12) };
     let header = std::str::from_utf8(&b[start..start + hlen]).unwrap();
     let field = |key: &str| {
         let i = header.find(key).unwrap() + key.len();
@@ -127,18 +113,9 @@ pub fn parse_npy(b: &[u8]) -> ArrayD<f64> {
         .collect();
     let data = &b[start + hlen..];
     let vals: Vec<f64> = match descr {
-        "<f4" => data
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
-            .collect(),
-        "<f8" => data
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-            .collect(),
-        "<i8" => data
-            .chunks_exact(8)
-            .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64)
-            .collect(),
+        "<f4" => data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
+        "<f8" => data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect(),
+        "<i8" => data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
         d => panic!("npy dtype {d}"),
     };
     ArrayD::from_shape_vec(IxDyn(&shape), vals).unwrap()
@@ -162,10 +139,7 @@ impl Npz {
 pub fn fixture_camera(npz: &Npz, i: usize) -> Camera {
     let k = npz.get("intrinsics");
     let e = npz.get("extrinsics");
-    Camera::new(
-        Matrix3::from_fn(|r, c| k[[i, r, c]]),
-        Matrix4::from_fn(|r, c| e[[i, r, c]]),
-    )
+    Camera::new(Matrix3::from_fn(|r, c| k[[i, r, c]]), Matrix4::from_fn(|r, c| e[[i, r, c]]))
 }
 
 /// The published weights exported by `make official-models` into `build/official`; `None` (with a
@@ -176,14 +150,8 @@ pub fn official_models() -> Option<PathBuf> {
         return Some(dir);
     }
     if std::env::var("CI").as_deref() == Ok("true") {
-        panic!(
-            "{} is missing: run `make official-models` (CI=true requires it)",
-            dir.display()
-        );
+        panic!("{} is missing: run `make official-models` (CI=true requires it)", dir.display());
     }
-    eprintln!(
-        "skipping: {} not found (run `make official-models`)",
-        dir.display()
-    );
+    eprintln!("skipping: {} not found (run `make official-models`)", dir.display());
     None
 }
