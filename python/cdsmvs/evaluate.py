@@ -185,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
         for name, res in rows:
             print(
                 f"| {label} | {name} | {int(res['depth_maps'])} | {res['abs_rel']:.3f} "
-                f"| {res['delta_1.25']:.3f} | {res['prec_2']:.3f} | {res['prec_4']:.3f} | {res['prec_8']:.3f} |"
+                f"| {res['delta_1.25']:.3f} | {res['prec_2']:.3f} | {res['prec_4']:.3f} "
+                f"| {res['prec_8']:.3f} |"
             )
     sys.stdout.flush()
     return 0
