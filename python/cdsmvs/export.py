@@ -362,6 +362,7 @@ def _io_spec(path: Path) -> dict[str, Any]:
     }
 
 
+@torch.no_grad()  # a decorator: no global side effect on the caller's autograd state
 def export_all(
     model: CDSMVSNet,
     out_dir: str | Path,
@@ -373,7 +374,6 @@ def export_all(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     model.eval()
-    torch.set_grad_enabled(False)
     h, w = 64, 80
     graphs: dict[str, dict[str, Any]] = {}
 
