@@ -38,6 +38,7 @@ class TrainConfig:
     optimizer: str = "adam"
     lr: float = 1e-3
     weight_decay: float = 0.0
+    momentum: float = 0.0  # the released SGD settings use none
     steps_per_epoch: int = 250
     lr_epochs: tuple[int, ...] = (5, 10, 15)
     ckpt_every: int = 200
@@ -66,7 +67,9 @@ def lr_at(cfg: TrainConfig, epoch: int) -> float:
 
 def make_optimizer(cfg: TrainConfig, model: CDSMVSNet) -> torch.optim.Optimizer:
     if cfg.optimizer == "sgd":
-        return torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+        return torch.optim.SGD(
+            model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay
+        )
     if cfg.optimizer == "adam":
         return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     raise ValueError(f"--optimizer must be sgd or adam, got {cfg.optimizer!r}")
@@ -275,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--optimizer", choices=["adam", "sgd"], default=TrainConfig.optimizer)
     ap.add_argument("--lr", type=float, default=TrainConfig.lr)
     ap.add_argument("--weight-decay", type=float, default=TrainConfig.weight_decay)
+    ap.add_argument("--momentum", type=float, default=TrainConfig.momentum, help="SGD momentum")
     ap.add_argument("--steps-per-epoch", type=int, default=TrainConfig.steps_per_epoch)
     ap.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every)
     ap.add_argument("--val-every", type=int, default=TrainConfig.val_every)
@@ -294,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         optimizer=a.optimizer,
         lr=a.lr,
         weight_decay=a.weight_decay,
+        momentum=a.momentum,
         steps_per_epoch=a.steps_per_epoch,
         ckpt_every=a.ckpt_every,
         val_every=a.val_every,
