@@ -17,7 +17,7 @@ use cdsmvs::models::ModelSet;
 use cdsmvs::runtime::{environment, open_session, SessionOptions};
 use cdsmvs::scene::Scene;
 use cdsmvs::warp::{
-    accumulate_cost, pair_entropy, pixel_major, warp_into, CostSource, PaddedPixels, WarpMatrix,
+    accumulate_cost, pair_entropy, pixel_major, warp_into, AlignedVec, CostSource, PaddedPixels, WarpMatrix,
 };
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use ndarray::{Array, Array3, Array4, ArrayD, IxDyn};
@@ -166,7 +166,7 @@ fn bench_warp(c: &mut Criterion) {
             .collect();
         let srcs: Vec<PaddedPixels> =
             (0..mats.len()).map(|i| PaddedPixels::from_chw(smooth(ch, hs, ws, i as f32).view())).collect();
-        let refs: Vec<Vec<f32>> = (0..mats.len()).map(|i| pixel_major(smooth(ch, hs, ws, 9.0 + i as f32).view())).collect();
+        let refs: Vec<AlignedVec> = (0..mats.len()).map(|i| pixel_major(smooth(ch, hs, ws, 9.0 + i as f32).view())).collect();
         let mut ent = vec![0f32; hs * ws];
         g.bench_function(BenchmarkId::new("entropy_one_source", stage + 1), |b| {
             b.iter(|| pair_entropy(&srcs[0], &refs[0], &mats[0], hyp.view(), &mut ent).expect("entropy"))

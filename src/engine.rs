@@ -11,7 +11,7 @@ use std::time::Instant;
 use nalgebra::Matrix4;
 use ndarray::{s, Array2, Array3, Array4, ArrayView3, ArrayViewD, Axis};
 use ort::session::Session;
-use ort::value::TensorRef;
+use ort::value::{DynValue, TensorRef};
 use rayon::prelude::*;
 
 use crate::camera::Camera;
@@ -25,7 +25,7 @@ use crate::models::ModelSet;
 use crate::runtime::{environment, open_session, SessionOptions};
 use crate::scene::Scene;
 use crate::warp::{
-    accumulate_cost, pair_entropy, pixel_major, warp_source, CostSource, PaddedPixels, WarpMatrix,
+    accumulate_cost, pair_entropy, pixel_major, warp_source, AlignedVec, CostSource, PaddedPixels, WarpMatrix,
 };
 
 /// How images are brought to the network's size (both sides multiples of 64).
@@ -227,25 +227,30 @@ pub struct Tuning {
     /// Use the per-pair graphs (`feature`, `stageN_pair`, `stageN_reg`) even when the export has
     /// the fused variants of [`crate::models::FAST_GRAPHS`].
     pub legacy_graphs: bool,
-    /// Pairs per feature-network call (0: all pairs of the view in one call). Fewer pairs hold
-    /// less memory at large sizes; the reference's shared first layer is then recomputed per call.
-    pub feature_pairs: usize,
+    /// Largest `images x height x width` (half resolution) per call of the feature network's
+    /// tail (0: all pairs' references, then all sources, in one call each). The feature network
+    /// dominates the memory at large sizes; its cost per image barely depends on the batch.
+    pub feature_pixels: usize,
 }
+
+/// Default [`Tuning::feature_pixels`]: one half-resolution image at 640x512 (smaller batches
+/// measured faster as well as lighter: less memory traffic per call).
+pub const DEFAULT_FEATURE_PIXELS: usize = 320 * 256;
 
 impl Default for Tuning {
     fn default() -> Self {
         Self {
             session: SessionOptions::default(),
             legacy_graphs: false,
-            feature_pairs: 0,
+            feature_pixels: DEFAULT_FEATURE_PIXELS,
         }
     }
 }
 
 impl Tuning {
-    /// The defaults, overridden by `CDSMVS_ORT_SPIN=1`, `CDSMVS_ORT_ARENA=1`, `CDSMVS_ORT_SHARED_ARENA=0`,
-    /// `CDSMVS_ORT_LEVEL=2`,
-    /// `CDSMVS_LEGACY_GRAPHS=1` and `CDSMVS_FEATURE_PAIRS=N` (for experiments and benchmarks).
+    /// The defaults, overridden by `CDSMVS_ORT_SPIN=1`, `CDSMVS_ORT_ARENA=1`,
+    /// `CDSMVS_ORT_SHARED_ARENA=0`, `CDSMVS_ORT_LEVEL=2`, `CDSMVS_LEGACY_GRAPHS=1` and
+    /// `CDSMVS_FEATURE_PIXELS=N` (for experiments and benchmarks).
     pub fn from_env() -> Self {
         let flag = |k: &str| {
             std::env::var(k)
@@ -268,11 +273,11 @@ impl Tuning {
         if let Some(v) = flag("CDSMVS_LEGACY_GRAPHS") {
             t.legacy_graphs = v;
         }
-        if let Some(n) = std::env::var("CDSMVS_FEATURE_PAIRS")
+        if let Some(n) = std::env::var("CDSMVS_FEATURE_PIXELS")
             .ok()
             .and_then(|v| v.trim().parse().ok())
         {
-            t.feature_pairs = n;
+            t.feature_pixels = n;
         }
         t
     }
@@ -287,7 +292,8 @@ struct LegacyGraphs {
 
 /// The fused variants (see [`crate::models::FAST_GRAPHS`]).
 struct FastGraphs {
-    feature_view: Mutex<Session>,
+    feature_stem: Mutex<Session>,
+    feature_tail: Mutex<Session>,
     vis: [Mutex<Session>; 3],
     cost_reg: [Mutex<Session>; 3],
 }
@@ -307,7 +313,7 @@ struct Graphs {
 struct StageFeatures {
     size: (usize, usize),
     /// Per pair, the reference's features `[H * W][C]`.
-    refs: Vec<Vec<f32>>,
+    refs: Vec<AlignedVec>,
     /// Per pair, the source's padded pixel-major features.
     srcs: Vec<PaddedPixels>,
     /// `|NC|` of the reference copies, `[P][H * W]`.
@@ -371,7 +377,8 @@ impl Engine {
         };
         let stages = if models.has_fast_graphs() && !tuning.legacy_graphs {
             StageGraphs::Fast(FastGraphs {
-                feature_view: open("feature_view")?,
+                feature_stem: open("feature_stem")?,
+                feature_tail: open("feature_tail")?,
                 vis: [
                     open("stage1_vis")?,
                     open("stage2_vis")?,
@@ -690,8 +697,63 @@ impl Engine {
         Ok(stages)
     }
 
-    /// The feature network on all pairs of the view (`feature_view`, in chunks of
-    /// [`Tuning::feature_pairs`]), converted to the layouts the fused kernels read.
+    /// `feature_stem` on `images` `[N, 3, h, w]`: the first layer's three branch maps.
+    fn run_stem(&self, g: &FastGraphs, images: ndarray::ArrayView4<f32>) -> Result<Vec<DynValue>> {
+        let mut sess = lock(&g.feature_stem);
+        let mut outputs = sess
+            .run(ort::inputs![
+                "image" => TensorRef::from_array_view(images).map_err(ort_err("feature input"))?,
+            ])
+            .map_err(ort_err("feature stem graph"))?;
+        (0..3)
+            .map(|k| {
+                outputs
+                    .remove(format!("branch{k}"))
+                    .ok_or_else(|| Error::Model(format!("feature stem graph has no output branch{k}")))
+            })
+            .collect()
+    }
+
+    /// `feature_tail` on `branches` (batch 1 shared by every epipole, or one per epipole) and
+    /// `epipoles` `[N, 3]`; hands each stage's features `[N, C, Hs, Ws]` and curvatures
+    /// `[N, 1, Hs, Ws]` to `take`.
+    fn run_tail(
+        &self,
+        g: &FastGraphs,
+        branches: &[DynValue],
+        epipoles: ndarray::ArrayView2<f32>,
+        mut take: impl FnMut(usize, ndarray::ArrayView4<f32>, ndarray::ArrayView4<f32>),
+    ) -> Result<()> {
+        let n = epipoles.nrows();
+        let mut sess = lock(&g.feature_tail);
+        let outputs = sess
+            .run(ort::inputs![
+                "branch0" => &branches[0],
+                "branch1" => &branches[1],
+                "branch2" => &branches[2],
+                "epipole" => TensorRef::from_array_view(epipoles).map_err(ort_err("feature input"))?,
+            ])
+            .map_err(ort_err("feature tail graph"))?;
+        for s in 0..3 {
+            let f = view4(outputs[format!("feature{}", s + 1).as_str()].try_extract_array::<f32>(), "feature")?;
+            let c =
+                view4(outputs[format!("curvature{}", s + 1).as_str()].try_extract_array::<f32>(), "curvature")?;
+            let (nn, _, hs, ws) = f.dim();
+            if nn != n || c.dim() != (n, 1, hs, ws) {
+                return Err(Error::Model(format!(
+                    "feature graph returned {:?} features and {:?} curvatures for {n} images",
+                    f.dim(),
+                    c.dim()
+                )));
+            }
+            take(s, f, c);
+        }
+        Ok(())
+    }
+
+    /// The feature network on every pair of the view, converted to the layouts the fused kernels
+    /// read. The reference's first-layer branches are computed once (`feature_stem`) and shared by
+    /// all its pairs; `feature_tail` then runs on at most [`Tuning::feature_pixels`] per call.
     fn features_fast(
         &self,
         g: &FastGraphs,
@@ -702,63 +764,43 @@ impl Engine {
         let npairs = problem.images.len() - 1;
         let ref_half = downsample_nearest2(&problem.images[0]);
         let (_, h, w) = ref_half.dim();
-        let epis: Vec<_> = (0..npairs)
-            .map(|i| half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1]))
-            .collect();
-        let chunk = if self.tuning.feature_pairs == 0 {
-            npairs
-        } else {
-            self.tuning.feature_pairs.min(npairs)
+        let epis: Vec<_> =
+            (0..npairs).map(|i| half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1])).collect();
+        let chunk = match self.tuning.feature_pixels {
+            0 => npairs,
+            px => (px / (h * w).max(1)).clamp(1, npairs),
         };
         let mut stages: Vec<StageFeatures> = (0..3).map(|_| StageFeatures::default()).collect();
-        let ref_in = ref_half.view().insert_axis(Axis(0));
+
+        let ref_branches = self.run_stem(g, ref_half.view().insert_axis(Axis(0)))?;
+        drop(ref_half);
+        for first in (0..npairs).step_by(chunk) {
+            let n = chunk.min(npairs - first);
+            let ep = Array2::from_shape_fn((n, 3), |(j, k)| epis[first + j].reference.to_f32()[k]);
+            self.run_tail(g, &ref_branches, ep.view(), |s, f, c| {
+                let st = &mut stages[s];
+                st.size = (f.dim().2, f.dim().3);
+                for j in 0..n {
+                    st.refs.push(pixel_major(f.index_axis(Axis(0), j)));
+                    st.curvature.extend(c.index_axis(Axis(0), j).iter().copied());
+                }
+            })?;
+        }
+        drop(ref_branches);
         for first in (0..npairs).step_by(chunk) {
             let n = chunk.min(npairs - first);
             let mut srcs = Array4::<f32>::zeros((n, 3, h, w));
-            let mut ep = Array2::<f32>::zeros((2 * n, 3));
             for j in 0..n {
-                let i = first + j;
-                srcs.index_axis_mut(Axis(0), j)
-                    .assign(&downsample_nearest2(&problem.images[i + 1]));
-                ep.row_mut(j)
-                    .assign(&ndarray::arr1(&epis[i].reference.to_f32()));
-                ep.row_mut(n + j)
-                    .assign(&ndarray::arr1(&epis[i].source.to_f32()));
+                srcs.index_axis_mut(Axis(0), j).assign(&downsample_nearest2(&problem.images[first + j + 1]));
             }
-            let mut sess = lock(&g.feature_view);
-            let outputs = sess
-                .run(ort::inputs![
-                    "ref_image" => TensorRef::from_array_view(ref_in).map_err(ort_err("feature input"))?,
-                    "src_images" => TensorRef::from_array_view(srcs.view()).map_err(ort_err("feature input"))?,
-                    "epipole" => TensorRef::from_array_view(ep.view()).map_err(ort_err("feature input"))?,
-                ])
-                .map_err(ort_err("feature graph"))?;
-            for (s, st) in stages.iter_mut().enumerate() {
-                let f = view4(
-                    outputs[format!("feature{}", s + 1).as_str()].try_extract_array::<f32>(),
-                    "feature",
-                )?;
-                let c = view4(
-                    outputs[format!("curvature{}", s + 1).as_str()].try_extract_array::<f32>(),
-                    "curvature",
-                )?;
-                let (nn, _, hs, ws) = f.dim();
-                if nn != 2 * n || c.dim() != (n, 1, hs, ws) {
-                    return Err(Error::Model(format!(
-                        "feature graph returned {:?} features and {:?} curvatures for {n} pairs",
-                        f.dim(),
-                        c.dim()
-                    )));
-                }
-                st.size = (hs, ws);
+            let branches = self.run_stem(g, srcs.view())?;
+            drop(srcs);
+            let ep = Array2::from_shape_fn((n, 3), |(j, k)| epis[first + j].source.to_f32()[k]);
+            self.run_tail(g, &branches, ep.view(), |s, f, _| {
                 for j in 0..n {
-                    st.refs.push(pixel_major(f.index_axis(Axis(0), j)));
-                    st.srcs
-                        .push(PaddedPixels::from_chw(f.index_axis(Axis(0), n + j)));
-                    st.curvature
-                        .extend(c.index_axis(Axis(0), j).iter().copied());
+                    stages[s].srcs.push(PaddedPixels::from_chw(f.index_axis(Axis(0), j)));
                 }
-            }
+            })?;
         }
         timings.features += t.elapsed().as_secs_f64();
         Ok(stages)

@@ -22,12 +22,14 @@ pub const REQUIRED_GRAPHS: [&str; 8] = [
 ];
 
 /// Graph variants the engine prefers when an export has them (`python -m cdsmvs.export` writes
-/// them since manifest version 2): the feature network on all pairs of a reference view with the
-/// reference's first layer shared, each stage's visibility network alone (the engine computes the
+/// them since manifest version 2): the feature network split after its first layer's convolutions
+/// (`feature_stem`, which depends on the image alone, so the reference's is shared by all its
+/// pairs, and `feature_tail`), each stage's visibility network alone (the engine computes the
 /// similarity entropy while warping) and each stage's 3D U-Net on the finished cost volume. Older
 /// exports without them still run through the graphs of [`REQUIRED_GRAPHS`], more slowly.
-pub const FAST_GRAPHS: [&str; 7] = [
-    "feature_view",
+pub const FAST_GRAPHS: [&str; 8] = [
+    "feature_stem",
+    "feature_tail",
     "stage1_vis",
     "stage1_cost_reg",
     "stage2_vis",

@@ -222,6 +222,49 @@ pub fn warp(src: ArrayView3<f32>, hyp: ArrayView3<f32>, m: &WarpMatrix) -> Resul
 // bilinear taps of a sample each read C contiguous values and the channel loops vectorise.
 // ------------------------------------------------------------------------------------------------
 
+/// A zero-initialised `f32` buffer whose first element is 64-byte aligned, so that pixel-major
+/// rows of 8 or 16 channels never straddle cache lines.
+#[derive(Debug, Clone, Default)]
+pub struct AlignedVec {
+    buf: Vec<f32>,
+    off: usize,
+    len: usize,
+}
+
+impl AlignedVec {
+    /// `len` zeros.
+    pub fn zeros(len: usize) -> Self {
+        let buf = vec![0f32; len + 16];
+        let off = (buf.as_ptr() as usize).wrapping_neg() % 64 / std::mem::size_of::<f32>();
+        Self { buf, off, len }
+    }
+}
+
+impl AlignedVec {
+    /// Make it `len` zeros, keeping the allocation when it is large enough.
+    fn reset(&mut self, len: usize) {
+        if self.buf.len() < len + 16 {
+            *self = Self::zeros(len);
+        } else {
+            self.len = len;
+            self.fill(0.0);
+        }
+    }
+}
+
+impl std::ops::Deref for AlignedVec {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        &self.buf[self.off..self.off + self.len]
+    }
+}
+
+impl std::ops::DerefMut for AlignedVec {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        &mut self.buf[self.off..self.off + self.len]
+    }
+}
+
 /// Feature maps of one image in pixel-major order with a one-pixel zero border:
 /// `[(H + 2) * (W + 2)][C]`, ready for [`pair_entropy`] and [`accumulate_cost`].
 #[derive(Debug, Clone)]
@@ -229,7 +272,7 @@ pub struct PaddedPixels {
     channels: usize,
     height: usize,
     width: usize,
-    data: Vec<f32>,
+    data: AlignedVec,
 }
 
 impl PaddedPixels {
@@ -237,7 +280,7 @@ impl PaddedPixels {
     pub fn from_chw(src: ArrayView3<f32>) -> Self {
         let (c, h, w) = src.dim();
         let wp = w + 2;
-        let mut data = vec![0f32; (h + 2) * wp * c];
+        let mut data = AlignedVec::zeros((h + 2) * wp * c);
         data.par_chunks_mut(wp * c)
             .enumerate()
             .for_each(|(yp, row)| {
@@ -268,9 +311,9 @@ impl PaddedPixels {
 }
 
 /// `[H * W][C]` pixel-major copy of a `[C, H, W]` map (any strides).
-pub fn pixel_major(src: ArrayView3<f32>) -> Vec<f32> {
+pub fn pixel_major(src: ArrayView3<f32>) -> AlignedVec {
     let (c, h, w) = src.dim();
-    let mut out = vec![0f32; h * w * c];
+    let mut out = AlignedVec::zeros(h * w * c);
     out.par_chunks_mut(w * c).enumerate().for_each(|(y, row)| {
         for ch in 0..c {
             for (x, v) in src
@@ -421,7 +464,7 @@ fn entropy_rows_dyn(
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{entropy_of, taps, CostJob, EntropyJob};
+    use super::{entropy_of, taps, AlignedVec, CostJob, EntropyJob};
 
     /// The bilinear sample of lanes `l..l + 8` at padded pixel `base` (`row` floats per padded
     /// row): `nw, ne, sw, se` in grid_sample's order.
@@ -507,13 +550,12 @@ mod avx2 {
         job: &CostJob<'_>,
         k: usize,
         p0: usize,
-        tile: &mut Vec<f32>,
+        tile: &mut AlignedVec,
         outs: &mut [&mut [f32]],
     ) {
         let (h, w) = (job.h, job.w);
         let n = outs[k].len();
-        tile.clear();
-        tile.resize(n * C, 0.0);
+        tile.reset(n * C);
         let tp = tile.as_mut_ptr();
         let depth = job.hyp.as_ptr().add(k * h * w + p0);
         for s in job.sources {
@@ -683,13 +725,12 @@ fn cost_block_impl<const C: usize>(
     job: &CostJob<'_>,
     k: usize,
     p0: usize,
-    tile: &mut Vec<f32>,
+    tile: &mut AlignedVec,
     outs: &mut [&mut [f32]],
 ) {
     let (h, w) = (job.h, job.w);
     let n = outs[k].len();
-    tile.clear();
-    tile.resize(n * C, 0.0);
+    tile.reset(n * C);
     let depth = &job.hyp[k * h * w + p0..k * h * w + p0 + n];
     for s in job.sources {
         let row = (s.src.width + 2) * C;
@@ -724,13 +765,12 @@ fn cost_block_dyn(
     c: usize,
     k: usize,
     p0: usize,
-    tile: &mut Vec<f32>,
+    tile: &mut AlignedVec,
     outs: &mut [&mut [f32]],
 ) {
     let (h, w) = (job.h, job.w);
     let n = outs[k].len();
-    tile.clear();
-    tile.resize(n * c, 0.0);
+    tile.reset(n * c);
     for s in job.sources {
         let row = (s.src.width + 2) * c;
         for i in 0..n {
@@ -801,7 +841,7 @@ pub fn accumulate_cost(
     let avx2 = has_avx2();
     // Tasks are blocks of reference pixels; each runs every hypothesis and source, so the band
     // of each source it samples stays in cache from one hypothesis to the next.
-    let block = 256.min(h * w);
+    let block = std::env::var("CDSMVS_COST_BLOCK").ok().and_then(|v| v.parse().ok()).unwrap_or(256usize).min(h * w);
     let blocks = (h * w).div_ceil(block);
     let mut tasks: Vec<Vec<&mut [f32]>> = (0..blocks).map(|_| Vec::with_capacity(c * d)).collect();
     for chan in out.chunks_mut(d * h * w) {
@@ -811,7 +851,7 @@ pub fn accumulate_cost(
             }
         }
     }
-    tasks.into_par_iter().enumerate().for_each_init(Vec::new, |tile, (b, mut outs)| {
+    tasks.into_par_iter().enumerate().for_each_init(AlignedVec::default, |tile, (b, mut outs)| {
         for k in 0..d {
             macro_rules! go {
                 ($c:literal) => {{

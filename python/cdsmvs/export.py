@@ -162,6 +162,18 @@ def _conv_block(block: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return _block(block.conv(x))
 
 
+def _inner_block(block: nn.Module, coarse: torch.Tensor, fine: torch.Tensor) -> torch.Tensor:
+    """``ConvBlock(1x1)(cat(nearest_up2(coarse), fine))`` without the concatenation.
+
+    A 1x1 convolution of a concatenation is the sum of the two parts' convolutions, and it
+    commutes with nearest upsampling, so the coarse part is convolved at its own resolution.
+    """
+    wgt = block.conv.weight
+    cc = coarse.shape[1]
+    up = F.interpolate(F.conv2d(coarse, wgt[:, :cc]), scale_factor=2.0, mode="nearest")
+    return _block(up + F.conv2d(fine, wgt[:, cc:]))
+
+
 class FeatureStemGraph(nn.Module):
     """The first layer's convolutions on half-resolution images (``image [N,3,h,w]``).
 
@@ -241,12 +253,10 @@ class FeatureTailGraph(nn.Module):
 
         f1, nc1 = self.out1(c21, d2, True)
         f1 = torch.tanh(_instance_norm(f1))
-        up = F.interpolate(c21, scale_factor=2.0, mode="nearest")
-        x = _conv_block(self.inner1, torch.cat([up, c11], dim=1))
+        x = _inner_block(self.inner1, c21, c11)
         f2, nc2 = self.out2(x, d1, True)
         f2 = torch.tanh(_instance_norm(f2))
-        up = F.interpolate(f2, scale_factor=2.0, mode="nearest")
-        x = _conv_block(self.inner2, torch.cat([up, c01], dim=1))
+        x = _inner_block(self.inner2, f2, c01)
         f3, nc3 = self.out3(x, d0, True)
         f3 = torch.tanh(_instance_norm(f3))
         return f1, nc1.abs(), f2, nc2.abs(), f3, nc3.abs()
