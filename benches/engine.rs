@@ -63,7 +63,8 @@ fn setup() -> Option<&'static Setup> {
                 );
                 return None;
             }
-            let threads = std::env::var("CDSMVS_BENCH_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
+            let threads =
+                std::env::var("CDSMVS_BENCH_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
             rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
             let (w, h) = bench_size();
             let models = ModelSet::open(&models_dir).expect("models");
@@ -74,8 +75,12 @@ fn setup() -> Option<&'static Setup> {
                 threads,
                 ..Default::default()
             };
-            let engine = Engine::with_tuning(models.clone(), opts, Tuning { legacy_graphs: true, ..Tuning::default() })
-                .expect("engine");
+            let engine = Engine::with_tuning(
+                models.clone(),
+                opts,
+                Tuning { legacy_graphs: true, ..Tuning::default() },
+            )
+            .expect("engine");
             let problem = engine.problem(&scene, 1).expect("problem");
             Some(Setup { models, problem, threads, size: (h as usize, w as usize) })
         })
@@ -128,7 +133,8 @@ fn bench_estimate(c: &mut Criterion) {
     for legacy in [false, true] {
         let Some(e) = engine(s, legacy) else { continue };
         let name = if legacy { "per_pair_graphs" } else { "fused_graphs" };
-        let mut runs: Vec<Timings> = (0..4).map(|_| e.estimate(&s.problem).expect("estimate").timings).collect();
+        let mut runs: Vec<Timings> =
+            (0..4).map(|_| e.estimate(&s.problem).expect("estimate").timings).collect();
         runs.remove(0);
         runs.sort_by(|a, b| a.total.total_cmp(&b.total));
         let (h, w) = s.size;
@@ -144,7 +150,9 @@ fn stage_dims(s: &Setup, stage: usize) -> (usize, usize, usize, usize) {
 }
 
 fn smooth(c: usize, h: usize, w: usize, seed: f32) -> Array3<f32> {
-    Array3::from_shape_fn((c, h, w), |(k, y, x)| ((x as f32 * 0.07 + seed) * (k + 1) as f32 + y as f32 * 0.05).sin().tanh())
+    Array3::from_shape_fn((c, h, w), |(k, y, x)| {
+        ((x as f32 * 0.07 + seed) * (k + 1) as f32 + y as f32 * 0.05).sin().tanh()
+    })
 }
 
 /// One stage's warping for the four sources: the entropy pass, the cost accumulation, and the
@@ -158,15 +166,24 @@ fn bench_warp(c: &mut Criterion) {
     let mut prev = None;
     for stage in 0..3 {
         let (ch, d, hs, ws) = stage_dims(s, stage);
-        let hyp = stage_hypotheses(&p.range, stage + 1, prev.as_ref().map(|a: &ndarray::Array2<f32>| a.view()), d, [4.0, 1.5, 0.75][stage], hh, ww)
-            .expect("hypotheses");
+        let hyp = stage_hypotheses(
+            &p.range,
+            stage + 1,
+            prev.as_ref().map(|a: &ndarray::Array2<f32>| a.view()),
+            d,
+            [4.0, 1.5, 0.75][stage],
+            hh,
+            ww,
+        )
+        .expect("hypotheses");
         prev = Some(hyp.index_axis(ndarray::Axis(0), d / 2).to_owned());
         let mats: Vec<WarpMatrix> = (1..p.cameras.len())
             .map(|i| WarpMatrix::for_stage(&p.cameras[0], &p.cameras[i], stage + 1).expect("matrix"))
             .collect();
         let srcs: Vec<PaddedPixels> =
             (0..mats.len()).map(|i| PaddedPixels::from_chw(smooth(ch, hs, ws, i as f32).view())).collect();
-        let refs: Vec<AlignedVec> = (0..mats.len()).map(|i| pixel_major(smooth(ch, hs, ws, 9.0 + i as f32).view())).collect();
+        let refs: Vec<AlignedVec> =
+            (0..mats.len()).map(|i| pixel_major(smooth(ch, hs, ws, 9.0 + i as f32).view())).collect();
         let mut ent = vec![0f32; hs * ws];
         g.bench_function(BenchmarkId::new("entropy_one_source", stage + 1), |b| {
             b.iter(|| pair_entropy(&srcs[0], &refs[0], &mats[0], hyp.view(), &mut ent).expect("entropy"))
@@ -193,12 +210,17 @@ fn bench_hypotheses(c: &mut Criterion) {
     let mut g = c.benchmark_group("hypotheses");
     g.sample_size(20).measurement_time(Duration::from_secs(2));
     let prev: Vec<ndarray::Array2<f32>> = (0..3)
-        .map(|st| ndarray::Array2::from_elem((hh / SCALES[st], ww / SCALES[st]), range.depth_min as f32 + 300.0))
+        .map(|st| {
+            ndarray::Array2::from_elem((hh / SCALES[st], ww / SCALES[st]), range.depth_min as f32 + 300.0)
+        })
         .collect();
     for stage in 0..3 {
         let p = if stage == 0 { None } else { Some(prev[stage - 1].view()) };
         g.bench_function(BenchmarkId::from_parameter(stage + 1), |b| {
-            b.iter(|| stage_hypotheses(&range, stage + 1, p, NDEPTHS[stage], [4.0, 1.5, 0.75][stage], hh, ww).expect("hyp"))
+            b.iter(|| {
+                stage_hypotheses(&range, stage + 1, p, NDEPTHS[stage], [4.0, 1.5, 0.75][stage], hh, ww)
+                    .expect("hyp")
+            })
         });
     }
     g.finish();
@@ -253,7 +275,9 @@ fn bench_ort(c: &mut Criterion) {
     }
     if let Some(mut sess) = session(s, "feature") {
         let img = rand_array(&[2 * pairs, 3, h, w], 0.0, 1.0);
-        g.bench_function("feature_per_pair_batch", |b| b.iter(|| run(&mut sess, &[("image", &img), ("epipole", &epi)])));
+        g.bench_function("feature_per_pair_batch", |b| {
+            b.iter(|| run(&mut sess, &[("image", &img), ("epipole", &epi)]))
+        });
     }
     for st in 0..3 {
         let (ch, d, hs, ws) = stage_dims(s, st);
@@ -266,7 +290,9 @@ fn bench_ort(c: &mut Criterion) {
         }
         if let Some(mut sess) = session(s, &format!("stage{}_cost_reg", st + 1)) {
             let cost = rand_array(&[1, ch, d, hs, ws], -0.3, 0.3);
-            g.bench_function(BenchmarkId::new("cost_reg", st + 1), |b| b.iter(|| run(&mut sess, &[("cost", &cost)])));
+            g.bench_function(BenchmarkId::new("cost_reg", st + 1), |b| {
+                b.iter(|| run(&mut sess, &[("cost", &cost)]))
+            });
         }
         if let Some(mut sess) = session(s, &format!("stage{}_pair", st + 1)) {
             let rf = rand_array(&[1, ch, hs, ws], -1.0, 1.0);
@@ -288,9 +314,12 @@ fn bench_ort(c: &mut Criterion) {
     if let Some(mut sess) = session(s, "refine") {
         let img = rand_array(&[1, 3, hh, ww], 0.0, 1.0);
         let dep = rand_array(&[1, h, w], 500.0, 900.0);
-        let dr = Array4::from_shape_vec((1, 3, 1, 1), vec![425.0f32, 931.15, 2.65]).expect("range").into_dyn();
+        let dr =
+            Array4::from_shape_vec((1, 3, 1, 1), vec![425.0f32, 931.15, 2.65]).expect("range").into_dyn();
         let dr = dr.into_shape_with_order(IxDyn(&[1, 3])).expect("range");
-        g.bench_function("refine", |b| b.iter(|| run(&mut sess, &[("image", &img), ("depth", &dep), ("depth_range", &dr)])));
+        g.bench_function("refine", |b| {
+            b.iter(|| run(&mut sess, &[("image", &img), ("depth", &dep), ("depth_range", &dr)]))
+        });
     }
     g.finish();
 }

@@ -18,9 +18,7 @@ use crate::camera::Camera;
 use crate::cascade::{stage_hypotheses, BaseRange};
 use crate::epipole::half_res_epipoles;
 use crate::error::{Error, Result};
-use crate::image_io::{
-    downsample_nearest2, load_rgb, network_size, pad_to_multiple, resize_bilinear,
-};
+use crate::image_io::{downsample_nearest2, load_rgb, network_size, pad_to_multiple, resize_bilinear};
 use crate::models::ModelSet;
 use crate::runtime::{environment, open_session, SessionOptions};
 use crate::scene::Scene;
@@ -80,55 +78,32 @@ impl Default for EngineOptions {
 }
 
 fn invalid(name: &'static str, value: impl ToString, msg: impl Into<String>) -> Error {
-    Error::InvalidOption {
-        name,
-        value: value.to_string(),
-        msg: msg.into(),
-    }
+    Error::InvalidOption { name, value: value.to_string(), msg: msg.into() }
 }
 
 impl EngineOptions {
     /// Check every option; the error names the option, its value and what is accepted.
     pub fn validate(&self) -> Result<()> {
         if self.views < 2 {
-            return Err(invalid(
-                "views",
-                self.views,
-                "needs the reference and at least one source view",
-            ));
+            return Err(invalid("views", self.views, "needs the reference and at least one source view"));
         }
         if self.numdepth < 2 {
-            return Err(invalid(
-                "numdepth",
-                self.numdepth,
-                "needs at least 2 base hypotheses (default 192)",
-            ));
+            return Err(invalid("numdepth", self.numdepth, "needs at least 2 base hypotheses (default 192)"));
         }
         for (s, &d) in self.ndepths.iter().enumerate() {
             if d == 0 || d % 8 != 0 {
                 return Err(invalid(
                     "ndepths",
                     format!("{:?}", self.ndepths),
-                    format!(
-                        "stage {} has {d} hypotheses; each stage needs a positive multiple of 8",
-                        s + 1
-                    ),
+                    format!("stage {} has {d} hypotheses; each stage needs a positive multiple of 8", s + 1),
                 ));
             }
         }
         if self.ratios.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
-            return Err(invalid(
-                "ratios",
-                format!("{:?}", self.ratios),
-                "interval ratios must be positive",
-            ));
+            return Err(invalid("ratios", format!("{:?}", self.ratios), "interval ratios must be positive"));
         }
         if !(self.interval_scale.is_finite() && self.interval_scale > 0.0) {
-            return Err(invalid(
-                "interval_scale",
-                self.interval_scale,
-                "must be a positive number",
-            ));
+            return Err(invalid("interval_scale", self.interval_scale, "must be a positive number"));
         }
         match self.resolution {
             Resolution::MaxSize(m) if m < 64 => {
@@ -147,11 +122,7 @@ impl EngineOptions {
             _ => {}
         }
         if !(self.temperature.is_finite() && self.temperature > 0.0) {
-            return Err(invalid(
-                "temperature",
-                self.temperature,
-                "must be positive (default 0.01)",
-            ));
+            return Err(invalid("temperature", self.temperature, "must be positive (default 0.01)"));
         }
         Ok(())
     }
@@ -212,9 +183,7 @@ impl DepthEstimate {
         let (h, w) = self.depth.dim();
         let c = &self.stages[s].confidence;
         let (ch, cw) = c.dim();
-        Array2::from_shape_fn((h, w), |(y, x)| {
-            c[[(y * ch / h).min(ch - 1), (x * cw / w).min(cw - 1)]]
-        })
+        Array2::from_shape_fn((h, w), |(y, x)| c[[(y * ch / h).min(ch - 1), (x * cw / w).min(cw - 1)]])
     }
 }
 
@@ -252,11 +221,7 @@ impl Tuning {
     /// `CDSMVS_ORT_SHARED_ARENA=0`, `CDSMVS_ORT_LEVEL=2`, `CDSMVS_LEGACY_GRAPHS=1` and
     /// `CDSMVS_FEATURE_PIXELS=N` (for experiments and benchmarks).
     pub fn from_env() -> Self {
-        let flag = |k: &str| {
-            std::env::var(k)
-                .ok()
-                .map(|v| v == "1" || v.eq_ignore_ascii_case("true"))
-        };
+        let flag = |k: &str| std::env::var(k).ok().map(|v| v == "1" || v.eq_ignore_ascii_case("true"));
         let mut t = Self::default();
         if let Some(v) = flag("CDSMVS_ORT_SPIN") {
             t.session.spinning = v;
@@ -273,10 +238,7 @@ impl Tuning {
         if let Some(v) = flag("CDSMVS_LEGACY_GRAPHS") {
             t.legacy_graphs = v;
         }
-        if let Some(n) = std::env::var("CDSMVS_FEATURE_PIXELS")
-            .ok()
-            .and_then(|v| v.trim().parse().ok())
-        {
+        if let Some(n) = std::env::var("CDSMVS_FEATURE_PIXELS").ok().and_then(|v| v.trim().parse().ok()) {
             t.feature_pixels = n;
         }
         t
@@ -295,7 +257,7 @@ struct FastGraphs {
     feature_stem: Mutex<Session>,
     feature_tail: Mutex<Session>,
     vis: [Mutex<Session>; 3],
-    cost_reg: [Mutex<Session>; 3],
+    cost_body: [Mutex<Session>; 3],
 }
 
 enum StageGraphs {
@@ -368,10 +330,7 @@ impl Engine {
             ));
         }
         let env = environment(options.ort_library.as_deref())?;
-        let so = SessionOptions {
-            threads: options.threads,
-            ..tuning.session
-        };
+        let so = SessionOptions { threads: options.threads, ..tuning.session };
         let open = |key: &str| -> Result<Mutex<Session>> {
             Ok(Mutex::new(open_session(env, &models.graph_path(key)?, so)?))
         };
@@ -379,16 +338,8 @@ impl Engine {
             StageGraphs::Fast(FastGraphs {
                 feature_stem: open("feature_stem")?,
                 feature_tail: open("feature_tail")?,
-                vis: [
-                    open("stage1_vis")?,
-                    open("stage2_vis")?,
-                    open("stage3_vis")?,
-                ],
-                cost_reg: [
-                    open("stage1_cost_reg")?,
-                    open("stage2_cost_reg")?,
-                    open("stage3_cost_reg")?,
-                ],
+                vis: [open("stage1_vis")?, open("stage2_vis")?, open("stage3_vis")?],
+                cost_body: [open("stage1_cost_body")?, open("stage2_cost_body")?, open("stage3_cost_body")?],
             })
         } else {
             if !tuning.legacy_graphs {
@@ -399,28 +350,12 @@ impl Engine {
             }
             StageGraphs::Legacy(LegacyGraphs {
                 feature: open("feature")?,
-                pair: [
-                    open("stage1_pair")?,
-                    open("stage2_pair")?,
-                    open("stage3_pair")?,
-                ],
-                reg: [
-                    open("stage1_reg")?,
-                    open("stage2_reg")?,
-                    open("stage3_reg")?,
-                ],
+                pair: [open("stage1_pair")?, open("stage2_pair")?, open("stage3_pair")?],
+                reg: [open("stage1_reg")?, open("stage2_reg")?, open("stage3_reg")?],
             })
         };
-        let graphs = Graphs {
-            stages,
-            refine: open("refine")?,
-        };
-        Ok(Self {
-            options,
-            tuning,
-            models,
-            graphs,
-        })
+        let graphs = Graphs { stages, refine: open("refine")? };
+        Ok(Self { options, tuning, models, graphs })
     }
 
     /// The tuning the engine was opened with.
@@ -457,36 +392,22 @@ impl Engine {
         let sources: Vec<usize> = scene
             .pairs
             .get(reference)
-            .map(|p| {
-                p.iter()
-                    .map(|(i, _)| *i)
-                    .take(self.options.views - 1)
-                    .collect()
-            })
+            .map(|p| p.iter().map(|(i, _)| *i).take(self.options.views - 1).collect())
             .unwrap_or_default();
         if sources.is_empty() {
-            return Err(Error::Scene(format!(
-                "view {} has no source views to match against",
-                view.name
-            )));
+            return Err(Error::Scene(format!("view {} has no source views to match against", view.name)));
         }
         let mut indices = vec![reference];
         indices.extend(sources);
         let ref_view = &scene.views[reference];
         let (size, pad) = match self.options.resolution {
-            Resolution::MaxSize(m) => (
-                network_size(ref_view.width, ref_view.height, Some(m), None)?,
-                false,
-            ),
-            Resolution::Exact(w, h) => (
-                network_size(ref_view.width, ref_view.height, None, Some((w, h)))?,
-                false,
-            ),
+            Resolution::MaxSize(m) => (network_size(ref_view.width, ref_view.height, Some(m), None)?, false),
+            Resolution::Exact(w, h) => {
+                (network_size(ref_view.width, ref_view.height, None, Some((w, h)))?, false)
+            }
             Resolution::Pad { max_size } => {
                 let s = max_size
-                    .map(|m| {
-                        (f64::from(m) / f64::from(ref_view.width.max(ref_view.height))).min(1.0)
-                    })
+                    .map(|m| (f64::from(m) / f64::from(ref_view.width.max(ref_view.height))).min(1.0))
                     .unwrap_or(1.0);
                 let w = ((f64::from(ref_view.width) * s).round() as u32).max(1);
                 let h = ((f64::from(ref_view.height) * s).round() as u32).max(1);
@@ -506,14 +427,8 @@ impl Engine {
                 let img = load_rgb(&v.image_path)?;
                 let (_, h0, w0) = img.dim();
                 let (tw, th) = (size.width as usize, size.height as usize);
-                let img = if (h0, w0) == (th, tw) {
-                    img
-                } else {
-                    resize_bilinear(&img, th, tw)
-                };
-                let cam = v
-                    .camera
-                    .scaled(tw as f64 / w0 as f64, th as f64 / h0 as f64);
+                let img = if (h0, w0) == (th, tw) { img } else { resize_bilinear(&img, th, tw) };
+                let cam = v.camera.scaled(tw as f64 / w0 as f64, th as f64 / h0 as f64);
                 let img = if pad { pad_to_multiple(&img, 64) } else { img };
                 Ok((img, cam))
             })
@@ -526,14 +441,7 @@ impl Engine {
             cameras.push(c);
         }
         let content_size = pad.then_some((size.width as usize, size.height as usize));
-        Ok(DepthProblem {
-            images,
-            cameras,
-            range,
-            reference,
-            view_indices: indices,
-            content_size,
-        })
+        Ok(DepthProblem { images, cameras, range, reference, view_indices: indices, content_size })
     }
 
     fn run_features(
@@ -551,14 +459,9 @@ impl Engine {
             .map_err(ort_err("feature graph"))?;
         let mut maps = Vec::with_capacity(3);
         for s in 1..=3 {
-            let f = to_array4(
-                outputs[format!("feature{s}").as_str()].try_extract_array::<f32>(),
-                "feature",
-            )?;
-            let c = to_array4(
-                outputs[format!("curvature{s}").as_str()].try_extract_array::<f32>(),
-                "curvature",
-            )?;
+            let f = to_array4(outputs[format!("feature{s}").as_str()].try_extract_array::<f32>(), "feature")?;
+            let c =
+                to_array4(outputs[format!("curvature{s}").as_str()].try_extract_array::<f32>(), "curvature")?;
             maps.push((f, c));
         }
         Ok(maps)
@@ -583,13 +486,9 @@ impl Engine {
         for i in 0..npairs {
             let e = half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1]);
             batch.index_axis_mut(Axis(0), i).assign(&halves[0]);
-            batch
-                .index_axis_mut(Axis(0), npairs + i)
-                .assign(&halves[i + 1]);
-            epis.row_mut(i)
-                .assign(&ndarray::arr1(&e.reference.to_f32()));
-            epis.row_mut(npairs + i)
-                .assign(&ndarray::arr1(&e.source.to_f32()));
+            batch.index_axis_mut(Axis(0), npairs + i).assign(&halves[i + 1]);
+            epis.row_mut(i).assign(&ndarray::arr1(&e.reference.to_f32()));
+            epis.row_mut(npairs + i).assign(&ndarray::arr1(&e.source.to_f32()));
         }
         let feats = self.run_features(g, &batch, &epis)?;
         timings.features += t.elapsed().as_secs_f64();
@@ -597,10 +496,8 @@ impl Engine {
         let range = problem.range;
         let mut stages: Vec<StageOutput> = Vec::with_capacity(3);
         let scales = [0.125, 0.25, 0.5];
-        let ref_projections: Vec<Matrix4<f64>> = scales
-            .iter()
-            .map(|&f| stage_projection(&problem.cameras[0], f))
-            .collect();
+        let ref_projections: Vec<Matrix4<f64>> =
+            scales.iter().map(|&f| stage_projection(&problem.cameras[0], f)).collect();
         for s in 0..3 {
             let (fmap, cmap) = &feats[s];
             let (_, c, hs, ws) = fmap.dim();
@@ -619,10 +516,7 @@ impl Engine {
             let mut vis_sum = vec![0f32; hs * ws];
             let mut warped = vec![0f32; n];
             let inv_ref = ref_projections[s].try_inverse().ok_or_else(|| {
-                Error::Scene(format!(
-                    "reference camera of view {} is singular",
-                    problem.reference
-                ))
+                Error::Scene(format!("reference camera of view {} is singular", problem.reference))
             })?;
             for i in 0..npairs {
                 let t = Instant::now();
@@ -644,26 +538,20 @@ impl Engine {
                         "ref_curvature" => TensorRef::from_array_view(ref_curv).map_err(ort_err("pair input"))?,
                     ])
                     .map_err(ort_err("pair graph"))?;
-                let (_, weighted) = outputs["weighted"]
-                    .try_extract_tensor::<f32>()
-                    .map_err(ort_err("pair output"))?;
-                let (_, vis) = outputs["vis"]
-                    .try_extract_tensor::<f32>()
-                    .map_err(ort_err("pair output"))?;
+                let (_, weighted) =
+                    outputs["weighted"].try_extract_tensor::<f32>().map_err(ort_err("pair output"))?;
+                let (_, vis) = outputs["vis"].try_extract_tensor::<f32>().map_err(ort_err("pair output"))?;
                 if weighted.len() != n || vis.len() != hs * ws {
                     return Err(Error::Model(format!(
                         "stage {} pair graph returned unexpected sizes",
                         s + 1
                     )));
                 }
-                volume
-                    .par_chunks_mut(1 << 16)
-                    .zip(weighted.par_chunks(1 << 16))
-                    .for_each(|(a, b)| {
-                        for (x, y) in a.iter_mut().zip(b) {
-                            *x += *y;
-                        }
-                    });
+                volume.par_chunks_mut(1 << 16).zip(weighted.par_chunks(1 << 16)).for_each(|(a, b)| {
+                    for (x, y) in a.iter_mut().zip(b) {
+                        *x += *y;
+                    }
+                });
                 for (x, y) in vis_sum.iter_mut().zip(vis) {
                     *x += *y;
                 }
@@ -684,12 +572,8 @@ impl Engine {
                 ])
                 .map_err(ort_err("regularisation graph"))?;
             let depth = to_array2(outputs["depth"].try_extract_array::<f32>(), hs, ws, "depth")?;
-            let confidence = to_array2(
-                outputs["confidence"].try_extract_array::<f32>(),
-                hs,
-                ws,
-                "confidence",
-            )?;
+            let confidence =
+                to_array2(outputs["confidence"].try_extract_array::<f32>(), hs, ws, "confidence")?;
             timings.regularisation += t.elapsed().as_secs_f64();
             stages.push(StageOutput { depth, confidence });
         }
@@ -735,9 +619,12 @@ impl Engine {
             ])
             .map_err(ort_err("feature tail graph"))?;
         for s in 0..3 {
-            let f = view4(outputs[format!("feature{}", s + 1).as_str()].try_extract_array::<f32>(), "feature")?;
-            let c =
-                view4(outputs[format!("curvature{}", s + 1).as_str()].try_extract_array::<f32>(), "curvature")?;
+            let f =
+                view4(outputs[format!("feature{}", s + 1).as_str()].try_extract_array::<f32>(), "feature")?;
+            let c = view4(
+                outputs[format!("curvature{}", s + 1).as_str()].try_extract_array::<f32>(),
+                "curvature",
+            )?;
             let (nn, _, hs, ws) = f.dim();
             if nn != n || c.dim() != (n, 1, hs, ws) {
                 return Err(Error::Model(format!(
@@ -838,16 +725,11 @@ impl Engine {
             }
             let ref_proj = stage_projection(&problem.cameras[0], scales[s]);
             let inv_ref = ref_proj.try_inverse().ok_or_else(|| {
-                Error::Scene(format!(
-                    "reference camera of view {} is singular",
-                    problem.reference
-                ))
+                Error::Scene(format!("reference camera of view {} is singular", problem.reference))
             })?;
             let mats: Vec<WarpMatrix> = (0..npairs)
                 .map(|i| {
-                    WarpMatrix::from_matrix(
-                        &(stage_projection(&problem.cameras[i + 1], scales[s]) * inv_ref),
-                    )
+                    WarpMatrix::from_matrix(&(stage_projection(&problem.cameras[i + 1], scales[s]) * inv_ref))
                 })
                 .collect();
             let mut entropy = vec![0f32; npairs * hw];
@@ -867,9 +749,8 @@ impl Engine {
                             .map_err(ort_err("visibility input"))?,
                     ])
                     .map_err(ort_err("visibility graph"))?;
-                let (_, vis) = outputs["vis"]
-                    .try_extract_tensor::<f32>()
-                    .map_err(ort_err("visibility output"))?;
+                let (_, vis) =
+                    outputs["vis"].try_extract_tensor::<f32>().map_err(ort_err("visibility output"))?;
                 if vis.len() != npairs * hw {
                     return Err(Error::Model(format!(
                         "stage {} visibility graph returned {} values",
@@ -906,11 +787,7 @@ impl Engine {
                 });
             }
             let sources: Vec<CostSource<'_>> = (0..npairs)
-                .map(|i| CostSource {
-                    src: &sf.srcs[i],
-                    m: mats[i],
-                    weights: &sf.refs[i],
-                })
+                .map(|i| CostSource { src: &sf.srcs[i], m: mats[i], weights: &sf.refs[i] })
                 .collect();
             let mut cost = vec![0f32; c * d * hw];
             accumulate_cost(&sources, hyp.view(), &mut cost)?;
@@ -920,7 +797,7 @@ impl Engine {
 
             let t = Instant::now();
             let logits: Vec<f32> = {
-                let mut sess = lock(&g.cost_reg[s]);
+                let mut sess = lock(&g.cost_body[s]);
                 let outputs = sess
                     .run(ort::inputs![
                         "cost" => TensorRef::from_array_view(([1usize, c, d, hs, ws], &cost[..]))
@@ -928,17 +805,14 @@ impl Engine {
                     ])
                     .map_err(ort_err("regularisation graph"))?;
                 drop(std::mem::take(&mut cost));
-                let (_, l) = outputs["logits"]
-                    .try_extract_tensor::<f32>()
-                    .map_err(ort_err("regularisation output"))?;
-                if l.len() != d * hw {
-                    return Err(Error::Model(format!(
-                        "stage {} regularisation returned {} logits",
-                        s + 1,
-                        l.len()
-                    )));
-                }
-                l.to_vec()
+                let tensor = |name: &str| {
+                    outputs[name]
+                        .try_extract_tensor::<f32>()
+                        .map(|(_, v)| v)
+                        .map_err(ort_err("regularisation output"))
+                };
+                let weights = head::HeadWeights::from_flat(tensor("head")?)?;
+                head::logits(tensor("skip")?, tensor("coarse")?, d, hs, ws, &weights)?
             };
             let hyp_std = hyp.as_standard_layout();
             let (depth, confidence) =
@@ -955,9 +829,7 @@ impl Engine {
         let mut timings = Timings::default();
         let v = problem.images.len();
         if v < 2 || problem.cameras.len() != v {
-            return Err(Error::Scene(
-                "a depth problem needs a reference and at least one source".into(),
-            ));
+            return Err(Error::Scene("a depth problem needs a reference and at least one source".into()));
         }
         let (_, hh, ww) = problem.images[0].dim();
         if hh % 64 != 0 || ww % 64 != 0 {
@@ -984,11 +856,7 @@ impl Engine {
         let t = Instant::now();
         let image = problem.images[0].view().insert_axis(Axis(0));
         let stage3 = stages[2].depth.view().insert_axis(Axis(0));
-        let dr = [
-            range.min_f32(),
-            range.max_f32(),
-            range.hypothesis_interval(),
-        ];
+        let dr = [range.min_f32(), range.max_f32(), range.hypothesis_interval()];
         let refined = {
             let mut sess = lock(&self.graphs.refine);
             let outputs = sess
@@ -998,23 +866,14 @@ impl Engine {
                     "depth_range" => TensorRef::from_array_view(([1usize, 3], &dr[..])).map_err(ort_err("refine input"))?,
                 ])
                 .map_err(ort_err("refine graph"))?;
-            to_array2(
-                outputs["refined"].try_extract_array::<f32>(),
-                hh,
-                ww,
-                "refined depth",
-            )?
+            to_array2(outputs["refined"].try_extract_array::<f32>(), hh, ww, "refined depth")?
         };
         timings.refine += t.elapsed().as_secs_f64();
 
         let (depth, stages) = match problem.content_size {
             Some((cw, ch)) => {
                 let crop = |a: &Array2<f32>, f: usize| {
-                    a.slice(s![
-                        ..ch.div_ceil(f).min(a.nrows()),
-                        ..cw.div_ceil(f).min(a.ncols())
-                    ])
-                    .to_owned()
+                    a.slice(s![..ch.div_ceil(f).min(a.nrows()), ..cw.div_ceil(f).min(a.ncols())]).to_owned()
                 };
                 let st = stages
                     .iter()
@@ -1040,10 +899,7 @@ impl Engine {
     }
 }
 
-fn view4<'a>(
-    r: ort::Result<ArrayViewD<'a, f32>>,
-    what: &str,
-) -> Result<ndarray::ArrayView4<'a, f32>> {
+fn view4<'a>(r: ort::Result<ArrayViewD<'a, f32>>, what: &str) -> Result<ndarray::ArrayView4<'a, f32>> {
     let a = r.map_err(|e| Error::Runtime(format!("{what} output: {e}")))?;
     a.into_dimensionality::<ndarray::Ix4>()
         .map_err(|e| Error::Model(format!("{what} output has an unexpected shape: {e}")))
@@ -1070,38 +926,34 @@ fn depth_and_confidence(
     let mut depth = vec![0f32; hw];
     let mut conf = vec![0f32; hw];
     const BLOCK: usize = 256;
-    depth
-        .par_chunks_mut(BLOCK)
-        .zip(conf.par_chunks_mut(BLOCK))
-        .enumerate()
-        .for_each_init(
-            || vec![0f32; d],
-            |prob, (b, (dep, cf))| {
-                for (i, (o_d, o_c)) in dep.iter_mut().zip(cf.iter_mut()).enumerate() {
-                    let p = b * BLOCK + i;
-                    let mut m = f32::NEG_INFINITY;
-                    for k in 0..d {
-                        m = m.max(logits[k * hw + p]);
-                    }
-                    let mut z = 0f32;
-                    for (k, pr) in prob.iter_mut().enumerate() {
-                        *pr = (logits[k * hw + p] - m).exp();
-                        z += *pr;
-                    }
-                    let (mut dsum, mut ksum) = (0f32, 0f32);
-                    for (k, pr) in prob.iter_mut().enumerate() {
-                        *pr /= z;
-                        dsum += *pr * hyp[k * hw + p];
-                        ksum += *pr * k as f32;
-                    }
-                    let j = (ksum.floor().max(0.0) as usize).min(d - 1);
-                    let lo = j.saturating_sub(1);
-                    let hi = (j + 2).min(d - 1);
-                    *o_d = dsum;
-                    *o_c = prob[lo..=hi].iter().sum();
+    depth.par_chunks_mut(BLOCK).zip(conf.par_chunks_mut(BLOCK)).enumerate().for_each_init(
+        || vec![0f32; d],
+        |prob, (b, (dep, cf))| {
+            for (i, (o_d, o_c)) in dep.iter_mut().zip(cf.iter_mut()).enumerate() {
+                let p = b * BLOCK + i;
+                let mut m = f32::NEG_INFINITY;
+                for k in 0..d {
+                    m = m.max(logits[k * hw + p]);
                 }
-            },
-        );
+                let mut z = 0f32;
+                for (k, pr) in prob.iter_mut().enumerate() {
+                    *pr = (logits[k * hw + p] - m).exp();
+                    z += *pr;
+                }
+                let (mut dsum, mut ksum) = (0f32, 0f32);
+                for (k, pr) in prob.iter_mut().enumerate() {
+                    *pr /= z;
+                    dsum += *pr * hyp[k * hw + p];
+                    ksum += *pr * k as f32;
+                }
+                let j = (ksum.floor().max(0.0) as usize).min(d - 1);
+                let lo = j.saturating_sub(1);
+                let hi = (j + 2).min(d - 1);
+                *o_d = dsum;
+                *o_c = prob[lo..=hi].iter().sum();
+            }
+        },
+    );
     let depth = Array2::from_shape_vec((h, w), depth).map_err(|e| Error::Shape(e.to_string()))?;
     let conf = Array2::from_shape_vec((h, w), conf).map_err(|e| Error::Shape(e.to_string()))?;
     Ok((depth, conf))
@@ -1114,18 +966,10 @@ fn to_array4(r: ort::Result<ArrayViewD<'_, f32>>, what: &str) -> Result<Array4<f
         .map_err(|e| Error::Model(format!("{what} output has an unexpected shape: {e}")))
 }
 
-fn to_array2(
-    r: ort::Result<ArrayViewD<'_, f32>>,
-    h: usize,
-    w: usize,
-    what: &str,
-) -> Result<Array2<f32>> {
+fn to_array2(r: ort::Result<ArrayViewD<'_, f32>>, h: usize, w: usize, what: &str) -> Result<Array2<f32>> {
     let a = r.map_err(|e| Error::Runtime(format!("{what} output: {e}")))?;
     if a.len() != h * w {
-        return Err(Error::Model(format!(
-            "{what} output has shape {:?}, expected [1, {h}, {w}]",
-            a.shape()
-        )));
+        return Err(Error::Model(format!("{what} output has shape {:?}, expected [1, {h}, {w}]", a.shape())));
     }
     let v: Vec<f32> = a.iter().copied().collect();
     Array2::from_shape_vec((h, w), v).map_err(|e| Error::Model(format!("{what}: {e}")))
@@ -1135,4 +979,321 @@ fn to_array2(
 pub fn image_dims(img: ArrayView3<f32>) -> (usize, usize) {
     let (_, h, w) = img.dim();
     (h, w)
+}
+
+/// The end of each stage's 3D U-Net, after the `stageN_cost_body` graph: `conv11` (a stride-2
+/// transposed convolution, 16 -> 8 channels) with its batch norm and ReLU, the skip connection
+/// from `conv0` and `prob` (8 -> 1, 3x3x3), computed voxel-major so that the eight channels of a
+/// voxel are one SIMD vector.
+mod head {
+    use rayon::prelude::*;
+
+    use crate::error::{Error, Result};
+
+    /// Weights of the head, from the body graph's `head` output (see `CostBodyGraph`).
+    pub(super) struct HeadWeights {
+        /// Per kernel tap `(kd, kh, kw)` and input channel, the 8 output channels.
+        deconv: Vec<[f32; 8]>,
+        scale: [f32; 8],
+        shift: [f32; 8],
+        /// Per kernel tap, the 8 input channels of `prob`.
+        prob: Vec<[f32; 8]>,
+    }
+
+    pub(super) const HEAD_LEN: usize = 16 * 8 * 27 + 8 + 8 + 8 * 27;
+
+    impl HeadWeights {
+        pub(super) fn from_flat(h: &[f32]) -> Result<Self> {
+            if h.len() != HEAD_LEN {
+                return Err(Error::Model(format!(
+                    "cost body graph's head holds {} values, expected {HEAD_LEN}",
+                    h.len()
+                )));
+            }
+            let n1 = 16 * 8 * 27;
+            let mut deconv = vec![[0f32; 8]; 27 * 16];
+            for ci in 0..16 {
+                for co in 0..8 {
+                    for t in 0..27 {
+                        deconv[t * 16 + ci][co] = h[(ci * 8 + co) * 27 + t];
+                    }
+                }
+            }
+            let mut scale = [0f32; 8];
+            let mut shift = [0f32; 8];
+            scale.copy_from_slice(&h[n1..n1 + 8]);
+            shift.copy_from_slice(&h[n1 + 8..n1 + 16]);
+            let mut prob = vec![[0f32; 8]; 27];
+            for ci in 0..8 {
+                for (t, p) in prob.iter_mut().enumerate() {
+                    p[ci] = h[n1 + 16 + ci * 27 + t];
+                }
+            }
+            Ok(Self { deconv, scale, shift, prob })
+        }
+    }
+
+    /// Per output parity: the (input offset, kernel index) taps of a stride-2, padding-1,
+    /// output-padding-1 transposed convolution with kernel 3 along one axis.
+    const TAPS: [&[(usize, usize)]; 2] = [&[(0, 1)], &[(0, 2), (1, 0)]];
+
+    struct Dims {
+        d: usize,
+        h: usize,
+        w: usize,
+    }
+
+    #[inline(always)]
+    fn deconv_row(
+        z: &[f32],
+        wt: &HeadWeights,
+        skip: &[f32],
+        dims: &Dims,
+        od: usize,
+        oh: usize,
+        out: &mut [[f32; 8]],
+    ) {
+        let (d, h, w) = (dims.d, dims.h, dims.w);
+        let (h2, w2) = (h / 2 + 1, w / 2 + 1);
+        let plane = d * h * w;
+        for (ow, o) in out.iter_mut().enumerate() {
+            let mut acc = [0f32; 8];
+            for &(jd, kd) in TAPS[od & 1] {
+                for &(jh, kh) in TAPS[oh & 1] {
+                    for &(jw, kw) in TAPS[ow & 1] {
+                        let zi = (((od / 2 + jd) * h2 + oh / 2 + jh) * w2 + ow / 2 + jw) * 16;
+                        let zin = &z[zi..zi + 16];
+                        let wk = &wt.deconv[((kd * 3 + kh) * 3 + kw) * 16..][..16];
+                        for (zv, wv) in zin.iter().zip(wk) {
+                            for c in 0..8 {
+                                acc[c] += zv * wv[c];
+                            }
+                        }
+                    }
+                }
+            }
+            let v = (od * h + oh) * w + ow;
+            for c in 0..8 {
+                o[c] = (acc[c] * wt.scale[c] + wt.shift[c]).max(0.0) + skip[c * plane + v];
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn prob_row(yp: &[[f32; 8]], wt: &HeadWeights, dims: &Dims, od: usize, oh: usize, out: &mut [f32]) {
+        let (h, w) = (dims.h, dims.w);
+        let (hp, wp) = (h + 2, w + 2);
+        for (ow, o) in out.iter_mut().enumerate() {
+            let mut acc = [0f32; 8];
+            for kd in 0..3 {
+                for kh in 0..3 {
+                    let base = ((od + kd) * hp + oh + kh) * wp + ow;
+                    for kw in 0..3 {
+                        let y = &yp[base + kw];
+                        let p = &wt.prob[(kd * 3 + kh) * 3 + kw];
+                        for c in 0..8 {
+                            acc[c] += p[c] * y[c];
+                        }
+                    }
+                }
+            }
+            *o = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn deconv_row_avx2(
+        z: &[f32],
+        wt: &HeadWeights,
+        skip: &[f32],
+        dims: &Dims,
+        od: usize,
+        oh: usize,
+        out: &mut [[f32; 8]],
+    ) {
+        deconv_row(z, wt, skip, dims, od, oh, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn prob_row_avx2(
+        yp: &[[f32; 8]],
+        wt: &HeadWeights,
+        dims: &Dims,
+        od: usize,
+        oh: usize,
+        out: &mut [f32],
+    ) {
+        prob_row(yp, wt, dims, od, oh, out)
+    }
+
+    fn has_avx2() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    /// The logits `[D, H, W]` from `skip` `[8, D, H, W]` and `coarse` `[16, D/2, H/2, W/2]`.
+    pub(super) fn logits(
+        skip: &[f32],
+        coarse: &[f32],
+        d: usize,
+        h: usize,
+        w: usize,
+        wt: &HeadWeights,
+    ) -> Result<Vec<f32>> {
+        if d % 2 != 0
+            || h % 2 != 0
+            || w % 2 != 0
+            || skip.len() != 8 * d * h * w
+            || coarse.len() != 2 * d * h * w
+        {
+            return Err(Error::Shape(format!(
+                "cost head: skip holds {} and coarse {} values for D={d}, H={h}, W={w} (even sides needed)",
+                skip.len(),
+                coarse.len()
+            )));
+        }
+        let dims = Dims { d, h, w };
+        let avx2 = has_avx2();
+        // The coarse volume voxel-major, with a zero far border for the taps past its end.
+        let (d2, h2, w2) = (d / 2, h / 2, w / 2);
+        let cplane = d2 * h2 * w2;
+        let mut z = vec![0f32; (d2 + 1) * (h2 + 1) * (w2 + 1) * 16];
+        z.par_chunks_mut((h2 + 1) * (w2 + 1) * 16).take(d2).enumerate().for_each(|(id, sl)| {
+            for ih in 0..h2 {
+                for iw in 0..w2 {
+                    let o = (ih * (w2 + 1) + iw) * 16;
+                    for ci in 0..16 {
+                        sl[o + ci] = coarse[ci * cplane + (id * h2 + ih) * w2 + iw];
+                    }
+                }
+            }
+        });
+        // skip + ReLU(BN(deconv)) with a one-voxel zero border for `prob`.
+        let (hp, wp) = (h + 2, w + 2);
+        let mut yp = vec![[0f32; 8]; (d + 2) * hp * wp];
+        yp.par_chunks_mut(wp).enumerate().for_each(|(r, row)| {
+            let (dd, hh) = (r / hp, r % hp);
+            if dd == 0 || dd > d || hh == 0 || hh > h {
+                return;
+            }
+            let out = &mut row[1..=w];
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
+                unsafe { deconv_row_avx2(&z, wt, skip, &dims, dd - 1, hh - 1, out) };
+                return;
+            }
+            let _ = avx2;
+            deconv_row(&z, wt, skip, &dims, dd - 1, hh - 1, out);
+        });
+        drop(z);
+        let mut logits = vec![0f32; d * h * w];
+        logits.par_chunks_mut(w).enumerate().for_each(|(r, out)| {
+            let (od, oh) = (r / h, r % h);
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: as above.
+                unsafe { prob_row_avx2(&yp, wt, &dims, od, oh, out) };
+                return;
+            }
+            prob_row(&yp, wt, &dims, od, oh, out);
+        });
+        Ok(logits)
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        /// The head written out as the definitions (transposed convolution by scattering).
+        fn naive(skip: &[f32], coarse: &[f32], d: usize, h: usize, w: usize, flat: &[f32]) -> Vec<f32> {
+            let (d2, h2, w2) = (d / 2, h / 2, w / 2);
+            let n1 = 16 * 8 * 27;
+            let mut t = vec![0f64; 8 * d * h * w];
+            for ci in 0..16 {
+                for id in 0..d2 {
+                    for ih in 0..h2 {
+                        for iw in 0..w2 {
+                            let x = f64::from(coarse[((ci * d2 + id) * h2 + ih) * w2 + iw]);
+                            for co in 0..8 {
+                                for kd in 0..3 {
+                                    for kh in 0..3 {
+                                        for kw in 0..3 {
+                                            let (od, oh, ow) = (2 * id + kd, 2 * ih + kh, 2 * iw + kw);
+                                            if od == 0 || oh == 0 || ow == 0 || od > d || oh > h || ow > w {
+                                                continue;
+                                            }
+                                            let wv = flat[(((ci * 8 + co) * 3 + kd) * 3 + kh) * 3 + kw];
+                                            t[((co * d + od - 1) * h + oh - 1) * w + ow - 1] +=
+                                                x * f64::from(wv);
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            let plane = d * h * w;
+            let y: Vec<f64> = (0..8 * plane)
+                .map(|i| {
+                    let c = i / plane;
+                    (t[i] * f64::from(flat[n1 + c]) + f64::from(flat[n1 + 8 + c])).max(0.0)
+                        + f64::from(skip[i])
+                })
+                .collect();
+            let mut out = vec![0f32; plane];
+            for od in 0..d {
+                for oh in 0..h {
+                    for ow in 0..w {
+                        let mut acc = 0f64;
+                        for c in 0..8 {
+                            for kd in 0..3 {
+                                for kh in 0..3 {
+                                    for kw in 0..3 {
+                                        let (a, b, e) = (od + kd, oh + kh, ow + kw);
+                                        if a == 0 || b == 0 || e == 0 || a > d || b > h || e > w {
+                                            continue;
+                                        }
+                                        let p = f64::from(flat[n1 + 16 + ((c * 3 + kd) * 3 + kh) * 3 + kw]);
+                                        acc += p * y[((c * d + a - 1) * h + b - 1) * w + e - 1];
+                                    }
+                                }
+                            }
+                        }
+                        out[(od * h + oh) * w + ow] = acc as f32;
+                    }
+                }
+            }
+            out
+        }
+
+        #[test]
+        fn head_matches_the_definition() {
+            let (d, h, w) = (4, 6, 10);
+            let mut state = 12345u32;
+            let mut rnd = || {
+                state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+            };
+            let flat: Vec<f32> = (0..HEAD_LEN).map(|_| rnd()).collect();
+            let skip: Vec<f32> = (0..8 * d * h * w).map(|_| rnd()).collect();
+            let coarse: Vec<f32> = (0..2 * d * h * w).map(|_| rnd()).collect();
+            let wt = HeadWeights::from_flat(&flat).unwrap();
+            let got = logits(&skip, &coarse, d, h, w, &wt).unwrap();
+            let want = naive(&skip, &coarse, d, h, w, &flat);
+            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                assert!((a - b).abs() < 1e-4, "{i}: {a} vs {b}");
+            }
+            assert!(logits(&skip, &coarse[1..], d, h, w, &wt).is_err());
+        }
+    }
 }

@@ -25,17 +25,18 @@ pub const REQUIRED_GRAPHS: [&str; 8] = [
 /// them since manifest version 2): the feature network split after its first layer's convolutions
 /// (`feature_stem`, which depends on the image alone, so the reference's is shared by all its
 /// pairs, and `feature_tail`), each stage's visibility network alone (the engine computes the
-/// similarity entropy while warping) and each stage's 3D U-Net on the finished cost volume. Older
+/// similarity entropy while warping) and each stage's 3D U-Net on the finished cost volume up to
+/// its last transposed convolution (the engine computes the rest, see `CostBodyGraph`). Older
 /// exports without them still run through the graphs of [`REQUIRED_GRAPHS`], more slowly.
 pub const FAST_GRAPHS: [&str; 8] = [
     "feature_stem",
     "feature_tail",
     "stage1_vis",
-    "stage1_cost_reg",
+    "stage1_cost_body",
     "stage2_vis",
-    "stage2_cost_reg",
+    "stage2_cost_body",
     "stage3_vis",
-    "stage3_cost_reg",
+    "stage3_cost_body",
 ];
 
 #[derive(Debug, Clone, Deserialize)]
@@ -100,9 +101,8 @@ impl ModelSet {
                 mpath.display()
             ))
         })?;
-        let manifest: Manifest = serde_json::from_str(&text).map_err(|e| {
-            Error::Model(format!("{}: not a cdsmvs manifest: {e}", mpath.display()))
-        })?;
+        let manifest: Manifest = serde_json::from_str(&text)
+            .map_err(|e| Error::Model(format!("{}: not a cdsmvs manifest: {e}", mpath.display())))?;
         if manifest.format != "cdsmvs-onnx" {
             return Err(Error::Model(format!(
                 "{}: format is {:?}, expected \"cdsmvs-onnx\"",
@@ -117,15 +117,10 @@ impl ModelSet {
                 manifest.channels
             )));
         }
-        let optional = FAST_GRAPHS
-            .iter()
-            .filter(|k| manifest.graphs.contains_key(**k));
+        let optional = FAST_GRAPHS.iter().filter(|k| manifest.graphs.contains_key(**k));
         for key in REQUIRED_GRAPHS.iter().chain(optional) {
             let g = manifest.graphs.get(*key).ok_or_else(|| {
-                Error::Model(format!(
-                    "{}: graph {key:?} is missing; re-export the models",
-                    mpath.display()
-                ))
+                Error::Model(format!("{}: graph {key:?} is missing; re-export the models", mpath.display()))
             })?;
             let path = dir.join(&g.file);
             if !path.is_file() {
@@ -150,9 +145,7 @@ impl ModelSet {
 
     /// Whether the export has every graph of [`FAST_GRAPHS`] (checked by [`ModelSet::open`]).
     pub fn has_fast_graphs(&self) -> bool {
-        FAST_GRAPHS
-            .iter()
-            .all(|k| self.manifest.graphs.contains_key(*k))
+        FAST_GRAPHS.iter().all(|k| self.manifest.graphs.contains_key(*k))
     }
 
     /// Path of one graph.

@@ -27,11 +27,7 @@ fn lib_names() -> &'static [&'static str] {
     } else if cfg!(windows) {
         &["onnxruntime.dll"]
     } else {
-        &[
-            "libonnxruntime.so.1.31.1",
-            "libonnxruntime.so.1",
-            "libonnxruntime.so",
-        ]
+        &["libonnxruntime.so.1.31.1", "libonnxruntime.so.1", "libonnxruntime.so"]
     }
 }
 
@@ -41,11 +37,7 @@ fn in_venv(venv: &Path) -> Option<PathBuf> {
     let entries = std::fs::read_dir(&lib).ok()?;
     let mut pythons: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("python"))
-        })
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("python")))
         .collect();
     pythons.sort();
     for py in pythons {
@@ -91,10 +83,7 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
         return if p.is_file() {
             Ok(p.to_path_buf())
         } else {
-            Err(Error::Runtime(format!(
-                "{} does not exist; {ORT_FIX}",
-                p.display()
-            )))
+            Err(Error::Runtime(format!("{} does not exist; {ORT_FIX}", p.display())))
         };
     }
     if let Some(v) = std::env::var_os("ORT_DYLIB_PATH") {
@@ -102,10 +91,7 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
         return if p.is_file() {
             Ok(p)
         } else {
-            Err(Error::Runtime(format!(
-                "ORT_DYLIB_PATH={} does not name a file; {ORT_FIX}",
-                p.display()
-            )))
+            Err(Error::Runtime(format!("ORT_DYLIB_PATH={} does not name a file; {ORT_FIX}", p.display())))
         };
     }
     for venv in venv_candidates() {
@@ -114,20 +100,10 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
         }
     }
     let mut dirs: Vec<PathBuf> = std::env::var("LD_LIBRARY_PATH")
-        .map(|v| {
-            v.split(':')
-                .filter(|s| !s.is_empty())
-                .map(PathBuf::from)
-                .collect()
-        })
+        .map(|v| v.split(':').filter(|s| !s.is_empty()).map(PathBuf::from).collect())
         .unwrap_or_default();
-    for d in [
-        "/usr/local/lib",
-        "/usr/lib",
-        "/usr/lib/x86_64-linux-gnu",
-        "/usr/lib64",
-        "/opt/onnxruntime/lib",
-    ] {
+    for d in ["/usr/local/lib", "/usr/lib", "/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/opt/onnxruntime/lib"]
+    {
         dirs.push(PathBuf::from(d));
     }
     for d in dirs {
@@ -138,9 +114,7 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
             }
         }
     }
-    Err(Error::Runtime(format!(
-        "ONNX Runtime {ORT_VERSION} was not found; {ORT_FIX}"
-    )))
+    Err(Error::Runtime(format!("ONNX Runtime {ORT_VERSION} was not found; {ORT_FIX}")))
 }
 
 /// Load ONNX Runtime once per process and return its environment (later calls reuse it).
@@ -164,10 +138,7 @@ pub fn environment(explicit: Option<&Path>) -> Result<&'static Environment> {
 
 /// The library file the process loaded, once [`environment`] succeeded.
 pub fn loaded_library() -> Option<&'static Path> {
-    ENVIRONMENT
-        .get()
-        .and_then(|r| r.as_ref().ok())
-        .map(|(p, _)| p.as_path())
+    ENVIRONMENT.get().and_then(|r| r.as_ref().ok()).map(|(p, _)| p.as_path())
 }
 
 /// How sessions are configured.
@@ -195,13 +166,7 @@ pub struct SessionOptions {
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        Self {
-            threads: 0,
-            spinning: false,
-            memory_arena: false,
-            full_optimisation: true,
-            shared_arena: true,
-        }
+        Self { threads: 0, spinning: false, memory_arena: false, full_optimisation: true, shared_arena: true }
     }
 }
 
@@ -219,9 +184,7 @@ unsafe fn status_result(status: ort::sys::OrtStatusPtr) -> std::result::Result<(
     let api = ort::api();
     // SAFETY: a non-null status from the runtime carries a NUL-terminated message.
     let msg = unsafe {
-        let m = std::ffi::CStr::from_ptr((api.GetErrorMessage)(status))
-            .to_string_lossy()
-            .into_owned();
+        let m = std::ffi::CStr::from_ptr((api.GetErrorMessage)(status)).to_string_lossy().into_owned();
         (api.ReleaseStatus)(status);
         m
     };
@@ -241,59 +204,33 @@ pub fn register_shared_arena(env: &Environment) -> Result<()> {
         )
         .map_err(|e| e.to_string())?;
         let api = ort::api();
-        let keys = [
-            c"arena_extend_strategy".as_ptr(),
-            c"max_dead_bytes_per_chunk".as_ptr(),
-        ];
+        let keys = [c"arena_extend_strategy".as_ptr(), c"max_dead_bytes_per_chunk".as_ptr()];
         // kSameAsRequested; split chunks that would leave more than 4 MiB unused.
         let values: [usize; 2] = [1, 4 << 20];
         let mut cfg: *mut ort::sys::OrtArenaCfg = std::ptr::null_mut();
         // SAFETY: the key and value arrays outlive the calls; the environment copies the
         // settings, so `cfg` is released right after registering; `env` and `info` are live.
         unsafe {
-            status_result((api.CreateArenaCfgV2)(
-                keys.as_ptr(),
-                values.as_ptr(),
-                keys.len(),
-                &mut cfg,
-            ))?;
-            let r = status_result((api.CreateAndRegisterAllocator)(
-                env.ptr() as *mut _,
-                info.ptr(),
-                cfg,
-            ));
+            status_result((api.CreateArenaCfgV2)(keys.as_ptr(), values.as_ptr(), keys.len(), &mut cfg))?;
+            let r = status_result((api.CreateAndRegisterAllocator)(env.ptr() as *mut _, info.ptr(), cfg));
             (api.ReleaseArenaCfg)(cfg);
             r
         }
     });
-    res.clone()
-        .map_err(|e| Error::Runtime(format!("could not register the shared memory arena: {e}")))
+    res.clone().map_err(|e| Error::Runtime(format!("could not register the shared memory arena: {e}")))
 }
 
 /// Open one graph with the requested optimisation level, thread count and memory settings.
 pub fn open_session(env: &Environment, path: &Path, opts: SessionOptions) -> Result<Session> {
-    let fail = |e: String| {
-        Error::Model(format!(
-            "{}: could not be opened by ONNX Runtime: {e}",
-            path.display()
-        ))
-    };
-    let threads = if opts.threads == 0 {
-        rayon::current_num_threads()
-    } else {
-        opts.threads
-    };
-    let level = if opts.full_optimisation {
-        GraphOptimizationLevel::Level3
-    } else {
-        GraphOptimizationLevel::Level2
-    };
+    let fail =
+        |e: String| Error::Model(format!("{}: could not be opened by ONNX Runtime: {e}", path.display()));
+    let threads = if opts.threads == 0 { rayon::current_num_threads() } else { opts.threads };
+    let level =
+        if opts.full_optimisation { GraphOptimizationLevel::Level3 } else { GraphOptimizationLevel::Level2 };
     let mut builder = Session::builder(env).map_err(|e| fail(e.to_string()))?;
     if opts.shared_arena {
         register_shared_arena(env)?;
-        builder = builder
-            .with_env_allocators()
-            .map_err(|e| fail(e.to_string()))?;
+        builder = builder.with_env_allocators().map_err(|e| fail(e.to_string()))?;
     }
     builder
         .with_execution_providers([ort::ep::CPU::default()

@@ -41,9 +41,7 @@ impl WarpMatrix {
     /// From the two 4x4 projections (computed in f64, stored in f32).
     pub fn new(ref_proj: &Matrix4<f64>, src_proj: &Matrix4<f64>) -> Result<Self> {
         let inv = ref_proj.try_inverse().ok_or_else(|| {
-            Error::Scene(
-                "the reference projection is singular; check its camera (K and extrinsic)".into(),
-            )
+            Error::Scene("the reference projection is singular; check its camera (K and extrinsic)".into())
         })?;
         Ok(Self::from_matrix(&(src_proj * inv)))
     }
@@ -63,10 +61,7 @@ impl WarpMatrix {
 
     /// From network-size cameras at stage `stage`.
     pub fn for_stage(ref_cam: &Camera, src_cam: &Camera, stage: usize) -> Result<Self> {
-        Self::new(
-            &stage_projection(ref_cam, stage)?,
-            &stage_projection(src_cam, stage)?,
-        )
+        Self::new(&stage_projection(ref_cam, stage)?, &stage_projection(src_cam, stage)?)
     }
 
     /// Source pixel coordinates of reference pixel `(x, y)` at depth `d`.
@@ -105,12 +100,7 @@ fn taps(px: f32, py: f32, w: usize, h: usize) -> Taps {
     let base = ((y0 as i64 + 1) as usize * (w + 2) + (x0 as i64 + 1) as usize) as u32;
     Taps {
         base,
-        wt: [
-            (x1 - px) * (y1 - py),
-            (px - x0) * (y1 - py),
-            (x1 - px) * (py - y0),
-            (px - x0) * (py - y0),
-        ],
+        wt: [(x1 - px) * (y1 - py), (px - x0) * (y1 - py), (x1 - px) * (py - y0), (px - x0) * (py - y0)],
     }
 }
 
@@ -118,12 +108,7 @@ fn taps(px: f32, py: f32, w: usize, h: usize) -> Taps {
 /// writing `[C, D, H, W]` (row-major) into `out`, which must hold `C * D * H * W` values. Sampling
 /// is bilinear in pixel coordinates with zeros outside the source (grid_sample, align_corners=True,
 /// padding zeros). Parallel over hypotheses and blocks of rows.
-pub fn warp_into(
-    src: ArrayView3<f32>,
-    hyp: ArrayView3<f32>,
-    m: &WarpMatrix,
-    out: &mut [f32],
-) -> Result<()> {
+pub fn warp_into(src: ArrayView3<f32>, hyp: ArrayView3<f32>, m: &WarpMatrix, out: &mut [f32]) -> Result<()> {
     let (c, hs, ws) = src.dim();
     let (d, h, w) = hyp.dim();
     let need = c * d * h * w;
@@ -138,9 +123,7 @@ pub fn warp_into(
     }
     let (hp, wp) = (hs + 2, ws + 2);
     if hp * wp > u32::MAX as usize {
-        return Err(Error::Shape(format!(
-            "source feature map {hs}x{ws} is too large"
-        )));
+        return Err(Error::Shape(format!("source feature map {hs}x{ws} is too large")));
     }
     let hyp = hyp.as_standard_layout();
     let Some(hyp) = hyp.as_slice() else {
@@ -150,11 +133,7 @@ pub fn warp_into(
     let plane_len = hp * wp;
     let mut padded = vec![0f32; c * plane_len];
     for (ch, plane) in padded.chunks_mut(plane_len).enumerate() {
-        for (y, row) in src
-            .index_axis(ndarray::Axis(0), ch)
-            .outer_iter()
-            .enumerate()
-        {
+        for (y, row) in src.index_axis(ndarray::Axis(0), ch).outer_iter().enumerate() {
             let dst = &mut plane[(y + 1) * wp + 1..(y + 1) * wp + 1 + ws];
             for (o, v) in dst.iter_mut().zip(row.iter()) {
                 *o = *v;
@@ -281,27 +260,20 @@ impl PaddedPixels {
         let (c, h, w) = src.dim();
         let wp = w + 2;
         let mut data = AlignedVec::zeros((h + 2) * wp * c);
-        data.par_chunks_mut(wp * c)
-            .enumerate()
-            .for_each(|(yp, row)| {
-                if yp == 0 || yp > h {
-                    return;
+        data.par_chunks_mut(wp * c).enumerate().for_each(|(yp, row)| {
+            if yp == 0 || yp > h {
+                return;
+            }
+            let y = yp - 1;
+            for ch in 0..c {
+                let plane = src.index_axis(ndarray::Axis(0), ch);
+                let line = plane.row(y);
+                for (x, v) in line.iter().enumerate() {
+                    row[(x + 1) * c + ch] = *v;
                 }
-                let y = yp - 1;
-                for ch in 0..c {
-                    let plane = src.index_axis(ndarray::Axis(0), ch);
-                    let line = plane.row(y);
-                    for (x, v) in line.iter().enumerate() {
-                        row[(x + 1) * c + ch] = *v;
-                    }
-                }
-            });
-        Self {
-            channels: c,
-            height: h,
-            width: w,
-            data,
-        }
+            }
+        });
+        Self { channels: c, height: h, width: w, data }
     }
 
     /// `(C, H, W)` of the unpadded map.
@@ -316,12 +288,7 @@ pub fn pixel_major(src: ArrayView3<f32>) -> AlignedVec {
     let mut out = AlignedVec::zeros(h * w * c);
     out.par_chunks_mut(w * c).enumerate().for_each(|(y, row)| {
         for ch in 0..c {
-            for (x, v) in src
-                .index_axis(ndarray::Axis(0), ch)
-                .row(y)
-                .iter()
-                .enumerate()
-            {
+            for (x, v) in src.index_axis(ndarray::Axis(0), ch).row(y).iter().enumerate() {
                 row[x * c + ch] = *v;
             }
         }
@@ -357,8 +324,7 @@ fn dot<const C: usize>(a: &[f32], b: &[f32; C]) -> f32 {
             lanes[l] += a[c + l] * b[c + l];
         }
     }
-    ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5]))
-        + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7]))
+    ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5])) + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7]))
 }
 
 /// Entropy `-sum_D p log p` of `softmax_D(sims)` with `log p` the log-softmax (as torch forms it);
@@ -394,12 +360,7 @@ struct EntropyJob<'a> {
 }
 
 #[inline(always)]
-fn entropy_rows_impl<const C: usize>(
-    job: &EntropyJob<'_>,
-    y0: usize,
-    out: &mut [f32],
-    sims: &mut Vec<f32>,
-) {
+fn entropy_rows_impl<const C: usize>(job: &EntropyJob<'_>, y0: usize, out: &mut [f32], sims: &mut Vec<f32>) {
     let (d, h, w) = (job.d, job.h, job.w);
     let row = (job.ws + 2) * C;
     let m = &job.m.rot;
@@ -415,25 +376,14 @@ fn entropy_rows_impl<const C: usize>(
         for (k, s) in sims.iter_mut().enumerate() {
             let dep = job.hyp[k * h * w + p];
             let z = r2 * dep + tr[2] + 1e-6;
-            let t = taps(
-                (r0 * dep + tr[0]) / z,
-                (r1 * dep + tr[1]) / z,
-                job.ws,
-                job.hs,
-            );
+            let t = taps((r0 * dep + tr[0]) / z, (r1 * dep + tr[1]) / z, job.ws, job.hs);
             *s = dot::<C>(rf, &sample::<C>(job.src, row, &t));
         }
         *o = entropy_of(sims);
     }
 }
 
-fn entropy_rows_dyn(
-    job: &EntropyJob<'_>,
-    c: usize,
-    y0: usize,
-    out: &mut [f32],
-    sims: &mut Vec<f32>,
-) {
+fn entropy_rows_dyn(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], sims: &mut Vec<f32>) {
     let (d, h, w) = (job.d, job.h, job.w);
     let row = (job.ws + 2) * c;
     sims.resize(d, 0.0);
@@ -515,12 +465,7 @@ mod avx2 {
             for (k, s) in sims.iter_mut().enumerate() {
                 let dep = *job.hyp.get_unchecked(k * h * w + p);
                 let z = r2 * dep + tr[2] + 1e-6;
-                let t = taps(
-                    (r0 * dep + tr[0]) / z,
-                    (r1 * dep + tr[1]) / z,
-                    job.ws,
-                    job.hs,
-                );
+                let t = taps((r0 * dep + tr[0]) / z, (r1 * dep + tr[1]) / z, job.ws, job.hs);
                 let wv = [
                     _mm256_set1_ps(t.wt[0]),
                     _mm256_set1_ps(t.wt[1]),
@@ -616,14 +561,7 @@ fn has_avx2() -> bool {
     }
 }
 
-fn entropy_rows(
-    job: &EntropyJob<'_>,
-    c: usize,
-    y0: usize,
-    out: &mut [f32],
-    sims: &mut Vec<f32>,
-    avx2: bool,
-) {
+fn entropy_rows(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], sims: &mut Vec<f32>, avx2: bool) {
     macro_rules! go {
         ($c:literal) => {{
             #[cfg(target_arch = "x86_64")]
@@ -647,12 +585,9 @@ fn entropy_rows(
 fn check_hyp<'a>(hyp: &'a ArrayView3<'a, f32>, h: usize, w: usize) -> Result<&'a [f32]> {
     let (_, hh, ww) = hyp.dim();
     if (hh, ww) != (h, w) {
-        return Err(Error::Shape(format!(
-            "hypotheses are {hh}x{ww}, the reference map is {h}x{w}"
-        )));
+        return Err(Error::Shape(format!("hypotheses are {hh}x{ww}, the reference map is {h}x{w}")));
     }
-    hyp.as_slice()
-        .ok_or_else(|| Error::Shape("warp hypotheses are not contiguous".into()))
+    hyp.as_slice().ok_or_else(|| Error::Shape("warp hypotheses are not contiguous".into()))
 }
 
 /// Per reference pixel, the entropy over the hypotheses of the softmax of the similarity
@@ -683,24 +618,12 @@ pub fn pair_entropy(
     let hyp_std = hyp.as_standard_layout();
     let hyp_view = hyp_std.view();
     let hyp = check_hyp(&hyp_view, h, w)?;
-    let job = EntropyJob {
-        src: &src.data,
-        refp: ref_pixels,
-        m,
-        hyp,
-        d,
-        h,
-        w,
-        hs: src.height,
-        ws: src.width,
-    };
+    let job = EntropyJob { src: &src.data, refp: ref_pixels, m, hyp, d, h, w, hs: src.height, ws: src.width };
     let avx2 = has_avx2();
     let rows = (256 / w).clamp(1, h);
-    out.par_chunks_mut(rows * w)
-        .enumerate()
-        .for_each_init(Vec::new, |sims, (b, o)| {
-            entropy_rows(&job, c, b * rows, o, sims, avx2);
-        });
+    out.par_chunks_mut(rows * w).enumerate().for_each_init(Vec::new, |sims, (b, o)| {
+        entropy_rows(&job, c, b * rows, o, sims, avx2);
+    });
     Ok(())
 }
 
@@ -775,8 +698,7 @@ fn cost_block_dyn(
         let row = (s.src.width + 2) * c;
         for i in 0..n {
             let p = p0 + i;
-            let (px, py) =
-                s.m.project((p % w) as f32, (p / w) as f32, job.hyp[k * h * w + p]);
+            let (px, py) = s.m.project((p % w) as f32, (p / w) as f32, job.hyp[k * h * w + p]);
             let tp = taps(px, py, s.src.width, s.src.height);
             let b = tp.base as usize * c;
             let d = &s.src.data;
@@ -800,11 +722,7 @@ fn cost_block_dyn(
 /// written into `out` (every value is overwritten). With `weights_i = ref_i * vis_i /
 /// (sum_j vis_j + 1e-6)` this is the spec's `volume / (vis_sum + 1e-6)`. Parallel over
 /// hypotheses and blocks of pixels; each block accumulates every source before it is stored.
-pub fn accumulate_cost(
-    sources: &[CostSource<'_>],
-    hyp: ArrayView3<f32>,
-    out: &mut [f32],
-) -> Result<()> {
+pub fn accumulate_cost(sources: &[CostSource<'_>], hyp: ArrayView3<f32>, out: &mut [f32]) -> Result<()> {
     let (d, h, w) = hyp.dim();
     let Some(first) = sources.first() else {
         out.fill(0.0);
@@ -841,7 +759,8 @@ pub fn accumulate_cost(
     let avx2 = has_avx2();
     // Tasks are blocks of reference pixels; each runs every hypothesis and source, so the band
     // of each source it samples stays in cache from one hypothesis to the next.
-    let block = std::env::var("CDSMVS_COST_BLOCK").ok().and_then(|v| v.parse().ok()).unwrap_or(256usize).min(h * w);
+    let block =
+        std::env::var("CDSMVS_COST_BLOCK").ok().and_then(|v| v.parse().ok()).unwrap_or(256usize).min(h * w);
     let blocks = (h * w).div_ceil(block);
     let mut tasks: Vec<Vec<&mut [f32]>> = (0..blocks).map(|_| Vec::with_capacity(c * d)).collect();
     for chan in out.chunks_mut(d * h * w) {

@@ -273,19 +273,52 @@ class VisGraph(nn.Module):
         return torch.sigmoid(self.vis(torch.cat([entropy, ref_curvature], dim=1)))
 
 
-class CostRegGraph(nn.Module):
-    """The stage's 3D U-Net on the finished cost volume; returns the logits ``[N,D,H,W]``.
+HEAD_LEN = 16 * 8 * 27 + 8 + 8 + 8 * 27
 
-    The engine forms ``cost = volume / (vis_sum + 1e-6)`` while it accumulates and takes the
-    softmax, depth and confidence from the logits itself.
+
+class CostBodyGraph(nn.Module):
+    """The stage's 3D U-Net up to its last transposed convolution.
+
+    Outputs ``skip`` (``conv0``'s output ``[N,8,D,H,W]``), ``coarse`` (the input of ``conv11``,
+    ``[N,16,D/2,H/2,W/2]``) and ``head``, the weights of the rest as one vector: ``conv11``'s
+    ``[16, 8, 3, 3, 3]`` (in, out, kd, kh, kw), its batch norm folded to a scale and a shift
+    ``[8]`` each, and ``prob``'s ``[8, 3, 3, 3]``. The engine computes
+    ``prob(skip + ReLU(BN(conv11(coarse))))`` and the softmax itself: ONNX Runtime's transposed
+    convolution and single-output convolution are its slowest operators on these volumes.
     """
 
     def __init__(self, model: CDSMVSNet, stage: int) -> None:
         super().__init__()
         self.reg: CostRegNet = model.cost_regularization[stage]
+        bn = self.reg.conv11.bn
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        shift = bn.bias - bn.running_mean * scale
+        head = torch.cat(
+            [self.reg.conv11.conv.weight.flatten(), scale, shift, self.reg.prob.weight.flatten()]
+        ).detach()
+        assert head.numel() == HEAD_LEN
+        self.register_buffer("head", head)
 
-    def forward(self, cost: torch.Tensor) -> torch.Tensor:
-        return self.reg(cost)
+    def forward(self, cost: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        r = self.reg
+        c0 = r.conv0(cost)
+        c2 = r.conv2(r.conv1(c0))
+        c4 = r.conv4(r.conv3(c2))
+        x = r.conv6(r.conv5(c4))
+        x = c4 + r.conv7(x)
+        x = c2 + r.conv9(x)
+        return c0, x, self.head + 0.0
+
+
+def cost_head(skip: torch.Tensor, coarse: torch.Tensor, head: torch.Tensor) -> torch.Tensor:
+    """What the engine computes from :class:`CostBodyGraph`'s outputs: the logits ``[N,D,H,W]``."""
+    n1 = 16 * 8 * 27
+    w = head[:n1].view(16, 8, 3, 3, 3)
+    scale, shift = head[n1 : n1 + 8], head[n1 + 8 : n1 + 16]
+    p = head[n1 + 16 :].view(1, 8, 3, 3, 3)
+    t = F.conv_transpose3d(coarse, w, stride=2, padding=1, output_padding=1)
+    y = skip + F.relu(t * scale.view(1, 8, 1, 1, 1) + shift.view(1, 8, 1, 1, 1))
+    return F.conv3d(y, p, padding=1).squeeze(1)
 
 
 class PairGraph(nn.Module):
@@ -354,6 +387,11 @@ def _export(
             dynamo=False,
         )
     proto = onnx.load(str(tmp))
+    # An output that is a constant keeps its initializer's name: give it the requested one.
+    for out_vi, name in zip(proto.graph.output, outputs, strict=True):
+        if out_vi.name != name:
+            proto.graph.node.append(onnx.helper.make_node("Identity", [out_vi.name], [name]))
+            out_vi.name = name
     proto.ir_version = min(proto.ir_version, IR_VERSION)
     onnx.checker.check_model(proto)
     onnx.save(proto, str(tmp))
@@ -481,16 +519,16 @@ def export_all(
             {"entropy": img_axes, "ref_curvature": img_axes, "vis": img_axes},
         )
         record(f"stage{s + 1}_vis", name)
-        name = f"stage{s + 1}_cost_reg.onnx"
+        name = f"stage{s + 1}_cost_body.onnx"
         _export(
-            CostRegGraph(model, s),
+            CostBodyGraph(model, s),
             (torch.randn(1, c, d, hs, ws),),
             out / name,
             ["cost"],
-            ["logits"],
-            {"cost": vol_axes, "logits": {0: "N", 1: "D", 2: "H", 3: "W"}},
+            ["skip", "coarse", "head"],
+            {"cost": vol_axes, "skip": vol_axes, "coarse": vol_axes},
         )
-        record(f"stage{s + 1}_cost_reg", name)
+        record(f"stage{s + 1}_cost_body", name)
     _export(
         RefineGraph(model),
         (

@@ -13,7 +13,7 @@ from conftest import OFFICIAL
 
 from cdsmvs.checkpoint import load_model
 from cdsmvs.export import (
-    CostRegGraph,
+    CostBodyGraph,
     FeatureGraph,
     FeatureStemGraph,
     FeatureTailGraph,
@@ -21,6 +21,7 @@ from cdsmvs.export import (
     RefineGraph,
     RegGraph,
     VisGraph,
+    cost_head,
     export_all,
 )
 from cdsmvs.model import CDSMVSNet, depth_and_confidence
@@ -42,7 +43,7 @@ def test_manifest_describes_graphs(exported: tuple[CDSMVSNet, Path]) -> None:
     assert m["ndepths"] == [48, 32, 8] and m["interval_ratios"] == [4.0, 1.5, 0.75]
     assert m["temperature"] == 0.01 and m["channels"] == [32, 16, 8]
     expected = {"feature", "refine", "feature_stem", "feature_tail"} | {
-        f"stage{s}_{k}" for s in (1, 2, 3) for k in ("pair", "reg", "vis", "cost_reg")
+        f"stage{s}_{k}" for s in (1, 2, 3) for k in ("pair", "reg", "vis", "cost_body")
     }
     assert set(m["graphs"]) == expected
     for g in m["graphs"].values():
@@ -138,7 +139,8 @@ def test_fused_graph_variants_match_the_model_in_pytorch(exported: tuple[CDSMVSN
             entropy = -(logp.exp() * logp).sum(dim=1, keepdim=True)
             assert torch.allclose(VisGraph(model, s)(entropy, cv), vis, atol=1e-6)
             vol = torch.randn(1, c, 8, 8, 16)
-            assert torch.allclose(CostRegGraph(model, s)(vol), model.cost_regularization[s](vol))
+            got = cost_head(*CostBodyGraph(model, s)(vol))
+            assert torch.allclose(got, model.cost_regularization[s](vol), atol=1e-4)
 
 
 @pytest.mark.parametrize("size", [(128, 192), (192, 320)])
@@ -169,9 +171,9 @@ def test_fused_graphs_match_pytorch(exported: tuple[CDSMVSNet, Path], size: tupl
             iv = 2.65
             hyp = (425 + iv * 4 * torch.arange(d, dtype=torch.float32)).view(1, d, 1, 1).expand(1, d, hs, ws)
             cost = torch.randn(1, c, d, hs, ws) * 0.3
-            (logits,) = g.run(f"stage{s + 1}_cost_reg", cost=cost.numpy())
+            body = [torch.from_numpy(a) for a in g.run(f"stage{s + 1}_cost_body", cost=cost.numpy())]
             dep, conf, _ = depth_and_confidence(model.cost_regularization[s](cost), hyp)
-            dep_o, conf_o, _ = depth_and_confidence(torch.from_numpy(logits), hyp)
+            dep_o, conf_o, _ = depth_and_confidence(cost_head(*body), hyp)
             err = np.abs(dep.numpy() - dep_o.numpy()) / iv
             assert np.percentile(err, 99) <= 0.01 and np.percentile(err, 99.9) <= 0.05
             assert np.percentile(np.abs(conf.numpy() - conf_o.numpy()), 99.9) <= 5e-3
