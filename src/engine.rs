@@ -1148,9 +1148,9 @@ mod head {
         w: usize,
         wt: &HeadWeights,
     ) -> Result<Vec<f32>> {
-        if d % 2 != 0
-            || h % 2 != 0
-            || w % 2 != 0
+        if !d.is_multiple_of(2)
+            || !h.is_multiple_of(2)
+            || !w.is_multiple_of(2)
             || skip.len() != 8 * d * h * w
             || coarse.len() != 2 * d * h * w
         {

@@ -315,7 +315,7 @@ fn sample<const C: usize>(src: &[f32], row: usize, t: &Taps) -> [f32; C] {
 #[inline(always)]
 fn dot<const C: usize>(a: &[f32], b: &[f32; C]) -> f32 {
     let a = &a[..C];
-    if C % 8 != 0 {
+    if !C.is_multiple_of(8) {
         return a.iter().zip(b).map(|(x, y)| x * y).sum();
     }
     let mut lanes = [0f32; 8];
@@ -396,12 +396,12 @@ fn entropy_rows_dyn(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], 
             let t = taps(px, py, job.ws, job.hs);
             let b = t.base as usize * c;
             let mut acc = 0f32;
-            for ch in 0..c {
+            for (ch, r) in rf.iter().enumerate() {
                 let v = t.wt[0] * job.src[b + ch]
                     + t.wt[1] * job.src[b + c + ch]
                     + t.wt[2] * job.src[b + row + ch]
                     + t.wt[3] * job.src[b + row + c + ch];
-                acc += rf[ch] * v;
+                acc += r * v;
             }
             *s = acc;
         }
