@@ -29,7 +29,8 @@ build:
 
 ## make demo: build the engine and reconstruct the bundled example scene into fused.ply
 demo: $(VENV)/.runtime build
-	./target/release/cdsmvs-run examples/synthetic --out fused.ply --depth-dir out/demo_depth --max-size 640
+	# --disp-thresh 0.5: our synthetic-trained weights are less exact than the published ones (DTU default 0.1)
+	./target/release/cdsmvs-run examples/synthetic --out fused.ply --depth-dir out/demo_depth --max-size 640 --disp-thresh 0.5
 
 # The published weights exported to ONNX into a git-ignored folder (tests compare against them).
 build/official/manifest.json: $(VENV)/.dev
