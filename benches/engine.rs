@@ -20,7 +20,7 @@ use cdsmvs::warp::{
     accumulate_cost, pair_entropy, pixel_major, warp_into, AlignedVec, CostSource, PaddedPixels, WarpMatrix,
 };
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use ndarray::{Array, Array3, Array4, ArrayD, IxDyn};
+use ndarray::{Array, Array3, ArrayD, IxDyn};
 use ort::session::Session;
 use ort::value::TensorRef;
 
@@ -103,6 +103,18 @@ fn engine(s: &Setup, legacy: bool) -> Option<Engine> {
     Some(Engine::with_tuning(s.models.clone(), opts, tuning).expect("engine"))
 }
 
+/// CPU seconds (user + system, all threads) this process has used, from `/proc/self/stat`; the
+/// machine is shared, so CPU time says more about the work than wall time does.
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return f64::NAN };
+    // Fields after the parenthesised command name, from the state: utime and stime are 11 and 12.
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN);
+    // utime and stime in clock ticks (100 per second on Linux).
+    (tick(11) + tick(12)) / 100.0
+}
+
 fn print_timings(label: &str, t: &Timings) {
     eprintln!(
         "{label}: total {:.3} s = features {:.3} + warp {:.3} + pair/vis graphs {:.3} + regularisation {:.3} + refine {:.3} (other {:.3})",
@@ -133,12 +145,17 @@ fn bench_estimate(c: &mut Criterion) {
     for legacy in [false, true] {
         let Some(e) = engine(s, legacy) else { continue };
         let name = if legacy { "per_pair_graphs" } else { "fused_graphs" };
+        e.estimate(&s.problem).expect("estimate");
+        let cpu0 = cpu_seconds();
         let mut runs: Vec<Timings> =
-            (0..4).map(|_| e.estimate(&s.problem).expect("estimate").timings).collect();
-        runs.remove(0);
+            (0..3).map(|_| e.estimate(&s.problem).expect("estimate").timings).collect();
+        let cpu = (cpu_seconds() - cpu0) / 3.0;
         runs.sort_by(|a, b| a.total.total_cmp(&b.total));
         let (h, w) = s.size;
-        print_timings(&format!("{name} {w}x{h} (median of 3 after a warm-up)"), &runs[1]);
+        print_timings(
+            &format!("{name} {w}x{h} (median of 3 after a warm-up; {cpu:.2} CPU-s each)"),
+            &runs[1],
+        );
         g.bench_function(name, |b| b.iter(|| e.estimate(&s.problem).expect("estimate")));
     }
     g.finish();
@@ -266,12 +283,21 @@ fn bench_ort(c: &mut Criterion) {
         }
         e
     };
-    if let Some(mut sess) = session(s, "feature_view") {
-        let r = rand_array(&[1, 3, h, w], 0.0, 1.0);
-        let src = rand_array(&[pairs, 3, h, w], 0.0, 1.0);
-        g.bench_function("feature_view_all_pairs", |b| {
-            b.iter(|| run(&mut sess, &[("ref_image", &r), ("src_images", &src), ("epipole", &epi)]))
-        });
+    if let Some(mut stem) = session(s, "feature_stem") {
+        let img = rand_array(&[1, 3, h, w], 0.0, 1.0);
+        g.bench_function("feature_stem_one_image", |b| b.iter(|| run(&mut stem, &[("image", &img)])));
+        if let Some(mut tail) = session(s, "feature_tail") {
+            let br: Vec<ArrayD<f32>> = (0..3).map(|_| rand_array(&[1, 11, h, w], -1.0, 1.0)).collect();
+            let e1 = epi.slice(ndarray::s![0..1, ..]).to_owned().into_dyn();
+            g.bench_function("feature_tail_one_image", |b| {
+                b.iter(|| {
+                    run(
+                        &mut tail,
+                        &[("branch0", &br[0]), ("branch1", &br[1]), ("branch2", &br[2]), ("epipole", &e1)],
+                    )
+                })
+            });
+        }
     }
     if let Some(mut sess) = session(s, "feature") {
         let img = rand_array(&[2 * pairs, 3, h, w], 0.0, 1.0);
@@ -288,10 +314,16 @@ fn bench_ort(c: &mut Criterion) {
                 b.iter(|| run(&mut sess, &[("entropy", &e), ("ref_curvature", &cv)]))
             });
         }
-        if let Some(mut sess) = session(s, &format!("stage{}_cost_reg", st + 1)) {
-            let cost = rand_array(&[1, ch, d, hs, ws], -0.3, 0.3);
-            g.bench_function(BenchmarkId::new("cost_reg", st + 1), |b| {
+        if let Some(mut sess) = session(s, &format!("stage{}_conv0", st + 1)) {
+            let cost = rand_array(&[1, ch, d + 2, hs, ws], -0.3, 0.3);
+            g.bench_function(BenchmarkId::new("conv0_whole_volume", st + 1), |b| {
                 b.iter(|| run(&mut sess, &[("cost", &cost)]))
+            });
+        }
+        if let Some(mut sess) = session(s, &format!("stage{}_cost_rest", st + 1)) {
+            let skip = rand_array(&[1, 8, d, hs, ws], 0.0, 0.5);
+            g.bench_function(BenchmarkId::new("cost_rest", st + 1), |b| {
+                b.iter(|| run(&mut sess, &[("skip", &skip)]))
             });
         }
         if let Some(mut sess) = session(s, &format!("stage{}_pair", st + 1)) {
@@ -311,13 +343,19 @@ fn bench_ort(c: &mut Criterion) {
             });
         }
     }
+    if let Some(mut sess) = session(s, "refine_res") {
+        let img = rand_array(&[1, 3, hh, ww], 0.0, 1.0);
+        let dep = rand_array(&[1, h, w], 500.0, 900.0);
+        let dr = ArrayD::from_shape_vec(IxDyn(&[1, 3]), vec![425.0f32, 931.15, 2.65]).expect("range");
+        g.bench_function("refine_residual", |b| {
+            b.iter(|| run(&mut sess, &[("image", &img), ("depth", &dep), ("depth_range", &dr)]))
+        });
+    }
     if let Some(mut sess) = session(s, "refine") {
         let img = rand_array(&[1, 3, hh, ww], 0.0, 1.0);
         let dep = rand_array(&[1, h, w], 500.0, 900.0);
-        let dr =
-            Array4::from_shape_vec((1, 3, 1, 1), vec![425.0f32, 931.15, 2.65]).expect("range").into_dyn();
-        let dr = dr.into_shape_with_order(IxDyn(&[1, 3])).expect("range");
-        g.bench_function("refine", |b| {
+        let dr = ArrayD::from_shape_vec(IxDyn(&[1, 3]), vec![425.0f32, 931.15, 2.65]).expect("range");
+        g.bench_function("per_pair_refine", |b| {
             b.iter(|| run(&mut sess, &[("image", &img), ("depth", &dep), ("depth_range", &dr)]))
         });
     }

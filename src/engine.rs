@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use nalgebra::Matrix4;
 use ndarray::{s, Array2, Array3, Array4, ArrayView3, ArrayViewD, Axis};
-use ort::session::Session;
+use ort::session::{RunOptions, Session};
 use ort::value::{DynValue, TensorRef};
 use rayon::prelude::*;
 
@@ -23,7 +23,8 @@ use crate::models::ModelSet;
 use crate::runtime::{environment, open_session, SessionOptions};
 use crate::scene::Scene;
 use crate::warp::{
-    accumulate_cost, pair_entropy, pixel_major, warp_source, AlignedVec, CostSource, PaddedPixels, WarpMatrix,
+    accumulate_cost_slices, pair_entropy, pixel_major, warp_source, AlignedVec, CostSource, PaddedPixels,
+    WarpMatrix,
 };
 
 /// How images are brought to the network's size (both sides multiples of 64).
@@ -200,7 +201,29 @@ pub struct Tuning {
     /// tail (0: all pairs' references, then all sources, in one call each). The feature network
     /// dominates the memory at large sizes; its cost per image barely depends on the batch.
     pub feature_pixels: usize,
+    /// Largest slab of a cost volume held at once, in bytes: the first layer of each stage's
+    /// 3D U-Net and the engine's part after the U-Net run over slabs of hypotheses of this size
+    /// (one slab at small sizes), so the whole cost volume never is in memory.
+    pub cost_slab_bytes: usize,
+    /// Largest number of full-resolution pixels per call of the refinement network (it runs on
+    /// bands of rows; one band at 640x512).
+    pub refine_pixels: usize,
+    /// Trade time for peak memory (`None`: when the network input exceeds [`LEAN_PIXELS`]):
+    /// glibc returns freed blocks of 1 MiB or more to the system at once (see
+    /// [`crate::runtime::release_large_frees`]; the engine frees volumes of many sizes per view,
+    /// which glibc's adaptive threshold would otherwise keep in its heaps), and the shared arena
+    /// returns its free regions after the last call of each run of calls of one graph (see
+    /// `Engine::run_options`). Pages are then faulted in again, which costs system time.
+    pub lean_memory: Option<bool>,
 }
+
+/// Network inputs above this many pixels run with [`Tuning::lean_memory`] by default (640x512 is
+/// 0.33 M, the DTU evaluation's 1536x1152 1.77 M).
+pub const LEAN_PIXELS: usize = 1 << 20;
+
+/// Rows of context above and below each band of the refinement (its receptive field reaches
+/// 8 rows; even, so the half-resolution depth stays aligned).
+pub const REFINE_MARGIN: usize = 16;
 
 /// Default [`Tuning::feature_pixels`]: one half-resolution image at 640x512 (smaller batches
 /// measured faster as well as lighter: less memory traffic per call).
@@ -212,6 +235,9 @@ impl Default for Tuning {
             session: SessionOptions::default(),
             legacy_graphs: false,
             feature_pixels: DEFAULT_FEATURE_PIXELS,
+            cost_slab_bytes: 64 << 20,
+            refine_pixels: 1 << 19,
+            lean_memory: None,
         }
     }
 }
@@ -219,7 +245,9 @@ impl Default for Tuning {
 impl Tuning {
     /// The defaults, overridden by `CDSMVS_ORT_SPIN=1`, `CDSMVS_ORT_ARENA=1`,
     /// `CDSMVS_ORT_SHARED_ARENA=0`, `CDSMVS_ORT_LEVEL=2`, `CDSMVS_LEGACY_GRAPHS=1` and
-    /// `CDSMVS_FEATURE_PIXELS=N` (for experiments and benchmarks).
+    /// `CDSMVS_FEATURE_PIXELS=N`, `CDSMVS_COST_SLAB_MB=N`, `CDSMVS_REFINE_PIXELS=N` and
+    /// `CDSMVS_LEAN_MEMORY=0|1` (for
+    /// experiments and benchmarks).
     pub fn from_env() -> Self {
         let flag = |k: &str| std::env::var(k).ok().map(|v| v == "1" || v.eq_ignore_ascii_case("true"));
         let mut t = Self::default();
@@ -235,11 +263,22 @@ impl Tuning {
         if let Ok(v) = std::env::var("CDSMVS_ORT_LEVEL") {
             t.session.full_optimisation = v.trim() != "2";
         }
+        if let Some(v) = flag("CDSMVS_LEAN_MEMORY") {
+            t.lean_memory = Some(v);
+        }
         if let Some(v) = flag("CDSMVS_LEGACY_GRAPHS") {
             t.legacy_graphs = v;
         }
         if let Some(n) = std::env::var("CDSMVS_FEATURE_PIXELS").ok().and_then(|v| v.trim().parse().ok()) {
             t.feature_pixels = n;
+        }
+        if let Some(n) =
+            std::env::var("CDSMVS_COST_SLAB_MB").ok().and_then(|v| v.trim().parse::<usize>().ok())
+        {
+            t.cost_slab_bytes = n << 20;
+        }
+        if let Some(n) = std::env::var("CDSMVS_REFINE_PIXELS").ok().and_then(|v| v.trim().parse().ok()) {
+            t.refine_pixels = n;
         }
         t
     }
@@ -257,12 +296,13 @@ struct FastGraphs {
     feature_stem: Mutex<Session>,
     feature_tail: Mutex<Session>,
     vis: [Mutex<Session>; 3],
-    cost_body: [Mutex<Session>; 3],
+    conv0: [Mutex<Session>; 3],
+    cost_rest: [Mutex<Session>; 3],
 }
 
 enum StageGraphs {
-    Legacy(LegacyGraphs),
-    Fast(FastGraphs),
+    Legacy(Box<LegacyGraphs>),
+    Fast(Box<FastGraphs>),
 }
 
 struct Graphs {
@@ -288,6 +328,8 @@ pub struct Engine {
     tuning: Tuning,
     models: ModelSet,
     graphs: Graphs,
+    /// Run options: plain, and with the shared arena's shrinkage (see [`Engine::run_options`]).
+    run_options: [RunOptions; 2],
 }
 
 fn ort_err(what: &str) -> impl Fn(ort::Error) -> Error + '_ {
@@ -330,17 +372,26 @@ impl Engine {
             ));
         }
         let env = environment(options.ort_library.as_deref())?;
+        let max_pixels = match options.resolution {
+            Resolution::Exact(w, h) => w as usize * h as usize,
+            Resolution::MaxSize(m) | Resolution::Pad { max_size: Some(m) } => m as usize * m as usize,
+            Resolution::Pad { max_size: None } => usize::MAX,
+        };
+        if tuning.lean_memory.unwrap_or(max_pixels > LEAN_PIXELS) {
+            crate::runtime::release_large_frees(1 << 20);
+        }
         let so = SessionOptions { threads: options.threads, ..tuning.session };
         let open = |key: &str| -> Result<Mutex<Session>> {
             Ok(Mutex::new(open_session(env, &models.graph_path(key)?, so)?))
         };
         let stages = if models.has_fast_graphs() && !tuning.legacy_graphs {
-            StageGraphs::Fast(FastGraphs {
+            StageGraphs::Fast(Box::new(FastGraphs {
                 feature_stem: open("feature_stem")?,
                 feature_tail: open("feature_tail")?,
                 vis: [open("stage1_vis")?, open("stage2_vis")?, open("stage3_vis")?],
-                cost_body: [open("stage1_cost_body")?, open("stage2_cost_body")?, open("stage3_cost_body")?],
-            })
+                conv0: [open("stage1_conv0")?, open("stage2_conv0")?, open("stage3_conv0")?],
+                cost_rest: [open("stage1_cost_rest")?, open("stage2_cost_rest")?, open("stage3_cost_rest")?],
+            }))
         } else {
             if !tuning.legacy_graphs {
                 tracing::info!(
@@ -348,14 +399,35 @@ impl Engine {
                     "the export lacks the fused graphs; using the slower per-pair graphs (re-export to get them)"
                 );
             }
-            StageGraphs::Legacy(LegacyGraphs {
+            StageGraphs::Legacy(Box::new(LegacyGraphs {
                 feature: open("feature")?,
                 pair: [open("stage1_pair")?, open("stage2_pair")?, open("stage3_pair")?],
                 reg: [open("stage1_reg")?, open("stage2_reg")?, open("stage3_reg")?],
-            })
+            }))
         };
-        let graphs = Graphs { stages, refine: open("refine")? };
-        Ok(Self { options, tuning, models, graphs })
+        // The fused path runs the refinement's residual alone, in bands of rows.
+        let refine = open(if matches!(stages, StageGraphs::Fast(_)) { "refine_res" } else { "refine" })?;
+        let graphs = Graphs { stages, refine };
+        let plain = RunOptions::new().map_err(ort_err("run options"))?;
+        let mut shrink = RunOptions::new().map_err(ort_err("run options"))?;
+        if tuning.session.shared_arena {
+            shrink.set("memory.enable_memory_arena_shrinkage", "cpu:0").map_err(ort_err("run options"))?;
+        }
+        Ok(Self { options, tuning, models, graphs, run_options: [plain, shrink] })
+    }
+
+    /// Options for a graph call; `last` marks the last call of a run of calls of one graph (the
+    /// feature tails of a view, the slabs of a stage, the bands of the refinement): after it the
+    /// shared arena returns its free regions to the system, so buffers sized for one graph do not
+    /// linger while the next graph, of other sizes, allocates its own (repeated calls of one graph
+    /// still reuse theirs without faulting pages in again).
+    fn run_options(&self, last: bool) -> &RunOptions {
+        &self.run_options[usize::from(last)]
+    }
+
+    /// Whether a problem of `pixels` network pixels runs lean (see [`Tuning::lean_memory`]).
+    fn lean(&self, pixels: usize) -> bool {
+        self.tuning.lean_memory.unwrap_or(pixels > LEAN_PIXELS)
     }
 
     /// The tuning the engine was opened with.
@@ -603,20 +675,24 @@ impl Engine {
     /// `[N, 1, Hs, Ws]` to `take`.
     fn run_tail(
         &self,
-        g: &FastGraphs,
+        session: &Mutex<Session>,
         branches: &[DynValue],
         epipoles: ndarray::ArrayView2<f32>,
+        last: bool,
         mut take: impl FnMut(usize, ndarray::ArrayView4<f32>, ndarray::ArrayView4<f32>),
     ) -> Result<()> {
         let n = epipoles.nrows();
-        let mut sess = lock(&g.feature_tail);
+        let mut sess = lock(session);
         let outputs = sess
-            .run(ort::inputs![
-                "branch0" => &branches[0],
-                "branch1" => &branches[1],
-                "branch2" => &branches[2],
-                "epipole" => TensorRef::from_array_view(epipoles).map_err(ort_err("feature input"))?,
-            ])
+            .run_with_options(
+                ort::inputs![
+                    "branch0" => &branches[0],
+                    "branch1" => &branches[1],
+                    "branch2" => &branches[2],
+                    "epipole" => TensorRef::from_array_view(epipoles).map_err(ort_err("feature input"))?,
+                ],
+                self.run_options(last),
+            )
             .map_err(ort_err("feature tail graph"))?;
         for s in 0..3 {
             let f =
@@ -659,12 +735,14 @@ impl Engine {
         };
         let mut stages: Vec<StageFeatures> = (0..3).map(|_| StageFeatures::default()).collect();
 
+        let lean = self.lean(4 * h * w);
         let ref_branches = self.run_stem(g, ref_half.view().insert_axis(Axis(0)))?;
         drop(ref_half);
+
         for first in (0..npairs).step_by(chunk) {
             let n = chunk.min(npairs - first);
             let ep = Array2::from_shape_fn((n, 3), |(j, k)| epis[first + j].reference.to_f32()[k]);
-            self.run_tail(g, &ref_branches, ep.view(), |s, f, c| {
+            self.run_tail(&g.feature_tail, &ref_branches, ep.view(), false, |s, f, c| {
                 let st = &mut stages[s];
                 st.size = (f.dim().2, f.dim().3);
                 for j in 0..n {
@@ -683,19 +761,22 @@ impl Engine {
             let branches = self.run_stem(g, srcs.view())?;
             drop(srcs);
             let ep = Array2::from_shape_fn((n, 3), |(j, k)| epis[first + j].source.to_f32()[k]);
-            self.run_tail(g, &branches, ep.view(), |s, f, _| {
+            self.run_tail(&g.feature_tail, &branches, ep.view(), lean && first + n == npairs, |s, f, _| {
                 for j in 0..n {
                     stages[s].srcs.push(PaddedPixels::from_chw(f.index_axis(Axis(0), j)));
                 }
             })?;
         }
         timings.features += t.elapsed().as_secs_f64();
+        tracing::debug!(seconds = t.elapsed().as_secs_f64(), "features");
         Ok(stages)
     }
 
-    /// Stages 1-3 through the fused graphs: the engine warps, forms each pair's similarity
-    /// entropy and the visibility-weighted cost volume itself; the graphs are the visibility
-    /// networks (all pairs in one call) and the 3D U-Nets.
+    /// Stages 1-3 through the fused graphs. Per stage the engine warps each source and forms its
+    /// similarity entropy (one pass, nothing stored), runs the visibility network on all pairs,
+    /// then accumulates the visibility-weighted cost volume slab by slab straight into the first
+    /// layer of the 3D U-Net (`stageN_conv0`), runs the rest of the U-Net (`stageN_cost_rest`)
+    /// and finishes it, the softmax, depth and confidence itself (`head`).
     fn stages_fast(
         &self,
         g: &FastGraphs,
@@ -704,6 +785,7 @@ impl Engine {
     ) -> Result<Vec<StageOutput>> {
         let (_, hh, ww) = problem.images[0].dim();
         let npairs = problem.images.len() - 1;
+        let lean = self.lean(hh * ww);
         let feats = self.features_fast(g, problem, timings)?;
         let range = problem.range;
         let scales = [0.125, 0.25, 0.5];
@@ -739,27 +821,39 @@ impl Engine {
             timings.warp += t.elapsed().as_secs_f64();
 
             let t = Instant::now();
-            let vis: Vec<f32> = {
+            // All pairs in one call, or one pair per call when running lean (the visibility
+            // network's 16-channel maps at the stage's resolution are sizeable).
+            let per_call = if lean { 1 } else { npairs };
+            let mut vis: Vec<f32> = Vec::with_capacity(npairs * hw);
+            for first in (0..npairs).step_by(per_call) {
+                let n = per_call.min(npairs - first);
                 let mut sess = lock(&g.vis[s]);
                 let outputs = sess
-                    .run(ort::inputs![
-                        "entropy" => TensorRef::from_array_view(([npairs, 1, hs, ws], &entropy[..]))
+                    .run_with_options(
+                        ort::inputs![
+                            "entropy" => TensorRef::from_array_view(
+                                ([n, 1, hs, ws], &entropy[first * hw..(first + n) * hw]),
+                            )
                             .map_err(ort_err("visibility input"))?,
-                        "ref_curvature" => TensorRef::from_array_view(([npairs, 1, hs, ws], &sf.curvature[..]))
+                            "ref_curvature" => TensorRef::from_array_view(
+                                ([n, 1, hs, ws], &sf.curvature[first * hw..(first + n) * hw]),
+                            )
                             .map_err(ort_err("visibility input"))?,
-                    ])
+                        ],
+                        self.run_options(lean && first + n == npairs),
+                    )
                     .map_err(ort_err("visibility graph"))?;
-                let (_, vis) =
+                let (_, v) =
                     outputs["vis"].try_extract_tensor::<f32>().map_err(ort_err("visibility output"))?;
-                if vis.len() != npairs * hw {
+                if v.len() != n * hw {
                     return Err(Error::Model(format!(
                         "stage {} visibility graph returned {} values",
                         s + 1,
-                        vis.len()
+                        v.len()
                     )));
                 }
-                vis.to_vec()
-            };
+                vis.extend_from_slice(v);
+            }
             drop(entropy);
             timings.pair_graphs += t.elapsed().as_secs_f64();
 
@@ -789,22 +883,72 @@ impl Engine {
             let sources: Vec<CostSource<'_>> = (0..npairs)
                 .map(|i| CostSource { src: &sf.srcs[i], m: mats[i], weights: &sf.refs[i] })
                 .collect();
-            let mut cost = vec![0f32; c * d * hw];
-            accumulate_cost(&sources, hyp.view(), &mut cost)?;
+            // conv0 slab by slab: each slab of the cost volume, with one hypothesis of context
+            // on either side, is accumulated, convolved and dropped, so only conv0's output
+            // (8 channels) is ever whole.
+            let slab = (self.tuning.cost_slab_bytes / (c * hw * 4).max(1)).saturating_sub(2).clamp(1, d);
+            let mut skip = vec![0f32; 8 * d * hw];
+            let mut halo: Vec<f32> = Vec::new();
+            let mut t_conv0 = 0f64;
+            for k0 in (0..d).step_by(slab) {
+                let k1 = (k0 + slab).min(d);
+                let n = k1 - k0 + 2;
+                // Slice j of the slab holds hypothesis k0 - 1 + j (zeros outside 0..d).
+                let mut buf = vec![0f32; c * n * hw];
+                let fresh = if k0 == 0 {
+                    0
+                } else {
+                    for (ch, h2) in halo.chunks(2 * hw).enumerate() {
+                        buf[ch * n * hw..ch * n * hw + 2 * hw].copy_from_slice(h2);
+                    }
+                    k0 + 1
+                };
+                let end = (k1 + 1).min(d);
+                accumulate_cost_slices(&sources, hyp.view(), fresh..end, &mut buf, n, fresh + 1 - k0)?;
+                halo.clear();
+                for ch in 0..c {
+                    halo.extend_from_slice(&buf[(ch * n + n - 2) * hw..(ch * n + n) * hw]);
+                }
+                let tc = Instant::now();
+                let mut sess = lock(&g.conv0[s]);
+                let outputs = sess
+                    .run_with_options(
+                        ort::inputs![
+                            "cost" => TensorRef::from_array_view(([1usize, c, n, hs, ws], &buf[..]))
+                                .map_err(ort_err("regularisation input"))?,
+                        ],
+                        self.run_options(lean && k1 == d),
+                    )
+                    .map_err(ort_err("regularisation graph"))?;
+                let (_, out) =
+                    outputs["skip"].try_extract_tensor::<f32>().map_err(ort_err("regularisation output"))?;
+                let m = k1 - k0;
+                if out.len() != 8 * m * hw {
+                    return Err(Error::Model(format!("stage {} conv0 returned {} values", s + 1, out.len())));
+                }
+                for (co, o) in out.chunks(m * hw).enumerate() {
+                    skip[(co * d + k0) * hw..(co * d + k1) * hw].copy_from_slice(o);
+                }
+                t_conv0 += tc.elapsed().as_secs_f64();
+            }
+            drop(halo);
             drop(sources);
             drop(sf);
-            timings.warp += t.elapsed().as_secs_f64();
+            timings.warp += t.elapsed().as_secs_f64() - t_conv0;
+            timings.regularisation += t_conv0;
 
             let t = Instant::now();
             let logits: Vec<f32> = {
-                let mut sess = lock(&g.cost_body[s]);
+                let mut sess = lock(&g.cost_rest[s]);
                 let outputs = sess
-                    .run(ort::inputs![
-                        "cost" => TensorRef::from_array_view(([1usize, c, d, hs, ws], &cost[..]))
-                            .map_err(ort_err("regularisation input"))?,
-                    ])
+                    .run_with_options(
+                        ort::inputs![
+                            "skip" => TensorRef::from_array_view(([1usize, 8, d, hs, ws], &skip[..]))
+                                .map_err(ort_err("regularisation input"))?,
+                        ],
+                        self.run_options(lean),
+                    )
                     .map_err(ort_err("regularisation graph"))?;
-                drop(std::mem::take(&mut cost));
                 let tensor = |name: &str| {
                     outputs[name]
                         .try_extract_tensor::<f32>()
@@ -812,15 +956,103 @@ impl Engine {
                         .map_err(ort_err("regularisation output"))
                 };
                 let weights = head::HeadWeights::from_flat(tensor("head")?)?;
-                head::logits(tensor("skip")?, tensor("coarse")?, d, hs, ws, &weights)?
+                let chunk =
+                    (self.tuning.cost_slab_bytes / ((hs + 2) * (ws + 2) * 32)).saturating_sub(2).max(1);
+                let th = Instant::now();
+                let l = head::logits(&skip, tensor("coarse")?, d, hs, ws, &weights, chunk)?;
+                tracing::debug!(
+                    stage = s + 1,
+                    conv0 = t_conv0,
+                    rest = (th - t).as_secs_f64(),
+                    head = th.elapsed().as_secs_f64(),
+                    "regularisation"
+                );
+                l
             };
+            drop(skip);
             let hyp_std = hyp.as_standard_layout();
             let (depth, confidence) =
                 depth_and_confidence(&logits, hyp_std.as_slice().unwrap_or(&[]), d, hs, ws)?;
             timings.regularisation += t.elapsed().as_secs_f64();
+            tracing::debug!(
+                stage = s + 1,
+                warp = timings.warp,
+                regularisation = timings.regularisation,
+                "stage done"
+            );
             stages.push(StageOutput { depth, confidence });
         }
         Ok(stages)
+    }
+
+    /// Spec section 5 with `refine_res`: the residual on bands of at most
+    /// [`Tuning::refine_pixels`] (plus a margin of [`REFINE_MARGIN`] rows on each side, wider than
+    /// the residual network's receptive field, so each band's rows are exact), then
+    /// `((up2(n) + res) / 10 * (dmax' - dmin') + dmin') * interval` with the bilinear
+    /// (align_corners=True) upsampling over the whole image.
+    fn refine_banded(
+        &self,
+        problem: &DepthProblem,
+        depth: &Array2<f32>,
+        dr: [f32; 3],
+    ) -> Result<Array2<f32>> {
+        let image = &problem.images[0];
+        let (_, hh, ww) = image.dim();
+        let (h, w) = depth.dim();
+        if (2 * h, 2 * w) != (hh, ww) {
+            return Err(Error::Shape(format!("stage 3 depth is {h}x{w} for a {hh}x{ww} image")));
+        }
+        let rows = (self.tuning.refine_pixels / ww.max(1)).max(2 * REFINE_MARGIN) / 2 * 2;
+        let mut res = Array2::<f32>::zeros((hh, ww));
+        let mut sess = lock(&self.graphs.refine);
+        for y0 in (0..hh).step_by(rows) {
+            let y1 = (y0 + rows).min(hh);
+            let (ya, yb) = (y0.saturating_sub(REFINE_MARGIN), (y1 + REFINE_MARGIN).min(hh));
+            let img = image.slice(s![.., ya..yb, ..]).insert_axis(Axis(0));
+            let img = img.as_standard_layout();
+            let dep = depth.slice(s![ya / 2..yb / 2, ..]).insert_axis(Axis(0));
+            let dep = dep.as_standard_layout();
+            let outputs = sess
+                .run_with_options(
+                    ort::inputs![
+                        "image" => TensorRef::from_array_view(img.view()).map_err(ort_err("refine input"))?,
+                        "depth" => TensorRef::from_array_view(dep.view()).map_err(ort_err("refine input"))?,
+                        "depth_range" => TensorRef::from_array_view(([1usize, 3], &dr[..]))
+                            .map_err(ort_err("refine input"))?,
+                    ],
+                    self.run_options(self.lean(hh * ww) && y1 == hh),
+                )
+                .map_err(ort_err("refine graph"))?;
+            let band = to_array2(outputs["res"].try_extract_array::<f32>(), yb - ya, ww, "refine residual")?;
+            res.slice_mut(s![y0..y1, ..]).assign(&band.slice(s![y0 - ya..y1 - ya, ..]));
+        }
+        drop(sess);
+        // n = (depth / iv - dmin') / (dmax' - dmin') * 10 at half resolution, in torch's order.
+        let [dmin, dmax, iv] = dr;
+        let (lo, hi) = (dmin / iv, dmax / iv);
+        let n = depth.mapv(|d| (d / iv - lo) / (hi - lo) * 10.0);
+        let sy = if hh > 1 { (h - 1) as f32 / (hh - 1) as f32 } else { 0.0 };
+        let sx = if ww > 1 { (w - 1) as f32 / (ww - 1) as f32 } else { 0.0 };
+        let cols: Vec<(usize, usize, f32)> = (0..ww)
+            .map(|x| {
+                let fx = x as f32 * sx;
+                let x0 = (fx.floor() as usize).min(w - 1);
+                (x0, (x0 + 1).min(w - 1), fx - x0 as f32)
+            })
+            .collect();
+        let mut out = res;
+        out.axis_iter_mut(Axis(0)).into_par_iter().enumerate().for_each(|(y, mut row)| {
+            let fy = y as f32 * sy;
+            let y0 = (fy.floor() as usize).min(h - 1);
+            let (y1, ly) = ((y0 + 1).min(h - 1), fy - y0 as f32);
+            for (v, &(x0, x1, lx)) in row.iter_mut().zip(&cols) {
+                let top = n[[y0, x0]] * (1.0 - lx) + n[[y0, x1]] * lx;
+                let bot = n[[y1, x0]] * (1.0 - lx) + n[[y1, x1]] * lx;
+                let up = top * (1.0 - ly) + bot * ly;
+                *v = ((up + *v) / 10.0 * (hi - lo) + lo) * iv;
+            }
+        });
+        Ok(out)
     }
 
     /// Estimate the depth of `problem`'s reference view.
@@ -857,7 +1089,9 @@ impl Engine {
         let image = problem.images[0].view().insert_axis(Axis(0));
         let stage3 = stages[2].depth.view().insert_axis(Axis(0));
         let dr = [range.min_f32(), range.max_f32(), range.hypothesis_interval()];
-        let refined = {
+        let refined = if matches!(self.graphs.stages, StageGraphs::Fast(_)) {
+            self.refine_banded(problem, &stages[2].depth, dr)?
+        } else {
             let mut sess = lock(&self.graphs.refine);
             let outputs = sess
                 .run(ort::inputs![
@@ -981,7 +1215,7 @@ pub fn image_dims(img: ArrayView3<f32>) -> (usize, usize) {
     (h, w)
 }
 
-/// The end of each stage's 3D U-Net, after the `stageN_cost_body` graph: `conv11` (a stride-2
+/// The end of each stage's 3D U-Net, after the `stageN_cost_rest` graph: `conv11` (a stride-2
 /// transposed convolution, 16 -> 8 channels) with its batch norm and ReLU, the skip connection
 /// from `conv0` and `prob` (8 -> 1, 3x3x3), computed voxel-major so that the eight channels of a
 /// voxel are one SIMD vector.
@@ -1101,6 +1335,10 @@ mod head {
         }
     }
 
+    /// [`deconv_row`] with AVX2 + FMA: the eight output channels of a voxel are one vector.
+    ///
+    /// # Safety
+    /// The CPU supports AVX2 and FMA; the buffers have the sizes [`logits`] checks.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn deconv_row_avx2(
@@ -1112,9 +1350,54 @@ mod head {
         oh: usize,
         out: &mut [[f32; 8]],
     ) {
-        deconv_row(z, wt, skip, dims, od, oh, out)
+        use std::arch::x86_64::*;
+        let (d, h, w) = (dims.d, dims.h, dims.w);
+        let (h2, w2) = (h / 2 + 1, w / 2 + 1);
+        let plane = d * h * w;
+        let zp = z.as_ptr();
+        let wp = wt.deconv.as_ptr() as *const f32;
+        let scale = _mm256_loadu_ps(wt.scale.as_ptr());
+        let shift = _mm256_loadu_ps(wt.shift.as_ptr());
+        let zero = _mm256_setzero_ps();
+        let v0 = (od * h + oh) * w;
+        let sk = skip.as_ptr().add(v0);
+        let idx = _mm256_setr_epi32(
+            0,
+            plane as i32,
+            2 * plane as i32,
+            3 * plane as i32,
+            4 * plane as i32,
+            5 * plane as i32,
+            6 * plane as i32,
+            7 * plane as i32,
+        );
+        for (ow, o) in out.iter_mut().enumerate() {
+            let mut acc = _mm256_setzero_ps();
+            for &(jd, kd) in TAPS[od & 1] {
+                for &(jh, kh) in TAPS[oh & 1] {
+                    for &(jw, kw) in TAPS[ow & 1] {
+                        let zi = zp.add((((od / 2 + jd) * h2 + oh / 2 + jh) * w2 + ow / 2 + jw) * 16);
+                        let wk = wp.add(((kd * 3 + kh) * 3 + kw) * 16 * 8);
+                        for ci in 0..16 {
+                            acc = _mm256_fmadd_ps(
+                                _mm256_broadcast_ss(&*zi.add(ci)),
+                                _mm256_loadu_ps(wk.add(ci * 8)),
+                                acc,
+                            );
+                        }
+                    }
+                }
+            }
+            let y = _mm256_max_ps(_mm256_fmadd_ps(acc, scale, shift), zero);
+            let s = _mm256_i32gather_ps::<4>(sk.add(ow), idx);
+            _mm256_storeu_ps(o.as_mut_ptr(), _mm256_add_ps(y, s));
+        }
     }
 
+    /// [`prob_row`] with AVX2 + FMA.
+    ///
+    /// # Safety
+    /// As [`deconv_row_avx2`].
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn prob_row_avx2(
@@ -1125,7 +1408,32 @@ mod head {
         oh: usize,
         out: &mut [f32],
     ) {
-        prob_row(yp, wt, dims, od, oh, out)
+        use std::arch::x86_64::*;
+        let (h, w) = (dims.h, dims.w);
+        let (hp, wp) = (h + 2, w + 2);
+        let y = yp.as_ptr() as *const f32;
+        let mut p = [_mm256_setzero_ps(); 27];
+        for (t, v) in p.iter_mut().enumerate() {
+            *v = _mm256_loadu_ps(wt.prob[t].as_ptr());
+        }
+        for (ow, o) in out.iter_mut().enumerate() {
+            let mut acc = _mm256_setzero_ps();
+            for kd in 0..3 {
+                for kh in 0..3 {
+                    let base = y.add((((od + kd) * hp + oh + kh) * wp + ow) * 8);
+                    for kw in 0..3 {
+                        acc = _mm256_fmadd_ps(
+                            p[(kd * 3 + kh) * 3 + kw],
+                            _mm256_loadu_ps(base.add(kw * 8)),
+                            acc,
+                        );
+                    }
+                }
+            }
+            let s = _mm_add_ps(_mm256_castps256_ps128(acc), _mm256_extractf128_ps(acc, 1));
+            let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+            *o = _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps(s, s, 1)));
+        }
     }
 
     fn has_avx2() -> bool {
@@ -1139,7 +1447,8 @@ mod head {
         }
     }
 
-    /// The logits `[D, H, W]` from `skip` `[8, D, H, W]` and `coarse` `[16, D/2, H/2, W/2]`.
+    /// The logits `[D, H, W]` from `skip` `[8, D, H, W]` and `coarse` `[16, D/2, H/2, W/2]`,
+    /// `chunk` hypotheses at a time.
     pub(super) fn logits(
         skip: &[f32],
         coarse: &[f32],
@@ -1147,6 +1456,7 @@ mod head {
         h: usize,
         w: usize,
         wt: &HeadWeights,
+        chunk: usize,
     ) -> Result<Vec<f32>> {
         if !d.is_multiple_of(2)
             || !h.is_multiple_of(2)
@@ -1176,36 +1486,43 @@ mod head {
                 }
             }
         });
-        // skip + ReLU(BN(deconv)) with a one-voxel zero border for `prob`.
+        // skip + ReLU(BN(deconv)) with a one-voxel zero border for `prob`, `chunk` output
+        // hypotheses at a time (with their neighbours).
         let (hp, wp) = (h + 2, w + 2);
-        let mut yp = vec![[0f32; 8]; (d + 2) * hp * wp];
-        yp.par_chunks_mut(wp).enumerate().for_each(|(r, row)| {
-            let (dd, hh) = (r / hp, r % hp);
-            if dd == 0 || dd > d || hh == 0 || hh > h {
-                return;
-            }
-            let out = &mut row[1..=w];
-            #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
-                unsafe { deconv_row_avx2(&z, wt, skip, &dims, dd - 1, hh - 1, out) };
-                return;
-            }
-            let _ = avx2;
-            deconv_row(&z, wt, skip, &dims, dd - 1, hh - 1, out);
-        });
-        drop(z);
         let mut logits = vec![0f32; d * h * w];
-        logits.par_chunks_mut(w).enumerate().for_each(|(r, out)| {
-            let (od, oh) = (r / h, r % h);
-            #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: as above.
-                unsafe { prob_row_avx2(&yp, wt, &dims, od, oh, out) };
-                return;
-            }
-            prob_row(&yp, wt, &dims, od, oh, out);
-        });
+        let chunk = chunk.clamp(1, d);
+        for (ci, lg) in logits.chunks_mut(chunk * h * w).enumerate() {
+            let d0 = ci * chunk;
+            let nd = lg.len() / (h * w);
+            // Slice j of `yp` is output hypothesis d0 - 1 + j.
+            let mut yp = vec![[0f32; 8]; (nd + 2) * hp * wp];
+            yp.par_chunks_mut(wp).enumerate().for_each(|(r, row)| {
+                let (j, hh) = (r / hp, r % hp);
+                let dd = d0 + j;
+                if dd == 0 || dd > d || hh == 0 || hh > h {
+                    return;
+                }
+                let out = &mut row[1..=w];
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
+                    unsafe { deconv_row_avx2(&z, wt, skip, &dims, dd - 1, hh - 1, out) };
+                    return;
+                }
+                let _ = avx2;
+                deconv_row(&z, wt, skip, &dims, dd - 1, hh - 1, out);
+            });
+            lg.par_chunks_mut(w).enumerate().for_each(|(r, out)| {
+                let (od, oh) = (r / h, r % h);
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY: as above.
+                    unsafe { prob_row_avx2(&yp, wt, &dims, od, oh, out) };
+                    return;
+                }
+                prob_row(&yp, wt, &dims, od, oh, out);
+            });
+        }
         Ok(logits)
     }
 
@@ -1288,12 +1605,14 @@ mod head {
             let skip: Vec<f32> = (0..8 * d * h * w).map(|_| rnd()).collect();
             let coarse: Vec<f32> = (0..2 * d * h * w).map(|_| rnd()).collect();
             let wt = HeadWeights::from_flat(&flat).unwrap();
-            let got = logits(&skip, &coarse, d, h, w, &wt).unwrap();
             let want = naive(&skip, &coarse, d, h, w, &flat);
-            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
-                assert!((a - b).abs() < 1e-4, "{i}: {a} vs {b}");
+            for chunk in [1, 3, 4] {
+                let got = logits(&skip, &coarse, d, h, w, &wt, chunk).unwrap();
+                for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                    assert!((a - b).abs() < 1e-4, "chunk {chunk} {i}: {a} vs {b}");
+                }
             }
-            assert!(logits(&skip, &coarse[1..], d, h, w, &wt).is_err());
+            assert!(logits(&skip, &coarse[1..], d, h, w, &wt, 4).is_err());
         }
     }
 }

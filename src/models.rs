@@ -25,18 +25,24 @@ pub const REQUIRED_GRAPHS: [&str; 8] = [
 /// them since manifest version 2): the feature network split after its first layer's convolutions
 /// (`feature_stem`, which depends on the image alone, so the reference's is shared by all its
 /// pairs, and `feature_tail`), each stage's visibility network alone (the engine computes the
-/// similarity entropy while warping) and each stage's 3D U-Net on the finished cost volume up to
-/// its last transposed convolution (the engine computes the rest, see `CostBodyGraph`). Older
+/// similarity entropy while warping) and each stage's 3D U-Net in two parts: its first layer on
+/// slabs of the cost volume (`stageN_conv0`) and the rest up to its last transposed convolution
+/// (`stageN_cost_rest`; the engine computes the end, see `CostRestGraph`), and the refinement's
+/// residual alone (`refine_res`, run on bands of rows). Older
 /// exports without them still run through the graphs of [`REQUIRED_GRAPHS`], more slowly.
-pub const FAST_GRAPHS: [&str; 8] = [
+pub const FAST_GRAPHS: [&str; 12] = [
     "feature_stem",
     "feature_tail",
     "stage1_vis",
-    "stage1_cost_body",
+    "stage1_conv0",
+    "stage1_cost_rest",
     "stage2_vis",
-    "stage2_cost_body",
+    "stage2_conv0",
+    "stage2_cost_rest",
     "stage3_vis",
-    "stage3_cost_body",
+    "stage3_conv0",
+    "stage3_cost_rest",
+    "refine_res",
 ];
 
 #[derive(Debug, Clone, Deserialize)]

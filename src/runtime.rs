@@ -172,6 +172,29 @@ impl Default for SessionOptions {
 
 static SHARED_ARENA: OnceLock<std::result::Result<(), String>> = OnceLock::new();
 
+/// Make glibc's malloc return freed blocks of `threshold` bytes or more to the system at once
+/// (a fixed `M_MMAP_THRESHOLD`; by default glibc raises the threshold to the largest block freed
+/// so far, up to 32 MiB, and keeps later blocks of that size in its heaps, which then only grow).
+/// Process-wide and idempotent; a no-op elsewhere than Linux with glibc. Returns whether it was
+/// applied.
+pub fn release_large_frees(threshold: usize) -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        extern "C" {
+            fn mallopt(param: std::ffi::c_int, value: std::ffi::c_int) -> std::ffi::c_int;
+        }
+        const M_MMAP_THRESHOLD: std::ffi::c_int = -3;
+        let v = std::ffi::c_int::try_from(threshold).unwrap_or(std::ffi::c_int::MAX);
+        // SAFETY: mallopt only changes allocator parameters; glibc documents it as thread-safe.
+        unsafe { mallopt(M_MMAP_THRESHOLD, v) == 1 }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        let _ = threshold;
+        false
+    }
+}
+
 /// `Err(message)` of a non-null ONNX Runtime status (released here).
 ///
 /// # Safety
@@ -191,6 +214,17 @@ unsafe fn status_result(status: ort::sys::OrtStatusPtr) -> std::result::Result<(
     Err(msg)
 }
 
+/// Size of the shared arena's first region: 8 GiB of address space (a quarter of it on 32-bit
+/// targets), overridable with `CDSMVS_ARENA_REGION_MB`.
+fn arena_region_bytes() -> usize {
+    let default_mb: usize = if cfg!(target_pointer_width = "64") { 8 << 10 } else { 512 };
+    let mb = std::env::var("CDSMVS_ARENA_REGION_MB")
+        .ok()
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(default_mb);
+    mb.saturating_mul(1 << 20)
+}
+
 /// Register a CPU arena allocator with the environment once per process (see
 /// [`SessionOptions::shared_arena`]); it grows by exactly what is requested.
 pub fn register_shared_arena(env: &Environment) -> Result<()> {
@@ -204,9 +238,18 @@ pub fn register_shared_arena(env: &Environment) -> Result<()> {
         )
         .map_err(|e| e.to_string())?;
         let api = ort::api();
-        let keys = [c"arena_extend_strategy".as_ptr(), c"max_dead_bytes_per_chunk".as_ptr()];
-        // kSameAsRequested; split chunks that would leave more than 4 MiB unused.
-        let values: [usize; 2] = [1, 4 << 20];
+        let keys = [
+            c"arena_extend_strategy".as_ptr(),
+            c"initial_chunk_size_bytes".as_ptr(),
+            c"max_dead_bytes_per_chunk".as_ptr(),
+        ];
+        // One large first region that every call's buffers are carved from (best fit, freed
+        // chunks coalesce), so calls of different graphs reuse the same pages instead of each
+        // size class growing the arena; the region is only address space until pages are
+        // touched, so resident memory stays at the largest call's high-water mark. Past it, grow
+        // by exactly what is requested (kSameAsRequested); split chunks that would leave more
+        // than 4 MiB unused.
+        let values: [usize; 3] = [1, arena_region_bytes(), 4 << 20];
         let mut cfg: *mut ort::sys::OrtArenaCfg = std::ptr::null_mut();
         // SAFETY: the key and value arrays outlive the calls; the environment copies the
         // settings, so `cfg` is released right after registering; `env` and `info` are live.

@@ -426,6 +426,54 @@ mod avx2 {
         _mm256_fmadd_ps(w[3], _mm256_loadu_ps(b.add(row + c + l)), v)
     }
 
+    /// `exp(x)` in eight lanes (Cephes' single-precision polynomial after reduction by ln 2,
+    /// within 2 ulp of `f32::exp` over the range the entropy uses).
+    #[inline(always)]
+    unsafe fn exp8(x: __m256) -> __m256 {
+        let x = _mm256_max_ps(_mm256_min_ps(x, _mm256_set1_ps(88.376_26)), _mm256_set1_ps(-87.336_55));
+        let n = _mm256_round_ps(
+            _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E)),
+            _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC,
+        );
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
+        let mut p = _mm256_set1_ps(1.987_569_1e-4);
+        for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        }
+        let p = _mm256_fmadd_ps(p, _mm256_mul_ps(r, r), _mm256_add_ps(r, _mm256_set1_ps(1.0)));
+        let e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
+        _mm256_mul_ps(p, _mm256_castsi256_ps(e))
+    }
+
+    /// [`entropy_of`] for `sims.len()` a multiple of 8, one exponential per hypothesis.
+    #[inline(always)]
+    unsafe fn entropy8(sims: &[f32]) -> f32 {
+        let ptr = sims.as_ptr();
+        let n = sims.len();
+        let mut mv = _mm256_set1_ps(f32::NEG_INFINITY);
+        for k in (0..n).step_by(8) {
+            mv = _mm256_max_ps(mv, _mm256_loadu_ps(ptr.add(k)));
+        }
+        let m = {
+            let h = _mm_max_ps(_mm256_castps256_ps128(mv), _mm256_extractf128_ps(mv, 1));
+            let h = _mm_max_ps(h, _mm_movehl_ps(h, h));
+            _mm_cvtss_f32(_mm_max_ss(h, _mm_shuffle_ps(h, h, 1)))
+        };
+        let mm = _mm256_set1_ps(m);
+        let mut zs = _mm256_setzero_ps();
+        let mut es = _mm256_setzero_ps();
+        for k in (0..n).step_by(8) {
+            let d = _mm256_sub_ps(_mm256_loadu_ps(ptr.add(k)), mm);
+            let e = exp8(d);
+            zs = _mm256_add_ps(zs, e);
+            es = _mm256_fmadd_ps(e, d, es);
+        }
+        // -sum p (d - ln z) = ln z - sum(e d) / z with p = e / z.
+        let z = hsum(zs);
+        z.ln() - hsum(es) / z
+    }
+
     #[inline(always)]
     unsafe fn hsum(v: __m256) -> f32 {
         let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
@@ -479,7 +527,7 @@ mod avx2 {
                 }
                 *s = hsum(acc);
             }
-            *o = entropy_of(sims);
+            *o = if d % 8 == 0 { entropy8(sims) } else { entropy_of(sims) };
             x += 1;
             if x == w {
                 x = 0;
@@ -499,7 +547,7 @@ mod avx2 {
         outs: &mut [&mut [f32]],
     ) {
         let (h, w) = (job.h, job.w);
-        let n = outs[k].len();
+        let n = outs[k - job.k0].len();
         tile.reset(n * C);
         let tp = tile.as_mut_ptr();
         let depth = job.hyp.as_ptr().add(k * h * w + p0);
@@ -543,7 +591,7 @@ mod avx2 {
             }
         }
         for c in 0..C {
-            for (i, v) in outs[c * job.d + k].iter_mut().enumerate() {
+            for (i, v) in outs[c * job.nk + k - job.k0].iter_mut().enumerate() {
                 *v = *tile.get_unchecked(i * C + c);
             }
         }
@@ -638,7 +686,9 @@ pub struct CostSource<'a> {
 struct CostJob<'a> {
     sources: &'a [CostSource<'a>],
     hyp: &'a [f32],
-    d: usize,
+    /// First hypothesis computed and how many.
+    k0: usize,
+    nk: usize,
     h: usize,
     w: usize,
 }
@@ -652,7 +702,7 @@ fn cost_block_impl<const C: usize>(
     outs: &mut [&mut [f32]],
 ) {
     let (h, w) = (job.h, job.w);
-    let n = outs[k].len();
+    let n = outs[k - job.k0].len();
     tile.reset(n * C);
     let depth = &job.hyp[k * h * w + p0..k * h * w + p0 + n];
     for s in job.sources {
@@ -677,7 +727,7 @@ fn cost_block_impl<const C: usize>(
         }
     }
     for c in 0..C {
-        for (i, v) in outs[c * job.d + k].iter_mut().enumerate() {
+        for (i, v) in outs[c * job.nk + k - job.k0].iter_mut().enumerate() {
             *v = tile[i * C + c];
         }
     }
@@ -692,7 +742,7 @@ fn cost_block_dyn(
     outs: &mut [&mut [f32]],
 ) {
     let (h, w) = (job.h, job.w);
-    let n = outs[k].len();
+    let n = outs[k - job.k0].len();
     tile.reset(n * c);
     for s in job.sources {
         let row = (s.src.width + 2) * c;
@@ -712,7 +762,7 @@ fn cost_block_dyn(
         }
     }
     for ch in 0..c {
-        for (i, v) in outs[ch * job.d + k].iter_mut().enumerate() {
+        for (i, v) in outs[ch * job.nk + k - job.k0].iter_mut().enumerate() {
             *v = tile[i * c + ch];
         }
     }
@@ -723,16 +773,36 @@ fn cost_block_dyn(
 /// (sum_j vis_j + 1e-6)` this is the spec's `volume / (vis_sum + 1e-6)`. Parallel over
 /// hypotheses and blocks of pixels; each block accumulates every source before it is stored.
 pub fn accumulate_cost(sources: &[CostSource<'_>], hyp: ArrayView3<f32>, out: &mut [f32]) -> Result<()> {
+    let d = hyp.dim().0;
+    accumulate_cost_slices(sources, hyp, 0..d, out, d, 0)
+}
+
+/// [`accumulate_cost`] for the hypotheses `ks` only, into a slab `out` `[C, slices, H, W]`:
+/// hypothesis `k` goes to slice `first + k - ks.start`; the other slices are left as they are.
+pub fn accumulate_cost_slices(
+    sources: &[CostSource<'_>],
+    hyp: ArrayView3<f32>,
+    ks: std::ops::Range<usize>,
+    out: &mut [f32],
+    slices: usize,
+    first: usize,
+) -> Result<()> {
     let (d, h, w) = hyp.dim();
-    let Some(first) = sources.first() else {
+    if ks.start > ks.end || ks.end > d || first + ks.len() > slices {
+        return Err(Error::Shape(format!(
+            "hypotheses {ks:?} of {d} do not fit slices {first}.. of a slab of {slices}"
+        )));
+    }
+    let nk = ks.len();
+    let Some(first_source) = sources.first() else {
         out.fill(0.0);
         return Ok(());
     };
-    let c = first.src.channels;
-    let need = c * d * h * w;
+    let c = first_source.src.channels;
+    let need = c * slices * h * w;
     if out.len() != need {
         return Err(Error::Shape(format!(
-            "cost volume holds {} values; [C={c}, D={d}, H={h}, W={w}] needs {need}",
+            "cost volume holds {} values; [C={c}, D={slices}, H={h}, W={w}] needs {need}",
             out.len()
         )));
     }
@@ -755,23 +825,22 @@ pub fn accumulate_cost(sources: &[CostSource<'_>], hyp: ArrayView3<f32>, out: &m
     let hyp_std = hyp.as_standard_layout();
     let hyp_view = hyp_std.view();
     let hyp = check_hyp(&hyp_view, h, w)?;
-    let job = CostJob { sources, hyp, d, h, w };
+    let job = CostJob { sources, hyp, k0: ks.start, nk, h, w };
     let avx2 = has_avx2();
     // Tasks are blocks of reference pixels; each runs every hypothesis and source, so the band
     // of each source it samples stays in cache from one hypothesis to the next.
-    let block =
-        std::env::var("CDSMVS_COST_BLOCK").ok().and_then(|v| v.parse().ok()).unwrap_or(256usize).min(h * w);
+    let block = 256.min(h * w);
     let blocks = (h * w).div_ceil(block);
-    let mut tasks: Vec<Vec<&mut [f32]>> = (0..blocks).map(|_| Vec::with_capacity(c * d)).collect();
-    for chan in out.chunks_mut(d * h * w) {
-        for plane in chan.chunks_mut(h * w) {
+    let mut tasks: Vec<Vec<&mut [f32]>> = (0..blocks).map(|_| Vec::with_capacity(c * nk)).collect();
+    for chan in out.chunks_mut(slices * h * w) {
+        for plane in chan[first * h * w..(first + nk) * h * w].chunks_mut(h * w) {
             for (b, blk) in plane.chunks_mut(block).enumerate() {
                 tasks[b].push(blk);
             }
         }
     }
     tasks.into_par_iter().enumerate().for_each_init(AlignedVec::default, |tile, (b, mut outs)| {
-        for k in 0..d {
+        for k in ks.clone() {
             macro_rules! go {
                 ($c:literal) => {{
                     #[cfg(target_arch = "x86_64")]

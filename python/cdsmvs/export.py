@@ -276,15 +276,33 @@ class VisGraph(nn.Module):
 HEAD_LEN = 16 * 8 * 27 + 8 + 8 + 8 * 27
 
 
-class CostBodyGraph(nn.Module):
-    """The stage's 3D U-Net up to its last transposed convolution.
+class Conv0Graph(nn.Module):
+    """The first layer of the stage's 3D U-Net on a slab of hypotheses of the cost volume.
 
-    Outputs ``skip`` (``conv0``'s output ``[N,8,D,H,W]``), ``coarse`` (the input of ``conv11``,
-    ``[N,16,D/2,H/2,W/2]``) and ``head``, the weights of the rest as one vector: ``conv11``'s
-    ``[16, 8, 3, 3, 3]`` (in, out, kd, kh, kw), its batch norm folded to a scale and a shift
-    ``[8]`` each, and ``prob``'s ``[8, 3, 3, 3]``. The engine computes
-    ``prob(skip + ReLU(BN(conv11(coarse))))`` and the softmax itself: ONNX Runtime's transposed
-    convolution and single-output convolution are its slowest operators on these volumes.
+    ``cost [N, C, S + 2, H, W]`` holds S hypotheses and one more on each side (zeros past the
+    volume's ends): the convolution pads only height and width, so slabs compute the volume's
+    ``conv0`` exactly while the engine never holds the whole cost volume.
+    """
+
+    def __init__(self, model: CDSMVSNet, stage: int) -> None:
+        super().__init__()
+        self.block = model.cost_regularization[stage].conv0
+
+    def forward(self, cost: torch.Tensor) -> torch.Tensor:
+        b = self.block
+        return F.relu(b.bn(F.conv3d(cost, b.conv.weight, padding=(0, 1, 1))))
+
+
+class CostRestGraph(nn.Module):
+    """The stage's 3D U-Net after ``conv0`` and up to its last transposed convolution.
+
+    Input ``skip``, ``conv0``'s output ``[N,8,D,H,W]``. Outputs ``coarse`` (the input of
+    ``conv11``, ``[N,16,D/2,H/2,W/2]``) and ``head``, the weights of the rest as one vector:
+    ``conv11``'s ``[16, 8, 3, 3, 3]`` (in, out, kd, kh, kw), its batch norm folded to a scale and
+    a shift ``[8]`` each, and ``prob``'s ``[8, 3, 3, 3]``. The engine computes
+    ``prob(skip + ReLU(BN(conv11(coarse))))`` and the softmax itself (:func:`cost_head`): ONNX
+    Runtime's transposed convolution and single-output convolution are its slowest operators
+    on these volumes.
     """
 
     def __init__(self, model: CDSMVSNet, stage: int) -> None:
@@ -299,15 +317,14 @@ class CostBodyGraph(nn.Module):
         assert head.numel() == HEAD_LEN
         self.register_buffer("head", head)
 
-    def forward(self, cost: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, skip: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         r = self.reg
-        c0 = r.conv0(cost)
-        c2 = r.conv2(r.conv1(c0))
+        c2 = r.conv2(r.conv1(skip))
         c4 = r.conv4(r.conv3(c2))
         x = r.conv6(r.conv5(c4))
         x = c4 + r.conv7(x)
         x = c2 + r.conv9(x)
-        return c0, x, self.head + 0.0
+        return x, self.head + 0.0
 
 
 def cost_head(skip: torch.Tensor, coarse: torch.Tensor, head: torch.Tensor) -> torch.Tensor:
@@ -353,6 +370,39 @@ class RefineGraph(nn.Module):
 
     def forward(self, image: torch.Tensor, depth: torch.Tensor, depth_range: torch.Tensor) -> torch.Tensor:
         return self.refine(image, depth, depth_range[:, 0], depth_range[:, 1], depth_range[:, 2])
+
+
+class RefineResGraph(nn.Module):
+    """The refinement network's residual alone (``res`` of spec section 5, ``[N, H, W]``).
+
+    Everything in it is a local convolution, so the engine runs it on bands of rows (with a
+    margin wider than its receptive field) to bound memory at large sizes, and adds the globally
+    upsampled depth itself: the ``align_corners=True`` upsampling depends on the whole image.
+    """
+
+    def __init__(self, model: CDSMVSNet) -> None:
+        super().__init__()
+        self.refine = model.refine_network
+
+    def forward(self, image: torch.Tensor, depth: torch.Tensor, depth_range: torch.Tensor) -> torch.Tensor:
+        r = self.refine
+        iv = depth_range[:, 2].view(-1, 1, 1, 1)
+        dmin = depth_range[:, 0].view(-1, 1, 1, 1) / iv
+        dmax = depth_range[:, 1].view(-1, 1, 1, 1) / iv
+        n = (depth.unsqueeze(1) / iv - dmin) / (dmax - dmin) * 10.0
+        a = r.conv0(image)
+        b = F.relu(r.bn(r.deconv(r.conv2(r.conv1(n)))))
+        return r.res(r.conv3(torch.cat([b, a], dim=1))).squeeze(1)
+
+
+def refine_from_res(depth: torch.Tensor, res: torch.Tensor, depth_range: torch.Tensor) -> torch.Tensor:
+    """The refined depth from :class:`RefineResGraph`'s residual, as the engine forms it."""
+    iv = depth_range[:, 2].view(-1, 1, 1, 1)
+    dmin = depth_range[:, 0].view(-1, 1, 1, 1) / iv
+    dmax = depth_range[:, 1].view(-1, 1, 1, 1) / iv
+    n = (depth.unsqueeze(1) / iv - dmin) / (dmax - dmin) * 10.0
+    up = F.interpolate(n, scale_factor=2.0, mode="bilinear", align_corners=True)
+    return (((up + res.unsqueeze(1)) / 10.0 * (dmax - dmin) + dmin) * iv).squeeze(1)
 
 
 def _sha256(path: Path) -> str:
@@ -519,16 +569,26 @@ def export_all(
             {"entropy": img_axes, "ref_curvature": img_axes, "vis": img_axes},
         )
         record(f"stage{s + 1}_vis", name)
-        name = f"stage{s + 1}_cost_body.onnx"
+        name = f"stage{s + 1}_conv0.onnx"
         _export(
-            CostBodyGraph(model, s),
-            (torch.randn(1, c, d, hs, ws),),
+            Conv0Graph(model, s),
+            (torch.randn(1, c, d + 2, hs, ws),),
             out / name,
             ["cost"],
-            ["skip", "coarse", "head"],
-            {"cost": vol_axes, "skip": vol_axes, "coarse": vol_axes},
+            ["skip"],
+            {"cost": vol_axes, "skip": vol_axes},
         )
-        record(f"stage{s + 1}_cost_body", name)
+        record(f"stage{s + 1}_conv0", name)
+        name = f"stage{s + 1}_cost_rest.onnx"
+        _export(
+            CostRestGraph(model, s),
+            (torch.randn(1, 8, d, hs, ws).relu(),),
+            out / name,
+            ["skip"],
+            ["coarse", "head"],
+            {"skip": vol_axes, "coarse": vol_axes},
+        )
+        record(f"stage{s + 1}_cost_rest", name)
     _export(
         RefineGraph(model),
         (
@@ -547,6 +607,24 @@ def export_all(
         },
     )
     record("refine", "refine.onnx")
+    _export(
+        RefineResGraph(model),
+        (
+            torch.rand(1, 3, 2 * h, 2 * w),
+            torch.rand(1, h, w) * 100 + 500,
+            torch.tensor([[425.0, 931.0, 2.65]]),
+        ),
+        out / "refine_res.onnx",
+        ["image", "depth", "depth_range"],
+        ["res"],
+        {
+            "image": {0: "N", 2: "H", 3: "W"},
+            "depth": {0: "N", 1: "Hh", 2: "Wh"},
+            "depth_range": {0: "N"},
+            "res": {0: "N", 1: "H", 2: "W"},
+        },
+    )
+    record("refine_res", "refine_res.onnx")
 
     manifest: dict[str, Any] = {
         "format": "cdsmvs-onnx",

@@ -13,16 +13,19 @@ from conftest import OFFICIAL
 
 from cdsmvs.checkpoint import load_model
 from cdsmvs.export import (
-    CostBodyGraph,
+    Conv0Graph,
+    CostRestGraph,
     FeatureGraph,
     FeatureStemGraph,
     FeatureTailGraph,
     PairGraph,
     RefineGraph,
+    RefineResGraph,
     RegGraph,
     VisGraph,
     cost_head,
     export_all,
+    refine_from_res,
 )
 from cdsmvs.model import CDSMVSNet, depth_and_confidence
 from cdsmvs.onnx_runner import GraphSet
@@ -42,8 +45,8 @@ def test_manifest_describes_graphs(exported: tuple[CDSMVSNet, Path]) -> None:
     m = json.loads((out / "manifest.json").read_text())
     assert m["ndepths"] == [48, 32, 8] and m["interval_ratios"] == [4.0, 1.5, 0.75]
     assert m["temperature"] == 0.01 and m["channels"] == [32, 16, 8]
-    expected = {"feature", "refine", "feature_stem", "feature_tail"} | {
-        f"stage{s}_{k}" for s in (1, 2, 3) for k in ("pair", "reg", "vis", "cost_body")
+    expected = {"feature", "refine", "refine_res", "feature_stem", "feature_tail"} | {
+        f"stage{s}_{k}" for s in (1, 2, 3) for k in ("pair", "reg", "vis", "conv0", "cost_rest")
     }
     assert set(m["graphs"]) == expected
     for g in m["graphs"].values():
@@ -139,8 +142,22 @@ def test_fused_graph_variants_match_the_model_in_pytorch(exported: tuple[CDSMVSN
             entropy = -(logp.exp() * logp).sum(dim=1, keepdim=True)
             assert torch.allclose(VisGraph(model, s)(entropy, cv), vis, atol=1e-6)
             vol = torch.randn(1, c, 8, 8, 16)
-            got = cost_head(*CostBodyGraph(model, s)(vol))
+            zero = torch.zeros(1, c, 1, 8, 16)
+            # conv0 in two slabs of four hypotheses, each with its neighbours (zeros past the ends)
+            slabs = [torch.cat([zero, vol[:, :, :5]], 2), torch.cat([vol[:, :, 3:], zero], 2)]
+            skip = torch.cat([Conv0Graph(model, s)(x) for x in slabs], 2)
+            assert torch.allclose(skip, model.cost_regularization[s].conv0(vol), atol=1e-5)
+            got = cost_head(skip, *CostRestGraph(model, s)(skip))
             assert torch.allclose(got, model.cost_regularization[s](vol), atol=1e-4)
+        im = torch.rand(1, 3, 64, 96)
+        dp = torch.rand(1, 32, 48) * 300 + 500
+        dr = torch.tensor([[425.0, 931.15, 2.65]])
+        want = RefineGraph(model)(im, dp, dr)
+        res = RefineResGraph(model)(im, dp, dr)
+        assert torch.allclose(refine_from_res(dp, res, dr), want, atol=1e-3)
+        # the residual is local: a band of rows with an 8-row margin matches the whole image's
+        band = RefineResGraph(model)(im[:, :, 16:64], dp[:, 8:32], dr)
+        assert torch.allclose(band[:, 8:], res[:, 24:], atol=1e-5)
 
 
 @pytest.mark.parametrize("size", [(128, 192), (192, 320)])
@@ -171,9 +188,19 @@ def test_fused_graphs_match_pytorch(exported: tuple[CDSMVSNet, Path], size: tupl
             iv = 2.65
             hyp = (425 + iv * 4 * torch.arange(d, dtype=torch.float32)).view(1, d, 1, 1).expand(1, d, hs, ws)
             cost = torch.randn(1, c, d, hs, ws) * 0.3
-            body = [torch.from_numpy(a) for a in g.run(f"stage{s + 1}_cost_body", cost=cost.numpy())]
+            padded = np.pad(cost.numpy(), ((0, 0), (0, 0), (1, 1), (0, 0), (0, 0)))
+            (skip,) = g.run(f"stage{s + 1}_conv0", cost=padded)
+            rest = [torch.from_numpy(a) for a in g.run(f"stage{s + 1}_cost_rest", skip=skip)]
             dep, conf, _ = depth_and_confidence(model.cost_regularization[s](cost), hyp)
-            dep_o, conf_o, _ = depth_and_confidence(cost_head(*body), hyp)
+            dep_o, conf_o, _ = depth_and_confidence(cost_head(torch.from_numpy(skip), *rest), hyp)
             err = np.abs(dep.numpy() - dep_o.numpy()) / iv
             assert np.percentile(err, 99) <= 0.01 and np.percentile(err, 99.9) <= 0.05
             assert np.percentile(np.abs(conf.numpy() - conf_o.numpy()), 99.9) <= 5e-3
+        im = torch.rand(1, 3, h, w)
+        dp = torch.rand(1, h // 2, w // 2) * 300 + 500
+        dr = torch.tensor([[425.0, 931.15, 2.65]])
+        want = RefineGraph(model)(im, dp, dr).numpy()
+        (res,) = g.run("refine_res", image=im.numpy(), depth=dp.numpy(), depth_range=dr.numpy())
+        got = refine_from_res(dp, torch.from_numpy(res), dr).numpy()
+        err = np.abs(want - got) / 2.65
+        assert np.percentile(err, 99) <= 0.01 and np.percentile(err, 99.9) <= 0.05
