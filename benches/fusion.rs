@@ -9,28 +9,13 @@
 
 use std::time::Duration;
 
-use cdsmvs::fusion::synthetic::{cap_cameras, intrinsics, render_view, RenderOptions, Surface};
-use cdsmvs::fusion::{fuse_consistency, fuse_gipuma, ConsistencyOptions, FusionView, GipumaOptions};
+use cdsmvs::fusion::synthetic::dtu_like_cap;
+use cdsmvs::fusion::{fuse_consistency, fuse_gipuma, ConsistencyOptions, GipumaOptions};
 use criterion::{criterion_group, criterion_main, Criterion, SamplingMode};
 use nalgebra::Vector3;
 
-fn scene(w: usize, h: usize) -> Vec<FusionView> {
-    let surfaces = [
-        Surface::Plane { point: Vector3::zeros(), normal: Vector3::new(0.0, 0.0, 1.0) },
-        Surface::Sphere { center: Vector3::new(0.0, 0.0, 0.3), radius: 1.0 },
-    ];
-    let s = w as f64 / 1600.0;
-    let k = intrinsics(2892.0 * s, w as f64 / 2.0, h as f64 / 2.0);
-    let cams = cap_cameras(k, Vector3::zeros(), 6.0, 30.0, &[40.0, 47.0, 54.0, 61.0, 68.0, 75.0, 82.0], 7);
-    let opts = RenderOptions { depth_noise: 0.0, seed: 3, analytic_normals: false };
-    cams.iter()
-        .enumerate()
-        .map(|(i, c)| render_view(&format!("{i:08}"), i as u64, c, w, h, &surfaces, &opts))
-        .collect()
-}
-
 fn bench_fusion(c: &mut Criterion) {
-    let views = scene(1600, 1200);
+    let views = dtu_like_cap(1600, 1200);
     let opts = GipumaOptions::default();
     let once = fuse_gipuma(&views, None, &opts).expect("gipuma fusion");
     eprintln!("{}", once.summary.to_string().lines().next().unwrap_or_default());
@@ -45,7 +30,7 @@ fn bench_fusion(c: &mut Criterion) {
     group.finish();
     drop(views);
 
-    let views = scene(400, 300);
+    let views = dtu_like_cap(400, 300);
     let n = views.len();
     // The 10 nearest views on the cap (by camera centre) as sources.
     let centers: Vec<Vector3<f64>> = views.iter().map(|v| v.camera.center()).collect();

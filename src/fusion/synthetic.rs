@@ -213,3 +213,20 @@ pub fn cap_cameras(
     }
     out
 }
+
+/// The fusion benchmarks' scene: a plane with a sphere on it seen by 49 cameras on a 7 x 7 cap,
+/// DTU-like (f = 2892 px at 1600 wide, scaled with `w`; 6 units away; every pixel has a depth).
+pub fn dtu_like_cap(w: usize, h: usize) -> Vec<FusionView> {
+    let surfaces = [
+        Surface::Plane { point: Vector3::zeros(), normal: Vector3::new(0.0, 0.0, 1.0) },
+        Surface::Sphere { center: Vector3::new(0.0, 0.0, 0.3), radius: 1.0 },
+    ];
+    let s = w as f64 / 1600.0;
+    let k = intrinsics(2892.0 * s, w as f64 / 2.0, h as f64 / 2.0);
+    let cams = cap_cameras(k, Vector3::zeros(), 6.0, 30.0, &[40.0, 47.0, 54.0, 61.0, 68.0, 75.0, 82.0], 7);
+    let opts = RenderOptions { depth_noise: 0.0, seed: 3, analytic_normals: false };
+    cams.iter()
+        .enumerate()
+        .map(|(i, c)| render_view(&format!("{i:08}"), i as u64, c, w, h, &surfaces, &opts))
+        .collect()
+}
