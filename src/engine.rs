@@ -1122,6 +1122,16 @@ impl Engine {
             None => (refined, stages),
         };
         timings.total = t_all.elapsed().as_secs_f64();
+        tracing::debug!(
+            view = problem.reference,
+            features = timings.features,
+            warp = timings.warp,
+            visibility = timings.pair_graphs,
+            regularisation = timings.regularisation,
+            refine = timings.refine,
+            total = timings.total,
+            "estimate timings"
+        );
         Ok(DepthEstimate {
             depth,
             camera: problem.cameras[0].clone(),
