@@ -27,6 +27,65 @@ use crate::warp::{
     WarpMatrix,
 };
 
+/// Which resized image of a view an [`ImageCache`] entry holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+struct ImageKey {
+    view: usize,
+    width: u32,
+    height: u32,
+    pad: bool,
+}
+
+/// Resized view images kept between [`Engine::problem_cached`] calls, least recently used first
+/// out, up to a byte budget (0: keep nothing). Neighbouring reference views share most of their
+/// source views, so a run over a scene decodes each image about once instead of once per view
+/// that uses it.
+#[derive(Debug, Default)]
+pub struct ImageCache {
+    budget: usize,
+    bytes: usize,
+    entries: std::collections::VecDeque<(ImageKey, Array3<f32>, Camera)>,
+}
+
+impl ImageCache {
+    /// A cache holding at most `budget_bytes` of images.
+    pub fn new(budget_bytes: usize) -> Self {
+        Self { budget: budget_bytes, ..Self::default() }
+    }
+
+    /// Bytes of images held.
+    pub fn bytes(&self) -> usize {
+        self.bytes
+    }
+
+    fn contains(&self, key: &ImageKey) -> bool {
+        self.entries.iter().any(|(k, _, _)| k == key)
+    }
+
+    fn get(&mut self, key: &ImageKey) -> Option<(Array3<f32>, Camera)> {
+        let pos = self.entries.iter().position(|(k, _, _)| k == key)?;
+        let entry = self.entries.remove(pos)?;
+        let out = (entry.1.clone(), entry.2.clone());
+        self.entries.push_back(entry);
+        Some(out)
+    }
+
+    fn insert(&mut self, key: ImageKey, (img, cam): &(Array3<f32>, Camera)) {
+        let size = img.len() * std::mem::size_of::<f32>();
+        if size > self.budget {
+            return;
+        }
+        while self.bytes + size > self.budget {
+            match self.entries.pop_front() {
+                Some((_, old, _)) => self.bytes -= old.len() * std::mem::size_of::<f32>(),
+                None => break,
+            }
+        }
+        self.bytes += size;
+        self.entries.push_back((key, img.clone(), cam.clone()));
+    }
+}
+
 /// How images are brought to the network's size (both sides multiples of 64).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Resolution {
@@ -217,6 +276,15 @@ pub struct Tuning {
     pub lean_memory: Option<bool>,
 }
 
+/// An upper bound of the network pixels of problems at `resolution`.
+fn max_pixels(resolution: Resolution) -> usize {
+    match resolution {
+        Resolution::Exact(w, h) => w as usize * h as usize,
+        Resolution::MaxSize(m) | Resolution::Pad { max_size: Some(m) } => m as usize * m as usize,
+        Resolution::Pad { max_size: None } => usize::MAX,
+    }
+}
+
 /// Network inputs above this many pixels run with [`Tuning::lean_memory`] by default (640x512 is
 /// 0.33 M, the DTU evaluation's 1536x1152 1.77 M).
 pub const LEAN_PIXELS: usize = 1 << 20;
@@ -372,12 +440,7 @@ impl Engine {
             ));
         }
         let env = environment(options.ort_library.as_deref())?;
-        let max_pixels = match options.resolution {
-            Resolution::Exact(w, h) => w as usize * h as usize,
-            Resolution::MaxSize(m) | Resolution::Pad { max_size: Some(m) } => m as usize * m as usize,
-            Resolution::Pad { max_size: None } => usize::MAX,
-        };
-        if tuning.lean_memory.unwrap_or(max_pixels > LEAN_PIXELS) {
+        if tuning.lean_memory.unwrap_or(max_pixels(options.resolution) > LEAN_PIXELS) {
             crate::runtime::release_large_frees(1 << 20);
         }
         let so = SessionOptions { threads: options.threads, ..tuning.session };
@@ -450,6 +513,17 @@ impl Engine {
 
     /// Load and resize the reference view `reference` of `scene` and its best sources.
     pub fn problem(&self, scene: &Scene, reference: usize) -> Result<DepthProblem> {
+        self.problem_cached(scene, reference, &mut ImageCache::new(0))
+    }
+
+    /// [`Engine::problem`] taking the views' resized images from `cache` when it holds them and
+    /// keeping those it loads there (the views of neighbouring references overlap).
+    pub fn problem_cached(
+        &self,
+        scene: &Scene,
+        reference: usize,
+        cache: &mut ImageCache,
+    ) -> Result<DepthProblem> {
         let view = scene
             .views
             .get(reference)
@@ -492,7 +566,10 @@ impl Engine {
                 (ns, true)
             }
         };
-        let loaded: Vec<Result<(Array3<f32>, Camera)>> = indices
+        let t_load = Instant::now();
+        let key = |i: usize| ImageKey { view: i, width: size.width, height: size.height, pad };
+        let missing: Vec<usize> = indices.iter().copied().filter(|&i| !cache.contains(&key(i))).collect();
+        let loaded: Vec<Result<(Array3<f32>, Camera)>> = missing
             .par_iter()
             .map(|&i| {
                 let v = &scene.views[i];
@@ -505,14 +582,44 @@ impl Engine {
                 Ok((img, cam))
             })
             .collect();
+        let mut got = std::collections::HashMap::with_capacity(indices.len());
+        for (&i, r) in missing.iter().zip(loaded) {
+            got.insert(i, r?);
+        }
+        // Cached images are taken before the fresh ones go in, which may evict them.
+        for &i in &indices {
+            if let std::collections::hash_map::Entry::Vacant(e) = got.entry(i) {
+                let hit = cache
+                    .get(&key(i))
+                    .ok_or_else(|| Error::Scene(format!("image of view index {i} was not loaded")))?;
+                e.insert(hit);
+            }
+        }
+        for &i in &missing {
+            if let Some(loaded) = got.get(&i) {
+                if !cache.contains(&key(i)) {
+                    cache.insert(key(i), loaded);
+                }
+            }
+        }
         let mut images = Vec::with_capacity(indices.len());
         let mut cameras = Vec::with_capacity(indices.len());
-        for r in loaded {
-            let (i, c) = r?;
-            images.push(i);
-            cameras.push(c);
+        for &i in &indices {
+            let (img, cam) = got
+                .get(&i)
+                .cloned()
+                .ok_or_else(|| Error::Scene(format!("image of view index {i} was not loaded")))?;
+            images.push(img);
+            cameras.push(cam);
         }
         let content_size = pad.then_some((size.width as usize, size.height as usize));
+        tracing::debug!(
+            view = reference,
+            loaded = missing.len(),
+            cached = indices.len() - missing.len(),
+            seconds = t_load.elapsed().as_secs_f64(),
+            "problem"
+        );
         Ok(DepthProblem { images, cameras, range, reference, view_indices: indices, content_size })
     }
 

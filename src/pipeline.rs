@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use ndarray::{Array2, Array3};
 
 use crate::depth_io::{write_confidence_png, write_depth_colour_png, write_exr, write_pfm, ExrChannel};
-use crate::engine::{DepthEstimate, DepthProblem, Engine};
+use crate::engine::{DepthEstimate, DepthProblem, Engine, ImageCache};
 use crate::error::{Error, Result};
 use crate::fusion::FusionView;
 use crate::scene::Scene;
@@ -72,6 +72,65 @@ pub fn estimate_view(
     let problem = engine.problem(scene, reference)?;
     let est = engine.estimate(&problem)?;
     Ok((problem, est))
+}
+
+/// How [`for_each_problem`] loads views.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LoadOptions {
+    /// Load the next view's images on a second thread while the caller works on the current
+    /// one (one view ahead at most, so one more problem is in memory). Off by default: on two
+    /// busy cores the loader competes with the estimate, and no gain was measurable at 640x512
+    /// once the cache had cut loading to ~35 ms per view.
+    pub prefetch: bool,
+    /// Byte budget of the [`ImageCache`] of resized images shared by the views (0: none). The
+    /// default, 24 MiB, holds 6 images at 640x512 (DTU, 5 views: loading fell from ~78 to
+    /// ~35 ms per view) and one at 1536x1152.
+    pub cache_bytes: usize,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        Self { prefetch: false, cache_bytes: 24 << 20 }
+    }
+}
+
+/// Hand the problem of each reference view in `refs` to `each`, in order. With
+/// [`LoadOptions::prefetch`] the next view loads while `each` runs (typically the estimate), so
+/// decoding overlaps the network's less parallel parts. The first error `each` returns stops
+/// the run and is returned; a load error is handed to `each` to decide.
+pub fn for_each_problem<F>(
+    engine: &Engine,
+    scene: &Scene,
+    refs: &[usize],
+    opts: LoadOptions,
+    mut each: F,
+) -> Result<()>
+where
+    F: FnMut(usize, Result<DepthProblem>) -> Result<()>,
+{
+    if !opts.prefetch {
+        let mut cache = ImageCache::new(opts.cache_bytes);
+        for &r in refs {
+            each(r, engine.problem_cached(scene, r, &mut cache))?;
+        }
+        return Ok(());
+    }
+    std::thread::scope(|sc| {
+        // A rendezvous channel: the loader blocks with one finished problem until it is taken.
+        let (tx, rx) = std::sync::mpsc::sync_channel(0);
+        sc.spawn(move || {
+            let mut cache = ImageCache::new(opts.cache_bytes);
+            for &r in refs {
+                if tx.send((r, engine.problem_cached(scene, r, &mut cache))).is_err() {
+                    break; // the caller stopped
+                }
+            }
+        });
+        for (r, problem) in rx {
+            each(r, problem)?;
+        }
+        Ok(())
+    })
 }
 
 /// Median of the valid (positive, finite) values of a depth map, for summaries.

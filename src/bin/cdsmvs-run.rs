@@ -11,7 +11,7 @@ use cdsmvs::fusion::{
     fuse, parse_prob_thresholds, ConsistencyOptions, FusionMethod, FusionView, GipumaOptions,
 };
 use cdsmvs::models::ModelSet;
-use cdsmvs::pipeline::{fusion_view, median_depth, write_depth_outputs};
+use cdsmvs::pipeline::{for_each_problem, fusion_view, median_depth, write_depth_outputs, LoadOptions};
 use cdsmvs::ply::{write_ply, PlyFormat};
 use cdsmvs::scene::Scene;
 use clap::{Parser, ValueEnum};
@@ -232,17 +232,18 @@ fn run(cli: Cli) -> Result<()> {
     );
     let mut views: Vec<FusionView> = Vec::with_capacity(refs.len());
     let mut fused_index = Vec::with_capacity(refs.len());
-    for &r in &refs {
+    let load = LoadOptions::default();
+    for_each_problem(&engine, &scene, &refs, load, |r, problem| {
         let name = scene.views[r].name.clone();
         bar.set_message(name.clone());
-        let problem = match engine.problem(&scene, r) {
+        let problem = match problem {
             Ok(p) => p,
             Err(cdsmvs::Error::Scene(msg)) if scene.pairs.get(r).is_none_or(|p| p.is_empty()) => {
                 tracing::warn!("skipping view {name}: {msg}");
                 bar.inc(1);
-                continue;
+                return Ok(());
             }
-            Err(e) => return Err(e.into()),
+            Err(e) => return Err(e),
         };
         let est = engine.estimate(&problem)?;
         tracing::info!(
@@ -257,7 +258,8 @@ fn run(cli: Cli) -> Result<()> {
         views.push(fusion_view(&scene, &problem, &est));
         fused_index.push(r);
         bar.inc(1);
-    }
+        Ok(())
+    })?;
     bar.finish_and_clear();
     if views.is_empty() {
         bail!("no view of {} could be estimated (every view lacks source views)", cli.scene.display());

@@ -1,0 +1,62 @@
+//! The view loader: cached and prefetched problems equal freshly loaded ones.
+
+use std::path::PathBuf;
+
+use cdsmvs::engine::{Engine, EngineOptions, ImageCache, Resolution};
+use cdsmvs::models::ModelSet;
+use cdsmvs::pipeline::{for_each_problem, LoadOptions};
+use cdsmvs::scene::{Scene, SceneOptions};
+
+fn setup() -> (Engine, Scene) {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let scene =
+        Scene::open(root.join("examples/synthetic"), &SceneOptions::default()).expect("example scene");
+    let models = ModelSet::open(root.join("models")).expect("bundled models");
+    let opts = EngineOptions { resolution: Resolution::MaxSize(320), views: 3, ..EngineOptions::default() };
+    (Engine::new(models, opts).expect("engine"), scene)
+}
+
+#[test]
+fn cached_and_prefetched_problems_equal_fresh_ones() {
+    let (engine, scene) = setup();
+    let refs: Vec<usize> = (0..scene.views.len()).collect();
+    let fresh: Vec<_> = refs.iter().map(|&r| engine.problem(&scene, r).expect("problem")).collect();
+    for prefetch in [false, true] {
+        let mut seen = Vec::new();
+        for_each_problem(&engine, &scene, &refs, LoadOptions { prefetch, cache_bytes: 64 << 20 }, |r, p| {
+            seen.push((r, p?));
+            Ok(())
+        })
+        .expect("run");
+        assert_eq!(seen.len(), fresh.len());
+        for ((r, p), f) in seen.iter().zip(&fresh) {
+            assert_eq!(*r, f.reference);
+            assert_eq!(p.view_indices, f.view_indices);
+            assert_eq!(p.images, f.images, "view {r}: images differ (prefetch {prefetch})");
+            for (a, b) in p.cameras.iter().zip(&f.cameras) {
+                assert_eq!(a.k, b.k);
+            }
+        }
+    }
+}
+
+#[test]
+fn cache_respects_its_budget_and_an_error_stops_the_run() {
+    let (engine, scene) = setup();
+    // 320x256 RGB f32 is 983,040 bytes: a budget of two images keeps at most two.
+    let mut cache = ImageCache::new(2 * 983_040);
+    for r in 0..scene.views.len() {
+        engine.problem_cached(&scene, r, &mut cache).expect("problem");
+        assert!(cache.bytes() <= 2 * 983_040, "cache holds {} bytes", cache.bytes());
+    }
+    assert!(cache.bytes() > 0);
+    let mut calls = 0;
+    let refs = [0, 1, 2, 3];
+    let err = for_each_problem(&engine, &scene, &refs, LoadOptions::default(), |_, _| {
+        calls += 1;
+        Err(cdsmvs::Error::Scene("stop here".into()))
+    })
+    .unwrap_err();
+    assert_eq!(calls, 1);
+    assert!(err.to_string().contains("stop here"));
+}
