@@ -49,7 +49,7 @@ python-test: $(VENV)/.dev
 lint: $(VENV)/.dev
 	cargo fmt --check
 	cargo clippy $(CARGO_FLAGS) --all-targets -- -D warnings
-	$(VENV)/bin/ruff check python
+	$(VENV)/bin/ruff check python scripts
 
 ## make test: set up and run every test, Rust and Python
 test: lint rust-test python-test

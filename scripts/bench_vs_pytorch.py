@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """End-to-end benchmark: the PyTorch reference pipeline against the Rust engine, in one run.
 
-``scripts/bench_vs_pytorch.py [SCENE] [--views 5 --size 640x512 --refs 4 --threads 2]``
+``scripts/bench_vs_pytorch.py [SCENE] [--views 5 --size 640x512 --refs 4 --threads 2 --rounds 1]``
 
 Both sides get the same scene, reference views, weights (the published checkpoint and its ONNX
 export in ``build/official``), interval scale and thread count. Each runs as its own process under
@@ -9,14 +9,18 @@ export in ``build/official``), interval scale and thread count. Each runs as its
 ``VmHWM`` when ``time`` is missing). Prints one JSON line:
 
 - ``torch_s``/``rust_s``: median seconds per depth map over the reference views after the first
-  (warm-up). The reference times each view from loading its images to the depth map
+  (warm-up) of every round. With ``--rounds N`` each side runs N times, alternating which goes
+  first, so that a drift of the machine's speed (a shared host) affects both alike. The reference times each view from loading its images to the depth map
   (``timings.json``); for the engine the same span is the gap between consecutive "depth map" log
   lines (loading, network, writing outputs), and ``rust_estimate_s`` is the estimate alone.
-- ``torch_rss_mb``/``rust_rss_mb``: peak resident set size of each process.
+- ``torch_rss_mb``/``rust_rss_mb``: peak resident set size of each process (largest over rounds).
+- ``rust_breakdown_s``: median seconds per view of each part of the engine's estimate (its
+  debug log's "estimate timings": features, warp, visibility, regularisation, refine, total) and
+  of loading the view's images (``load``).
 - ``time_ratio`` = rust/torch, ``rss_ratio`` = rust/torch.
 - ``parity``: max, 99th and 99.9th percentile of |depth difference| in depth intervals, over all
   pixels of all reference views.
-- ``loadavg``: ``/proc/loadavg`` before, between and after the two runs.
+- ``loadavg``: ``/proc/loadavg`` before and after every run.
 
 Run from the repository root (``make bench`` does); paths default relative to it.
 """
@@ -32,7 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +44,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "python"))
 
-from cdsmvs.io import base_depth_range, read_cam, read_pfm  # noqa: E402
+from cdsmvs.io import base_depth_range, read_cam, read_pfm
 
 DEFAULT_SCENE = ROOT / "../shared/data/dtu_scan24"
 DEFAULT_CKPT = ROOT / "../shared/weights/official/both_dtu_blended/cds_mvsnet.ckpt"
@@ -105,7 +109,7 @@ def _timestamp(line: str) -> float | None:
         fmt = "%Y-%m-%dT%H:%M:%S.%f"
     else:
         fmt = "%Y-%m-%dT%H:%M:%S"
-    return datetime.strptime(s, fmt).replace(tzinfo=timezone.utc).timestamp()
+    return datetime.strptime(s, fmt).replace(tzinfo=UTC).timestamp()
 
 
 def engine_view_times(log: str) -> tuple[dict[str, float], dict[str, float]]:
@@ -126,6 +130,27 @@ def engine_view_times(log: str) -> tuple[dict[str, float], dict[str, float]]:
         if ts is not None and ("depth map" in line or "models" in line):
             prev = ts
     return est, wall
+
+
+_PARTS = ("features", "warp", "visibility", "regularisation", "refine", "total")
+
+
+def breakdown(log: str) -> dict[str, list[float]]:
+    """Per part of the estimate, its seconds in each view (the engine's "estimate timings" lines)."""
+    out: dict[str, list[float]] = {}
+    for line in _ANSI.sub("", log).splitlines():
+        if "estimate timings" not in line:
+            continue
+        for part in _PARTS:
+            m = re.search(rf"\b{part}=([0-9.eE+-]+)", line)
+            if m:
+                out.setdefault(part, []).append(float(m.group(1)))
+    for line in _ANSI.sub("", log).splitlines():
+        if " problem " in line or "engine: problem" in line:
+            m = re.search(r"seconds=([0-9.eE+-]+)", line)
+            if m:
+                out.setdefault("load", []).append(float(m.group(1)))
+    return out
 
 
 def percentiles(err: np.ndarray) -> dict[str, float]:
@@ -150,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--python", default=str(ROOT / ".venv/bin/python"))
     ap.add_argument("--keep", type=Path, default=None, help="keep both sides' outputs here")
     ap.add_argument("--only", choices=["torch", "rust"], default=None, help="run one side only")
+    ap.add_argument(
+        "--rounds", type=int, default=1, help="runs of each side, alternating which goes first (medians over all)"
+    )
     a = ap.parse_args(argv)
 
     refs = [int(r) for r in a.refs.split(",") if r] if "," in a.refs else list(range(int(a.refs)))
@@ -180,8 +208,9 @@ def main(argv: list[str] | None = None) -> int:
     }
     loads = [loadavg()]
 
-    torch_times: dict[str, float] = {}
-    if a.only != "rust":
+    names = [str(r) for r in refs]
+
+    def run_torch(rnd: int) -> tuple[list[float], float, float]:
         tout = work / "torch"
         cmd = [
             a.python, "-m", "cdsmvs.reference", str(a.scene), "--out", str(tout), "--size", a.size,
@@ -189,16 +218,11 @@ def main(argv: list[str] | None = None) -> int:
             "--threads", threads, "--interval-scale", str(a.interval_scale),
         ]  # fmt: skip
         tenv = dict(env, PYTHONPATH=str(ROOT / "python") + os.pathsep + env.get("PYTHONPATH", ""))
-        wall, rss, _ = run_measured(cmd, tenv, work / "torch.log")
-        torch_times = json.loads((tout / "timings.json").read_text())["seconds_per_view"]
-        tt = [torch_times[f"{r:08d}"] for r in refs]
-        result["torch_s"] = statistics.median(tt[1:] if len(tt) > 1 else tt)
-        result["torch_rss_mb"] = rss / 1024
-        result["torch_wall_s"] = wall
-        result["torch_per_view_s"] = tt
-        loads.append(loadavg())
+        wall, rss, _ = run_measured(cmd, tenv, work / f"torch{rnd}.log")
+        times = json.loads((tout / "timings.json").read_text())["seconds_per_view"]
+        return [times[f"{r:08d}"] for r in refs], rss / 1024, wall
 
-    if a.only != "torch":
+    def run_rust(rnd: int) -> tuple[list[float], list[float], float, float, dict[str, list[float]]]:
         rout = work / "rust"
         cmd = [
             str(a.engine), str(a.scene), "--models", str(a.models), "--size", a.size,
@@ -206,20 +230,48 @@ def main(argv: list[str] | None = None) -> int:
             "--out", str(work / "fused.ply"), "--interval-scale", str(a.interval_scale),
             "--threads", threads, "-q",
         ]  # fmt: skip
-        renv = dict(env, RUST_LOG="cdsmvs=info,cdsmvs_run=info", NO_COLOR="1")
-        wall, rss, log = run_measured(cmd, renv, work / "rust.log")
+        renv = dict(env, RUST_LOG="cdsmvs=info,cdsmvs::engine=debug,cdsmvs_run=info", NO_COLOR="1")
+        wall, rss, log = run_measured(cmd, renv, work / f"rust{rnd}.log")
         est, gaps = engine_view_times(log)
-        names = [str(r) for r in refs]
         if any(n not in est for n in names):
-            raise SystemExit(f"error: the engine log {work / 'rust.log'} lacks per-view timings")
-        ee = [est[n] for n in names]
-        gg = [gaps.get(n, est[n]) for n in names]
-        result["rust_s"] = statistics.median(gg[1:] if len(gg) > 1 else gg)
-        result["rust_estimate_s"] = statistics.median(ee[1:] if len(ee) > 1 else ee)
-        result["rust_rss_mb"] = rss / 1024
-        result["rust_wall_s"] = wall
+            raise SystemExit(f"error: the engine log {work / f'rust{rnd}.log'} lacks per-view timings")
+        return [gaps.get(n, est[n]) for n in names], [est[n] for n in names], rss / 1024, wall, breakdown(log)
+
+    def after_warmup(per_round: list[list[float]]) -> list[float]:
+        """Every round's per-view times but its first view (the process's warm-up)."""
+        return [t for times in per_round for t in (times[1:] if len(times) > 1 else times)]
+
+    sides = [s for s in ("torch", "rust") if a.only in (None, s)]
+    tt: list[list[float]] = []
+    gg: list[list[float]] = []
+    ee: list[list[float]] = []
+    parts: dict[str, list[float]] = {}
+    for rnd in range(a.rounds):
+        # Alternate which side goes first, so a drift of the machine's speed affects both alike.
+        for side in sides if rnd % 2 == 0 else sides[::-1]:
+            if side == "torch":
+                times, rss, wall = run_torch(rnd)
+                tt.append(times)
+                result["torch_rss_mb"] = max(rss, float(result.get("torch_rss_mb", 0.0)))  # type: ignore[arg-type]
+                result["torch_wall_s"] = wall
+            else:
+                gaps, est, rss, wall, bd = run_rust(rnd)
+                gg.append(gaps)
+                ee.append(est)
+                for k, v in bd.items():
+                    parts.setdefault(k, []).extend(v[1:] if len(v) > 1 else v)
+                result["rust_rss_mb"] = max(rss, float(result.get("rust_rss_mb", 0.0)))  # type: ignore[arg-type]
+                result["rust_wall_s"] = wall
+            loads.append(loadavg())
+    if tt:
+        result["torch_s"] = statistics.median(after_warmup(tt))
+        result["torch_per_view_s"] = tt
+    if gg:
+        result["rust_s"] = statistics.median(after_warmup(gg))
+        result["rust_estimate_s"] = statistics.median(after_warmup(ee))
         result["rust_per_view_s"] = gg
-        loads.append(loadavg())
+        result["rust_breakdown_s"] = {k: round(statistics.median(v), 4) for k, v in parts.items()}
+    result["rounds"] = a.rounds
 
     if a.only is None:
         result["time_ratio"] = result["rust_s"] / result["torch_s"]  # type: ignore[operator]
