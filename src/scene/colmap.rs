@@ -1039,5 +1039,5 @@ pub fn scene_from_model(
             tracing::warn!("image {}: no usable source view (it shares no sparse point with another image); it will be skipped", v.name);
         }
     }
-    Ok(Scene { root: root.to_path_buf(), views, pairs })
+    Ok(Scene { root: root.to_path_buf(), views, pairs, volume: None })
 }

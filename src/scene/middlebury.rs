@@ -7,7 +7,8 @@
 //! ring). The depth range of a view spans the depths of the corners of the bounding box (enlarged by
 //! [`SceneOptions::bbox_margin`] of its size on each side) when the README gives one, else the
 //! overlap of the view frustums; sources are ranked from the camera geometry, looking at the box
-//! centre when there is a box.
+//! centre when there is a box. The enlarged box is also the scene's [`Scene::volume`]: estimated
+//! points outside it (the floor and backdrop around the object) are dropped before fusion.
 
 use std::path::{Path, PathBuf};
 
@@ -347,5 +348,6 @@ pub fn open(path: &Path, opts: &SceneOptions) -> Result<Scene> {
             tracing::warn!("view {}: no other view sees its centre of interest; it has no source view and will be skipped", v.name);
         }
     }
-    Ok(Scene { root: path.to_path_buf(), views, pairs })
+    let volume = bbox.map(|b| b.expanded(opts.bbox_margin));
+    Ok(Scene { root: path.to_path_buf(), views, pairs, volume })
 }

@@ -12,6 +12,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 pub use detect::{detect, SceneKind};
+pub use middlebury::BoundingBox;
 pub use view_selection::SelectionParams;
 
 use crate::camera::{Camera, DepthRange};
@@ -41,6 +42,10 @@ pub struct Scene {
     pub views: Vec<View>,
     /// `pairs[i]` lists (view index, score) of the sources of view `i`, best first.
     pub pairs: Vec<Vec<(usize, f32)>>,
+    /// The region the scene is known to lie in, when it declares one (Middlebury: the README's
+    /// bounding box grown by [`SceneOptions::bbox_margin`], the box its depth ranges come from).
+    /// Depths whose point falls outside it are dropped before fusion ([`crate::pipeline::DepthMask`]).
+    pub volume: Option<BoundingBox>,
 }
 
 /// How [`Scene::open`] reads scenes that do not carry depth ranges and view selection (COLMAP,
@@ -64,7 +69,9 @@ pub struct SceneOptions {
     pub image_dir: Option<PathBuf>,
     /// Middlebury: use the README's bounding box for the depth ranges (else the frustum overlap).
     pub use_bounding_box: bool,
-    /// Middlebury: the box is enlarged by this fraction of its size on each side first.
+    /// Middlebury: the box is enlarged by this fraction of its size on each side first. The READMEs'
+    /// boxes are tight: the objects' fused points reach about 1 % past them, the floor and backdrop
+    /// around the objects lie far beyond, so 2 % keeps the object and leaves the rest out.
     pub bbox_margin: f64,
 }
 
@@ -79,7 +86,7 @@ impl Default for SceneOptions {
             depth_margin: 0.25,
             image_dir: None,
             use_bounding_box: true,
-            bbox_margin: 0.05,
+            bbox_margin: 0.02,
         }
     }
 }
@@ -110,7 +117,7 @@ impl SceneOptions {
             return bad(
                 "bbox_margin",
                 self.bbox_margin.to_string(),
-                "must be a number above -0.5 (default 0.05)",
+                "must be a number above -0.5 (default 0.02)",
             );
         }
         let s = &self.selection;

@@ -178,7 +178,7 @@ pub fn open(root: &Path) -> Result<Scene> {
         geometric_pairs(&views, GEOMETRIC_SOURCES)
     };
 
-    Ok(Scene { root: root.to_path_buf(), views, pairs })
+    Ok(Scene { root: root.to_path_buf(), views, pairs, volume: None })
 }
 
 /// Ranks the sources of every view from the cameras alone, best first, at most `max_sources`.
