@@ -4,11 +4,14 @@ use std::path::{Path, PathBuf};
 
 use ndarray::{Array2, Array3};
 
+use crate::camera::Camera;
+use crate::cascade::BaseRange;
 use crate::depth_io::{write_confidence_png, write_depth_colour_png, write_exr, write_pfm, ExrChannel};
 use crate::engine::{DepthEstimate, DepthProblem, Engine};
 use crate::error::{Error, Result};
+use crate::fusion::geometry::ViewGeometry;
 use crate::fusion::FusionView;
-use crate::scene::Scene;
+use crate::scene::{BoundingBox, Scene};
 
 /// Colours of the problem's reference image (`[3, H, W]` in `[0, 1]`) as `[H, W, 3]` bytes,
 /// cropped to `(h, w)`.
@@ -17,17 +20,126 @@ pub fn reference_colors(problem: &DepthProblem, h: usize, w: usize) -> Array3<u8
     Array3::from_shape_fn((h, w, 3), |(y, x, c)| (img[[c, y, x]] * 255.0).round().clamp(0.0, 255.0) as u8)
 }
 
+/// Which estimated depths are dropped (set to 0) before fusion, whatever the fusion settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DepthMask {
+    /// Depths within this many base intervals of either end of the view's searched range (0: off).
+    /// The cascade clamps its hypotheses to the range, so a surface beyond it (a floor running
+    /// towards the camera, a backdrop) is estimated at the end: the clamp, not a measurement.
+    pub range_end_intervals: f64,
+    /// Drop depths whose point lies outside the scene's [`Scene::volume`], when it has one.
+    pub crop_to_volume: bool,
+}
+
+impl Default for DepthMask {
+    /// One base interval at each end, cropped to the scene's volume.
+    fn default() -> Self {
+        Self { range_end_intervals: 1.0, crop_to_volume: true }
+    }
+}
+
+impl DepthMask {
+    /// No masking at all: the estimates go to fusion as the network gave them.
+    pub fn off() -> Self {
+        Self { range_end_intervals: 0.0, crop_to_volume: false }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if !(self.range_end_intervals.is_finite() && self.range_end_intervals >= 0.0) {
+            return Err(Error::InvalidOption {
+                name: "--range-end-mask",
+                value: self.range_end_intervals.to_string(),
+                msg: "must be a number of base depth intervals >= 0 (0 switches the mask off, default 1)"
+                    .into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Pixels of one depth map that [`mask_depth`] dropped, by reason.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MaskCounts {
+    /// Within `range_end_intervals` of either end of the range (or beyond it).
+    pub range_end: usize,
+    /// Inside the range but outside the scene's volume.
+    pub outside_volume: usize,
+}
+
+/// Sets to 0 the depths of `depth` (seen by `camera`, searched over `range`) that `mask` drops:
+/// those within `mask.range_end_intervals` base intervals of `range`'s first or last hypothesis, and,
+/// with `mask.crop_to_volume`, those whose point lies outside `volume`. An end band that would leave
+/// nothing of the range (too few hypotheses) is not applied.
+pub fn mask_depth(
+    depth: &mut Array2<f32>,
+    camera: &Camera,
+    range: &BaseRange,
+    volume: Option<&BoundingBox>,
+    mask: &DepthMask,
+) -> MaskCounts {
+    let mut counts = MaskCounts::default();
+    let band = mask.range_end_intervals * range.interval;
+    let (lo, hi) = (range.depth_min + band, range.depth_max - band);
+    let ends = (band > 0.0 && lo < hi).then_some((lo, hi));
+    if band > 0.0 && ends.is_none() {
+        tracing::warn!(
+            intervals = mask.range_end_intervals,
+            hypotheses = range.num,
+            "the range-end mask would cover the whole depth range; not applied"
+        );
+    }
+    let volume = volume.filter(|_| mask.crop_to_volume);
+    // A camera that cannot back-project leaves the crop to fusion, which rejects such views.
+    let geom = volume.and_then(|_| ViewGeometry::new(camera));
+    for ((y, x), d) in depth.indexed_iter_mut() {
+        if !(*d > 0.0 && d.is_finite()) {
+            continue;
+        }
+        let z = f64::from(*d);
+        if ends.is_some_and(|(lo, hi)| z < lo || z > hi) {
+            *d = 0.0;
+            counts.range_end += 1;
+        } else if let (Some(b), Some(g)) = (volume, &geom) {
+            let p = g.back_project(x as f64, y as f64, z);
+            if !b.contains(&nalgebra::Vector3::from(p)) {
+                *d = 0.0;
+                counts.outside_volume += 1;
+            }
+        }
+    }
+    counts
+}
+
 /// The fusion input of one estimate: refined depth, its camera, the stage confidences at the
-/// depth's resolution and the reference colours.
+/// depth's resolution and the reference colours, with the default [`DepthMask`] applied.
 pub fn fusion_view(scene: &Scene, problem: &DepthProblem, est: &DepthEstimate) -> FusionView {
+    fusion_view_masked(scene, problem, est, &DepthMask::default())
+}
+
+/// [`fusion_view`] with the given mask ([`DepthMask::off`]: the depth as estimated).
+pub fn fusion_view_masked(
+    scene: &Scene,
+    problem: &DepthProblem,
+    est: &DepthEstimate,
+    mask: &DepthMask,
+) -> FusionView {
     let (h, w) = est.depth.dim();
+    let name = scene.views[est.reference].name.clone();
+    let mut depth = est.depth.clone();
+    let counts = mask_depth(&mut depth, &est.camera, &est.range, scene.volume.as_ref(), mask);
+    tracing::debug!(
+        view = %name,
+        range_end = counts.range_end,
+        outside_volume = counts.outside_volume,
+        "depths dropped before fusion"
+    );
     FusionView {
         camera: est.camera.clone(),
-        depth: est.depth.clone(),
+        depth,
         confidence: (0..est.stages.len()).map(|s| est.confidence_full(s)).collect(),
         colors: reference_colors(problem, h, w),
         normals: None,
-        name: scene.views[est.reference].name.clone(),
+        name,
     }
 }
 
@@ -83,4 +195,73 @@ pub fn median_depth(depth: &Array2<f32>) -> Option<f32> {
     let mid = v.len() / 2;
     v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
     Some(v[mid])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Matrix3, Matrix4, Vector3};
+
+    #[test]
+    fn mask_drops_range_ends_and_points_outside_the_volume() {
+        let k = Matrix3::new(100.0, 0.0, 32.0, 0.0, 100.0, 24.0, 0.0, 0.0, 1.0);
+        let camera = Camera::new(k, Matrix4::identity());
+        // Hypotheses 1.00, 1.01, .., 2.91.
+        let range = BaseRange { depth_min: 1.0, interval: 0.01, depth_max: 2.91, num: 192 };
+        let volume = BoundingBox { min: Vector3::new(-0.1, -0.1, 1.2), max: Vector3::new(0.1, 0.1, 2.95) };
+        let mut depth = Array2::<f32>::from_elem((48, 64), 1.5);
+        // (depth, after masking) on the row of the principal point, next to the optical axis.
+        let cases = [(1.005, 0.0), (2.905, 0.0), (0.5, 0.0), (1.5, 1.5), (1.3, 1.3), (0.0, 0.0)];
+        for (i, &(d, _)) in cases.iter().enumerate() {
+            depth[[24, 30 + i]] = d;
+        }
+        depth[[24, 36]] = f32::NAN;
+        let all = 48 * 64;
+
+        let mut d = depth.clone();
+        let c = mask_depth(&mut d, &camera, &range, Some(&volume), &DepthMask::default());
+        for (i, &(_, want)) in cases.iter().enumerate() {
+            assert_eq!(d[[24, 30 + i]], want, "case {i}");
+        }
+        assert!(d[[24, 36]].is_nan(), "no depth stays as it was");
+        // Far from the axis the 1.5 m points leave the 0.2 m wide volume.
+        assert_eq!(d[[0, 0]], 0.0);
+        assert_eq!(c.range_end, 3);
+        // At 1.5 m the volume spans pixels 26..=38 x 18..=30; the cases all lie in that window.
+        let inside = d.iter().filter(|v| **v > 0.0).count();
+        assert_eq!(inside, 13 * 13 - cases.len() - 1 + 2, "kept {inside}");
+        assert_eq!(c.outside_volume, all - 13 * 13);
+
+        // Without a volume (or with the crop off) only the ends go.
+        for (vol, mask) in [
+            (None, DepthMask::default()),
+            (Some(&volume), DepthMask { crop_to_volume: false, ..Default::default() }),
+        ] {
+            let mut d = depth.clone();
+            let c = mask_depth(&mut d, &camera, &range, vol, &mask);
+            assert_eq!(c, MaskCounts { range_end: 3, outside_volume: 0 });
+            assert_eq!(d[[0, 0]], 1.5);
+        }
+        // Two intervals also drop 1.015.
+        let mut d = depth.clone();
+        d[[0, 1]] = 1.015;
+        let mask = DepthMask { range_end_intervals: 2.0, crop_to_volume: false };
+        assert_eq!(mask_depth(&mut d, &camera, &range, None, &mask).range_end, 4);
+        // Off: nothing changes.
+        let mut d = depth.clone();
+        assert_eq!(
+            mask_depth(&mut d, &camera, &range, Some(&volume), &DepthMask::off()),
+            MaskCounts::default()
+        );
+        assert_eq!(d.iter().filter(|v| **v > 0.0).count(), all - 2);
+        // A band wider than the range is not applied.
+        let mut d = depth.clone();
+        let wide = DepthMask { range_end_intervals: 100.0, crop_to_volume: false };
+        assert_eq!(mask_depth(&mut d, &camera, &range, None, &wide).range_end, 0);
+
+        assert!(DepthMask { range_end_intervals: -1.0, ..Default::default() }.validate().is_err());
+        let msg = DepthMask { range_end_intervals: f64::NAN, ..Default::default() }.validate().unwrap_err();
+        assert!(msg.to_string().contains("--range-end-mask"), "{msg}");
+        DepthMask::default().validate().unwrap();
+    }
 }

@@ -11,7 +11,7 @@ use cdsmvs::fusion::{
     fuse, parse_prob_thresholds, ConsistencyOptions, FusionMethod, FusionView, GipumaOptions,
 };
 use cdsmvs::models::ModelSet;
-use cdsmvs::pipeline::{fusion_view, median_depth, write_depth_outputs};
+use cdsmvs::pipeline::{fusion_view_masked, median_depth, write_depth_outputs, DepthMask};
 use cdsmvs::ply::{write_ply, PlyFormat};
 use cdsmvs::scene::Scene;
 use clap::{Parser, ValueEnum};
@@ -79,6 +79,17 @@ struct Cli {
     /// Per-stage confidence a pixel needs to be fused (one value or three, comma-separated).
     #[arg(long, default_value = "0,0,0")]
     prob_thresholds: String,
+    /// Drop depths within this many base intervals of either end of a view's depth range before
+    /// fusion (a surface beyond the range is estimated at the clamp); 0: off.
+    #[arg(long, default_value_t = 1.0)]
+    range_end_mask: f64,
+    /// Keep depths outside the scene's volume (Middlebury: the README box plus --bbox-margin).
+    #[arg(long)]
+    no_volume_crop: bool,
+    /// Middlebury: grow the README's bounding box by this fraction of its size on each side; the
+    /// grown box gives the depth ranges and the volume fused points are kept in.
+    #[arg(long, default_value_t = 0.02)]
+    bbox_margin: f64,
     /// Gipuma: largest disparity difference (pixels, f*baseline/depth) for two views to agree.
     #[arg(long, default_value_t = 0.1)]
     disp_thresh: f32,
@@ -183,6 +194,8 @@ fn run(cli: Cli) -> Result<()> {
         }),
     };
     method.validate()?;
+    let mask = DepthMask { range_end_intervals: cli.range_end_mask, crop_to_volume: !cli.no_volume_crop };
+    mask.validate()?;
     if cli.threads > 0 {
         rayon::ThreadPoolBuilder::new().num_threads(cli.threads).build_global().ok();
     }
@@ -194,7 +207,11 @@ fn run(cli: Cli) -> Result<()> {
 
     let scene = Scene::open(
         &cli.scene,
-        &cdsmvs::scene::SceneOptions { numdepth: cli.numdepth, ..Default::default() },
+        &cdsmvs::scene::SceneOptions {
+            numdepth: cli.numdepth,
+            bbox_margin: cli.bbox_margin,
+            ..Default::default()
+        },
     )?;
     let refs: Vec<usize> = match &cli.refs {
         None => (0..scene.views.len()).collect(),
@@ -254,7 +271,7 @@ fn run(cli: Cli) -> Result<()> {
         if let Some(dir) = &cli.depth_dir {
             write_depth_outputs(dir, &name, &est)?;
         }
-        views.push(fusion_view(&scene, &problem, &est));
+        views.push(fusion_view_masked(&scene, &problem, &est, &mask));
         fused_index.push(r);
         bar.inc(1);
     }
