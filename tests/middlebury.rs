@@ -1,7 +1,7 @@
-//! Middlebury scenes (`*_par.txt` + README bounding box): parsing, depth ranges from the box or
-//! the frustum overlap, view selection from the camera geometry, and `cdsmvs-run` on templeRing
-//! and dino (with the published weights in `build/official`; skipped without them or without
-//! `../shared`, failed under `CI=true`).
+//! Middlebury scenes (`*_par.txt` + README bounding box): parsing, depth ranges and volume from the
+//! box or the frustum overlap, view selection from the camera geometry, and `cdsmvs-run` on
+//! templeRing (the project's weights and the published ones in `build/official`) and dino (the
+//! published ones); skipped without them or without `../shared`, failed under `CI=true`.
 
 mod common;
 
@@ -72,6 +72,8 @@ fn real_folders_open_with_box_ranges_and_ring_neighbours() {
     let t2 = Scene::open(temple.join("templeR_par.txt"), &SceneOptions::default()).unwrap();
     assert_eq!(t2.pairs, t.pairs);
     let b = bbox(TEMPLE_BOX);
+    // The volume fused points are kept in: the box and the default 2 % margin.
+    assert_eq!(t.volume, Some(b.expanded(0.02)));
     for (v, p) in t.views.iter().zip(&t.pairs) {
         let r = v.depth.unwrap();
         for c in b.corners() {
@@ -94,6 +96,7 @@ fn real_folders_open_with_box_ranges_and_ring_neighbours() {
     let opts = SceneOptions { use_bounding_box: false, ..Default::default() };
     for (dir, bx) in [(&temple, TEMPLE_BOX), (&dino, DINO_BOX)] {
         let s = Scene::open(dir, &opts).unwrap();
+        assert_eq!(s.volume, None);
         let centre = bbox(bx).centre();
         let mut widths = Vec::new();
         for v in &s.views {
@@ -130,16 +133,16 @@ fn official_models() -> Option<PathBuf> {
     None
 }
 
-/// Runs `cdsmvs-run` on a scene and returns the fused points and colours.
-fn run(scene: &Path, models: &Path, refs: &str, out: &Path) -> cdsmvs::ply::PlyData {
+/// Runs `cdsmvs-run` on a scene (default fusion and depth masks; `models` `None`: its default) and
+/// returns the fused cloud.
+fn run(scene: &Path, models: Option<&Path>, refs: &str, out: &Path) -> cdsmvs::ply::PlyData {
     let t = std::time::Instant::now();
-    let o = Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
-        .arg(scene)
-        .args(["--models", models.to_str().unwrap(), "--max-size", "640", "--views", "3", "--refs", refs])
-        .arg("--out")
-        .arg(out)
-        .output()
-        .unwrap();
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"));
+    cmd.arg(scene).args(["--max-size", "640", "--views", "3", "--refs", refs]).arg("--out").arg(out);
+    if let Some(m) = models {
+        cmd.arg("--models").arg(m);
+    }
+    let o = cmd.output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "cdsmvs-run {} failed:\n{err}", scene.display());
     let cloud = cdsmvs::ply::read_ply(out).unwrap();
@@ -152,10 +155,49 @@ fn run(scene: &Path, models: &Path, refs: &str, out: &Path) -> cdsmvs::ply::PlyD
     cloud
 }
 
-/// Six neighbouring views of each object with the default fusion. The fused cloud also holds the
-/// dark backdrop (a curtain behind the temple, the black cloth), a real surface outside the box;
-/// the object's own points are told apart as the README's silhouette recipe does: colour above
-/// 0.19 of full scale (mean of RGB). At least 95 % of the temple's points must lie inside its box.
+/// Checks a fused cloud against the published box: at least `min_points` points, at least `need`
+/// of all of them inside the box, and of the object's own points (told apart as the README's
+/// silhouette recipe does: colour above 0.19 of full scale, mean of RGB).
+fn check_inside_box(
+    name: &str,
+    cloud: &cdsmvs::ply::PlyData,
+    bx: ([f64; 3], [f64; 3]),
+    min_points: usize,
+    need: f64,
+) {
+    let pts = &cloud.points;
+    assert!(pts.len() > min_points, "{name}: only {} fused points", pts.len());
+    let colors = cloud.colors.as_ref().expect("the fused cloud has colours");
+    let object: Vec<bool> = colors
+        .iter()
+        .map(|c| (f64::from(c[0]) + f64::from(c[1]) + f64::from(c[2])) / 3.0 > 0.19 * 255.0)
+        .collect();
+    let b = bbox(bx);
+    let frac = |only_object: bool| {
+        let sel: Vec<&[f32; 3]> =
+            pts.iter().zip(&object).filter(|(_, &o)| o || !only_object).map(|(p, _)| p).collect();
+        sel.iter()
+            .filter(|p| b.contains(&Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))))
+            .count() as f64
+            / sel.len().max(1) as f64
+    };
+    let (all, obj) = (frac(false), frac(true));
+    eprintln!(
+        "{name}: inside the published box: {:.2} % of all {} points, {:.2} % of the {} object points",
+        100.0 * all,
+        pts.len(),
+        100.0 * obj,
+        object.iter().filter(|&&o| o).count()
+    );
+    assert!(all >= need, "{name}: only {:.2} % of all points inside the box", 100.0 * all);
+    assert!(obj >= need, "{name}: only {:.2} % of the object's points inside the box", 100.0 * obj);
+}
+
+/// Six neighbouring views of each object with the default fusion and depth masks. Around the
+/// objects lie real surfaces outside their boxes (the black cloth the temple stands on, a curtain);
+/// the scene's volume (the box grown 2 %) and the range-end mask keep them out, so at least 95 %
+/// of all fused points must lie inside the published box, with the project's weights (what
+/// `cdsmvs-run` uses by default) and with the published ones.
 #[test]
 fn temple_and_dino_fuse_inside_their_boxes() {
     let (Some(temple), Some(dino)) =
@@ -163,50 +205,17 @@ fn temple_and_dino_fuse_inside_their_boxes() {
     else {
         return;
     };
+    let tmp = tempfile::tempdir().unwrap();
+    let cloud = run(&temple, None, "6,7,8,9,10,11", &tmp.path().join("temple_ours.ply"));
+    check_inside_box("templeRing (our weights)", &cloud, TEMPLE_BOX, 1000, 0.95);
+
     let Some(models) = official_models() else {
         return;
     };
-    let tmp = tempfile::tempdir().unwrap();
-    for (name, dir, bx, refs, need) in [
-        ("templeRing", &temple, TEMPLE_BOX, "6,7,8,9,10,11", 0.95),
-        ("dino", &dino, DINO_BOX, "20,21,22,23,24,25", 0.0),
-    ] {
-        let cloud = run(dir, &models, refs, &tmp.path().join(format!("{name}.ply")));
-        let pts = &cloud.points;
-        assert!(pts.len() > 1000, "{name}: only {} fused points", pts.len());
-        let colors = cloud.colors.as_ref().expect("the fused cloud has colours");
-        let object: Vec<bool> = colors
-            .iter()
-            .map(|c| (f64::from(c[0]) + f64::from(c[1]) + f64::from(c[2])) / 3.0 > 0.19 * 255.0)
-            .collect();
-        let b = bbox(bx);
-        let frac = |b: &BoundingBox, only_object: bool| {
-            let sel: Vec<&[f32; 3]> =
-                pts.iter().zip(&object).filter(|(_, &o)| o || !only_object).map(|(p, _)| p).collect();
-            sel.iter()
-                .filter(|p| b.contains(&Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))))
-                .count() as f64
-                / sel.len().max(1) as f64
-        };
-        let n_object = object.iter().filter(|&&o| o).count();
-        eprintln!(
-            "{name}: inside the published box: {:.2} % of all {} points ({:.2} % with the box grown 5 %), {:.2} % of the {} object points",
-            100.0 * frac(&b, false),
-            pts.len(),
-            100.0 * frac(&b.expanded(0.05), false),
-            100.0 * frac(&b, true),
-            n_object
-        );
-        assert!(n_object > pts.len() / 2, "{name}: most fused points are dark background");
-        assert!(
-            frac(&b, true) >= need,
-            "{name}: only {:.2} % of the object's points inside the box",
-            100.0 * frac(&b, true)
-        );
-        assert!(
-            frac(&b, false) >= need * 0.8,
-            "{name}: only {:.2} % of all points inside the box",
-            100.0 * frac(&b, false)
-        );
+    for (name, dir, bx, refs) in
+        [("templeRing", &temple, TEMPLE_BOX, "6,7,8,9,10,11"), ("dino", &dino, DINO_BOX, "20,21,22,23,24,25")]
+    {
+        let cloud = run(dir, Some(&models), refs, &tmp.path().join(format!("{name}.ply")));
+        check_inside_box(name, &cloud, bx, 10_000, 0.95);
     }
 }
