@@ -46,6 +46,7 @@ pub mod engine;
 pub mod epipole;
 pub mod error;
 pub mod fusion;
+pub mod image_cache;
 pub mod image_io;
 pub mod models;
 pub mod normals;

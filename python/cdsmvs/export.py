@@ -328,7 +328,7 @@ class CostRestGraph(nn.Module):
 
 
 def cost_head(skip: torch.Tensor, coarse: torch.Tensor, head: torch.Tensor) -> torch.Tensor:
-    """What the engine computes from :class:`CostBodyGraph`'s outputs: the logits ``[N,D,H,W]``."""
+    """What the engine computes from :class:`CostRestGraph`'s outputs: the logits ``[N,D,H,W]``."""
     n1 = 16 * 8 * 27
     w = head[:n1].view(16, 8, 3, 3, 3)
     scale, shift = head[n1 : n1 + 8], head[n1 + 8 : n1 + 16]
@@ -589,42 +589,29 @@ def export_all(
             {"skip": vol_axes, "coarse": vol_axes},
         )
         record(f"stage{s + 1}_cost_rest", name)
-    _export(
-        RefineGraph(model),
-        (
-            torch.rand(1, 3, 2 * h, 2 * w),
-            torch.rand(1, h, w) * 100 + 500,
-            torch.tensor([[425.0, 931.0, 2.65]]),
-        ),
-        out / "refine.onnx",
-        ["image", "depth", "depth_range"],
-        ["refined"],
-        {
-            "image": {0: "N", 2: "H", 3: "W"},
-            "depth": {0: "N", 1: "Hh", 2: "Wh"},
-            "depth_range": {0: "N"},
-            "refined": {0: "N", 1: "H", 2: "W"},
-        },
+    refine_args = (
+        torch.rand(1, 3, 2 * h, 2 * w),
+        torch.rand(1, h, w) * 100 + 500,
+        torch.tensor([[425.0, 931.0, 2.65]]),
     )
-    record("refine", "refine.onnx")
-    _export(
-        RefineResGraph(model),
-        (
-            torch.rand(1, 3, 2 * h, 2 * w),
-            torch.rand(1, h, w) * 100 + 500,
-            torch.tensor([[425.0, 931.0, 2.65]]),
-        ),
-        out / "refine_res.onnx",
-        ["image", "depth", "depth_range"],
-        ["res"],
-        {
-            "image": {0: "N", 2: "H", 3: "W"},
-            "depth": {0: "N", 1: "Hh", 2: "Wh"},
-            "depth_range": {0: "N"},
-            "res": {0: "N", 1: "H", 2: "W"},
-        },
-    )
-    record("refine_res", "refine_res.onnx")
+    for key, graph, output in (
+        ("refine", RefineGraph(model), "refined"),
+        ("refine_res", RefineResGraph(model), "res"),
+    ):
+        _export(
+            graph,
+            refine_args,
+            out / f"{key}.onnx",
+            ["image", "depth", "depth_range"],
+            [output],
+            {
+                "image": {0: "N", 2: "H", 3: "W"},
+                "depth": {0: "N", 1: "Hh", 2: "Wh"},
+                "depth_range": {0: "N"},
+                output: {0: "N", 1: "H", 2: "W"},
+            },
+        )
+        record(key, f"{key}.onnx")
 
     manifest: dict[str, Any] = {
         "format": "cdsmvs-onnx",
