@@ -68,13 +68,17 @@ def _vm_hwm_kb(pid: int) -> int | None:
     return None
 
 
-def run_measured(cmd: list[str], env: dict[str, str], log: Path) -> tuple[float, int, str]:
+def run_measured(
+    cmd: list[str], env: dict[str, str], log: Path
+) -> tuple[float, int, str]:
     """Run ``cmd``; returns (wall seconds, peak RSS in kB, stderr text)."""
     use_time = os.access(TIME, os.X_OK)
     full = [TIME, "-v", *cmd] if use_time else cmd
     t0 = time.perf_counter()
     with open(log, "w") as err:
-        proc = subprocess.Popen(full, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        proc = subprocess.Popen(
+            full, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err
+        )
         peak = 0
         if not use_time:
             while proc.poll() is None:
@@ -139,17 +143,17 @@ def breakdown(log: str) -> dict[str, list[float]]:
     """Per part of the estimate, its seconds in each view (the engine's "estimate timings" lines)."""
     out: dict[str, list[float]] = {}
     for line in _ANSI.sub("", log).splitlines():
-        if "estimate timings" not in line:
+        if "estimate timings" in line:
+            parts = _PARTS
+        elif "engine: problem" in line:
+            parts = ("load",)
+        else:
             continue
-        for part in _PARTS:
-            m = re.search(rf"\b{part}=([0-9.eE+-]+)", line)
+        for part in parts:
+            key = "seconds" if part == "load" else part
+            m = re.search(rf"\b{key}=([0-9.eE+-]+)", line)
             if m:
                 out.setdefault(part, []).append(float(m.group(1)))
-    for line in _ANSI.sub("", log).splitlines():
-        if " problem " in line or "engine: problem" in line:
-            m = re.search(r"seconds=([0-9.eE+-]+)", line)
-            if m:
-                out.setdefault("load", []).append(float(m.group(1)))
     return out
 
 
@@ -165,22 +169,39 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene", nargs="?", type=Path, default=DEFAULT_SCENE)
     ap.add_argument("--views", type=int, default=5)
-    ap.add_argument("--size", default="640x512", help="network size WxH (multiples of 64)")
-    ap.add_argument("--refs", default="4", help="a count N (views 0..N-1) or a comma list of view ids")
+    ap.add_argument(
+        "--size", default="640x512", help="network size WxH (multiples of 64)"
+    )
+    ap.add_argument(
+        "--refs",
+        default="4",
+        help="a count N (views 0..N-1) or a comma list of view ids",
+    )
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--interval-scale", type=float, default=1.06)
     ap.add_argument("--checkpoint", type=Path, default=DEFAULT_CKPT)
     ap.add_argument("--models", type=Path, default=ROOT / "build/official")
     ap.add_argument("--engine", type=Path, default=ROOT / "target/release/cdsmvs-run")
     ap.add_argument("--python", default=str(ROOT / ".venv/bin/python"))
-    ap.add_argument("--keep", type=Path, default=None, help="keep both sides' outputs here")
-    ap.add_argument("--only", choices=["torch", "rust"], default=None, help="run one side only")
     ap.add_argument(
-        "--rounds", type=int, default=1, help="runs of each side, alternating which goes first (medians over all)"
+        "--keep", type=Path, default=None, help="keep both sides' outputs here"
+    )
+    ap.add_argument(
+        "--only", choices=["torch", "rust"], default=None, help="run one side only"
+    )
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="runs of each side, alternating which goes first (medians over all)",
     )
     a = ap.parse_args(argv)
 
-    refs = [int(r) for r in a.refs.split(",") if r] if "," in a.refs else list(range(int(a.refs)))
+    refs = (
+        [int(r) for r in a.refs.split(",") if r]
+        if "," in a.refs
+        else list(range(int(a.refs)))
+    )
     if not refs:
         raise SystemExit("error: --refs names no view")
     ref_text = ",".join(str(r) for r in refs)
@@ -190,15 +211,21 @@ def main(argv: list[str] | None = None) -> int:
     if a.only != "torch" and not a.engine.is_file():
         raise SystemExit(f"error: {a.engine} not found; run `cargo build --release`")
     if a.only != "torch" and not (a.models / "manifest.json").is_file():
-        raise SystemExit(f"error: {a.models}/manifest.json not found; run `make official-models`")
+        raise SystemExit(
+            f"error: {a.models}/manifest.json not found; run `make official-models`"
+        )
 
-    tmp_ctx = tempfile.TemporaryDirectory(prefix="cdsmvs-bench-") if a.keep is None else None
+    tmp_ctx = (
+        tempfile.TemporaryDirectory(prefix="cdsmvs-bench-") if a.keep is None else None
+    )
     work = Path(tmp_ctx.name) if tmp_ctx else a.keep
     work.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     threads = str(a.threads)
     # The same thread count everywhere either side could spawn threads.
-    env.update(OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads, RAYON_NUM_THREADS=threads)
+    env.update(
+        OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads, RAYON_NUM_THREADS=threads
+    )
     result: dict[str, object] = {
         "scene": str(a.scene.resolve()),
         "size": a.size,
@@ -217,12 +244,17 @@ def main(argv: list[str] | None = None) -> int:
             "--views", str(a.views), "--refs", ref_text, "--checkpoint", str(a.checkpoint),
             "--threads", threads, "--interval-scale", str(a.interval_scale),
         ]  # fmt: skip
-        tenv = dict(env, PYTHONPATH=str(ROOT / "python") + os.pathsep + env.get("PYTHONPATH", ""))
+        tenv = dict(
+            env,
+            PYTHONPATH=str(ROOT / "python") + os.pathsep + env.get("PYTHONPATH", ""),
+        )
         wall, rss, _ = run_measured(cmd, tenv, work / f"torch{rnd}.log")
         times = json.loads((tout / "timings.json").read_text())["seconds_per_view"]
         return [times[f"{r:08d}"] for r in refs], rss / 1024, wall
 
-    def run_rust(rnd: int) -> tuple[list[float], list[float], float, float, dict[str, list[float]]]:
+    def run_rust(
+        rnd: int,
+    ) -> tuple[list[float], list[float], float, float, dict[str, list[float]]]:
         rout = work / "rust"
         cmd = [
             str(a.engine), str(a.scene), "--models", str(a.models), "--size", a.size,
@@ -230,16 +262,30 @@ def main(argv: list[str] | None = None) -> int:
             "--out", str(work / "fused.ply"), "--interval-scale", str(a.interval_scale),
             "--threads", threads, "-q",
         ]  # fmt: skip
-        renv = dict(env, RUST_LOG="cdsmvs=info,cdsmvs::engine=debug,cdsmvs_run=info", NO_COLOR="1")
+        renv = dict(
+            env,
+            RUST_LOG="cdsmvs=info,cdsmvs::engine=debug,cdsmvs_run=info",
+            NO_COLOR="1",
+        )
         wall, rss, log = run_measured(cmd, renv, work / f"rust{rnd}.log")
         est, gaps = engine_view_times(log)
         if any(n not in est for n in names):
-            raise SystemExit(f"error: the engine log {work / f'rust{rnd}.log'} lacks per-view timings")
-        return [gaps.get(n, est[n]) for n in names], [est[n] for n in names], rss / 1024, wall, breakdown(log)
+            raise SystemExit(
+                f"error: the engine log {work / f'rust{rnd}.log'} lacks per-view timings"
+            )
+        return (
+            [gaps.get(n, est[n]) for n in names],
+            [est[n] for n in names],
+            rss / 1024,
+            wall,
+            breakdown(log),
+        )
 
     def after_warmup(per_round: list[list[float]]) -> list[float]:
         """Every round's per-view times but its first view (the process's warm-up)."""
-        return [t for times in per_round for t in (times[1:] if len(times) > 1 else times)]
+        return [
+            t for times in per_round for t in (times[1:] if len(times) > 1 else times)
+        ]
 
     sides = [s for s in ("torch", "rust") if a.only in (None, s)]
     tt: list[list[float]] = []
@@ -252,7 +298,9 @@ def main(argv: list[str] | None = None) -> int:
             if side == "torch":
                 times, rss, wall = run_torch(rnd)
                 tt.append(times)
-                result["torch_rss_mb"] = max(rss, float(result.get("torch_rss_mb", 0.0)))  # type: ignore[arg-type]
+                result["torch_rss_mb"] = max(
+                    rss, float(result.get("torch_rss_mb", 0.0))
+                )  # type: ignore[arg-type]
                 result["torch_wall_s"] = wall
             else:
                 gaps, est, rss, wall, bd = run_rust(rnd)
@@ -270,7 +318,9 @@ def main(argv: list[str] | None = None) -> int:
         result["rust_s"] = statistics.median(after_warmup(gg))
         result["rust_estimate_s"] = statistics.median(after_warmup(ee))
         result["rust_per_view_s"] = gg
-        result["rust_breakdown_s"] = {k: round(statistics.median(v), 4) for k, v in parts.items()}
+        result["rust_breakdown_s"] = {
+            k: round(statistics.median(v), 4) for k, v in parts.items()
+        }
     result["rounds"] = a.rounds
 
     if a.only is None:
@@ -283,7 +333,9 @@ def main(argv: list[str] | None = None) -> int:
             ours = read_pfm(work / "rust" / f"{r}.pfm")
             theirs = read_pfm(work / "torch" / "depth_est" / f"{r:08d}.pfm")
             if ours.shape != theirs.shape:
-                raise SystemExit(f"error: view {r}: depth maps are {ours.shape} and {theirs.shape}")
+                raise SystemExit(
+                    f"error: view {r}: depth maps are {ours.shape} and {theirs.shape}"
+                )
             errs.append((np.abs(ours.astype(np.float64) - theirs) / interval).ravel())
         result["parity"] = percentiles(np.concatenate(errs))
     result["loadavg"] = loads

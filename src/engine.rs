@@ -550,11 +550,11 @@ impl Engine {
         }
         let mut images = Vec::with_capacity(indices.len());
         let mut cameras = Vec::with_capacity(indices.len());
-        for &i in &indices {
-            let (img, cam) = got
-                .get(&i)
-                .cloned()
-                .ok_or_else(|| Error::Scene(format!("image of view index {i} was not loaded")))?;
+        for (pos, &i) in indices.iter().enumerate() {
+            // Moved out at a view's last use, copied only for a view listed twice.
+            let entry = if indices[pos + 1..].contains(&i) { got.get(&i).cloned() } else { got.remove(&i) };
+            let (img, cam) =
+                entry.ok_or_else(|| Error::Scene(format!("image of view index {i} was not loaded")))?;
             images.push(img);
             cameras.push(cam);
         }
@@ -590,6 +590,28 @@ impl Engine {
             maps.push((f, c));
         }
         Ok(maps)
+    }
+
+    /// Stage `s`'s hypotheses `[D, hs, ws]` for an image of `image` (height, width), checked
+    /// against the stage's feature size `(hs, ws)`.
+    fn hypotheses(
+        &self,
+        range: &BaseRange,
+        s: usize,
+        prev: Option<ndarray::ArrayView2<'_, f32>>,
+        (hh, ww): (usize, usize),
+        (hs, ws): (usize, usize),
+    ) -> Result<Array3<f32>> {
+        let d = self.options.ndepths[s];
+        let hyp = stage_hypotheses(range, s + 1, prev, d, self.options.ratios[s], hh, ww)?;
+        if hyp.dim() != (d, hs, ws) {
+            return Err(Error::Model(format!(
+                "stage {} features are {hs}x{ws} but the hypotheses are {:?}; the graphs do not fit the engine",
+                s + 1,
+                hyp.dim()
+            )));
+        }
+        Ok(hyp)
     }
 
     /// Stages 1-3 through the per-pair graphs (exports without the fused variants).
@@ -628,14 +650,7 @@ impl Engine {
             let (_, c, hs, ws) = fmap.dim();
             let d = self.options.ndepths[s];
             let prev = stages.last().map(|st| st.depth.view());
-            let hyp = stage_hypotheses(&range, s + 1, prev, d, self.options.ratios[s], hh, ww)?;
-            if hyp.dim() != (d, hs, ws) {
-                return Err(Error::Model(format!(
-                    "stage {} features are {hs}x{ws} but the hypotheses are {:?}; the graphs do not fit the engine",
-                    s + 1,
-                    hyp.dim()
-                )));
-            }
+            let hyp = self.hypotheses(&range, s, prev, (hh, ww), (hs, ws))?;
             let n = c * d * hs * ws;
             let mut volume = vec![0f32; n];
             let mut vis_sum = vec![0f32; hs * ws];
@@ -850,14 +865,7 @@ impl Engine {
             let c = sf.srcs.first().map_or(0, |p| p.dim().0);
             let d = self.options.ndepths[s];
             let prev = stages.last().map(|st| st.depth.view());
-            let hyp = stage_hypotheses(&range, s + 1, prev, d, self.options.ratios[s], hh, ww)?;
-            if hyp.dim() != (d, hs, ws) {
-                return Err(Error::Model(format!(
-                    "stage {} features are {hs}x{ws} but the hypotheses are {:?}; the graphs do not fit the engine",
-                    s + 1,
-                    hyp.dim()
-                )));
-            }
+            let hyp = self.hypotheses(&range, s, prev, (hh, ww), (hs, ws))?;
             let ref_proj = stage_projection(&problem.cameras[0], scales[s]);
             let inv_ref = ref_proj.try_inverse().ok_or_else(|| {
                 Error::Scene(format!("reference camera of view {} is singular", problem.reference))

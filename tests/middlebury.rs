@@ -10,7 +10,7 @@ use std::process::Command;
 
 use cdsmvs::scene::middlebury::{parse_bounding_box, parse_par, read_bounding_box, BoundingBox};
 use cdsmvs::scene::{detect, Scene, SceneKind, SceneOptions};
-use common::shared_file;
+use common::{official_models, shared_file};
 use nalgebra::Vector3;
 
 const TEMPLE_BOX: ([f64; 3], [f64; 3]) = ([-0.023121, -0.038009, -0.091940], [0.078626, 0.121636, -0.017395]);
@@ -119,18 +119,6 @@ fn real_folders_open_with_box_ranges_and_ring_neighbours() {
         );
         assert!(widths[widths.len() / 2] < 2.0);
     }
-}
-
-fn official_models() -> Option<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("build/official");
-    if dir.join("manifest.json").is_file() {
-        return Some(dir);
-    }
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("{} is missing: run `make official-models` (CI=true requires it)", dir.display());
-    }
-    eprintln!("skipping: {} not found (run `make official-models`)", dir.display());
-    None
 }
 
 /// Runs `cdsmvs-run` on a scene (default fusion and depth masks; `models` `None`: its default) and

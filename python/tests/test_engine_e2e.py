@@ -3,13 +3,11 @@ and the engine's depth from the JPEGs against the PyTorch reference's."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 from pathlib import Path
 
 import numpy as np
-import pytest
-from conftest import REPO, require_shared
+from conftest import REPO, require_path, require_shared
 from plyfile import PlyData
 
 from cdsmvs.io import read_pfm
@@ -19,19 +17,10 @@ EXE = REPO / "target" / "release" / "cdsmvs-run"
 OFFICIAL_MODELS = REPO / "build" / "official"
 
 
-def need(path: Path, how: str) -> Path:
-    if not path.exists():
-        msg = f"{path} is missing ({how})"
-        if os.environ.get("CI") == "true":
-            pytest.fail(msg)
-        pytest.skip(msg)
-    return path
-
-
 def test_all_dtu_views_fuse_into_a_readable_cloud(tmp_path: Path) -> None:
     scene = require_shared("data", "dtu_scan24")
-    need(EXE, "cargo build --release")
-    need(OFFICIAL_MODELS / "manifest.json", "make official-models")
+    require_path(EXE, "cargo build --release")
+    require_path(OFFICIAL_MODELS / "manifest.json", "make official-models")
     out = tmp_path / "scan24.ply"
     subprocess.run(
         [
@@ -65,8 +54,8 @@ def test_all_dtu_views_fuse_into_a_readable_cloud(tmp_path: Path) -> None:
 def test_engine_from_jpegs_matches_reference(tmp_path: Path) -> None:
     scene = require_shared("data", "dtu_scan24")
     ckpt = require_shared("weights", "official", "both_dtu_blended", "cds_mvsnet.ckpt")
-    need(EXE, "cargo build --release")
-    need(OFFICIAL_MODELS / "manifest.json", "make official-models")
+    require_path(EXE, "cargo build --release")
+    require_path(OFFICIAL_MODELS / "manifest.json", "make official-models")
     refs = "0,30"
     subprocess.run(
         [
