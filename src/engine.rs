@@ -23,11 +23,14 @@ use crate::models::ModelSet;
 use crate::runtime::{environment, open_session, SessionOptions};
 use crate::scene::Scene;
 use crate::warp::{
-    accumulate_cost_slices, pair_entropy, pixel_major, warp_source, AlignedVec, CostSource, PaddedPixels,
-    WarpMatrix,
+    accumulate_cost_padded, accumulate_cost_slices, pair_entropy, pixel_major, warp_source, AlignedVec,
+    CostSource, PaddedPixels, WarpMatrix,
 };
 
 mod head;
+
+use crate::conv::{ConvWeights, SlabLayout};
+use crate::feature_net::{conv0_slab, conv0_weights, FeatureNet, TensorMap};
 
 pub use crate::image_cache::ImageCache;
 use crate::image_cache::ImageKey;
@@ -220,6 +223,10 @@ pub struct Tuning {
     /// returns its free regions after the last call of each run of calls of one graph (see
     /// `Engine::run_options`). Pages are then faulted in again, which costs system time.
     pub lean_memory: Option<bool>,
+    /// Run the feature network and each 3D U-Net's first layer with the engine's own kernels
+    /// ([`crate::feature_net`], [`crate::conv`]) when the export has `kernel_weights` and the
+    /// CPU has AVX-512; otherwise (or `false`) through their ONNX graphs.
+    pub native_kernels: bool,
 }
 
 /// An upper bound of the network pixels of problems at `resolution`.
@@ -252,6 +259,7 @@ impl Default for Tuning {
             cost_slab_bytes: 64 << 20,
             refine_pixels: 1 << 19,
             lean_memory: None,
+            native_kernels: true,
         }
     }
 }
@@ -260,7 +268,7 @@ impl Tuning {
     /// The defaults, overridden by `CDSMVS_ORT_SPIN=1`, `CDSMVS_ORT_ARENA=1`,
     /// `CDSMVS_ORT_SHARED_ARENA=0`, `CDSMVS_ORT_LEVEL=2`, `CDSMVS_LEGACY_GRAPHS=1` and
     /// `CDSMVS_FEATURE_PIXELS=N`, `CDSMVS_COST_SLAB_MB=N`, `CDSMVS_REFINE_PIXELS=N` and
-    /// `CDSMVS_LEAN_MEMORY=0|1` (for
+    /// `CDSMVS_LEAN_MEMORY=0|1`, `CDSMVS_NATIVE=0` (for
     /// experiments and benchmarks).
     pub fn from_env() -> Self {
         let flag = |k: &str| std::env::var(k).ok().map(|v| v == "1" || v.eq_ignore_ascii_case("true"));
@@ -279,6 +287,9 @@ impl Tuning {
         }
         if let Some(v) = flag("CDSMVS_LEAN_MEMORY") {
             t.lean_memory = Some(v);
+        }
+        if let Some(v) = flag("CDSMVS_NATIVE") {
+            t.native_kernels = v;
         }
         if let Some(v) = flag("CDSMVS_LEGACY_GRAPHS") {
             t.legacy_graphs = v;
@@ -322,6 +333,44 @@ enum StageGraphs {
 struct Graphs {
     stages: StageGraphs,
     refine: Mutex<Session>,
+    native: Option<Box<Native>>,
+}
+
+/// The weights of the native kernels (see [`Tuning::native_kernels`]).
+struct Native {
+    features: FeatureNet,
+    conv0: [ConvWeights; 3],
+}
+
+impl Native {
+    /// Run `kernel_weights` (a graph without inputs) and check what it returns.
+    fn load(env: &ort::environment::Environment, models: &ModelSet, so: SessionOptions) -> Result<Self> {
+        let path = models.graph_path("kernel_weights")?;
+        let mut sess = open_session(env, &path, so)?;
+        let none: Vec<(std::borrow::Cow<'_, str>, ort::session::SessionInputValue<'_>)> = Vec::new();
+        let outputs = sess.run(none).map_err(ort_err("kernel_weights graph"))?;
+        let mut map = TensorMap::new();
+        for (name, value) in outputs.iter() {
+            let (shape, data) =
+                value.try_extract_tensor::<f32>().map_err(ort_err("kernel_weights output"))?;
+            let shape = shape.iter().map(|&d| usize::try_from(d).unwrap_or(0)).collect();
+            map.insert(name.to_string(), (shape, data.to_vec()));
+        }
+        let features = FeatureNet::from_tensors(&map)?;
+        let conv0 = [conv0_weights(&map, 1)?, conv0_weights(&map, 2)?, conv0_weights(&map, 3)?];
+        for (s, w) in conv0.iter().enumerate() {
+            if w.cin != 3 * models.manifest.channels[s] {
+                return Err(Error::Model(format!(
+                    "{}: stage{}.conv0 takes {} channels, not {}",
+                    path.display(),
+                    s + 1,
+                    w.cin / 3,
+                    models.manifest.channels[s]
+                )));
+            }
+        }
+        Ok(Self { features, conv0 })
+    }
 }
 
 /// One stage's features of a view, laid out for the fused kernels.
@@ -416,7 +465,16 @@ impl Engine {
         };
         // The fused path runs the refinement's residual alone, in bands of rows.
         let refine = open(if matches!(stages, StageGraphs::Fast(_)) { "refine_res" } else { "refine" })?;
-        let graphs = Graphs { stages, refine };
+        let native = if matches!(stages, StageGraphs::Fast(_))
+            && tuning.native_kernels
+            && models.has_graph("kernel_weights")
+            && crate::conv::native_available()
+        {
+            Some(Box::new(Native::load(env, &models, so)?))
+        } else {
+            None
+        };
+        let graphs = Graphs { stages, refine, native };
         let plain = RunOptions::new().map_err(ort_err("run options"))?;
         let mut shrink = RunOptions::new().map_err(ort_err("run options"))?;
         if tuning.session.shared_arena {
@@ -442,6 +500,11 @@ impl Engine {
     /// The tuning the engine was opened with.
     pub fn tuning(&self) -> &Tuning {
         &self.tuning
+    }
+
+    /// Whether the engine runs its native kernels (see [`Tuning::native_kernels`]).
+    pub fn uses_native_kernels(&self) -> bool {
+        self.graphs.native.is_some()
     }
 
     /// Whether the fused graph variants are in use.
@@ -840,6 +903,41 @@ impl Engine {
         Ok(stages)
     }
 
+    /// [`Engine::features_fast`] with the native feature network.
+    fn features_native(
+        &self,
+        net: &FeatureNet,
+        problem: &DepthProblem,
+        timings: &mut Timings,
+    ) -> Result<Vec<StageFeatures>> {
+        let t = Instant::now();
+        let npairs = problem.images.len() - 1;
+        let epis: Vec<_> =
+            (0..npairs).map(|i| half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1])).collect();
+        let mut stages: Vec<StageFeatures> = (0..3).map(|_| StageFeatures::default()).collect();
+        let stem = net.stem(downsample_nearest2(&problem.images[0]).view())?;
+        for e in &epis {
+            let f = net.tail(&stem, e.reference.to_f32(), true)?;
+            for (s, st) in stages.iter_mut().enumerate() {
+                let (_, hs, ws) = f.features[s].dim();
+                st.size = (hs, ws);
+                st.refs.push(pixel_major(f.features[s].view()));
+                st.curvature.extend(f.curvature[s].iter().copied());
+            }
+        }
+        drop(stem);
+        for (i, e) in epis.iter().enumerate() {
+            let stem = net.stem(downsample_nearest2(&problem.images[i + 1]).view())?;
+            let f = net.tail(&stem, e.source.to_f32(), false)?;
+            for (s, st) in stages.iter_mut().enumerate() {
+                st.srcs.push(PaddedPixels::from_chw(f.features[s].view()));
+            }
+        }
+        timings.features += t.elapsed().as_secs_f64();
+        tracing::debug!(seconds = t.elapsed().as_secs_f64(), "features (native)");
+        Ok(stages)
+    }
+
     /// Stages 1-3 through the fused graphs. Per stage the engine warps each source and forms its
     /// similarity entropy (one pass, nothing stored), runs the visibility network on all pairs,
     /// then accumulates the visibility-weighted cost volume slab by slab straight into the first
@@ -854,7 +952,10 @@ impl Engine {
         let (_, hh, ww) = problem.images[0].dim();
         let npairs = problem.images.len() - 1;
         let lean = self.lean(hh * ww);
-        let feats = self.features_fast(g, problem, timings)?;
+        let feats = match &self.graphs.native {
+            Some(n) => self.features_native(&n.features, problem, timings)?,
+            None => self.features_fast(g, problem, timings)?,
+        };
         let range = problem.range;
         let scales = [0.125, 0.25, 0.5];
         let mut stages: Vec<StageOutput> = Vec::with_capacity(3);
@@ -955,16 +1056,33 @@ impl Engine {
                 let k1 = (k0 + slab).min(d);
                 let n = k1 - k0 + 2;
                 // Slice j of the slab holds hypothesis k0 - 1 + j (zeros outside 0..d).
+                let fresh = if k0 == 0 { 0 } else { k0 + 1 };
+                let end = (k1 + 1).min(d);
+                if let Some(native) = &self.graphs.native {
+                    let layout = SlabLayout::new(c, n, hs, ws);
+                    let mut buf = vec![0f32; layout.len()];
+                    buf[..halo.len()].copy_from_slice(&halo);
+                    accumulate_cost_padded(
+                        &sources,
+                        hyp.view(),
+                        fresh..end,
+                        &mut buf,
+                        layout,
+                        fresh + 1 - k0,
+                    )?;
+                    halo.clear();
+                    halo.extend_from_slice(&buf[(n - 2) * layout.slice_len()..]);
+                    let tc = Instant::now();
+                    conv0_slab(&native.conv0[s], &buf, layout, &mut skip, d, k0)?;
+                    t_conv0 += tc.elapsed().as_secs_f64();
+                    continue;
+                }
                 let mut buf = vec![0f32; c * n * hw];
-                let fresh = if k0 == 0 {
-                    0
-                } else {
+                if k0 > 0 {
                     for (ch, h2) in halo.chunks(2 * hw).enumerate() {
                         buf[ch * n * hw..ch * n * hw + 2 * hw].copy_from_slice(h2);
                     }
-                    k0 + 1
-                };
-                let end = (k1 + 1).min(d);
+                }
                 accumulate_cost_slices(&sources, hyp.view(), fresh..end, &mut buf, n, fresh + 1 - k0)?;
                 halo.clear();
                 for ch in 0..c {

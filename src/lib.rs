@@ -41,10 +41,12 @@
 pub mod camera;
 pub mod cascade;
 pub mod colmap_workspace;
+pub mod conv;
 pub mod depth_io;
 pub mod engine;
 pub mod epipole;
 pub mod error;
+pub mod feature_net;
 pub mod fusion;
 pub mod image_cache;
 pub mod image_io;

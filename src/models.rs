@@ -45,6 +45,11 @@ pub const FAST_GRAPHS: [&str; 12] = [
     "refine_res",
 ];
 
+/// Optional parts the engine uses when present (manifest version 3): the weights of its native
+/// kernels (the feature network and each 3D U-Net's first layer, see `crate::feature_net`) as
+/// the outputs of a graph without inputs.
+pub const NATIVE_GRAPHS: [&str; 1] = ["kernel_weights"];
+
 #[derive(Debug, Clone, Deserialize)]
 pub struct TensorSpec {
     pub name: String,
@@ -123,7 +128,7 @@ impl ModelSet {
                 manifest.channels
             )));
         }
-        let optional = FAST_GRAPHS.iter().filter(|k| manifest.graphs.contains_key(**k));
+        let optional = FAST_GRAPHS.iter().chain(&NATIVE_GRAPHS).filter(|k| manifest.graphs.contains_key(**k));
         for key in REQUIRED_GRAPHS.iter().chain(optional) {
             let g = manifest.graphs.get(*key).ok_or_else(|| {
                 Error::Model(format!("{}: graph {key:?} is missing; re-export the models", mpath.display()))
@@ -152,6 +157,12 @@ impl ModelSet {
     /// Whether the export has every graph of [`FAST_GRAPHS`] (checked by [`ModelSet::open`]).
     pub fn has_fast_graphs(&self) -> bool {
         FAST_GRAPHS.iter().all(|k| self.manifest.graphs.contains_key(*k))
+    }
+
+    /// Whether the export has graph `key` (checked by [`ModelSet::open`] when it is one the
+    /// engine knows).
+    pub fn has_graph(&self, key: &str) -> bool {
+        self.manifest.graphs.contains_key(key)
     }
 
     /// Path of one graph.

@@ -6,6 +6,7 @@ use ndarray::{Array4, ArrayView3};
 use rayon::prelude::*;
 
 use crate::camera::Camera;
+use crate::conv::SlabLayout;
 use crate::error::{Error, Result};
 
 /// Intrinsics scale of stage `stage` (1, 2, 3 -> 1/8, 1/4, 1/2 of the network-size K).
@@ -822,11 +823,6 @@ pub fn accumulate_cost_slices(
     if need == 0 {
         return Ok(());
     }
-    let hyp_std = hyp.as_standard_layout();
-    let hyp_view = hyp_std.view();
-    let hyp = check_hyp(&hyp_view, h, w)?;
-    let job = CostJob { sources, hyp, k0: ks.start, nk, h, w };
-    let avx2 = has_avx2();
     // Tasks are blocks of reference pixels; each runs every hypothesis and source, so the band
     // of each source it samples stays in cache from one hypothesis to the next.
     let block = 256.min(h * w);
@@ -839,6 +835,76 @@ pub fn accumulate_cost_slices(
             }
         }
     }
+    run_cost_tasks(sources, hyp, ks, tasks, block)
+}
+
+/// [`accumulate_cost_slices`] into a slab laid out as `layout` (see [`SlabLayout`]; borders
+/// are left as they are): hypothesis `k` goes to slice `first + k - ks.start`.
+pub fn accumulate_cost_padded(
+    sources: &[CostSource<'_>],
+    hyp: ArrayView3<f32>,
+    ks: std::ops::Range<usize>,
+    out: &mut [f32],
+    layout: SlabLayout,
+    first: usize,
+) -> Result<()> {
+    let (d, h, w) = hyp.dim();
+    let SlabLayout { c, n, wp, rows, .. } = layout;
+    if ks.start > ks.end || ks.end > d || first + ks.len() > n || (layout.h, layout.w) != (h, w) {
+        return Err(Error::Shape(format!(
+            "hypotheses {ks:?} of {d} at {h}x{w} do not fit slices {first}.. of a {n}-slice {}x{} slab",
+            layout.h, layout.w
+        )));
+    }
+    if out.len() != layout.len()
+        || sources.iter().any(|s| s.src.channels != c || s.weights.len() != h * w * c)
+    {
+        return Err(Error::Shape(format!(
+            "slab of {} values for {c} channels, or sources of other channel counts",
+            out.len()
+        )));
+    }
+    let nk = ks.len();
+    if nk == 0 || h * w == 0 {
+        return Ok(());
+    }
+    // One task per row: its (channel, slice) runs are contiguous in this layout.
+    let mut tasks: Vec<Vec<Option<&mut [f32]>>> =
+        (0..h).map(|_| (0..c * nk).map(|_| None).collect()).collect();
+    for (i, line) in out.chunks_mut(wp).enumerate() {
+        let (j, rest) = (i / (rows * c), i % (rows * c));
+        let (yp, ch) = (rest / c, rest % c);
+        if yp >= 1 && yp <= h && j >= first && j < first + nk {
+            tasks[yp - 1][ch * nk + j - first] = Some(&mut line[1..1 + w]);
+        }
+    }
+    let tasks = tasks.into_iter().map(|t| t.into_iter().flatten().collect()).collect();
+    run_cost_tasks(sources, hyp, ks, tasks, w)
+}
+
+/// Accumulates hypotheses `ks` into `tasks`: task `b` holds, per channel and hypothesis
+/// (`[c * nk + k - ks.start]`), the outputs of reference pixels `b * block ..`.
+fn run_cost_tasks(
+    sources: &[CostSource<'_>],
+    hyp: ArrayView3<f32>,
+    ks: std::ops::Range<usize>,
+    tasks: Vec<Vec<&mut [f32]>>,
+    block: usize,
+) -> Result<()> {
+    let (_, h, w) = hyp.dim();
+    let Some(first_source) = sources.first() else {
+        return Ok(());
+    };
+    let c = first_source.src.channels;
+    let nk = ks.len();
+    if tasks.iter().any(|t| t.len() != c * nk) {
+        return Err(Error::Shape("cost volume tasks do not cover every channel and hypothesis".into()));
+    }
+    let hyp_std = hyp.as_standard_layout();
+    let hyp_view = hyp_std.view();
+    let hyp = check_hyp(&hyp_view, h, w)?;
+    let job = CostJob { sources, hyp, k0: ks.start, nk, h, w };
+    let avx2 = has_avx2();
     tasks.into_par_iter().enumerate().for_each_init(AlignedVec::default, |tile, (b, mut outs)| {
         for k in ks.clone() {
             macro_rules! go {

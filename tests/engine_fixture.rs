@@ -3,7 +3,7 @@
 mod common;
 
 use cdsmvs::cascade::BaseRange;
-use cdsmvs::engine::{DepthProblem, Engine, EngineOptions};
+use cdsmvs::engine::{DepthProblem, Engine, EngineOptions, Tuning};
 use cdsmvs::models::ModelSet;
 use common::{fixture_camera, official_models, shared_file, Npz};
 use ndarray::{s, Array3};
@@ -41,10 +41,22 @@ fn check_fixture(name: &str) {
         view_indices: (0..v).collect(),
         content_size: None,
     };
-    let engine =
-        Engine::new(ModelSet::open(&models).unwrap(), EngineOptions { threads: 2, ..Default::default() })
-            .unwrap();
-    let est = engine.estimate(&problem).unwrap();
+    // Both paths: the native kernels (where the CPU has AVX-512) and the ONNX graphs alone.
+    for native in [true, false] {
+        let tuning = Tuning { native_kernels: native, ..Tuning::default() };
+        let options = EngineOptions { threads: 2, ..Default::default() };
+        let engine = Engine::with_tuning(ModelSet::open(&models).unwrap(), options, tuning).unwrap();
+        assert_eq!(engine.uses_native_kernels(), native && cdsmvs::conv::native_available());
+        if native && !engine.uses_native_kernels() {
+            eprintln!("{name}: no AVX-512 here; the native kernels are not checked");
+            continue;
+        }
+        check_estimate(&format!("{name} native={native}"), &engine, &problem, &npz);
+    }
+}
+
+fn check_estimate(name: &str, engine: &Engine, problem: &DepthProblem, npz: &Npz) {
+    let est = engine.estimate(problem).unwrap();
     let iv = problem.range.interval;
     let want = npz.get("depth");
     assert_eq!(est.depth.dim(), (want.shape()[0], want.shape()[1]));

@@ -34,7 +34,7 @@ from .model import (
 OPSET = 17
 # onnxruntime 1.31 reads IR versions up to 11; the onnx package may write newer ones.
 IR_VERSION = 8
-MANIFEST_VERSION = 2
+MANIFEST_VERSION = 3
 CHANNELS = (32, 16, 8)
 NDEPTHS = (48, 32, 8)
 RATIOS = (4.0, 1.5, 0.75)
@@ -405,6 +405,61 @@ def refine_from_res(depth: torch.Tensor, res: torch.Tensor, depth_range: torch.T
     return (((up + res.unsqueeze(1)) / 10.0 * (dmax - dmin) + dmin) * iv).squeeze(1)
 
 
+DYNAMIC_LAYERS = ("conv00", "conv01", "conv10", "conv11", "conv20", "conv21", "out1", "out2", "out3")
+
+
+@torch.no_grad()
+def kernel_weights(model: CDSMVSNet, temperature: float) -> dict[str, torch.Tensor]:
+    """The weights of the engine's native kernels, folded as :class:`FastDynamicConv` folds them.
+
+    Per dynamic layer ``L``: ``L.merged{k}.weight [3+cout, cin, ks, ks]`` and ``.bias [3+cout]``
+    (attention and feature convolution of kernel size ``k`` in one), ``L.hidden.weight [4, K]``
+    and ``.bias [4]`` (the first 1x1 convolution with its batch norm), ``L.logits.weight [K', 4]``
+    (``1/T`` folded in; ``K' = 1`` holds ``l0 - l1`` when ``K = 2``). Plain layers:
+    ``downsample1/2.weight``, ``inner1/2.weight [cout, cin]``. Per stage ``s``:
+    ``stage{s}.conv0.weight [8, C, 3, 3, 3]`` and ``.bias [8]`` (its batch norm folded in).
+    """
+    f = model.feature
+    out: dict[str, torch.Tensor] = {}
+    for name in DYNAMIC_LAYERS:
+        layer = getattr(f, name)
+        dc = FastDynamicConv(layer if isinstance(layer, DynamicConv) else layer.conv, temperature)
+        for k, m in enumerate(dc.merged):
+            out[f"{name}.merged{k}.weight"] = m.weight
+            out[f"{name}.merged{k}.bias"] = m.bias
+        out[f"{name}.hidden.weight"] = dc.hidden.weight.flatten(1)
+        out[f"{name}.hidden.bias"] = dc.hidden.bias
+        out[f"{name}.logits.weight"] = dc.logits.weight.flatten(1)
+    out["downsample1.weight"] = f.downsample1.conv.weight
+    out["downsample2.weight"] = f.downsample2.conv.weight
+    out["inner1.weight"] = f.inner1.conv.weight.flatten(1)
+    out["inner2.weight"] = f.inner2.conv.weight.flatten(1)
+    for s, reg in enumerate(model.cost_regularization):
+        bn = reg.conv0.bn
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        out[f"stage{s + 1}.conv0.weight"] = reg.conv0.conv.weight * scale.view(-1, 1, 1, 1, 1)
+        out[f"stage{s + 1}.conv0.bias"] = bn.bias - bn.running_mean * scale
+    return {k: v.detach().float().contiguous() for k, v in out.items()}
+
+
+def _export_constants(tensors: dict[str, torch.Tensor], path: Path) -> None:
+    """A graph without inputs whose outputs are ``tensors``: weights that travel, checksummed,
+    with the other graphs and that ONNX Runtime hands to the engine like any output."""
+    inits, nodes, outputs = [], [], []
+    for i, (name, t) in enumerate(tensors.items()):
+        arr = t.numpy()
+        inits.append(onnx.numpy_helper.from_array(arr, f"c{i}"))
+        nodes.append(onnx.helper.make_node("Identity", [f"c{i}"], [name]))
+        outputs.append(onnx.helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, list(arr.shape)))
+    graph = onnx.helper.make_graph(nodes, "kernel_weights", [], outputs, initializer=inits)
+    proto = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", OPSET)])
+    proto.ir_version = IR_VERSION
+    onnx.checker.check_model(proto)
+    tmp = path.with_name(path.name + ".tmp.onnx")
+    onnx.save(proto, str(tmp))
+    os.replace(tmp, path)
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -612,6 +667,9 @@ def export_all(
             },
         )
         record(key, f"{key}.onnx")
+
+    _export_constants(kernel_weights(model, temperature), out / "kernel_weights.onnx")
+    record("kernel_weights", "kernel_weights.onnx")
 
     manifest: dict[str, Any] = {
         "format": "cdsmvs-onnx",

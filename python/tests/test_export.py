@@ -15,6 +15,7 @@ from cdsmvs.checkpoint import load_model
 from cdsmvs.export import (
     Conv0Graph,
     CostRestGraph,
+    FastDynamicConv,
     FeatureGraph,
     FeatureStemGraph,
     FeatureTailGraph,
@@ -25,6 +26,7 @@ from cdsmvs.export import (
     VisGraph,
     cost_head,
     export_all,
+    kernel_weights,
     refine_from_res,
 )
 from cdsmvs.model import CDSMVSNet, depth_and_confidence
@@ -45,7 +47,7 @@ def test_manifest_describes_graphs(exported: tuple[CDSMVSNet, Path]) -> None:
     m = json.loads((out / "manifest.json").read_text())
     assert m["ndepths"] == [48, 32, 8] and m["interval_ratios"] == [4.0, 1.5, 0.75]
     assert m["temperature"] == 0.01 and m["channels"] == [32, 16, 8]
-    expected = {"feature", "refine", "refine_res", "feature_stem", "feature_tail"} | {
+    expected = {"feature", "refine", "refine_res", "feature_stem", "feature_tail", "kernel_weights"} | {
         f"stage{s}_{k}" for s in (1, 2, 3) for k in ("pair", "reg", "vis", "conv0", "cost_rest")
     }
     assert set(m["graphs"]) == expected
@@ -204,3 +206,47 @@ def test_fused_graphs_match_pytorch(exported: tuple[CDSMVSNet, Path], size: tupl
         got = refine_from_res(dp, torch.from_numpy(res), dr).numpy()
         err = np.abs(want - got) / 2.65
         assert np.percentile(err, 99) <= 0.01 and np.percentile(err, 99.9) <= 0.05
+
+
+def test_kernel_weights_graph_returns_the_folded_weights(exported: tuple[CDSMVSNet, Path]) -> None:
+    """The weights graph hands out exactly ``kernel_weights``, and the folded tensors compute what
+    the layers they come from compute (the engine's native kernels rely on both)."""
+    import onnxruntime as ort
+    import torch.nn.functional as F
+
+    model, out = exported
+    sess = ort.InferenceSession(str(out / "kernel_weights.onnx"), providers=["CPUExecutionProvider"])
+    assert sess.get_inputs() == []
+    got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {}), strict=True))
+    want = kernel_weights(model, 0.01)
+    assert set(got) == set(want)
+    for k, v in want.items():
+        np.testing.assert_array_equal(got[k], v.numpy(), err_msg=k)
+
+    @torch.no_grad()
+    def check() -> None:
+        torch.manual_seed(1)
+        for s in range(3):
+            c = model.cost_regularization[s].conv0.conv.in_channels
+            x = torch.randn(1, c, 5, 8, 12)
+            ref = Conv0Graph(model, s)(x)
+            w, b = want[f"stage{s + 1}.conv0.weight"], want[f"stage{s + 1}.conv0.bias"]
+            np.testing.assert_allclose(F.conv3d(x, w, b, padding=(0, 1, 1)).relu(), ref, atol=1e-5)
+        # One dynamic layer from its merged weights alone: branches, weights, weighted sum.
+        dc = FastDynamicConv(model.feature.conv10.conv, 0.01)
+        x = torch.randn(2, 16, 12, 20)
+        dirs = torch.nn.functional.normalize(torch.randn(2, 2, 12, 20), dim=1)
+        d = torch.cat([dirs[:, :1] ** 2, 2 * dirs[:, :1] * dirs[:, 1:], dirs[:, 1:] ** 2], dim=1)
+        (ref,) = dc(x, d)
+        outs, curvs = [], []
+        for k, ks in enumerate((3, 5)):
+            y = F.conv2d(x, want[f"conv10.merged{k}.weight"], want[f"conv10.merged{k}.bias"], padding=ks // 2)
+            curvs.append((y[:, :3] * d).sum(1, keepdim=True))
+            outs.append(y[:, 3:])
+        hw, hb = want["conv10.hidden.weight"], want["conv10.hidden.bias"]
+        hid = torch.relu(torch.einsum("jk,nkhw->njhw", hw, torch.cat(curvs, 1)) + hb.view(1, -1, 1, 1))
+        z = torch.einsum("j,njhw->nhw", want["conv10.logits.weight"][0], hid).unsqueeze(1)
+        mix = torch.sigmoid(z) * outs[0] + torch.sigmoid(-z) * outs[1]
+        np.testing.assert_allclose(mix, ref, atol=1e-4)
+
+    check()

@@ -1,0 +1,551 @@
+//! Direct convolutions on zero-bordered planes, for the engine's native kernels (the feature
+//! network and the first layer of each 3D U-Net). ONNX Runtime pads channels to blocks of 16 and
+//! reorders layouts around every small convolution; these kernels read planes in place, compute
+//! exactly the channels asked for, and vectorise along a row (16 pixels per AVX-512 register,
+//! two to four rows per tile so each broadcast weight feeds as many FMAs).
+
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+
+/// Output pixels per vector.
+const LANES: usize = 16;
+/// Most output channels one tile accumulates (2 rows x 12 = 24 of the 32 vector registers).
+const MAX_GROUP: usize = 12;
+/// Most rows per tile (spare rows [`Padded`] keeps below its planes).
+const MAX_ROWS: usize = 4;
+
+/// Output channel groups and rows per tile for `cout` channels: tiles of `rows x group`
+/// accumulators, at most 24, with as many rows as fit (each weight broadcast then feeds `rows`
+/// FMAs and each input load `group`).
+fn plan(cout: usize) -> (Vec<usize>, usize) {
+    let (rows, most) = match cout {
+        0..=6 => (4, 6),
+        7..=8 => (3, 8),
+        _ => (2, MAX_GROUP),
+    };
+    let n = cout.div_ceil(most);
+    ((0..n).map(|i| (cout - i * cout / n) - (cout - (i + 1) * cout / n)).collect(), rows)
+}
+
+/// Whether the AVX-512 kernels can run here.
+pub fn native_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `c` planes of `h x w` with a zero border of `pad` on every side, row stride
+/// `round_up(w, 16) + 2 * pad` and spare zero rows, so a tile may read whole vectors and
+/// [`MAX_ROWS`] rows past any valid pixel without leaving the buffer.
+#[derive(Debug, Clone)]
+pub struct Padded {
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub pad: usize,
+    pub stride: usize,
+    pub rows: usize,
+    pub data: Vec<f32>,
+}
+
+impl Padded {
+    pub fn zeros(c: usize, h: usize, w: usize, pad: usize) -> Self {
+        let stride = w.div_ceil(LANES) * LANES + 2 * pad;
+        let rows = h + 2 * pad + MAX_ROWS - 1;
+        Self { c, h, w, pad, stride, rows, data: vec![0.0; c * rows * stride] }
+    }
+
+    /// Elements per plane.
+    pub fn plane_len(&self) -> usize {
+        self.rows * self.stride
+    }
+
+    /// Offset of plane `i`'s padded origin.
+    pub fn plane_offset(&self, i: usize) -> usize {
+        i * self.plane_len()
+    }
+
+    /// The interior row `y` of plane `i`.
+    pub fn row(&self, i: usize, y: usize) -> &[f32] {
+        let o = self.plane_offset(i) + (y + self.pad) * self.stride + self.pad;
+        &self.data[o..o + self.w]
+    }
+
+    /// Every plane's interior rows, mutable, as `(plane, y, row)` jobs for a parallel fill.
+    pub fn rows_mut(&mut self) -> impl ParallelIterator<Item = (usize, usize, &mut [f32])> {
+        let (h, w, pad, stride, rows) = (self.h, self.w, self.pad, self.stride, self.rows);
+        self.data.par_chunks_mut(stride).enumerate().filter_map(move |(r, line)| {
+            let (plane, yp) = (r / rows, r % rows);
+            (yp >= pad && yp < pad + h).then(|| (plane, yp - pad, &mut line[pad..pad + w]))
+        })
+    }
+
+    /// Planes in order as an input of [`conv`], with taps starting `first_tap` (<= 0) pixels
+    /// from the output pixel.
+    pub fn input(&self, first_tap: isize) -> Result<ConvInput<'_>> {
+        let planes = (0..self.c).map(|i| self.plane_offset(i)).collect();
+        ConvInput::new(&self.data, planes, (self.rows, self.stride, self.stride), self.pad, first_tap)
+    }
+}
+
+/// Layout of a slab of a cost volume for [`crate::feature_net::conv0_slab`]: `n` hypothesis
+/// slices of `c` channels of `h x w`, each slice `[rows][c][wp]` with a zero border of 1 (the
+/// geometry of [`Padded`]), so that one row of every channel of a slice is one contiguous run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SlabLayout {
+    pub c: usize,
+    pub n: usize,
+    pub h: usize,
+    pub w: usize,
+    /// Padded row length of one channel.
+    pub wp: usize,
+    /// Padded rows per slice.
+    pub rows: usize,
+}
+
+impl SlabLayout {
+    pub fn new(c: usize, n: usize, h: usize, w: usize) -> Self {
+        Self { c, n, h, w, wp: w.div_ceil(LANES) * LANES + 2, rows: h + 2 + MAX_ROWS - 1 }
+    }
+
+    /// Values of one slice.
+    pub fn slice_len(&self) -> usize {
+        self.rows * self.c * self.wp
+    }
+
+    /// Values of the slab.
+    pub fn len(&self) -> usize {
+        self.n * self.slice_len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Offset of channel `ch`'s padded origin (border row and column) in slice `j`; its rows are
+    /// `c * wp` apart.
+    pub fn origin(&self, j: usize, ch: usize) -> usize {
+        j * self.slice_len() + ch * self.wp
+    }
+
+    /// Offset of pixel `(y, 0)` of channel `ch` in slice `j`.
+    pub fn offset(&self, j: usize, ch: usize, y: usize) -> usize {
+        j * self.slice_len() + ((y + 1) * self.c + ch) * self.wp + 1
+    }
+}
+
+/// Input planes of a convolution: offsets of each plane's padded origin in `data`.
+pub struct ConvInput<'a> {
+    data: &'a [f32],
+    planes: Vec<usize>,
+    stride: usize,
+    /// Columns of a padded row (`stride` unless planes' rows interleave).
+    cols: usize,
+    /// `pad + first_tap`: where a tap window starts, in padded coordinates.
+    origin: usize,
+    rows: usize,
+}
+
+impl<'a> ConvInput<'a> {
+    /// Planes of `rows` padded rows of `cols` values, `stride` apart (zero border `pad`), at
+    /// `planes` in `data`; the kernel's taps start `first_tap` pixels from each output pixel
+    /// (`-(ks - 1) / 2` for "same" padding).
+    pub fn new(
+        data: &'a [f32],
+        planes: Vec<usize>,
+        (rows, cols, stride): (usize, usize, usize),
+        pad: usize,
+        first_tap: isize,
+    ) -> Result<Self> {
+        let origin = pad as isize + first_tap;
+        if origin < 0 {
+            return Err(Error::Model(format!("convolution taps start {first_tap} past a border of {pad}")));
+        }
+        if rows == 0 || cols > stride || planes.iter().any(|&p| p + (rows - 1) * stride + cols > data.len()) {
+            return Err(Error::Model("convolution input plane outside its buffer".into()));
+        }
+        Ok(Self { data, planes, stride, cols, origin: origin as usize, rows })
+    }
+}
+
+/// Weights of a convolution with `cin` input planes and `ks x ks` taps, packed per group of
+/// output channels (see [`plan`]) as `[plane][ky][kx][g]`.
+#[derive(Debug, Clone)]
+pub struct ConvWeights {
+    pub cin: usize,
+    pub cout: usize,
+    pub ks: usize,
+    groups: Vec<(usize, usize, Vec<f32>)>,
+    rows: usize,
+    bias: Vec<f32>,
+}
+
+impl ConvWeights {
+    /// From `[cout][cin][ks][ks]` weights (a Conv3d's `[cout][C][kd][kh][kw]` is `cin = C * kd`
+    /// planes of `kh x kw`) and an optional bias.
+    pub fn new(weight: &[f32], cout: usize, cin: usize, ks: usize, bias: Option<&[f32]>) -> Result<Self> {
+        let taps = ks * ks;
+        if weight.len() != cout * cin * taps || bias.is_some_and(|b| b.len() != cout) || cout == 0 {
+            return Err(Error::Model(format!(
+                "convolution weights of {} values (bias {:?}) do not fit {cout}x{cin}x{ks}x{ks}",
+                weight.len(),
+                bias.map(<[f32]>::len)
+            )));
+        }
+        let (sizes, rows) = plan(cout);
+        let mut groups = Vec::with_capacity(sizes.len());
+        let mut o0 = 0;
+        for g in sizes {
+            let mut packed = Vec::with_capacity(cin * taps * g);
+            for i in 0..cin {
+                for t in 0..taps {
+                    for o in o0..o0 + g {
+                        packed.push(weight[(o * cin + i) * taps + t]);
+                    }
+                }
+            }
+            groups.push((o0, g, packed));
+            o0 += g;
+        }
+        Ok(Self { cin, cout, ks, groups, rows, bias: bias.map_or_else(|| vec![0.0; cout], <[f32]>::to_vec) })
+    }
+}
+
+/// Where [`conv`] writes: output channel `o`'s pixel `(y, x)` at `planes[o] + y * stride + x`.
+pub struct ConvOutput<'a> {
+    pub data: &'a mut [f32],
+    pub planes: Vec<usize>,
+    pub stride: usize,
+}
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: tiles write disjoint pixels (checked in `conv`); the pointer is only offset per tile.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+/// `out[o](y, x) = bias[o] + sum_{i, ky, kx} w[o][i][ky][kx] * in[i](y + ky + first_tap, x + kx + first_tap)`
+/// for `y < h`, `x < w`.
+pub fn conv(
+    input: &ConvInput<'_>,
+    weights: &ConvWeights,
+    h: usize,
+    w: usize,
+    out: ConvOutput<'_>,
+) -> Result<()> {
+    if input.planes.len() != weights.cin || out.planes.len() != weights.cout {
+        return Err(Error::Model(format!(
+            "convolution of {} -> {} channels given {} input and {} output planes",
+            weights.cin,
+            weights.cout,
+            input.planes.len(),
+            out.planes.len()
+        )));
+    }
+    // Every tap of every (possibly phantom, last) row and whole vector stays inside the planes.
+    let rows = weights.rows;
+    let need_rows = h.div_ceil(rows) * rows + weights.ks - 1 + input.origin;
+    let need_cols = w.div_ceil(LANES) * LANES + weights.ks - 1 + input.origin;
+    if need_rows > input.rows || need_cols > input.cols {
+        return Err(Error::Model(format!(
+            "convolution input of {} rows x {} columns is too small for {h}x{w} with {}x{} taps",
+            input.rows, input.cols, weights.ks, weights.ks
+        )));
+    }
+    // Output planes must hold their pixels and not overlap.
+    let span = if h == 0 || w == 0 { 0 } else { (h - 1) * out.stride + w };
+    let mut sorted = out.planes.clone();
+    sorted.sort_unstable();
+    if w > out.stride
+        || sorted.windows(2).any(|p| p[1] < p[0] + span)
+        || sorted.last().is_some_and(|&p| p + span > out.data.len())
+    {
+        return Err(Error::Model("convolution output planes overlap or leave their buffer".into()));
+    }
+    if h == 0 || w == 0 {
+        return Ok(());
+    }
+    let ptr = SendPtr(out.data.as_mut_ptr());
+    let oplanes = &out.planes;
+    let ostride = out.stride;
+    let avx512 = native_available();
+    (0..h.div_ceil(rows)).into_par_iter().for_each(|t| {
+        let y = rows * t;
+        let valid = (h - y).min(rows);
+        let p = ptr;
+        for (o0, g, packed) in &weights.groups {
+            let job = Tile {
+                input,
+                ks: weights.ks,
+                weights: packed,
+                bias: &weights.bias[*o0..*o0 + *g],
+                y,
+                rows,
+                valid,
+                out: p.0,
+                oplanes: &oplanes[*o0..*o0 + *g],
+                ostride,
+            };
+            for x0 in (0..w).step_by(LANES) {
+                let n = (w - x0).min(LANES);
+                // SAFETY: bounds checked above; tiles of distinct (y, x0) write distinct pixels.
+                unsafe {
+                    #[cfg(target_arch = "x86_64")]
+                    if avx512 {
+                        avx512::dispatch(&job, x0, n);
+                        continue;
+                    }
+                    job.scalar(x0, n);
+                }
+            }
+        }
+    });
+    let _ = avx512;
+    Ok(())
+}
+
+/// One group of output channels on `rows` rows (`valid` of them inside the output).
+struct Tile<'a> {
+    input: &'a ConvInput<'a>,
+    ks: usize,
+    weights: &'a [f32],
+    bias: &'a [f32],
+    y: usize,
+    rows: usize,
+    valid: usize,
+    out: *mut f32,
+    oplanes: &'a [usize],
+    ostride: usize,
+}
+
+impl Tile<'_> {
+    /// Portable version of the AVX-512 tile.
+    unsafe fn scalar(&self, x0: usize, n: usize) {
+        let g = self.bias.len();
+        let inp = self.input;
+        let mut acc = [[[0f32; LANES]; MAX_GROUP]; MAX_ROWS];
+        for r in acc.iter_mut() {
+            for (o, a) in r.iter_mut().enumerate().take(g) {
+                *a = [self.bias[o]; LANES];
+            }
+        }
+        let mut wi = 0;
+        for &pl in &inp.planes {
+            let base = pl + (self.y + inp.origin) * inp.stride + x0 + inp.origin;
+            for ky in 0..self.ks {
+                for kx in 0..self.ks {
+                    for (r, rows) in acc.iter_mut().enumerate().take(self.valid) {
+                        let s = &inp.data[base + (ky + r) * inp.stride + kx..][..LANES];
+                        for (o, a) in rows.iter_mut().enumerate().take(g) {
+                            let wv = self.weights[wi + o];
+                            for l in 0..LANES {
+                                a[l] += wv * s[l];
+                            }
+                        }
+                    }
+                    wi += g;
+                }
+            }
+        }
+        for (r, rows) in acc.iter().enumerate().take(self.valid) {
+            for (o, a) in rows.iter().enumerate().take(g) {
+                let dst = self.out.add(self.oplanes[o] + (self.y + r) * self.ostride + x0);
+                std::ptr::copy_nonoverlapping(a.as_ptr(), dst, n);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    use super::{Tile, LANES};
+
+    pub(super) unsafe fn dispatch(t: &Tile<'_>, x0: usize, n: usize) {
+        macro_rules! go {
+            ($($r:literal: $($g:literal)*;)*) => {
+                match (t.rows, t.bias.len()) {
+                    $($(($r, $g) => tile::<$r, $g>(t, x0, n),)*)*
+                    _ => t.scalar(x0, n),
+                }
+            };
+        }
+        go!(2: 1 2 3 4 5 6 7 8 9 10 11 12; 3: 1 2 3 4 5 6 7 8; 4: 1 2 3 4 5 6;)
+    }
+
+    // Registers are indexed by row and channel on purpose: the loops unroll into fixed names.
+    #[allow(clippy::needless_range_loop)]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile<const R: usize, const G: usize>(t: &Tile<'_>, x0: usize, n: usize) {
+        let inp = t.input;
+        let data = inp.data.as_ptr();
+        let stride = inp.stride;
+        let mut acc = [[_mm512_setzero_ps(); G]; R];
+        for row in acc.iter_mut() {
+            for (o, a) in row.iter_mut().enumerate() {
+                *a = _mm512_set1_ps(*t.bias.get_unchecked(o));
+            }
+        }
+        let mut wp = t.weights.as_ptr();
+        for &pl in &inp.planes {
+            let base = data.add(pl + (t.y + inp.origin) * stride + x0 + inp.origin);
+            for ky in 0..t.ks {
+                let r0 = base.add(ky * stride);
+                for kx in 0..t.ks {
+                    let v: [__m512; R] = std::array::from_fn(|r| _mm512_loadu_ps(r0.add(r * stride + kx)));
+                    for o in 0..G {
+                        let wv = _mm512_set1_ps(*wp.add(o));
+                        for r in 0..R {
+                            acc[r][o] = _mm512_fmadd_ps(wv, v[r], acc[r][o]);
+                        }
+                    }
+                    wp = wp.add(G);
+                }
+            }
+        }
+        let mask: __mmask16 = if n >= LANES { 0xffff } else { (1u16 << n) - 1 };
+        for (r, row) in acc.iter().enumerate().take(t.valid) {
+            for (o, a) in row.iter().enumerate() {
+                let dst = t.out.add(t.oplanes[o] + (t.y + r) * t.ostride + x0);
+                _mm512_mask_storeu_ps(dst, mask, *a);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[allow(clippy::too_many_arguments)]
+    fn reference(
+        x: &[f32],
+        c: usize,
+        h: usize,
+        w: usize,
+        wt: &[f32],
+        cout: usize,
+        ks: usize,
+        first: isize,
+    ) -> Vec<f32> {
+        let mut out = vec![0f32; cout * h * w];
+        for o in 0..cout {
+            for y in 0..h {
+                for xx in 0..w {
+                    let mut s = 0f64;
+                    for i in 0..c {
+                        for ky in 0..ks {
+                            for kx in 0..ks {
+                                let yy = y as isize + ky as isize + first;
+                                let xs = xx as isize + kx as isize + first;
+                                if yy >= 0 && xs >= 0 && (yy as usize) < h && (xs as usize) < w {
+                                    s += (wt[((o * c + i) * ks + ky) * ks + kx]
+                                        * x[(i * h + yy as usize) * w + xs as usize])
+                                        as f64;
+                                }
+                            }
+                        }
+                    }
+                    out[(o * h + y) * w + xx] = s as f32 + 0.25 * o as f32;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn conv_matches_a_direct_sum() {
+        for &(c, cout, ks, h, w) in
+            &[(3, 11, 7, 9, 37), (8, 19, 5, 6, 16), (2, 35, 1, 5, 3), (4, 8, 3, 1, 20)]
+        {
+            let first = -((ks as isize - 1) / 2);
+            let x: Vec<f32> = (0..c * h * w).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
+            let wt: Vec<f32> =
+                (0..cout * c * ks * ks).map(|i| ((i * 13 % 29) as f32 - 14.0) / 30.0).collect();
+            let bias: Vec<f32> = (0..cout).map(|o| 0.25 * o as f32).collect();
+            let mut p = Padded::zeros(c, h, w, (ks - 1) / 2);
+            p.rows_mut()
+                .for_each(|(i, y, row)| row.copy_from_slice(&x[(i * h + y) * w..(i * h + y + 1) * w]));
+            let weights = ConvWeights::new(&wt, cout, c, ks, Some(&bias)).unwrap();
+            let mut out = vec![f32::NAN; cout * h * w];
+            let planes = (0..cout).map(|o| o * h * w).collect();
+            conv(&p.input(first).unwrap(), &weights, h, w, ConvOutput { data: &mut out, planes, stride: w })
+                .unwrap();
+            let want = reference(&x, c, h, w, &wt, cout, ks, first);
+            for (a, b) in out.iter().zip(&want) {
+                assert!((a - b).abs() < 1e-4, "{c}->{cout} k{ks} {h}x{w}: {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn bad_shapes_are_errors() {
+        assert!(ConvWeights::new(&[0.0; 10], 2, 1, 3, None).is_err());
+        let p = Padded::zeros(1, 4, 4, 0);
+        let w = ConvWeights::new(&[0.0; 9], 1, 1, 3, None).unwrap();
+        let mut out = vec![0f32; 16];
+        // taps reach past a zero-width border
+        assert!(p.input(-1).is_err());
+        let q = Padded::zeros(1, 4, 4, 1);
+        let r =
+            conv(&q.input(-1).unwrap(), &w, 4, 4, ConvOutput { data: &mut out, planes: vec![4], stride: 4 });
+        assert!(r.is_err(), "output past its buffer");
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+
+    #[test]
+    #[ignore]
+    fn conv_speed() {
+        let cases: Vec<(usize, usize, usize, usize, usize, usize)> = std::env::var("CONV_CASES")
+            .ok()
+            .map(|v| {
+                v.split(';')
+                    .map(|c| {
+                        let n: Vec<usize> = c.split(',').map(|x| x.parse().unwrap()).collect();
+                        (n[0], n[1], n[2], n[3], n[4], n[5])
+                    })
+                    .collect()
+            })
+            .unwrap_or(vec![
+                (8, 11, 7, 256, 320, 10),
+                (16, 19, 5, 128, 160, 20),
+                (48, 8, 3, 128, 160, 20),
+                (96, 8, 3, 64, 80, 40),
+            ]);
+        for &(c, cout, ks, h, w, reps) in &cases {
+            let mut p = Padded::zeros(c, h, w, (ks - 1) / 2);
+            p.rows_mut().for_each(|(i, y, row)| {
+                row.iter_mut().enumerate().for_each(|(x, v)| *v = ((i + y + x) % 7) as f32)
+            });
+            let wt = vec![0.01f32; cout * c * ks * ks];
+            let weights = ConvWeights::new(&wt, cout, c, ks, None).unwrap();
+            let mut out = vec![0f32; cout * h * w];
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                let planes = (0..cout).map(|o| o * h * w).collect();
+                conv(
+                    &p.input(-((ks as isize - 1) / 2)).unwrap(),
+                    &weights,
+                    h,
+                    w,
+                    ConvOutput { data: &mut out, planes, stride: w },
+                )
+                .unwrap();
+            }
+            let s = t.elapsed().as_secs_f64() / reps as f64;
+            let flop = 2.0 * (c * cout * ks * ks * h * w) as f64;
+            eprintln!("{c}->{cout} k{ks} {h}x{w}: {:.2} ms, {:.1} GFLOP/s", s * 1e3, flop / s / 1e9);
+        }
+    }
+}

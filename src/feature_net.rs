@@ -1,0 +1,702 @@
+//! The feature network (spec section 3) computed natively with [`crate::conv`], from the weights
+//! of the export's `kernel_weights` graph. It computes what `feature_stem` + `feature_tail`
+//! compute, without ONNX Runtime's layout reorders and elementwise passes around every dynamic
+//! convolution: the softmax weighting of the kernel branches, instance norm and activation each
+//! take one pass over a row.
+
+use std::collections::HashMap;
+
+use ndarray::{Array2, Array3, ArrayView3};
+use rayon::prelude::*;
+
+use crate::conv::{conv, ConvInput, ConvOutput, ConvWeights, Padded, SlabLayout};
+use crate::error::{Error, Result};
+
+/// Named weight tensors: shape and values.
+pub type TensorMap = HashMap<String, (Vec<usize>, Vec<f32>)>;
+
+fn tensor<'a>(map: &'a TensorMap, name: &str) -> Result<&'a (Vec<usize>, Vec<f32>)> {
+    map.get(name).ok_or_else(|| {
+        Error::Model(format!(
+            "kernel_weights has no tensor {name}; re-export the models with `python -m cdsmvs.export`"
+        ))
+    })
+}
+
+/// A dynamic convolution (spec section 3) with each kernel size's attention and feature
+/// convolutions merged into one of `3 + cout` outputs.
+#[derive(Debug, Clone)]
+struct DynLayer {
+    cout: usize,
+    merged: Vec<ConvWeights>,
+    /// `[4][K]` and `[4]`: the first 1x1 convolution with its batch norm folded in.
+    hidden_w: Vec<f32>,
+    hidden_b: Vec<f32>,
+    /// `[K'][4]` with `1/T` folded in; `K' = 1` holds `l0 - l1` when `K = 2`.
+    logits: Vec<f32>,
+}
+
+impl DynLayer {
+    fn load(map: &TensorMap, name: &str) -> Result<Self> {
+        let mut merged = Vec::new();
+        while let Some((shape, w)) = map.get(&format!("{name}.merged{}.weight", merged.len())) {
+            let (_, b) = tensor(map, &format!("{name}.merged{}.bias", merged.len()))?;
+            if shape.len() != 4 || shape[2] != shape[3] || shape[2] % 2 == 0 || shape[0] < 4 {
+                return Err(Error::Model(format!("kernel_weights {name}: merged weight of shape {shape:?}")));
+            }
+            merged.push(ConvWeights::new(w, shape[0], shape[1], shape[2], Some(b))?);
+        }
+        let k = merged.len();
+        let (hs, hidden_w) = tensor(map, &format!("{name}.hidden.weight"))?;
+        let (_, hidden_b) = tensor(map, &format!("{name}.hidden.bias"))?;
+        let (ls, logits) = tensor(map, &format!("{name}.logits.weight"))?;
+        let cout = merged.first().map_or(0, |m| m.cout - 3);
+        let k_out = if k == 2 { 1 } else { k };
+        if !(2..=3).contains(&k)
+            || merged.iter().any(|m| m.cout != cout + 3 || m.cin != merged[0].cin)
+            || hs != &[4, k]
+            || hidden_b.len() != 4
+            || ls != &[k_out, 4]
+        {
+            return Err(Error::Model(format!(
+                "kernel_weights {name}: {k} kernels, hidden {hs:?}, logits {ls:?} do not form a dynamic convolution"
+            )));
+        }
+        Ok(Self {
+            cout,
+            merged,
+            hidden_w: hidden_w.clone(),
+            hidden_b: hidden_b.clone(),
+            logits: logits.clone(),
+        })
+    }
+
+    fn cin(&self) -> usize {
+        self.merged[0].cin
+    }
+
+    /// Widest border the branches need.
+    fn pad(&self) -> usize {
+        self.merged.iter().map(|m| (m.ks - 1) / 2).max().unwrap_or(0)
+    }
+
+    /// Each kernel size's merged convolution of `input`: `K` buffers of `[3 + cout][h][w]`.
+    fn branches(&self, input: &Padded) -> Result<Vec<Vec<f32>>> {
+        let (h, w) = (input.h, input.w);
+        self.merged
+            .iter()
+            .map(|m| {
+                let first = -((m.ks as isize - 1) / 2);
+                let mut out = vec![0f32; m.cout * h * w];
+                let planes = (0..m.cout).map(|o| o * h * w).collect();
+                conv(&input.input(first)?, m, h, w, ConvOutput { data: &mut out, planes, stride: w })?;
+                Ok(out)
+            })
+            .collect()
+    }
+}
+
+/// A 3x3 stride-2 convolution (pad 1) as a stride-1 2x2 convolution over the input's four
+/// polyphase planes (even/odd rows x even/odd columns), so the same kernel computes it.
+#[derive(Debug, Clone)]
+struct Downsample {
+    weights: ConvWeights,
+}
+
+impl Downsample {
+    fn load(map: &TensorMap, name: &str) -> Result<Self> {
+        let (shape, w) = tensor(map, name)?;
+        if shape.len() != 4 || shape[2] != 3 || shape[3] != 3 {
+            return Err(Error::Model(format!(
+                "kernel_weights {name}: shape {shape:?}, want [cout, cin, 3, 3]"
+            )));
+        }
+        let (cout, cin) = (shape[0], shape[1]);
+        // Phase a (row parity) tap t (offset t - 1 in phase rows) <- original ky; None = no tap.
+        let ky = |a: usize, t: usize| match (a, t) {
+            (0, 1) => Some(1),
+            (1, 0) => Some(0),
+            (1, 1) => Some(2),
+            _ => None,
+        };
+        let mut packed = vec![0f32; cout * cin * 4 * 4];
+        for o in 0..cout {
+            for i in 0..cin {
+                for a in 0..2 {
+                    for b in 0..2 {
+                        for ty in 0..2 {
+                            for tx in 0..2 {
+                                if let (Some(y), Some(x)) = (ky(a, ty), ky(b, tx)) {
+                                    let plane = i * 4 + a * 2 + b;
+                                    packed[((o * cin * 4 + plane) * 2 + ty) * 2 + tx] =
+                                        w[((o * cin + i) * 3 + y) * 3 + x];
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Ok(Self { weights: ConvWeights::new(&packed, cout, cin * 4, 2, None)? })
+    }
+
+    /// `[cout][h/2][w/2]` of `input` (even `h`, `w`).
+    fn run(&self, input: &Padded) -> Result<Vec<f32>> {
+        let (c, h2, w2) = (input.c, input.h / 2, input.w / 2);
+        let mut phases = Padded::zeros(c * 4, h2, w2, 1);
+        phases.rows_mut().for_each(|(p, y, row)| {
+            let (i, a, b) = (p / 4, (p / 2) % 2, p % 2);
+            let src = input.row(i, 2 * y + a);
+            for (x, v) in row.iter_mut().enumerate() {
+                *v = src[2 * x + b];
+            }
+        });
+        let cout = self.weights.cout;
+        let mut out = vec![0f32; cout * h2 * w2];
+        let planes = (0..cout).map(|o| o * h2 * w2).collect();
+        conv(&phases.input(-1)?, &self.weights, h2, w2, ConvOutput { data: &mut out, planes, stride: w2 })?;
+        Ok(out)
+    }
+}
+
+/// `ConvBlock(1x1)(cat(nearest_up2(coarse), fine))`, the coarse part convolved at its own size.
+#[derive(Debug, Clone)]
+struct Inner {
+    coarse: ConvWeights,
+    fine: ConvWeights,
+}
+
+impl Inner {
+    fn load(map: &TensorMap, name: &str, coarse_c: usize) -> Result<Self> {
+        let (shape, w) = tensor(map, name)?;
+        if shape.len() != 2 || shape[1] <= coarse_c {
+            return Err(Error::Model(format!("kernel_weights {name}: shape {shape:?}")));
+        }
+        let (cout, cin) = (shape[0], shape[1]);
+        let split = |lo: usize, hi: usize| -> Vec<f32> {
+            (0..cout).flat_map(|o| w[o * cin + lo..o * cin + hi].iter().copied()).collect()
+        };
+        Ok(Self {
+            coarse: ConvWeights::new(&split(0, coarse_c), cout, coarse_c, 1, None)?,
+            fine: ConvWeights::new(&split(coarse_c, cin), cout, cin - coarse_c, 1, None)?,
+        })
+    }
+
+    /// Pre-normalisation output `[h][cout][w]` (row-major, as [`combine`] writes).
+    fn run(&self, coarse: &Padded, fine: &Padded) -> Result<Vec<f32>> {
+        let (h, w) = (fine.h, fine.w);
+        let (hc, wc) = (coarse.h, coarse.w);
+        if hc * 2 != h || wc * 2 != w {
+            return Err(Error::Model(format!("inner block: {hc}x{wc} does not upsample to {h}x{w}")));
+        }
+        let cout = self.fine.cout;
+        let one = |input: &Padded, wt: &ConvWeights, h: usize, w: usize| -> Result<Vec<f32>> {
+            let mut out = vec![0f32; cout * h * w];
+            let planes = (0..cout).map(|o| o * h * w).collect();
+            conv(&input.input(0)?, wt, h, w, ConvOutput { data: &mut out, planes, stride: w })?;
+            Ok(out)
+        };
+        let c = one(coarse, &self.coarse, hc, wc)?;
+        let f = one(fine, &self.fine, h, w)?;
+        let mut out = vec![0f32; h * cout * w];
+        out.par_chunks_mut(cout * w).enumerate().for_each(|(y, row)| {
+            for (o, r) in row.chunks_exact_mut(w).enumerate() {
+                let fr = &f[(o * h + y) * w..(o * h + y + 1) * w];
+                let cr = &c[(o * hc + y / 2) * wc..(o * hc + y / 2 + 1) * wc];
+                for (x, v) in r.iter_mut().enumerate() {
+                    *v = cr[x / 2] + fr[x];
+                }
+            }
+        });
+        Ok(out)
+    }
+}
+
+/// The native feature network.
+#[derive(Debug, Clone)]
+pub struct FeatureNet {
+    conv00: DynLayer,
+    conv01: DynLayer,
+    down1: Downsample,
+    conv10: DynLayer,
+    conv11: DynLayer,
+    down2: Downsample,
+    conv20: DynLayer,
+    conv21: DynLayer,
+    out1: DynLayer,
+    inner1: Inner,
+    out2: DynLayer,
+    inner2: Inner,
+    out3: DynLayer,
+}
+
+/// The first layer's branches of one image (see [`FeatureNet::stem`]).
+pub struct Stem {
+    h: usize,
+    w: usize,
+    branches: Vec<Vec<f32>>,
+}
+
+/// One image's features: per stage `[C][Hs][Ws]` and `|NC|` `[Hs][Ws]` (empty when not asked for).
+pub struct Features {
+    pub features: [Array3<f32>; 3],
+    pub curvature: [Array2<f32>; 3],
+}
+
+impl FeatureNet {
+    /// From the tensors of `kernel_weights` (see `cdsmvs.export.kernel_weights`).
+    pub fn from_tensors(map: &TensorMap) -> Result<Self> {
+        let net = Self {
+            conv00: DynLayer::load(map, "conv00")?,
+            conv01: DynLayer::load(map, "conv01")?,
+            down1: Downsample::load(map, "downsample1.weight")?,
+            conv10: DynLayer::load(map, "conv10")?,
+            conv11: DynLayer::load(map, "conv11")?,
+            down2: Downsample::load(map, "downsample2.weight")?,
+            conv20: DynLayer::load(map, "conv20")?,
+            conv21: DynLayer::load(map, "conv21")?,
+            out1: DynLayer::load(map, "out1")?,
+            inner1: Inner::load(map, "inner1.weight", 32)?,
+            out2: DynLayer::load(map, "out2")?,
+            inner2: Inner::load(map, "inner2.weight", 16)?,
+            out3: DynLayer::load(map, "out3")?,
+        };
+        let chain = [
+            (net.conv00.cin(), 3),
+            (net.conv01.cin(), net.conv00.cout),
+            (net.down1.weights.cin, 4 * net.conv01.cout),
+            (net.conv10.cin(), net.down1.weights.cout),
+            (net.conv11.cin(), net.conv10.cout),
+            (net.down2.weights.cin, 4 * net.conv11.cout),
+            (net.conv20.cin(), net.down2.weights.cout),
+            (net.conv21.cin(), net.conv20.cout),
+            (net.out1.cin(), net.conv21.cout),
+            (net.inner1.coarse.cin, net.conv21.cout),
+            (net.inner1.fine.cin, net.conv11.cout),
+            (net.out2.cin(), net.inner1.fine.cout),
+            (net.inner2.coarse.cin, net.out2.cout),
+            (net.inner2.fine.cin, net.conv01.cout),
+            (net.out3.cin(), net.inner2.fine.cout),
+        ];
+        if let Some(i) = chain.iter().position(|(a, b)| a != b) {
+            return Err(Error::Model(format!(
+                "kernel_weights: layer {} of the feature network takes {} channels but gets {}",
+                i, chain[i].0, chain[i].1
+            )));
+        }
+        Ok(net)
+    }
+
+    /// The first layer's convolutions of a half-resolution image `[3][h][w]` (`h`, `w`
+    /// multiples of 4). They depend on the image alone: a reference view's is shared by its pairs.
+    pub fn stem(&self, image: ArrayView3<f32>) -> Result<Stem> {
+        let (c, h, w) = image.dim();
+        if c != 3 || h % 4 != 0 || w % 4 != 0 || h == 0 || w == 0 {
+            return Err(Error::Model(format!(
+                "the feature network takes [3, h, w] with h and w multiples of 4, got [{c}, {h}, {w}]"
+            )));
+        }
+        let mut input = Padded::zeros(3, h, w, self.conv00.pad());
+        input.rows_mut().for_each(|(i, y, row)| {
+            for (v, s) in row.iter_mut().zip(image.slice(ndarray::s![i, y, ..])) {
+                *v = *s;
+            }
+        });
+        Ok(Stem { h, w, branches: self.conv00.branches(&input)? })
+    }
+
+    /// The rest of the network for one pair: `stem` weighted by the epipole `[x, y, w]`
+    /// (half-resolution homogeneous), then every further layer. `want_curvature` also returns
+    /// `|NC|` (only reference copies need it).
+    pub fn tail(&self, stem: &Stem, epipole: [f32; 3], want_curvature: bool) -> Result<Features> {
+        let (h, w) = (stem.h, stem.w);
+        let (h1, w1, h2, w2) = (h / 2, w / 2, h / 4, w / 4);
+        let mut x = Padded::zeros(8, h, w, self.conv01.pad());
+        let (y, _) = combine(&self.conv00, &stem.branches, h, w, epipole, 0, false);
+        block(&y, self.conv00.cout, h, w, Act::Leaky, &mut x);
+
+        let c01 = self.dyn_block(&self.conv01, &x, epipole, 0, 0)?;
+        let mut x = Padded::zeros(self.down1.weights.cout, h1, w1, self.conv10.pad());
+        block_planes(&self.down1.run(&c01)?, h1, w1, &mut x);
+        let x = self.dyn_block(&self.conv10, &x, epipole, 1, self.conv11.pad())?;
+        let c11 = self.dyn_block(&self.conv11, &x, epipole, 1, 0)?;
+        let mut x = Padded::zeros(self.down2.weights.cout, h2, w2, self.conv20.pad());
+        block_planes(&self.down2.run(&c11)?, h2, w2, &mut x);
+        let x = self.dyn_block(&self.conv20, &x, epipole, 2, self.conv21.pad())?;
+        let c21 = self.dyn_block(&self.conv21, &x, epipole, 2, self.out1.pad())?;
+
+        let (f1, nc1) = self.out_layer(&self.out1, &c21, epipole, 2, 0, want_curvature)?;
+        let mut x = Padded::zeros(self.inner1.fine.cout, h1, w1, self.out2.pad());
+        block(&self.inner1.run(&c21, &c11)?, self.inner1.fine.cout, h1, w1, Act::Leaky, &mut x);
+        let (f2, nc2) = self.out_layer(&self.out2, &x, epipole, 1, 0, want_curvature)?;
+        let mut x = Padded::zeros(self.inner2.fine.cout, h, w, self.out3.pad());
+        block(&self.inner2.run(&f2, &c01)?, self.inner2.fine.cout, h, w, Act::Leaky, &mut x);
+        let (f3, nc3) = self.out_layer(&self.out3, &x, epipole, 0, 0, want_curvature)?;
+        Ok(Features {
+            features: [to_array3(&f1), to_array3(&f2), to_array3(&f3)],
+            curvature: [nc1, nc2, nc3],
+        })
+    }
+
+    /// `block(dyn(x))` into a new buffer with border `pad`.
+    fn dyn_block(
+        &self,
+        layer: &DynLayer,
+        x: &Padded,
+        epi: [f32; 3],
+        level: u32,
+        pad: usize,
+    ) -> Result<Padded> {
+        let (h, w) = (x.h, x.w);
+        let branches = layer.branches(x)?;
+        let (y, _) = combine(layer, &branches, h, w, epi, level, false);
+        let mut out = Padded::zeros(layer.cout, h, w, pad);
+        block(&y, layer.cout, h, w, Act::Leaky, &mut out);
+        Ok(out)
+    }
+
+    /// `tanh(instance_norm(dyn(x)))` and `|NC|` (empty unless `want_nc`).
+    fn out_layer(
+        &self,
+        layer: &DynLayer,
+        x: &Padded,
+        epi: [f32; 3],
+        level: u32,
+        pad: usize,
+        want_nc: bool,
+    ) -> Result<(Padded, Array2<f32>)> {
+        let (h, w) = (x.h, x.w);
+        let branches = layer.branches(x)?;
+        let (y, nc) = combine(layer, &branches, h, w, epi, level, want_nc);
+        let mut out = Padded::zeros(layer.cout, h, w, pad);
+        block(&y, layer.cout, h, w, Act::Tanh, &mut out);
+        let nc = if want_nc {
+            Array2::from_shape_vec((h, w), nc.into_iter().map(f32::abs).collect())
+                .map_err(|e| Error::Model(format!("curvature map: {e}")))?
+        } else {
+            Array2::zeros((0, 0))
+        };
+        Ok((out, nc))
+    }
+}
+
+fn to_array3(p: &Padded) -> Array3<f32> {
+    Array3::from_shape_fn((p.c, p.h, p.w), |(i, y, x)| p.row(i, y)[x])
+}
+
+/// `exp(x)`, branch-free so that loops over it vectorise (Cephes' polynomial, ~1 ulp).
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let z = r * r;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let y = p * z + r + 1.0;
+    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// Runs `$body` compiled for AVX-512 when the CPU has it (the crate itself targets baseline
+/// x86-64, where these row loops would not vectorise beyond SSE2).
+macro_rules! with_avx512 {
+    ($body:expr) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
+            unsafe fn fast<R>(f: impl FnOnce() -> R) -> R {
+                f()
+            }
+            if crate::conv::native_available() {
+                // SAFETY: the CPU has the features `fast` is compiled for.
+                unsafe {
+                    fast(
+                        #[inline(always)]
+                        || $body,
+                    )
+                }
+            } else {
+                $body
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            $body
+        }
+    }};
+}
+
+/// The weighted sum of a dynamic convolution's branches (spec section 3): per pixel the
+/// curvatures from the direction field, the attention weights (softmax at the folded
+/// temperature), then `sum_k w_k * conv_k` as `[h][cout][w]` and `NC = sum_k w_k * curv_k`
+/// as `[h][w]` (empty unless `want_nc`).
+fn combine(
+    layer: &DynLayer,
+    branches: &[Vec<f32>],
+    h: usize,
+    w: usize,
+    epi: [f32; 3],
+    level: u32,
+    want_nc: bool,
+) -> (Vec<f32>, Vec<f32>) {
+    let cout = layer.cout;
+    let mut out = vec![0f32; h * cout * w];
+    // One row of NC per output row (written only when wanted).
+    let mut nc = vec![0f32; h * w];
+    let job = CombineJob { layer, branches, h, w, epi, level };
+    out.par_chunks_mut(cout * w).zip(nc.par_chunks_mut(w)).enumerate().for_each(|(y, (row, nc_row))| {
+        let nc_row = want_nc.then_some(nc_row);
+        if branches.len() == 2 {
+            with_avx512!(job.row::<2>(y, row, nc_row))
+        } else {
+            with_avx512!(job.row::<3>(y, row, nc_row))
+        }
+    });
+    if !want_nc {
+        nc = Vec::new();
+    }
+    (out, nc)
+}
+
+struct CombineJob<'a> {
+    layer: &'a DynLayer,
+    branches: &'a [Vec<f32>],
+    h: usize,
+    w: usize,
+    epi: [f32; 3],
+    level: u32,
+}
+
+impl CombineJob<'_> {
+    #[inline(always)]
+    fn row<const K: usize>(&self, y: usize, row: &mut [f32], nc: Option<&mut [f32]>) {
+        let (h, w) = (self.h, self.w);
+        let hw = h * w;
+        let scale = (1u32 << self.level) as f32;
+        let (ex, ey, ew) = (self.epi[0] / scale, self.epi[1] / scale, self.epi[2]);
+        let yf = y as f32 * ew - ey;
+        let mut curv = vec![0f32; K * w];
+        let mut wts = vec![0f32; K * w];
+        for (kk, c) in curv.chunks_exact_mut(w).enumerate() {
+            let b = &self.branches[kk];
+            let (a0, a1, a2) = (
+                &b[y * w..(y + 1) * w],
+                &b[hw + y * w..hw + (y + 1) * w],
+                &b[2 * hw + y * w..2 * hw + (y + 1) * w],
+            );
+            for x in 0..w {
+                let u = x as f32 * ew - ex;
+                let n = (u * u + yf * yf).sqrt() + 1e-6;
+                let (u, v) = (u / n, yf / n);
+                c[x] = a0[x] * (u * u) + a1[x] * (2.0 * u * v) + a2[x] * (v * v);
+            }
+        }
+        let l = self.layer;
+        let hwt: [[f32; K]; 4] = std::array::from_fn(|j| std::array::from_fn(|kk| l.hidden_w[j * K + kk]));
+        let hb: [f32; 4] = std::array::from_fn(|j| l.hidden_b[j]);
+        for x in 0..w {
+            let cv: [f32; K] = std::array::from_fn(|kk| curv[kk * w + x]);
+            let mut hid = [0f32; 4];
+            for j in 0..4 {
+                let mut s = hb[j];
+                for kk in 0..K {
+                    s += hwt[j][kk] * cv[kk];
+                }
+                hid[j] = s.max(0.0);
+            }
+            if K == 2 {
+                let lw = &l.logits;
+                let z = lw[0] * hid[0] + lw[1] * hid[1] + lw[2] * hid[2] + lw[3] * hid[3];
+                wts[x] = 1.0 / (1.0 + exp(-z));
+                wts[w + x] = 1.0 / (1.0 + exp(z));
+            } else {
+                let z: [f32; K] = std::array::from_fn(|kk| {
+                    let lw = &l.logits[kk * 4..kk * 4 + 4];
+                    lw[0] * hid[0] + lw[1] * hid[1] + lw[2] * hid[2] + lw[3] * hid[3]
+                });
+                let m = z.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+                let e: [f32; K] = std::array::from_fn(|kk| exp(z[kk] - m));
+                let s: f32 = e.iter().sum();
+                for kk in 0..K {
+                    wts[kk * w + x] = e[kk] / s;
+                }
+            }
+        }
+        for (o, r) in row.chunks_exact_mut(w).enumerate() {
+            let src = |kk: usize| &self.branches[kk][(3 + o) * hw + y * w..(3 + o) * hw + (y + 1) * w];
+            let (b0, w0) = (src(0), &wts[..w]);
+            for x in 0..w {
+                r[x] = w0[x] * b0[x];
+            }
+            for kk in 1..K {
+                let (bk, wk) = (src(kk), &wts[kk * w..(kk + 1) * w]);
+                for x in 0..w {
+                    r[x] += wk[x] * bk[x];
+                }
+            }
+        }
+        if let Some(ncr) = nc {
+            for x in 0..w {
+                let mut s = wts[x] * curv[x];
+                for kk in 1..K {
+                    s += wts[kk * w + x] * curv[kk * w + x];
+                }
+                ncr[x] = s;
+            }
+        }
+    }
+}
+
+#[derive(Clone, Copy)]
+enum Act {
+    Leaky,
+    Tanh,
+}
+
+/// Instance norm (no affine, eps 1e-5) and the activation, of `[h][c][w]` rows into `dst`'s
+/// interior.
+fn block(src: &[f32], c: usize, h: usize, w: usize, act: Act, dst: &mut Padded) {
+    let stats = stats_by(c, h, |y, o| &src[(y * c + o) * w..(y * c + o + 1) * w]);
+    dst.rows_mut().for_each(|(o, y, row)| {
+        with_avx512!(apply(&src[(y * c + o) * w..(y * c + o + 1) * w], stats[o], act, row))
+    });
+}
+
+/// [`block`] (LeakyReLU) of planes `[c][h][w]`.
+fn block_planes(src: &[f32], h: usize, w: usize, dst: &mut Padded) {
+    let c = dst.c;
+    let stats = stats_by(c, h, |y, o| &src[(o * h + y) * w..(o * h + y + 1) * w]);
+    dst.rows_mut().for_each(|(o, y, row)| {
+        with_avx512!(apply(&src[(o * h + y) * w..(o * h + y + 1) * w], stats[o], Act::Leaky, row))
+    });
+}
+
+/// Sum of a row in 16 float32 lanes (rows are short; the rows' sums are then added in f64, so
+/// the statistics stay at least as accurate as torch's).
+#[inline(always)]
+fn lane_sum(r: &[f32], f: impl Fn(f32) -> f32) -> f64 {
+    let mut acc = [0f32; 16];
+    let mut chunks = r.chunks_exact(16);
+    for ch in &mut chunks {
+        for l in 0..16 {
+            acc[l] += f(ch[l]);
+        }
+    }
+    let tail: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
+    acc.iter().map(|&v| v as f64).sum::<f64>() + tail as f64
+}
+
+/// Per channel `(mean, 1 / sqrt(var + 1e-5))` over rows `row(y, channel)` (centred second pass).
+fn stats_by<'a>(c: usize, h: usize, row: impl Fn(usize, usize) -> &'a [f32] + Sync) -> Vec<(f32, f32)> {
+    let sums = |o: usize, mean: f32, centred: bool| -> (f64, usize) {
+        (0..h)
+            .into_par_iter()
+            .map(|y| {
+                let r = row(y, o);
+                let s = if centred {
+                    with_avx512!(lane_sum(r, |v| (v - mean) * (v - mean)))
+                } else {
+                    with_avx512!(lane_sum(r, |v| v))
+                };
+                (s, r.len())
+            })
+            .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1))
+    };
+    (0..c)
+        .into_par_iter()
+        .map(|o| {
+            let (s1, n) = sums(o, 0.0, false);
+            let mean = (s1 / n.max(1) as f64) as f32;
+            let (s2, _) = sums(o, mean, true);
+            let var = s2 / n.max(1) as f64;
+            (mean, (1.0 / (var + 1e-5).sqrt()) as f32)
+        })
+        .collect()
+}
+
+#[inline(always)]
+fn apply(src: &[f32], (mean, inv): (f32, f32), act: Act, dst: &mut [f32]) {
+    match act {
+        Act::Leaky => {
+            for (d, &s) in dst.iter_mut().zip(src) {
+                let v = (s - mean) * inv;
+                *d = if v > 0.0 { v } else { 0.1 * v };
+            }
+        }
+        Act::Tanh => {
+            for (d, &s) in dst.iter_mut().zip(src) {
+                let v = (s - mean) * inv;
+                *d = 1.0 - 2.0 / (exp(2.0 * v) + 1.0);
+            }
+        }
+    }
+}
+
+/// Weights of the 3D U-Nets' first layers, `stage{s}.conv0` (batch norm folded in).
+pub fn conv0_weights(map: &TensorMap, stage: usize) -> Result<ConvWeights> {
+    let (shape, w) = tensor(map, &format!("stage{stage}.conv0.weight"))?;
+    let (_, b) = tensor(map, &format!("stage{stage}.conv0.bias"))?;
+    if shape.len() != 5 || shape[2..] != [3, 3, 3] {
+        return Err(Error::Model(format!("kernel_weights stage{stage}.conv0.weight: shape {shape:?}")));
+    }
+    ConvWeights::new(w, shape[0], shape[1] * 3, 3, Some(b))
+}
+
+/// `relu(conv0(cost))` of a slab laid out as `layout` says (`n = m + 2` hypotheses, the first
+/// and last context; written by [`crate::warp::accumulate_cost_padded`]); writes the `m` output
+/// slices into `out` at `out[(o * d + k0 + j) * hw]` (`[8][d][hs][ws]`).
+pub fn conv0_slab(
+    weights: &ConvWeights,
+    cost: &[f32],
+    layout: SlabLayout,
+    out: &mut [f32],
+    d: usize,
+    k0: usize,
+) -> Result<()> {
+    let SlabLayout { c, n, h: hs, w: ws, wp, rows } = layout;
+    let hw = hs * ws;
+    if cost.len() != layout.len()
+        || c * 3 != weights.cin
+        || n < 3
+        || k0 + n - 2 > d
+        || out.len() != weights.cout * d * hw
+    {
+        return Err(Error::Model(format!(
+            "conv0 slab of {} values for {c} channels x {n} hypotheses of {hs}x{ws} into {} values",
+            cost.len(),
+            out.len()
+        )));
+    }
+    for j in 0..n - 2 {
+        let planes = (0..c).flat_map(|ci| (0..3).map(move |kd| layout.origin(j + kd, ci))).collect();
+        let input = ConvInput::new(cost, planes, (rows, wp, c * wp), 1, -1)?;
+        let planes = (0..weights.cout).map(|o| (o * d + k0 + j) * hw).collect();
+        conv(&input, weights, hs, ws, ConvOutput { data: out, planes, stride: ws })?;
+    }
+    // ReLU over the slices written.
+    out.par_chunks_mut(hw).enumerate().for_each(|(i, plane)| {
+        let k = i % d;
+        if k >= k0 && k < k0 + n - 2 {
+            for v in plane {
+                *v = v.max(0.0);
+            }
+        }
+    });
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_accurate() {
+        for i in -870..880 {
+            let x = i as f32 * 0.1;
+            let (a, b) = (exp(x), x.exp());
+            assert!((a - b).abs() <= 4e-7 * b, "exp({x}) = {a}, want {b}");
+        }
+    }
+}
