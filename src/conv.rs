@@ -40,6 +40,55 @@ pub fn native_available() -> bool {
     }
 }
 
+/// Buffers to reuse. A network's layers allocate and drop maps of a few sizes over and over;
+/// fresh allocations of that size are fresh pages from the kernel each time (page faults, zeroing),
+/// which at large images costs more than the arithmetic. Dropping the pool frees everything.
+#[derive(Debug, Default)]
+pub struct Pool {
+    free: std::sync::Mutex<Vec<Vec<f32>>>,
+}
+
+impl Pool {
+    /// A buffer of `len` values, contents unspecified (for outputs written in full).
+    pub fn dirty(&self, len: usize) -> Vec<f32> {
+        let found = {
+            let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
+            let best = free
+                .iter()
+                .enumerate()
+                .filter(|(_, v)| v.capacity() >= len)
+                .min_by_key(|(_, v)| v.capacity())
+                .map(|(i, _)| i);
+            best.map(|i| free.swap_remove(i))
+        };
+        match found {
+            Some(mut v) => {
+                if v.len() >= len {
+                    v.truncate(len);
+                } else {
+                    v.resize(len, 0.0);
+                }
+                v
+            }
+            None => vec![0.0; len],
+        }
+    }
+
+    /// A buffer of `len` zeros.
+    pub fn zeros(&self, len: usize) -> Vec<f32> {
+        let mut v = self.dirty(len);
+        v.par_chunks_mut(1 << 16).for_each(|c| c.fill(0.0));
+        v
+    }
+
+    /// Give a buffer back.
+    pub fn put(&self, v: Vec<f32>) {
+        if v.capacity() > 0 {
+            self.free.lock().unwrap_or_else(|p| p.into_inner()).push(v);
+        }
+    }
+}
+
 /// `c` planes of `h x w` with a zero border of `pad` on every side, row stride
 /// `round_up(w, 16) + 2 * pad` and spare zero rows, so a tile may read whole vectors and
 /// [`MAX_ROWS`] rows past any valid pixel without leaving the buffer.
@@ -56,9 +105,19 @@ pub struct Padded {
 
 impl Padded {
     pub fn zeros(c: usize, h: usize, w: usize, pad: usize) -> Self {
+        Self::zeros_in(&Pool::default(), c, h, w, pad)
+    }
+
+    /// [`Padded::zeros`] with its buffer from `pool` (give it back with [`Padded::recycle`]).
+    pub fn zeros_in(pool: &Pool, c: usize, h: usize, w: usize, pad: usize) -> Self {
         let stride = w.div_ceil(LANES) * LANES + 2 * pad;
         let rows = h + 2 * pad + MAX_ROWS - 1;
-        Self { c, h, w, pad, stride, rows, data: vec![0.0; c * rows * stride] }
+        Self { c, h, w, pad, stride, rows, data: pool.zeros(c * rows * stride) }
+    }
+
+    /// Return the buffer to `pool`.
+    pub fn recycle(self, pool: &Pool) {
+        pool.put(self.data);
     }
 
     /// Elements per plane.

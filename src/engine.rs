@@ -23,13 +23,13 @@ use crate::models::ModelSet;
 use crate::runtime::{environment, open_session, SessionOptions};
 use crate::scene::Scene;
 use crate::warp::{
-    accumulate_cost_padded, accumulate_cost_slices, pair_entropy, pixel_major, warp_source, AlignedVec,
-    CostSource, PaddedPixels, WarpMatrix,
+    accumulate_cost_padded, accumulate_cost_slices, pair_entropy, pixel_major, pixel_major_rows, warp_source,
+    AlignedVec, CostSource, PaddedPixels, WarpMatrix,
 };
 
 mod head;
 
-use crate::conv::{ConvWeights, SlabLayout};
+use crate::conv::{ConvWeights, Pool, SlabLayout};
 use crate::feature_net::{conv0_slab, conv0_weights, FeatureNet, TensorMap};
 
 pub use crate::image_cache::ImageCache;
@@ -915,24 +915,28 @@ impl Engine {
         let epis: Vec<_> =
             (0..npairs).map(|i| half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1])).collect();
         let mut stages: Vec<StageFeatures> = (0..3).map(|_| StageFeatures::default()).collect();
-        let stem = net.stem(downsample_nearest2(&problem.images[0]).view())?;
+        let pool = Pool::default();
+        let stem = net.stem(downsample_nearest2(&problem.images[0]).view(), &pool)?;
         for e in &epis {
-            let f = net.tail(&stem, e.reference.to_f32(), true)?;
+            let f = net.tail(&stem, e.reference.to_f32(), true, &pool)?;
             for (s, st) in stages.iter_mut().enumerate() {
-                let (_, hs, ws) = f.features[s].dim();
-                st.size = (hs, ws);
-                st.refs.push(pixel_major(f.features[s].view()));
+                let p = &f.features[s];
+                st.size = (p.h, p.w);
+                st.refs.push(pixel_major_rows(p.c, p.h, p.w, |ch, y| p.row(ch, y)));
                 st.curvature.extend(f.curvature[s].iter().copied());
             }
         }
-        drop(stem);
+        stem.recycle(&pool);
         for (i, e) in epis.iter().enumerate() {
-            let stem = net.stem(downsample_nearest2(&problem.images[i + 1]).view())?;
-            let f = net.tail(&stem, e.source.to_f32(), false)?;
+            let stem = net.stem(downsample_nearest2(&problem.images[i + 1]).view(), &pool)?;
+            let f = net.tail(&stem, e.source.to_f32(), false, &pool)?;
+            stem.recycle(&pool);
             for (s, st) in stages.iter_mut().enumerate() {
-                st.srcs.push(PaddedPixels::from_chw(f.features[s].view()));
+                let p = &f.features[s];
+                st.srcs.push(PaddedPixels::from_rows(p.c, p.h, p.w, |ch, y| p.row(ch, y)));
             }
         }
+        drop(pool);
         timings.features += t.elapsed().as_secs_f64();
         tracing::debug!(seconds = t.elapsed().as_secs_f64(), "features (native)");
         Ok(stages)

@@ -6,10 +6,10 @@
 
 use std::collections::HashMap;
 
-use ndarray::{Array2, Array3, ArrayView3};
+use ndarray::{Array2, ArrayView3};
 use rayon::prelude::*;
 
-use crate::conv::{conv, ConvInput, ConvOutput, ConvWeights, Padded, SlabLayout};
+use crate::conv::{conv, ConvInput, ConvOutput, ConvWeights, Padded, Pool, SlabLayout};
 use crate::error::{Error, Result};
 
 /// Named weight tensors: shape and values.
@@ -81,13 +81,13 @@ impl DynLayer {
     }
 
     /// Each kernel size's merged convolution of `input`: `K` buffers of `[3 + cout][h][w]`.
-    fn branches(&self, input: &Padded) -> Result<Vec<Vec<f32>>> {
+    fn branches(&self, input: &Padded, pool: &Pool) -> Result<Vec<Vec<f32>>> {
         let (h, w) = (input.h, input.w);
         self.merged
             .iter()
             .map(|m| {
                 let first = -((m.ks as isize - 1) / 2);
-                let mut out = vec![0f32; m.cout * h * w];
+                let mut out = pool.dirty(m.cout * h * w);
                 let planes = (0..m.cout).map(|o| o * h * w).collect();
                 conv(&input.input(first)?, m, h, w, ConvOutput { data: &mut out, planes, stride: w })?;
                 Ok(out)
@@ -141,9 +141,9 @@ impl Downsample {
     }
 
     /// `[cout][h/2][w/2]` of `input` (even `h`, `w`).
-    fn run(&self, input: &Padded) -> Result<Vec<f32>> {
+    fn run(&self, input: &Padded, pool: &Pool) -> Result<Vec<f32>> {
         let (c, h2, w2) = (input.c, input.h / 2, input.w / 2);
-        let mut phases = Padded::zeros(c * 4, h2, w2, 1);
+        let mut phases = Padded::zeros_in(pool, c * 4, h2, w2, 1);
         phases.rows_mut().for_each(|(p, y, row)| {
             let (i, a, b) = (p / 4, (p / 2) % 2, p % 2);
             let src = input.row(i, 2 * y + a);
@@ -152,9 +152,10 @@ impl Downsample {
             }
         });
         let cout = self.weights.cout;
-        let mut out = vec![0f32; cout * h2 * w2];
+        let mut out = pool.dirty(cout * h2 * w2);
         let planes = (0..cout).map(|o| o * h2 * w2).collect();
         conv(&phases.input(-1)?, &self.weights, h2, w2, ConvOutput { data: &mut out, planes, stride: w2 })?;
+        phases.recycle(pool);
         Ok(out)
     }
 }
@@ -183,7 +184,7 @@ impl Inner {
     }
 
     /// Pre-normalisation output `[h][cout][w]` (row-major, as [`combine`] writes).
-    fn run(&self, coarse: &Padded, fine: &Padded) -> Result<Vec<f32>> {
+    fn run(&self, coarse: &Padded, fine: &Padded, pool: &Pool) -> Result<Vec<f32>> {
         let (h, w) = (fine.h, fine.w);
         let (hc, wc) = (coarse.h, coarse.w);
         if hc * 2 != h || wc * 2 != w {
@@ -191,14 +192,14 @@ impl Inner {
         }
         let cout = self.fine.cout;
         let one = |input: &Padded, wt: &ConvWeights, h: usize, w: usize| -> Result<Vec<f32>> {
-            let mut out = vec![0f32; cout * h * w];
+            let mut out = pool.dirty(cout * h * w);
             let planes = (0..cout).map(|o| o * h * w).collect();
             conv(&input.input(0)?, wt, h, w, ConvOutput { data: &mut out, planes, stride: w })?;
             Ok(out)
         };
         let c = one(coarse, &self.coarse, hc, wc)?;
         let f = one(fine, &self.fine, h, w)?;
-        let mut out = vec![0f32; h * cout * w];
+        let mut out = pool.dirty(h * cout * w);
         out.par_chunks_mut(cout * w).enumerate().for_each(|(y, row)| {
             for (o, r) in row.chunks_exact_mut(w).enumerate() {
                 let fr = &f[(o * h + y) * w..(o * h + y + 1) * w];
@@ -208,6 +209,8 @@ impl Inner {
                 }
             }
         });
+        pool.put(c);
+        pool.put(f);
         Ok(out)
     }
 }
@@ -237,9 +240,17 @@ pub struct Stem {
     branches: Vec<Vec<f32>>,
 }
 
-/// One image's features: per stage `[C][Hs][Ws]` and `|NC|` `[Hs][Ws]` (empty when not asked for).
+impl Stem {
+    /// Return the buffers to `pool`.
+    pub fn recycle(self, pool: &Pool) {
+        self.branches.into_iter().for_each(|b| pool.put(b));
+    }
+}
+
+/// One image's features: per stage `C` planes of `Hs x Ws` and `|NC|` `[Hs][Ws]` (empty when
+/// not asked for).
 pub struct Features {
-    pub features: [Array3<f32>; 3],
+    pub features: [Padded; 3],
     pub curvature: [Array2<f32>; 3],
 }
 
@@ -289,99 +300,125 @@ impl FeatureNet {
 
     /// The first layer's convolutions of a half-resolution image `[3][h][w]` (`h`, `w`
     /// multiples of 4). They depend on the image alone: a reference view's is shared by its pairs.
-    pub fn stem(&self, image: ArrayView3<f32>) -> Result<Stem> {
+    pub fn stem(&self, image: ArrayView3<f32>, pool: &Pool) -> Result<Stem> {
         let (c, h, w) = image.dim();
         if c != 3 || h % 4 != 0 || w % 4 != 0 || h == 0 || w == 0 {
             return Err(Error::Model(format!(
                 "the feature network takes [3, h, w] with h and w multiples of 4, got [{c}, {h}, {w}]"
             )));
         }
-        let mut input = Padded::zeros(3, h, w, self.conv00.pad());
+        let mut input = Padded::zeros_in(pool, 3, h, w, self.conv00.pad());
         input.rows_mut().for_each(|(i, y, row)| {
             for (v, s) in row.iter_mut().zip(image.slice(ndarray::s![i, y, ..])) {
                 *v = *s;
             }
         });
-        Ok(Stem { h, w, branches: self.conv00.branches(&input)? })
+        let branches = self.conv00.branches(&input, pool)?;
+        input.recycle(pool);
+        Ok(Stem { h, w, branches })
     }
 
     /// The rest of the network for one pair: `stem` weighted by the epipole `[x, y, w]`
     /// (half-resolution homogeneous), then every further layer. `want_curvature` also returns
     /// `|NC|` (only reference copies need it).
-    pub fn tail(&self, stem: &Stem, epipole: [f32; 3], want_curvature: bool) -> Result<Features> {
+    pub fn tail(
+        &self,
+        stem: &Stem,
+        epipole: [f32; 3],
+        want_curvature: bool,
+        pool: &Pool,
+    ) -> Result<Features> {
         let (h, w) = (stem.h, stem.w);
         let (h1, w1, h2, w2) = (h / 2, w / 2, h / 4, w / 4);
-        let mut x = Padded::zeros(8, h, w, self.conv01.pad());
-        let (y, _) = combine(&self.conv00, &stem.branches, h, w, epipole, 0, false);
+        let e = epipole;
+        let mut x = Padded::zeros_in(pool, self.conv00.cout, h, w, self.conv01.pad());
+        let (y, nc) = combine(&self.conv00, &stem.branches, h, w, e, 0, false, pool);
         block(&y, self.conv00.cout, h, w, Act::Leaky, &mut x);
+        pool.put(y);
+        pool.put(nc);
 
-        let c01 = self.dyn_block(&self.conv01, &x, epipole, 0, 0)?;
-        let mut x = Padded::zeros(self.down1.weights.cout, h1, w1, self.conv10.pad());
-        block_planes(&self.down1.run(&c01)?, h1, w1, &mut x);
-        let x = self.dyn_block(&self.conv10, &x, epipole, 1, self.conv11.pad())?;
-        let c11 = self.dyn_block(&self.conv11, &x, epipole, 1, 0)?;
-        let mut x = Padded::zeros(self.down2.weights.cout, h2, w2, self.conv20.pad());
-        block_planes(&self.down2.run(&c11)?, h2, w2, &mut x);
-        let x = self.dyn_block(&self.conv20, &x, epipole, 2, self.conv21.pad())?;
-        let c21 = self.dyn_block(&self.conv21, &x, epipole, 2, self.out1.pad())?;
+        let c01 = self.dyn_block(&self.conv01, x, e, 0, 0, pool)?;
+        let mut x = Padded::zeros_in(pool, self.down1.weights.cout, h1, w1, self.conv10.pad());
+        let y = self.down1.run(&c01, pool)?;
+        block_planes(&y, h1, w1, &mut x);
+        pool.put(y);
+        let x = self.dyn_block(&self.conv10, x, e, 1, self.conv11.pad(), pool)?;
+        let c11 = self.dyn_block(&self.conv11, x, e, 1, 0, pool)?;
+        let mut x = Padded::zeros_in(pool, self.down2.weights.cout, h2, w2, self.conv20.pad());
+        let y = self.down2.run(&c11, pool)?;
+        block_planes(&y, h2, w2, &mut x);
+        pool.put(y);
+        let x = self.dyn_block(&self.conv20, x, e, 2, self.conv21.pad(), pool)?;
+        let c21 = self.dyn_block(&self.conv21, x, e, 2, self.out1.pad(), pool)?;
 
-        let (f1, nc1) = self.out_layer(&self.out1, &c21, epipole, 2, 0, want_curvature)?;
-        let mut x = Padded::zeros(self.inner1.fine.cout, h1, w1, self.out2.pad());
-        block(&self.inner1.run(&c21, &c11)?, self.inner1.fine.cout, h1, w1, Act::Leaky, &mut x);
-        let (f2, nc2) = self.out_layer(&self.out2, &x, epipole, 1, 0, want_curvature)?;
-        let mut x = Padded::zeros(self.inner2.fine.cout, h, w, self.out3.pad());
-        block(&self.inner2.run(&f2, &c01)?, self.inner2.fine.cout, h, w, Act::Leaky, &mut x);
-        let (f3, nc3) = self.out_layer(&self.out3, &x, epipole, 0, 0, want_curvature)?;
-        Ok(Features {
-            features: [to_array3(&f1), to_array3(&f2), to_array3(&f3)],
-            curvature: [nc1, nc2, nc3],
-        })
+        let (f1, nc1) = self.out_layer(&self.out1, &c21, e, 2, want_curvature, pool)?;
+        let mut x = Padded::zeros_in(pool, self.inner1.fine.cout, h1, w1, self.out2.pad());
+        let y = self.inner1.run(&c21, &c11, pool)?;
+        block(&y, self.inner1.fine.cout, h1, w1, Act::Leaky, &mut x);
+        pool.put(y);
+        c21.recycle(pool);
+        c11.recycle(pool);
+        let (f2, nc2) = self.out_layer(&self.out2, &x, e, 1, want_curvature, pool)?;
+        x.recycle(pool);
+        let mut x = Padded::zeros_in(pool, self.inner2.fine.cout, h, w, self.out3.pad());
+        let y = self.inner2.run(&f2, &c01, pool)?;
+        block(&y, self.inner2.fine.cout, h, w, Act::Leaky, &mut x);
+        pool.put(y);
+        c01.recycle(pool);
+        let (f3, nc3) = self.out_layer(&self.out3, &x, e, 0, want_curvature, pool)?;
+        x.recycle(pool);
+        Ok(Features { features: [f1, f2, f3], curvature: [nc1, nc2, nc3] })
     }
 
-    /// `block(dyn(x))` into a new buffer with border `pad`.
+    /// `block(dyn(x))` into a new buffer with border `pad` (`x` goes back to the pool).
     fn dyn_block(
         &self,
         layer: &DynLayer,
-        x: &Padded,
+        x: Padded,
         epi: [f32; 3],
         level: u32,
         pad: usize,
+        pool: &Pool,
     ) -> Result<Padded> {
         let (h, w) = (x.h, x.w);
-        let branches = layer.branches(x)?;
-        let (y, _) = combine(layer, &branches, h, w, epi, level, false);
-        let mut out = Padded::zeros(layer.cout, h, w, pad);
+        let branches = layer.branches(&x, pool)?;
+        x.recycle(pool);
+        let (y, nc) = combine(layer, &branches, h, w, epi, level, false, pool);
+        branches.into_iter().for_each(|b| pool.put(b));
+        let mut out = Padded::zeros_in(pool, layer.cout, h, w, pad);
         block(&y, layer.cout, h, w, Act::Leaky, &mut out);
+        pool.put(y);
+        pool.put(nc);
         Ok(out)
     }
 
-    /// `tanh(instance_norm(dyn(x)))` and `|NC|` (empty unless `want_nc`).
+    /// `tanh(instance_norm(dyn(x)))` (border 0) and `|NC|` (empty unless `want_nc`).
     fn out_layer(
         &self,
         layer: &DynLayer,
         x: &Padded,
         epi: [f32; 3],
         level: u32,
-        pad: usize,
         want_nc: bool,
+        pool: &Pool,
     ) -> Result<(Padded, Array2<f32>)> {
         let (h, w) = (x.h, x.w);
-        let branches = layer.branches(x)?;
-        let (y, nc) = combine(layer, &branches, h, w, epi, level, want_nc);
-        let mut out = Padded::zeros(layer.cout, h, w, pad);
+        let branches = layer.branches(x, pool)?;
+        let (y, nc) = combine(layer, &branches, h, w, epi, level, want_nc, pool);
+        branches.into_iter().for_each(|b| pool.put(b));
+        // Not from the pool: the features outlive it.
+        let mut out = Padded::zeros(layer.cout, h, w, 0);
         block(&y, layer.cout, h, w, Act::Tanh, &mut out);
-        let nc = if want_nc {
-            Array2::from_shape_vec((h, w), nc.into_iter().map(f32::abs).collect())
+        pool.put(y);
+        let abs = if want_nc {
+            Array2::from_shape_vec((h, w), nc.iter().map(|v| v.abs()).collect())
                 .map_err(|e| Error::Model(format!("curvature map: {e}")))?
         } else {
             Array2::zeros((0, 0))
         };
-        Ok((out, nc))
+        pool.put(nc);
+        Ok((out, abs))
     }
-}
-
-fn to_array3(p: &Padded) -> Array3<f32> {
-    Array3::from_shape_fn((p.c, p.h, p.w), |(i, y, x)| p.row(i, y)[x])
 }
 
 /// `exp(x)`, branch-free so that loops over it vectorise (Cephes' polynomial, ~1 ulp).
@@ -431,7 +468,8 @@ macro_rules! with_avx512 {
 /// The weighted sum of a dynamic convolution's branches (spec section 3): per pixel the
 /// curvatures from the direction field, the attention weights (softmax at the folded
 /// temperature), then `sum_k w_k * conv_k` as `[h][cout][w]` and `NC = sum_k w_k * curv_k`
-/// as `[h][w]` (empty unless `want_nc`).
+/// as `[h][w]` (unspecified unless `want_nc`).
+#[allow(clippy::too_many_arguments)]
 fn combine(
     layer: &DynLayer,
     branches: &[Vec<f32>],
@@ -440,11 +478,12 @@ fn combine(
     epi: [f32; 3],
     level: u32,
     want_nc: bool,
+    pool: &Pool,
 ) -> (Vec<f32>, Vec<f32>) {
     let cout = layer.cout;
-    let mut out = vec![0f32; h * cout * w];
+    let mut out = pool.dirty(h * cout * w);
     // One row of NC per output row (written only when wanted).
-    let mut nc = vec![0f32; h * w];
+    let mut nc = pool.dirty(h * w);
     let job = CombineJob { layer, branches, h, w, epi, level };
     out.par_chunks_mut(cout * w).zip(nc.par_chunks_mut(w)).enumerate().for_each(|(y, (row, nc_row))| {
         let nc_row = want_nc.then_some(nc_row);
@@ -454,9 +493,6 @@ fn combine(
             with_avx512!(job.row::<3>(y, row, nc_row))
         }
     });
-    if !want_nc {
-        nc = Vec::new();
-    }
     (out, nc)
 }
 

@@ -277,9 +277,51 @@ impl PaddedPixels {
         Self { channels: c, height: h, width: w, data }
     }
 
+    /// From `c` maps of `h x w` given by rows: `row(channel, y)` (`w` values).
+    pub fn from_rows<'a>(
+        c: usize,
+        h: usize,
+        w: usize,
+        row: impl Fn(usize, usize) -> &'a [f32] + Sync,
+    ) -> Self {
+        let wp = w + 2;
+        let mut data = AlignedVec::zeros((h + 2) * wp * c);
+        data.par_chunks_mut(wp * c).enumerate().for_each(|(yp, line)| {
+            if yp == 0 || yp > h {
+                return;
+            }
+            interleave(c, w, |ch| row(ch, yp - 1), &mut line[c..(w + 1) * c]);
+        });
+        Self { channels: c, height: h, width: w, data }
+    }
+
     /// `(C, H, W)` of the unpadded map.
     pub fn dim(&self) -> (usize, usize, usize) {
         (self.channels, self.height, self.width)
+    }
+}
+
+/// `[H * W][C]` pixel-major copy of `c` maps of `h x w` given by rows: `row(channel, y)`.
+pub fn pixel_major_rows<'a>(
+    c: usize,
+    h: usize,
+    w: usize,
+    row: impl Fn(usize, usize) -> &'a [f32] + Sync,
+) -> AlignedVec {
+    let mut out = AlignedVec::zeros(h * w * c);
+    if c * w > 0 {
+        out.par_chunks_mut(w * c).enumerate().for_each(|(y, line)| interleave(c, w, |ch| row(ch, y), line));
+    }
+    out
+}
+
+/// `out[x * c + ch] = row(ch)[x]` for one row of `w` pixels.
+fn interleave<'a>(c: usize, w: usize, row: impl Fn(usize) -> &'a [f32], out: &mut [f32]) {
+    for ch in 0..c {
+        let r = &row(ch)[..w];
+        for (x, v) in r.iter().enumerate() {
+            out[x * c + ch] = *v;
+        }
     }
 }
 
