@@ -81,6 +81,11 @@ impl Pool {
         v
     }
 
+    /// Free the buffers given back so far.
+    pub fn clear(&self) {
+        self.free.lock().unwrap_or_else(|p| p.into_inner()).clear();
+    }
+
     /// Give a buffer back.
     pub fn put(&self, v: Vec<f32>) {
         if v.capacity() > 0 {

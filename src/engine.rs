@@ -963,6 +963,8 @@ impl Engine {
         let range = problem.range;
         let scales = [0.125, 0.25, 0.5];
         let mut stages: Vec<StageOutput> = Vec::with_capacity(3);
+        // Slabs and U-Net inputs of the stages, reused (same sizes recur from slab to slab).
+        let pool = Pool::default();
         for (s, mut sf) in feats.into_iter().enumerate() {
             let t = Instant::now();
             let (hs, ws) = sf.size;
@@ -1053,7 +1055,8 @@ impl Engine {
             // on either side, is accumulated, convolved and dropped, so only conv0's output
             // (8 channels) is ever whole.
             let slab = (self.tuning.cost_slab_bytes / (c * hw * 4).max(1)).saturating_sub(2).clamp(1, d);
-            let mut skip = vec![0f32; 8 * d * hw];
+            // Every value is written by the slabs below.
+            let mut skip = pool.dirty(8 * d * hw);
             let mut halo: Vec<f32> = Vec::new();
             let mut t_conv0 = 0f64;
             for k0 in (0..d).step_by(slab) {
@@ -1064,7 +1067,7 @@ impl Engine {
                 let end = (k1 + 1).min(d);
                 if let Some(native) = &self.graphs.native {
                     let layout = SlabLayout::new(c, n, hs, ws);
-                    let mut buf = vec![0f32; layout.len()];
+                    let mut buf = pool.zeros(layout.len());
                     buf[..halo.len()].copy_from_slice(&halo);
                     accumulate_cost_padded(
                         &sources,
@@ -1078,6 +1081,7 @@ impl Engine {
                     halo.extend_from_slice(&buf[(n - 2) * layout.slice_len()..]);
                     let tc = Instant::now();
                     conv0_slab(&native.conv0[s], &buf, layout, &mut skip, d, k0)?;
+                    pool.put(buf);
                     t_conv0 += tc.elapsed().as_secs_f64();
                     continue;
                 }
@@ -1114,6 +1118,8 @@ impl Engine {
                 }
                 t_conv0 += tc.elapsed().as_secs_f64();
             }
+            // The slab buffers would sit idle through the rest of the U-Net.
+            pool.clear();
             drop(halo);
             drop(sources);
             drop(sf);
@@ -1152,7 +1158,7 @@ impl Engine {
                 );
                 l
             };
-            drop(skip);
+            pool.put(skip);
             let hyp_std = hyp.as_standard_layout();
             let (depth, confidence) =
                 depth_and_confidence(&logits, hyp_std.as_slice().unwrap_or(&[]), d, hs, ws)?;

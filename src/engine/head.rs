@@ -270,15 +270,19 @@ pub(super) fn logits(
     let (hp, wp) = (h + 2, w + 2);
     let mut logits = vec![0f32; d * h * w];
     let chunk = chunk.clamp(1, d);
+    // One buffer for every chunk (fresh ones would be fresh pages each time). Its border
+    // columns are never written; border rows and slices are zeroed where a chunk has them.
+    let mut yp_all = vec![[0f32; 8]; (chunk + 2) * hp * wp];
     for (ci, lg) in logits.chunks_mut(chunk * h * w).enumerate() {
         let d0 = ci * chunk;
         let nd = lg.len() / (h * w);
         // Slice j of `yp` is output hypothesis d0 - 1 + j.
-        let mut yp = vec![[0f32; 8]; (nd + 2) * hp * wp];
+        let yp = &mut yp_all[..(nd + 2) * hp * wp];
         yp.par_chunks_mut(wp).enumerate().for_each(|(r, row)| {
             let (j, hh) = (r / hp, r % hp);
             let dd = d0 + j;
             if dd == 0 || dd > d || hh == 0 || hh > h {
+                row.fill([0.0; 8]);
                 return;
             }
             let out = &mut row[1..=w];
@@ -296,10 +300,10 @@ pub(super) fn logits(
             #[cfg(target_arch = "x86_64")]
             if avx2 {
                 // SAFETY: as above.
-                unsafe { prob_row_avx2(&yp, wt, &dims, od, oh, out) };
+                unsafe { prob_row_avx2(yp, wt, &dims, od, oh, out) };
                 return;
             }
-            prob_row(&yp, wt, &dims, od, oh, out);
+            prob_row(yp, wt, &dims, od, oh, out);
         });
     }
     Ok(logits)
