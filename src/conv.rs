@@ -248,6 +248,8 @@ pub struct ConvWeights {
     groups: Vec<(usize, usize, Vec<f32>)>,
     rows: usize,
     bias: Vec<f32>,
+    /// Clamp outputs at zero as they are stored (a folded batch norm's ReLU).
+    pub relu: bool,
 }
 
 impl ConvWeights {
@@ -277,7 +279,14 @@ impl ConvWeights {
             groups.push((o0, g, packed));
             o0 += g;
         }
-        Ok(Self { cin, cout, ks, groups, rows, bias: bias.map_or_else(|| vec![0.0; cout], <[f32]>::to_vec) })
+        let bias = bias.map_or_else(|| vec![0.0; cout], <[f32]>::to_vec);
+        Ok(Self { cin, cout, ks, groups, rows, bias, relu: false })
+    }
+
+    /// The same, with outputs clamped at zero.
+    pub fn with_relu(mut self) -> Self {
+        self.relu = true;
+        self
     }
 }
 
@@ -322,14 +331,17 @@ pub fn conv(
             input.rows, input.cols, weights.ks, weights.ks
         )));
     }
-    // Output planes must hold their pixels and not overlap.
+    // Output planes must hold their pixels and not overlap (rows of planes may interleave).
     let span = if h == 0 || w == 0 { 0 } else { (h - 1) * out.stride + w };
     let mut sorted = out.planes.clone();
     sorted.sort_unstable();
-    if w > out.stride
-        || sorted.windows(2).any(|p| p[1] < p[0] + span)
-        || sorted.last().is_some_and(|&p| p + span > out.data.len())
-    {
+    let disjoint = |p: usize, q: usize| {
+        let delta = q - p;
+        let r = delta % out.stride;
+        delta >= span || (delta > 0 && r >= w && out.stride - r >= w)
+    };
+    let overlap = (0..sorted.len()).any(|i| (i + 1..sorted.len()).any(|j| !disjoint(sorted[i], sorted[j])));
+    if w > out.stride || overlap || sorted.last().is_some_and(|&p| p + span > out.data.len()) {
         return Err(Error::Model("convolution output planes overlap or leave their buffer".into()));
     }
     if h == 0 || w == 0 {
@@ -349,6 +361,7 @@ pub fn conv(
                 ks: weights.ks,
                 weights: packed,
                 bias: &weights.bias[*o0..*o0 + *g],
+                relu: weights.relu,
                 y,
                 rows,
                 valid,
@@ -380,6 +393,7 @@ struct Tile<'a> {
     ks: usize,
     weights: &'a [f32],
     bias: &'a [f32],
+    relu: bool,
     y: usize,
     rows: usize,
     valid: usize,
@@ -417,8 +431,11 @@ impl Tile<'_> {
                 }
             }
         }
-        for (r, rows) in acc.iter().enumerate().take(self.valid) {
-            for (o, a) in rows.iter().enumerate().take(g) {
+        for (r, rows) in acc.iter_mut().enumerate().take(self.valid) {
+            for (o, a) in rows.iter_mut().enumerate().take(g) {
+                if self.relu {
+                    a.iter_mut().for_each(|v| *v = v.max(0.0));
+                }
                 let dst = self.out.add(self.oplanes[o] + (self.y + r) * self.ostride + x0);
                 std::ptr::copy_nonoverlapping(a.as_ptr(), dst, n);
             }
@@ -475,10 +492,12 @@ mod avx512 {
             }
         }
         let mask: __mmask16 = if n >= LANES { 0xffff } else { (1u16 << n) - 1 };
+        let zero = _mm512_setzero_ps();
         for (r, row) in acc.iter().enumerate().take(t.valid) {
             for (o, a) in row.iter().enumerate() {
                 let dst = t.out.add(t.oplanes[o] + (t.y + r) * t.ostride + x0);
-                _mm512_mask_storeu_ps(dst, mask, *a);
+                let v = if t.relu { _mm512_max_ps(*a, zero) } else { *a };
+                _mm512_mask_storeu_ps(dst, mask, v);
             }
         }
     }
@@ -561,6 +580,26 @@ mod tests {
         let r =
             conv(&q.input(-1).unwrap(), &w, 4, 4, ConvOutput { data: &mut out, planes: vec![4], stride: 4 });
         assert!(r.is_err(), "output past its buffer");
+        // Two planes whose rows interleave (row stride 8, planes 4 apart) are disjoint; 2 apart
+        // they overlap.
+        let w2 = ConvWeights::new(&[0.0; 18], 2, 1, 3, None).unwrap();
+        let mut out = vec![0f32; 32];
+        let ok = conv(
+            &q.input(-1).unwrap(),
+            &w2,
+            4,
+            4,
+            ConvOutput { data: &mut out, planes: vec![0, 4], stride: 8 },
+        );
+        assert!(ok.is_ok());
+        let bad = conv(
+            &q.input(-1).unwrap(),
+            &w2,
+            4,
+            4,
+            ConvOutput { data: &mut out, planes: vec![0, 2], stride: 8 },
+        );
+        assert!(bad.is_err(), "overlapping rows");
     }
 }
 

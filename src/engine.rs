@@ -1127,6 +1127,7 @@ impl Engine {
             timings.regularisation += t_conv0;
 
             let t = Instant::now();
+            let chunk = (self.tuning.cost_slab_bytes / ((hs + 2) * (ws + 2) * 32)).saturating_sub(2).max(1);
             let logits: Vec<f32> = {
                 let mut sess = lock(&g.cost_rest[s]);
                 let outputs = sess
@@ -1145,8 +1146,6 @@ impl Engine {
                         .map_err(ort_err("regularisation output"))
                 };
                 let weights = head::HeadWeights::from_flat(tensor("head")?)?;
-                let chunk =
-                    (self.tuning.cost_slab_bytes / ((hs + 2) * (ws + 2) * 32)).saturating_sub(2).max(1);
                 let th = Instant::now();
                 let l = head::logits(&skip, tensor("coarse")?, d, hs, ws, &weights, chunk)?;
                 tracing::debug!(

@@ -677,10 +677,10 @@ pub fn conv0_weights(map: &TensorMap, stage: usize) -> Result<ConvWeights> {
     if shape.len() != 5 || shape[2..] != [3, 3, 3] {
         return Err(Error::Model(format!("kernel_weights stage{stage}.conv0.weight: shape {shape:?}")));
     }
-    ConvWeights::new(w, shape[0], shape[1] * 3, 3, Some(b))
+    Ok(ConvWeights::new(w, shape[0], shape[1] * 3, 3, Some(b))?.with_relu())
 }
 
-/// `relu(conv0(cost))` of a slab laid out as `layout` says (`n = m + 2` hypotheses, the first
+/// `relu(conv0(cost))` (ReLU in the weights, see [`conv0_weights`]) of a slab laid out as `layout` says (`n = m + 2` hypotheses, the first
 /// and last context; written by [`crate::warp::accumulate_cost_padded`]); writes the `m` output
 /// slices into `out` at `out[(o * d + k0 + j) * hw]` (`[8][d][hs][ws]`).
 pub fn conv0_slab(
@@ -711,15 +711,6 @@ pub fn conv0_slab(
         let planes = (0..weights.cout).map(|o| (o * d + k0 + j) * hw).collect();
         conv(&input, weights, hs, ws, ConvOutput { data: out, planes, stride: ws })?;
     }
-    // ReLU over the slices written.
-    out.par_chunks_mut(hw).enumerate().for_each(|(i, plane)| {
-        let k = i % d;
-        if k >= k0 && k < k0 + n - 2 {
-            for v in plane {
-                *v = v.max(0.0);
-            }
-        }
-    });
     Ok(())
 }
 
