@@ -1,6 +1,6 @@
 //! Micro-benchmarks of the depth estimator on the DTU scene with the published weights: one
-//! stage's warping kernels, the hypothesis schedule, each ONNX Runtime call, and a printed
-//! breakdown of whole estimates (fused graphs and the per-pair graphs).
+//! stage's warping kernels, the hypothesis schedule, each ONNX Runtime call, each native kernel,
+//! and a printed breakdown of whole estimates (native kernels, fused graphs alone, per-pair graphs).
 //!
 //! `cargo bench --bench engine` (needs `build/official`, `make official-models`, and
 //! `../shared/data/dtu_scan24`; skips otherwise). `CDSMVS_BENCH_SIZE=WxH` (default 640x512),
@@ -12,10 +12,13 @@ use std::sync::OnceLock;
 use std::time::Duration;
 
 use cdsmvs::cascade::stage_hypotheses;
+use cdsmvs::conv::{Pool, SlabLayout};
 use cdsmvs::engine::{DepthProblem, Engine, EngineOptions, Resolution, Timings, Tuning};
+use cdsmvs::feature_net::{conv0_slab, conv0_weights, FeatureNet};
 use cdsmvs::models::ModelSet;
-use cdsmvs::runtime::{environment, open_session, SessionOptions};
+use cdsmvs::runtime::{environment, graph_constants, open_session, SessionOptions};
 use cdsmvs::scene::Scene;
+use cdsmvs::visibility::VisNet;
 use cdsmvs::warp::{
     accumulate_cost, pair_entropy, pixel_major, warp_into, AlignedVec, CostSource, PaddedPixels, WarpMatrix,
 };
@@ -87,7 +90,7 @@ fn setup() -> Option<&'static Setup> {
         .as_ref()
 }
 
-fn engine(s: &Setup, legacy: bool) -> Option<Engine> {
+fn engine(s: &Setup, legacy: bool, native: bool) -> Option<Engine> {
     if !legacy && !s.models.has_fast_graphs() {
         eprintln!("build/official has no fused graphs; re-export with `make official-models`");
         return None;
@@ -99,7 +102,7 @@ fn engine(s: &Setup, legacy: bool) -> Option<Engine> {
         threads: s.threads,
         ..Default::default()
     };
-    let tuning = Tuning { legacy_graphs: legacy, ..Tuning::from_env() };
+    let tuning = Tuning { legacy_graphs: legacy, native_kernels: native, ..Tuning::from_env() };
     Some(Engine::with_tuning(s.models.clone(), opts, tuning).expect("engine"))
 }
 
@@ -142,9 +145,14 @@ fn bench_estimate(c: &mut Criterion) {
     let Some(s) = setup() else { return };
     let mut g = c.benchmark_group("estimate");
     g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(5));
-    for legacy in [false, true] {
-        let Some(e) = engine(s, legacy) else { continue };
-        let name = if legacy { "per_pair_graphs" } else { "fused_graphs" };
+    for (name, legacy, native) in
+        [("native_kernels", false, true), ("fused_graphs", false, false), ("per_pair_graphs", true, false)]
+    {
+        let Some(e) = engine(s, legacy, native) else { continue };
+        if native && !e.uses_native_kernels() {
+            eprintln!("no native kernels here (no AVX-512, or build/official predates kernel_weights)");
+            continue;
+        }
         e.estimate(&s.problem).expect("estimate");
         let cpu0 = cpu_seconds();
         let mut runs: Vec<Timings> =
@@ -362,5 +370,47 @@ fn bench_ort(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_estimate, bench_warp, bench_hypotheses, bench_ort);
+/// The native kernels at the bench size: the feature network's stem and tail for one image, each
+/// stage's first U-Net layer on its whole cost volume, and its visibility network on one pair.
+fn bench_native(c: &mut Criterion) {
+    let Some(s) = setup() else { return };
+    if !cdsmvs::conv::native_available() || !s.models.has_graph("kernel_weights") {
+        eprintln!("skipping the native benches: no AVX-512 or no kernel_weights graph");
+        return;
+    }
+    let env = environment(None).expect("onnxruntime");
+    let path = s.models.graph_path("kernel_weights").expect("kernel_weights");
+    let map = graph_constants(env, &path, Tuning::default().session).expect("kernel weights");
+    let net = FeatureNet::from_tensors(&map).expect("feature network");
+    let pool = Pool::default();
+    let (hh, ww) = s.size;
+    let mut g = c.benchmark_group("native");
+    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(4));
+    let img = smooth(3, hh / 2, ww / 2, 0.3);
+    g.bench_function("feature_stem_one_image", |b| {
+        b.iter(|| net.stem(img.view(), &pool).expect("stem").recycle(&pool))
+    });
+    let stem = net.stem(img.view(), &pool).expect("stem");
+    g.bench_function("feature_tail_one_image", |b| {
+        b.iter(|| net.tail(&stem, [700.0, -300.0, 1.0], true, &pool).expect("tail"))
+    });
+    for st in 0..3 {
+        let (ch, d, h, w) = stage_dims(s, st);
+        let weights = conv0_weights(&map, st + 1).expect("conv0");
+        let layout = SlabLayout::new(ch, d + 2, h, w);
+        let cost = rand_array(&[layout.len()], -1.0, 1.0).into_raw_vec_and_offset().0;
+        let mut out = vec![0f32; 8 * d * h * w];
+        g.bench_function(BenchmarkId::new("conv0_whole_volume", st + 1), |b| {
+            b.iter(|| conv0_slab(&weights, &cost, layout, &mut out, d, 0).expect("conv0"))
+        });
+        let vis = VisNet::load(&map, st + 1).expect("vis");
+        let (e, k) = (vec![2.0f32; h * w], vec![0.1f32; h * w]);
+        g.bench_function(BenchmarkId::new("vis_one_pair", st + 1), |b| {
+            b.iter(|| vis.run(&e, &k, h, w, &pool).expect("vis"))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_estimate, bench_warp, bench_hypotheses, bench_ort, bench_native);
 criterion_main!(benches);

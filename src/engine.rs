@@ -20,7 +20,7 @@ use crate::epipole::half_res_epipoles;
 use crate::error::{Error, Result};
 use crate::image_io::{downsample_nearest2, load_rgb, network_size, pad_to_multiple, resize_bilinear};
 use crate::models::ModelSet;
-use crate::runtime::{environment, open_session, SessionOptions};
+use crate::runtime::{environment, graph_constants, open_session, SessionOptions};
 use crate::scene::Scene;
 use crate::warp::{
     accumulate_cost_padded, accumulate_cost_slices, pair_entropy, pixel_major, pixel_major_rows, warp_source,
@@ -30,7 +30,8 @@ use crate::warp::{
 mod head;
 
 use crate::conv::{ConvWeights, Pool, SlabLayout};
-use crate::feature_net::{conv0_slab, conv0_weights, FeatureNet, TensorMap};
+use crate::feature_net::{conv0_slab, conv0_weights, FeatureNet};
+use crate::visibility::VisNet;
 
 pub use crate::image_cache::ImageCache;
 use crate::image_cache::ImageKey;
@@ -340,22 +341,14 @@ struct Graphs {
 struct Native {
     features: FeatureNet,
     conv0: [ConvWeights; 3],
+    vis: [VisNet; 3],
 }
 
 impl Native {
     /// Run `kernel_weights` (a graph without inputs) and check what it returns.
     fn load(env: &ort::environment::Environment, models: &ModelSet, so: SessionOptions) -> Result<Self> {
         let path = models.graph_path("kernel_weights")?;
-        let mut sess = open_session(env, &path, so)?;
-        let none: Vec<(std::borrow::Cow<'_, str>, ort::session::SessionInputValue<'_>)> = Vec::new();
-        let outputs = sess.run(none).map_err(ort_err("kernel_weights graph"))?;
-        let mut map = TensorMap::new();
-        for (name, value) in outputs.iter() {
-            let (shape, data) =
-                value.try_extract_tensor::<f32>().map_err(ort_err("kernel_weights output"))?;
-            let shape = shape.iter().map(|&d| usize::try_from(d).unwrap_or(0)).collect();
-            map.insert(name.to_string(), (shape, data.to_vec()));
-        }
+        let map = graph_constants(env, &path, so)?;
         let features = FeatureNet::from_tensors(&map)?;
         let conv0 = [conv0_weights(&map, 1)?, conv0_weights(&map, 2)?, conv0_weights(&map, 3)?];
         for (s, w) in conv0.iter().enumerate() {
@@ -369,7 +362,8 @@ impl Native {
                 )));
             }
         }
-        Ok(Self { features, conv0 })
+        let vis = [VisNet::load(&map, 1)?, VisNet::load(&map, 2)?, VisNet::load(&map, 3)?];
+        Ok(Self { features, conv0, vis })
     }
 }
 
@@ -470,7 +464,14 @@ impl Engine {
             && models.has_graph("kernel_weights")
             && crate::conv::native_available()
         {
-            Some(Box::new(Native::load(env, &models, so)?))
+            match Native::load(env, &models, so) {
+                Ok(n) => Some(Box::new(n)),
+                Err(e) => {
+                    // An export from before a kernel gained its weights: the graphs still work.
+                    tracing::warn!("not using the native kernels ({e}); re-export the models to get them");
+                    None
+                }
+            }
         } else {
             None
         };
@@ -993,34 +994,41 @@ impl Engine {
             // network's 16-channel maps at the stage's resolution are sizeable).
             let per_call = if lean { 1 } else { npairs };
             let mut vis: Vec<f32> = Vec::with_capacity(npairs * hw);
-            for first in (0..npairs).step_by(per_call) {
-                let n = per_call.min(npairs - first);
-                let mut sess = lock(&g.vis[s]);
-                let outputs = sess
-                    .run_with_options(
-                        ort::inputs![
-                            "entropy" => TensorRef::from_array_view(
-                                ([n, 1, hs, ws], &entropy[first * hw..(first + n) * hw]),
-                            )
-                            .map_err(ort_err("visibility input"))?,
-                            "ref_curvature" => TensorRef::from_array_view(
-                                ([n, 1, hs, ws], &sf.curvature[first * hw..(first + n) * hw]),
-                            )
-                            .map_err(ort_err("visibility input"))?,
-                        ],
-                        self.run_options(lean && first + n == npairs),
-                    )
-                    .map_err(ort_err("visibility graph"))?;
-                let (_, v) =
-                    outputs["vis"].try_extract_tensor::<f32>().map_err(ort_err("visibility output"))?;
-                if v.len() != n * hw {
-                    return Err(Error::Model(format!(
-                        "stage {} visibility graph returned {} values",
-                        s + 1,
-                        v.len()
-                    )));
+            if let Some(native) = &self.graphs.native {
+                for i in 0..npairs {
+                    let (e, c) = (&entropy[i * hw..(i + 1) * hw], &sf.curvature[i * hw..(i + 1) * hw]);
+                    vis.extend(native.vis[s].run(e, c, hs, ws, &pool)?);
                 }
-                vis.extend_from_slice(v);
+            } else {
+                for first in (0..npairs).step_by(per_call) {
+                    let n = per_call.min(npairs - first);
+                    let mut sess = lock(&g.vis[s]);
+                    let outputs = sess
+                        .run_with_options(
+                            ort::inputs![
+                                "entropy" => TensorRef::from_array_view(
+                                    ([n, 1, hs, ws], &entropy[first * hw..(first + n) * hw]),
+                                )
+                                .map_err(ort_err("visibility input"))?,
+                                "ref_curvature" => TensorRef::from_array_view(
+                                    ([n, 1, hs, ws], &sf.curvature[first * hw..(first + n) * hw]),
+                                )
+                                .map_err(ort_err("visibility input"))?,
+                            ],
+                            self.run_options(lean && first + n == npairs),
+                        )
+                        .map_err(ort_err("visibility graph"))?;
+                    let (_, v) =
+                        outputs["vis"].try_extract_tensor::<f32>().map_err(ort_err("visibility output"))?;
+                    if v.len() != n * hw {
+                        return Err(Error::Model(format!(
+                            "stage {} visibility graph returned {} values",
+                            s + 1,
+                            v.len()
+                        )));
+                    }
+                    vis.extend_from_slice(v);
+                }
             }
             drop(entropy);
             timings.pair_graphs += t.elapsed().as_secs_f64();

@@ -423,7 +423,7 @@ impl FeatureNet {
 
 /// `exp(x)`, branch-free so that loops over it vectorise (Cephes' polynomial, ~1 ulp).
 #[inline(always)]
-fn exp(x: f32) -> f32 {
+pub(crate) fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
     let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
     let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;

@@ -56,6 +56,7 @@ pub mod pipeline;
 pub mod ply;
 pub mod runtime;
 pub mod scene;
+pub mod visibility;
 pub mod warp;
 
 pub use camera::{Camera, DepthRange};

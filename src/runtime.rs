@@ -195,6 +195,25 @@ pub fn release_large_frees(threshold: usize) -> bool {
     }
 }
 
+/// The outputs of a graph without inputs (the export's `kernel_weights`): name -> (shape, values).
+pub fn graph_constants(
+    env: &Environment,
+    path: &Path,
+    opts: SessionOptions,
+) -> Result<crate::feature_net::TensorMap> {
+    let mut sess = open_session(env, path, opts)?;
+    let fail = |e: ort::Error| Error::Model(format!("{}: {e}", path.display()));
+    let none: Vec<(std::borrow::Cow<'_, str>, ort::session::SessionInputValue<'_>)> = Vec::new();
+    let outputs = sess.run(none).map_err(fail)?;
+    let mut map = crate::feature_net::TensorMap::new();
+    for (name, value) in outputs.iter() {
+        let (shape, data) = value.try_extract_tensor::<f32>().map_err(fail)?;
+        let shape = shape.iter().map(|&d| usize::try_from(d).unwrap_or(0)).collect();
+        map.insert(name.to_string(), (shape, data.to_vec()));
+    }
+    Ok(map)
+}
+
 /// `Err(message)` of a non-null ONNX Runtime status (released here).
 ///
 /// # Safety

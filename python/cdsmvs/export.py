@@ -417,7 +417,9 @@ def kernel_weights(model: CDSMVSNet, temperature: float) -> dict[str, torch.Tens
     and ``.bias [4]`` (the first 1x1 convolution with its batch norm), ``L.logits.weight [K', 4]``
     (``1/T`` folded in; ``K' = 1`` holds ``l0 - l1`` when ``K = 2``). Plain layers:
     ``downsample1/2.weight``, ``inner1/2.weight [cout, cin]``. Per stage ``s``:
-    ``stage{s}.conv0.weight [8, C, 3, 3, 3]`` and ``.bias [8]`` (its batch norm folded in).
+    ``stage{s}.conv0.weight [8, C, 3, 3, 3]`` and ``.bias [8]`` (its batch norm folded in), and
+    its visibility network: ``stage{s}.vis{0,1,2}.weight [16, cin, 3, 3]`` and ``.bias [16]``
+    (batch norms folded in, ReLU after each), ``stage{s}.vis3.weight [1, 16, 1, 1]``, ``.bias [1]``.
     """
     f = model.feature
     out: dict[str, torch.Tensor] = {}
@@ -439,6 +441,14 @@ def kernel_weights(model: CDSMVSNet, temperature: float) -> dict[str, torch.Tens
         scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
         out[f"stage{s + 1}.conv0.weight"] = reg.conv0.conv.weight * scale.view(-1, 1, 1, 1, 1)
         out[f"stage{s + 1}.conv0.bias"] = bn.bias - bn.running_mean * scale
+        vis = model.stage_net.vis[s]
+        for k in range(3):
+            bn = vis[k].bn
+            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+            out[f"stage{s + 1}.vis{k}.weight"] = vis[k].conv.weight * scale.view(-1, 1, 1, 1)
+            out[f"stage{s + 1}.vis{k}.bias"] = bn.bias - bn.running_mean * scale
+        out[f"stage{s + 1}.vis3.weight"] = vis[3].weight
+        out[f"stage{s + 1}.vis3.bias"] = vis[3].bias
     return {k: v.detach().float().contiguous() for k, v in out.items()}
 
 

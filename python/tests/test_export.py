@@ -232,6 +232,14 @@ def test_kernel_weights_graph_returns_the_folded_weights(exported: tuple[CDSMVSN
             ref = Conv0Graph(model, s)(x)
             w, b = want[f"stage{s + 1}.conv0.weight"], want[f"stage{s + 1}.conv0.bias"]
             np.testing.assert_allclose(F.conv3d(x, w, b, padding=(0, 1, 1)).relu(), ref, atol=1e-5)
+            # The visibility network from its folded layers.
+            e, k = torch.rand(2, 1, 8, 12) * 3, torch.rand(2, 1, 8, 12)
+            y = torch.cat([e, k], dim=1)
+            for i in range(3):
+                w, b = want[f"stage{s + 1}.vis{i}.weight"], want[f"stage{s + 1}.vis{i}.bias"]
+                y = F.conv2d(y, w, b, padding=1).relu()
+            y = torch.sigmoid(F.conv2d(y, want[f"stage{s + 1}.vis3.weight"], want[f"stage{s + 1}.vis3.bias"]))
+            np.testing.assert_allclose(y, VisGraph(model, s)(e, k), atol=1e-5)
         # One dynamic layer from its merged weights alone: branches, weights, weighted sum.
         dc = FastDynamicConv(model.feature.conv10.conv, 0.01)
         x = torch.randn(2, 16, 12, 20)
