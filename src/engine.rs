@@ -31,6 +31,7 @@ mod head;
 
 use crate::conv::{ConvWeights, Pool, SlabLayout};
 use crate::feature_net::{conv0_slab, conv0_weights, FeatureNet};
+use crate::refine::RefineNet;
 use crate::visibility::VisNet;
 
 pub use crate::image_cache::ImageCache;
@@ -342,6 +343,7 @@ struct Native {
     features: FeatureNet,
     conv0: [ConvWeights; 3],
     vis: [VisNet; 3],
+    refine: RefineNet,
 }
 
 impl Native {
@@ -363,7 +365,7 @@ impl Native {
             }
         }
         let vis = [VisNet::load(&map, 1)?, VisNet::load(&map, 2)?, VisNet::load(&map, 3)?];
-        Ok(Self { features, conv0, vis })
+        Ok(Self { features, conv0, vis, refine: RefineNet::load(&map)? })
     }
 }
 
@@ -1200,6 +1202,7 @@ impl Engine {
         }
         let rows = (self.tuning.refine_pixels / ww.max(1)).max(2 * REFINE_MARGIN) / 2 * 2;
         let mut res = Array2::<f32>::zeros((hh, ww));
+        let pool = Pool::default();
         let mut sess = lock(&self.graphs.refine);
         for y0 in (0..hh).step_by(rows) {
             let y1 = (y0 + rows).min(hh);
@@ -1208,6 +1211,14 @@ impl Engine {
             let img = img.as_standard_layout();
             let dep = depth.slice(s![ya / 2..yb / 2, ..]).insert_axis(Axis(0));
             let dep = dep.as_standard_layout();
+            if let Some(native) = &self.graphs.native {
+                let (im, de) = (img.as_slice().unwrap_or(&[]), dep.as_slice().unwrap_or(&[]));
+                let band = native.refine.residual(im, de, (yb - ya, ww), dr, &pool)?;
+                let band = ndarray::ArrayView2::from_shape((yb - ya, ww), &band)
+                    .map_err(|e| Error::Shape(format!("refine residual: {e}")))?;
+                res.slice_mut(s![y0..y1, ..]).assign(&band.slice(s![y0 - ya..y1 - ya, ..]));
+                continue;
+            }
             let outputs = sess
                 .run_with_options(
                     ort::inputs![

@@ -54,6 +54,7 @@ pub mod models;
 pub mod normals;
 pub mod pipeline;
 pub mod ply;
+pub mod refine;
 pub mod runtime;
 pub mod scene;
 pub mod visibility;

@@ -420,6 +420,9 @@ def kernel_weights(model: CDSMVSNet, temperature: float) -> dict[str, torch.Tens
     ``stage{s}.conv0.weight [8, C, 3, 3, 3]`` and ``.bias [8]`` (its batch norm folded in), and
     its visibility network: ``stage{s}.vis{0,1,2}.weight [16, cin, 3, 3]`` and ``.bias [16]``
     (batch norms folded in, ReLU after each), ``stage{s}.vis3.weight [1, 16, 1, 1]``, ``.bias [1]``.
+    The refinement: ``refine.conv{0,1,2,3}.weight/.bias`` (ConvBnReLU, folded), ``refine.deconv``
+    (ConvTranspose2d ``[in, out, 3, 3]`` with its batch norm folded; ReLU after) and
+    ``refine.res.weight [1, 8, 3, 3]``.
     """
     f = model.feature
     out: dict[str, torch.Tensor] = {}
@@ -449,6 +452,15 @@ def kernel_weights(model: CDSMVSNet, temperature: float) -> dict[str, torch.Tens
             out[f"stage{s + 1}.vis{k}.bias"] = bn.bias - bn.running_mean * scale
         out[f"stage{s + 1}.vis3.weight"] = vis[3].weight
         out[f"stage{s + 1}.vis3.bias"] = vis[3].bias
+    r = model.refine_network
+    for name, layer in (("conv0", r.conv0), ("conv1", r.conv1), ("conv2", r.conv2), ("conv3", r.conv3)):
+        scale = layer.bn.weight / torch.sqrt(layer.bn.running_var + layer.bn.eps)
+        out[f"refine.{name}.weight"] = layer.conv.weight * scale.view(-1, 1, 1, 1)
+        out[f"refine.{name}.bias"] = layer.bn.bias - layer.bn.running_mean * scale
+    scale = r.bn.weight / torch.sqrt(r.bn.running_var + r.bn.eps)
+    out["refine.deconv.weight"] = r.deconv.weight * scale.view(1, -1, 1, 1)
+    out["refine.deconv.bias"] = r.bn.bias - r.bn.running_mean * scale
+    out["refine.res.weight"] = r.res.weight
     return {k: v.detach().float().contiguous() for k, v in out.items()}
 
 

@@ -240,6 +240,21 @@ def test_kernel_weights_graph_returns_the_folded_weights(exported: tuple[CDSMVSN
                 y = F.conv2d(y, w, b, padding=1).relu()
             y = torch.sigmoid(F.conv2d(y, want[f"stage{s + 1}.vis3.weight"], want[f"stage{s + 1}.vis3.bias"]))
             np.testing.assert_allclose(y, VisGraph(model, s)(e, k), atol=1e-5)
+        # The refinement's residual from its folded layers (the transposed convolution too).
+        img, dep = torch.rand(1, 3, 16, 24), torch.rand(1, 8, 12) * 100 + 500
+        dr = torch.tensor([[425.0, 931.0, 2.65]])
+        n = (dep.unsqueeze(1) / 2.65 - 425.0 / 2.65) / ((931.0 - 425.0) / 2.65) * 10.0
+
+        def layer(x: torch.Tensor, name: str) -> torch.Tensor:
+            return F.conv2d(x, want[f"refine.{name}.weight"], want[f"refine.{name}.bias"], padding=1).relu()
+
+        b = layer(layer(n, "conv1"), "conv2")
+        b = F.conv_transpose2d(
+            b, want["refine.deconv.weight"], want["refine.deconv.bias"], stride=2, padding=1, output_padding=1
+        ).relu()
+        y = layer(torch.cat([b, layer(img, "conv0")], dim=1), "conv3")
+        res = F.conv2d(y, want["refine.res.weight"], padding=1).squeeze(1)
+        np.testing.assert_allclose(res, RefineResGraph(model)(img, dep, dr), atol=1e-4)
         # One dynamic layer from its merged weights alone: branches, weights, weighted sum.
         dc = FastDynamicConv(model.feature.conv10.conv, 0.01)
         x = torch.randn(2, 16, 12, 20)
