@@ -452,21 +452,163 @@ fn entropy_rows_dyn(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], 
     }
 }
 
-/// AVX2 + FMA versions of the fused kernels: per sample, the four taps are `C / 8` vectors each.
+/// AVX2 + FMA versions of the fused kernels. The coordinates and taps of eight samples (eight
+/// reference pixels at one hypothesis) are formed at once in vector lanes; each sample's four
+/// taps are then `C / 8` vectors each.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{entropy_of, taps, AlignedVec, CostJob, EntropyJob};
+    use super::{CostJob, EntropyJob, WarpMatrix};
 
-    /// The bilinear sample of lanes `l..l + 8` at padded pixel `base` (`row` floats per padded
-    /// row): `nw, ne, sw, se` in grid_sample's order.
+    /// The taps of eight samples, lane `j` of each array, as [`super::taps`] forms them.
+    #[derive(Default)]
+    #[repr(C, align(32))]
+    pub(super) struct Taps8 {
+        pub base: [u32; 8],
+        pub wt: [[f32; 8]; 4],
+        /// Bit `j` is set where sample `j` has a corner inside the image.
+        pub valid: u32,
+    }
+
+    /// The bounds the taps of one source map need, as vectors.
+    #[derive(Clone, Copy)]
+    pub(super) struct Bounds {
+        w: __m256,
+        h: __m256,
+        row: __m256i,
+    }
+
+    impl Bounds {
+        #[inline(always)]
+        pub(super) unsafe fn new(ws: usize, hs: usize) -> Self {
+            // The callers check that (hs + 2) * (ws + 2) fits in u32; a padded index is below it.
+            Bounds {
+                w: _mm256_set1_ps(ws as f32),
+                h: _mm256_set1_ps(hs as f32),
+                row: _mm256_set1_epi32((ws + 2) as i32),
+            }
+        }
+    }
+
+    /// `M[:3, :3] @ (x, y, 1)` for eight pixels, in the scalar code's order of operations.
     #[inline(always)]
-    unsafe fn bilerp(b: *const f32, c: usize, row: usize, l: usize, w: &[__m256; 4]) -> __m256 {
+    pub(super) unsafe fn rays(m: &WarpMatrix, x: __m256, y: __m256) -> [__m256; 3] {
+        let r = &m.rot;
+        let mut out = [_mm256_setzero_ps(); 3];
+        for (o, r) in out.iter_mut().zip(r) {
+            let a =
+                _mm256_add_ps(_mm256_mul_ps(_mm256_set1_ps(r[0]), x), _mm256_mul_ps(_mm256_set1_ps(r[1]), y));
+            *o = _mm256_add_ps(a, _mm256_set1_ps(r[2]));
+        }
+        out
+    }
+
+    /// The taps of the rays `r` at depths `dep` (eight lanes), as [`super::taps`] of
+    /// [`WarpMatrix::project`]: the same operations, so the same values.
+    #[inline(always)]
+    pub(super) unsafe fn taps8(m: &WarpMatrix, r: &[__m256; 3], dep: __m256, b: &Bounds, t: &mut Taps8) {
+        let tr = &m.trans;
+        let z = _mm256_add_ps(
+            _mm256_add_ps(_mm256_mul_ps(r[2], dep), _mm256_set1_ps(tr[2])),
+            _mm256_set1_ps(1e-6),
+        );
+        let px = _mm256_div_ps(_mm256_add_ps(_mm256_mul_ps(r[0], dep), _mm256_set1_ps(tr[0])), z);
+        let py = _mm256_div_ps(_mm256_add_ps(_mm256_mul_ps(r[1], dep), _mm256_set1_ps(tr[1])), z);
+        let m1 = _mm256_set1_ps(-1.0);
+        // Ordered comparisons: NaN lanes are outside.
+        let valid = _mm256_and_ps(
+            _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(px, m1), _mm256_cmp_ps::<_CMP_GT_OQ>(py, m1)),
+            _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(px, b.w), _mm256_cmp_ps::<_CMP_LT_OQ>(py, b.h)),
+        );
+        let (x0, y0) = (_mm256_floor_ps(px), _mm256_floor_ps(py));
+        let one = _mm256_set1_ps(1.0);
+        let (x1, y1) = (_mm256_add_ps(x0, one), _mm256_add_ps(y0, one));
+        let (ax, bx) = (_mm256_sub_ps(x1, px), _mm256_sub_ps(px, x0));
+        let (ay, by) = (_mm256_sub_ps(y1, py), _mm256_sub_ps(py, y0));
+        let wt = [_mm256_mul_ps(ax, ay), _mm256_mul_ps(bx, ay), _mm256_mul_ps(ax, by), _mm256_mul_ps(bx, by)];
+        for (o, v) in t.wt.iter_mut().zip(wt) {
+            _mm256_store_ps(o.as_mut_ptr(), _mm256_and_ps(v, valid));
+        }
+        // x1, y1 are the padded column and row of the top-left corner (exact small integers
+        // in valid lanes; the others are masked to 0).
+        let base =
+            _mm256_add_epi32(_mm256_mullo_epi32(_mm256_cvttps_epi32(y1), b.row), _mm256_cvttps_epi32(x1));
+        _mm256_store_si256(t.base.as_mut_ptr().cast(), _mm256_and_si256(base, _mm256_castps_si256(valid)));
+        t.valid = _mm256_movemask_ps(valid) as u32;
+    }
+
+    /// Pixel coordinates of reference pixels `x, y ..` (row-major, `w` per row) in eight lanes,
+    /// advancing `(x, y)` by eight; lanes past the end repeat earlier pixels.
+    #[inline(always)]
+    pub(super) unsafe fn pixels8(x: &mut usize, y: &mut usize, w: usize) -> (__m256, __m256) {
+        if *x + 8 <= w {
+            let xv = _mm256_add_ps(
+                _mm256_set1_ps(*x as f32),
+                _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0),
+            );
+            let yv = _mm256_set1_ps(*y as f32);
+            *x += 8;
+            if *x == w {
+                *x = 0;
+                *y += 1;
+            }
+            return (xv, yv);
+        }
+        let (mut xs, mut ys) = ([0f32; 8], [0f32; 8]);
+        for (xo, yo) in xs.iter_mut().zip(ys.iter_mut()) {
+            (*xo, *yo) = (*x as f32, *y as f32);
+            *x += 1;
+            if *x == w {
+                *x = 0;
+                *y += 1;
+            }
+        }
+        (_mm256_loadu_ps(xs.as_ptr()), _mm256_loadu_ps(ys.as_ptr()))
+    }
+
+    /// Eight depths from `d` (`n` of them valid; the other lanes get 1).
+    #[inline(always)]
+    pub(super) unsafe fn depths8(d: *const f32, n: usize) -> __m256 {
+        if n == 8 {
+            return _mm256_loadu_ps(d);
+        }
+        let mut v = [1f32; 8];
+        std::ptr::copy_nonoverlapping(d, v.as_mut_ptr(), n);
+        _mm256_loadu_ps(v.as_ptr())
+    }
+
+    /// The bilinear sample of lanes `l..l + 8` at `b` (`row` floats per padded row, `c` per
+    /// pixel): `nw, ne, sw, se` in grid_sample's order.
+    #[inline(always)]
+    pub(super) unsafe fn bilerp(b: *const f32, c: usize, row: usize, l: usize, w: &[__m256; 4]) -> __m256 {
         let v = _mm256_mul_ps(w[0], _mm256_loadu_ps(b.add(l)));
         let v = _mm256_fmadd_ps(w[1], _mm256_loadu_ps(b.add(c + l)), v);
         let v = _mm256_fmadd_ps(w[2], _mm256_loadu_ps(b.add(row + l)), v);
         _mm256_fmadd_ps(w[3], _mm256_loadu_ps(b.add(row + c + l)), v)
+    }
+
+    /// The four weights of lane `j`, broadcast.
+    #[inline(always)]
+    pub(super) unsafe fn weights(t: &Taps8, j: usize) -> [__m256; 4] {
+        [
+            _mm256_broadcast_ss(&t.wt[0][j]),
+            _mm256_broadcast_ss(&t.wt[1][j]),
+            _mm256_broadcast_ss(&t.wt[2][j]),
+            _mm256_broadcast_ss(&t.wt[3][j]),
+        ]
+    }
+
+    /// Lane `j` of the result is the sum of the lanes of `a[j]`.
+    #[inline(always)]
+    pub(super) unsafe fn sums8(a: &[__m256; 8]) -> __m256 {
+        let h01 = _mm256_hadd_ps(a[0], a[1]);
+        let h23 = _mm256_hadd_ps(a[2], a[3]);
+        let h45 = _mm256_hadd_ps(a[4], a[5]);
+        let h67 = _mm256_hadd_ps(a[6], a[7]);
+        let lo = _mm256_hadd_ps(h01, h23);
+        let hi = _mm256_hadd_ps(h45, h67);
+        _mm256_add_ps(_mm256_permute2f128_ps::<0x20>(lo, hi), _mm256_permute2f128_ps::<0x31>(lo, hi))
     }
 
     /// `exp(x)` in eight lanes (Cephes' single-precision polynomial after reduction by ln 2,
@@ -489,40 +631,30 @@ mod avx2 {
         _mm256_mul_ps(p, _mm256_castsi256_ps(e))
     }
 
-    /// [`entropy_of`] for `sims.len()` a multiple of 8, one exponential per hypothesis.
+    /// The entropy of the softmax over `d` hypotheses of eight pixels at once: `sims[8 * k + j]`
+    /// is the similarity of pixel `j` at hypothesis `k`. Writes `out.len()` (at most 8) values.
     #[inline(always)]
-    unsafe fn entropy8(sims: &[f32]) -> f32 {
+    pub(super) unsafe fn entropy_lanes(sims: &[f32], d: usize, out: &mut [f32]) {
         let ptr = sims.as_ptr();
-        let n = sims.len();
         let mut mv = _mm256_set1_ps(f32::NEG_INFINITY);
-        for k in (0..n).step_by(8) {
-            mv = _mm256_max_ps(mv, _mm256_loadu_ps(ptr.add(k)));
+        for k in 0..d {
+            mv = _mm256_max_ps(mv, _mm256_loadu_ps(ptr.add(8 * k)));
         }
-        let m = {
-            let h = _mm_max_ps(_mm256_castps256_ps128(mv), _mm256_extractf128_ps(mv, 1));
-            let h = _mm_max_ps(h, _mm_movehl_ps(h, h));
-            _mm_cvtss_f32(_mm_max_ss(h, _mm_shuffle_ps(h, h, 1)))
-        };
-        let mm = _mm256_set1_ps(m);
         let mut zs = _mm256_setzero_ps();
         let mut es = _mm256_setzero_ps();
-        for k in (0..n).step_by(8) {
-            let d = _mm256_sub_ps(_mm256_loadu_ps(ptr.add(k)), mm);
-            let e = exp8(d);
+        for k in 0..d {
+            let s = _mm256_sub_ps(_mm256_loadu_ps(ptr.add(8 * k)), mv);
+            let e = exp8(s);
             zs = _mm256_add_ps(zs, e);
-            es = _mm256_fmadd_ps(e, d, es);
+            es = _mm256_fmadd_ps(e, s, es);
         }
-        // -sum p (d - ln z) = ln z - sum(e d) / z with p = e / z.
-        let z = hsum(zs);
-        z.ln() - hsum(es) / z
-    }
-
-    #[inline(always)]
-    unsafe fn hsum(v: __m256) -> f32 {
-        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
-        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-        let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
-        _mm_cvtss_f32(s)
+        let (mut z, mut e) = ([0f32; 8], [0f32; 8]);
+        _mm256_storeu_ps(z.as_mut_ptr(), zs);
+        _mm256_storeu_ps(e.as_mut_ptr(), es);
+        // -sum p (s - ln z) = ln z - sum(e s) / z with p = e / z.
+        for (j, o) in out.iter_mut().enumerate() {
+            *o = z[j].ln() - e[j] / z[j];
+        }
     }
 
     /// # Safety
@@ -537,47 +669,73 @@ mod avx2 {
     ) {
         let (d, h, w) = (job.d, job.h, job.w);
         let row = (job.ws + 2) * C;
-        let m = &job.m.rot;
-        let tr = &job.m.trans;
-        sims.resize(d, 0.0);
+        let bounds = Bounds::new(job.ws, job.hs);
+        sims.resize(8 * d, 0.0);
         let src = job.src.as_ptr();
+        let mut t = Taps8::default();
         let (mut x, mut y) = (0usize, y0);
-        for (i, o) in out.iter_mut().enumerate() {
-            let p = y0 * w + i;
-            let (xf, yf) = (x as f32, y as f32);
-            let r0 = m[0][0] * xf + m[0][1] * yf + m[0][2];
-            let r1 = m[1][0] * xf + m[1][1] * yf + m[1][2];
-            let r2 = m[2][0] * xf + m[2][1] * yf + m[2][2];
-            let rp = job.refp.as_ptr().add(p * C);
-            let mut rv = [_mm256_setzero_ps(); 4];
-            for (l, r) in rv.iter_mut().enumerate().take(C / 8) {
-                *r = _mm256_loadu_ps(rp.add(8 * l));
-            }
-            for (k, s) in sims.iter_mut().enumerate() {
-                let dep = *job.hyp.get_unchecked(k * h * w + p);
-                let z = r2 * dep + tr[2] + 1e-6;
-                let t = taps((r0 * dep + tr[0]) / z, (r1 * dep + tr[1]) / z, job.ws, job.hs);
-                let wv = [
-                    _mm256_set1_ps(t.wt[0]),
-                    _mm256_set1_ps(t.wt[1]),
-                    _mm256_set1_ps(t.wt[2]),
-                    _mm256_set1_ps(t.wt[3]),
-                ];
-                let b = src.add(t.base as usize * C);
-                let mut acc = _mm256_mul_ps(rv[0], bilerp(b, C, row, 0, &wv));
-                for (l, r) in rv.iter().enumerate().take(C / 8).skip(1) {
-                    acc = _mm256_fmadd_ps(*r, bilerp(b, C, row, 8 * l, &wv), acc);
+        let n = out.len();
+        for g in (0..n).step_by(8) {
+            let nn = (n - g).min(8);
+            let p = y0 * w + g;
+            let (xv, yv) = pixels8(&mut x, &mut y, w);
+            let r = rays(job.m, xv, yv);
+            for k in 0..d {
+                taps8(job.m, &r, depths8(job.hyp.as_ptr().add(k * h * w + p), nn), &bounds, &mut t);
+                let mut acc = [_mm256_setzero_ps(); 8];
+                for (j, a) in acc.iter_mut().enumerate() {
+                    // Lanes past the end sample their (in-bounds) taps against the last pixel.
+                    let rp = job.refp.as_ptr().add((p + j.min(nn - 1)) * C);
+                    let b = src.add(t.base[j] as usize * C);
+                    let wv = weights(&t, j);
+                    *a = _mm256_mul_ps(_mm256_loadu_ps(rp), bilerp(b, C, row, 0, &wv));
+                    for l in (8..C).step_by(8) {
+                        *a = _mm256_fmadd_ps(_mm256_loadu_ps(rp.add(l)), bilerp(b, C, row, l, &wv), *a);
+                    }
                 }
-                *s = hsum(acc);
+                _mm256_storeu_ps(sims.as_mut_ptr().add(8 * k), sums8(&acc));
             }
-            *o = if d % 8 == 0 { entropy8(sims) } else { entropy_of(sims) };
-            x += 1;
-            if x == w {
-                x = 0;
-                y += 1;
-            }
+            entropy_lanes(sims, d, &mut out[g..g + nn]);
         }
     }
+
+    /// 8x8 transpose: `out[c][i] = rows[i][c]`.
+    #[inline(always)]
+    pub(super) unsafe fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
+        let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+        let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+        let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+        let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+        let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+        let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+        let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+        let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+        let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let s5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let s7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        [
+            _mm256_permute2f128_ps::<0x20>(s0, s4),
+            _mm256_permute2f128_ps::<0x20>(s1, s5),
+            _mm256_permute2f128_ps::<0x20>(s2, s6),
+            _mm256_permute2f128_ps::<0x20>(s3, s7),
+            _mm256_permute2f128_ps::<0x31>(s0, s4),
+            _mm256_permute2f128_ps::<0x31>(s1, s5),
+            _mm256_permute2f128_ps::<0x31>(s2, s6),
+            _mm256_permute2f128_ps::<0x31>(s3, s7),
+        ]
+    }
+
+    /// Eight pixels' values, `[8][C]`, aligned for whole-vector access.
+    #[repr(C, align(32))]
+    struct Tile8<const C: usize>([[f32; C]; 8]);
+
+    /// How many sources' taps a group of pixels holds at once.
+    const SOURCES: usize = 4;
 
     /// # Safety
     /// As [`entropy_rows`], for the buffers [`super::accumulate_cost`] checks.
@@ -586,82 +744,104 @@ mod avx2 {
         job: &CostJob<'_>,
         k: usize,
         p0: usize,
-        tile: &mut AlignedVec,
         outs: &mut [&mut [f32]],
     ) {
         let (h, w) = (job.h, job.w);
         let n = outs[k - job.k0].len();
-        tile.reset(n * C);
-        let tp = tile.as_mut_ptr();
         let depth = job.hyp.as_ptr().add(k * h * w + p0);
-        for s in job.sources {
-            let row = (s.src.width + 2) * C;
-            let src = s.src.data.as_ptr();
-            let wts = s.weights.as_ptr();
-            let (m, tr) = (&s.m.rot, &s.m.trans);
-            let (mut x, mut y) = (p0 % w, p0 / w);
-            for i in 0..n {
-                let (xf, yf) = (x as f32, y as f32);
-                x += 1;
-                if x == w {
-                    x = 0;
-                    y += 1;
+        let mut taps: [Taps8; SOURCES] = Default::default();
+        let mut tile = Tile8::<C>([[0f32; C]; 8]);
+        let (mut x, mut y) = (p0 % w, p0 / w);
+        for g in (0..n).step_by(8) {
+            let nn = (n - g).min(8);
+            let (xv, yv) = pixels8(&mut x, &mut y, w);
+            let dep = depths8(depth.add(g), nn);
+            // Each pixel accumulates every source in registers; sources come SOURCES at a time.
+            for (chunk, group) in job.sources.chunks(SOURCES).enumerate() {
+                let mut live = 0u32;
+                for (t, s) in taps.iter_mut().zip(group) {
+                    let bounds = Bounds::new(s.src.width, s.src.height);
+                    taps8(&s.m, &rays(&s.m, xv, yv), dep, &bounds, t);
+                    live |= t.valid;
                 }
-                let dep = *depth.add(i);
-                let z = (m[2][0] * xf + m[2][1] * yf + m[2][2]) * dep + tr[2] + 1e-6;
-                let px = ((m[0][0] * xf + m[0][1] * yf + m[0][2]) * dep + tr[0]) / z;
-                let py = ((m[1][0] * xf + m[1][1] * yf + m[1][2]) * dep + tr[1]) / z;
-                let t = taps(px, py, s.src.width, s.src.height);
-                if t.wt == [0.0; 4] {
-                    continue;
-                }
-                let wv = [
-                    _mm256_set1_ps(t.wt[0]),
-                    _mm256_set1_ps(t.wt[1]),
-                    _mm256_set1_ps(t.wt[2]),
-                    _mm256_set1_ps(t.wt[3]),
-                ];
-                let b = src.add(t.base as usize * C);
-                let wt = wts.add((p0 + i) * C);
-                let acc = tp.add(i * C);
-                for l in (0..C).step_by(8) {
-                    let v = bilerp(b, C, row, l, &wv);
-                    _mm256_storeu_ps(
-                        acc.add(l),
-                        _mm256_fmadd_ps(_mm256_loadu_ps(wt.add(l)), v, _mm256_loadu_ps(acc.add(l))),
-                    );
+                for j in 0..nn {
+                    let acc = tile.0[j].as_mut_ptr();
+                    let mut v = [_mm256_setzero_ps(); 4];
+                    if chunk > 0 {
+                        for (l, v) in v.iter_mut().enumerate().take(C / 8) {
+                            *v = _mm256_load_ps(acc.add(8 * l));
+                        }
+                    }
+                    if live & (1 << j) != 0 {
+                        for (t, s) in taps.iter().zip(group) {
+                            if t.valid & (1 << j) == 0 {
+                                continue;
+                            }
+                            let row = (s.src.width + 2) * C;
+                            let wv = weights(t, j);
+                            let b = s.src.data.as_ptr().add(t.base[j] as usize * C);
+                            let wt = s.weights.as_ptr().add((p0 + g + j) * C);
+                            for (l, v) in v.iter_mut().enumerate().take(C / 8) {
+                                let smp = bilerp(b, C, row, 8 * l, &wv);
+                                *v = _mm256_fmadd_ps(_mm256_loadu_ps(wt.add(8 * l)), smp, *v);
+                            }
+                        }
+                    }
+                    for (l, v) in v.iter().enumerate().take(C / 8) {
+                        _mm256_store_ps(acc.add(8 * l), *v);
+                    }
                 }
             }
-        }
-        for c in 0..C {
-            for (i, v) in outs[c * job.nk + k - job.k0].iter_mut().enumerate() {
-                *v = *tile.get_unchecked(i * C + c);
+            if nn == 8 {
+                for cb in (0..C).step_by(8) {
+                    let mut r = [_mm256_setzero_ps(); 8];
+                    for (j, v) in r.iter_mut().enumerate() {
+                        *v = _mm256_load_ps(tile.0[j].as_ptr().add(cb));
+                    }
+                    for (c, v) in transpose8(r).into_iter().enumerate() {
+                        let o = &mut outs[(cb + c) * job.nk + k - job.k0];
+                        _mm256_storeu_ps(o.as_mut_ptr().add(g), v);
+                    }
+                }
+            } else {
+                for c in 0..C {
+                    let o = &mut outs[c * job.nk + k - job.k0];
+                    for j in 0..nn {
+                        o[g + j] = tile.0[j][c];
+                    }
+                }
             }
         }
     }
 }
 
-fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Isa {
+    Scalar,
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    Avx2,
+}
+
+impl Isa {
+    fn detect() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            return Isa::Avx2;
+        }
+        Isa::Scalar
     }
 }
 
-fn entropy_rows(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], sims: &mut Vec<f32>, avx2: bool) {
+fn entropy_rows(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], sims: &mut Vec<f32>, isa: Isa) {
     macro_rules! go {
         ($c:literal) => {{
             #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
+            if isa == Isa::Avx2 {
+                // SAFETY: the CPU supports AVX2 and FMA (checked by `Isa::detect`).
                 unsafe { avx2::entropy_rows::<$c>(job, y0, out, sims) };
                 return;
             }
-            let _ = avx2;
+            let _ = isa;
             entropy_rows_impl::<$c>(job, y0, out, sims)
         }};
     }
@@ -670,6 +850,35 @@ fn entropy_rows(job: &EntropyJob<'_>, c: usize, y0: usize, out: &mut [f32], sims
         16 => go!(16),
         32 => go!(32),
         _ => entropy_rows_dyn(job, c, y0, out, sims),
+    }
+}
+
+fn cost_block(
+    job: &CostJob<'_>,
+    c: usize,
+    k: usize,
+    p0: usize,
+    tile: &mut AlignedVec,
+    outs: &mut [&mut [f32]],
+    isa: Isa,
+) {
+    macro_rules! go {
+        ($c:literal) => {{
+            #[cfg(target_arch = "x86_64")]
+            if isa == Isa::Avx2 {
+                // SAFETY: the CPU supports AVX2 and FMA (checked by `Isa::detect`).
+                unsafe { avx2::cost_block::<$c>(job, k, p0, outs) };
+                return;
+            }
+            let _ = isa;
+            cost_block_impl::<$c>(job, k, p0, tile, outs)
+        }};
+    }
+    match c {
+        8 => go!(8),
+        16 => go!(16),
+        32 => go!(32),
+        _ => cost_block_dyn(job, c, k, p0, tile, outs),
     }
 }
 
@@ -691,6 +900,17 @@ pub fn pair_entropy(
     hyp: ArrayView3<f32>,
     out: &mut [f32],
 ) -> Result<()> {
+    pair_entropy_with(src, ref_pixels, m, hyp, out, Isa::detect())
+}
+
+fn pair_entropy_with(
+    src: &PaddedPixels,
+    ref_pixels: &[f32],
+    m: &WarpMatrix,
+    hyp: ArrayView3<f32>,
+    out: &mut [f32],
+    isa: Isa,
+) -> Result<()> {
     let (d, h, w) = hyp.dim();
     let c = src.channels;
     if ref_pixels.len() != h * w * c || out.len() != h * w {
@@ -710,10 +930,9 @@ pub fn pair_entropy(
     let hyp_view = hyp_std.view();
     let hyp = check_hyp(&hyp_view, h, w)?;
     let job = EntropyJob { src: &src.data, refp: ref_pixels, m, hyp, d, h, w, hs: src.height, ws: src.width };
-    let avx2 = has_avx2();
     let rows = (256 / w).clamp(1, h);
     out.par_chunks_mut(rows * w).enumerate().for_each_init(Vec::new, |sims, (b, o)| {
-        entropy_rows(&job, c, b * rows, o, sims, avx2);
+        entropy_rows(&job, c, b * rows, o, sims, isa);
     });
     Ok(())
 }
@@ -830,6 +1049,18 @@ pub fn accumulate_cost_slices(
     slices: usize,
     first: usize,
 ) -> Result<()> {
+    accumulate_cost_slices_with(sources, hyp, ks, out, slices, first, Isa::detect())
+}
+
+fn accumulate_cost_slices_with(
+    sources: &[CostSource<'_>],
+    hyp: ArrayView3<f32>,
+    ks: std::ops::Range<usize>,
+    out: &mut [f32],
+    slices: usize,
+    first: usize,
+    isa: Isa,
+) -> Result<()> {
     let (d, h, w) = hyp.dim();
     if ks.start > ks.end || ks.end > d || first + ks.len() > slices {
         return Err(Error::Shape(format!(
@@ -877,7 +1108,7 @@ pub fn accumulate_cost_slices(
             }
         }
     }
-    run_cost_tasks(sources, hyp, ks, tasks, block)
+    run_cost_tasks(sources, hyp, ks, tasks, block, isa)
 }
 
 /// [`accumulate_cost_slices`] into a slab laid out as `layout` (see [`SlabLayout`]; borders
@@ -889,6 +1120,18 @@ pub fn accumulate_cost_padded(
     out: &mut [f32],
     layout: SlabLayout,
     first: usize,
+) -> Result<()> {
+    accumulate_cost_padded_with(sources, hyp, ks, out, layout, first, Isa::detect())
+}
+
+fn accumulate_cost_padded_with(
+    sources: &[CostSource<'_>],
+    hyp: ArrayView3<f32>,
+    ks: std::ops::Range<usize>,
+    out: &mut [f32],
+    layout: SlabLayout,
+    first: usize,
+    isa: Isa,
 ) -> Result<()> {
     let (d, h, w) = hyp.dim();
     let SlabLayout { c, n, wp, rows, .. } = layout;
@@ -921,7 +1164,7 @@ pub fn accumulate_cost_padded(
         }
     }
     let tasks = tasks.into_iter().map(|t| t.into_iter().flatten().collect()).collect();
-    run_cost_tasks(sources, hyp, ks, tasks, w)
+    run_cost_tasks(sources, hyp, ks, tasks, w, isa)
 }
 
 /// Accumulates hypotheses `ks` into `tasks`: task `b` holds, per channel and hypothesis
@@ -932,6 +1175,7 @@ fn run_cost_tasks(
     ks: std::ops::Range<usize>,
     tasks: Vec<Vec<&mut [f32]>>,
     block: usize,
+    isa: Isa,
 ) -> Result<()> {
     let (_, h, w) = hyp.dim();
     let Some(first_source) = sources.first() else {
@@ -946,27 +1190,9 @@ fn run_cost_tasks(
     let hyp_view = hyp_std.view();
     let hyp = check_hyp(&hyp_view, h, w)?;
     let job = CostJob { sources, hyp, k0: ks.start, nk, h, w };
-    let avx2 = has_avx2();
     tasks.into_par_iter().enumerate().for_each_init(AlignedVec::default, |tile, (b, mut outs)| {
         for k in ks.clone() {
-            macro_rules! go {
-                ($c:literal) => {{
-                    #[cfg(target_arch = "x86_64")]
-                    if avx2 {
-                        // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
-                        unsafe { avx2::cost_block::<$c>(&job, k, b * block, tile, &mut outs) };
-                        continue;
-                    }
-                    let _ = avx2;
-                    cost_block_impl::<$c>(&job, k, b * block, tile, &mut outs)
-                }};
-            }
-            match c {
-                8 => go!(8),
-                16 => go!(16),
-                32 => go!(32),
-                _ => cost_block_dyn(&job, c, k, b * block, tile, &mut outs),
-            }
+            cost_block(&job, c, k, b * block, tile, &mut outs, isa);
         }
     });
     Ok(())
@@ -1012,5 +1238,237 @@ mod tests {
         let hyp = Array3::<f32>::ones((2, 3, 3));
         let mut out = vec![0f32; 5];
         assert!(warp_into(src.view(), hyp.view(), &m, &mut out).is_err());
+    }
+
+    /// Deterministic values in [-1, 1).
+    struct Lcg(u64);
+
+    impl Lcg {
+        fn next(&mut self) -> f32 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((self.0 >> 40) as f32 / (1u64 << 23) as f32) - 1.0
+        }
+    }
+
+    /// Every instruction set this CPU runs, the scalar reference first.
+    fn isas() -> Vec<Isa> {
+        let mut v = vec![Isa::Scalar];
+        #[cfg(target_arch = "x86_64")]
+        if Isa::detect() != Isa::Scalar {
+            v.push(Isa::Avx2);
+        }
+        v
+    }
+
+    /// A source map, warp matrices that move samples across and beyond the image borders, and
+    /// hypotheses including near-zero and negative depths.
+    struct Case {
+        srcs: Vec<PaddedPixels>,
+        mats: Vec<WarpMatrix>,
+        weights: Vec<Vec<f32>>,
+        refp: Vec<f32>,
+        hyp: Array3<f32>,
+    }
+
+    fn case(c: usize, d: usize, h: usize, w: usize, seed: u64) -> Case {
+        let mut r = Lcg(seed);
+        let (hs, ws) = (h + 3, w - 2);
+        let srcs: Vec<PaddedPixels> = (0..5)
+            .map(|_| {
+                let a = Array3::from_shape_fn((c, hs, ws), |_| r.next());
+                PaddedPixels::from_chw(a.view())
+            })
+            .collect();
+        let mats = (0..5)
+            .map(|_| WarpMatrix {
+                rot: [
+                    [1.0 + 0.1 * r.next(), 0.1 * r.next(), 2.0 * r.next()],
+                    [0.1 * r.next(), 1.0 + 0.1 * r.next(), 2.0 * r.next()],
+                    [0.01 * r.next(), 0.01 * r.next(), 1.0 + 0.1 * r.next()],
+                ],
+                trans: [3.0 * r.next(), 3.0 * r.next(), 0.2 * r.next()],
+            })
+            .collect();
+        let weights = (0..5).map(|_| (0..h * w * c).map(|_| r.next()).collect()).collect();
+        let refp = (0..h * w * c).map(|_| r.next()).collect();
+        let hyp = Array3::from_shape_fn((d, h, w), |(k, y, x)| match (k + 3 * y + x) % 17 {
+            0 => 0.0,
+            1 => -0.5,
+            2 => 1e-7,
+            _ => 1.0 + 0.5 * r.next(),
+        });
+        Case { srcs, mats, weights, refp, hyp }
+    }
+
+    fn assert_close(a: &[f32], b: &[f32], what: &str) {
+        assert_eq!(a.len(), b.len());
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((x - y).abs() <= 1e-5 * (1.0 + x.abs().max(y.abs())), "{what} [{i}]: {x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn entropy_kernels_match_the_scalar_reference() {
+        for (c, d) in [(8, 8), (16, 5), (32, 12), (8, 3)] {
+            for (h, w) in [(9, 13), (4, 16), (1, 7), (17, 31)] {
+                let cs = case(c, d, h, w, (c * 1000 + d * 100 + h * 10 + w) as u64);
+                let mut want = vec![0f32; h * w];
+                pair_entropy_with(&cs.srcs[0], &cs.refp, &cs.mats[0], cs.hyp.view(), &mut want, Isa::Scalar)
+                    .unwrap();
+                for isa in isas() {
+                    let mut got = vec![0f32; h * w];
+                    pair_entropy_with(&cs.srcs[0], &cs.refp, &cs.mats[0], cs.hyp.view(), &mut got, isa)
+                        .unwrap();
+                    assert_close(&got, &want, &format!("entropy {isa:?} C={c} D={d} {h}x{w}"));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn cost_kernels_match_the_scalar_reference() {
+        for (c, d) in [(8, 8), (16, 5), (32, 3), (8, 2)] {
+            for (h, w) in [(9, 13), (4, 16), (1, 7), (17, 31)] {
+                let cs = case(c, d, h, w, (c * 1000 + d * 100 + h * 10 + w) as u64 + 7);
+                let sources: Vec<CostSource<'_>> = (0..5)
+                    .map(|i| CostSource { src: &cs.srcs[i], m: cs.mats[i], weights: &cs.weights[i] })
+                    .collect();
+                let n = d + 1;
+                let mut want = vec![0f32; c * n * h * w];
+                accumulate_cost_slices_with(&sources, cs.hyp.view(), 1..d, &mut want, n, 2, Isa::Scalar)
+                    .unwrap();
+                let layout = SlabLayout::new(c, n, h, w);
+                let mut want_padded = vec![0f32; layout.len()];
+                accumulate_cost_padded_with(
+                    &sources,
+                    cs.hyp.view(),
+                    1..d,
+                    &mut want_padded,
+                    layout,
+                    2,
+                    Isa::Scalar,
+                )
+                .unwrap();
+                for isa in isas() {
+                    let what = format!("cost {isa:?} C={c} D={d} {h}x{w}");
+                    let mut got = vec![0f32; c * n * h * w];
+                    accumulate_cost_slices_with(&sources, cs.hyp.view(), 1..d, &mut got, n, 2, isa).unwrap();
+                    assert_close(&got, &want, &what);
+                    let mut got = vec![0f32; layout.len()];
+                    accumulate_cost_padded_with(&sources, cs.hyp.view(), 1..d, &mut got, layout, 2, isa)
+                        .unwrap();
+                    assert_close(&got, &want_padded, &what);
+                }
+            }
+        }
+    }
+
+    /// A stage-sized problem with a plausible two-view geometry.
+    fn stage_case(c: usize, d: usize, h: usize, w: usize, sources: usize) -> Case {
+        let mut r = Lcg(5);
+        let f = 1.8 * w as f64;
+        let k = Matrix4::new(
+            f,
+            0.0,
+            w as f64 / 2.0,
+            0.0,
+            0.0,
+            f,
+            h as f64 / 2.0,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        );
+        let mats = (0..sources)
+            .map(|i| {
+                let a = 0.08 * (i as f64 + 1.0) * if i % 2 == 0 { 1.0 } else { -1.0 };
+                let e = Matrix4::new(
+                    a.cos(),
+                    0.0,
+                    a.sin(),
+                    -600.0 * a.sin(),
+                    0.0,
+                    1.0,
+                    0.0,
+                    5.0,
+                    -a.sin(),
+                    0.0,
+                    a.cos(),
+                    600.0 * (1.0 - a.cos()),
+                    0.0,
+                    0.0,
+                    0.0,
+                    1.0,
+                );
+                WarpMatrix::new(&k, &(k * e)).unwrap()
+            })
+            .collect();
+        let srcs = (0..sources)
+            .map(|_| {
+                let a = Array3::from_shape_fn((c, h, w), |_| r.next());
+                PaddedPixels::from_chw(a.view())
+            })
+            .collect();
+        let weights = (0..sources).map(|_| (0..h * w * c).map(|_| r.next()).collect()).collect();
+        let refp = (0..h * w * c).map(|_| r.next()).collect();
+        let span = if d > 16 { 510.0 } else { 40.0 };
+        let hyp = Array3::from_shape_fn((d, h, w), |(k, y, x)| {
+            let base =
+                600.0 + 100.0 * ((x as f32 / w as f32) * 3.0).sin() * ((y as f32 / h as f32) * 2.0).cos();
+            let lo = if d > 16 { 425.0 } else { base - span / 2.0 };
+            lo + span * k as f32 / (d - 1) as f32
+        });
+        Case { srcs, mats, weights, refp, hyp }
+    }
+
+    /// Timings of the kernels at the engine's stage sizes (640x512 input, 4 sources):
+    /// `cargo test --release --lib bench_warp_kernels -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn bench_warp_kernels() {
+        let only: Option<usize> = std::env::var("BENCH_C").ok().and_then(|v| v.parse().ok());
+        for (c, d, h, w) in [(32, 48, 64, 80), (16, 32, 128, 160), (8, 8, 256, 320)] {
+            if only.is_some_and(|o| o != c) {
+                continue;
+            }
+            let cs = stage_case(c, d, h, w, 4);
+            let sources: Vec<CostSource<'_>> = (0..4)
+                .map(|i| CostSource { src: &cs.srcs[i], m: cs.mats[i], weights: &cs.weights[i] })
+                .collect();
+            let layout = SlabLayout::new(c, d + 2, h, w);
+            let mut slab = vec![0f32; layout.len()];
+            let mut ent = vec![0f32; h * w];
+            for isa in isas() {
+                if std::env::var("BENCH_ISA").is_ok_and(|v| v != format!("{isa:?}")) {
+                    continue;
+                }
+                let reps = 5;
+                let mut te = f64::INFINITY;
+                let mut tc = f64::INFINITY;
+                for _ in 0..reps {
+                    let t = std::time::Instant::now();
+                    for i in 0..4 {
+                        pair_entropy_with(&cs.srcs[i], &cs.refp, &cs.mats[i], cs.hyp.view(), &mut ent, isa)
+                            .unwrap();
+                    }
+                    te = te.min(t.elapsed().as_secs_f64());
+                    let t = std::time::Instant::now();
+                    accumulate_cost_padded_with(&sources, cs.hyp.view(), 0..d, &mut slab, layout, 1, isa)
+                        .unwrap();
+                    tc = tc.min(t.elapsed().as_secs_f64());
+                }
+                println!(
+                    "C={c:2} D={d:2} {w}x{h} {isa:?}: entropy {:.2} ms, cost {:.2} ms",
+                    te * 1e3,
+                    tc * 1e3
+                );
+            }
+        }
     }
 }
