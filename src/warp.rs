@@ -482,7 +482,7 @@ mod avx2 {
     impl Bounds {
         #[inline(always)]
         pub(super) unsafe fn new(ws: usize, hs: usize) -> Self {
-            // The callers check that (hs + 2) * (ws + 2) fits in u32; a padded index is below it.
+            // Products and sums wrap like u32, so padded indices below 2^32 come out exact.
             Bounds {
                 w: _mm256_set1_ps(ws as f32),
                 h: _mm256_set1_ps(hs as f32),
