@@ -188,3 +188,22 @@ fn missing_onnxruntime_says_how_to_fix() {
     );
     assert!(err.contains("pip install onnxruntime==1.31.1"), "{err}");
 }
+
+#[test]
+fn unwritable_depth_dir_fails_without_a_cloud() {
+    // Depth maps are written by a second thread: its error must still stop the run.
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("a_file");
+    std::fs::write(&file, b"x").unwrap();
+    let out = tmp.path().join("fused.ply");
+    let err = fails(
+        bin()
+            .arg(example())
+            .args(["--size", "320x256", "--refs", "0,1,2", "--views", "3", "-q", "--out"])
+            .arg(&out)
+            .arg("--depth-dir")
+            .arg(file.join("sub")),
+    );
+    assert!(err.contains("writing depth maps") && err.contains("a_file"), "{err}");
+    assert!(!out.exists(), "a cloud was written although the depth maps were not");
+}

@@ -252,7 +252,20 @@ fn run(cli: Cli) -> Result<()> {
     let mut views: Vec<FusionView> = Vec::with_capacity(refs.len());
     let mut fused_index = Vec::with_capacity(refs.len());
     let load = LoadOptions::default();
-    for_each_problem(&engine, &scene, &refs, load, |r, problem| {
+    // Depth outputs are written (and synced) by a second thread while the next view is
+    // estimated; the bounded queue holds at most two estimates.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<(String, cdsmvs::engine::DepthEstimate)>(2);
+    let writer_dir = cli.depth_dir.clone();
+    let writer = std::thread::spawn(move || -> cdsmvs::Result<()> {
+        let Some(dir) = writer_dir else { return Ok(()) };
+        for (name, est) in rx {
+            let t = Instant::now();
+            write_depth_outputs(&dir, &name, &est)?;
+            tracing::debug!(view = %name, seconds = t.elapsed().as_secs_f64(), "depth outputs written");
+        }
+        Ok(())
+    });
+    let estimated = for_each_problem(&engine, &scene, &refs, load, |r, problem| {
         let name = scene.views[r].name.clone();
         bar.set_message(name.clone());
         let problem = match problem {
@@ -271,14 +284,20 @@ fn run(cli: Cli) -> Result<()> {
             median_depth = median_depth(&est.depth).unwrap_or(0.0),
             "depth map"
         );
-        if let Some(dir) = &cli.depth_dir {
-            write_depth_outputs(dir, &name, &est)?;
-        }
         views.push(fusion_view_masked(&scene, &problem, &est, &mask));
         fused_index.push(r);
+        // A closed queue means the writer stopped on an error, which is reported below.
+        if cli.depth_dir.is_some() && tx.send((name, est)).is_err() {
+            return Err(cdsmvs::Error::Scene("the depth-map writer stopped".into()));
+        }
         bar.inc(1);
         Ok(())
-    })?;
+    });
+    drop(tx);
+    let written = writer.join().map_err(|_| anyhow::anyhow!("the depth-map writer thread panicked"))?;
+    // A write error explains a stopped run better than the stop itself.
+    written.context("writing depth maps")?;
+    estimated?;
     bar.finish_and_clear();
     if views.is_empty() {
         bail!("no view of {} could be estimated (every view lacks source views)", cli.scene.display());
