@@ -120,6 +120,24 @@ impl Padded {
         Self { c, h, w, pad, stride, rows, data: pool.zeros(c * rows * stride) }
     }
 
+    /// [`Padded::zeros_in`] for a caller that writes every interior value itself: only what lies
+    /// outside the interior (borders, spare rows and columns) is zeroed.
+    pub fn bordered_in(pool: &Pool, c: usize, h: usize, w: usize, pad: usize) -> Self {
+        let stride = w.div_ceil(LANES) * LANES + 2 * pad;
+        let rows = h + 2 * pad + MAX_ROWS - 1;
+        let mut data = pool.dirty(c * rows * stride);
+        data.par_chunks_mut(stride).enumerate().for_each(|(r, line)| {
+            let yp = r % rows;
+            if yp < pad || yp >= pad + h {
+                line.fill(0.0);
+            } else {
+                line[..pad].fill(0.0);
+                line[pad + w..].fill(0.0);
+            }
+        });
+        Self { c, h, w, pad, stride, rows, data }
+    }
+
     /// Return the buffer to `pool`.
     pub fn recycle(self, pool: &Pool) {
         pool.put(self.data);

@@ -143,7 +143,7 @@ impl Downsample {
     /// `[cout][h/2][w/2]` of `input` (even `h`, `w`).
     fn run(&self, input: &Padded, pool: &Pool) -> Result<Vec<f32>> {
         let (c, h2, w2) = (input.c, input.h / 2, input.w / 2);
-        let mut phases = Padded::zeros_in(pool, c * 4, h2, w2, 1);
+        let mut phases = Padded::bordered_in(pool, c * 4, h2, w2, 1);
         phases.rows_mut().for_each(|(p, y, row)| {
             let (i, a, b) = (p / 4, (p / 2) % 2, p % 2);
             let src = input.row(i, 2 * y + a);
@@ -307,7 +307,7 @@ impl FeatureNet {
                 "the feature network takes [3, h, w] with h and w multiples of 4, got [{c}, {h}, {w}]"
             )));
         }
-        let mut input = Padded::zeros_in(pool, 3, h, w, self.conv00.pad());
+        let mut input = Padded::bordered_in(pool, 3, h, w, self.conv00.pad());
         input.rows_mut().for_each(|(i, y, row)| {
             for (v, s) in row.iter_mut().zip(image.slice(ndarray::s![i, y, ..])) {
                 *v = *s;
@@ -331,20 +331,20 @@ impl FeatureNet {
         let (h, w) = (stem.h, stem.w);
         let (h1, w1, h2, w2) = (h / 2, w / 2, h / 4, w / 4);
         let e = epipole;
-        let mut x = Padded::zeros_in(pool, self.conv00.cout, h, w, self.conv01.pad());
+        let mut x = Padded::bordered_in(pool, self.conv00.cout, h, w, self.conv01.pad());
         let (y, nc) = combine(&self.conv00, &stem.branches, h, w, e, 0, false, pool);
         block(&y, self.conv00.cout, h, w, Act::Leaky, &mut x);
         pool.put(y);
         pool.put(nc);
 
         let c01 = self.dyn_block(&self.conv01, x, e, 0, 0, pool)?;
-        let mut x = Padded::zeros_in(pool, self.down1.weights.cout, h1, w1, self.conv10.pad());
+        let mut x = Padded::bordered_in(pool, self.down1.weights.cout, h1, w1, self.conv10.pad());
         let y = self.down1.run(&c01, pool)?;
         block_planes(&y, h1, w1, &mut x);
         pool.put(y);
         let x = self.dyn_block(&self.conv10, x, e, 1, self.conv11.pad(), pool)?;
         let c11 = self.dyn_block(&self.conv11, x, e, 1, 0, pool)?;
-        let mut x = Padded::zeros_in(pool, self.down2.weights.cout, h2, w2, self.conv20.pad());
+        let mut x = Padded::bordered_in(pool, self.down2.weights.cout, h2, w2, self.conv20.pad());
         let y = self.down2.run(&c11, pool)?;
         block_planes(&y, h2, w2, &mut x);
         pool.put(y);
@@ -352,7 +352,7 @@ impl FeatureNet {
         let c21 = self.dyn_block(&self.conv21, x, e, 2, self.out1.pad(), pool)?;
 
         let (f1, nc1) = self.out_layer(&self.out1, &c21, e, 2, want_curvature, pool)?;
-        let mut x = Padded::zeros_in(pool, self.inner1.fine.cout, h1, w1, self.out2.pad());
+        let mut x = Padded::bordered_in(pool, self.inner1.fine.cout, h1, w1, self.out2.pad());
         let y = self.inner1.run(&c21, &c11, pool)?;
         block(&y, self.inner1.fine.cout, h1, w1, Act::Leaky, &mut x);
         pool.put(y);
@@ -360,7 +360,7 @@ impl FeatureNet {
         c11.recycle(pool);
         let (f2, nc2) = self.out_layer(&self.out2, &x, e, 1, want_curvature, pool)?;
         x.recycle(pool);
-        let mut x = Padded::zeros_in(pool, self.inner2.fine.cout, h, w, self.out3.pad());
+        let mut x = Padded::bordered_in(pool, self.inner2.fine.cout, h, w, self.out3.pad());
         let y = self.inner2.run(&f2, &c01, pool)?;
         block(&y, self.inner2.fine.cout, h, w, Act::Leaky, &mut x);
         pool.put(y);
@@ -385,7 +385,7 @@ impl FeatureNet {
         x.recycle(pool);
         let (y, nc) = combine(layer, &branches, h, w, epi, level, false, pool);
         branches.into_iter().for_each(|b| pool.put(b));
-        let mut out = Padded::zeros_in(pool, layer.cout, h, w, pad);
+        let mut out = Padded::bordered_in(pool, layer.cout, h, w, pad);
         block(&y, layer.cout, h, w, Act::Leaky, &mut out);
         pool.put(y);
         pool.put(nc);
@@ -638,7 +638,10 @@ fn stats_by<'a>(c: usize, h: usize, row: impl Fn(usize, usize) -> &'a [f32] + Sy
                 };
                 (s, r.len())
             })
-            .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1))
+            // Collected, then added in row order: the result must not depend on the schedule.
+            .collect::<Vec<_>>()
+            .into_iter()
+            .fold((0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1))
     };
     (0..c)
         .into_par_iter()

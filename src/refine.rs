@@ -113,7 +113,7 @@ impl RefineNet {
         }
         let [dmin, dmax, iv] = dr;
         let (lo, hi) = (dmin / iv, dmax / iv);
-        let mut n = Padded::zeros_in(pool, 1, h2, w2, 1);
+        let mut n = Padded::bordered_in(pool, 1, h2, w2, 1);
         n.rows_mut().for_each(|(_, y, row)| {
             for (v, d) in row.iter_mut().zip(&depth[y * w2..(y + 1) * w2]) {
                 *v = (d / iv - lo) / (hi - lo) * 10.0;
@@ -125,8 +125,8 @@ impl RefineNet {
         c1.recycle(pool);
         // cat(b, a): planes 0..8 the upsampled branch, 8..16 the image's.
         let cb = self.conv3.cin - self.conv0.cout;
-        let mut cat = Padded::zeros_in(pool, self.conv3.cin, h, w, 1);
-        let mut img = Padded::zeros_in(pool, 3, h, w, 1);
+        let mut cat = Padded::bordered_in(pool, self.conv3.cin, h, w, 1);
+        let mut img = Padded::bordered_in(pool, 3, h, w, 1);
         img.rows_mut()
             .for_each(|(i, y, row)| row.copy_from_slice(&image[(i * h + y) * w..(i * h + y + 1) * w]));
         let planes = (cb..self.conv3.cin).map(|o| cat.plane_offset(o) + cat.stride + 1).collect();
@@ -160,7 +160,7 @@ impl RefineNet {
     /// A 3x3 "same" convolution of `x` into a new buffer with border `pad`.
     fn layer(&self, x: &Padded, wts: &ConvWeights, pad: usize, pool: &Pool) -> Result<Padded> {
         let (h, w) = (x.h, x.w);
-        let mut out = Padded::zeros_in(pool, wts.cout, h, w, pad);
+        let mut out = Padded::bordered_in(pool, wts.cout, h, w, pad);
         let planes = (0..wts.cout).map(|o| out.plane_offset(o) + pad * out.stride + pad).collect();
         let stride = out.stride;
         conv(&x.input(-1)?, wts, h, w, ConvOutput { data: &mut out.data, planes, stride })?;

@@ -65,7 +65,7 @@ impl VisNet {
                 curvature.len()
             )));
         }
-        let mut x = Padded::zeros_in(pool, 2, h, w, 1);
+        let mut x = Padded::bordered_in(pool, 2, h, w, 1);
         x.rows_mut().for_each(|(i, y, row)| {
             let src = if i == 0 { entropy } else { curvature };
             row.copy_from_slice(&src[y * w..(y + 1) * w]);
@@ -73,7 +73,7 @@ impl VisNet {
         for (k, layer) in self.layers.iter().enumerate() {
             // The last 3x3 layer feeds a 1x1 convolution, which needs no border.
             let pad = if k + 1 < self.layers.len() { 1 } else { 0 };
-            let mut next = Padded::zeros_in(pool, layer.cout, h, w, pad);
+            let mut next = Padded::bordered_in(pool, layer.cout, h, w, pad);
             let planes = (0..layer.cout).map(|o| next.plane_offset(o) + pad * next.stride + pad).collect();
             let stride = next.stride;
             conv(&x.input(-1)?, layer, h, w, ConvOutput { data: &mut next.data, planes, stride })?;

@@ -57,6 +57,9 @@ fn check_fixture(name: &str) {
 
 fn check_estimate(name: &str, engine: &Engine, problem: &DepthProblem, npz: &Npz) {
     let est = engine.estimate(problem).unwrap();
+    // The parallel schedule must not show in the result.
+    let again = engine.estimate(problem).unwrap();
+    assert!(est.depth == again.depth, "{name}: two estimates of one problem differ");
     let iv = problem.range.interval;
     let want = npz.get("depth");
     assert_eq!(est.depth.dim(), (want.shape()[0], want.shape()[1]));
