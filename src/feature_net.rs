@@ -515,18 +515,24 @@ impl CombineJob<'_> {
         let yf = y as f32 * ew - ey;
         let mut curv = vec![0f32; K * w];
         let mut wts = vec![0f32; K * w];
+        // The direction field's products (u^2, 2uv, v^2), shared by the K kernels.
+        let mut dirs = vec![0f32; 3 * w];
+        let (duu, rest) = dirs.split_at_mut(w);
+        let (duv, dvv) = rest.split_at_mut(w);
+        for x in 0..w {
+            let u = x as f32 * ew - ex;
+            let n = (u * u + yf * yf).sqrt() + 1e-6;
+            let (u, v) = (u / n, yf / n);
+            duu[x] = u * u;
+            duv[x] = 2.0 * u * v;
+            dvv[x] = v * v;
+        }
         for (kk, c) in curv.chunks_exact_mut(w).enumerate() {
             let b = &self.branches[kk];
-            let (a0, a1, a2) = (
-                &b[y * w..(y + 1) * w],
-                &b[hw + y * w..hw + (y + 1) * w],
-                &b[2 * hw + y * w..2 * hw + (y + 1) * w],
-            );
+            let a = |j: usize| &b[j * hw + y * w..j * hw + (y + 1) * w];
+            let (a0, a1, a2) = (a(0), a(1), a(2));
             for x in 0..w {
-                let u = x as f32 * ew - ex;
-                let n = (u * u + yf * yf).sqrt() + 1e-6;
-                let (u, v) = (u / n, yf / n);
-                c[x] = a0[x] * (u * u) + a1[x] * (2.0 * u * v) + a2[x] * (v * v);
+                c[x] = a0[x] * duu[x] + a1[x] * duv[x] + a2[x] * dvv[x];
             }
         }
         let l = self.layer;
