@@ -389,6 +389,9 @@ pub struct Engine {
     graphs: Graphs,
     /// Run options: plain, and with the shared arena's shrinkage (see [`Engine::run_options`]).
     run_options: [RunOptions; 2],
+    /// The native kernels' buffers, kept from one estimate to the next unless running lean
+    /// (fresh buffers would be fresh pages, faulted in again for every view).
+    scratch: Pool,
 }
 
 fn ort_err(what: &str) -> impl Fn(ort::Error) -> Error + '_ {
@@ -483,7 +486,7 @@ impl Engine {
         if tuning.session.shared_arena {
             shrink.set("memory.enable_memory_arena_shrinkage", "cpu:0").map_err(ort_err("run options"))?;
         }
-        Ok(Self { options, tuning, models, graphs, run_options: [plain, shrink] })
+        Ok(Self { options, tuning, models, graphs, run_options: [plain, shrink], scratch: Pool::default() })
     }
 
     /// Options for a graph call; `last` marks the last call of a run of calls of one graph (the
@@ -918,10 +921,10 @@ impl Engine {
         let epis: Vec<_> =
             (0..npairs).map(|i| half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1])).collect();
         let mut stages: Vec<StageFeatures> = (0..3).map(|_| StageFeatures::default()).collect();
-        let pool = Pool::default();
-        let stem = net.stem(downsample_nearest2(&problem.images[0]).view(), &pool)?;
+        let pool = &self.scratch;
+        let stem = net.stem(downsample_nearest2(&problem.images[0]).view(), pool)?;
         for e in &epis {
-            let f = net.tail(&stem, e.reference.to_f32(), true, &pool)?;
+            let f = net.tail(&stem, e.reference.to_f32(), true, pool)?;
             for (s, st) in stages.iter_mut().enumerate() {
                 let p = &f.features[s];
                 st.size = (p.h, p.w);
@@ -929,17 +932,19 @@ impl Engine {
                 st.curvature.extend(f.curvature[s].iter().copied());
             }
         }
-        stem.recycle(&pool);
+        stem.recycle(pool);
         for (i, e) in epis.iter().enumerate() {
-            let stem = net.stem(downsample_nearest2(&problem.images[i + 1]).view(), &pool)?;
-            let f = net.tail(&stem, e.source.to_f32(), false, &pool)?;
-            stem.recycle(&pool);
+            let stem = net.stem(downsample_nearest2(&problem.images[i + 1]).view(), pool)?;
+            let f = net.tail(&stem, e.source.to_f32(), false, pool)?;
+            stem.recycle(pool);
             for (s, st) in stages.iter_mut().enumerate() {
                 let p = &f.features[s];
                 st.srcs.push(PaddedPixels::from_rows(p.c, p.h, p.w, |ch, y| p.row(ch, y)));
             }
         }
-        drop(pool);
+        if self.lean(problem.images[0].dim().1 * problem.images[0].dim().2) {
+            pool.clear();
+        }
         timings.features += t.elapsed().as_secs_f64();
         tracing::debug!(seconds = t.elapsed().as_secs_f64(), "features (native)");
         Ok(stages)
@@ -967,7 +972,7 @@ impl Engine {
         let scales = [0.125, 0.25, 0.5];
         let mut stages: Vec<StageOutput> = Vec::with_capacity(3);
         // Slabs and U-Net inputs of the stages, reused (same sizes recur from slab to slab).
-        let pool = Pool::default();
+        let pool = &self.scratch;
         for (s, mut sf) in feats.into_iter().enumerate() {
             let t = Instant::now();
             let (hs, ws) = sf.size;
@@ -999,7 +1004,7 @@ impl Engine {
             if let Some(native) = &self.graphs.native {
                 for i in 0..npairs {
                     let (e, c) = (&entropy[i * hw..(i + 1) * hw], &sf.curvature[i * hw..(i + 1) * hw]);
-                    vis.extend(native.vis[s].run(e, c, hs, ws, &pool)?);
+                    vis.extend(native.vis[s].run(e, c, hs, ws, pool)?);
                 }
             } else {
                 for first in (0..npairs).step_by(per_call) {
@@ -1129,7 +1134,9 @@ impl Engine {
                 t_conv0 += tc.elapsed().as_secs_f64();
             }
             // The slab buffers would sit idle through the rest of the U-Net.
-            pool.clear();
+            if lean {
+                pool.clear();
+            }
             drop(halo);
             drop(sources);
             drop(sf);
@@ -1202,7 +1209,7 @@ impl Engine {
         }
         let rows = (self.tuning.refine_pixels / ww.max(1)).max(2 * REFINE_MARGIN) / 2 * 2;
         let mut res = Array2::<f32>::zeros((hh, ww));
-        let pool = Pool::default();
+        let pool = &self.scratch;
         let mut sess = lock(&self.graphs.refine);
         for y0 in (0..hh).step_by(rows) {
             let y1 = (y0 + rows).min(hh);
@@ -1213,7 +1220,7 @@ impl Engine {
             let dep = dep.as_standard_layout();
             if let Some(native) = &self.graphs.native {
                 let (im, de) = (img.as_slice().unwrap_or(&[]), dep.as_slice().unwrap_or(&[]));
-                let band = native.refine.residual(im, de, (yb - ya, ww), dr, &pool)?;
+                let band = native.refine.residual(im, de, (yb - ya, ww), dr, pool)?;
                 let band = ndarray::ArrayView2::from_shape((yb - ya, ww), &band)
                     .map_err(|e| Error::Shape(format!("refine residual: {e}")))?;
                 res.slice_mut(s![y0..y1, ..]).assign(&band.slice(s![y0 - ya..y1 - ya, ..]));
@@ -1234,6 +1241,9 @@ impl Engine {
             res.slice_mut(s![y0..y1, ..]).assign(&band.slice(s![y0 - ya..y1 - ya, ..]));
         }
         drop(sess);
+        if self.lean(hh * ww) {
+            pool.clear();
+        }
         // n = (depth / iv - dmin') / (dmax' - dmin') * 10 at half resolution, in torch's order.
         let [dmin, dmax, iv] = dr;
         let (lo, hi) = (dmin / iv, dmax / iv);
