@@ -201,8 +201,10 @@ pub struct LoadOptions {
 }
 
 impl Default for LoadOptions {
+    /// The defaults; `CDSMVS_IMAGE_CACHE_MB=N` sets the cache budget (for experiments).
     fn default() -> Self {
-        Self { prefetch: false, cache_bytes: 24 << 20 }
+        let mb = std::env::var("CDSMVS_IMAGE_CACHE_MB").ok().and_then(|v| v.trim().parse::<usize>().ok());
+        Self { prefetch: false, cache_bytes: mb.unwrap_or(24) << 20 }
     }
 }
 
