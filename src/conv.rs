@@ -14,6 +14,8 @@ const LANES: usize = 16;
 const MAX_GROUP: usize = 12;
 /// Most rows per tile (spare rows [`Padded`] keeps below its planes).
 const MAX_ROWS: usize = 4;
+/// Cache lines of input a tile may touch per pass (about 32 KiB of a 48 KiB L1).
+const L1_LINES: usize = 512;
 
 /// Output channel groups and rows per tile for `cout` channels: tiles of `rows x group`
 /// accumulators, at most 24, with as many rows as fit (each weight broadcast then feeds `rows`
@@ -38,6 +40,41 @@ pub fn native_available() -> bool {
     {
         false
     }
+}
+
+/// `len` zeros; large buffers are advised to the kernel as transparent huge pages (before any
+/// page is touched). The kernels read dozens of planes megabytes apart at once, which on 4 KiB
+/// pages misses the TLB on nearly every row: at 1536x1152 that halved their speed.
+pub fn zeroed(len: usize) -> Vec<f32> {
+    let v = vec![0f32; len];
+    advise_huge(&v);
+    v
+}
+
+fn advise_huge(v: &[f32]) {
+    #[cfg(target_os = "linux")]
+    {
+        const HUGE: usize = 2 << 20;
+        const MADV_HUGEPAGE: std::ffi::c_int = 14;
+        extern "C" {
+            fn madvise(addr: *mut std::ffi::c_void, len: usize, advice: std::ffi::c_int) -> std::ffi::c_int;
+        }
+        let (start, bytes) = (v.as_ptr() as usize, std::mem::size_of_val(v));
+        if bytes < 2 * HUGE {
+            return;
+        }
+        let first = start.next_multiple_of(HUGE);
+        let end = (start + bytes) / HUGE * HUGE;
+        if end > first {
+            // SAFETY: the range lies inside `v`'s allocation; the advice changes no contents.
+            // A refusal (THP off) is harmless, so the result is ignored.
+            unsafe {
+                madvise(first as *mut std::ffi::c_void, end - first, MADV_HUGEPAGE);
+            }
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = v;
 }
 
 /// Buffers to reuse. A network's layers allocate and drop maps of a few sizes over and over;
@@ -70,7 +107,7 @@ impl Pool {
                 }
                 v
             }
-            None => vec![0.0; len],
+            None => zeroed(len),
         }
     }
 
@@ -369,34 +406,44 @@ pub fn conv(
     let oplanes = &out.planes;
     let ostride = out.stride;
     let avx512 = native_available();
+    // Many input planes are taken in chunks, each over the whole row of tiles, so that the
+    // rows one tile reads (two cache lines per plane and row) stay within L1.
+    let taps = weights.ks * weights.ks;
+    let chunk = (L1_LINES / (2 * (rows + weights.ks - 1))).max(1);
     (0..h.div_ceil(rows)).into_par_iter().for_each(|t| {
         let y = rows * t;
         let valid = (h - y).min(rows);
         let p = ptr;
-        for (o0, g, packed) in &weights.groups {
-            let job = Tile {
-                input,
-                ks: weights.ks,
-                weights: packed,
-                bias: &weights.bias[*o0..*o0 + *g],
-                relu: weights.relu,
-                y,
-                rows,
-                valid,
-                out: p.0,
-                oplanes: &oplanes[*o0..*o0 + *g],
-                ostride,
-            };
-            for x0 in (0..w).step_by(LANES) {
-                let n = (w - x0).min(LANES);
-                // SAFETY: bounds checked above; tiles of distinct (y, x0) write distinct pixels.
-                unsafe {
-                    #[cfg(target_arch = "x86_64")]
-                    if avx512 {
-                        avx512::dispatch(&job, x0, n);
-                        continue;
+        for (ci, planes) in input.planes.chunks(chunk).enumerate() {
+            let last = (ci + 1) * chunk >= input.planes.len();
+            for (o0, g, packed) in &weights.groups {
+                let wlen = taps * g;
+                let job = Tile {
+                    input,
+                    planes,
+                    ks: weights.ks,
+                    weights: &packed[ci * chunk * wlen..(ci * chunk + planes.len()) * wlen],
+                    bias: &weights.bias[*o0..*o0 + *g],
+                    first: ci == 0,
+                    relu: weights.relu && last,
+                    y,
+                    rows,
+                    valid,
+                    out: p.0,
+                    oplanes: &oplanes[*o0..*o0 + *g],
+                    ostride,
+                };
+                for x0 in (0..w).step_by(LANES) {
+                    let n = (w - x0).min(LANES);
+                    // SAFETY: bounds checked above; tiles of distinct (y, x0) write distinct pixels.
+                    unsafe {
+                        #[cfg(target_arch = "x86_64")]
+                        if avx512 {
+                            avx512::dispatch(&job, x0, n);
+                            continue;
+                        }
+                        job.scalar(x0, n);
                     }
-                    job.scalar(x0, n);
                 }
             }
         }
@@ -408,9 +455,14 @@ pub fn conv(
 /// One group of output channels on `rows` rows (`valid` of them inside the output).
 struct Tile<'a> {
     input: &'a ConvInput<'a>,
+    /// The input planes of this pass and their weights (a chunk of all of them, see `conv`).
+    planes: &'a [usize],
     ks: usize,
     weights: &'a [f32],
     bias: &'a [f32],
+    /// First pass: start from the bias; later passes continue from the stored partial sums.
+    first: bool,
+    /// Last pass: apply the ReLU (if any).
     relu: bool,
     y: usize,
     rows: usize,
@@ -426,13 +478,18 @@ impl Tile<'_> {
         let g = self.bias.len();
         let inp = self.input;
         let mut acc = [[[0f32; LANES]; MAX_GROUP]; MAX_ROWS];
-        for r in acc.iter_mut() {
-            for (o, a) in r.iter_mut().enumerate().take(g) {
-                *a = [self.bias[o]; LANES];
+        for (r, rows) in acc.iter_mut().enumerate().take(self.valid) {
+            for (o, a) in rows.iter_mut().enumerate().take(g) {
+                if self.first {
+                    *a = [self.bias[o]; LANES];
+                } else {
+                    let src = self.out.add(self.oplanes[o] + (self.y + r) * self.ostride + x0);
+                    std::ptr::copy_nonoverlapping(src, a.as_mut_ptr(), n);
+                }
             }
         }
         let mut wi = 0;
-        for &pl in &inp.planes {
+        for &pl in self.planes {
             let base = pl + (self.y + inp.origin) * inp.stride + x0 + inp.origin;
             for ky in 0..self.ks {
                 for kx in 0..self.ks {
@@ -486,14 +543,21 @@ mod avx512 {
         let inp = t.input;
         let data = inp.data.as_ptr();
         let stride = inp.stride;
+        let mask: __mmask16 = if n >= LANES { 0xffff } else { (1u16 << n) - 1 };
         let mut acc = [[_mm512_setzero_ps(); G]; R];
-        for row in acc.iter_mut() {
+        for (r, row) in acc.iter_mut().enumerate() {
             for (o, a) in row.iter_mut().enumerate() {
-                *a = _mm512_set1_ps(*t.bias.get_unchecked(o));
+                *a = if t.first {
+                    _mm512_set1_ps(*t.bias.get_unchecked(o))
+                } else if r < t.valid {
+                    _mm512_maskz_loadu_ps(mask, t.out.add(t.oplanes[o] + (t.y + r) * t.ostride + x0))
+                } else {
+                    _mm512_setzero_ps()
+                };
             }
         }
         let mut wp = t.weights.as_ptr();
-        for &pl in &inp.planes {
+        for &pl in t.planes {
             let base = data.add(pl + (t.y + inp.origin) * stride + x0 + inp.origin);
             for ky in 0..t.ks {
                 let r0 = base.add(ky * stride);
@@ -509,7 +573,6 @@ mod avx512 {
                 }
             }
         }
-        let mask: __mmask16 = if n >= LANES { 0xffff } else { (1u16 << n) - 1 };
         let zero = _mm512_setzero_ps();
         for (r, row) in acc.iter().enumerate().take(t.valid) {
             for (o, a) in row.iter().enumerate() {
@@ -563,8 +626,9 @@ mod tests {
 
     #[test]
     fn conv_matches_a_direct_sum() {
+        // 60 planes take two passes over the input (see `L1_LINES`).
         for &(c, cout, ks, h, w) in
-            &[(3, 11, 7, 9, 37), (8, 19, 5, 6, 16), (2, 35, 1, 5, 3), (4, 8, 3, 1, 20)]
+            &[(3, 11, 7, 9, 37), (8, 19, 5, 6, 16), (2, 35, 1, 5, 3), (4, 8, 3, 1, 20), (60, 8, 3, 7, 21)]
         {
             let first = -((ks as isize - 1) / 2);
             let x: Vec<f32> = (0..c * h * w).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
@@ -574,14 +638,18 @@ mod tests {
             let mut p = Padded::zeros(c, h, w, (ks - 1) / 2);
             p.rows_mut()
                 .for_each(|(i, y, row)| row.copy_from_slice(&x[(i * h + y) * w..(i * h + y + 1) * w]));
-            let weights = ConvWeights::new(&wt, cout, c, ks, Some(&bias)).unwrap();
-            let mut out = vec![f32::NAN; cout * h * w];
-            let planes = (0..cout).map(|o| o * h * w).collect();
-            conv(&p.input(first).unwrap(), &weights, h, w, ConvOutput { data: &mut out, planes, stride: w })
-                .unwrap();
             let want = reference(&x, c, h, w, &wt, cout, ks, first);
-            for (a, b) in out.iter().zip(&want) {
-                assert!((a - b).abs() < 1e-4, "{c}->{cout} k{ks} {h}x{w}: {a} vs {b}");
+            for relu in [false, true] {
+                let mut weights = ConvWeights::new(&wt, cout, c, ks, Some(&bias)).unwrap();
+                weights.relu = relu;
+                let mut out = vec![f32::NAN; cout * h * w];
+                let planes = (0..cout).map(|o| o * h * w).collect();
+                let o = ConvOutput { data: &mut out, planes, stride: w };
+                conv(&p.input(first).unwrap(), &weights, h, w, o).unwrap();
+                for (a, b) in out.iter().zip(&want) {
+                    let b = if relu { b.max(0.0) } else { *b };
+                    assert!((a - b).abs() < 1e-4, "{c}->{cout} k{ks} {h}x{w} relu {relu}: {a} vs {b}");
+                }
             }
         }
     }
