@@ -367,6 +367,19 @@ pub fn conv(
     w: usize,
     out: ConvOutput<'_>,
 ) -> Result<()> {
+    conv_with(input, weights, h, w, out, native_available())
+}
+
+/// [`conv`] with the AVX-512 tiles (`avx512`, where the CPU has them) or the portable ones.
+fn conv_with(
+    input: &ConvInput<'_>,
+    weights: &ConvWeights,
+    h: usize,
+    w: usize,
+    out: ConvOutput<'_>,
+    avx512: bool,
+) -> Result<()> {
+    let avx512 = avx512 && native_available();
     if input.planes.len() != weights.cin || out.planes.len() != weights.cout {
         return Err(Error::Model(format!(
             "convolution of {} -> {} channels given {} input and {} output planes",
@@ -405,7 +418,6 @@ pub fn conv(
     let ptr = SendPtr(out.data.as_mut_ptr());
     let oplanes = &out.planes;
     let ostride = out.stride;
-    let avx512 = native_available();
     // Many input planes are taken in chunks, each over the whole row of tiles, so that the
     // rows one tile reads (two cache lines per plane and row) stay within L1.
     let taps = weights.ks * weights.ks;
@@ -643,12 +655,19 @@ mod tests {
                 let mut weights = ConvWeights::new(&wt, cout, c, ks, Some(&bias)).unwrap();
                 weights.relu = relu;
                 let mut out = vec![f32::NAN; cout * h * w];
-                let planes = (0..cout).map(|o| o * h * w).collect();
-                let o = ConvOutput { data: &mut out, planes, stride: w };
-                conv(&p.input(first).unwrap(), &weights, h, w, o).unwrap();
-                for (a, b) in out.iter().zip(&want) {
-                    let b = if relu { b.max(0.0) } else { *b };
-                    assert!((a - b).abs() < 1e-4, "{c}->{cout} k{ks} {h}x{w} relu {relu}: {a} vs {b}");
+                let planes: Vec<usize> = (0..cout).map(|o| o * h * w).collect();
+                // Both tile kernels: CPUs without AVX-512 run the portable one.
+                for simd in [true, false] {
+                    out.fill(f32::NAN);
+                    let o = ConvOutput { data: &mut out, planes: planes.clone(), stride: w };
+                    conv_with(&p.input(first).unwrap(), &weights, h, w, o, simd).unwrap();
+                    for (a, b) in out.iter().zip(&want) {
+                        let b = if relu { b.max(0.0) } else { *b };
+                        assert!(
+                            (a - b).abs() < 1e-4,
+                            "{c}->{cout} k{ks} {h}x{w} relu {relu} simd {simd}: {a} vs {b}"
+                        );
+                    }
                 }
             }
         }
