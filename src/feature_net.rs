@@ -15,7 +15,8 @@ use crate::error::{Error, Result};
 /// Named weight tensors: shape and values.
 pub type TensorMap = HashMap<String, (Vec<usize>, Vec<f32>)>;
 
-fn tensor<'a>(map: &'a TensorMap, name: &str) -> Result<&'a (Vec<usize>, Vec<f32>)> {
+/// Tensor `name` of `kernel_weights`, or an error saying to re-export.
+pub(crate) fn tensor<'a>(map: &'a TensorMap, name: &str) -> Result<&'a (Vec<usize>, Vec<f32>)> {
     map.get(name).ok_or_else(|| {
         Error::Model(format!(
             "kernel_weights has no tensor {name}; re-export the models with `python -m cdsmvs.export`"
@@ -513,11 +514,12 @@ impl CombineJob<'_> {
         let scale = (1u32 << self.level) as f32;
         let (ex, ey, ew) = (self.epi[0] / scale, self.epi[1] / scale, self.epi[2]);
         let yf = y as f32 * ew - ey;
-        let mut curv = vec![0f32; K * w];
-        let mut wts = vec![0f32; K * w];
-        // The direction field's products (u^2, 2uv, v^2), shared by the K kernels.
-        let mut dirs = vec![0f32; 3 * w];
-        let (duu, rest) = dirs.split_at_mut(w);
+        // One scratch row: curvatures and weights per kernel, and the direction field's
+        // products (u^2, 2uv, v^2), shared by the K kernels.
+        let mut scratch = vec![0f32; (2 * K + 3) * w];
+        let (curv, rest) = scratch.split_at_mut(K * w);
+        let (wts, rest) = rest.split_at_mut(K * w);
+        let (duu, rest) = rest.split_at_mut(w);
         let (duv, dvv) = rest.split_at_mut(w);
         for x in 0..w {
             let u = x as f32 * ew - ex;

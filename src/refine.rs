@@ -6,7 +6,7 @@ use rayon::prelude::*;
 
 use crate::conv::{conv, ConvOutput, ConvWeights, Padded, Pool};
 use crate::error::{Error, Result};
-use crate::feature_net::TensorMap;
+use crate::feature_net::{tensor, TensorMap};
 
 /// The refinement network's weights, folded as `cdsmvs.export.kernel_weights` folds them.
 #[derive(Debug, Clone)]
@@ -20,16 +20,8 @@ pub struct RefineNet {
     res: ConvWeights,
 }
 
-fn get<'a>(map: &'a TensorMap, name: &str) -> Result<&'a (Vec<usize>, Vec<f32>)> {
-    map.get(name).ok_or_else(|| {
-        Error::Model(format!(
-            "kernel_weights has no tensor {name}; re-export the models with `python -m cdsmvs.export`"
-        ))
-    })
-}
-
 fn conv3x3(map: &TensorMap, name: &str, cin: usize, bias: bool) -> Result<ConvWeights> {
-    let (shape, w) = get(map, &format!("{name}.weight"))?;
+    let (shape, w) = tensor(map, &format!("{name}.weight"))?;
     if shape.len() != 4 || shape[1] != cin || shape[2..] != [3, 3] {
         return Err(Error::Model(format!(
             "kernel_weights {name}.weight: shape {shape:?}, want [_, {cin}, 3, 3]"
@@ -38,7 +30,7 @@ fn conv3x3(map: &TensorMap, name: &str, cin: usize, bias: bool) -> Result<ConvWe
     if !bias {
         return ConvWeights::new(w, shape[0], cin, 3, None);
     }
-    let (_, b) = get(map, &format!("{name}.bias"))?;
+    let (_, b) = tensor(map, &format!("{name}.bias"))?;
     Ok(ConvWeights::new(w, shape[0], cin, 3, Some(b))?.with_relu())
 }
 
@@ -54,8 +46,8 @@ fn transposed_tap(a: usize, t: usize) -> Option<usize> {
 
 impl RefineNet {
     pub fn load(map: &TensorMap) -> Result<Self> {
-        let (shape, w) = get(map, "refine.deconv.weight")?;
-        let (_, b) = get(map, "refine.deconv.bias")?;
+        let (shape, w) = tensor(map, "refine.deconv.weight")?;
+        let (_, b) = tensor(map, "refine.deconv.bias")?;
         if shape.len() != 4 || shape[2..] != [3, 3] || b.len() != shape[1] {
             return Err(Error::Model(format!("kernel_weights refine.deconv.weight: shape {shape:?}")));
         }

@@ -5,7 +5,7 @@ use rayon::prelude::*;
 
 use crate::conv::{conv, ConvOutput, ConvWeights, Padded, Pool};
 use crate::error::{Error, Result};
-use crate::feature_net::{exp, TensorMap};
+use crate::feature_net::{exp, tensor, TensorMap};
 
 /// One stage's visibility network.
 #[derive(Debug, Clone)]
@@ -17,36 +17,26 @@ pub struct VisNet {
 impl VisNet {
     /// From the `stage{stage}.vis*` tensors of `kernel_weights`.
     pub fn load(map: &TensorMap, stage: usize) -> Result<Self> {
-        let get = |name: String| {
-            map.get(&name).ok_or_else(|| {
-                Error::Model(format!(
-                    "kernel_weights has no tensor {name}; re-export the models with `python -m cdsmvs.export`"
-                ))
-            })
-        };
-        let mut layers = Vec::with_capacity(3);
-        let mut cin = 2;
-        for k in 0..4 {
-            let (shape, w) = get(format!("stage{stage}.vis{k}.weight"))?;
-            let (_, b) = get(format!("stage{stage}.vis{k}.bias"))?;
-            let ks = if k < 3 { 3 } else { 1 };
+        let layer = |k: usize, cin: usize, ks: usize| -> Result<ConvWeights> {
+            let (shape, w) = tensor(map, &format!("stage{stage}.vis{k}.weight"))?;
+            let (_, b) = tensor(map, &format!("stage{stage}.vis{k}.bias"))?;
             if shape.len() != 4 || shape[1] != cin || shape[2] != ks || shape[3] != ks {
                 return Err(Error::Model(format!(
                     "kernel_weights stage{stage}.vis{k}.weight: shape {shape:?}, want [_, {cin}, {ks}, {ks}]"
                 )));
             }
-            let cw = ConvWeights::new(w, shape[0], cin, ks, Some(b))?;
-            cin = shape[0];
-            if k < 3 {
-                layers.push(cw.with_relu());
-            } else {
-                if cw.cout != 1 {
-                    return Err(Error::Model(format!("stage{stage}.vis3 has {} outputs, not 1", cw.cout)));
-                }
-                return Ok(Self { layers, last: cw });
-            }
+            ConvWeights::new(w, shape[0], cin, ks, Some(b))
+        };
+        let mut layers: Vec<ConvWeights> = Vec::with_capacity(3);
+        for k in 0..3 {
+            let cin = layers.last().map_or(2, |l| l.cout);
+            layers.push(layer(k, cin, 3)?.with_relu());
         }
-        unreachable!("the loop returns at its last layer")
+        let last = layer(3, layers[2].cout, 1)?;
+        if last.cout != 1 {
+            return Err(Error::Model(format!("stage{stage}.vis3 has {} outputs, not 1", last.cout)));
+        }
+        Ok(Self { layers, last })
     }
 
     /// The visibility `[h][w]` of one pair from its entropy and the reference's `|NC|`.
