@@ -5,7 +5,7 @@
 //! is done here.
 
 use std::path::PathBuf;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use nalgebra::Matrix4;
@@ -18,7 +18,7 @@ use crate::camera::Camera;
 use crate::cascade::{stage_hypotheses, BaseRange};
 use crate::epipole::half_res_epipoles;
 use crate::error::{Error, Result};
-use crate::image_io::{downsample_nearest2, load_rgb, network_size, pad_to_multiple, resize_bilinear};
+use crate::image_io::{downsample_nearest2, load_rgb8, network_size, pad_to_multiple, resize_rgb8};
 use crate::models::ModelSet;
 use crate::runtime::{environment, graph_constants, open_session, SessionOptions};
 use crate::scene::Scene;
@@ -583,55 +583,72 @@ impl Engine {
         };
         let t_load = Instant::now();
         let key = |i: usize| ImageKey { view: i, width: size.width, height: size.height, pad };
-        let missing: Vec<usize> = indices.iter().copied().filter(|&i| !cache.contains(&key(i))).collect();
-        let loaded: Vec<Result<(Array3<f32>, Camera)>> = missing
+        let (tw, th) = (size.width as usize, size.height as usize);
+        // Per distinct view: a cached network input, else its decoded bytes (cached or read).
+        let mut distinct: Vec<usize> = Vec::with_capacity(indices.len());
+        for &i in &indices {
+            if !distinct.contains(&i) {
+                distinct.push(i);
+            }
+        }
+        // A network input and the decoded image's (h0, w0).
+        type Input = (Array3<f32>, (usize, usize));
+        let hits: Vec<Option<Input>> = distinct.iter().map(|&i| cache.resized(&key(i))).collect();
+        let decoded: Vec<Option<Arc<Array3<u8>>>> = distinct
+            .iter()
+            .zip(&hits)
+            .map(|(&i, hit)| if hit.is_some() { None } else { cache.decoded(i) })
+            .collect();
+        let missing = hits.iter().filter(|h| h.is_none()).count();
+        let fresh = hits.iter().zip(&decoded).filter(|(h, d)| h.is_none() && d.is_none()).count();
+        // With the decoded bytes when they were decoded or taken from the cache now.
+        type Loaded = (Input, Option<Arc<Array3<u8>>>);
+        let loaded: Vec<Result<Loaded>> = distinct
             .par_iter()
-            .map(|&i| {
-                let v = &scene.views[i];
-                let img = load_rgb(&v.image_path)?;
-                let (_, h0, w0) = img.dim();
-                let (tw, th) = (size.width as usize, size.height as usize);
-                let img = if (h0, w0) == (th, tw) { img } else { resize_bilinear(&img, th, tw) };
-                let cam = v.camera.scaled(tw as f64 / w0 as f64, th as f64 / h0 as f64);
+            .zip(hits)
+            .zip(decoded)
+            .map(|((&i, hit), dec)| {
+                if let Some(input) = hit {
+                    return Ok((input, None));
+                }
+                let rgb = match dec {
+                    Some(rgb) => rgb,
+                    None => Arc::new(load_rgb8(&scene.views[i].image_path)?),
+                };
+                let (h0, w0, _) = rgb.dim();
+                let img = resize_rgb8(&rgb, th, tw);
                 let img = if pad { pad_to_multiple(&img, 64) } else { img };
-                Ok((img, cam))
+                Ok(((img, (h0, w0)), Some(rgb)))
             })
             .collect();
-        let mut got = std::collections::HashMap::with_capacity(indices.len());
-        for (&i, r) in missing.iter().zip(loaded) {
-            got.insert(i, r?);
-        }
-        // Cached images are taken before the fresh ones go in, which may evict them.
-        for &i in &indices {
-            if let std::collections::hash_map::Entry::Vacant(e) = got.entry(i) {
-                let hit = cache
-                    .get(&key(i))
-                    .ok_or_else(|| Error::Scene(format!("image of view index {i} was not loaded")))?;
-                e.insert(hit);
+        let mut got: Vec<(Array3<f32>, Camera)> = Vec::with_capacity(distinct.len());
+        for (&i, r) in distinct.iter().zip(loaded) {
+            let ((img, (h0, w0)), rgb) = r?;
+            if let Some(rgb) = rgb {
+                cache.insert(key(i), &img, &rgb);
             }
-        }
-        for &i in &missing {
-            if let Some(loaded) = got.get(&i) {
-                if !cache.contains(&key(i)) {
-                    cache.insert(key(i), loaded);
-                }
-            }
+            let cam = scene.views[i].camera.scaled(tw as f64 / w0 as f64, th as f64 / h0 as f64);
+            got.push((img, cam));
         }
         let mut images = Vec::with_capacity(indices.len());
         let mut cameras = Vec::with_capacity(indices.len());
         for (pos, &i) in indices.iter().enumerate() {
+            let at = distinct.iter().position(|&v| v == i).unwrap_or(0);
             // Moved out at a view's last use, copied only for a view listed twice.
-            let entry = if indices[pos + 1..].contains(&i) { got.get(&i).cloned() } else { got.remove(&i) };
-            let (img, cam) =
-                entry.ok_or_else(|| Error::Scene(format!("image of view index {i} was not loaded")))?;
+            let (img, cam) = if indices[pos + 1..].contains(&i) {
+                got[at].clone()
+            } else {
+                (std::mem::take(&mut got[at].0), got[at].1.clone())
+            };
             images.push(img);
             cameras.push(cam);
         }
         let content_size = pad.then_some((size.width as usize, size.height as usize));
         tracing::debug!(
             view = reference,
-            loaded = missing.len(),
-            cached = indices.len() - missing.len(),
+            loaded = fresh,
+            resized = missing - fresh,
+            cached = distinct.len() - missing,
             seconds = t_load.elapsed().as_secs_f64(),
             "problem"
         );

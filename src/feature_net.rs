@@ -538,34 +538,58 @@ impl CombineJob<'_> {
             }
         }
         let l = self.layer;
-        let hwt: [[f32; K]; 4] = std::array::from_fn(|j| std::array::from_fn(|kk| l.hidden_w[j * K + kk]));
-        let hb: [f32; 4] = std::array::from_fn(|j| l.hidden_b[j]);
-        for x in 0..w {
-            let cv: [f32; K] = std::array::from_fn(|kk| curv[kk * w + x]);
-            let mut hid = [0f32; 4];
-            for j in 0..4 {
-                let mut s = hb[j];
-                for kk in 0..K {
-                    s += hwt[j][kk] * cv[kk];
+        // Attention logits per kernel into `wts`, then the softmax over them: loops over slices
+        // of the row, which vectorise (a per-pixel loop over small arrays did not).
+        for j in 0..4 {
+            let hid = &mut wts[..w];
+            hid.fill(l.hidden_b[j]);
+            for kk in 0..K {
+                let (hw, c) = (l.hidden_w[j * K + kk], &curv[kk * w..(kk + 1) * w]);
+                for x in 0..w {
+                    hid[x] += hw * c[x];
                 }
-                hid[j] = s.max(0.0);
             }
-            if K == 2 {
-                let lw = &l.logits;
-                let z = lw[0] * hid[0] + lw[1] * hid[1] + lw[2] * hid[2] + lw[3] * hid[3];
-                wts[x] = 1.0 / (1.0 + exp(-z));
-                wts[w + x] = 1.0 / (1.0 + exp(z));
-            } else {
-                let z: [f32; K] = std::array::from_fn(|kk| {
-                    let lw = &l.logits[kk * 4..kk * 4 + 4];
-                    lw[0] * hid[0] + lw[1] * hid[1] + lw[2] * hid[2] + lw[3] * hid[3]
-                });
-                let m = z.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-                let e: [f32; K] = std::array::from_fn(|kk| exp(z[kk] - m));
-                let s: f32 = e.iter().sum();
-                for kk in 0..K {
-                    wts[kk * w + x] = e[kk] / s;
+            for v in hid.iter_mut() {
+                *v = v.max(0.0);
+            }
+            // Hidden unit j's share of each logit, into the scratch beside the weights.
+            let k_out = if K == 2 { 1 } else { K };
+            for kk in (0..k_out).rev() {
+                let lw = l.logits[kk * 4 + j];
+                let (hid, rest) = wts.split_at_mut(w);
+                let z = if kk == 0 { &mut duu[..] } else { &mut rest[(kk - 1) * w..kk * w] };
+                let z = &mut z[..w];
+                if j == 0 {
+                    for x in 0..w {
+                        z[x] = lw * hid[x];
+                    }
+                } else {
+                    for x in 0..w {
+                        z[x] += lw * hid[x];
+                    }
                 }
+            }
+        }
+        if K == 2 {
+            // Sigmoid of l0 - l1 (held in `duu`).
+            let (w0, w1) = wts.split_at_mut(w);
+            for x in 0..w {
+                w0[x] = 1.0 / (1.0 + exp(-duu[x]));
+                w1[x] = 1.0 / (1.0 + exp(duu[x]));
+            }
+        } else {
+            // Logit 0 in `duu`, logits 1.. in `wts[w..]`.
+            let (w0, rest) = wts.split_at_mut(w);
+            let (w1, w2) = rest.split_at_mut(w);
+            let w2 = &mut w2[..w];
+            for x in 0..w {
+                let (z0, z1, z2) = (duu[x], w1[x], w2[x]);
+                let m = z0.max(z1).max(z2);
+                let (e0, e1, e2) = (exp(z0 - m), exp(z1 - m), exp(z2 - m));
+                let sum = e0 + e1 + e2;
+                w0[x] = e0 / sum;
+                w1[x] = e1 / sum;
+                w2[x] = e2 / sum;
             }
         }
         for (o, r) in row.chunks_exact_mut(w).enumerate() {
@@ -735,6 +759,54 @@ mod tests {
             let x = i as f32 * 0.1;
             let (a, b) = (exp(x), x.exp());
             assert!((a - b).abs() <= 4e-7 * b, "exp({x}) = {a}, want {b}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+
+    fn layer(k: usize, cin: usize, cout: usize) -> DynLayer {
+        let ks = [1, 3, 5];
+        DynLayer {
+            cout,
+            merged: (0..k)
+                .map(|i| {
+                    let w = vec![0.01f32; (cout + 3) * cin * ks[i] * ks[i]];
+                    ConvWeights::new(&w, cout + 3, cin, ks[i], None).unwrap()
+                })
+                .collect(),
+            hidden_w: (0..4 * k).map(|i| 0.1 * i as f32 - 0.3).collect(),
+            hidden_b: vec![0.1, -0.1, 0.2, 0.0],
+            logits: (0..4 * if k == 2 { 1 } else { k }).map(|i| 0.3 * i as f32 - 1.0).collect(),
+        }
+    }
+
+    #[test]
+    #[ignore]
+    fn combine_speed() {
+        let pool = Pool::default();
+        for (k, cout, h, w, reps) in
+            [(3, 8, 256, 320, 20), (2, 8, 256, 320, 20), (2, 16, 128, 160, 40), (2, 32, 64, 80, 80)]
+        {
+            let l = layer(k, 4, cout);
+            let branches: Vec<Vec<f32>> = (0..k)
+                .map(|b| (0..(cout + 3) * h * w).map(|i| ((i * 7 + b) % 13) as f32 * 0.1 - 0.6).collect())
+                .collect();
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                let (y, nc) = combine(&l, &branches, h, w, [100.0, 50.0, 1.0], 0, false, &pool);
+                pool.put(y);
+                pool.put(nc);
+            }
+            let s = t.elapsed().as_secs_f64() / reps as f64;
+            let bytes = (k * (cout + 3) + cout) * h * w * 4;
+            eprintln!(
+                "combine K={k} cout={cout} {h}x{w}: {:.3} ms, {:.1} GB/s",
+                s * 1e3,
+                bytes as f64 / s / 1e9
+            );
         }
     }
 }

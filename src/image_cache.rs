@@ -1,8 +1,9 @@
-//! Resized view images kept between the problems of a run (see [`ImageCache`]).
+//! View images kept between the problems of a run (see [`ImageCache`]).
+
+use std::collections::VecDeque;
+use std::sync::Arc;
 
 use ndarray::Array3;
-
-use crate::camera::Camera;
 
 /// Which resized image of a view an [`ImageCache`] entry holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -13,15 +14,35 @@ pub(crate) struct ImageKey {
     pub pad: bool,
 }
 
-/// Resized view images kept between [`crate::engine::Engine::problem_cached`] calls, least recently used first
-/// out, up to a byte budget (0: keep nothing). Neighbouring reference views share most of their
-/// source views, so a run over a scene decodes each image about once instead of once per view
-/// that uses it.
+/// What an entry holds: whichever of the two forms is smaller.
+#[derive(Debug)]
+enum Held {
+    /// The network input `[3, H, W]` and the decoded image's `(h0, w0)`.
+    Resized(ImageKey, Array3<f32>, (usize, usize)),
+    /// The decoded image `[h0, w0, 3]`, resized again at each use.
+    Decoded(usize, Arc<Array3<u8>>),
+}
+
+impl Held {
+    fn bytes(&self) -> usize {
+        match self {
+            Held::Resized(_, img, _) => img.len() * std::mem::size_of::<f32>(),
+            Held::Decoded(_, rgb) => rgb.len(),
+        }
+    }
+}
+
+/// View images kept between [`crate::engine::Engine::problem_cached`] calls, least recently used
+/// first out, up to a byte budget (0: keep nothing). Neighbouring reference views share most of
+/// their source views, so a run over a scene decodes each image about once instead of once per
+/// view that uses it. An entry holds the resized network input when that is smaller than the
+/// decoded image (downscaled runs), else the decoded bytes (a quarter of the floats), whose
+/// resize at each use costs a fraction of decoding.
 #[derive(Debug, Default)]
 pub struct ImageCache {
     budget: usize,
     bytes: usize,
-    entries: std::collections::VecDeque<(ImageKey, Array3<f32>, Camera)>,
+    entries: VecDeque<Held>,
 }
 
 impl ImageCache {
@@ -35,30 +56,61 @@ impl ImageCache {
         self.bytes
     }
 
-    pub(crate) fn contains(&self, key: &ImageKey) -> bool {
-        self.entries.iter().any(|(k, _, _)| k == key)
-    }
-
-    pub(crate) fn get(&mut self, key: &ImageKey) -> Option<(Array3<f32>, Camera)> {
-        let pos = self.entries.iter().position(|(k, _, _)| k == key)?;
+    /// Moves entry `pos` to the most recently used end and returns it.
+    fn touch(&mut self, pos: usize) -> Option<&Held> {
         let entry = self.entries.remove(pos)?;
-        let out = (entry.1.clone(), entry.2.clone());
         self.entries.push_back(entry);
-        Some(out)
+        self.entries.back()
     }
 
-    pub(crate) fn insert(&mut self, key: ImageKey, (img, cam): &(Array3<f32>, Camera)) {
-        let size = img.len() * std::mem::size_of::<f32>();
+    /// The resized image `key` and its decoded size `(h0, w0)`, if held.
+    pub(crate) fn resized(&mut self, key: &ImageKey) -> Option<(Array3<f32>, (usize, usize))> {
+        let pos = self.entries.iter().position(|e| matches!(e, Held::Resized(k, _, _) if k == key))?;
+        match self.touch(pos)? {
+            Held::Resized(_, img, size) => Some((img.clone(), *size)),
+            Held::Decoded(..) => None,
+        }
+    }
+
+    /// The decoded image of `view`, if held.
+    pub(crate) fn decoded(&mut self, view: usize) -> Option<Arc<Array3<u8>>> {
+        let pos = self.entries.iter().position(|e| matches!(e, Held::Decoded(v, _) if *v == view))?;
+        match self.touch(pos)? {
+            Held::Decoded(_, rgb) => Some(rgb.clone()),
+            Held::Resized(..) => None,
+        }
+    }
+
+    /// Keeps view `key.view`'s image in the smaller of its two forms.
+    pub(crate) fn insert(&mut self, key: ImageKey, img: &Array3<f32>, rgb: &Arc<Array3<u8>>) {
+        let (h0, w0, _) = rgb.dim();
+        let held = if img.len() * std::mem::size_of::<f32>() <= rgb.len() {
+            Held::Resized(key, img.clone(), (h0, w0))
+        } else {
+            Held::Decoded(key.view, rgb.clone())
+        };
+        // One form per view: a resized entry for another size is replaced too.
+        self.entries.retain(|e| {
+            let same = match e {
+                Held::Resized(k, ..) => k.view == key.view,
+                Held::Decoded(v, _) => *v == key.view,
+            };
+            if same {
+                self.bytes -= e.bytes();
+            }
+            !same
+        });
+        let size = held.bytes();
         if size > self.budget {
             return;
         }
         while self.bytes + size > self.budget {
             match self.entries.pop_front() {
-                Some((_, old, _)) => self.bytes -= old.len() * std::mem::size_of::<f32>(),
+                Some(old) => self.bytes -= old.bytes(),
                 None => break,
             }
         }
         self.bytes += size;
-        self.entries.push_back((key, img.clone(), cam.clone()));
+        self.entries.push_back(held);
     }
 }

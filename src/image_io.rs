@@ -105,26 +105,64 @@ pub fn rgb8_to_chw(img: &Array3<u8>) -> Array3<f32> {
 /// coordinates clamped to the first and last pixel. Horizontal pass first, then vertical, like OpenCV.
 pub fn resize_bilinear(img: &Array3<f32>, out_h: usize, out_w: usize) -> Array3<f32> {
     let (c, h, w) = img.dim();
+    let src = img.as_standard_layout();
+    let src = src.as_slice().unwrap_or(&[]);
+    resize_rows(
+        (c, h, w),
+        (out_h, out_w),
+        1,
+        |k, y| &src[(k * h + y) * w..(k * h + y + 1) * w],
+        |v: &[f32]| v[0],
+    )
+}
+
+/// [`resize_bilinear`] of [`rgb8_to_chw`]`(img)`, bit for bit, without the full-size float copy.
+pub fn resize_rgb8(img: &Array3<u8>, out_h: usize, out_w: usize) -> Array3<f32> {
+    let (h, w, c) = img.dim();
+    if (h, w) == (out_h, out_w) {
+        return rgb8_to_chw(img);
+    }
+    if c != 3 {
+        return resize_bilinear(&rgb8_to_chw(img), out_h, out_w);
+    }
+    let lut: Vec<f32> = (0..=255u8).map(|v| f32::from(v) / 255.0).collect();
+    let src = img.as_standard_layout();
+    let src = src.as_slice().unwrap_or(&[]);
+    // Channel k of a row is every third byte from k on.
+    resize_rows(
+        (3, h, w),
+        (out_h, out_w),
+        3,
+        |k, y| &src[y * w * 3 + k..(y + 1) * w * 3],
+        |v: &[u8]| lut[v[0] as usize],
+    )
+}
+
+/// The resize over rows given by `row(channel, y)`, reading pixel `x` of a row with
+/// `px(&row[x * step..])` (`step` 1 for planes, 3 for interleaved RGB).
+fn resize_rows<'a, T: Sync + 'a>(
+    (c, h, w): (usize, usize, usize),
+    (out_h, out_w): (usize, usize),
+    step: usize,
+    row: impl Fn(usize, usize) -> &'a [T] + Sync,
+    px: impl Fn(&[T]) -> f32 + Sync,
+) -> Array3<f32> {
     let mut out = Array3::<f32>::zeros((c, out_h, out_w));
     if c == 0 || h == 0 || w == 0 || out_h == 0 || out_w == 0 {
         return out;
     }
-    let src = img.as_standard_layout();
-    let src = src.as_slice().unwrap_or(&[]);
     let xt = cv_taps(w, out_w);
     let yt = cv_taps(h, out_h);
     let out_slice = out.as_slice_mut().unwrap_or(&mut []);
-    out_slice.par_chunks_mut(out_w).enumerate().for_each(|(r, row)| {
+    out_slice.par_chunks_mut(out_w).enumerate().for_each(|(r, orow)| {
         let (k, y) = (r / out_h, r % out_h);
         let (y0, y1, b1) = yt[y];
         let b0 = 1.0 - b1;
-        let plane = &src[k * h * w..(k + 1) * h * w];
-        let s0 = &plane[y0 * w..(y0 + 1) * w];
-        let s1 = &plane[y1 * w..(y1 + 1) * w];
-        for (o, &(x0, x1, a1)) in row.iter_mut().zip(xt.iter()) {
+        let (s0, s1) = (row(k, y0), row(k, y1));
+        for (o, &(x0, x1, a1)) in orow.iter_mut().zip(xt.iter()) {
             let a0 = 1.0 - a1;
-            let h0 = s0[x0] * a0 + s0[x1] * a1;
-            let h1 = s1[x0] * a0 + s1[x1] * a1;
+            let h0 = px(&s0[x0 * step..]) * a0 + px(&s0[x1 * step..]) * a1;
+            let h1 = px(&s1[x0 * step..]) * a0 + px(&s1[x1 * step..]) * a1;
             *o = h0 * b0 + h1 * b1;
         }
     });
@@ -260,6 +298,15 @@ mod tests {
         let up = resize_bilinear(&img, 8, 12);
         assert_eq!(up[[0, 0, 0]], 0.0);
         assert_eq!(up[[0, 7, 11]], 35.0);
+    }
+
+    #[test]
+    fn resize_of_bytes_equals_resize_of_floats() {
+        let img = Array3::from_shape_fn((7, 9, 3), |(y, x, c)| ((y * 37 + x * 11 + c * 71) % 256) as u8);
+        for (oh, ow) in [(7, 9), (3, 4), (5, 8), (14, 20), (1, 1)] {
+            let want = resize_bilinear(&rgb8_to_chw(&img), oh, ow);
+            assert_eq!(resize_rgb8(&img, oh, ow), want, "{oh}x{ow}");
+        }
     }
 
     #[test]

@@ -190,21 +190,22 @@ pub fn estimate_view(
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LoadOptions {
     /// Load the next view's images on a second thread while the caller works on the current
-    /// one (one view ahead at most, so one more problem is in memory). Off by default: on two
-    /// busy cores the loader competes with the estimate, and no gain was measurable at 640x512
-    /// once the cache had cut loading to ~35 ms per view.
+    /// one (one view ahead at most, so one more problem is in memory: ~70 MB at 1536x1152).
+    /// On by default: at 1536x1152 loading takes ~0.3 s a view, which the estimate's less
+    /// parallel stretches absorb.
     pub prefetch: bool,
-    /// Byte budget of the [`ImageCache`] of resized images shared by the views (0: none). The
-    /// default, 24 MiB, holds 6 images at 640x512 (DTU, 5 views: loading fell from ~78 to
-    /// ~35 ms per view) and one at 1536x1152.
+    /// Byte budget of the [`ImageCache`] shared by the views (0: none). The default, 32 MiB,
+    /// holds 8 resized images at 640x512 or 5 decoded DTU images (1600x1200) at 1536x1152.
     pub cache_bytes: usize,
 }
 
 impl Default for LoadOptions {
-    /// The defaults; `CDSMVS_IMAGE_CACHE_MB=N` sets the cache budget (for experiments).
+    /// The defaults; `CDSMVS_IMAGE_CACHE_MB=N` and `CDSMVS_PREFETCH=0` override them (for
+    /// experiments).
     fn default() -> Self {
         let mb = std::env::var("CDSMVS_IMAGE_CACHE_MB").ok().and_then(|v| v.trim().parse::<usize>().ok());
-        Self { prefetch: false, cache_bytes: mb.unwrap_or(24) << 20 }
+        let prefetch = std::env::var("CDSMVS_PREFETCH").map_or(true, |v| v.trim() != "0");
+        Self { prefetch, cache_bytes: mb.unwrap_or(32) << 20 }
     }
 }
 
