@@ -208,8 +208,14 @@ impl Padded {
     /// Planes in order as an input of [`conv`], with taps starting `first_tap` (<= 0) pixels
     /// from the output pixel.
     pub fn input(&self, first_tap: isize) -> Result<ConvInput<'_>> {
-        let planes = (0..self.c).map(|i| self.plane_offset(i)).collect();
-        ConvInput::new(&self.data, planes, (self.rows, self.stride, self.stride), self.pad, first_tap)
+        self.input_from(0, first_tap)
+    }
+
+    /// [`Padded::input`] for output rows from `y0` on (row 0 of the convolution is row `y0`).
+    pub fn input_from(&self, y0: usize, first_tap: isize) -> Result<ConvInput<'_>> {
+        let rows = self.rows.saturating_sub(y0);
+        let planes = (0..self.c).map(|i| self.plane_offset(i) + y0 * self.stride).collect();
+        ConvInput::new(&self.data, planes, (rows, self.stride, self.stride), self.pad, first_tap)
     }
 }
 
@@ -343,6 +349,11 @@ impl ConvWeights {
         self.relu = true;
         self
     }
+
+    /// Output rows one tile computes: a band of rows a multiple of this wastes no work.
+    pub fn tile_rows(&self) -> usize {
+        self.rows
+    }
 }
 
 /// Where [`conv`] writes: output channel `o`'s pixel `(y, x)` at `planes[o] + y * stride + x`.
@@ -367,10 +378,22 @@ pub fn conv(
     w: usize,
     out: ConvOutput<'_>,
 ) -> Result<()> {
-    conv_with(input, weights, h, w, out, native_available())
+    conv_with(input, weights, h, w, out, native_available(), true)
 }
 
-/// [`conv`] with the AVX-512 tiles (`avx512`, where the CPU has them) or the portable ones.
+/// [`conv`] on the calling thread alone (for callers that parallelise over bands of rows).
+pub fn conv_serial(
+    input: &ConvInput<'_>,
+    weights: &ConvWeights,
+    h: usize,
+    w: usize,
+    out: ConvOutput<'_>,
+) -> Result<()> {
+    conv_with(input, weights, h, w, out, native_available(), false)
+}
+
+/// [`conv`] with the AVX-512 tiles (`avx512`, where the CPU has them) or the portable ones,
+/// over row tiles in parallel or not.
 fn conv_with(
     input: &ConvInput<'_>,
     weights: &ConvWeights,
@@ -378,6 +401,7 @@ fn conv_with(
     w: usize,
     out: ConvOutput<'_>,
     avx512: bool,
+    parallel: bool,
 ) -> Result<()> {
     let avx512 = avx512 && native_available();
     if input.planes.len() != weights.cin || out.planes.len() != weights.cout {
@@ -422,7 +446,7 @@ fn conv_with(
     // rows one tile reads (two cache lines per plane and row) stay within L1.
     let taps = weights.ks * weights.ks;
     let chunk = (L1_LINES / (2 * (rows + weights.ks - 1))).max(1);
-    (0..h.div_ceil(rows)).into_par_iter().for_each(|t| {
+    let tile_row = |t: usize| {
         let y = rows * t;
         let valid = (h - y).min(rows);
         let p = ptr;
@@ -459,7 +483,12 @@ fn conv_with(
                 }
             }
         }
-    });
+    };
+    if parallel {
+        (0..h.div_ceil(rows)).into_par_iter().for_each(tile_row);
+    } else {
+        (0..h.div_ceil(rows)).for_each(tile_row);
+    }
     let _ = avx512;
     Ok(())
 }
@@ -656,16 +685,30 @@ mod tests {
                 weights.relu = relu;
                 let mut out = vec![f32::NAN; cout * h * w];
                 let planes: Vec<usize> = (0..cout).map(|o| o * h * w).collect();
-                // Both tile kernels: CPUs without AVX-512 run the portable one.
-                for simd in [true, false] {
+                // Both tile kernels (CPUs without AVX-512 run the portable one), in parallel,
+                // serially, and serially by bands of 2 rows from `input_from`.
+                for (simd, mode) in [(true, 0), (false, 0), (true, 1), (true, 2), (false, 2)] {
                     out.fill(f32::NAN);
-                    let o = ConvOutput { data: &mut out, planes: planes.clone(), stride: w };
-                    conv_with(&p.input(first).unwrap(), &weights, h, w, o, simd).unwrap();
+                    if mode < 2 {
+                        let o = ConvOutput { data: &mut out, planes: planes.clone(), stride: w };
+                        conv_with(&p.input(first).unwrap(), &weights, h, w, o, simd, mode == 0).unwrap();
+                    } else {
+                        for y0 in (0..h).step_by(2) {
+                            let bh = (h - y0).min(2);
+                            let o = ConvOutput {
+                                data: &mut out,
+                                planes: planes.iter().map(|p| p + y0 * w).collect(),
+                                stride: w,
+                            };
+                            conv_with(&p.input_from(y0, first).unwrap(), &weights, bh, w, o, simd, false)
+                                .unwrap();
+                        }
+                    }
                     for (a, b) in out.iter().zip(&want) {
                         let b = if relu { b.max(0.0) } else { *b };
                         assert!(
                             (a - b).abs() < 1e-4,
-                            "{c}->{cout} k{ks} {h}x{w} relu {relu} simd {simd}: {a} vs {b}"
+                            "{c}->{cout} k{ks} {h}x{w} relu {relu} simd {simd} mode {mode}: {a} vs {b}"
                         );
                     }
                 }

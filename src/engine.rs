@@ -948,6 +948,7 @@ impl Engine {
                 st.refs.push(pixel_major_rows(p.c, p.h, p.w, |ch, y| p.row(ch, y)));
                 st.curvature.extend(f.curvature[s].iter().copied());
             }
+            f.recycle(pool);
         }
         stem.recycle(pool);
         for (i, e) in epis.iter().enumerate() {
@@ -958,12 +959,14 @@ impl Engine {
                 let p = &f.features[s];
                 st.srcs.push(PaddedPixels::from_rows(p.c, p.h, p.w, |ch, y| p.row(ch, y)));
             }
+            f.recycle(pool);
         }
         if self.lean(problem.images[0].dim().1 * problem.images[0].dim().2) {
             pool.clear();
         }
         timings.features += t.elapsed().as_secs_f64();
         tracing::debug!(seconds = t.elapsed().as_secs_f64(), "features (native)");
+
         Ok(stages)
     }
 

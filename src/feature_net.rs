@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use ndarray::{Array2, ArrayView3};
 use rayon::prelude::*;
 
-use crate::conv::{conv, ConvInput, ConvOutput, ConvWeights, Padded, Pool, SlabLayout};
+use crate::conv::{conv, conv_serial, ConvInput, ConvOutput, ConvWeights, Padded, Pool, SlabLayout};
 use crate::error::{Error, Result};
 
 /// Named weight tensors: shape and values.
@@ -255,6 +255,13 @@ pub struct Features {
     pub curvature: [Array2<f32>; 3],
 }
 
+impl Features {
+    /// Return the maps' buffers to `pool` (the caller copies them into its own layouts).
+    pub fn recycle(self, pool: &Pool) {
+        self.features.into_iter().for_each(|p| p.recycle(pool));
+    }
+}
+
 impl FeatureNet {
     /// From the tensors of `kernel_weights` (see `cdsmvs.export.kernel_weights`).
     pub fn from_tensors(map: &TensorMap) -> Result<Self> {
@@ -333,8 +340,9 @@ impl FeatureNet {
         let (h1, w1, h2, w2) = (h / 2, w / 2, h / 4, w / 4);
         let e = epipole;
         let mut x = Padded::bordered_in(pool, self.conv00.cout, h, w, self.conv01.pad());
-        let (y, nc) = combine(&self.conv00, &stem.branches, h, w, e, 0, false, pool);
-        block(&y, self.conv00.cout, h, w, Act::Leaky, &mut x);
+        let (y, nc, stats) =
+            dyn_rows(&self.conv00, Branches::Whole(&stem.branches), h, w, e, 0, false, pool)?;
+        normalise(&y, &stats, h, w, Act::Leaky, &mut x);
         pool.put(y);
         pool.put(nc);
 
@@ -382,12 +390,10 @@ impl FeatureNet {
         pool: &Pool,
     ) -> Result<Padded> {
         let (h, w) = (x.h, x.w);
-        let branches = layer.branches(&x, pool)?;
+        let (y, nc, stats) = dyn_rows(layer, Branches::Of(&x), h, w, epi, level, false, pool)?;
         x.recycle(pool);
-        let (y, nc) = combine(layer, &branches, h, w, epi, level, false, pool);
-        branches.into_iter().for_each(|b| pool.put(b));
         let mut out = Padded::bordered_in(pool, layer.cout, h, w, pad);
-        block(&y, layer.cout, h, w, Act::Leaky, &mut out);
+        normalise(&y, &stats, h, w, Act::Leaky, &mut out);
         pool.put(y);
         pool.put(nc);
         Ok(out)
@@ -404,12 +410,9 @@ impl FeatureNet {
         pool: &Pool,
     ) -> Result<(Padded, Array2<f32>)> {
         let (h, w) = (x.h, x.w);
-        let branches = layer.branches(x, pool)?;
-        let (y, nc) = combine(layer, &branches, h, w, epi, level, want_nc, pool);
-        branches.into_iter().for_each(|b| pool.put(b));
-        // Not from the pool: the features outlive it.
-        let mut out = Padded::zeros(layer.cout, h, w, 0);
-        block(&y, layer.cout, h, w, Act::Tanh, &mut out);
+        let (y, nc, stats) = dyn_rows(layer, Branches::Of(x), h, w, epi, level, want_nc, pool)?;
+        let mut out = Padded::bordered_in(pool, layer.cout, h, w, 0);
+        normalise(&y, &stats, h, w, Act::Tanh, &mut out);
         pool.put(y);
         let abs = if want_nc {
             Array2::from_shape_vec((h, w), nc.iter().map(|v| v.abs()).collect())
@@ -466,41 +469,139 @@ macro_rules! with_avx512 {
     }};
 }
 
-/// The weighted sum of a dynamic convolution's branches (spec section 3): per pixel the
-/// curvatures from the direction field, the attention weights (softmax at the folded
-/// temperature), then `sum_k w_k * conv_k` as `[h][cout][w]` and `NC = sum_k w_k * curv_k`
-/// as `[h][w]` (unspecified unless `want_nc`).
+/// Bytes of branch outputs one band of rows may hold (about half of a core's L2 cache).
+const BAND_BYTES: usize = 512 << 10;
+
+/// Where a dynamic layer's branch outputs come from.
+enum Branches<'a> {
+    /// Convolve this input, band by band.
+    Of(&'a Padded),
+    /// Computed beforehand over the whole image (the stem's, shared by a view's pairs).
+    Whole(&'a [Vec<f32>]),
+}
+
+/// Count, mean and sum of squared deviations of a run of values (merged in a fixed order, so
+/// the statistics do not depend on the schedule).
+#[derive(Clone, Copy, Default)]
+struct Moments {
+    n: f64,
+    mean: f64,
+    m2: f64,
+}
+
+impl Moments {
+    #[inline(always)]
+    fn of(r: &[f32]) -> Self {
+        let n = r.len() as f64;
+        if r.is_empty() {
+            return Self::default();
+        }
+        let mean = lane_sum(r, |v| v) / n;
+        let m = mean as f32;
+        // Deviations from the rounded mean, corrected to the exact one.
+        let d = f64::from(m) - mean;
+        let m2 = (lane_sum(r, |v| (v - m) * (v - m)) - n * d * d).max(0.0);
+        Self { n, mean, m2 }
+    }
+
+    fn merge(self, o: Self) -> Self {
+        let n = self.n + o.n;
+        if n == 0.0 {
+            return self;
+        }
+        let delta = o.mean - self.mean;
+        Self { n, mean: self.mean + delta * o.n / n, m2: self.m2 + o.m2 + delta * delta * self.n * o.n / n }
+    }
+
+    /// `(mean, 1 / sqrt(var + 1e-5))` of instance norm.
+    fn norm(self) -> (f32, f32) {
+        let var = if self.n > 0.0 { self.m2 / self.n } else { 0.0 };
+        (self.mean as f32, (1.0 / (var + 1e-5).sqrt()) as f32)
+    }
+}
+
+/// What [`dyn_rows`] returns: rows, NC and instance-norm statistics.
+type DynRows = (Vec<f32>, Vec<f32>, Vec<(f32, f32)>);
+
+/// A dynamic convolution (spec section 3) before its instance norm: per pixel the curvatures
+/// from the direction field, the attention weights (softmax at the folded temperature), then
+/// `sum_k w_k * conv_k` as `[h][cout][w]`, `NC = sum_k w_k * curv_k` as `[h][w]` (unspecified
+/// unless `want_nc`) and per channel the instance norm's `(mean, 1 / sqrt(var + eps))`.
+/// Branches of an input are convolved and combined one band of rows at a time, sized to stay
+/// in L2, so they never exist as whole maps (three of them were most of the memory traffic).
 #[allow(clippy::too_many_arguments)]
-fn combine(
+fn dyn_rows(
     layer: &DynLayer,
-    branches: &[Vec<f32>],
+    src: Branches<'_>,
     h: usize,
     w: usize,
     epi: [f32; 3],
     level: u32,
     want_nc: bool,
     pool: &Pool,
-) -> (Vec<f32>, Vec<f32>) {
+) -> Result<DynRows> {
     let cout = layer.cout;
+    let k = layer.merged.len();
+    let tr = layer.merged[0].tile_rows().max(1);
+    let per_row = (k * (cout + 3) * w * 4).max(1);
+    // At least 8 bands, for the two cores' balance.
+    let band = (BAND_BYTES / per_row / tr * tr).clamp(tr, h.div_ceil(8).next_multiple_of(tr));
     let mut out = pool.dirty(h * cout * w);
-    // One row of NC per output row (written only when wanted).
     let mut nc = pool.dirty(h * w);
-    let job = CombineJob { layer, branches, h, w, epi, level };
-    out.par_chunks_mut(cout * w).zip(nc.par_chunks_mut(w)).enumerate().for_each(|(y, (row, nc_row))| {
-        let nc_row = want_nc.then_some(nc_row);
-        if branches.len() == 2 {
-            with_avx512!(job.row::<2>(y, row, nc_row))
-        } else {
-            with_avx512!(job.row::<3>(y, row, nc_row))
+    let bands: Vec<Result<Vec<Moments>>> = out
+        .par_chunks_mut(band * cout * w)
+        .zip(nc.par_chunks_mut(band * w))
+        .enumerate()
+        .map(|(b, (ob, nb))| {
+            let (y0, bh) = (b * band, ob.len() / (cout * w).max(1));
+            let mut bufs = Vec::new();
+            let (slices, plane, first_row): (Vec<&[f32]>, usize, usize) = match &src {
+                Branches::Of(x) => {
+                    for m in &layer.merged {
+                        let first = -((m.ks as isize - 1) / 2);
+                        let mut buf = pool.dirty(m.cout * bh * w);
+                        let planes = (0..m.cout).map(|o| o * bh * w).collect();
+                        let o = ConvOutput { data: &mut buf, planes, stride: w };
+                        conv_serial(&x.input_from(y0, first)?, m, bh, w, o)?;
+                        bufs.push(buf);
+                    }
+                    (bufs.iter().map(|v| &v[..]).collect(), bh * w, y0)
+                }
+                Branches::Whole(all) => (all.iter().map(|v| &v[..]).collect(), h * w, 0),
+            };
+            let job = CombineJob { layer, branches: &slices, plane, first_row, w, epi, level };
+            let mut moments = vec![Moments::default(); cout];
+            for (r, (row, ncr)) in ob.chunks_exact_mut(cout * w).zip(nb.chunks_exact_mut(w)).enumerate() {
+                let ncr = want_nc.then_some(ncr);
+                if k == 2 {
+                    with_avx512!(job.row::<2>(y0 + r, row, ncr))
+                } else {
+                    with_avx512!(job.row::<3>(y0 + r, row, ncr))
+                }
+                for (m, r) in moments.iter_mut().zip(row.chunks_exact(w)) {
+                    *m = m.merge(with_avx512!(Moments::of(r)));
+                }
+            }
+            drop(slices);
+            bufs.into_iter().for_each(|b| pool.put(b));
+            Ok(moments)
+        })
+        .collect();
+    let mut total = vec![Moments::default(); cout];
+    for band in bands {
+        for (t, m) in total.iter_mut().zip(band?) {
+            *t = t.merge(m);
         }
-    });
-    (out, nc)
+    }
+    Ok((out, nc, total.into_iter().map(Moments::norm).collect()))
 }
 
 struct CombineJob<'a> {
     layer: &'a DynLayer,
-    branches: &'a [Vec<f32>],
-    h: usize,
+    /// Per kernel its `3 + cout` output planes of `plane` values, holding rows from `first_row`.
+    branches: &'a [&'a [f32]],
+    plane: usize,
+    first_row: usize,
     w: usize,
     epi: [f32; 3],
     level: u32,
@@ -509,8 +610,8 @@ struct CombineJob<'a> {
 impl CombineJob<'_> {
     #[inline(always)]
     fn row<const K: usize>(&self, y: usize, row: &mut [f32], nc: Option<&mut [f32]>) {
-        let (h, w) = (self.h, self.w);
-        let hw = h * w;
+        let w = self.w;
+        let (hw, at) = (self.plane, (y - self.first_row) * w);
         let scale = (1u32 << self.level) as f32;
         let (ex, ey, ew) = (self.epi[0] / scale, self.epi[1] / scale, self.epi[2]);
         let yf = y as f32 * ew - ey;
@@ -531,7 +632,7 @@ impl CombineJob<'_> {
         }
         for (kk, c) in curv.chunks_exact_mut(w).enumerate() {
             let b = &self.branches[kk];
-            let a = |j: usize| &b[j * hw + y * w..j * hw + (y + 1) * w];
+            let a = |j: usize| &b[j * hw + at..j * hw + at + w];
             let (a0, a1, a2) = (a(0), a(1), a(2));
             for x in 0..w {
                 c[x] = a0[x] * duu[x] + a1[x] * duv[x] + a2[x] * dvv[x];
@@ -593,7 +694,7 @@ impl CombineJob<'_> {
             }
         }
         for (o, r) in row.chunks_exact_mut(w).enumerate() {
-            let src = |kk: usize| &self.branches[kk][(3 + o) * hw + y * w..(3 + o) * hw + (y + 1) * w];
+            let src = |kk: usize| &self.branches[kk][(3 + o) * hw + at..(3 + o) * hw + at + w];
             let (b0, w0) = (src(0), &wts[..w]);
             for x in 0..w {
                 r[x] = w0[x] * b0[x];
@@ -627,6 +728,16 @@ enum Act {
 /// interior.
 fn block(src: &[f32], c: usize, h: usize, w: usize, act: Act, dst: &mut Padded) {
     let stats = stats_by(c, h, |y, o| &src[(y * c + o) * w..(y * c + o + 1) * w]);
+    dst.rows_mut().for_each(|(o, y, row)| {
+        with_avx512!(apply(&src[(y * c + o) * w..(y * c + o + 1) * w], stats[o], act, row))
+    });
+}
+
+/// Instance norm with the statistics given and the activation, of `[h][c][w]` rows into
+/// `dst`'s interior.
+fn normalise(src: &[f32], stats: &[(f32, f32)], h: usize, w: usize, act: Act, dst: &mut Padded) {
+    let c = stats.len();
+    debug_assert_eq!(src.len(), h * c * w);
     dst.rows_mut().for_each(|(o, y, row)| {
         with_avx512!(apply(&src[(y * c + o) * w..(y * c + o + 1) * w], stats[o], act, row))
     });
@@ -785,27 +896,34 @@ mod speed {
 
     #[test]
     #[ignore]
-    fn combine_speed() {
+    fn dyn_layer_speed() {
         let pool = Pool::default();
-        for (k, cout, h, w, reps) in
-            [(3, 8, 256, 320, 20), (2, 8, 256, 320, 20), (2, 16, 128, 160, 40), (2, 32, 64, 80, 80)]
-        {
-            let l = layer(k, 4, cout);
-            let branches: Vec<Vec<f32>> = (0..k)
-                .map(|b| (0..(cout + 3) * h * w).map(|i| ((i * 7 + b) % 13) as f32 * 0.1 - 0.6).collect())
-                .collect();
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                let (y, nc) = combine(&l, &branches, h, w, [100.0, 50.0, 1.0], 0, false, &pool);
-                pool.put(y);
-                pool.put(nc);
+        for (k, cin, cout, h, w, reps) in [
+            (3, 8, 8, 256, 320, 10),
+            (2, 8, 8, 256, 320, 10),
+            (2, 16, 16, 128, 160, 20),
+            (2, 32, 32, 64, 80, 40),
+        ] {
+            let l = layer(k, cin, cout);
+            let mut x = Padded::zeros(cin, h, w, l.pad());
+            x.rows_mut().for_each(|(i, y, row)| {
+                row.iter_mut().enumerate().for_each(|(j, v)| *v = ((i + 3 * y + j) % 11) as f32 * 0.1 - 0.5)
+            });
+            let branches = l.branches(&x, &pool).unwrap();
+            let mut times = [0f64; 2];
+            for (i, t) in times.iter_mut().enumerate() {
+                let start = std::time::Instant::now();
+                for _ in 0..reps {
+                    let src = if i == 0 { Branches::Whole(&branches) } else { Branches::Of(&x) };
+                    let (y, nc, _) = dyn_rows(&l, src, h, w, [100.0, 50.0, 1.0], 0, false, &pool).unwrap();
+                    pool.put(y);
+                    pool.put(nc);
+                }
+                *t = start.elapsed().as_secs_f64() / reps as f64 * 1e3;
             }
-            let s = t.elapsed().as_secs_f64() / reps as f64;
-            let bytes = (k * (cout + 3) + cout) * h * w * 4;
             eprintln!(
-                "combine K={k} cout={cout} {h}x{w}: {:.3} ms, {:.1} GB/s",
-                s * 1e3,
-                bytes as f64 / s / 1e9
+                "K={k} {cin}->{cout} {h}x{w}: combine {:.3} ms, convolve and combine {:.3} ms",
+                times[0], times[1]
             );
         }
     }
