@@ -293,13 +293,15 @@ impl<'a> ConvInput<'a> {
     }
 }
 
-/// Weights of a convolution with `cin` input planes and `ks x ks` taps, packed per group of
+/// Weights of a convolution with `cin` input planes and `kh x kw` taps, packed per group of
 /// output channels (see [`plan`]) as `[plane][ky][kx][g]`.
 #[derive(Debug, Clone)]
 pub struct ConvWeights {
     pub cin: usize,
     pub cout: usize,
-    pub ks: usize,
+    /// Taps per column and per row (equal for the square kernels of [`ConvWeights::new`]).
+    pub kh: usize,
+    pub kw: usize,
     groups: Vec<(usize, usize, Vec<f32>)>,
     rows: usize,
     bias: Vec<f32>,
@@ -311,10 +313,25 @@ impl ConvWeights {
     /// From `[cout][cin][ks][ks]` weights (a Conv3d's `[cout][C][kd][kh][kw]` is `cin = C * kd`
     /// planes of `kh x kw`) and an optional bias.
     pub fn new(weight: &[f32], cout: usize, cin: usize, ks: usize, bias: Option<&[f32]>) -> Result<Self> {
-        let taps = ks * ks;
-        if weight.len() != cout * cin * taps || bias.is_some_and(|b| b.len() != cout) || cout == 0 {
+        Self::rect(weight, cout, cin, (ks, ks), bias)
+    }
+
+    /// [`ConvWeights::new`] for a `kh x kw` kernel, weights `[cout][cin][kh][kw]`.
+    pub fn rect(
+        weight: &[f32],
+        cout: usize,
+        cin: usize,
+        (kh, kw): (usize, usize),
+        bias: Option<&[f32]>,
+    ) -> Result<Self> {
+        let taps = kh * kw;
+        if weight.len() != cout * cin * taps
+            || bias.is_some_and(|b| b.len() != cout)
+            || cout == 0
+            || taps == 0
+        {
             return Err(Error::Model(format!(
-                "convolution weights of {} values (bias {:?}) do not fit {cout}x{cin}x{ks}x{ks}",
+                "convolution weights of {} values (bias {:?}) do not fit {cout}x{cin}x{kh}x{kw}",
                 weight.len(),
                 bias.map(<[f32]>::len)
             )));
@@ -335,7 +352,7 @@ impl ConvWeights {
             o0 += g;
         }
         let bias = bias.map_or_else(|| vec![0.0; cout], <[f32]>::to_vec);
-        Ok(Self { cin, cout, ks, groups, rows, bias, relu: false })
+        Ok(Self { cin, cout, kh, kw, groups, rows, bias, relu: false })
     }
 
     /// The same, with outputs clamped at zero.
@@ -391,12 +408,12 @@ fn conv_with(
     }
     // Every tap of every (possibly phantom, last) row and whole vector stays inside the planes.
     let rows = weights.rows;
-    let need_rows = h.div_ceil(rows) * rows + weights.ks - 1 + input.origin;
-    let need_cols = w.div_ceil(LANES) * LANES + weights.ks - 1 + input.origin;
+    let need_rows = h.div_ceil(rows) * rows + weights.kh - 1 + input.origin;
+    let need_cols = w.div_ceil(LANES) * LANES + weights.kw - 1 + input.origin;
     if need_rows > input.rows || need_cols > input.cols {
         return Err(Error::Model(format!(
             "convolution input of {} rows x {} columns is too small for {h}x{w} with {}x{} taps",
-            input.rows, input.cols, weights.ks, weights.ks
+            input.rows, input.cols, weights.kh, weights.kw
         )));
     }
     // Output planes must hold their pixels and not overlap (rows of planes may interleave).
@@ -420,8 +437,8 @@ fn conv_with(
     let ostride = out.stride;
     // Many input planes are taken in chunks, each over the whole row of tiles, so that the
     // rows one tile reads (two cache lines per plane and row) stay within L1.
-    let taps = weights.ks * weights.ks;
-    let chunk = (L1_LINES / (2 * (rows + weights.ks - 1))).max(1);
+    let taps = weights.kh * weights.kw;
+    let chunk = (L1_LINES / (2 * (rows + weights.kh - 1))).max(1);
     (0..h.div_ceil(rows)).into_par_iter().for_each(|t| {
         let y = rows * t;
         let valid = (h - y).min(rows);
@@ -433,7 +450,8 @@ fn conv_with(
                 let job = Tile {
                     input,
                     planes,
-                    ks: weights.ks,
+                    kh: weights.kh,
+                    kw: weights.kw,
                     weights: &packed[ci * chunk * wlen..(ci * chunk + planes.len()) * wlen],
                     bias: &weights.bias[*o0..*o0 + *g],
                     first: ci == 0,
@@ -469,7 +487,8 @@ struct Tile<'a> {
     input: &'a ConvInput<'a>,
     /// The input planes of this pass and their weights (a chunk of all of them, see `conv`).
     planes: &'a [usize],
-    ks: usize,
+    kh: usize,
+    kw: usize,
     weights: &'a [f32],
     bias: &'a [f32],
     /// First pass: start from the bias; later passes continue from the stored partial sums.
@@ -503,8 +522,8 @@ impl Tile<'_> {
         let mut wi = 0;
         for &pl in self.planes {
             let base = pl + (self.y + inp.origin) * inp.stride + x0 + inp.origin;
-            for ky in 0..self.ks {
-                for kx in 0..self.ks {
+            for ky in 0..self.kh {
+                for kx in 0..self.kw {
                     for (r, rows) in acc.iter_mut().enumerate().take(self.valid) {
                         let s = &inp.data[base + (ky + r) * inp.stride + kx..][..LANES];
                         for (o, a) in rows.iter_mut().enumerate().take(g) {
@@ -571,9 +590,9 @@ mod avx512 {
         let mut wp = t.weights.as_ptr();
         for &pl in t.planes {
             let base = data.add(pl + (t.y + inp.origin) * stride + x0 + inp.origin);
-            for ky in 0..t.ks {
+            for ky in 0..t.kh {
                 let r0 = base.add(ky * stride);
-                for kx in 0..t.ks {
+                for kx in 0..t.kw {
                     let v: [__m512; R] = std::array::from_fn(|r| _mm512_loadu_ps(r0.add(r * stride + kx)));
                     for o in 0..G {
                         let wv = _mm512_set1_ps(*wp.add(o));
@@ -667,6 +686,49 @@ mod tests {
                             (a - b).abs() < 1e-4,
                             "{c}->{cout} k{ks} {h}x{w} relu {relu} simd {simd}: {a} vs {b}"
                         );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rectangular_kernels_match_a_direct_sum() {
+        // Taps from the output pixel onwards (first tap 0, the far border only), as the head's
+        // parity classes use them.
+        for &(c, cout, kh, kw, h, w) in &[(16, 8, 1, 2, 5, 21), (32, 8, 2, 1, 7, 16), (5, 3, 2, 2, 4, 40)] {
+            let x: Vec<f32> = (0..c * h * w).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
+            let wt: Vec<f32> =
+                (0..cout * c * kh * kw).map(|i| ((i * 13 % 29) as f32 - 14.0) / 30.0).collect();
+            let mut p = Padded::zeros(c, h, w, 1);
+            p.rows_mut()
+                .for_each(|(i, y, row)| row.copy_from_slice(&x[(i * h + y) * w..(i * h + y + 1) * w]));
+            let weights = ConvWeights::rect(&wt, cout, c, (kh, kw), None).unwrap();
+            let planes: Vec<usize> = (0..cout).map(|o| o * h * w).collect();
+            for simd in [true, false] {
+                let mut out = vec![f32::NAN; cout * h * w];
+                let o = ConvOutput { data: &mut out, planes: planes.clone(), stride: w };
+                conv_with(&p.input(0).unwrap(), &weights, h, w, o, simd).unwrap();
+                for o in 0..cout {
+                    for y in 0..h {
+                        for xx in 0..w {
+                            let mut s = 0f64;
+                            for i in 0..c {
+                                for ky in 0..kh {
+                                    for kx in 0..kw {
+                                        if y + ky < h && xx + kx < w {
+                                            s += f64::from(wt[((o * c + i) * kh + ky) * kw + kx])
+                                                * f64::from(x[(i * h + y + ky) * w + xx + kx]);
+                                        }
+                                    }
+                                }
+                            }
+                            let a = out[(o * h + y) * w + xx];
+                            assert!(
+                                (f64::from(a) - s).abs() < 1e-4,
+                                "{c}->{cout} {kh}x{kw} simd {simd}: {a} vs {s}"
+                            );
+                        }
                     }
                 }
             }

@@ -1164,7 +1164,7 @@ impl Engine {
                 };
                 let weights = head::HeadWeights::from_flat(tensor("head")?)?;
                 let th = Instant::now();
-                let l = head::logits(&skip, tensor("coarse")?, d, hs, ws, &weights, chunk)?;
+                let l = head::logits(&skip, tensor("coarse")?, d, hs, ws, &weights, chunk, pool)?;
                 tracing::debug!(
                     stage = s + 1,
                     conv0 = t_conv0,

@@ -78,7 +78,7 @@ impl DynLayer {
 
     /// Widest border the branches need.
     fn pad(&self) -> usize {
-        self.merged.iter().map(|m| (m.ks - 1) / 2).max().unwrap_or(0)
+        self.merged.iter().map(|m| (m.kh - 1) / 2).max().unwrap_or(0)
     }
 
     /// Each kernel size's merged convolution of `input`: `K` buffers of `[3 + cout][h][w]`.
@@ -87,7 +87,7 @@ impl DynLayer {
         self.merged
             .iter()
             .map(|m| {
-                let first = -((m.ks as isize - 1) / 2);
+                let first = -((m.kh as isize - 1) / 2);
                 let mut out = pool.dirty(m.cout * h * w);
                 let planes = (0..m.cout).map(|o| o * h * w).collect();
                 conv(&input.input(first)?, m, h, w, ConvOutput { data: &mut out, planes, stride: w })?;

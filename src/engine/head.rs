@@ -1,20 +1,27 @@
 //! The end of each stage's 3D U-Net, after the `stageN_cost_rest` graph: `conv11` (a stride-2
 //! transposed convolution, 16 -> 8 channels) with its batch norm and ReLU, the skip connection
-//! from `conv0` and `prob` (8 -> 1, 3x3x3), computed voxel-major so that the eight channels of a
-//! voxel are one SIMD vector.
+//! from `conv0` and `prob` (8 -> 1, 3x3x3).
+//!
+//! With AVX-512 both convolutions run as [`conv::conv`] over planes: the transposed convolution
+//! splits into eight output parity classes, each a 2D convolution of one or two coarse slices
+//! with 1x1 to 2x2 taps; `prob` takes its three depth taps as 24 input planes. Elsewhere the
+//! voxel-major kernels of [`portable`] run.
+
+mod portable;
 
 use rayon::prelude::*;
 
+use crate::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded, Pool};
 use crate::error::{Error, Result};
 
 /// Weights of the head, from the body graph's `head` output (see `CostRestGraph` in the export).
 pub(super) struct HeadWeights {
-    /// Per kernel tap `(kd, kh, kw)` and input channel, the 8 output channels.
-    deconv: Vec<[f32; 8]>,
-    scale: [f32; 8],
-    shift: [f32; 8],
-    /// Per kernel tap, the 8 input channels of `prob`.
-    prob: Vec<[f32; 8]>,
+    /// Per parity class `pd * 4 + ph * 2 + pw`: the transposed convolution with the batch norm's
+    /// scale folded in, its shift as bias, and the ReLU.
+    classes: Vec<ConvWeights>,
+    /// `prob` over planes `[channel][depth tap]`.
+    prob: ConvWeights,
+    portable: portable::Weights,
 }
 
 pub(super) const HEAD_LEN: usize = 16 * 8 * 27 + 8 + 8 + 8 * 27;
@@ -28,25 +35,27 @@ impl HeadWeights {
             )));
         }
         let n1 = 16 * 8 * 27;
-        let mut deconv = vec![[0f32; 8]; 27 * 16];
-        for ci in 0..16 {
-            for co in 0..8 {
-                for t in 0..27 {
-                    deconv[t * 16 + ci][co] = h[(ci * 8 + co) * 27 + t];
+        let (scale, shift) = (&h[n1..n1 + 8], &h[n1 + 8..n1 + 16]);
+        let classes = (0..8)
+            .map(|cls| {
+                let (td, th, tw) = (TAPS[cls >> 2], TAPS[(cls >> 1) & 1], TAPS[cls & 1]);
+                let mut wt = Vec::with_capacity(8 * 16 * td.len() * th.len() * tw.len());
+                for (co, s) in scale.iter().enumerate() {
+                    for &(_, kd) in td {
+                        for ci in 0..16 {
+                            for &(_, kh) in th {
+                                for &(_, kw) in tw {
+                                    wt.push(s * h[(ci * 8 + co) * 27 + (kd * 3 + kh) * 3 + kw]);
+                                }
+                            }
+                        }
+                    }
                 }
-            }
-        }
-        let mut scale = [0f32; 8];
-        let mut shift = [0f32; 8];
-        scale.copy_from_slice(&h[n1..n1 + 8]);
-        shift.copy_from_slice(&h[n1 + 8..n1 + 16]);
-        let mut prob = vec![[0f32; 8]; 27];
-        for ci in 0..8 {
-            for (t, p) in prob.iter_mut().enumerate() {
-                p[ci] = h[n1 + 16 + ci * 27 + t];
-            }
-        }
-        Ok(Self { deconv, scale, shift, prob })
+                Ok(ConvWeights::rect(&wt, 8, 16 * td.len(), (th.len(), tw.len()), Some(shift))?.with_relu())
+            })
+            .collect::<Result<_>>()?;
+        let prob = ConvWeights::new(&h[n1 + 16..], 1, 24, 3, None)?;
+        Ok(Self { classes, prob, portable: portable::Weights::from_flat(h) })
     }
 }
 
@@ -54,180 +63,12 @@ impl HeadWeights {
 /// output-padding-1 transposed convolution with kernel 3 along one axis.
 const TAPS: [&[(usize, usize)]; 2] = [&[(0, 1)], &[(0, 2), (1, 0)]];
 
-struct Dims {
-    d: usize,
-    h: usize,
-    w: usize,
-}
-
-#[inline(always)]
-fn deconv_row(
-    z: &[f32],
-    wt: &HeadWeights,
-    skip: &[f32],
-    dims: &Dims,
-    od: usize,
-    oh: usize,
-    out: &mut [[f32; 8]],
-) {
-    let (d, h, w) = (dims.d, dims.h, dims.w);
-    let (h2, w2) = (h / 2 + 1, w / 2 + 1);
-    let plane = d * h * w;
-    for (ow, o) in out.iter_mut().enumerate() {
-        let mut acc = [0f32; 8];
-        for &(jd, kd) in TAPS[od & 1] {
-            for &(jh, kh) in TAPS[oh & 1] {
-                for &(jw, kw) in TAPS[ow & 1] {
-                    let zi = (((od / 2 + jd) * h2 + oh / 2 + jh) * w2 + ow / 2 + jw) * 16;
-                    let zin = &z[zi..zi + 16];
-                    let wk = &wt.deconv[((kd * 3 + kh) * 3 + kw) * 16..][..16];
-                    for (zv, wv) in zin.iter().zip(wk) {
-                        for c in 0..8 {
-                            acc[c] += zv * wv[c];
-                        }
-                    }
-                }
-            }
-        }
-        let v = (od * h + oh) * w + ow;
-        for c in 0..8 {
-            o[c] = (acc[c] * wt.scale[c] + wt.shift[c]).max(0.0) + skip[c * plane + v];
-        }
-    }
-}
-
-#[inline(always)]
-fn prob_row(yp: &[[f32; 8]], wt: &HeadWeights, dims: &Dims, od: usize, oh: usize, out: &mut [f32]) {
-    let (h, w) = (dims.h, dims.w);
-    let (hp, wp) = (h + 2, w + 2);
-    for (ow, o) in out.iter_mut().enumerate() {
-        let mut acc = [0f32; 8];
-        for kd in 0..3 {
-            for kh in 0..3 {
-                let base = ((od + kd) * hp + oh + kh) * wp + ow;
-                for kw in 0..3 {
-                    let y = &yp[base + kw];
-                    let p = &wt.prob[(kd * 3 + kh) * 3 + kw];
-                    for c in 0..8 {
-                        acc[c] += p[c] * y[c];
-                    }
-                }
-            }
-        }
-        *o = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
-    }
-}
-
-/// [`deconv_row`] with AVX2 + FMA: the eight output channels of a voxel are one vector.
-///
-/// # Safety
-/// The CPU supports AVX2 and FMA; the buffers have the sizes [`logits`] checks.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn deconv_row_avx2(
-    z: &[f32],
-    wt: &HeadWeights,
-    skip: &[f32],
-    dims: &Dims,
-    od: usize,
-    oh: usize,
-    out: &mut [[f32; 8]],
-) {
-    use std::arch::x86_64::*;
-    let (d, h, w) = (dims.d, dims.h, dims.w);
-    let (h2, w2) = (h / 2 + 1, w / 2 + 1);
-    let plane = d * h * w;
-    let zp = z.as_ptr();
-    let wp = wt.deconv.as_ptr() as *const f32;
-    let scale = _mm256_loadu_ps(wt.scale.as_ptr());
-    let shift = _mm256_loadu_ps(wt.shift.as_ptr());
-    let zero = _mm256_setzero_ps();
-    let v0 = (od * h + oh) * w;
-    let sk = skip.as_ptr().add(v0);
-    let idx = _mm256_setr_epi32(
-        0,
-        plane as i32,
-        2 * plane as i32,
-        3 * plane as i32,
-        4 * plane as i32,
-        5 * plane as i32,
-        6 * plane as i32,
-        7 * plane as i32,
-    );
-    for (ow, o) in out.iter_mut().enumerate() {
-        let mut acc = _mm256_setzero_ps();
-        for &(jd, kd) in TAPS[od & 1] {
-            for &(jh, kh) in TAPS[oh & 1] {
-                for &(jw, kw) in TAPS[ow & 1] {
-                    let zi = zp.add((((od / 2 + jd) * h2 + oh / 2 + jh) * w2 + ow / 2 + jw) * 16);
-                    let wk = wp.add(((kd * 3 + kh) * 3 + kw) * 16 * 8);
-                    for ci in 0..16 {
-                        acc = _mm256_fmadd_ps(
-                            _mm256_broadcast_ss(&*zi.add(ci)),
-                            _mm256_loadu_ps(wk.add(ci * 8)),
-                            acc,
-                        );
-                    }
-                }
-            }
-        }
-        let y = _mm256_max_ps(_mm256_fmadd_ps(acc, scale, shift), zero);
-        let s = _mm256_i32gather_ps::<4>(sk.add(ow), idx);
-        _mm256_storeu_ps(o.as_mut_ptr(), _mm256_add_ps(y, s));
-    }
-}
-
-/// [`prob_row`] with AVX2 + FMA.
-///
-/// # Safety
-/// As [`deconv_row_avx2`].
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn prob_row_avx2(
-    yp: &[[f32; 8]],
-    wt: &HeadWeights,
-    dims: &Dims,
-    od: usize,
-    oh: usize,
-    out: &mut [f32],
-) {
-    use std::arch::x86_64::*;
-    let (h, w) = (dims.h, dims.w);
-    let (hp, wp) = (h + 2, w + 2);
-    let y = yp.as_ptr() as *const f32;
-    let mut p = [_mm256_setzero_ps(); 27];
-    for (t, v) in p.iter_mut().enumerate() {
-        *v = _mm256_loadu_ps(wt.prob[t].as_ptr());
-    }
-    for (ow, o) in out.iter_mut().enumerate() {
-        let mut acc = _mm256_setzero_ps();
-        for kd in 0..3 {
-            for kh in 0..3 {
-                let base = y.add((((od + kd) * hp + oh + kh) * wp + ow) * 8);
-                for kw in 0..3 {
-                    acc = _mm256_fmadd_ps(p[(kd * 3 + kh) * 3 + kw], _mm256_loadu_ps(base.add(kw * 8)), acc);
-                }
-            }
-        }
-        let s = _mm_add_ps(_mm256_castps256_ps128(acc), _mm256_extractf128_ps(acc, 1));
-        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-        *o = _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps(s, s, 1)));
-    }
-}
-
-fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
+/// Output slices whose transposed convolution is computed at once (parity planes held).
+const BATCH: usize = 4;
 
 /// The logits `[D, H, W]` from `skip` `[8, D, H, W]` and `coarse` `[16, D/2, H/2, W/2]`,
-/// `chunk` hypotheses at a time.
+/// `chunk` hypotheses at a time; buffers come from (and go back to) `pool`.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn logits(
     skip: &[f32],
     coarse: &[f32],
@@ -236,6 +77,7 @@ pub(super) fn logits(
     w: usize,
     wt: &HeadWeights,
     chunk: usize,
+    pool: &Pool,
 ) -> Result<Vec<f32>> {
     if !d.is_multiple_of(2)
         || !h.is_multiple_of(2)
@@ -249,66 +91,148 @@ pub(super) fn logits(
             coarse.len()
         )));
     }
-    let dims = Dims { d, h, w };
-    let avx2 = has_avx2();
-    // The coarse volume voxel-major, with a zero far border for the taps past its end.
-    let (d2, h2, w2) = (d / 2, h / 2, w / 2);
-    let cplane = d2 * h2 * w2;
-    let mut z = vec![0f32; (d2 + 1) * (h2 + 1) * (w2 + 1) * 16];
-    z.par_chunks_mut((h2 + 1) * (w2 + 1) * 16).take(d2).enumerate().for_each(|(id, sl)| {
-        for ih in 0..h2 {
-            for iw in 0..w2 {
-                let o = (ih * (w2 + 1) + iw) * 16;
-                for ci in 0..16 {
-                    sl[o + ci] = coarse[ci * cplane + (id * h2 + ih) * w2 + iw];
-                }
-            }
-        }
-    });
-    // skip + ReLU(BN(deconv)) with a one-voxel zero border for `prob`, `chunk` output
-    // hypotheses at a time (with their neighbours).
-    let (hp, wp) = (h + 2, w + 2);
-    let mut logits = vec![0f32; d * h * w];
-    let chunk = chunk.clamp(1, d);
-    // One buffer for every chunk (fresh ones would be fresh pages each time). Its border
-    // columns are never written; border rows and slices are zeroed where a chunk has them.
-    let mut yp_all = vec![[0f32; 8]; (chunk + 2) * hp * wp];
-    for (ci, lg) in logits.chunks_mut(chunk * h * w).enumerate() {
-        let d0 = ci * chunk;
-        let nd = lg.len() / (h * w);
-        // Slice j of `yp` is output hypothesis d0 - 1 + j.
-        let yp = &mut yp_all[..(nd + 2) * hp * wp];
-        yp.par_chunks_mut(wp).enumerate().for_each(|(r, row)| {
-            let (j, hh) = (r / hp, r % hp);
-            let dd = d0 + j;
-            if dd == 0 || dd > d || hh == 0 || hh > h {
-                row.fill([0.0; 8]);
-                return;
-            }
-            let out = &mut row[1..=w];
-            #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
-                unsafe { deconv_row_avx2(&z, wt, skip, &dims, dd - 1, hh - 1, out) };
-                return;
-            }
-            let _ = avx2;
-            deconv_row(&z, wt, skip, &dims, dd - 1, hh - 1, out);
-        });
-        lg.par_chunks_mut(w).enumerate().for_each(|(r, out)| {
-            let (od, oh) = (r / h, r % h);
-            #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: as above.
-                unsafe { prob_row_avx2(yp, wt, &dims, od, oh, out) };
-                return;
-            }
-            prob_row(yp, wt, &dims, od, oh, out);
-        });
+    if conv::native_available() {
+        planar(skip, coarse, (d, h, w), wt, chunk, pool)
+    } else {
+        Ok(portable::logits(skip, coarse, d, h, w, &wt.portable, chunk))
     }
-    Ok(logits)
 }
 
+/// [`logits`] over planes (see the module notes).
+fn planar(
+    skip: &[f32],
+    coarse: &[f32],
+    (d, h, w): (usize, usize, usize),
+    wt: &HeadWeights,
+    chunk: usize,
+    pool: &Pool,
+) -> Result<Vec<f32>> {
+    let (d2, h2, w2) = (d / 2, h / 2, w / 2);
+    // Coarse planes `(slice, channel)` with a zero slice past the end; the taps at offset 1
+    // read the zero far border.
+    let mut z = Padded::bordered_in(pool, 16 * (d2 + 1), h2, w2, 1);
+    let cplane = d2 * h2 * w2;
+    z.rows_mut().for_each(|(p, y, row)| {
+        let (s, ci) = (p / 16, p % 16);
+        if s < d2 {
+            row.copy_from_slice(&coarse[ci * cplane + (s * h2 + y) * w2..][..w2]);
+        } else {
+            row.fill(0.0);
+        }
+    });
+    let chunk = chunk.clamp(1, d);
+    // `y` planes `(j, channel)`: slice j of a chunk starting at d0 is output hypothesis
+    // d0 + j - 1 (zero outside the volume), for `prob`'s depth taps.
+    let mut y = Padded::bordered_in(pool, (chunk + 2) * 8, h, w, 1);
+    let class_len = 8 * h2 * w2;
+    let mut par = pool.dirty(BATCH.min(chunk + 2) * 4 * class_len);
+    let mut logits = pool.dirty(d * h * w);
+    let slice_len = 8 * y.plane_len();
+    let result = (|| {
+        for (k, lg) in logits.chunks_mut(chunk * h * w).enumerate() {
+            let d0 = k * chunk;
+            let nd = lg.len() / (h * w);
+            // The previous chunk's last two slices are this one's first two.
+            let j0 = if k == 0 {
+                0
+            } else {
+                y.data.copy_within(chunk * slice_len..(chunk + 2) * slice_len, 0);
+                2
+            };
+            for jb in (j0..nd + 2).step_by(BATCH) {
+                let n = BATCH.min(nd + 2 - jb);
+                let first = d0 + jb;
+                deconv(&z, wt, (d, h2, w2), first, &mut par[..n * 4 * class_len])?;
+                add_skip(&mut y, &par, skip, (d, h, w), first, jb..jb + n);
+            }
+            lg.par_chunks_mut(h * w).enumerate().try_for_each(|(i, out)| {
+                let planes =
+                    (0..8).flat_map(|c| (0..3).map(move |kd| (i + kd) * 8 + c)).map(|p| y.plane_offset(p));
+                let input = ConvInput::new(&y.data, planes.collect(), (y.rows, y.stride, y.stride), 1, -1)?;
+                conv::conv(&input, &wt.prob, h, w, ConvOutput { data: out, planes: vec![0], stride: w })
+            })?;
+        }
+        Ok(())
+    })();
+    z.recycle(pool);
+    y.recycle(pool);
+    pool.put(par);
+    match result {
+        Ok(()) => Ok(logits),
+        Err(e) => {
+            pool.put(logits);
+            Err(e)
+        }
+    }
+}
+
+/// `ReLU(BN(deconv))` of the output slices from `first - 1` on as parity planes
+/// `par[slice][class ph * 2 + pw][channel][h2][w2]`; slices outside the volume are skipped.
+fn deconv(
+    z: &Padded,
+    wt: &HeadWeights,
+    (d, h2, w2): (usize, usize, usize),
+    first: usize,
+    par: &mut [f32],
+) -> Result<()> {
+    par.par_chunks_mut(8 * h2 * w2).enumerate().try_for_each(|(job, out)| {
+        let (dd, c4) = ((first + job / 4).wrapping_sub(1), job % 4);
+        if dd >= d {
+            return Ok(());
+        }
+        let taps = TAPS[dd & 1];
+        let planes = taps.iter().flat_map(|&(jd, _)| (0..16).map(move |ci| (dd / 2 + jd) * 16 + ci));
+        let input = ConvInput::new(
+            &z.data,
+            planes.map(|p| z.plane_offset(p)).collect(),
+            (z.rows, z.stride, z.stride),
+            1,
+            0,
+        )?;
+        let planes = (0..8).map(|co| co * h2 * w2).collect();
+        conv::conv(
+            &input,
+            &wt.classes[(dd & 1) * 4 + c4],
+            h2,
+            w2,
+            ConvOutput { data: out, planes, stride: w2 },
+        )
+    })
+}
+
+/// `y = skip + par` interleaved from the parity planes, for the chunk slices `js` (the first
+/// of them output slice `first - 1`); slices outside the volume are zero.
+fn add_skip(
+    y: &mut Padded,
+    par: &[f32],
+    skip: &[f32],
+    (d, h, w): (usize, usize, usize),
+    first: usize,
+    js: std::ops::Range<usize>,
+) {
+    let (h2, w2) = (h / 2, w / 2);
+    let (rows, plane) = (y.rows, y.plane_len());
+    let slices = &mut y.data[js.start * 8 * plane..js.end * 8 * plane];
+    slices.par_chunks_mut(y.stride).enumerate().for_each(|(r, line)| {
+        let (p, yp) = (r / rows, r % rows);
+        if yp == 0 || yp > h {
+            return;
+        }
+        let (j, c, oh) = (p / 8, p % 8, yp - 1);
+        let row = &mut line[1..=w];
+        let dd = (first + j).wrapping_sub(1);
+        if dd >= d {
+            row.fill(0.0);
+            return;
+        }
+        let at = |pw: usize| &par[(((j * 4 + (oh & 1) * 2 + pw) * 8 + c) * h2 + oh / 2) * w2..][..w2];
+        let sk = &skip[((c * d + dd) * h + oh) * w..][..w];
+        for (((o, s), a), b) in row.chunks_exact_mut(2).zip(sk.chunks_exact(2)).zip(at(0)).zip(at(1)) {
+            o[0] = a + s[0];
+            o[1] = b + s[1];
+        }
+    });
+}
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -374,25 +298,79 @@ mod tests {
         out
     }
 
+    pub(super) fn random(n: usize, state: &mut u32) -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                *state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (*state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+            })
+            .collect()
+    }
+
     #[test]
     fn head_matches_the_definition() {
-        let (d, h, w) = (4, 6, 10);
+        // Odd numbers of 16-pixel vectors and tails in the parity planes (w/2 = 5, 17, 21) and in
+        // `prob`'s rows (w = 10, 34, 42), heights that leave partial row tiles.
         let mut state = 12345u32;
-        let mut rnd = || {
-            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        };
-        let flat: Vec<f32> = (0..HEAD_LEN).map(|_| rnd()).collect();
-        let skip: Vec<f32> = (0..8 * d * h * w).map(|_| rnd()).collect();
-        let coarse: Vec<f32> = (0..2 * d * h * w).map(|_| rnd()).collect();
-        let wt = HeadWeights::from_flat(&flat).unwrap();
-        let want = naive(&skip, &coarse, d, h, w, &flat);
-        for chunk in [1, 3, 4] {
-            let got = logits(&skip, &coarse, d, h, w, &wt, chunk).unwrap();
-            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
-                assert!((a - b).abs() < 1e-4, "chunk {chunk} {i}: {a} vs {b}");
+        let pool = Pool::default();
+        for (d, h, w) in [(4, 6, 10), (6, 10, 34), (8, 14, 42)] {
+            let flat = random(HEAD_LEN, &mut state);
+            let skip = random(8 * d * h * w, &mut state);
+            let coarse = random(2 * d * h * w, &mut state);
+            let wt = HeadWeights::from_flat(&flat).unwrap();
+            let want = naive(&skip, &coarse, d, h, w, &flat);
+            for chunk in [1, 3, d, d + 5] {
+                let planar = planar(&skip, &coarse, (d, h, w), &wt, chunk, &pool).unwrap();
+                let portable = portable::logits(&skip, &coarse, d, h, w, &wt.portable, chunk);
+                let chosen = logits(&skip, &coarse, d, h, w, &wt, chunk, &pool).unwrap();
+                for (name, got) in [("planar", planar), ("portable", portable), ("chosen", chosen)] {
+                    for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                        assert!((a - b).abs() < 1e-4, "{d}x{h}x{w} {name} chunk {chunk} {i}: {a} vs {b}");
+                    }
+                }
             }
+            assert!(logits(&skip, &coarse[1..], d, h, w, &wt, 4, &pool).is_err());
         }
-        assert!(logits(&skip, &coarse[1..], d, h, w, &wt, 4).is_err());
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+
+    /// `HEAD_CASES="d,h,w,chunk;..."` (default: the three stages at 640x512).
+    #[test]
+    #[ignore]
+    fn head_speed() {
+        let cases: Vec<Vec<usize>> = std::env::var("HEAD_CASES")
+            .ok()
+            .map(|v| v.split(';').map(|c| c.split(',').filter_map(|x| x.parse().ok()).collect()).collect())
+            .unwrap_or(vec![vec![48, 64, 80, 48], vec![32, 128, 160, 32], vec![8, 256, 320, 8]]);
+        let pool = Pool::default();
+        for c in cases.iter().filter(|c| c.len() == 4) {
+            let (d, h, w, chunk) = (c[0], c[1], c[2], c[3]);
+            let mut state = 7u32;
+            let mut rnd = |n| tests::random(n, &mut state);
+            let wt = HeadWeights::from_flat(&rnd(HEAD_LEN)).unwrap();
+            let (skip, coarse) = (rnd(8 * d * h * w), rnd(2 * d * h * w));
+            let flop = 1296.0 * (d * h * w) as f64;
+            let time = |f: &dyn Fn() -> Vec<f32>| {
+                drop(f());
+                let t = std::time::Instant::now();
+                for _ in 0..5 {
+                    pool.put(f());
+                }
+                t.elapsed().as_secs_f64() / 5.0
+            };
+            let a = time(&|| planar(&skip, &coarse, (d, h, w), &wt, chunk, &pool).unwrap());
+            let b = time(&|| portable::logits(&skip, &coarse, d, h, w, &wt.portable, chunk));
+            eprintln!(
+                "{d}x{h}x{w} chunk {chunk}: planar {:.2} ms ({:.0} GFLOP/s), portable {:.2} ms ({:.0} GFLOP/s)",
+                a * 1e3,
+                flop / a / 1e9,
+                b * 1e3,
+                flop / b / 1e9
+            );
+        }
     }
 }
