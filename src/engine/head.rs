@@ -8,6 +8,8 @@
 //! voxel-major kernels of [`portable`] run.
 
 mod portable;
+#[cfg(target_arch = "x86_64")]
+mod prob;
 
 use rayon::prelude::*;
 
@@ -21,6 +23,8 @@ pub(super) struct HeadWeights {
     classes: Vec<ConvWeights>,
     /// `prob` over planes `[channel][depth tap]`.
     prob: ConvWeights,
+    /// `prob` as `[channel][kd][kh][kw]`.
+    prob_flat: [f32; 216],
     portable: portable::Weights,
 }
 
@@ -55,7 +59,9 @@ impl HeadWeights {
             })
             .collect::<Result<_>>()?;
         let prob = ConvWeights::new(&h[n1 + 16..], 1, 24, 3, None)?;
-        Ok(Self { classes, prob, portable: portable::Weights::from_flat(h) })
+        let mut prob_flat = [0f32; 216];
+        prob_flat.copy_from_slice(&h[n1 + 16..]);
+        Ok(Self { classes, prob, prob_flat, portable: portable::Weights::from_flat(h) })
     }
 }
 
@@ -92,7 +98,7 @@ pub(super) fn logits(
         )));
     }
     if conv::native_available() {
-        planar(skip, coarse, (d, h, w), wt, chunk, pool)
+        planar(skip, coarse, (d, h, w), wt, chunk, pool, true)
     } else {
         Ok(portable::logits(skip, coarse, d, h, w, &wt.portable, chunk))
     }
@@ -106,7 +112,10 @@ fn planar(
     wt: &HeadWeights,
     chunk: usize,
     pool: &Pool,
+    fast_prob: bool,
 ) -> Result<Vec<f32>> {
+    // `prob` several slices at a time with AVX-512, else as a convolution per slice.
+    let fast_prob = fast_prob && cfg!(target_arch = "x86_64") && conv::native_available();
     let (d2, h2, w2) = (d / 2, h / 2, w / 2);
     // Coarse planes `(slice, channel)` with a zero slice past the end; the taps at offset 1
     // read the zero far border.
@@ -144,6 +153,12 @@ fn planar(
                 let first = d0 + jb;
                 deconv(&z, wt, (d, h2, w2), first, &mut par[..n * 4 * class_len])?;
                 add_skip(&mut y, &par, skip, (d, h, w), first, jb..jb + n);
+            }
+            #[cfg(target_arch = "x86_64")]
+            if fast_prob {
+                // SAFETY: the CPU has AVX-512F (checked above); `y` holds nd + 2 slices.
+                unsafe { prob::prob(&y, &wt.prob_flat, lg) };
+                continue;
             }
             lg.par_chunks_mut(h * w).enumerate().try_for_each(|(i, out)| {
                 let planes =
@@ -238,6 +253,17 @@ mod tests {
     use super::*;
 
     /// The head written out as the definitions (transposed convolution by scattering).
+    fn planar_fast(
+        skip: &[f32],
+        coarse: &[f32],
+        dims: (usize, usize, usize),
+        wt: &HeadWeights,
+        chunk: usize,
+        pool: &Pool,
+    ) -> Result<Vec<f32>> {
+        planar(skip, coarse, dims, wt, chunk, pool, true)
+    }
+
     fn naive(skip: &[f32], coarse: &[f32], d: usize, h: usize, w: usize, flat: &[f32]) -> Vec<f32> {
         let (d2, h2, w2) = (d / 2, h / 2, w / 2);
         let n1 = 16 * 8 * 27;
@@ -320,10 +346,13 @@ mod tests {
             let wt = HeadWeights::from_flat(&flat).unwrap();
             let want = naive(&skip, &coarse, d, h, w, &flat);
             for chunk in [1, 3, d, d + 5] {
-                let planar = planar(&skip, &coarse, (d, h, w), &wt, chunk, &pool).unwrap();
+                let planar = planar(&skip, &coarse, (d, h, w), &wt, chunk, &pool, false).unwrap();
+                let fast = planar_fast(&skip, &coarse, (d, h, w), &wt, chunk, &pool).unwrap();
                 let portable = portable::logits(&skip, &coarse, d, h, w, &wt.portable, chunk);
                 let chosen = logits(&skip, &coarse, d, h, w, &wt, chunk, &pool).unwrap();
-                for (name, got) in [("planar", planar), ("portable", portable), ("chosen", chosen)] {
+                for (name, got) in
+                    [("planar", planar), ("fast", fast), ("portable", portable), ("chosen", chosen)]
+                {
                     for (i, (a, b)) in got.iter().zip(&want).enumerate() {
                         assert!((a - b).abs() < 1e-4, "{d}x{h}x{w} {name} chunk {chunk} {i}: {a} vs {b}");
                     }
@@ -362,7 +391,7 @@ mod speed {
                 }
                 t.elapsed().as_secs_f64() / 5.0
             };
-            let a = time(&|| planar(&skip, &coarse, (d, h, w), &wt, chunk, &pool).unwrap());
+            let a = time(&|| planar(&skip, &coarse, (d, h, w), &wt, chunk, &pool, true).unwrap());
             let b = time(&|| portable::logits(&skip, &coarse, d, h, w, &wt.portable, chunk));
             eprintln!(
                 "{d}x{h}x{w} chunk {chunk}: planar {:.2} ms ({:.0} GFLOP/s), portable {:.2} ms ({:.0} GFLOP/s)",
