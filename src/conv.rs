@@ -584,6 +584,9 @@ mod avx512 {
 
     use super::{Tile, LANES};
 
+    /// How far ahead of a tile its rows are prefetched, in values.
+    const PREFETCH: usize = 4 * LANES;
+
     pub(super) unsafe fn dispatch(t: &Tile<'_>, x0: usize, n: usize) {
         macro_rules! go {
             ($($r:literal: $($g:literal)*;)*) => {
@@ -619,6 +622,11 @@ mod avx512 {
         let mut wp = t.weights.as_ptr();
         for &pl in t.planes {
             let base = data.add(pl + (t.y + inp.origin) * stride + x0 + inp.origin);
+            // The rows of many planes are more streams than the hardware prefetcher follows:
+            // fetch each row's data a few vectors ahead (a prefetch never faults).
+            for r in 0..R + t.kh - 1 {
+                _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(r * stride + PREFETCH) as *const i8);
+            }
             for ky in 0..t.kh {
                 let r0 = base.add(ky * stride);
                 for kx in 0..t.kw {
