@@ -11,6 +11,7 @@ use rayon::prelude::*;
 
 use crate::conv::{conv, conv_serial, ConvInput, ConvOutput, ConvWeights, Padded, Pool, SlabLayout};
 use crate::error::{Error, Result};
+pub(crate) use crate::simd::exp;
 
 /// Named weight tensors: shape and values.
 pub type TensorMap = HashMap<String, (Vec<usize>, Vec<f32>)>;
@@ -425,50 +426,6 @@ impl FeatureNet {
     }
 }
 
-/// `exp(x)`, branch-free so that loops over it vectorise (Cephes' polynomial, ~1 ulp).
-#[inline(always)]
-pub(crate) fn exp(x: f32) -> f32 {
-    let x = x.clamp(-87.0, 88.0);
-    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
-    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
-    let z = r * r;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
-        + 1.666_666_5e-1)
-        * r
-        + 0.5;
-    let y = p * z + r + 1.0;
-    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
-}
-
-/// Runs `$body` compiled for AVX-512 when the CPU has it (the crate itself targets baseline
-/// x86-64, where these row loops would not vectorise beyond SSE2).
-macro_rules! with_avx512 {
-    ($body:expr) => {{
-        #[cfg(target_arch = "x86_64")]
-        {
-            #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
-            unsafe fn fast<R>(f: impl FnOnce() -> R) -> R {
-                f()
-            }
-            if crate::conv::native_available() {
-                // SAFETY: the CPU has the features `fast` is compiled for.
-                unsafe {
-                    fast(
-                        #[inline(always)]
-                        || $body,
-                    )
-                }
-            } else {
-                $body
-            }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            $body
-        }
-    }};
-}
-
 /// Bytes of branch outputs one band of rows may hold (about half of a core's L2 cache).
 const BAND_BYTES: usize = 512 << 10;
 
@@ -808,9 +765,12 @@ fn apply(src: &[f32], (mean, inv): (f32, f32), act: Act, dst: &mut [f32]) {
             }
         }
         Act::Tanh => {
-            for (d, &s) in dst.iter_mut().zip(src) {
-                let v = (s - mean) * inv;
-                *d = 1.0 - 2.0 / (exp(2.0 * v) + 1.0);
+            // Indexed over equal lengths so that the loop vectorises.
+            let n = dst.len().min(src.len());
+            let (dst, src) = (&mut dst[..n], &src[..n]);
+            for i in 0..n {
+                let v = (src[i] - mean) * inv;
+                dst[i] = 1.0 - 2.0 / (exp(2.0 * v) + 1.0);
             }
         }
     }
@@ -925,6 +885,39 @@ mod speed {
                 "K={k} {cin}->{cout} {h}x{w}: combine {:.3} ms, convolve and combine {:.3} ms",
                 times[0], times[1]
             );
+        }
+    }
+}
+
+#[cfg(test)]
+mod speed2 {
+    use super::*;
+
+    #[test]
+    #[ignore]
+    fn passes_speed() {
+        let pool = Pool::default();
+        for (c, h, w, reps) in [(8, 256, 320, 50), (16, 128, 160, 100), (32, 64, 80, 200)] {
+            let y: Vec<f32> = (0..c * h * w).map(|i| (i % 17) as f32 * 0.1).collect();
+            let stats = vec![(0.5f32, 2.0f32); c];
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                let p = Padded::bordered_in(&pool, c, h, w, 3);
+                p.recycle(&pool);
+            }
+            let tb = t.elapsed().as_secs_f64() / reps as f64 * 1e3;
+            let mut p = Padded::bordered_in(&pool, c, h, w, 3);
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                normalise(&y, &stats, h, w, Act::Leaky, &mut p);
+            }
+            let tn = t.elapsed().as_secs_f64() / reps as f64 * 1e3;
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                normalise(&y, &stats, h, w, Act::Tanh, &mut p);
+            }
+            let tt = t.elapsed().as_secs_f64() / reps as f64 * 1e3;
+            eprintln!("{c}x{h}x{w}: bordered {tb:.3} ms, normalise leaky {tn:.3} ms, tanh {tt:.3} ms");
         }
     }
 }

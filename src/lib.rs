@@ -38,6 +38,8 @@
 //! # }
 //! ```
 
+#[macro_use]
+mod simd;
 pub mod camera;
 pub mod cascade;
 pub mod colmap_workspace;
