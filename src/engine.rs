@@ -939,7 +939,12 @@ impl Engine {
             (0..npairs).map(|i| half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1])).collect();
         let mut stages: Vec<StageFeatures> = (0..3).map(|_| StageFeatures::default()).collect();
         let pool = &self.scratch;
-        let stem = net.stem(downsample_nearest2(&problem.images[0]).view(), pool)?;
+        // Pixel (2i, 2j) of the full image (spec section 3), read in place.
+        fn half(img: &Array3<f32>) -> ArrayView3<'_, f32> {
+            let (_, h, w) = img.dim();
+            img.slice(s![.., ..h / 2 * 2;2, ..w / 2 * 2;2])
+        }
+        let stem = net.stem(half(&problem.images[0]), pool)?;
         for e in &epis {
             let f = net.tail(&stem, e.reference.to_f32(), true, pool)?;
             for (s, st) in stages.iter_mut().enumerate() {
@@ -952,7 +957,7 @@ impl Engine {
         }
         stem.recycle(pool);
         for (i, e) in epis.iter().enumerate() {
-            let stem = net.stem(downsample_nearest2(&problem.images[i + 1]).view(), pool)?;
+            let stem = net.stem(half(&problem.images[i + 1]), pool)?;
             let f = net.tail(&stem, e.source.to_f32(), false, pool)?;
             stem.recycle(pool);
             for (s, st) in stages.iter_mut().enumerate() {

@@ -60,6 +60,13 @@ unsafe fn tile<const K: usize>(y: &Padded, wt: &[f32; 216], i0: usize, oy: usize
         let mut acc = [[_mm512_setzero_ps(); ROWS]; K];
         for c in 0..8 {
             let base = data.add(y.plane_offset(i0 * 8 + c) + oy * stride + x0);
+            // As in `conv`'s tiles: these rows are too many streams for the hardware prefetcher.
+            for js in 0..K + 2 {
+                for r in 0..ROWS + 2 {
+                    let ahead = base.wrapping_add(js * slice + r * stride + 4 * LANES);
+                    _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
+                }
+            }
             for ky in 0..3 {
                 let rows: [*const f32; ROWS] = std::array::from_fn(|r| base.add((ky + r) * stride));
                 for kx in 0..3 {
