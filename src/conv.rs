@@ -263,6 +263,27 @@ impl SlabLayout {
     pub fn offset(&self, j: usize, ch: usize, y: usize) -> usize {
         j * self.slice_len() + ((y + 1) * self.c + ch) * self.wp + 1
     }
+
+    /// Zeroes what a slab `buf` needs zeroed when slices `..keep` are copied in afterwards and
+    /// every interior pixel of slices `written` is written: all else, borders included
+    /// (zeroing whole slabs was a pass over a 64 MiB buffer per slab).
+    pub fn clear_unwritten(&self, buf: &mut [f32], written: std::ops::Range<usize>, keep: usize) {
+        let (c, h, w, wp) = (self.c, self.h, self.w, self.wp);
+        buf.par_chunks_mut(c * wp).enumerate().for_each(|(r, line)| {
+            let (j, yp) = (r / self.rows, r % self.rows);
+            if j < keep {
+                return;
+            }
+            if written.contains(&j) && (1..=h).contains(&yp) {
+                for row in line.chunks_exact_mut(wp) {
+                    row[0] = 0.0;
+                    row[w + 1..].fill(0.0);
+                }
+            } else {
+                line.fill(0.0);
+            }
+        });
+    }
 }
 
 /// Input planes of a convolution: offsets of each plane's padded origin in `data`.
@@ -782,6 +803,29 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn slab_clearing_leaves_only_what_is_written_or_copied() {
+        let l = SlabLayout::new(3, 5, 4, 7);
+        for (written, keep) in [(1..4, 0), (2..5, 2), (2..2, 2), (0..5, 0)] {
+            let mut buf = vec![f32::NAN; l.len()];
+            l.clear_unwritten(&mut buf, written.clone(), keep);
+            // What stays unset must be exactly the kept slices and the written interiors.
+            let mut set = vec![false; l.len()];
+            set[..keep * l.slice_len()].fill(true);
+            for j in written.clone() {
+                for ch in 0..3 {
+                    for y in 0..4 {
+                        let o = l.offset(j, ch, y);
+                        set[o..o + 7].fill(true);
+                    }
+                }
+            }
+            for (i, (v, s)) in buf.iter().zip(&set).enumerate() {
+                assert!(if *s { v.is_nan() } else { *v == 0.0 }, "{written:?} keep {keep}: value {i} is {v}");
             }
         }
     }

@@ -1107,7 +1107,9 @@ impl Engine {
                 let end = (k1 + 1).min(d);
                 if let Some(native) = &self.graphs.native {
                     let layout = SlabLayout::new(c, n, hs, ws);
-                    let mut buf = pool.zeros(layout.len());
+                    let mut buf = pool.dirty(layout.len());
+                    let keep = halo.len() / layout.slice_len();
+                    layout.clear_unwritten(&mut buf, fresh + 1 - k0..end + 1 - k0, keep);
                     buf[..halo.len()].copy_from_slice(&halo);
                     accumulate_cost_padded(
                         &sources,
