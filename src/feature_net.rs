@@ -724,34 +724,13 @@ fn lane_sum(r: &[f32], f: impl Fn(f32) -> f32) -> f64 {
     acc.iter().map(|&v| v as f64).sum::<f64>() + tail as f64
 }
 
-/// Per channel `(mean, 1 / sqrt(var + 1e-5))` over rows `row(y, channel)` (centred second pass).
+/// Per channel `(mean, 1 / sqrt(var + 1e-5))` over rows `row(y, channel)`: each row's
+/// [`Moments`] merged in row order, channels in parallel (so the result does not depend on the
+/// schedule).
 fn stats_by<'a>(c: usize, h: usize, row: impl Fn(usize, usize) -> &'a [f32] + Sync) -> Vec<(f32, f32)> {
-    let sums = |o: usize, mean: f32, centred: bool| -> (f64, usize) {
-        (0..h)
-            .into_par_iter()
-            .map(|y| {
-                let r = row(y, o);
-                let s = if centred {
-                    with_avx512!(lane_sum(r, |v| (v - mean) * (v - mean)))
-                } else {
-                    with_avx512!(lane_sum(r, |v| v))
-                };
-                (s, r.len())
-            })
-            // Collected, then added in row order: the result must not depend on the schedule.
-            .collect::<Vec<_>>()
-            .into_iter()
-            .fold((0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1))
-    };
     (0..c)
         .into_par_iter()
-        .map(|o| {
-            let (s1, n) = sums(o, 0.0, false);
-            let mean = (s1 / n.max(1) as f64) as f32;
-            let (s2, _) = sums(o, mean, true);
-            let var = s2 / n.max(1) as f64;
-            (mean, (1.0 / (var + 1e-5).sqrt()) as f32)
-        })
+        .map(|o| (0..h).fold(Moments::default(), |m, y| m.merge(with_avx512!(Moments::of(row(y, o))))).norm())
         .collect()
 }
 
