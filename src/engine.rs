@@ -27,6 +27,7 @@ use crate::warp::{
     AlignedVec, CostSource, PaddedPixels, WarpMatrix,
 };
 
+mod cost_body;
 mod head;
 
 use crate::conv::{ConvWeights, Pool, SlabLayout};
@@ -344,6 +345,8 @@ struct Native {
     conv0: [ConvWeights; 3],
     vis: [VisNet; 3],
     refine: RefineNet,
+    /// The 3D U-Nets' bodies (`stageN_cost_rest`), where kernel_weights holds them.
+    body: Option<[cost_body::Body; 3]>,
 }
 
 impl Native {
@@ -365,7 +368,17 @@ impl Native {
             }
         }
         let vis = [VisNet::load(&map, 1)?, VisNet::load(&map, 2)?, VisNet::load(&map, 3)?];
-        Ok(Self { features, conv0, vis, refine: RefineNet::load(&map)? })
+        let body = match (1..=3).map(|s| cost_body::Body::load(&map, s)).collect::<Result<Vec<_>>>() {
+            Ok(b) => b.try_into().ok(),
+            Err(e) => {
+                tracing::warn!(
+                    error = %e,
+                    "the cost body runs in ONNX Runtime (re-export the models for its native kernels)"
+                );
+                None
+            }
+        };
+        Ok(Self { features, conv0, vis, refine: RefineNet::load(&map)?, body })
     }
 }
 
@@ -1165,7 +1178,21 @@ impl Engine {
 
             let t = Instant::now();
             let chunk = (self.tuning.cost_slab_bytes / ((hs + 2) * (ws + 2) * 32)).saturating_sub(2).max(1);
-            let logits: Vec<f32> = {
+            let native_body = self.graphs.native.as_ref().and_then(|n| n.body.as_ref());
+            let logits: Vec<f32> = if let Some(body) = native_body {
+                let coarse = body[s].coarse(&skip, (d, hs, ws), pool)?;
+                let th = Instant::now();
+                let l = head::logits(&skip, &coarse, d, hs, ws, &body[s].head, chunk, pool)?;
+                pool.put(coarse);
+                tracing::debug!(
+                    stage = s + 1,
+                    conv0 = t_conv0,
+                    rest = (th - t).as_secs_f64(),
+                    head = th.elapsed().as_secs_f64(),
+                    "regularisation"
+                );
+                l
+            } else {
                 let mut sess = lock(&g.cost_rest[s]);
                 let outputs = sess
                     .run_with_options(

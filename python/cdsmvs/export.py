@@ -417,7 +417,10 @@ def kernel_weights(model: CDSMVSNet, temperature: float) -> dict[str, torch.Tens
     and ``.bias [4]`` (the first 1x1 convolution with its batch norm), ``L.logits.weight [K', 4]``
     (``1/T`` folded in; ``K' = 1`` holds ``l0 - l1`` when ``K = 2``). Plain layers:
     ``downsample1/2.weight``, ``inner1/2.weight [cout, cin]``. Per stage ``s``:
-    ``stage{s}.conv0.weight [8, C, 3, 3, 3]`` and ``.bias [8]`` (its batch norm folded in), and
+    ``stage{s}.conv0.weight [8, C, 3, 3, 3]`` and ``.bias [8]`` (its batch norm folded in), the
+    rest of the 3D U-Net's body ``stage{s}.conv{1..7,9}.weight/.bias`` (folded likewise; conv7 and
+    conv9 are ConvTranspose3d ``[in, out, 3, 3, 3]``, their scale folded along dim 1),
+    ``stage{s}.head`` (the same values as :class:`CostRestGraph`'s ``head`` output), and
     its visibility network: ``stage{s}.vis{0,1,2}.weight [16, cin, 3, 3]`` and ``.bias [16]``
     (batch norms folded in, ReLU after each), ``stage{s}.vis3.weight [1, 16, 1, 1]``, ``.bias [1]``.
     The refinement: ``refine.conv{0,1,2,3}.weight/.bias`` (ConvBnReLU, folded), ``refine.deconv``
@@ -444,6 +447,15 @@ def kernel_weights(model: CDSMVSNet, temperature: float) -> dict[str, torch.Tens
         scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
         out[f"stage{s + 1}.conv0.weight"] = reg.conv0.conv.weight * scale.view(-1, 1, 1, 1, 1)
         out[f"stage{s + 1}.conv0.bias"] = bn.bias - bn.running_mean * scale
+        for k in (1, 2, 3, 4, 5, 6, 7, 9):
+            layer = getattr(reg, f"conv{k}")
+            bn = layer.bn
+            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+            # ConvTranspose3d weights are [in, out, kd, kh, kw]: the scale runs along dim 1.
+            view = (1, -1, 1, 1, 1) if k in (7, 9) else (-1, 1, 1, 1, 1)
+            out[f"stage{s + 1}.conv{k}.weight"] = layer.conv.weight * scale.view(*view)
+            out[f"stage{s + 1}.conv{k}.bias"] = bn.bias - bn.running_mean * scale
+        out[f"stage{s + 1}.head"] = CostRestGraph(model, s).head
         vis = model.stage_net.vis[s]
         for k in range(3):
             bn = vis[k].bn

@@ -232,6 +232,23 @@ def test_kernel_weights_graph_returns_the_folded_weights(exported: tuple[CDSMVSN
             ref = Conv0Graph(model, s)(x)
             w, b = want[f"stage{s + 1}.conv0.weight"], want[f"stage{s + 1}.conv0.bias"]
             np.testing.assert_allclose(F.conv3d(x, w, b, padding=(0, 1, 1)).relu(), ref, atol=1e-5)
+            # The rest of the U-Net's body from its folded layers.
+            skip = torch.rand(1, 8, 8, 16, 24)
+
+            def body(x: torch.Tensor, k: int, stride: int = 1) -> torch.Tensor:
+                w, b = want[f"stage{s + 1}.conv{k}.weight"], want[f"stage{s + 1}.conv{k}.bias"]
+                return F.conv3d(x, w, b, stride=stride, padding=1).relu()
+
+            def up(x: torch.Tensor, k: int) -> torch.Tensor:
+                w, b = want[f"stage{s + 1}.conv{k}.weight"], want[f"stage{s + 1}.conv{k}.bias"]
+                return F.conv_transpose3d(x, w, b, stride=2, padding=1, output_padding=1).relu()
+
+            c2 = body(body(skip, 1, 2), 2)
+            c4 = body(body(c2, 3, 2), 4)
+            x = c4 + up(body(body(c4, 5, 2), 6), 7)
+            coarse, head = CostRestGraph(model, s)(skip)
+            np.testing.assert_allclose(c2 + up(x, 9), coarse, atol=1e-5)
+            np.testing.assert_array_equal(want[f"stage{s + 1}.head"], head)
             # The visibility network from its folded layers.
             e, k = torch.rand(2, 1, 8, 12) * 3, torch.rand(2, 1, 8, 12)
             y = torch.cat([e, k], dim=1)

@@ -40,24 +40,7 @@ impl HeadWeights {
         }
         let n1 = 16 * 8 * 27;
         let (scale, shift) = (&h[n1..n1 + 8], &h[n1 + 8..n1 + 16]);
-        let classes = (0..8)
-            .map(|cls| {
-                let (td, th, tw) = (TAPS[cls >> 2], TAPS[(cls >> 1) & 1], TAPS[cls & 1]);
-                let mut wt = Vec::with_capacity(8 * 16 * td.len() * th.len() * tw.len());
-                for (co, s) in scale.iter().enumerate() {
-                    for &(_, kd) in td {
-                        for ci in 0..16 {
-                            for &(_, kh) in th {
-                                for &(_, kw) in tw {
-                                    wt.push(s * h[(ci * 8 + co) * 27 + (kd * 3 + kh) * 3 + kw]);
-                                }
-                            }
-                        }
-                    }
-                }
-                Ok(ConvWeights::rect(&wt, 8, 16 * td.len(), (th.len(), tw.len()), Some(shift))?.with_relu())
-            })
-            .collect::<Result<_>>()?;
+        let classes = transposed_classes(&h[..n1], scale, shift, 16)?;
         let prob = ConvWeights::new(&h[n1 + 16..], 1, 24, 3, None)?;
         let mut prob_flat = [0f32; 216];
         prob_flat.copy_from_slice(&h[n1 + 16..]);
@@ -68,6 +51,43 @@ impl HeadWeights {
 /// Per output parity: the (input offset, kernel index) taps of a stride-2, padding-1,
 /// output-padding-1 transposed convolution with kernel 3 along one axis.
 const TAPS: [&[(usize, usize)]; 2] = [&[(0, 1)], &[(0, 2), (1, 0)]];
+
+/// Per output parity class `pd * 4 + ph * 2 + pw` of a stride-2 transposed convolution (kernel
+/// 3, padding 1, output padding 1) from `cin` channels, weights `[cin][cout][3][3][3]` scaled per
+/// output channel by `scale` (`cout` values): a 2D convolution over the planes `(depth tap,
+/// channel)` of one or two input slices with 1x1 to 2x2 taps, bias `shift` and a ReLU.
+pub(super) fn transposed_classes(
+    w: &[f32],
+    scale: &[f32],
+    shift: &[f32],
+    cin: usize,
+) -> Result<Vec<ConvWeights>> {
+    let cout = scale.len();
+    if w.len() != cin * cout * 27 || shift.len() != cout {
+        return Err(Error::Model(format!(
+            "transposed convolution weights of {} values do not fit {cin}x{cout}x3x3x3",
+            w.len()
+        )));
+    }
+    (0..8)
+        .map(|cls| {
+            let (td, th, tw) = (TAPS[cls >> 2], TAPS[(cls >> 1) & 1], TAPS[cls & 1]);
+            let mut wt = Vec::with_capacity(cout * cin * td.len() * th.len() * tw.len());
+            for (co, s) in scale.iter().enumerate() {
+                for &(_, kd) in td {
+                    for ci in 0..cin {
+                        for &(_, kh) in th {
+                            for &(_, kw) in tw {
+                                wt.push(s * w[(ci * cout + co) * 27 + (kd * 3 + kh) * 3 + kw]);
+                            }
+                        }
+                    }
+                }
+            }
+            Ok(ConvWeights::rect(&wt, cout, cin * td.len(), (th.len(), tw.len()), Some(shift))?.with_relu())
+        })
+        .collect()
+}
 
 /// Output slices whose transposed convolution is computed at once (parity planes held).
 const BATCH: usize = 4;
@@ -151,7 +171,7 @@ fn planar(
             for jb in (j0..nd + 2).step_by(BATCH) {
                 let n = BATCH.min(nd + 2 - jb);
                 let first = d0 + jb;
-                deconv(&z, wt, (d, h2, w2), first, &mut par[..n * 4 * class_len])?;
+                deconv(&z, &wt.classes, 0, (d, h2, w2), first, &mut par[..n * 4 * class_len])?;
                 add_skip(&mut y, &par, skip, (d, h, w), first, jb..jb + n);
             }
             #[cfg(target_arch = "x86_64")]
@@ -181,22 +201,26 @@ fn planar(
     }
 }
 
-/// `ReLU(BN(deconv))` of the output slices from `first - 1` on as parity planes
-/// `par[slice][class ph * 2 + pw][channel][h2][w2]`; slices outside the volume are skipped.
-fn deconv(
+/// `ReLU(BN(deconv))` (weights from [`transposed_classes`]) of the output slices from
+/// `first - 1` on as parity planes `par[slice][class ph * 2 + pw][channel][h2][w2]`; slices
+/// outside the volume (`d` slices) are skipped. The input slice `s` is `z`'s planes
+/// `(s0 + s) * cin..` with a zero slice after the last.
+pub(super) fn deconv(
     z: &Padded,
-    wt: &HeadWeights,
+    classes: &[ConvWeights],
+    s0: usize,
     (d, h2, w2): (usize, usize, usize),
     first: usize,
     par: &mut [f32],
 ) -> Result<()> {
-    par.par_chunks_mut(8 * h2 * w2).enumerate().try_for_each(|(job, out)| {
+    let (cin, cout) = (classes[0].cin, classes[0].cout);
+    par.par_chunks_mut(cout * h2 * w2).enumerate().try_for_each(|(job, out)| {
         let (dd, c4) = ((first + job / 4).wrapping_sub(1), job % 4);
         if dd >= d {
             return Ok(());
         }
         let taps = TAPS[dd & 1];
-        let planes = taps.iter().flat_map(|&(jd, _)| (0..16).map(move |ci| (dd / 2 + jd) * 16 + ci));
+        let planes = taps.iter().flat_map(|&(jd, _)| (0..cin).map(move |ci| (s0 + dd / 2 + jd) * cin + ci));
         let input = ConvInput::new(
             &z.data,
             planes.map(|p| z.plane_offset(p)).collect(),
@@ -204,14 +228,8 @@ fn deconv(
             1,
             0,
         )?;
-        let planes = (0..8).map(|co| co * h2 * w2).collect();
-        conv::conv(
-            &input,
-            &wt.classes[(dd & 1) * 4 + c4],
-            h2,
-            w2,
-            ConvOutput { data: out, planes, stride: w2 },
-        )
+        let planes = (0..cout).map(|co| co * h2 * w2).collect();
+        conv::conv(&input, &classes[(dd & 1) * 4 + c4], h2, w2, ConvOutput { data: out, planes, stride: w2 })
     })
 }
 

@@ -1,0 +1,463 @@
+//! The body of each stage's 3D U-Net after `conv0` (the `stageN_cost_rest` graph, spec section
+//! 4) with [`conv::conv`]: from `skip = conv0(cost)` `[8][D][H][W]` to the input of `conv11`,
+//! `coarse = c2 + conv9(c4 + conv7(conv6(conv5(c4))))` with `c2 = conv2(conv1(skip))` and
+//! `c4 = conv4(conv3(c2))`, each layer a convolution with its batch norm folded and a ReLU.
+//!
+//! Volumes between layers are [`Vol`]s: padded planes `(slice + 1, channel)` with a zero slice
+//! before the first and after the last, so a 3x3x3 convolution of output slice `od` reads the
+//! planes `(od + kd, ci)` as `3 * cin` input planes of a 2D convolution. The stride-2
+//! convolutions read the four polyphase planes of each input slice (2x2 taps, as
+//! `feature_net::Downsample`), built a few slices at a time; the transposed ones run as the
+//! head's parity classes ([`head::deconv`]).
+
+use rayon::prelude::*;
+
+use super::head::{self, HeadWeights};
+use crate::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded, Pool};
+use crate::error::{Error, Result};
+use crate::feature_net::{tensor, TensorMap};
+
+/// Bytes of polyphase planes the stride-2 convolutions hold at once (at least three slices).
+const PHASE_BYTES: usize = 32 << 20;
+/// Output slices of a transposed convolution computed at once.
+const UP_BATCH: usize = 4;
+
+/// One stage's body weights and the head's, from `kernel_weights`.
+pub(super) struct Body {
+    /// conv1, conv3, conv5 over planes `(ci, kd, phase)` with 2x2 taps.
+    down: [ConvWeights; 3],
+    /// conv2, conv4, conv6 over planes `(ci, kd)`.
+    same: [ConvWeights; 3],
+    /// conv7, conv9 as parity classes.
+    up: [Vec<ConvWeights>; 2],
+    pub(super) head: HeadWeights,
+}
+
+impl Body {
+    /// `stage{stage}.conv{1..7,9}` and `stage{stage}.head` from `map`.
+    pub(super) fn load(map: &TensorMap, stage: usize) -> Result<Self> {
+        let get = |k: usize| -> Result<(&[usize], &[f32], &[f32])> {
+            let (shape, w) = tensor(map, &format!("stage{stage}.conv{k}.weight"))?;
+            let (_, b) = tensor(map, &format!("stage{stage}.conv{k}.bias"))?;
+            if shape.len() != 5 || shape[2..] != [3, 3, 3] {
+                return Err(Error::Model(format!(
+                    "kernel_weights stage{stage}.conv{k}.weight: shape {shape:?}"
+                )));
+            }
+            Ok((shape, w, b))
+        };
+        // Channels along the body: 8 -> 16 -> 16 -> 32 -> 32 -> 64 -> 64 -> 32 -> 16.
+        let chain = [(1, 8, 16), (2, 16, 16), (3, 16, 32), (4, 32, 32), (5, 32, 64), (6, 64, 64)];
+        let mut down = Vec::new();
+        let mut same = Vec::new();
+        for (k, cin, cout) in chain {
+            let (shape, w, b) = get(k)?;
+            if shape[..2] != [cout, cin] {
+                return Err(Error::Model(format!(
+                    "kernel_weights stage{stage}.conv{k}.weight: shape {shape:?}"
+                )));
+            }
+            if k % 2 == 1 {
+                down.push(
+                    ConvWeights::rect(&polyphase(w, cout, cin), cout, cin * 12, (2, 2), Some(b))?.with_relu(),
+                );
+            } else {
+                same.push(ConvWeights::new(w, cout, cin * 3, 3, Some(b))?.with_relu());
+            }
+        }
+        let mut up = Vec::new();
+        for (k, cin, cout) in [(7, 64, 32), (9, 32, 16)] {
+            let (shape, w, b) = get(k)?;
+            if shape[..2] != [cin, cout] {
+                return Err(Error::Model(format!(
+                    "kernel_weights stage{stage}.conv{k}.weight: shape {shape:?}"
+                )));
+            }
+            up.push(head::transposed_classes(w, &vec![1.0; cout], b, cin)?);
+        }
+        let head = HeadWeights::from_flat(&tensor(map, &format!("stage{stage}.head"))?.1)?;
+        let [d1, d3, d5]: [ConvWeights; 3] = down.try_into().map_err(|_| Error::Model("body".into()))?;
+        let [s2, s4, s6]: [ConvWeights; 3] = same.try_into().map_err(|_| Error::Model("body".into()))?;
+        let [u7, u9]: [Vec<ConvWeights>; 2] = up.try_into().map_err(|_| Error::Model("body".into()))?;
+        Ok(Self { down: [d1, d3, d5], same: [s2, s4, s6], up: [u7, u9], head })
+    }
+
+    /// `coarse` `[16][D/2][H/2][W/2]` from `skip` `[8][D][H][W]` (sides multiples of 8).
+    pub(super) fn coarse(
+        &self,
+        skip: &[f32],
+        (d, h, w): (usize, usize, usize),
+        pool: &Pool,
+    ) -> Result<Vec<f32>> {
+        if !(d.is_multiple_of(8) && h.is_multiple_of(8) && w.is_multiple_of(8)) || skip.len() != 8 * d * h * w
+        {
+            return Err(Error::Shape(format!(
+                "cost body: skip holds {} values for D={d}, H={h}, W={w} (multiples of 8 needed)",
+                skip.len()
+            )));
+        }
+        let dense = |c: usize, s: usize, y: usize| &skip[((c * d + s) * h + y) * w..][..w];
+        let c1 = down(dense, (d, h, w), &self.down[0], pool)?;
+        let c2 = same(&c1, &self.same[0], pool)?;
+        c1.recycle(pool);
+        let c3 = down(|c, s, y| c2.row(c, s, y), c2.dims(), &self.down[1], pool)?;
+        let c4 = same(&c3, &self.same[1], pool)?;
+        c3.recycle(pool);
+        let c5 = down(|c, s, y| c4.row(c, s, y), c4.dims(), &self.down[2], pool)?;
+        let c6 = same(&c5, &self.same[2], pool)?;
+        c5.recycle(pool);
+        let x7 = up(&c6, &self.up[0], &c4, pool)?;
+        c6.recycle(pool);
+        c4.recycle(pool);
+        let x9 = up(&x7, &self.up[1], &c2, pool)?;
+        x7.recycle(pool);
+        c2.recycle(pool);
+        let coarse = x9.to_dense(pool);
+        x9.recycle(pool);
+        Ok(coarse)
+    }
+}
+
+/// `[cout][cin][3][3][3]` as `[cout][(ci * 3 + kd) * 4 + phase][2][2]`: a stride-2 3x3 kernel
+/// over the polyphase planes (phase `a * 2 + b`: rows of parity `a`, columns of parity `b`)
+/// with taps at offsets -1 and 0.
+fn polyphase(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+    // Phase a's tap t (offset t - 1 in phase rows) <- original tap; None = no tap.
+    let k = |a: usize, t: usize| match (a, t) {
+        (0, 1) => Some(1),
+        (1, 0) => Some(0),
+        (1, 1) => Some(2),
+        _ => None,
+    };
+    let mut out = vec![0f32; cout * cin * 3 * 16];
+    for o in 0..cout {
+        for i in 0..cin {
+            for kd in 0..3 {
+                for ph in 0..4 {
+                    for ty in 0..2 {
+                        for tx in 0..2 {
+                            if let (Some(y), Some(x)) = (k(ph >> 1, ty), k(ph & 1, tx)) {
+                                let plane = (i * 3 + kd) * 4 + ph;
+                                out[((o * cin * 12 + plane) * 2 + ty) * 2 + tx] =
+                                    w[(((o * cin + i) * 3 + kd) * 3 + y) * 3 + x];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// `c` channels of `d` slices of `h x w`, as padded planes `(slice + 1, channel)` with zero
+/// slices at both ends.
+pub(super) struct Vol {
+    c: usize,
+    d: usize,
+    p: Padded,
+}
+
+impl Vol {
+    /// A volume whose interior the caller writes in full (borders and end slices zero).
+    fn new(pool: &Pool, c: usize, (d, h, w): (usize, usize, usize)) -> Self {
+        let mut p = Padded::bordered_in(pool, c * (d + 2), h, w, 1);
+        p.rows_mut().for_each(|(pl, _, row)| {
+            if pl < c || pl >= c * (d + 1) {
+                row.fill(0.0);
+            }
+        });
+        Self { c, d, p }
+    }
+
+    fn dims(&self) -> (usize, usize, usize) {
+        (self.d, self.p.h, self.p.w)
+    }
+
+    fn row(&self, c: usize, s: usize, y: usize) -> &[f32] {
+        self.p.row((s + 1) * self.c + c, y)
+    }
+
+    fn slice_len(&self) -> usize {
+        self.c * self.p.plane_len()
+    }
+
+    /// The interior slices' data, one slice per chunk of [`Vol::slice_len`].
+    fn slices_mut(&mut self) -> &mut [f32] {
+        let n = self.slice_len();
+        &mut self.p.data[n..(self.d + 1) * n]
+    }
+
+    /// Where output channel `o` of a slice starts, relative to its slice.
+    fn out_planes(&self) -> Vec<usize> {
+        (0..self.c).map(|o| o * self.p.plane_len() + self.p.stride + 1).collect()
+    }
+
+    fn to_dense(&self, pool: &Pool) -> Vec<f32> {
+        let (d, h, w) = self.dims();
+        let mut out = pool.dirty(self.c * d * h * w);
+        out.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+            let (c, s, y) = (r / (d * h), (r / h) % d, r % h);
+            row.copy_from_slice(self.row(c, s, y));
+        });
+        out
+    }
+
+    fn recycle(self, pool: &Pool) {
+        self.p.recycle(pool);
+    }
+}
+
+/// `ReLU(conv)` with 3x3x3 taps, stride 1, padding 1.
+fn same(src: &Vol, wt: &ConvWeights, pool: &Pool) -> Result<Vol> {
+    let (d, h, w) = src.dims();
+    let cin = src.c;
+    let mut dst = Vol::new(pool, wt.cout, (d, h, w));
+    let (planes, stride, n) = (dst.out_planes(), dst.p.stride, dst.slice_len());
+    dst.slices_mut().par_chunks_mut(n).enumerate().try_for_each(|(od, out)| {
+        let inp = (0..cin).flat_map(|ci| (0..3).map(move |kd| src.p.plane_offset((od + kd) * cin + ci)));
+        let input =
+            ConvInput::new(&src.p.data, inp.collect(), (src.p.rows, src.p.stride, src.p.stride), 1, -1)?;
+        conv::conv(&input, wt, h, w, ConvOutput { data: out, planes: planes.clone(), stride })
+    })?;
+    Ok(dst)
+}
+
+/// `ReLU(conv)` with 3x3x3 taps, stride 2, padding 1, of the `(d, h, w)` volume whose rows
+/// `row(channel, slice, y)` gives; the input slices' polyphase planes are built a few output
+/// slices at a time.
+fn down<'a>(
+    row: impl Fn(usize, usize, usize) -> &'a [f32] + Sync,
+    (d, h, w): (usize, usize, usize),
+    wt: &ConvWeights,
+    pool: &Pool,
+) -> Result<Vol> {
+    let (cin, (d2, h2, w2)) = (wt.cin / 12, (d / 2, h / 2, w / 2));
+    let mut dst = Vol::new(pool, wt.cout, (d2, h2, w2));
+    let (planes, stride, n) = (dst.out_planes(), dst.p.stride, dst.slice_len());
+    let slice_bytes = 4 * cin * 4 * (h2 + 5) * (w2 + 18);
+    let per = ((PHASE_BYTES / slice_bytes).max(3) - 1) / 2;
+    for (k, outs) in dst.slices_mut().chunks_mut(per * n).enumerate() {
+        let od0 = k * per;
+        let m = outs.len() / n;
+        // Planes (j, ci, phase) of input slice 2 * od0 - 1 + j.
+        let mut ph = Padded::bordered_in(pool, (2 * m + 1) * cin * 4, h2, w2, 1);
+        ph.rows_mut().for_each(|(p, y, out)| {
+            let (j, ci, phase) = (p / (4 * cin), (p / 4) % cin, p % 4);
+            let s = (2 * od0 + j).wrapping_sub(1);
+            if s >= d {
+                out.fill(0.0);
+                return;
+            }
+            let src = &row(ci, s, 2 * y + (phase >> 1))[phase & 1..];
+            for (o, v) in out.iter_mut().zip(src.iter().step_by(2)) {
+                *o = *v;
+            }
+        });
+        let result = outs.par_chunks_mut(n).enumerate().try_for_each(|(jj, out)| {
+            let inp = (0..cin).flat_map(|ci| {
+                (0..3).flat_map(move |kd| (0..4).map(move |phase| ((2 * jj + kd) * cin + ci) * 4 + phase))
+            });
+            let inp = inp.map(|p| ph.plane_offset(p)).collect();
+            let input = ConvInput::new(&ph.data, inp, (ph.rows, ph.stride, ph.stride), 1, -1)?;
+            conv::conv(&input, wt, h2, w2, ConvOutput { data: out, planes: planes.clone(), stride })
+        });
+        ph.recycle(pool);
+        result?;
+    }
+    Ok(dst)
+}
+
+/// `skip + ReLU(deconv(src))`: the stride-2 transposed convolution of `classes` (see
+/// [`head::transposed_classes`]) to twice `src`'s sides, plus `skip` of that size.
+fn up(src: &Vol, classes: &[ConvWeights], skip: &Vol, pool: &Pool) -> Result<Vol> {
+    let (d, h, w) = skip.dims();
+    let (h2, w2, c) = (h / 2, w / 2, skip.c);
+    if src.dims() != (d / 2, h2, w2) || classes[0].cout != c {
+        return Err(Error::Shape("cost body: transposed convolution sizes do not match".into()));
+    }
+    let mut dst = Vol::new(pool, c, (d, h, w));
+    let class_len = c * h2 * w2;
+    let mut par = pool.dirty(UP_BATCH.min(d) * 4 * class_len);
+    let (rows, stride, n) = (dst.p.rows, dst.p.stride, dst.slice_len());
+    let result = dst.slices_mut().chunks_mut(UP_BATCH * n).enumerate().try_for_each(|(k, outs)| {
+        let od0 = k * UP_BATCH;
+        let m = outs.len() / n;
+        head::deconv(&src.p, classes, 1, (d, h2, w2), od0 + 1, &mut par[..m * 4 * class_len])?;
+        let par = &par;
+        outs.par_chunks_mut(stride).enumerate().for_each(|(r, line)| {
+            let (p, yp) = (r / rows, r % rows);
+            if yp == 0 || yp > h {
+                return;
+            }
+            let (j, ch, oh) = (p / c, p % c, yp - 1);
+            let at = |pw: usize| &par[(((j * 4 + (oh & 1) * 2 + pw) * c + ch) * h2 + oh / 2) * w2..][..w2];
+            let sk = skip.row(ch, od0 + j, oh);
+            for (((o, s), a), b) in
+                line[1..=w].chunks_exact_mut(2).zip(sk.chunks_exact(2)).zip(at(0)).zip(at(1))
+            {
+                o[0] = a + s[0];
+                o[1] = b + s[1];
+            }
+        });
+        Ok(())
+    });
+    pool.put(par);
+    result.map(|()| dst)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn random(n: usize, state: &mut u32) -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                *state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (*state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+            })
+            .collect()
+    }
+
+    /// ReLU(conv3d) `[cout][cin][3][3][3]`, padding 1, of `x` `[cin][d][h][w]`, in f64.
+    fn conv3d(
+        x: &[f32],
+        cin: usize,
+        (d, h, w): (usize, usize, usize),
+        wt: &[f32],
+        b: &[f32],
+        stride: usize,
+    ) -> Vec<f64> {
+        let cout = b.len();
+        let (od, oh, ow) = (d / stride, h / stride, w / stride);
+        let mut out = vec![0f64; cout * od * oh * ow];
+        for o in 0..cout {
+            for z in 0..od {
+                for y in 0..oh {
+                    for xx in 0..ow {
+                        let mut acc = f64::from(b[o]);
+                        for i in 0..cin {
+                            for kd in 0..3 {
+                                for kh in 0..3 {
+                                    for kw in 0..3 {
+                                        let (a, bb, e) = (
+                                            (z * stride + kd) as isize - 1,
+                                            (y * stride + kh) as isize - 1,
+                                            (xx * stride + kw) as isize - 1,
+                                        );
+                                        if a < 0
+                                            || bb < 0
+                                            || e < 0
+                                            || a >= d as isize
+                                            || bb >= h as isize
+                                            || e >= w as isize
+                                        {
+                                            continue;
+                                        }
+                                        let v = x[((i * d + a as usize) * h + bb as usize) * w + e as usize];
+                                        acc += f64::from(wt[(((o * cin + i) * 3 + kd) * 3 + kh) * 3 + kw])
+                                            * f64::from(v);
+                                    }
+                                }
+                            }
+                        }
+                        out[((o * od + z) * oh + y) * ow + xx] = acc.max(0.0);
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// ReLU(conv_transpose3d) `[cin][cout][3][3][3]` (stride 2, padding 1, output padding 1) of
+    /// `x` `[cin][d][h][w]`, in f64, by scattering.
+    fn deconv3d(x: &[f32], cin: usize, (d, h, w): (usize, usize, usize), wt: &[f32], b: &[f32]) -> Vec<f64> {
+        let cout = b.len();
+        let (od, oh, ow) = (2 * d, 2 * h, 2 * w);
+        let mut t = vec![0f64; cout * od * oh * ow];
+        for i in 0..cin {
+            for z in 0..d {
+                for y in 0..h {
+                    for xx in 0..w {
+                        let v = f64::from(x[((i * d + z) * h + y) * w + xx]);
+                        for o in 0..cout {
+                            for kd in 0..3 {
+                                for kh in 0..3 {
+                                    for kw in 0..3 {
+                                        let (a, bb, e) = (2 * z + kd, 2 * y + kh, 2 * xx + kw);
+                                        if a == 0 || bb == 0 || e == 0 || a > od || bb > oh || e > ow {
+                                            continue;
+                                        }
+                                        t[((o * od + a - 1) * oh + bb - 1) * ow + e - 1] +=
+                                            v * f64::from(wt[(((i * cout + o) * 3 + kd) * 3 + kh) * 3 + kw]);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let n = od * oh * ow;
+        t.iter().enumerate().map(|(k, v)| (v + f64::from(b[k / n])).max(0.0)).collect()
+    }
+
+    fn vol(pool: &Pool, x: &[f32], c: usize, dims: (usize, usize, usize)) -> Vol {
+        let (d, h, w) = dims;
+        let mut v = Vol::new(pool, c, dims);
+        v.p.rows_mut().for_each(|(pl, y, row)| {
+            let (s, ch) = (pl / c, pl % c);
+            if (1..=d).contains(&s) {
+                row.copy_from_slice(&x[((ch * d + s - 1) * h + y) * w..][..w]);
+            }
+        });
+        v
+    }
+
+    fn close(got: &[f32], want: &[f64], what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}");
+        for (i, (a, b)) in got.iter().zip(want).enumerate() {
+            assert!((f64::from(*a) - b).abs() < 1e-4, "{what} {i}: {a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn layers_match_the_definitions() {
+        // Widths that leave partial vectors (w/2 = 5, 17, 21), several depths.
+        let pool = Pool::default();
+        let mut st = 99u32;
+        for (d, h, w) in [(2, 6, 10), (4, 10, 34), (6, 8, 42)] {
+            let (cin, cout) = (5, 7);
+            let x = random(cin * d * h * w, &mut st);
+            let wt = random(cout * cin * 27, &mut st);
+            let b = random(cout, &mut st);
+            // Stride 1.
+            let cw = ConvWeights::new(&wt, cout, cin * 3, 3, Some(&b)).unwrap().with_relu();
+            let got = same(&vol(&pool, &x, cin, (d, h, w)), &cw, &pool).unwrap().to_dense(&pool);
+            close(&got, &conv3d(&x, cin, (d, h, w), &wt, &b, 1), "same");
+            // Stride 2.
+            let cw = ConvWeights::rect(&polyphase(&wt, cout, cin), cout, cin * 12, (2, 2), Some(&b))
+                .unwrap()
+                .with_relu();
+            let dense = |c: usize, s: usize, y: usize| &x[((c * d + s) * h + y) * w..][..w];
+            let got = down(dense, (d, h, w), &cw, &pool).unwrap().to_dense(&pool);
+            close(&got, &conv3d(&x, cin, (d, h, w), &wt, &b, 2), "down");
+            // Transposed, plus a skip of the output size.
+            let (dc, hc, wc) = (d / 2, h / 2, w / 2);
+            let xc = random(cin * dc * hc * wc, &mut st);
+            let wt = random(cin * cout * 27, &mut st);
+            let skip = random(cout * d * h * w, &mut st);
+            let classes = head::transposed_classes(&wt, &vec![1.0; cout], &b, cin).unwrap();
+            let got =
+                up(&vol(&pool, &xc, cin, (dc, hc, wc)), &classes, &vol(&pool, &skip, cout, (d, h, w)), &pool)
+                    .unwrap()
+                    .to_dense(&pool);
+            let want: Vec<f64> = deconv3d(&xc, cin, (dc, hc, wc), &wt, &b)
+                .iter()
+                .zip(&skip)
+                .map(|(a, s)| a + f64::from(*s))
+                .collect();
+            close(&got, &want, "up");
+        }
+    }
+}
