@@ -461,3 +461,81 @@ mod tests {
         }
     }
 }
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+
+    /// `BODY_CASE="d,h,w"`: each layer's time on random weights (default the 640x512 stage 3).
+    #[test]
+    #[ignore]
+    fn body_speed() {
+        let c: Vec<usize> = std::env::var("BODY_CASE")
+            .ok()
+            .map(|v| v.split(',').filter_map(|x| x.parse().ok()).collect())
+            .unwrap_or(vec![8, 256, 320]);
+        let (d, h, w) = (c[0], c[1], c[2]);
+        let mut st = 5u32;
+        let mut rnd = |n: usize| {
+            (0..n)
+                .map(|_| {
+                    st = st.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                    (st >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+                })
+                .collect::<Vec<f32>>()
+        };
+        let mut map = TensorMap::new();
+        for (k, a, b) in [
+            (1, 16, 8),
+            (2, 16, 16),
+            (3, 32, 16),
+            (4, 32, 32),
+            (5, 64, 32),
+            (6, 64, 64),
+            (7, 64, 32),
+            (9, 32, 16),
+        ] {
+            let bias = if k == 7 || k == 9 { b } else { a };
+            map.insert(format!("stage1.conv{k}.weight"), (vec![a, b, 3, 3, 3], rnd(a * b * 27)));
+            map.insert(format!("stage1.conv{k}.bias"), (vec![bias], rnd(bias)));
+        }
+        map.insert("stage1.head".into(), (vec![head::HEAD_LEN], rnd(head::HEAD_LEN)));
+        let body = Body::load(&map, 1).unwrap();
+        let skip = rnd(8 * d * h * w);
+        let pool = Pool::default();
+        for _ in 0..3 {
+            let t = std::time::Instant::now();
+            let dense = |c: usize, s: usize, y: usize| &skip[((c * d + s) * h + y) * w..][..w];
+            let c1 = down(dense, (d, h, w), &body.down[0], &pool).unwrap();
+            let t1 = t.elapsed().as_secs_f64();
+            let c2 = same(&c1, &body.same[0], &pool).unwrap();
+            let t2 = t.elapsed().as_secs_f64();
+            let c3 = down(|c, s, y| c2.row(c, s, y), c2.dims(), &body.down[1], &pool).unwrap();
+            let c4 = same(&c3, &body.same[1], &pool).unwrap();
+            let t4 = t.elapsed().as_secs_f64();
+            let c5 = down(|c, s, y| c4.row(c, s, y), c4.dims(), &body.down[2], &pool).unwrap();
+            let c6 = same(&c5, &body.same[2], &pool).unwrap();
+            let t6 = t.elapsed().as_secs_f64();
+            let x7 = up(&c6, &body.up[0], &c4, &pool).unwrap();
+            let t7 = t.elapsed().as_secs_f64();
+            let x9 = up(&x7, &body.up[1], &c2, &pool).unwrap();
+            let t9 = t.elapsed().as_secs_f64();
+            let dense = x9.to_dense(&pool);
+            let tt = t.elapsed().as_secs_f64();
+            eprintln!(
+                "conv1 {:.1} conv2 {:.1} conv3+4 {:.1} conv5+6 {:.1} conv7 {:.1} conv9 {:.1} dense {:.1} ms",
+                t1 * 1e3,
+                (t2 - t1) * 1e3,
+                (t4 - t2) * 1e3,
+                (t6 - t4) * 1e3,
+                (t7 - t6) * 1e3,
+                (t9 - t7) * 1e3,
+                (tt - t9) * 1e3
+            );
+            for v in [c1, c2, c3, c4, c5, c6, x7, x9] {
+                v.recycle(&pool);
+            }
+            pool.put(dense);
+        }
+    }
+}
