@@ -235,11 +235,11 @@ def test_kernel_weights_graph_returns_the_folded_weights(exported: tuple[CDSMVSN
             # The rest of the U-Net's body from its folded layers.
             skip = torch.rand(1, 8, 8, 16, 24)
 
-            def body(x: torch.Tensor, k: int, stride: int = 1) -> torch.Tensor:
+            def body(x: torch.Tensor, k: int, stride: int = 1, s: int = s) -> torch.Tensor:
                 w, b = want[f"stage{s + 1}.conv{k}.weight"], want[f"stage{s + 1}.conv{k}.bias"]
                 return F.conv3d(x, w, b, stride=stride, padding=1).relu()
 
-            def up(x: torch.Tensor, k: int) -> torch.Tensor:
+            def up(x: torch.Tensor, k: int, s: int = s) -> torch.Tensor:
                 w, b = want[f"stage{s + 1}.conv{k}.weight"], want[f"stage{s + 1}.conv{k}.bias"]
                 return F.conv_transpose3d(x, w, b, stride=2, padding=1, output_padding=1).relu()
 
