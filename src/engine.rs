@@ -31,7 +31,7 @@ mod cost_body;
 mod head;
 
 use crate::conv::{ConvWeights, Pool, SlabLayout};
-use crate::feature_net::{conv0_slab, conv0_weights, FeatureNet};
+use crate::feature_net::{conv0_slab, conv0_weights, FeatureNet, Features};
 use crate::refine::RefineNet;
 use crate::visibility::VisNet;
 
@@ -957,9 +957,20 @@ impl Engine {
             let (_, h, w) = img.dim();
             img.slice(s![.., ..h / 2 * 2;2, ..w / 2 * 2;2])
         }
+        // Unless running lean, the pairs' tails run side by side: their small layers leave a
+        // core idle at each join, which the other pair's work fills.
+        let lean = self.lean(problem.images[0].dim().1 * problem.images[0].dim().2);
+        let each = |f: &(dyn Fn(usize) -> Result<Features> + Sync)| -> Result<Vec<Features>> {
+            if lean {
+                (0..npairs).map(f).collect()
+            } else {
+                (0..npairs).into_par_iter().map(f).collect()
+            }
+        };
         let stem = net.stem(half(&problem.images[0]), pool)?;
-        for e in &epis {
-            let f = net.tail(&stem, e.reference.to_f32(), true, pool)?;
+        let refs = each(&|i| net.tail(&stem, epis[i].reference.to_f32(), true, pool));
+        stem.recycle(pool);
+        for f in refs? {
             for (s, st) in stages.iter_mut().enumerate() {
                 let p = &f.features[s];
                 st.size = (p.h, p.w);
@@ -968,18 +979,20 @@ impl Engine {
             }
             f.recycle(pool);
         }
-        stem.recycle(pool);
-        for (i, e) in epis.iter().enumerate() {
+        let srcs = each(&|i| {
             let stem = net.stem(half(&problem.images[i + 1]), pool)?;
-            let f = net.tail(&stem, e.source.to_f32(), false, pool)?;
+            let f = net.tail(&stem, epis[i].source.to_f32(), false, pool);
             stem.recycle(pool);
+            f
+        })?;
+        for f in srcs {
             for (s, st) in stages.iter_mut().enumerate() {
                 let p = &f.features[s];
                 st.srcs.push(PaddedPixels::from_rows(p.c, p.h, p.w, |ch, y| p.row(ch, y)));
             }
             f.recycle(pool);
         }
-        if self.lean(problem.images[0].dim().1 * problem.images[0].dim().2) {
+        if lean {
             pool.clear();
         }
         timings.features += t.elapsed().as_secs_f64();
