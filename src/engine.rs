@@ -23,8 +23,8 @@ use crate::models::ModelSet;
 use crate::runtime::{environment, graph_constants, open_session, SessionOptions};
 use crate::scene::Scene;
 use crate::warp::{
-    accumulate_cost_padded, accumulate_cost_slices, pair_entropy, pixel_major, pixel_major_rows, warp_source,
-    AlignedVec, CostSource, PaddedPixels, WarpMatrix,
+    accumulate_cost_padded, accumulate_cost_slices, pair_entropy, pixel_major, pixel_major_rows_in,
+    warp_source, AlignedVec, CostSource, PaddedPixels, WarpMatrix,
 };
 
 mod cost_body;
@@ -974,7 +974,7 @@ impl Engine {
             for (s, st) in stages.iter_mut().enumerate() {
                 let p = &f.features[s];
                 st.size = (p.h, p.w);
-                st.refs.push(pixel_major_rows(p.c, p.h, p.w, |ch, y| p.row(ch, y)));
+                st.refs.push(pixel_major_rows_in(pool, p.c, p.h, p.w, |ch, y| p.row(ch, y)));
                 st.curvature.extend(f.curvature[s].iter().copied());
             }
             f.recycle(pool);
@@ -988,7 +988,7 @@ impl Engine {
         for f in srcs {
             for (s, st) in stages.iter_mut().enumerate() {
                 let p = &f.features[s];
-                st.srcs.push(PaddedPixels::from_rows(p.c, p.h, p.w, |ch, y| p.row(ch, y)));
+                st.srcs.push(PaddedPixels::from_rows_in(pool, p.c, p.h, p.w, |ch, y| p.row(ch, y)));
             }
             f.recycle(pool);
         }
@@ -1192,7 +1192,12 @@ impl Engine {
             }
             drop(halo);
             drop(sources);
-            drop(sf);
+            // Fresh feature buffers each view were a third of the page faults at 640x512; lean
+            // runs free them instead.
+            if !lean {
+                sf.refs.into_iter().for_each(|r| r.recycle(pool));
+                sf.srcs.into_iter().for_each(|p| p.recycle(pool));
+            }
             timings.warp += t.elapsed().as_secs_f64() - t_conv0;
             timings.regularisation += t_conv0;
 

@@ -214,7 +214,20 @@ pub struct AlignedVec {
 impl AlignedVec {
     /// `len` zeros.
     pub fn zeros(len: usize) -> Self {
-        let buf = vec![0f32; len + 16];
+        Self::aligned(vec![0f32; len + 16], len)
+    }
+
+    /// `len` values from `pool`'s buffers, zeroed or not (for callers that write all of them).
+    pub fn from_pool(pool: &crate::conv::Pool, len: usize, zeroed: bool) -> Self {
+        Self::aligned(if zeroed { pool.zeros(len + 16) } else { pool.dirty(len + 16) }, len)
+    }
+
+    /// Return the buffer to `pool`.
+    pub fn recycle(self, pool: &crate::conv::Pool) {
+        pool.put(self.buf);
+    }
+
+    fn aligned(buf: Vec<f32>, len: usize) -> Self {
         let off = (buf.as_ptr() as usize).wrapping_neg() % 64 / std::mem::size_of::<f32>();
         Self { buf, off, len }
     }
@@ -284,8 +297,20 @@ impl PaddedPixels {
         w: usize,
         row: impl Fn(usize, usize) -> &'a [f32] + Sync,
     ) -> Self {
+        Self::from_rows_in(&crate::conv::Pool::default(), c, h, w, row)
+    }
+
+    /// [`PaddedPixels::from_rows`] into a buffer from `pool` (give it back with
+    /// [`PaddedPixels::recycle`]).
+    pub fn from_rows_in<'a>(
+        pool: &crate::conv::Pool,
+        c: usize,
+        h: usize,
+        w: usize,
+        row: impl Fn(usize, usize) -> &'a [f32] + Sync,
+    ) -> Self {
         let wp = w + 2;
-        let mut data = AlignedVec::zeros((h + 2) * wp * c);
+        let mut data = AlignedVec::from_pool(pool, (h + 2) * wp * c, true);
         data.par_chunks_mut(wp * c).enumerate().for_each(|(yp, line)| {
             if yp == 0 || yp > h {
                 return;
@@ -299,6 +324,11 @@ impl PaddedPixels {
     pub fn dim(&self) -> (usize, usize, usize) {
         (self.channels, self.height, self.width)
     }
+
+    /// Return the buffer to `pool`.
+    pub fn recycle(self, pool: &crate::conv::Pool) {
+        self.data.recycle(pool);
+    }
 }
 
 /// `[H * W][C]` pixel-major copy of `c` maps of `h x w` given by rows: `row(channel, y)`.
@@ -308,7 +338,18 @@ pub fn pixel_major_rows<'a>(
     w: usize,
     row: impl Fn(usize, usize) -> &'a [f32] + Sync,
 ) -> AlignedVec {
-    let mut out = AlignedVec::zeros(h * w * c);
+    pixel_major_rows_in(&crate::conv::Pool::default(), c, h, w, row)
+}
+
+/// [`pixel_major_rows`] into a buffer from `pool`.
+pub fn pixel_major_rows_in<'a>(
+    pool: &crate::conv::Pool,
+    c: usize,
+    h: usize,
+    w: usize,
+    row: impl Fn(usize, usize) -> &'a [f32] + Sync,
+) -> AlignedVec {
+    let mut out = AlignedVec::from_pool(pool, h * w * c, false);
     if c * w > 0 {
         out.par_chunks_mut(w * c).enumerate().for_each(|(y, line)| interleave(c, w, |ch| row(ch, y), line));
     }
