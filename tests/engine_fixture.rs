@@ -41,9 +41,10 @@ fn check_fixture(name: &str) {
         view_indices: (0..v).collect(),
         content_size: None,
     };
-    // Both paths: the native kernels (where the CPU has AVX-512) and the ONNX graphs alone.
-    for native in [true, false] {
-        let tuning = Tuning { native_kernels: native, ..Tuning::default() };
+    // Both paths: the native kernels (where the CPU has AVX-512), also as large images run
+    // them (lean: pairs one after another, buffers freed between steps), and the ONNX graphs.
+    for (native, lean) in [(true, false), (true, true), (false, false)] {
+        let tuning = Tuning { native_kernels: native, lean_memory: Some(lean), ..Tuning::default() };
         let options = EngineOptions { threads: 2, ..Default::default() };
         let engine = Engine::with_tuning(ModelSet::open(&models).unwrap(), options, tuning).unwrap();
         assert_eq!(engine.uses_native_kernels(), native && cdsmvs::conv::native_available());
@@ -51,7 +52,7 @@ fn check_fixture(name: &str) {
             eprintln!("{name}: no AVX-512 here; the native kernels are not checked");
             continue;
         }
-        check_estimate(&format!("{name} native={native}"), &engine, &problem, &npz);
+        check_estimate(&format!("{name} native={native} lean={lean}"), &engine, &problem, &npz);
     }
 }
 
