@@ -23,8 +23,8 @@ use crate::models::ModelSet;
 use crate::runtime::{environment, graph_constants, open_session, SessionOptions};
 use crate::scene::Scene;
 use crate::warp::{
-    accumulate_cost_padded, accumulate_cost_slices, pair_entropy, pixel_major, pixel_major_rows_in,
-    warp_source, AlignedVec, CostSource, PaddedPixels, WarpMatrix,
+    accumulate_cost_padded, accumulate_cost_slices, pair_entropy, pixel_major, pixel_major_rows,
+    pixel_major_rows_in, warp_source, AlignedVec, CostSource, PaddedPixels, WarpMatrix,
 };
 
 mod cost_body;
@@ -967,6 +967,8 @@ impl Engine {
                 (0..npairs).into_par_iter().map(f).collect()
             }
         };
+        // The pixel-major copies outlive this step: from the pool (back after their stage)
+        // unless lean, where a pool buffer would often be a larger one (+50 MB at 1536x1152).
         let stem = net.stem(half(&problem.images[0]), pool)?;
         let refs = each(&|i| net.tail(&stem, epis[i].reference.to_f32(), true, pool));
         stem.recycle(pool);
@@ -974,7 +976,12 @@ impl Engine {
             for (s, st) in stages.iter_mut().enumerate() {
                 let p = &f.features[s];
                 st.size = (p.h, p.w);
-                st.refs.push(pixel_major_rows_in(pool, p.c, p.h, p.w, |ch, y| p.row(ch, y)));
+                let row = |ch, y| p.row(ch, y);
+                st.refs.push(if lean {
+                    pixel_major_rows(p.c, p.h, p.w, row)
+                } else {
+                    pixel_major_rows_in(pool, p.c, p.h, p.w, row)
+                });
                 st.curvature.extend(f.curvature[s].iter().copied());
             }
             f.recycle(pool);
@@ -988,7 +995,12 @@ impl Engine {
         for f in srcs {
             for (s, st) in stages.iter_mut().enumerate() {
                 let p = &f.features[s];
-                st.srcs.push(PaddedPixels::from_rows_in(pool, p.c, p.h, p.w, |ch, y| p.row(ch, y)));
+                let row = |ch, y| p.row(ch, y);
+                st.srcs.push(if lean {
+                    PaddedPixels::from_rows(p.c, p.h, p.w, row)
+                } else {
+                    PaddedPixels::from_rows_in(pool, p.c, p.h, p.w, row)
+                });
             }
             f.recycle(pool);
         }
@@ -1193,8 +1205,10 @@ impl Engine {
             drop(halo);
             drop(sources);
             // Fresh feature buffers each view were a third of the page faults at 640x512; lean
-            // runs free them instead.
-            if !lean {
+            // runs free them before the rest of the U-Net instead.
+            if lean {
+                drop(sf);
+            } else {
                 sf.refs.into_iter().for_each(|r| r.recycle(pool));
                 sf.srcs.into_iter().for_each(|p| p.recycle(pool));
             }

@@ -297,7 +297,7 @@ impl PaddedPixels {
         w: usize,
         row: impl Fn(usize, usize) -> &'a [f32] + Sync,
     ) -> Self {
-        Self::from_rows_in(&crate::conv::Pool::default(), c, h, w, row)
+        Self::fill_rows(AlignedVec::zeros((h + 2) * (w + 2) * c), c, h, w, row)
     }
 
     /// [`PaddedPixels::from_rows`] into a buffer from `pool` (give it back with
@@ -309,8 +309,18 @@ impl PaddedPixels {
         w: usize,
         row: impl Fn(usize, usize) -> &'a [f32] + Sync,
     ) -> Self {
+        Self::fill_rows(AlignedVec::from_pool(pool, (h + 2) * (w + 2) * c, true), c, h, w, row)
+    }
+
+    /// The interior rows of zeroed `data` from `row(channel, y)`.
+    fn fill_rows<'a>(
+        mut data: AlignedVec,
+        c: usize,
+        h: usize,
+        w: usize,
+        row: impl Fn(usize, usize) -> &'a [f32] + Sync,
+    ) -> Self {
         let wp = w + 2;
-        let mut data = AlignedVec::from_pool(pool, (h + 2) * wp * c, true);
         data.par_chunks_mut(wp * c).enumerate().for_each(|(yp, line)| {
             if yp == 0 || yp > h {
                 return;
@@ -338,7 +348,7 @@ pub fn pixel_major_rows<'a>(
     w: usize,
     row: impl Fn(usize, usize) -> &'a [f32] + Sync,
 ) -> AlignedVec {
-    pixel_major_rows_in(&crate::conv::Pool::default(), c, h, w, row)
+    fill_pixel_major(AlignedVec::zeros(h * w * c), c, w, row)
 }
 
 /// [`pixel_major_rows`] into a buffer from `pool`.
@@ -349,7 +359,16 @@ pub fn pixel_major_rows_in<'a>(
     w: usize,
     row: impl Fn(usize, usize) -> &'a [f32] + Sync,
 ) -> AlignedVec {
-    let mut out = AlignedVec::from_pool(pool, h * w * c, false);
+    fill_pixel_major(AlignedVec::from_pool(pool, h * w * c, false), c, w, row)
+}
+
+/// Every row of `out` (`[h * w][c]`) from `row(channel, y)`.
+fn fill_pixel_major<'a>(
+    mut out: AlignedVec,
+    c: usize,
+    w: usize,
+    row: impl Fn(usize, usize) -> &'a [f32] + Sync,
+) -> AlignedVec {
     if c * w > 0 {
         out.par_chunks_mut(w * c).enumerate().for_each(|(y, line)| interleave(c, w, |ch| row(ch, y), line));
     }
