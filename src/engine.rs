@@ -1218,19 +1218,12 @@ impl Engine {
             let t = Instant::now();
             let chunk = (self.tuning.cost_slab_bytes / ((hs + 2) * (ws + 2) * 32)).saturating_sub(2).max(1);
             let native_body = self.graphs.native.as_ref().and_then(|n| n.body.as_ref());
-            let logits: Vec<f32> = if let Some(body) = native_body {
+            let (logits, th): (Vec<f32>, Instant) = if let Some(body) = native_body {
                 let coarse = body[s].coarse(&skip, (d, hs, ws), pool)?;
                 let th = Instant::now();
                 let l = head::logits(&skip, &coarse, d, hs, ws, &body[s].head, chunk, pool)?;
                 pool.put(coarse);
-                tracing::debug!(
-                    stage = s + 1,
-                    conv0 = t_conv0,
-                    rest = (th - t).as_secs_f64(),
-                    head = th.elapsed().as_secs_f64(),
-                    "regularisation"
-                );
-                l
+                (l, th)
             } else {
                 let mut sess = lock(&g.cost_rest[s]);
                 let outputs = sess
@@ -1250,16 +1243,15 @@ impl Engine {
                 };
                 let weights = head::HeadWeights::from_flat(tensor("head")?)?;
                 let th = Instant::now();
-                let l = head::logits(&skip, tensor("coarse")?, d, hs, ws, &weights, chunk, pool)?;
-                tracing::debug!(
-                    stage = s + 1,
-                    conv0 = t_conv0,
-                    rest = (th - t).as_secs_f64(),
-                    head = th.elapsed().as_secs_f64(),
-                    "regularisation"
-                );
-                l
+                (head::logits(&skip, tensor("coarse")?, d, hs, ws, &weights, chunk, pool)?, th)
             };
+            tracing::debug!(
+                stage = s + 1,
+                conv0 = t_conv0,
+                rest = (th - t).as_secs_f64(),
+                head = th.elapsed().as_secs_f64(),
+                "regularisation"
+            );
             pool.put(skip);
             let hyp_std = hyp.as_standard_layout();
             let (depth, confidence) =
