@@ -188,7 +188,7 @@ class Trainer:
         return {
             "step": self.step,
             "epoch": epoch,
-            "loss": float(terms.total),
+            "loss": float(terms.total.detach()),
             "depth": terms.depth,
             "feature": terms.feature,
             "curvature": terms.curvature,
