@@ -18,7 +18,9 @@ use crate::camera::Camera;
 use crate::cascade::{stage_hypotheses, BaseRange};
 use crate::epipole::half_res_epipoles;
 use crate::error::{Error, Result};
-use crate::image_io::{downsample_nearest2, load_rgb8, network_size, pad_to_multiple, resize_rgb8};
+use crate::image_io::{
+    downsample_nearest2, load_rgb8, nearest_half, network_size, pad_to_multiple, resize_rgb8,
+};
 use crate::models::ModelSet;
 use crate::runtime::{environment, graph_constants, open_session, SessionOptions};
 use crate::scene::Scene;
@@ -952,11 +954,6 @@ impl Engine {
             (0..npairs).map(|i| half_res_epipoles(&problem.cameras[0], &problem.cameras[i + 1])).collect();
         let mut stages: Vec<StageFeatures> = (0..3).map(|_| StageFeatures::default()).collect();
         let pool = &self.scratch;
-        // Pixel (2i, 2j) of the full image (spec section 3), read in place.
-        fn half(img: &Array3<f32>) -> ArrayView3<'_, f32> {
-            let (_, h, w) = img.dim();
-            img.slice(s![.., ..h / 2 * 2;2, ..w / 2 * 2;2])
-        }
         // Unless running lean, the pairs' tails run side by side: their small layers leave a
         // core idle at each join, which the other pair's work fills.
         let lean = self.lean(problem.images[0].dim().1 * problem.images[0].dim().2);
@@ -969,7 +966,7 @@ impl Engine {
         };
         // The pixel-major copies outlive this step: from the pool (back after their stage)
         // unless lean, where a pool buffer would often be a larger one (+50 MB at 1536x1152).
-        let stem = net.stem(half(&problem.images[0]), pool)?;
+        let stem = net.stem(nearest_half(&problem.images[0]), pool)?;
         let refs = each(&|i| net.tail(&stem, epis[i].reference.to_f32(), true, pool));
         stem.recycle(pool);
         for f in refs? {
@@ -987,7 +984,7 @@ impl Engine {
             f.recycle(pool);
         }
         let srcs = each(&|i| {
-            let stem = net.stem(half(&problem.images[i + 1]), pool)?;
+            let stem = net.stem(nearest_half(&problem.images[i + 1]), pool)?;
             let f = net.tail(&stem, epis[i].source.to_f32(), false, pool);
             stem.recycle(pool);
             f

@@ -114,31 +114,7 @@ impl Downsample {
             )));
         }
         let (cout, cin) = (shape[0], shape[1]);
-        // Phase a (row parity) tap t (offset t - 1 in phase rows) <- original ky; None = no tap.
-        let ky = |a: usize, t: usize| match (a, t) {
-            (0, 1) => Some(1),
-            (1, 0) => Some(0),
-            (1, 1) => Some(2),
-            _ => None,
-        };
-        let mut packed = vec![0f32; cout * cin * 4 * 4];
-        for o in 0..cout {
-            for i in 0..cin {
-                for a in 0..2 {
-                    for b in 0..2 {
-                        for ty in 0..2 {
-                            for tx in 0..2 {
-                                if let (Some(y), Some(x)) = (ky(a, ty), ky(b, tx)) {
-                                    let plane = i * 4 + a * 2 + b;
-                                    packed[((o * cin * 4 + plane) * 2 + ty) * 2 + tx] =
-                                        w[((o * cin + i) * 3 + y) * 3 + x];
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-        }
+        let packed = polyphase_weights(w, cout, cin);
         Ok(Self { weights: ConvWeights::new(&packed, cout, cin * 4, 2, None)? })
     }
 
@@ -160,6 +136,35 @@ impl Downsample {
         phases.recycle(pool);
         Ok(out)
     }
+}
+
+/// `[cout][cin][3][3]` as `[cout][ci * 4 + phase][2][2]`: a stride-2 3x3 kernel (padding 1)
+/// over the four polyphase planes (phase `a * 2 + b`: rows of parity `a`, columns of parity
+/// `b`) with taps at offsets -1 and 0. A 3D kernel `[cout][cin][3][3][3]` is `cin * 3` planes.
+pub(crate) fn polyphase_weights(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+    // Phase a's tap t (offset t - 1 in phase rows) <- original tap; None = no tap.
+    let k = |a: usize, t: usize| match (a, t) {
+        (0, 1) => Some(1),
+        (1, 0) => Some(0),
+        (1, 1) => Some(2),
+        _ => None,
+    };
+    let mut packed = vec![0f32; cout * cin * 4 * 4];
+    for o in 0..cout {
+        for i in 0..cin {
+            for ph in 0..4 {
+                for ty in 0..2 {
+                    for tx in 0..2 {
+                        if let (Some(y), Some(x)) = (k(ph >> 1, ty), k(ph & 1, tx)) {
+                            packed[((o * cin * 4 + i * 4 + ph) * 2 + ty) * 2 + tx] =
+                                w[((o * cin + i) * 3 + y) * 3 + x];
+                        }
+                    }
+                }
+            }
+        }
+    }
+    packed
 }
 
 /// `ConvBlock(1x1)(cat(nearest_up2(coarse), fine))`, the coarse part convolved at its own size.
@@ -528,12 +533,14 @@ fn dyn_rows(
             };
             let job = CombineJob { layer, branches: &slices, plane, first_row, w, epi, level };
             let mut moments = vec![Moments::default(); cout];
+            // One scratch row for the band's rows.
+            let mut scratch = vec![0f32; (2 * k + 3) * w];
             for (r, (row, ncr)) in ob.chunks_exact_mut(cout * w).zip(nb.chunks_exact_mut(w)).enumerate() {
                 let ncr = want_nc.then_some(ncr);
                 if k == 2 {
-                    with_avx512!(job.row::<2>(y0 + r, row, ncr))
+                    with_avx512!(job.row::<2>(y0 + r, row, ncr, &mut scratch))
                 } else {
-                    with_avx512!(job.row::<3>(y0 + r, row, ncr))
+                    with_avx512!(job.row::<3>(y0 + r, row, ncr, &mut scratch))
                 }
                 for (m, r) in moments.iter_mut().zip(row.chunks_exact(w)) {
                     *m = m.merge(with_avx512!(Moments::of(r)));
@@ -566,15 +573,16 @@ struct CombineJob<'a> {
 
 impl CombineJob<'_> {
     #[inline(always)]
-    fn row<const K: usize>(&self, y: usize, row: &mut [f32], nc: Option<&mut [f32]>) {
+    /// Output row `y`; `scratch` holds at least `(2 * K + 3) * w` values (all written before
+    /// they are read).
+    fn row<const K: usize>(&self, y: usize, row: &mut [f32], nc: Option<&mut [f32]>, scratch: &mut [f32]) {
         let w = self.w;
         let (hw, at) = (self.plane, (y - self.first_row) * w);
         let scale = (1u32 << self.level) as f32;
         let (ex, ey, ew) = (self.epi[0] / scale, self.epi[1] / scale, self.epi[2]);
         let yf = y as f32 * ew - ey;
-        // One scratch row: curvatures and weights per kernel, and the direction field's
-        // products (u^2, 2uv, v^2), shared by the K kernels.
-        let mut scratch = vec![0f32; (2 * K + 3) * w];
+        // Scratch: curvatures and weights per kernel, and the direction field's products
+        // (u^2, 2uv, v^2), shared by the K kernels.
         let (curv, rest) = scratch.split_at_mut(K * w);
         let (wts, rest) = rest.split_at_mut(K * w);
         let (duu, rest) = rest.split_at_mut(w);

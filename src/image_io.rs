@@ -195,8 +195,13 @@ fn cv_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
 
 /// Nearest 2x downsampling `[C, H, W]` to `[C, H/2, W/2]`: output pixel `(i, j)` is input `(2i, 2j)`.
 pub fn downsample_nearest2(img: &Array3<f32>) -> Array3<f32> {
-    let (c, h, w) = img.dim();
-    Array3::from_shape_fn((c, h / 2, w / 2), |(k, i, j)| img[[k, 2 * i, 2 * j]])
+    nearest_half(img).to_owned()
+}
+
+/// [`downsample_nearest2`] as a view into `img` (no copy).
+pub fn nearest_half(img: &Array3<f32>) -> ndarray::ArrayView3<'_, f32> {
+    let (_, h, w) = img.dim();
+    img.slice(ndarray::s![.., ..h / 2 * 2;2, ..w / 2 * 2;2])
 }
 
 /// Zero-pads `[C, H, W]` at the bottom and right up to multiples of `m` (intrinsics unchanged).

@@ -1140,19 +1140,7 @@ fn accumulate_cost_slices_with(
             out.len()
         )));
     }
-    for s in sources {
-        if s.src.channels != c || s.weights.len() != h * w * c {
-            return Err(Error::Shape(format!(
-                "cost source has {} channels and {} weights; expected {c} and {}",
-                s.src.channels,
-                s.weights.len(),
-                h * w * c
-            )));
-        }
-        if (s.src.height + 2) * (s.src.width + 2) > u32::MAX as usize {
-            return Err(Error::Shape("source feature map is too large".into()));
-        }
-    }
+    check_sources(sources, c, h, w)?;
     if need == 0 {
         return Ok(());
     }
@@ -1169,6 +1157,25 @@ fn accumulate_cost_slices_with(
         }
     }
     run_cost_tasks(sources, hyp, ks, tasks, block, isa)
+}
+
+/// Every source has `c` channels and `h * w * c` weights, and a map small enough for the
+/// kernels' 32-bit offsets.
+fn check_sources(sources: &[CostSource<'_>], c: usize, h: usize, w: usize) -> Result<()> {
+    for s in sources {
+        if s.src.channels != c || s.weights.len() != h * w * c {
+            return Err(Error::Shape(format!(
+                "cost source has {} channels and {} weights; expected {c} and {}",
+                s.src.channels,
+                s.weights.len(),
+                h * w * c
+            )));
+        }
+        if (s.src.height + 2) * (s.src.width + 2) > u32::MAX as usize {
+            return Err(Error::Shape("source feature map is too large".into()));
+        }
+    }
+    Ok(())
 }
 
 /// [`accumulate_cost_slices`] into a slab laid out as `layout` (see [`SlabLayout`]; borders
@@ -1201,14 +1208,10 @@ fn accumulate_cost_padded_with(
             layout.h, layout.w
         )));
     }
-    if out.len() != layout.len()
-        || sources.iter().any(|s| s.src.channels != c || s.weights.len() != h * w * c)
-    {
-        return Err(Error::Shape(format!(
-            "slab of {} values for {c} channels, or sources of other channel counts",
-            out.len()
-        )));
+    if out.len() != layout.len() {
+        return Err(Error::Shape(format!("slab of {} values; its layout needs {}", out.len(), layout.len())));
     }
+    check_sources(sources, c, h, w)?;
     let nk = ks.len();
     if nk == 0 || h * w == 0 {
         return Ok(());

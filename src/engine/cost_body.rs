@@ -15,7 +15,7 @@ use rayon::prelude::*;
 use super::head::{self, HeadWeights};
 use crate::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded, Pool};
 use crate::error::{Error, Result};
-use crate::feature_net::{tensor, TensorMap};
+use crate::feature_net::{polyphase_weights, tensor, TensorMap};
 
 /// Bytes of polyphase planes the stride-2 convolutions hold at once (at least three slices).
 const PHASE_BYTES: usize = 32 << 20;
@@ -118,36 +118,9 @@ impl Body {
     }
 }
 
-/// `[cout][cin][3][3][3]` as `[cout][(ci * 3 + kd) * 4 + phase][2][2]`: a stride-2 3x3 kernel
-/// over the polyphase planes (phase `a * 2 + b`: rows of parity `a`, columns of parity `b`)
-/// with taps at offsets -1 and 0.
+/// `[cout][cin][3][3][3]` as `[cout][(ci * 3 + kd) * 4 + phase][2][2]` (each depth tap a plane).
 fn polyphase(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
-    // Phase a's tap t (offset t - 1 in phase rows) <- original tap; None = no tap.
-    let k = |a: usize, t: usize| match (a, t) {
-        (0, 1) => Some(1),
-        (1, 0) => Some(0),
-        (1, 1) => Some(2),
-        _ => None,
-    };
-    let mut out = vec![0f32; cout * cin * 3 * 16];
-    for o in 0..cout {
-        for i in 0..cin {
-            for kd in 0..3 {
-                for ph in 0..4 {
-                    for ty in 0..2 {
-                        for tx in 0..2 {
-                            if let (Some(y), Some(x)) = (k(ph >> 1, ty), k(ph & 1, tx)) {
-                                let plane = (i * 3 + kd) * 4 + ph;
-                                out[((o * cin * 12 + plane) * 2 + ty) * 2 + tx] =
-                                    w[(((o * cin + i) * 3 + kd) * 3 + y) * 3 + x];
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-    out
+    polyphase_weights(w, cout, cin * 3)
 }
 
 /// `c` channels of `d` slices of `h x w`, as padded planes `(slice + 1, channel)` with zero
