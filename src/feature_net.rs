@@ -822,7 +822,7 @@ mod tests {
 }
 
 #[cfg(test)]
-mod speed {
+mod dyn_layers {
     use super::*;
 
     fn layer(k: usize, cin: usize, cout: usize) -> DynLayer {
@@ -838,6 +838,39 @@ mod speed {
             hidden_w: (0..4 * k).map(|i| 0.1 * i as f32 - 0.3).collect(),
             hidden_b: vec![0.1, -0.1, 0.2, 0.0],
             logits: (0..4 * if k == 2 { 1 } else { k }).map(|i| 0.3 * i as f32 - 1.0).collect(),
+        }
+    }
+
+    /// Banded convolution of an input and the combination of whole precomputed branches (the
+    /// stem's path) give the same rows, NC and statistics, at sizes with partial bands and
+    /// vectors; and the statistics are instance norm's.
+    #[test]
+    fn banded_and_whole_branches_agree() {
+        let pool = Pool::default();
+        for (k, cin, cout, h, w) in [(3, 3, 8, 20, 37), (2, 16, 16, 14, 18)] {
+            let l = layer(k, cin, cout);
+            let mut x = Padded::zeros(cin, h, w, l.pad());
+            x.rows_mut().for_each(|(i, y, row)| {
+                row.iter_mut().enumerate().for_each(|(j, v)| *v = ((i + 3 * y + j) % 11) as f32 * 0.1 - 0.5)
+            });
+            let branches = l.branches(&x, &pool).unwrap();
+            let e = [7.0, -3.0, 1.0];
+            let (y0, n0, s0) = dyn_rows(&l, Branches::Whole(&branches), h, w, e, 0, true, &pool).unwrap();
+            let (y1, n1, s1) = dyn_rows(&l, Branches::Of(&x), h, w, e, 0, true, &pool).unwrap();
+            assert_eq!(y0, y1, "K={k}: rows differ");
+            assert_eq!(n0, n1, "K={k}: NC differs");
+            assert_eq!(s0, s1, "K={k}: statistics differ");
+            for (o, &(mean, inv)) in s0.iter().enumerate() {
+                let v: Vec<f64> = (0..h)
+                    .flat_map(|yy| &y0[(yy * cout + o) * w..(yy * cout + o + 1) * w])
+                    .map(|&v| f64::from(v))
+                    .collect();
+                let m = v.iter().sum::<f64>() / v.len() as f64;
+                let var = v.iter().map(|a| (a - m) * (a - m)).sum::<f64>() / v.len() as f64;
+                assert!((f64::from(mean) - m).abs() < 1e-5 * (1.0 + m.abs()), "K={k} channel {o}: mean");
+                let want = 1.0 / (var + 1e-5).sqrt();
+                assert!((f64::from(inv) - want).abs() < 1e-4 * want, "K={k} channel {o}: 1/std");
+            }
         }
     }
 
@@ -872,39 +905,6 @@ mod speed {
                 "K={k} {cin}->{cout} {h}x{w}: combine {:.3} ms, convolve and combine {:.3} ms",
                 times[0], times[1]
             );
-        }
-    }
-}
-
-#[cfg(test)]
-mod speed2 {
-    use super::*;
-
-    #[test]
-    #[ignore]
-    fn passes_speed() {
-        let pool = Pool::default();
-        for (c, h, w, reps) in [(8, 256, 320, 50), (16, 128, 160, 100), (32, 64, 80, 200)] {
-            let y: Vec<f32> = (0..c * h * w).map(|i| (i % 17) as f32 * 0.1).collect();
-            let stats = vec![(0.5f32, 2.0f32); c];
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                let p = Padded::bordered_in(&pool, c, h, w, 3);
-                p.recycle(&pool);
-            }
-            let tb = t.elapsed().as_secs_f64() / reps as f64 * 1e3;
-            let mut p = Padded::bordered_in(&pool, c, h, w, 3);
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                normalise(&y, &stats, h, w, Act::Leaky, &mut p);
-            }
-            let tn = t.elapsed().as_secs_f64() / reps as f64 * 1e3;
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                normalise(&y, &stats, h, w, Act::Tanh, &mut p);
-            }
-            let tt = t.elapsed().as_secs_f64() / reps as f64 * 1e3;
-            eprintln!("{c}x{h}x{w}: bordered {tb:.3} ms, normalise leaky {tn:.3} ms, tanh {tt:.3} ms");
         }
     }
 }
