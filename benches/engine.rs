@@ -11,17 +11,17 @@ use std::path::PathBuf;
 use std::sync::OnceLock;
 use std::time::Duration;
 
-use cdsmvs::cascade::stage_hypotheses;
-use cdsmvs::conv::{Pool, SlabLayout};
-use cdsmvs::engine::{DepthProblem, Engine, EngineOptions, Resolution, Timings, Tuning};
-use cdsmvs::feature_net::{conv0_slab, conv0_weights, FeatureNet};
-use cdsmvs::models::ModelSet;
-use cdsmvs::runtime::{environment, graph_constants, open_session, SessionOptions};
-use cdsmvs::scene::Scene;
-use cdsmvs::visibility::VisNet;
-use cdsmvs::warp::{
+use cdsmvs::engine::cascade::stage_hypotheses;
+use cdsmvs::engine::warp::{
     accumulate_cost, pair_entropy, pixel_major, warp_into, AlignedVec, CostSource, PaddedPixels, WarpMatrix,
 };
+use cdsmvs::engine::{DepthProblem, Engine, EngineOptions, Resolution, Timings, Tuning};
+use cdsmvs::io::models::ModelSet;
+use cdsmvs::native::conv::{Pool, SlabLayout};
+use cdsmvs::native::feature_net::{conv0_slab, conv0_weights, FeatureNet};
+use cdsmvs::native::visibility::VisNet;
+use cdsmvs::onnx::runtime::{environment, graph_constants, open_session, SessionOptions};
+use cdsmvs::scene::Scene;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use ndarray::{Array, Array3, ArrayD, IxDyn};
 use ort::session::Session;
@@ -374,7 +374,7 @@ fn bench_ort(c: &mut Criterion) {
 /// stage's first U-Net layer on its whole cost volume, and its visibility network on one pair.
 fn bench_native(c: &mut Criterion) {
     let Some(s) = setup() else { return };
-    if !cdsmvs::conv::native_available() || !s.models.has_graph("kernel_weights") {
+    if !cdsmvs::native::conv::native_available() || !s.models.has_graph("kernel_weights") {
         eprintln!("skipping the native benches: no AVX-512 or no kernel_weights graph");
         return;
     }

@@ -13,9 +13,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-use cdsmvs::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
 use cdsmvs::fusion::synthetic::dtu_like_cap;
 use cdsmvs::fusion::{fuse_gipuma, GipumaOptions};
+use cdsmvs::io::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
 
 fn colmap() -> Option<PathBuf> {
     std::env::var_os("PATH")

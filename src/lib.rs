@@ -14,7 +14,7 @@
 //! ```
 //! use cdsmvs::engine::{Engine, EngineOptions, Resolution};
 //! use cdsmvs::fusion::{fuse, FusionMethod, GipumaOptions};
-//! use cdsmvs::models::ModelSet;
+//! use cdsmvs::io::models::ModelSet;
 //! use cdsmvs::pipeline::fusion_view;
 //! use cdsmvs::Scene;
 //!
@@ -39,29 +39,16 @@
 //! ```
 
 #[macro_use]
-mod simd;
-pub mod camera;
-pub mod cascade;
-pub mod colmap_workspace;
-pub mod conv;
-pub mod depth_io;
+pub mod native;
 pub mod engine;
-pub mod epipole;
 pub mod error;
-pub mod feature_net;
 pub mod fusion;
-pub mod image_cache;
-pub mod image_io;
-pub mod models;
-pub mod normals;
+pub mod geometry;
+pub mod io;
+pub mod onnx;
 pub mod pipeline;
-pub mod ply;
-pub mod refine;
-pub mod runtime;
 pub mod scene;
-pub mod visibility;
-pub mod warp;
 
-pub use camera::{Camera, DepthRange};
 pub use error::{Error, Result};
+pub use geometry::camera::{Camera, DepthRange};
 pub use scene::{Scene, View};

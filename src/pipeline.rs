@@ -4,13 +4,13 @@ use std::path::{Path, PathBuf};
 
 use ndarray::{Array2, Array3};
 
-use crate::camera::Camera;
-use crate::cascade::BaseRange;
-use crate::depth_io::{write_confidence_png, write_depth_colour_png, write_exr, write_pfm, ExrChannel};
+use crate::engine::cascade::BaseRange;
 use crate::engine::{DepthEstimate, DepthProblem, Engine, ImageCache};
 use crate::error::{Error, Result};
 use crate::fusion::geometry::ViewGeometry;
 use crate::fusion::FusionView;
+use crate::geometry::camera::Camera;
+use crate::io::depth_maps::{write_confidence_png, write_depth_colour_png, write_exr, write_pfm, ExrChannel};
 use crate::scene::{BoundingBox, Scene};
 
 /// Colours of the problem's reference image (`[3, H, W]` in `[0, 1]`) as `[H, W, 3]` bytes,

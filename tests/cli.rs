@@ -61,7 +61,7 @@ fn example_scene_produces_cloud_and_depth_maps() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
-    let ply = cdsmvs::ply::read_ply(&out).unwrap();
+    let ply = cdsmvs::io::ply::read_ply(&out).unwrap();
     assert!(!ply.points.is_empty(), "no fused points");
     assert!(ply.normals.is_some() && ply.colors.is_some());
     for name in ["0", "1", "2", "3"] {
@@ -69,7 +69,7 @@ fn example_scene_produces_cloud_and_depth_maps() {
             let p = depth.join(format!("{name}.{ext}"));
             assert!(p.is_file(), "{} missing", p.display());
         }
-        let d = cdsmvs::depth_io::read_pfm(&depth.join(format!("{name}.pfm"))).unwrap();
+        let d = cdsmvs::io::depth_maps::read_pfm(&depth.join(format!("{name}.pfm"))).unwrap();
         assert_eq!(d.dim(), (256, 320));
         assert!(d.iter().all(|v| v.is_finite()));
     }

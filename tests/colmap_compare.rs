@@ -25,7 +25,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-use cdsmvs::ply::read_ply;
+use cdsmvs::io::ply::read_ply;
 use common::{official_models, shared_file};
 
 /// DTU's depth interval (mm) times the interval scale used for the depth maps.

@@ -8,12 +8,12 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use cdsmvs::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
 use cdsmvs::fusion::synthetic::{
     cap_cameras, intrinsics, render_view, texture_color, RenderOptions, Surface,
 };
 use cdsmvs::fusion::{fuse_gipuma, GipumaOptions};
-use cdsmvs::ply::read_ply;
+use cdsmvs::io::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
+use cdsmvs::io::ply::read_ply;
 use nalgebra::Vector3;
 
 const INTERVAL: f64 = 0.02;

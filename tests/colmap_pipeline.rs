@@ -21,8 +21,8 @@ use std::process::Command;
 use std::sync::OnceLock;
 use std::time::Instant;
 
-use cdsmvs::depth_io::read_pfm;
-use cdsmvs::image_io::{load_rgb, resize_bilinear};
+use cdsmvs::io::depth_maps::read_pfm;
+use cdsmvs::io::images::{load_rgb, resize_bilinear};
 use cdsmvs::scene::cam_file::read_cam_file;
 use cdsmvs::scene::{Scene, SceneOptions};
 use common::shared_file;
@@ -367,7 +367,7 @@ fn engine_depth_on_colmap_scene_matches_mvsnet_layout_up_to_scale() {
         run_engine(&f.project, &models, &refs(&colmap_scene), &out_c, &f.project.join("depth_colmap"));
     let out_m = f.project.join("fused_mvsnet.ply");
     let (secs_m, _) = run_engine(&mvs, &models, &refs(&mvs_scene), &out_m, &f.project.join("depth_mvsnet"));
-    let cloud = cdsmvs::ply::read_ply(&out_c).unwrap();
+    let cloud = cdsmvs::io::ply::read_ply(&out_c).unwrap();
     eprintln!(
         "cdsmvs-run: COLMAP scene {secs_c:.1} s ({} fused points), MVSNet layout {secs_m:.1} s; COLMAP itself {:.1} s",
         cloud.points.len(),

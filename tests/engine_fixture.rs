@@ -2,9 +2,9 @@
 
 mod common;
 
-use cdsmvs::cascade::BaseRange;
+use cdsmvs::engine::cascade::BaseRange;
 use cdsmvs::engine::{DepthProblem, Engine, EngineOptions, Tuning};
-use cdsmvs::models::ModelSet;
+use cdsmvs::io::models::ModelSet;
 use common::{fixture_camera, official_models, shared_file, Npz};
 use ndarray::{s, Array3};
 
@@ -47,7 +47,7 @@ fn check_fixture(name: &str) {
         let tuning = Tuning { native_kernels: native, lean_memory: Some(lean), ..Tuning::default() };
         let options = EngineOptions { threads: 2, ..Default::default() };
         let engine = Engine::with_tuning(ModelSet::open(&models).unwrap(), options, tuning).unwrap();
-        assert_eq!(engine.uses_native_kernels(), native && cdsmvs::conv::native_available());
+        assert_eq!(engine.uses_native_kernels(), native && cdsmvs::native::conv::native_available());
         if native && !engine.uses_native_kernels() {
             eprintln!("{name}: no AVX-512 here; the native kernels are not checked");
             continue;

@@ -1,7 +1,6 @@
 //! Fusion on synthetic depth maps: accuracy on known surfaces, thresholds, exact `num_consistent`
 //! counting, determinism across thread counts, PLY output and the COLMAP workspace layout.
 
-use cdsmvs::colmap_workspace::{read_colmap_array, write_colmap_workspace, ColmapWorkspaceOptions};
 use cdsmvs::fusion::synthetic::{
     cap_cameras, distance_to_surfaces, intrinsics, render_view, RenderOptions, Surface,
 };
@@ -9,7 +8,8 @@ use cdsmvs::fusion::{
     fuse, fuse_consistency, fuse_gipuma, ConsistencyOptions, FusedCloud, FusionMethod, FusionView,
     GipumaOptions,
 };
-use cdsmvs::ply::{read_ply, write_ply, PlyFormat};
+use cdsmvs::io::colmap_workspace::{read_colmap_array, write_colmap_workspace, ColmapWorkspaceOptions};
+use cdsmvs::io::ply::{read_ply, write_ply, PlyFormat};
 use cdsmvs::Camera;
 use nalgebra::{Matrix3, Matrix4, Vector3};
 use ndarray::{Array2, Array3};

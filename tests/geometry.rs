@@ -3,11 +3,11 @@
 
 mod common;
 
-use cdsmvs::camera::{Camera, DepthRange};
-use cdsmvs::cascade::{self, BaseRange};
-use cdsmvs::epipole::{half_res_epipoles, Epipole};
-use cdsmvs::image_io::{downsample_nearest2, load_rgb, resize_bilinear};
-use cdsmvs::warp::{self, WarpMatrix};
+use cdsmvs::engine::cascade::{self, BaseRange};
+use cdsmvs::engine::warp::{self, WarpMatrix};
+use cdsmvs::geometry::camera::{Camera, DepthRange};
+use cdsmvs::geometry::epipole::{half_res_epipoles, Epipole};
+use cdsmvs::io::images::{downsample_nearest2, load_rgb, resize_bilinear};
 use cdsmvs::Scene;
 use common::{fixture_camera, shared_file, Npz};
 use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};

@@ -123,7 +123,7 @@ fn real_folders_open_with_box_ranges_and_ring_neighbours() {
 
 /// Runs `cdsmvs-run` on a scene (default fusion and depth masks; `models` `None`: its default) and
 /// returns the fused cloud.
-fn run(scene: &Path, models: Option<&Path>, refs: &str, out: &Path) -> cdsmvs::ply::PlyData {
+fn run(scene: &Path, models: Option<&Path>, refs: &str, out: &Path) -> cdsmvs::io::ply::PlyData {
     let t = std::time::Instant::now();
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"));
     cmd.arg(scene).args(["--max-size", "640", "--views", "3", "--refs", refs]).arg("--out").arg(out);
@@ -133,7 +133,7 @@ fn run(scene: &Path, models: Option<&Path>, refs: &str, out: &Path) -> cdsmvs::p
     let o = cmd.output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "cdsmvs-run {} failed:\n{err}", scene.display());
-    let cloud = cdsmvs::ply::read_ply(out).unwrap();
+    let cloud = cdsmvs::io::ply::read_ply(out).unwrap();
     eprintln!(
         "{}: {} fused points in {:.1} s",
         scene.display(),
@@ -148,7 +148,7 @@ fn run(scene: &Path, models: Option<&Path>, refs: &str, out: &Path) -> cdsmvs::p
 /// silhouette recipe does: colour above 0.19 of full scale, mean of RGB).
 fn check_inside_box(
     name: &str,
-    cloud: &cdsmvs::ply::PlyData,
+    cloud: &cdsmvs::io::ply::PlyData,
     bx: ([f64; 3], [f64; 3]),
     min_points: usize,
     need: f64,

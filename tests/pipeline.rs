@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use cdsmvs::engine::{Engine, EngineOptions, ImageCache, Resolution};
-use cdsmvs::models::ModelSet;
+use cdsmvs::io::models::ModelSet;
 use cdsmvs::pipeline::{for_each_problem, LoadOptions};
 use cdsmvs::scene::{Scene, SceneOptions};
 

@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 
 mod common;
 
-use cdsmvs::camera::{Camera, DepthRange};
-use cdsmvs::image_io::{load_rgb, load_rgb8};
+use cdsmvs::geometry::camera::{Camera, DepthRange};
+use cdsmvs::io::images::{load_rgb, load_rgb8};
 use cdsmvs::scene::cam_file::{read_cam_file, write_cam_file};
 use cdsmvs::scene::mvsnet::geometric_pairs;
 use cdsmvs::scene::pair::read_pair_file;

@@ -5,16 +5,16 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use cdsmvs::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
 use cdsmvs::engine::{Engine, EngineOptions, Resolution};
 use cdsmvs::fusion::{
     fuse, parse_prob_thresholds, ConsistencyOptions, FusionMethod, FusionView, GipumaOptions,
 };
-use cdsmvs::models::ModelSet;
+use cdsmvs::io::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
+use cdsmvs::io::models::ModelSet;
+use cdsmvs::io::ply::{write_ply, PlyFormat};
 use cdsmvs::pipeline::{
     for_each_problem, fusion_view_masked, median_depth, write_depth_outputs, DepthMask, LoadOptions,
 };
-use cdsmvs::ply::{write_ply, PlyFormat};
 use cdsmvs::scene::Scene;
 use clap::{Parser, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};

@@ -4,7 +4,7 @@
 //! matrices are flattened once per view here. Pixel convention (the same as `Camera`): pixel
 //! `(x, y)` of the depth map is the integer image point `(x, y)`, depth is `z` in the camera frame.
 
-use crate::camera::Camera;
+use crate::geometry::camera::Camera;
 
 /// Flattened `K`, `[R | t]`, `R^T K^-1` and centre of one camera.
 #[derive(Debug, Clone, Copy)]

@@ -10,7 +10,7 @@
 //!
 //! The problem is a slice of [`FusionView`]s (one per view, each at its depth-map resolution) plus
 //! optional source lists; the result is a [`FusedCloud`] with a [`FusionSummary`]. Views without
-//! normal maps get normals estimated from their (filtered) depth ([`crate::normals`]).
+//! normal maps get normals estimated from their (filtered) depth ([`crate::geometry::normals`]).
 
 use std::borrow::Cow;
 use std::fmt;
@@ -19,8 +19,8 @@ use std::time::Duration;
 use ndarray::{Array2, Array3};
 use rayon::prelude::*;
 
-use crate::camera::Camera;
 use crate::error::{Error, Result};
+use crate::geometry::camera::Camera;
 
 pub mod consistency;
 pub(crate) mod geometry;
@@ -265,7 +265,7 @@ impl PreparedView<'_> {
                 let n = &n[idx * 3..idx * 3 + 3];
                 [n[0], n[1], n[2]]
             }
-            None => crate::normals::normal_at(
+            None => crate::geometry::normals::normal_at(
                 &self.geom,
                 &self.depth,
                 self.width,
@@ -401,7 +401,7 @@ fn prepare_view<'a>(
     let normals = match &v.normals {
         Some(n) => Some(contiguous(n)),
         None if precompute_normals => {
-            Some(Cow::Owned(crate::normals::normals_from_slice(&geom, &depth, w, h)))
+            Some(Cow::Owned(crate::geometry::normals::normals_from_slice(&geom, &depth, w, h)))
         }
         None => None,
     };

@@ -7,7 +7,7 @@ use ndarray::{Array2, Array3};
 use rayon::prelude::*;
 
 use super::FusionView;
-use crate::camera::Camera;
+use crate::geometry::camera::Camera;
 
 /// An analytic surface.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -10,8 +10,8 @@ use std::path::Path;
 
 use nalgebra::{Matrix3, Matrix4};
 
-use crate::camera::{Camera, DepthRange};
 use crate::error::{Error, Result};
+use crate::geometry::camera::{Camera, DepthRange};
 
 /// Reads and parses a camera file. Returns the camera and the depth range when the file has one.
 pub fn read_cam_file(path: &Path) -> Result<(Camera, Option<DepthRange>)> {
@@ -257,7 +257,9 @@ pub fn format_cam(camera: &Camera, depth: Option<&DepthRange>) -> String {
 /// Writes a camera file atomically (temporary file in the same folder, then rename).
 pub fn write_cam_file(path: &Path, camera: &Camera, depth: Option<&DepthRange>) -> Result<()> {
     let text = format_cam(camera, depth);
-    crate::depth_io::write_atomic(path, |w| w.write_all(text.as_bytes()).map_err(|e| Error::io(path, e)))
+    crate::io::depth_maps::write_atomic(path, |w| {
+        w.write_all(text.as_bytes()).map_err(|e| Error::io(path, e))
+    })
 }
 
 #[cfg(test)]

@@ -14,7 +14,7 @@
 //! Cameras must be pinhole (`PINHOLE`, `SIMPLE_PINHOLE`, or a model whose distortion parameters are
 //! all zero); anything else is refused with the `colmap image_undistorter` command that fixes it.
 //! K is taken as COLMAP stores it, with no half-pixel shift: COLMAP's own dense stereo, the
-//! colmap2mvsnet convention and [`crate::colmap_workspace`] all use the pixel `(col, row)` as the
+//! colmap2mvsnet convention and [`crate::io::colmap_workspace`] all use the pixel `(col, row)` as the
 //! image point `(col, row)`, so a workspace written by `--colmap-workspace` reopens with the same
 //! cameras.
 //!
@@ -33,9 +33,9 @@ use nalgebra::{Matrix3, Matrix4, Quaternion, UnitQuaternion, Vector3};
 
 use super::view_selection::{frustum_depth_ranges, pairs_from_cameras, pairs_from_points, range_from_depths};
 use super::{unique_view_names, Scene, SceneOptions, View};
-use crate::camera::Camera;
 use crate::error::{Error, Result};
-use crate::image_io::image_size;
+use crate::geometry::camera::Camera;
+use crate::io::images::image_size;
 
 /// COLMAP's camera models, with their ids and parameter counts (`colmap/sensor/models.h`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -793,7 +793,7 @@ impl ColmapModel {
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
-    crate::depth_io::write_atomic(path, |w| w.write_all(bytes).map_err(|e| Error::io(path, e)))
+    crate::io::depth_maps::write_atomic(path, |w| w.write_all(bytes).map_err(|e| Error::io(path, e)))
 }
 
 // ---------------------------------------------------------------------------------------------

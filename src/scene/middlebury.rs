@@ -16,9 +16,9 @@ use nalgebra::{Matrix3, Matrix4, Vector3};
 
 use super::view_selection::{frustum_depth_ranges, pairs_from_cameras, range_between};
 use super::{unique_view_names, Scene, SceneOptions, View};
-use crate::camera::Camera;
 use crate::error::{Error, Result};
-use crate::image_io::image_size;
+use crate::geometry::camera::Camera;
+use crate::io::images::image_size;
 
 /// One camera of a `_par.txt` file.
 #[derive(Debug, Clone, PartialEq)]

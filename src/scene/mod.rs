@@ -15,8 +15,8 @@ pub use detect::{detect, SceneKind};
 pub use middlebury::BoundingBox;
 pub use view_selection::SelectionParams;
 
-use crate::camera::{Camera, DepthRange};
 use crate::error::{Error, Result};
+use crate::geometry::camera::{Camera, DepthRange};
 
 /// One calibrated photograph.
 #[derive(Debug, Clone)]
@@ -79,7 +79,7 @@ impl Default for SceneOptions {
     fn default() -> Self {
         Self {
             kind: None,
-            numdepth: crate::cascade::DEFAULT_NUM_DEPTH,
+            numdepth: crate::engine::cascade::DEFAULT_NUM_DEPTH,
             max_sources: mvsnet::GEOMETRIC_SOURCES,
             selection: SelectionParams::default(),
             depth_percentile: 1.0,

@@ -13,7 +13,7 @@ use super::cam_file::read_cam_file;
 use super::pair::read_pair_file;
 use super::{Scene, View};
 use crate::error::{Error, Result};
-use crate::image_io::image_size;
+use crate::io::images::image_size;
 
 /// Sources kept per view when ranking by geometry (as many as a DTU `pair.txt` lists).
 pub const GEOMETRIC_SOURCES: usize = 10;
@@ -210,8 +210,9 @@ pub fn geometric_pairs(views: &[View], max_sources: usize) -> Vec<Vec<(usize, f3
             let depth = vi
                 .depth
                 .map(|r| {
-                    let max =
-                        r.max.unwrap_or(r.min + f64::from(crate::cascade::DEFAULT_NUM_DEPTH) * r.interval);
+                    let max = r
+                        .max
+                        .unwrap_or(r.min + f64::from(crate::engine::cascade::DEFAULT_NUM_DEPTH) * r.interval);
                     0.5 * (r.min + max)
                 })
                 .or_else(|| focus.map(|f| (f - ci).dot(&axes[i])).filter(|&d| d > 0.0))

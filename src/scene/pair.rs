@@ -195,7 +195,9 @@ pub fn format_pair(list: &PairList) -> String {
 /// Writes a `pair.txt` atomically.
 pub fn write_pair_file(path: &Path, list: &PairList) -> Result<()> {
     let text = format_pair(list);
-    crate::depth_io::write_atomic(path, |w| w.write_all(text.as_bytes()).map_err(|e| Error::io(path, e)))
+    crate::io::depth_maps::write_atomic(path, |w| {
+        w.write_all(text.as_bytes()).map_err(|e| Error::io(path, e))
+    })
 }
 
 #[cfg(test)]

@@ -17,7 +17,7 @@ use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
 use super::{SceneOptions, View};
-use crate::camera::DepthRange;
+use crate::geometry::camera::DepthRange;
 
 /// Parameters of the angle score `G` (degrees).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -111,7 +111,8 @@ pub fn axes_focus(views: &[View]) -> Option<Vector3<f64>> {
 }
 
 fn range_max(r: &DepthRange) -> f64 {
-    r.max.unwrap_or(r.min + f64::from(r.num.unwrap_or(crate::cascade::DEFAULT_NUM_DEPTH)) * r.interval)
+    r.max
+        .unwrap_or(r.min + f64::from(r.num.unwrap_or(crate::engine::cascade::DEFAULT_NUM_DEPTH)) * r.interval)
 }
 
 /// View selection from the cameras alone. Each view `i` looks at a point `X_i`: `centre` when

@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use cdsmvs::camera::Camera;
+use cdsmvs::geometry::camera::Camera;
 use nalgebra::{Matrix3, Matrix4};
 use ndarray::{ArrayD, IxDyn};
 

@@ -6,8 +6,8 @@
 use ndarray::{Array2, Array3, ArrayView2};
 use rayon::prelude::*;
 
-use crate::camera::DepthRange;
 use crate::error::{Error, Result};
+use crate::geometry::camera::DepthRange;
 
 /// Default number of base hypotheses.
 pub const DEFAULT_NUM_DEPTH: u32 = 192;

@@ -1,4 +1,4 @@
-//! The feature network (spec section 3) computed natively with [`crate::conv`], from the weights
+//! The feature network (spec section 3) computed natively with [`crate::native::conv`], from the weights
 //! of the export's `kernel_weights` graph. It computes what `feature_stem` + `feature_tail`
 //! compute, without ONNX Runtime's layout reorders and elementwise passes around every dynamic
 //! convolution: the softmax weighting of the kernel branches, instance norm and activation each
@@ -9,9 +9,9 @@ use std::collections::HashMap;
 use ndarray::{Array2, ArrayView3};
 use rayon::prelude::*;
 
-use crate::conv::{conv, conv_serial, ConvInput, ConvOutput, ConvWeights, Padded, Pool, SlabLayout};
 use crate::error::{Error, Result};
-pub(crate) use crate::simd::exp;
+use crate::native::conv::{conv, conv_serial, ConvInput, ConvOutput, ConvWeights, Padded, Pool, SlabLayout};
+pub(crate) use crate::native::simd::exp;
 
 /// Named weight tensors: shape and values.
 pub type TensorMap = HashMap<String, (Vec<usize>, Vec<f32>)>;
@@ -774,7 +774,7 @@ pub fn conv0_weights(map: &TensorMap, stage: usize) -> Result<ConvWeights> {
 }
 
 /// `relu(conv0(cost))` (ReLU in the weights, see [`conv0_weights`]) of a slab laid out as `layout` says (`n = m + 2` hypotheses, the first
-/// and last context; written by [`crate::warp::accumulate_cost_padded`]); writes the `m` output
+/// and last context; written by [`crate::engine::warp::accumulate_cost_padded`]); writes the `m` output
 /// slices into `out` at `out[(o * d + k0 + j) * hw]` (`[8][d][hs][ws]`).
 pub fn conv0_slab(
     weights: &ConvWeights,

@@ -38,7 +38,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::fusion::geometry::nearest_pixel;
 use crate::fusion::{prepare_views, resolve_others, FusionView, PreparedView};
-use crate::ply::write_atomically;
+use crate::io::ply::write_atomically;
 
 /// How to write the workspace.
 #[derive(Debug, Clone, PartialEq)]

@@ -13,11 +13,11 @@ mod prob;
 
 use rayon::prelude::*;
 
-use crate::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded, Pool};
 use crate::error::{Error, Result};
+use crate::native::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded, Pool};
 
 /// Weights of the head, from the body graph's `head` output (see `CostRestGraph` in the export).
-pub(super) struct HeadWeights {
+pub(crate) struct HeadWeights {
     /// Per parity class `pd * 4 + ph * 2 + pw`: the transposed convolution with the batch norm's
     /// scale folded in, its shift as bias, and the ReLU.
     classes: Vec<ConvWeights>,
@@ -28,10 +28,10 @@ pub(super) struct HeadWeights {
     portable: portable::Weights,
 }
 
-pub(super) const HEAD_LEN: usize = 16 * 8 * 27 + 8 + 8 + 8 * 27;
+pub(crate) const HEAD_LEN: usize = 16 * 8 * 27 + 8 + 8 + 8 * 27;
 
 impl HeadWeights {
-    pub(super) fn from_flat(h: &[f32]) -> Result<Self> {
+    pub(crate) fn from_flat(h: &[f32]) -> Result<Self> {
         if h.len() != HEAD_LEN {
             return Err(Error::Model(format!(
                 "cost body graph's head holds {} values, expected {HEAD_LEN}",
@@ -56,7 +56,7 @@ const TAPS: [&[(usize, usize)]; 2] = [&[(0, 1)], &[(0, 2), (1, 0)]];
 /// 3, padding 1, output padding 1) from `cin` channels, weights `[cin][cout][3][3][3]` scaled per
 /// output channel by `scale` (`cout` values): a 2D convolution over the planes `(depth tap,
 /// channel)` of one or two input slices with 1x1 to 2x2 taps, bias `shift` and a ReLU.
-pub(super) fn transposed_classes(
+pub(crate) fn transposed_classes(
     w: &[f32],
     scale: &[f32],
     shift: &[f32],
@@ -95,7 +95,7 @@ const BATCH: usize = 4;
 /// The logits `[D, H, W]` from `skip` `[8, D, H, W]` and `coarse` `[16, D/2, H/2, W/2]`,
 /// `chunk` hypotheses at a time; buffers come from (and go back to) `pool`.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn logits(
+pub(crate) fn logits(
     skip: &[f32],
     coarse: &[f32],
     d: usize,
@@ -205,7 +205,7 @@ fn planar(
 /// `first - 1` on as parity planes `par[slice][class ph * 2 + pw][channel][h2][w2]`; slices
 /// outside the volume (`d` slices) are skipped. The input slice `s` is `z`'s planes
 /// `(s0 + s) * cin..` with a zero slice after the last.
-pub(super) fn deconv(
+pub(crate) fn deconv(
     z: &Padded,
     classes: &[ConvWeights],
     s0: usize,
@@ -342,7 +342,7 @@ mod tests {
         out
     }
 
-    pub(super) fn random(n: usize, state: &mut u32) -> Vec<f32> {
+    pub(crate) fn random(n: usize, state: &mut u32) -> Vec<f32> {
         (0..n)
             .map(|_| {
                 *state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);

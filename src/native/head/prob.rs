@@ -1,10 +1,10 @@
 //! `prob` (8 -> 1 channels, 3x3x3) with AVX-512, several output slices per tile: one output
-//! channel leaves [`crate::conv::conv`]'s tiles one FMA per load, while each row loaded here
+//! channel leaves [`crate::native::conv::conv`]'s tiles one FMA per load, while each row loaded here
 //! feeds the (up to) three output slices whose depth taps reach it.
 
 use rayon::prelude::*;
 
-use crate::conv::Padded;
+use crate::native::conv::Padded;
 
 /// Output slices per tile.
 const SLICES: usize = 4;

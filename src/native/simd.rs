@@ -29,7 +29,7 @@ macro_rules! with_avx512 {
             unsafe fn fast<R>(f: impl FnOnce() -> R) -> R {
                 f()
             }
-            if crate::conv::native_available() {
+            if crate::native::conv::native_available() {
                 // SAFETY: the CPU has the features `fast` is compiled for.
                 unsafe {
                     fast(

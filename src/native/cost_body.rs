@@ -13,9 +13,9 @@
 use rayon::prelude::*;
 
 use super::head::{self, HeadWeights};
-use crate::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded, Pool};
 use crate::error::{Error, Result};
-use crate::feature_net::{polyphase_weights, tensor, TensorMap};
+use crate::native::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded, Pool};
+use crate::native::feature_net::{polyphase_weights, tensor, TensorMap};
 
 /// Bytes of polyphase planes the stride-2 convolutions hold at once (at least three slices).
 const PHASE_BYTES: usize = 32 << 20;
@@ -23,19 +23,19 @@ const PHASE_BYTES: usize = 32 << 20;
 const UP_BATCH: usize = 4;
 
 /// One stage's body weights and the head's, from `kernel_weights`.
-pub(super) struct Body {
+pub(crate) struct Body {
     /// conv1, conv3, conv5 over planes `(ci, kd, phase)` with 2x2 taps.
     down: [ConvWeights; 3],
     /// conv2, conv4, conv6 over planes `(ci, kd)`.
     same: [ConvWeights; 3],
     /// conv7, conv9 as parity classes.
     up: [Vec<ConvWeights>; 2],
-    pub(super) head: HeadWeights,
+    pub(crate) head: HeadWeights,
 }
 
 impl Body {
     /// `stage{stage}.conv{1..7,9}` and `stage{stage}.head` from `map`.
-    pub(super) fn load(map: &TensorMap, stage: usize) -> Result<Self> {
+    pub(crate) fn load(map: &TensorMap, stage: usize) -> Result<Self> {
         let get = |k: usize| -> Result<(&[usize], &[f32], &[f32])> {
             let (shape, w) = tensor(map, &format!("stage{stage}.conv{k}.weight"))?;
             let (_, b) = tensor(map, &format!("stage{stage}.conv{k}.bias"))?;
@@ -83,7 +83,7 @@ impl Body {
     }
 
     /// `coarse` `[16][D/2][H/2][W/2]` from `skip` `[8][D][H][W]` (sides multiples of 8).
-    pub(super) fn coarse(
+    pub(crate) fn coarse(
         &self,
         skip: &[f32],
         (d, h, w): (usize, usize, usize),
@@ -125,7 +125,7 @@ fn polyphase(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
 
 /// `c` channels of `d` slices of `h x w`, as padded planes `(slice + 1, channel)` with zero
 /// slices at both ends.
-pub(super) struct Vol {
+pub(crate) struct Vol {
     c: usize,
     d: usize,
     p: Padded,

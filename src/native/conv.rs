@@ -219,7 +219,7 @@ impl Padded {
     }
 }
 
-/// Layout of a slab of a cost volume for [`crate::feature_net::conv0_slab`]: `n` hypothesis
+/// Layout of a slab of a cost volume for [`crate::native::feature_net::conv0_slab`]: `n` hypothesis
 /// slices of `c` channels of `h x w`, each slice `[rows][c][wp]` with a zero border of 1 (the
 /// geometry of [`Padded`]), so that one row of every channel of a slice is one contiguous run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

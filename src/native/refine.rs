@@ -1,12 +1,12 @@
 //! The refinement network's residual (spec section 5, `res`) computed natively with
-//! [`crate::conv`]; the transposed convolution splits into its output's four parity classes,
+//! [`crate::native::conv`]; the transposed convolution splits into its output's four parity classes,
 //! each a 2x2 convolution of the input.
 
 use rayon::prelude::*;
 
-use crate::conv::{conv, ConvOutput, ConvWeights, Padded, Pool};
 use crate::error::{Error, Result};
-use crate::feature_net::{tensor, TensorMap};
+use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded, Pool};
+use crate::native::feature_net::{tensor, TensorMap};
 
 /// The refinement network's weights, folded as `cdsmvs.export.kernel_weights` folds them.
 #[derive(Debug, Clone)]

@@ -5,9 +5,9 @@ use nalgebra::Matrix4;
 use ndarray::{Array4, ArrayView3};
 use rayon::prelude::*;
 
-use crate::camera::Camera;
-use crate::conv::SlabLayout;
 use crate::error::{Error, Result};
+use crate::geometry::camera::Camera;
+use crate::native::conv::SlabLayout;
 
 /// Intrinsics scale of stage `stage` (1, 2, 3 -> 1/8, 1/4, 1/2 of the network-size K).
 pub fn stage_scale(stage: usize) -> Result<f64> {
@@ -218,12 +218,12 @@ impl AlignedVec {
     }
 
     /// `len` values from `pool`'s buffers, zeroed or not (for callers that write all of them).
-    pub fn from_pool(pool: &crate::conv::Pool, len: usize, zeroed: bool) -> Self {
+    pub fn from_pool(pool: &crate::native::conv::Pool, len: usize, zeroed: bool) -> Self {
         Self::aligned(if zeroed { pool.zeros(len + 16) } else { pool.dirty(len + 16) }, len)
     }
 
     /// Return the buffer to `pool`.
-    pub fn recycle(self, pool: &crate::conv::Pool) {
+    pub fn recycle(self, pool: &crate::native::conv::Pool) {
         pool.put(self.buf);
     }
 
@@ -303,7 +303,7 @@ impl PaddedPixels {
     /// [`PaddedPixels::from_rows`] into a buffer from `pool` (give it back with
     /// [`PaddedPixels::recycle`]).
     pub fn from_rows_in<'a>(
-        pool: &crate::conv::Pool,
+        pool: &crate::native::conv::Pool,
         c: usize,
         h: usize,
         w: usize,
@@ -336,7 +336,7 @@ impl PaddedPixels {
     }
 
     /// Return the buffer to `pool`.
-    pub fn recycle(self, pool: &crate::conv::Pool) {
+    pub fn recycle(self, pool: &crate::native::conv::Pool) {
         self.data.recycle(pool);
     }
 }
@@ -353,7 +353,7 @@ pub fn pixel_major_rows<'a>(
 
 /// [`pixel_major_rows`] into a buffer from `pool`.
 pub fn pixel_major_rows_in<'a>(
-    pool: &crate::conv::Pool,
+    pool: &crate::native::conv::Pool,
     c: usize,
     h: usize,
     w: usize,

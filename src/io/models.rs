@@ -46,7 +46,7 @@ pub const FAST_GRAPHS: [&str; 12] = [
 ];
 
 /// Optional parts the engine uses when present (manifest version 3): the weights of its native
-/// kernels (the feature network and each 3D U-Net's first layer, see `crate::feature_net`) as
+/// kernels (the feature network and each 3D U-Net's first layer, see `crate::native::feature_net`) as
 /// the outputs of a graph without inputs.
 pub const NATIVE_GRAPHS: [&str; 1] = ["kernel_weights"];
 

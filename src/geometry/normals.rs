@@ -10,9 +10,9 @@
 use ndarray::{Array2, Array3};
 use rayon::prelude::*;
 
-use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::fusion::geometry::ViewGeometry;
+use crate::geometry::camera::Camera;
 
 /// World-frame normals `[H, W, 3]` of a depth map `[H, W]` (depth `<= 0` or not finite: no depth).
 pub fn estimate_normals(camera: &Camera, depth: &Array2<f32>) -> Result<Array3<f32>> {

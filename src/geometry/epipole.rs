@@ -7,7 +7,7 @@
 
 use nalgebra::Vector3;
 
-use crate::camera::Camera;
+use crate::geometry::camera::Camera;
 
 /// Below this `|w| / |(x, y)|` the epipole lies beyond 1e9 pixels and is treated as at infinity.
 pub const INFINITY_RATIO: f64 = 1e-9;

@@ -1,11 +1,11 @@
-//! The visibility networks `Vis_s` (spec section 4) computed natively with [`crate::conv`]:
+//! The visibility networks `Vis_s` (spec section 4) computed natively with [`crate::native::conv`]:
 //! three 3x3 ConvBnReLU layers and a 1x1 convolution, then the sigmoid.
 
 use rayon::prelude::*;
 
-use crate::conv::{conv, ConvOutput, ConvWeights, Padded, Pool};
 use crate::error::{Error, Result};
-use crate::feature_net::{exp, tensor, TensorMap};
+use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded, Pool};
+use crate::native::feature_net::{exp, tensor, TensorMap};
 
 /// One stage's visibility network.
 #[derive(Debug, Clone)]

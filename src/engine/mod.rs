@@ -4,6 +4,10 @@
 //! cameras, the hypothesis schedule, homography warping and the accumulation over source views)
 //! is done here.
 
+pub mod cascade;
+pub mod image_cache;
+pub mod warp;
+
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
@@ -14,31 +18,31 @@ use ort::session::{RunOptions, Session};
 use ort::value::{DynValue, TensorRef};
 use rayon::prelude::*;
 
-use crate::camera::Camera;
-use crate::cascade::{stage_hypotheses, BaseRange};
-use crate::epipole::half_res_epipoles;
-use crate::error::{Error, Result};
-use crate::image_io::{
-    downsample_nearest2, load_rgb8, nearest_half, network_size, pad_to_multiple, resize_rgb8,
-};
-use crate::models::ModelSet;
-use crate::runtime::{environment, graph_constants, open_session, SessionOptions};
-use crate::scene::Scene;
-use crate::warp::{
+use crate::engine::cascade::{stage_hypotheses, BaseRange};
+use crate::engine::warp::{
     accumulate_cost_padded, accumulate_cost_slices, pair_entropy, pixel_major, pixel_major_rows,
     pixel_major_rows_in, warp_source, AlignedVec, CostSource, PaddedPixels, WarpMatrix,
 };
+use crate::error::{Error, Result};
+use crate::geometry::camera::Camera;
+use crate::geometry::epipole::half_res_epipoles;
+use crate::io::images::{
+    downsample_nearest2, load_rgb8, nearest_half, network_size, pad_to_multiple, resize_rgb8,
+};
+use crate::io::models::ModelSet;
+use crate::onnx::runtime::{environment, graph_constants, open_session, SessionOptions};
+use crate::scene::Scene;
 
-mod cost_body;
-mod head;
+use crate::native::cost_body;
+use crate::native::head;
 
-use crate::conv::{ConvWeights, Pool, SlabLayout};
-use crate::feature_net::{conv0_slab, conv0_weights, FeatureNet, Features};
-use crate::refine::RefineNet;
-use crate::visibility::VisNet;
+use crate::native::conv::{ConvWeights, Pool, SlabLayout};
+use crate::native::feature_net::{conv0_slab, conv0_weights, FeatureNet, Features};
+use crate::native::refine::RefineNet;
+use crate::native::visibility::VisNet;
 
-pub use crate::image_cache::ImageCache;
-use crate::image_cache::ImageKey;
+pub use crate::engine::image_cache::ImageCache;
+use crate::engine::image_cache::ImageKey;
 
 /// How images are brought to the network's size (both sides multiples of 64).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -208,7 +212,7 @@ pub struct Tuning {
     /// Session settings (the thread count comes from [`EngineOptions::threads`]).
     pub session: SessionOptions,
     /// Use the per-pair graphs (`feature`, `stageN_pair`, `stageN_reg`) even when the export has
-    /// the fused variants of [`crate::models::FAST_GRAPHS`].
+    /// the fused variants of [`crate::io::models::FAST_GRAPHS`].
     pub legacy_graphs: bool,
     /// Largest `images x height x width` (half resolution) per call of the feature network's
     /// tail (0: all pairs' references, then all sources, in one call each). The feature network
@@ -223,13 +227,13 @@ pub struct Tuning {
     pub refine_pixels: usize,
     /// Trade time for peak memory (`None`: when the network input exceeds [`LEAN_PIXELS`]):
     /// glibc returns freed blocks of 1 MiB or more to the system at once (see
-    /// [`crate::runtime::release_large_frees`]; the engine frees volumes of many sizes per view,
+    /// [`crate::onnx::runtime::release_large_frees`]; the engine frees volumes of many sizes per view,
     /// which glibc's adaptive threshold would otherwise keep in its heaps), and the shared arena
     /// returns its free regions after the last call of each run of calls of one graph (see
     /// `Engine::run_options`). Pages are then faulted in again, which costs system time.
     pub lean_memory: Option<bool>,
     /// Run the feature network and each 3D U-Net's first layer with the engine's own kernels
-    /// ([`crate::feature_net`], [`crate::conv`]) when the export has `kernel_weights` and the
+    /// ([`crate::native::feature_net`], [`crate::native::conv`]) when the export has `kernel_weights` and the
     /// CPU has AVX-512; otherwise (or `false`) through their ONNX graphs.
     pub native_kernels: bool,
 }
@@ -321,7 +325,7 @@ struct LegacyGraphs {
     reg: [Mutex<Session>; 3],
 }
 
-/// The fused variants (see [`crate::models::FAST_GRAPHS`]).
+/// The fused variants (see [`crate::io::models::FAST_GRAPHS`]).
 struct FastGraphs {
     feature_stem: Mutex<Session>,
     feature_tail: Mutex<Session>,
@@ -450,7 +454,7 @@ impl Engine {
         }
         let env = environment(options.ort_library.as_deref())?;
         if tuning.lean_memory.unwrap_or(max_pixels(options.resolution) > LEAN_PIXELS) {
-            crate::runtime::release_large_frees(1 << 20);
+            crate::onnx::runtime::release_large_frees(1 << 20);
         }
         let so = SessionOptions { threads: options.threads, ..tuning.session };
         let open = |key: &str| -> Result<Mutex<Session>> {
@@ -482,7 +486,7 @@ impl Engine {
         let native = if matches!(stages, StageGraphs::Fast(_))
             && tuning.native_kernels
             && models.has_graph("kernel_weights")
-            && crate::conv::native_available()
+            && crate::native::conv::native_available()
         {
             match Native::load(env, &models, so) {
                 Ok(n) => Some(Box::new(n)),
@@ -587,7 +591,7 @@ impl Engine {
                     .unwrap_or(1.0);
                 let w = ((f64::from(ref_view.width) * s).round() as u32).max(1);
                 let h = ((f64::from(ref_view.height) * s).round() as u32).max(1);
-                let ns = crate::image_io::NetworkSize {
+                let ns = crate::io::images::NetworkSize {
                     width: w,
                     height: h,
                     scale_x: f64::from(w) / f64::from(ref_view.width),
@@ -1503,7 +1507,7 @@ fn softmax_block(
     for k in 0..d {
         let (pr, l) = (&mut prob[k * n..(k + 1) * n], row(k));
         for i in 0..n {
-            pr[i] = crate::simd::exp(l[i] - m[i]);
+            pr[i] = crate::native::simd::exp(l[i] - m[i]);
             z[i] += pr[i];
         }
     }

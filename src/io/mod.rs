@@ -1,0 +1,7 @@
+//! Files in and out: images, depth maps, PLY clouds, COLMAP dense workspaces, model folders.
+
+pub mod colmap_workspace;
+pub mod depth_maps;
+pub mod images;
+pub mod models;
+pub mod ply;
