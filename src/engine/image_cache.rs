@@ -89,11 +89,27 @@ impl ImageCache {
         } else {
             Held::Decoded(key.view, rgb.clone())
         };
+        self.hold(key.view, held);
+    }
+
+    /// Holds `rgb` (`[H, W, 3]`, 8-bit RGB) as the decoded image of scene view `view`, replacing
+    /// what was held for it; returns whether it fits the budget (else nothing is held for the view).
+    /// [`crate::engine::Engine::problem_cached`] takes a held image instead of reading the view's
+    /// `image_path`, so this is how views whose pixels are only in memory are estimated: hand
+    /// each one's image to a cache whose budget holds them all (a problem only replaces an entry
+    /// by a smaller form of the same view), then ask that cache for the problems.
+    pub fn insert_decoded(&mut self, view: usize, rgb: Arc<Array3<u8>>) -> bool {
+        self.hold(view, Held::Decoded(view, rgb))
+    }
+
+    /// Keeps `held` as the one entry of `view`, evicting the least recently used entries past the
+    /// budget; `false` when it alone exceeds the budget (then the view has no entry).
+    fn hold(&mut self, view: usize, held: Held) -> bool {
         // One form per view: a resized entry for another size is replaced too.
         self.entries.retain(|e| {
             let same = match e {
-                Held::Resized(k, ..) => k.view == key.view,
-                Held::Decoded(v, _) => *v == key.view,
+                Held::Resized(k, ..) => k.view == view,
+                Held::Decoded(v, _) => *v == view,
             };
             if same {
                 self.bytes -= e.bytes();
@@ -102,7 +118,7 @@ impl ImageCache {
         });
         let size = held.bytes();
         if size > self.budget {
-            return;
+            return false;
         }
         while self.bytes + size > self.budget {
             match self.entries.pop_front() {
@@ -112,5 +128,6 @@ impl ImageCache {
         }
         self.bytes += size;
         self.entries.push_back(held);
+        true
     }
 }

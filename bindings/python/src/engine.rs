@@ -1,0 +1,368 @@
+//! `Engine` and `Estimate`: depth maps of a scene's views.
+
+use std::path::PathBuf;
+
+use cdsmvs::engine::cascade::BaseRange;
+use cdsmvs::engine::{DepthEstimate, Engine, EngineOptions, Resolution, StageOutput, Timings};
+use cdsmvs::io::models::ModelSet;
+use cdsmvs::pipeline::{reference_colors, write_depth_outputs};
+use cdsmvs::Camera;
+use ndarray::{Array2, Array3};
+use numpy::{PyArray2, PyArray3, PyArrayMethods, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::errors::{invalid_data, invalid_option, to_py};
+use crate::scene::{extrinsic_array, k_array, PyScene};
+
+/// CDS-MVSNet on ONNX Runtime: depth maps of the views of a :class:`Scene`.
+///
+/// ``models`` is a folder of exported graphs with their ``manifest.json`` (the repository's
+/// ``models/``, or ``python -m cdsmvs.export --out DIR``). The keywords are the Rust
+/// ``EngineOptions``, those left out keep the engine's defaults: ``views`` (per depth map,
+/// reference included), ``numdepth``, ``ndepths``, ``ratios``, ``interval_scale``, ``threads``
+/// (0: one per core), ``temperature``, ``ort_library``; the network size is ``size=(w, h)``
+/// (multiples of 64), else ``max_size`` (long side, rounded down to multiples of 64), with
+/// ``pad=True`` keeping the pixels and padding instead of resizing.
+///
+/// One engine can serve many threads; its calls release the GIL.
+#[pyclass(module = "cdsmvs_engine", name = "Engine", frozen)]
+pub struct PyEngine {
+    engine: Engine,
+}
+
+fn resolution(size: Option<(u32, u32)>, max_size: Option<u32>, pad: bool) -> PyResult<Resolution> {
+    let default_max = match EngineOptions::default().resolution {
+        Resolution::MaxSize(m) | Resolution::Pad { max_size: Some(m) } => m,
+        _ => 1600,
+    };
+    Ok(match (size, pad) {
+        (Some((w, h)), true) => {
+            return Err(invalid_option(
+                "size",
+                format!("{w}x{h}"),
+                "size and pad exclude each other: size resizes, pad keeps the pixels",
+            ))
+        }
+        (Some((w, h)), false) => {
+            if max_size.is_some() {
+                return Err(invalid_option(
+                    "max_size",
+                    max_size.unwrap_or_default(),
+                    "give size or max_size, not both",
+                ));
+            }
+            Resolution::Exact(w, h)
+        }
+        (None, true) => Resolution::Pad { max_size: Some(max_size.unwrap_or(default_max)) },
+        (None, false) => match max_size {
+            Some(m) => Resolution::MaxSize(m),
+            None => EngineOptions::default().resolution,
+        },
+    })
+}
+
+#[pymethods]
+impl PyEngine {
+    #[new]
+    #[pyo3(signature = (models, *, views=None, numdepth=None, ndepths=None, ratios=None,
+                        interval_scale=None, size=None, max_size=None, pad=false, threads=None,
+                        temperature=None, ort_library=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>,
+        models: PathBuf,
+        views: Option<usize>,
+        numdepth: Option<u32>,
+        ndepths: Option<[usize; 3]>,
+        ratios: Option<[f32; 3]>,
+        interval_scale: Option<f64>,
+        size: Option<(u32, u32)>,
+        max_size: Option<u32>,
+        pad: bool,
+        threads: Option<usize>,
+        temperature: Option<f64>,
+        ort_library: Option<PathBuf>,
+    ) -> PyResult<Self> {
+        let d = EngineOptions::default();
+        // The Python side's search first (ORT_DYLIB_PATH, this interpreter's onnxruntime wheel).
+        let ort_library = match ort_library.or(d.ort_library.clone()) {
+            Some(p) => Some(p),
+            None => py.import("cdsmvs_engine._runtime")?.call_method0("find_onnxruntime")?.extract()?,
+        };
+        // `..d`: options the library gains later keep their defaults.
+        #[allow(clippy::needless_update)]
+        let options = EngineOptions {
+            views: views.unwrap_or(d.views),
+            numdepth: numdepth.unwrap_or(d.numdepth),
+            ndepths: ndepths.unwrap_or(d.ndepths),
+            ratios: ratios.unwrap_or(d.ratios),
+            interval_scale: interval_scale.unwrap_or(d.interval_scale),
+            resolution: resolution(size, max_size, pad)?,
+            threads: threads.unwrap_or(d.threads),
+            temperature: temperature.unwrap_or(d.temperature),
+            ort_library,
+            ..d
+        };
+        let engine = py
+            .detach(|| -> cdsmvs::Result<Engine> {
+                options.validate()?;
+                if options.threads > 0 {
+                    // As `cdsmvs-run --threads N`: the Rust side's pool is the process's, set once.
+                    rayon::ThreadPoolBuilder::new().num_threads(options.threads).build_global().ok();
+                }
+                Engine::new(ModelSet::open(&models)?, options)
+            })
+            .map_err(to_py)?;
+        Ok(Self { engine })
+    }
+
+    /// Estimates the depth of view ``reference`` of ``scene`` (an index, or a view name) from its
+    /// best ``views - 1`` sources: loads and resizes the images, runs the network.
+    fn estimate(
+        &self,
+        py: Python<'_>,
+        scene: &Bound<'_, PyScene>,
+        reference: &Bound<'_, PyAny>,
+    ) -> PyResult<PyEstimate> {
+        let scene = scene.get();
+        let reference = match reference.extract::<usize>() {
+            Ok(i) => i,
+            Err(_) => match reference.extract::<String>() {
+                Ok(name) => scene
+                    .scene
+                    .views
+                    .iter()
+                    .position(|v| v.name == name)
+                    .ok_or_else(|| invalid_data(format!("no view named {name:?} in the scene")))?,
+                Err(_) => {
+                    return Err(invalid_data("reference: give a view index (int >= 0) or a view name (str)"))
+                }
+            },
+        };
+        let engine = &self.engine;
+        let (est, colors, view_indices) = py
+            .detach(|| -> cdsmvs::Result<_> {
+                let problem =
+                    scene.images.with_cache(|cache| engine.problem_cached(&scene.scene, reference, cache))?;
+                let est = engine.estimate(&problem)?;
+                let (h, w) = est.depth.dim();
+                let colors = reference_colors(&problem, h, w);
+                Ok((est, colors, problem.view_indices))
+            })
+            .map_err(to_py)?;
+        let name = scene.scene.views[reference].name.clone();
+        Ok(PyEstimate::new(py, est, colors, view_indices, name))
+    }
+
+    /// The options in force, as a dict of the Rust ``EngineOptions`` fields.
+    #[getter]
+    fn options<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let o = self.engine.options();
+        let d = PyDict::new(py);
+        d.set_item("views", o.views)?;
+        d.set_item("numdepth", o.numdepth)?;
+        d.set_item("ndepths", o.ndepths)?;
+        d.set_item("ratios", o.ratios)?;
+        d.set_item("interval_scale", o.interval_scale)?;
+        match o.resolution {
+            Resolution::Exact(w, h) => d.set_item("size", (w, h))?,
+            Resolution::MaxSize(m) => d.set_item("max_size", m)?,
+            Resolution::Pad { max_size } => {
+                d.set_item("pad", true)?;
+                d.set_item("max_size", max_size)?;
+            }
+        }
+        d.set_item("threads", o.threads)?;
+        d.set_item("temperature", o.temperature)?;
+        d.set_item("ort_library", o.ort_library.clone())?;
+        Ok(d)
+    }
+
+    /// The folder of the graphs in use.
+    #[getter]
+    fn models(&self) -> PathBuf {
+        self.engine.models().dir.clone()
+    }
+
+    /// Whether the engine's own AVX-512 kernels run (else every layer runs in ONNX Runtime).
+    #[getter]
+    fn uses_native_kernels(&self) -> bool {
+        self.engine.uses_native_kernels()
+    }
+
+    fn __repr__(&self) -> String {
+        format!("Engine({:?})", self.engine.models().dir.display().to_string())
+    }
+}
+
+/// The depth map of one reference view, with its stage outputs, camera and colours.
+///
+/// The arrays are numpy's own (the engine's buffers handed over, not copied); :func:`fuse` reads
+/// them as they are when called, so edits to ``depth`` (e.g. setting unwanted depths to 0) are
+/// fused as edited.
+#[pyclass(module = "cdsmvs_engine", name = "Estimate", frozen)]
+pub struct PyEstimate {
+    /// Refined depth ``[H, W]`` float32 at the network size (z in the camera frame; 0: none).
+    #[pyo3(get)]
+    depth: Py<PyArray2<f32>>,
+    /// Per cascade stage, coarse to fine, its depth at the stage's resolution.
+    #[pyo3(get)]
+    stage_depths: Vec<Py<PyArray2<f32>>>,
+    /// Per cascade stage, coarse to fine, its confidence in [0, 1] at the stage's resolution.
+    #[pyo3(get)]
+    confidences: Vec<Py<PyArray2<f32>>>,
+    /// The reference image at the depth map's size, ``[H, W, 3]`` uint8 RGB.
+    #[pyo3(get)]
+    colors: Py<PyArray3<u8>>,
+    /// Index of the reference view in its scene.
+    #[pyo3(get)]
+    pub reference: usize,
+    /// Name of the reference view.
+    #[pyo3(get)]
+    pub name: String,
+    /// Scene indices of the views used, reference first.
+    #[pyo3(get)]
+    view_indices: Vec<usize>,
+    pub camera: Camera,
+    pub range: BaseRange,
+    timings: Timings,
+}
+
+impl PyEstimate {
+    fn new(
+        py: Python<'_>,
+        est: DepthEstimate,
+        colors: Array3<u8>,
+        view_indices: Vec<usize>,
+        name: String,
+    ) -> Self {
+        let DepthEstimate { depth, camera, stages, range, reference, timings } = est;
+        let mut stage_depths = Vec::with_capacity(stages.len());
+        let mut confidences = Vec::with_capacity(stages.len());
+        for StageOutput { depth, confidence } in stages {
+            stage_depths.push(PyArray2::from_owned_array(py, depth).unbind());
+            confidences.push(PyArray2::from_owned_array(py, confidence).unbind());
+        }
+        Self {
+            depth: PyArray2::from_owned_array(py, depth).unbind(),
+            stage_depths,
+            confidences,
+            colors: PyArray3::from_owned_array(py, colors).unbind(),
+            reference,
+            name,
+            view_indices,
+            camera,
+            range,
+            timings,
+        }
+    }
+
+    /// The library's estimate rebuilt from the arrays as they are now (copied), checked.
+    pub fn to_rust(&self, py: Python<'_>) -> PyResult<(DepthEstimate, Array3<u8>)> {
+        let depth = self.depth.bind(py).to_owned_array();
+        let (h, w) = depth.dim();
+        let colors = self.colors.bind(py).to_owned_array();
+        if colors.dim() != (h, w, 3) {
+            return Err(invalid_data(format!(
+                "estimate of view {}: colors are {:?} but the depth is {h}x{w}; they must match ([H, W, 3])",
+                self.name,
+                colors.shape()
+            )));
+        }
+        let mut stages = Vec::with_capacity(self.confidences.len());
+        for (s, (d, c)) in self.stage_depths.iter().zip(&self.confidences).enumerate() {
+            let confidence = c.bind(py).to_owned_array();
+            if confidence.is_empty() {
+                return Err(invalid_data(format!(
+                    "estimate of view {}: stage {} confidence is empty",
+                    self.name,
+                    s + 1
+                )));
+            }
+            stages.push(StageOutput { depth: d.bind(py).to_owned_array(), confidence });
+        }
+        let est = DepthEstimate {
+            depth,
+            camera: self.camera.clone(),
+            stages,
+            range: self.range,
+            reference: self.reference,
+            timings: self.timings.clone(),
+        };
+        Ok((est, colors))
+    }
+}
+
+#[pymethods]
+impl PyEstimate {
+    /// The 3x3 intrinsics of the depth map's grid (float64).
+    #[getter(K)]
+    fn intrinsics<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        k_array(py, &self.camera)
+    }
+
+    /// The 4x4 world-to-camera matrix of the reference view (float64).
+    #[getter]
+    fn world_to_camera<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        extrinsic_array(py, &self.camera)
+    }
+
+    /// ``(depth_min, depth_max)`` of the base hypotheses searched.
+    #[getter]
+    fn depth_range(&self) -> (f64, f64) {
+        (self.range.depth_min, self.range.depth_max)
+    }
+
+    /// The spacing of the base hypotheses (after ``interval_scale``).
+    #[getter]
+    fn depth_interval(&self) -> f64 {
+        self.range.interval
+    }
+
+    /// Seconds spent per part: ``features``, ``warp``, ``pair_graphs``, ``regularisation``,
+    /// ``refine`` and ``total`` (the network's time, without loading the images).
+    #[getter]
+    fn timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let t = &self.timings;
+        let d = PyDict::new(py);
+        for (k, v) in [
+            ("features", t.features),
+            ("warp", t.warp),
+            ("pair_graphs", t.pair_graphs),
+            ("regularisation", t.regularisation),
+            ("refine", t.refine),
+            ("total", t.total),
+        ] {
+            d.set_item(k, v)?;
+        }
+        Ok(d)
+    }
+
+    /// Stage ``stage``'s confidence (0, 1 or 2) resized, nearest, to the depth map's grid.
+    fn confidence_full<'py>(&self, py: Python<'py>, stage: usize) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let n = self.confidences.len();
+        if stage >= n {
+            return Err(invalid_option("stage", stage, &format!("the estimate has stages 0..{n}")));
+        }
+        let (est, _) = self.to_rust(py)?;
+        let full: Array2<f32> = py.detach(|| est.confidence_full(stage));
+        Ok(PyArray2::from_owned_array(py, full))
+    }
+
+    /// Writes the depth maps as ``cdsmvs-run --depth-dir`` does: ``NAME.pfm`` and ``NAME.exr``
+    /// (depth), ``NAME.png`` (colourised), ``NAME_conf{1,2,3}.pfm`` and ``NAME_conf.png``, each
+    /// atomically, into ``directory`` (created). Returns the PFM's path.
+    fn write_depth_maps(&self, py: Python<'_>, directory: PathBuf) -> PyResult<PathBuf> {
+        let (est, _) = self.to_rust(py)?;
+        let name = self.name.clone();
+        let files = py.detach(|| write_depth_outputs(&directory, &name, &est)).map_err(to_py)?;
+        Ok(files.pfm)
+    }
+
+    fn __repr__(&self, py: Python<'_>) -> String {
+        let shape = self.depth.bind(py).shape().to_vec();
+        let (h, w) = (shape[0], shape[1]);
+        format!("Estimate(view {} {:?}, {w}x{h}, {:.3} s)", self.reference, self.name, self.timings.total)
+    }
+}

@@ -1,0 +1,283 @@
+//! `fuse`, `Cloud` and PLY writing.
+
+use std::path::PathBuf;
+
+use cdsmvs::fusion::{
+    fuse as fuse_views, ConsistencyOptions, FusedCloud, FusionMethod, FusionView, GipumaOptions,
+};
+use cdsmvs::io::ply::{self, PlyFormat};
+use cdsmvs::pipeline::{mask_depth, DepthMask};
+use ndarray::{Array1, Array2};
+use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+
+use crate::engine::PyEstimate;
+use crate::errors::{invalid_data, invalid_option, to_py};
+use crate::scene::PyScene;
+
+/// A fused point cloud: one row per point of ``points`` (float32 ``[N, 3]``, world frame),
+/// ``normals`` (unit, float32 ``[N, 3]``; zero where none could be estimated), ``colors``
+/// (uint8 ``[N, 3]`` RGB) and ``origins`` (uint32 ``[N, 4]``: the position of the reference
+/// estimate in the list given to :func:`fuse`, pixel x, pixel y, the number of other views that
+/// agreed).
+#[pyclass(module = "cdsmvs_engine", name = "Cloud", frozen)]
+pub struct PyCloud {
+    #[pyo3(get)]
+    points: Py<PyArray2<f32>>,
+    #[pyo3(get)]
+    normals: Py<PyArray2<f32>>,
+    #[pyo3(get)]
+    colors: Py<PyArray2<u8>>,
+    #[pyo3(get)]
+    origins: Py<PyArray2<u32>>,
+    /// Per fused view, the fraction of its valid pixels kept as points.
+    #[pyo3(get)]
+    kept_fraction: Py<PyArray1<f32>>,
+    /// What fusion did, per view (the text ``cdsmvs-run`` prints).
+    #[pyo3(get)]
+    summary: String,
+}
+
+/// `n x 3` rows as an `[n, 3]` array, the Vec's buffer reused.
+fn rows<T: Clone>(v: Vec<[T; 3]>) -> Array2<T> {
+    let n = v.len();
+    Array2::from_shape_vec((n, 3), v.into_flattened()).expect("3 values per row")
+}
+
+impl PyCloud {
+    fn new(py: Python<'_>, cloud: FusedCloud) -> Self {
+        let summary = cloud.summary.to_string();
+        let origins: Vec<[u32; 4]> =
+            cloud.origins.iter().map(|o| [o.view, o.x, o.y, o.num_consistent]).collect();
+        let n = origins.len();
+        let origins = Array2::from_shape_vec((n, 4), origins.into_flattened()).expect("4 values per row");
+        Self {
+            points: PyArray2::from_owned_array(py, rows(cloud.points)).unbind(),
+            normals: PyArray2::from_owned_array(py, rows(cloud.normals)).unbind(),
+            colors: PyArray2::from_owned_array(py, rows(cloud.colors)).unbind(),
+            origins: PyArray2::from_owned_array(py, origins).unbind(),
+            kept_fraction: PyArray1::from_owned_array(py, Array1::from(cloud.per_view_kept)).unbind(),
+            summary,
+        }
+    }
+}
+
+/// `[N, 3]` rows of an array, copied.
+fn read_rows<T: numpy::Element + Copy>(a: &Bound<'_, PyArray2<T>>, what: &str) -> PyResult<Vec<[T; 3]>> {
+    let r: PyReadonlyArray2<'_, T> = a.readonly();
+    let v = r.as_array();
+    if v.ncols() != 3 {
+        return Err(invalid_data(format!("{what}: expected [N, 3], got {:?}", a.shape())));
+    }
+    Ok(v.rows().into_iter().map(|row| [row[0], row[1], row[2]]).collect())
+}
+
+/// `[N, 3]` float32 rows of any array-like (converted by `numpy.asarray`).
+fn float_rows(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<[f32; 3]>> {
+    let arr = obj.py().import("numpy")?.call_method1("asarray", (obj, "float32"))?;
+    let arr = arr
+        .cast_into::<PyArray2<f32>>()
+        .map_err(|_| invalid_data(format!("{what}: expected an [N, 3] array of numbers")))?;
+    read_rows(&arr, what)
+}
+
+/// `[N, 3]` rows of a uint8 array.
+fn byte_rows(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<[u8; 3]>> {
+    let arr = obj
+        .cast::<PyArray2<u8>>()
+        .map_err(|_| invalid_data(format!("{what}: expected an [N, 3] uint8 array (RGB 0-255)")))?;
+    read_rows(arr, what)
+}
+
+fn format(ascii: bool) -> PlyFormat {
+    if ascii {
+        PlyFormat::Ascii
+    } else {
+        PlyFormat::BinaryLittleEndian
+    }
+}
+
+/// Writes points, normals and colours (each `[N, 3]`: numbers, numbers, uint8) as PLY.
+fn write_points(
+    py: Python<'_>,
+    path: PathBuf,
+    points: &Bound<'_, PyAny>,
+    normals: &Bound<'_, PyAny>,
+    colors: &Bound<'_, PyAny>,
+    ascii: bool,
+) -> PyResult<()> {
+    let p = float_rows(points, "points")?;
+    let n = float_rows(normals, "normals")?;
+    let c = byte_rows(colors, "colors")?;
+    py.detach(|| ply::write_ply_points(&path, &p, &n, &c, format(ascii))).map_err(to_py)
+}
+
+#[pymethods]
+impl PyCloud {
+    /// Writes the cloud as PLY (x, y, z, nx, ny, nz, red, green, blue), binary little-endian
+    /// unless ``ascii``, atomically; the file ``cdsmvs-run --out`` writes.
+    #[pyo3(signature = (path, *, ascii=false))]
+    fn write_ply(&self, py: Python<'_>, path: PathBuf, ascii: bool) -> PyResult<()> {
+        write_points(
+            py,
+            path,
+            self.points.bind(py).as_any(),
+            self.normals.bind(py).as_any(),
+            self.colors.bind(py).as_any(),
+            ascii,
+        )
+    }
+
+    fn __len__(&self, py: Python<'_>) -> usize {
+        self.points.bind(py).shape()[0]
+    }
+
+    fn __repr__(&self, py: Python<'_>) -> String {
+        format!("Cloud({} points)", self.__len__(py))
+    }
+}
+
+/// Fuses the depth maps of ``estimates`` (of views of ``scene``) into one point cloud, as
+/// ``cdsmvs-run`` does after estimating: first each depth map loses the depths within
+/// ``range_end_mask`` base intervals of either end of its range and, with ``volume_crop``, those
+/// outside the scene's volume; then ``method`` ``"gipuma"`` (``prob_thresholds``,
+/// ``disp_thresh``, ``num_consistent``, ``normal_thresh``) or ``"consistency"``
+/// (``prob_thresholds``, ``reproj_px``, ``rel_depth``, ``min_views``) with the same defaults as
+/// the command's options. Every estimate is checked against every other.
+#[pyfunction]
+#[pyo3(signature = (scene, estimates, *, method="gipuma", prob_thresholds=None, disp_thresh=None,
+                    num_consistent=None, normal_thresh=None, reproj_px=None, rel_depth=None,
+                    min_views=None, range_end_mask=None, volume_crop=true))]
+#[allow(clippy::too_many_arguments)]
+pub fn fuse(
+    py: Python<'_>,
+    scene: &Bound<'_, PyScene>,
+    estimates: Vec<Bound<'_, PyEstimate>>,
+    method: &str,
+    prob_thresholds: Option<Vec<f32>>,
+    disp_thresh: Option<f32>,
+    num_consistent: Option<usize>,
+    normal_thresh: Option<f32>,
+    reproj_px: Option<f32>,
+    rel_depth: Option<f32>,
+    min_views: Option<usize>,
+    range_end_mask: Option<f64>,
+    volume_crop: bool,
+) -> PyResult<PyCloud> {
+    let scene = &scene.get().scene;
+    let method = match method {
+        "gipuma" => {
+            let d = GipumaOptions::default();
+            for (name, given) in [
+                ("reproj_px", reproj_px.is_some()),
+                ("rel_depth", rel_depth.is_some()),
+                ("min_views", min_views.is_some()),
+            ] {
+                if given {
+                    return Err(invalid_option(
+                        name,
+                        "given",
+                        "is a consistency-fusion option; pass method=\"consistency\"",
+                    ));
+                }
+            }
+            FusionMethod::Gipuma(GipumaOptions {
+                prob_thresholds: prob_thresholds.unwrap_or(d.prob_thresholds),
+                disp_thresh: disp_thresh.unwrap_or(d.disp_thresh),
+                num_consistent: num_consistent.unwrap_or(d.num_consistent),
+                normal_thresh_deg: normal_thresh.or(d.normal_thresh_deg),
+            })
+        }
+        "consistency" => {
+            let d = ConsistencyOptions::default();
+            for (name, given) in [
+                ("disp_thresh", disp_thresh.is_some()),
+                ("num_consistent", num_consistent.is_some()),
+                ("normal_thresh", normal_thresh.is_some()),
+            ] {
+                if given {
+                    return Err(invalid_option(
+                        name,
+                        "given",
+                        "is a Gipuma-fusion option; pass method=\"gipuma\"",
+                    ));
+                }
+            }
+            FusionMethod::Consistency(ConsistencyOptions {
+                prob_thresholds: prob_thresholds.unwrap_or(d.prob_thresholds),
+                min_views: min_views.unwrap_or(d.min_views),
+                reproj_px: reproj_px.unwrap_or(d.reproj_px),
+                rel_depth: rel_depth.unwrap_or(d.rel_depth),
+            })
+        }
+        other => return Err(invalid_option("method", other, "must be \"gipuma\" or \"consistency\"")),
+    };
+    method.validate().map_err(to_py)?;
+    let d = DepthMask::default();
+    let mask = DepthMask {
+        range_end_intervals: range_end_mask.unwrap_or(d.range_end_intervals),
+        crop_to_volume: volume_crop,
+    };
+    mask.validate().map_err(to_py)?;
+    if estimates.is_empty() {
+        return Err(invalid_data("fuse: no estimates given"));
+    }
+    let mut inputs = Vec::with_capacity(estimates.len());
+    for e in &estimates {
+        let e = e.get();
+        let same = scene.views.get(e.reference).is_some_and(|v| v.name == e.name);
+        if !same {
+            return Err(invalid_data(format!(
+                "the estimate of view {} {:?} is not of a view of this scene ({} views)",
+                e.reference,
+                e.name,
+                scene.views.len()
+            )));
+        }
+        inputs.push(e.to_rust(py)?);
+    }
+    let cloud = py
+        .detach(|| {
+            // As `pipeline::fusion_view_masked`, from the estimates' arrays as they are now.
+            let views: Vec<FusionView> = inputs
+                .into_iter()
+                .map(|(est, colors)| {
+                    let mut depth = est.depth.clone();
+                    mask_depth(&mut depth, &est.camera, &est.range, scene.volume.as_ref(), &mask);
+                    FusionView {
+                        camera: est.camera.clone(),
+                        depth,
+                        confidence: (0..est.stages.len()).map(|s| est.confidence_full(s)).collect(),
+                        colors,
+                        normals: None,
+                        name: scene.views[est.reference].name.clone(),
+                    }
+                })
+                .collect();
+            fuse_views(&views, None, &method)
+        })
+        .map_err(to_py)?;
+    Ok(PyCloud::new(py, cloud))
+}
+
+/// Writes ``cloud`` (a :class:`Cloud`) as PLY; see :meth:`Cloud.write_ply`.
+#[pyfunction]
+#[pyo3(signature = (path, cloud, *, ascii=false))]
+pub fn write_ply(py: Python<'_>, path: PathBuf, cloud: &Bound<'_, PyCloud>, ascii: bool) -> PyResult<()> {
+    cloud.get().write_ply(py, path, ascii)
+}
+
+/// Writes arrays as PLY: ``points`` and ``normals`` ``[N, 3]`` (stored as float32), ``colors``
+/// uint8 ``[N, 3]``, binary little-endian unless ``ascii``, atomically.
+#[pyfunction]
+#[pyo3(signature = (path, points, normals, colors, *, ascii=false))]
+pub fn write_ply_points(
+    py: Python<'_>,
+    path: PathBuf,
+    points: &Bound<'_, PyAny>,
+    normals: &Bound<'_, PyAny>,
+    colors: &Bound<'_, PyAny>,
+    ascii: bool,
+) -> PyResult<()> {
+    write_points(py, path, points, normals, colors, ascii)
+}

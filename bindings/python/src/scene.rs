@@ -1,0 +1,474 @@
+//! `Scene` and `View`: a scene read from a folder, or built from numpy arrays.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use cdsmvs::engine::ImageCache;
+use cdsmvs::io::images::load_rgb8;
+use cdsmvs::scene::view_selection::{frustum_depth_ranges, pairs_from_cameras, range_between};
+use cdsmvs::scene::{SceneKind, SceneOptions, SelectionParams};
+use cdsmvs::{Camera, View};
+use nalgebra::{Matrix3, Matrix4};
+use ndarray::{Array2, Array3};
+use numpy::{PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray3, PyUntypedArrayMethods, ToPyArray};
+use pyo3::prelude::*;
+
+use crate::errors::{invalid_data, invalid_option, to_py};
+
+/// Where the pixels of a scene's views come from.
+pub enum Images {
+    /// The views' image files, decoded when a problem needs them; decoded and resized images
+    /// are kept between calls up to the cache's budget (neighbouring views share sources).
+    Files(Mutex<ImageCache>),
+    /// Decoded 8-bit RGB `[H, W, 3]` per view, never on disk.
+    Memory(Vec<Arc<Array3<u8>>>),
+}
+
+impl Images {
+    /// A cache the engine can take the views' images from: the scene's own (files), or a fresh
+    /// one holding every in-memory image (an `Arc` each, no copy).
+    pub fn with_cache<T>(&self, f: impl FnOnce(&mut ImageCache) -> T) -> T {
+        match self {
+            Images::Files(cache) => f(&mut cache.lock().unwrap_or_else(|p| p.into_inner())),
+            Images::Memory(images) => {
+                let mut cache = ImageCache::new(usize::MAX);
+                for (i, rgb) in images.iter().enumerate() {
+                    cache.insert_decoded(i, rgb.clone());
+                }
+                f(&mut cache)
+            }
+        }
+    }
+}
+
+/// Calibrated views and, per view, its ranked source views.
+///
+/// Open one from a folder with :meth:`Scene.open` (MVSNet, COLMAP or Middlebury layout, detected),
+/// or build one from images and cameras in memory with :meth:`Scene.from_arrays`.
+#[pyclass(module = "cdsmvs_engine", name = "Scene", frozen)]
+pub struct PyScene {
+    pub scene: cdsmvs::Scene,
+    pub images: Images,
+}
+
+fn parse_kind(kind: &str) -> PyResult<SceneKind> {
+    match kind.to_ascii_lowercase().as_str() {
+        "mvsnet" => Ok(SceneKind::Mvsnet),
+        "colmap" => Ok(SceneKind::Colmap),
+        "middlebury" => Ok(SceneKind::Middlebury),
+        _ => Err(invalid_option(
+            "kind",
+            kind,
+            "must be \"mvsnet\", \"colmap\" or \"middlebury\" (or None: detect)",
+        )),
+    }
+}
+
+/// A `rows x cols` float64 matrix from any array-like (converted by `numpy.asarray`).
+fn matrix(
+    py: Python<'_>,
+    obj: &Bound<'_, PyAny>,
+    rows: usize,
+    cols: usize,
+    what: &str,
+) -> PyResult<Array2<f64>> {
+    let arr = py.import("numpy")?.call_method1("asarray", (obj, "float64"))?;
+    let arr = arr
+        .cast_into::<PyArray2<f64>>()
+        .map_err(|_| invalid_data(format!("{what}: expected a {rows}x{cols} matrix of numbers")))?;
+    let m = arr.to_owned_array();
+    if m.dim() != (rows, cols) {
+        return Err(invalid_data(format!("{what}: expected a {rows}x{cols} matrix, got {:?}", m.shape())));
+    }
+    if m.iter().any(|v| !v.is_finite()) {
+        return Err(invalid_data(format!("{what}: has a value that is not a finite number")));
+    }
+    Ok(m)
+}
+
+/// Checks a pinhole intrinsic matrix.
+fn intrinsic(m: &Array2<f64>, i: usize) -> PyResult<Matrix3<f64>> {
+    let k = Matrix3::from_fn(|r, c| m[[r, c]]);
+    if !(k[(0, 0)] > 0.0 && k[(1, 1)] > 0.0) {
+        return Err(invalid_data(format!(
+            "intrinsics[{i}]: focal lengths K[0,0] = {} and K[1,1] = {} must be positive",
+            k[(0, 0)],
+            k[(1, 1)]
+        )));
+    }
+    if (k[(1, 0)], k[(2, 0)], k[(2, 1)], k[(2, 2)]) != (0.0, 0.0, 0.0, 1.0) {
+        return Err(invalid_data(format!(
+            "intrinsics[{i}]: not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: {m}"
+        )));
+    }
+    Ok(k)
+}
+
+/// Checks a world-to-camera matrix `[[R, t], [0, 0, 0, 1]]` (R a rotation within 1e-4).
+fn extrinsic(m: &Array2<f64>, i: usize) -> PyResult<Matrix4<f64>> {
+    let e = Matrix4::from_fn(|r, c| m[[r, c]]);
+    if (e[(3, 0)], e[(3, 1)], e[(3, 2)], e[(3, 3)]) != (0.0, 0.0, 0.0, 1.0) {
+        return Err(invalid_data(format!(
+            "extrinsics[{i}]: the last row must be [0, 0, 0, 1] (a world-to-camera [[R, t], [0, 1]]), got {:?}",
+            [e[(3, 0)], e[(3, 1)], e[(3, 2)], e[(3, 3)]]
+        )));
+    }
+    let r = e.fixed_view::<3, 3>(0, 0).into_owned();
+    let off = (r * r.transpose() - Matrix3::identity()).abs().max();
+    if off > 1e-4 || r.determinant() < 0.0 {
+        return Err(invalid_data(format!(
+            "extrinsics[{i}]: the upper-left 3x3 is not a rotation (|R R^T - I| = {off:.2e}, det {:.4}); \
+             give world-to-camera matrices (camera-to-world ones must be inverted)",
+            r.determinant()
+        )));
+    }
+    Ok(e)
+}
+
+fn view_image(obj: &Bound<'_, PyAny>, i: usize) -> PyResult<Array3<u8>> {
+    let arr = obj.cast::<numpy::PyUntypedArray>().map_err(|_| {
+        invalid_data(format!("images[{i}]: expected an HxWx3 uint8 numpy array, got {}", type_name(obj)))
+    })?;
+    let shape = arr.shape().to_vec();
+    if shape.len() != 3 || shape[2] != 3 || shape[0] == 0 || shape[1] == 0 {
+        return Err(invalid_data(format!(
+            "images[{i}]: expected an HxWx3 RGB image, got shape {shape:?} \
+             (grey: numpy.repeat(img[..., None], 3, axis=2); RGBA: img[..., :3])"
+        )));
+    }
+    let img: PyReadonlyArray3<'_, u8> = obj.extract().map_err(|_| {
+        let dtype = arr.dtype().str().map(|s| s.to_string()).unwrap_or_default();
+        invalid_data(format!(
+            "images[{i}]: expected an HxWx3 uint8 array, got dtype {dtype} \
+             (8-bit RGB: convert floats in [0, 1] with (img * 255).round().astype(numpy.uint8))"
+        ))
+    })?;
+    // The engine resizes from a standard-layout copy (the caller's array may be a strided view).
+    Ok(img.as_array().as_standard_layout().into_owned())
+}
+
+fn type_name(obj: &Bound<'_, PyAny>) -> String {
+    obj.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "an object".into())
+}
+
+#[pymethods]
+impl PyScene {
+    /// Opens the scene at ``path``: an MVSNet folder (``images/``, ``cams/``, ``pair.txt``), a
+    /// COLMAP model (with its images) or a Middlebury folder, detected unless ``kind`` names it.
+    /// The other keywords are those of the Rust ``SceneOptions`` (COLMAP and Middlebury scenes get
+    /// depth ranges and view selection from them); ``cache_mb`` bounds the images kept between
+    /// estimates of the scene's views.
+    #[staticmethod]
+    #[pyo3(signature = (path, *, kind=None, numdepth=None, max_sources=None, depth_percentile=None,
+                        depth_margin=None, image_dir=None, use_bounding_box=None, bbox_margin=None,
+                        cache_mb=32))]
+    #[allow(clippy::too_many_arguments)]
+    fn open(
+        py: Python<'_>,
+        path: PathBuf,
+        kind: Option<&str>,
+        numdepth: Option<u32>,
+        max_sources: Option<usize>,
+        depth_percentile: Option<f64>,
+        depth_margin: Option<f64>,
+        image_dir: Option<PathBuf>,
+        use_bounding_box: Option<bool>,
+        bbox_margin: Option<f64>,
+        cache_mb: usize,
+    ) -> PyResult<Self> {
+        let d = SceneOptions::default();
+        let options = SceneOptions {
+            kind: kind.map(parse_kind).transpose()?,
+            numdepth: numdepth.unwrap_or(d.numdepth),
+            max_sources: max_sources.unwrap_or(d.max_sources),
+            depth_percentile: depth_percentile.unwrap_or(d.depth_percentile),
+            depth_margin: depth_margin.unwrap_or(d.depth_margin),
+            image_dir,
+            use_bounding_box: use_bounding_box.unwrap_or(d.use_bounding_box),
+            bbox_margin: bbox_margin.unwrap_or(d.bbox_margin),
+            ..d
+        };
+        let scene = py.detach(|| cdsmvs::Scene::open(&path, &options)).map_err(to_py)?;
+        let budget =
+            cache_mb.checked_mul(1 << 20).ok_or_else(|| invalid_option("cache_mb", cache_mb, "too large"))?;
+        Ok(Self { scene, images: Images::Files(Mutex::new(ImageCache::new(budget))) })
+    }
+
+    /// Builds a scene from images and cameras in memory; nothing is written to disk.
+    ///
+    /// ``images``: per view an ``HxWx3`` ``uint8`` RGB array (views may differ in size).
+    /// ``intrinsics``: per view the 3x3 ``K`` of that image; ``extrinsics``: per view the 4x4
+    /// world-to-camera matrix ``[[R, t], [0, 0, 0, 1]]`` (the MVSNet / COLMAP convention).
+    /// ``depth_ranges``: per view ``(near, far)`` searched in ``numdepth`` base intervals, or
+    /// ``None`` for ranges from the overlap of the view frustums. ``pairs``: per view its source
+    /// view indices, best first, or ``None`` to rank them from the camera geometry (at most
+    /// ``max_sources``). ``names`` default to the view indices.
+    #[staticmethod]
+    #[pyo3(signature = (images, intrinsics, extrinsics, depth_ranges=None, *, names=None, pairs=None,
+                        numdepth=None, max_sources=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn from_arrays(
+        py: Python<'_>,
+        images: Vec<Bound<'_, PyAny>>,
+        intrinsics: Vec<Bound<'_, PyAny>>,
+        extrinsics: Vec<Bound<'_, PyAny>>,
+        depth_ranges: Option<Vec<(f64, f64)>>,
+        names: Option<Vec<String>>,
+        pairs: Option<Vec<Vec<usize>>>,
+        numdepth: Option<u32>,
+        max_sources: Option<usize>,
+    ) -> PyResult<Self> {
+        let d = SceneOptions::default();
+        let numdepth = numdepth.unwrap_or(d.numdepth);
+        let max_sources = max_sources.unwrap_or(d.max_sources);
+        if numdepth == 0 {
+            return Err(invalid_option("numdepth", 0, "needs at least one depth interval (default 192)"));
+        }
+        if max_sources == 0 {
+            return Err(invalid_option(
+                "max_sources",
+                0,
+                "keep at least one source view per view (default 10)",
+            ));
+        }
+        let n = images.len();
+        if n < 2 {
+            return Err(invalid_data(format!("a scene needs at least 2 views, got {n} images")));
+        }
+        let count = |what: &str, m: usize| -> PyResult<()> {
+            if m == n {
+                Ok(())
+            } else {
+                Err(invalid_data(format!("{n} images but {m} {what}; give one per image")))
+            }
+        };
+        count("intrinsics", intrinsics.len())?;
+        count("extrinsics", extrinsics.len())?;
+        if let Some(r) = &depth_ranges {
+            count("depth ranges", r.len())?;
+        }
+        if let Some(v) = &names {
+            count("names", v.len())?;
+        }
+        if let Some(p) = &pairs {
+            count("source lists (pairs)", p.len())?;
+        }
+        let mut pixels = Vec::with_capacity(n);
+        let mut views = Vec::with_capacity(n);
+        for i in 0..n {
+            let rgb = view_image(&images[i], i)?;
+            let k = intrinsic(&matrix(py, &intrinsics[i], 3, 3, &format!("intrinsics[{i}]"))?, i)?;
+            let e = extrinsic(&matrix(py, &extrinsics[i], 4, 4, &format!("extrinsics[{i}]"))?, i)?;
+            let depth = match &depth_ranges {
+                None => None,
+                Some(r) => {
+                    let (near, far) = r[i];
+                    if !(near.is_finite() && far.is_finite() && near > 0.0 && far > near) {
+                        return Err(invalid_data(format!(
+                            "depth_ranges[{i}] = ({near}, {far}): needs 0 < near < far (depths along the camera's z axis)"
+                        )));
+                    }
+                    Some(range_between(near, far, numdepth))
+                }
+            };
+            let (h, w, _) = rgb.dim();
+            let name = names.as_ref().map_or_else(|| i.to_string(), |v| v[i].clone());
+            let too_big =
+                |s: usize| u32::try_from(s).map_err(|_| invalid_data(format!("images[{i}] is too large")));
+            views.push(View {
+                index: i,
+                image_path: PathBuf::from(format!("<in memory: view {name}>")),
+                name,
+                camera: Camera::new(k, e),
+                width: too_big(w)?,
+                height: too_big(h)?,
+                depth,
+            });
+            pixels.push(Arc::new(rgb));
+        }
+        if let Some(names) = &names {
+            let mut seen = std::collections::HashSet::new();
+            if let Some(dup) = names.iter().find(|n| !seen.insert(n.as_str())) {
+                return Err(invalid_data(format!(
+                    "names: {dup:?} names two views; view names must be unique"
+                )));
+            }
+        }
+        let scene = py.detach(|| -> PyResult<cdsmvs::Scene> {
+            if depth_ranges.is_none() {
+                let ranges = frustum_depth_ranges(&views, numdepth);
+                for (v, r) in views.iter_mut().zip(ranges) {
+                    v.depth = r;
+                }
+            }
+            let pairs = match pairs {
+                Some(lists) => {
+                    let mut out = Vec::with_capacity(n);
+                    for (i, list) in lists.into_iter().enumerate() {
+                        let mut seen = Vec::with_capacity(list.len());
+                        for j in list {
+                            if j >= n || j == i || seen.contains(&j) {
+                                let why = if j >= n {
+                                    "is not a view index"
+                                } else if j == i {
+                                    "is the view itself"
+                                } else {
+                                    "is listed twice"
+                                };
+                                return Err(invalid_data(format!(
+                                    "pairs[{i}]: source {j} {why} (the scene has {n} views)"
+                                )));
+                            }
+                            seen.push(j);
+                        }
+                        // Sources listed by the caller rank in the given order.
+                        let m = seen.len() as f32;
+                        out.push(seen.into_iter().enumerate().map(|(r, j)| (j, m - r as f32)).collect());
+                    }
+                    out
+                }
+                None => pairs_from_cameras(&views, None, &SelectionParams::default(), max_sources),
+            };
+            Ok(cdsmvs::Scene { root: PathBuf::from("<in memory>"), views, pairs, volume: None })
+        })?;
+        Ok(Self { scene, images: Images::Memory(pixels) })
+    }
+
+    /// The views, in scene order.
+    #[getter]
+    fn views(&self) -> Vec<PyView> {
+        let memory = self.in_memory();
+        self.scene.views.iter().map(|v| PyView::new(v, memory)).collect()
+    }
+
+    /// View names, in scene order.
+    #[getter]
+    fn names(&self) -> Vec<String> {
+        self.scene.views.iter().map(|v| v.name.clone()).collect()
+    }
+
+    /// Per view its sources as ``(view index, score)``, best first.
+    #[getter]
+    fn pairs(&self) -> Vec<Vec<(usize, f32)>> {
+        self.scene.pairs.clone()
+    }
+
+    /// The folder the scene was read from (``"<in memory>"`` for :meth:`from_arrays`).
+    #[getter]
+    fn root(&self) -> PathBuf {
+        self.scene.root.clone()
+    }
+
+    /// Whether the views' pixels are in memory (:meth:`from_arrays`) rather than in files.
+    #[getter]
+    fn in_memory(&self) -> bool {
+        matches!(self.images, Images::Memory(_))
+    }
+
+    /// The box ``((xmin, ymin, zmin), (xmax, ymax, zmax))`` the scene declares it lies in
+    /// (Middlebury), or ``None``; fusion drops depths outside it unless told not to.
+    #[getter]
+    fn volume(&self) -> Option<([f64; 3], [f64; 3])> {
+        self.scene.volume.as_ref().map(|b| ([b.min.x, b.min.y, b.min.z], [b.max.x, b.max.y, b.max.z]))
+    }
+
+    /// View ``index``'s image as the engine decodes it: ``[H, W, 3]`` uint8 RGB (grey and RGBA
+    /// converted, 16-bit scaled to 8 bits; JPEGs decoded by libjpeg-turbo, as OpenCV does).
+    fn image<'py>(&self, py: Python<'py>, index: usize) -> PyResult<Bound<'py, PyArray3<u8>>> {
+        let view = self.scene.views.get(index).ok_or_else(|| {
+            invalid_data(format!("view index {index} is not in the scene ({} views)", self.scene.views.len()))
+        })?;
+        let rgb = match &self.images {
+            Images::Memory(images) => images[index].as_ref().clone(),
+            Images::Files(_) => py.detach(|| load_rgb8(&view.image_path)).map_err(to_py)?,
+        };
+        Ok(PyArray3::from_owned_array(py, rgb))
+    }
+
+    /// The index of the view named ``name``.
+    fn index(&self, name: &str) -> PyResult<usize> {
+        self.scene.views.iter().position(|v| v.name == name).ok_or_else(|| {
+            invalid_data(format!("no view named {name:?} in the scene ({} views)", self.scene.views.len()))
+        })
+    }
+
+    fn __len__(&self) -> usize {
+        self.scene.views.len()
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Scene({:?}, {} views{})",
+            self.scene.root.display().to_string(),
+            self.scene.views.len(),
+            if self.in_memory() { ", in memory" } else { "" }
+        )
+    }
+}
+
+/// One calibrated view of a :class:`Scene` (a copy; changing it does not change the scene).
+#[pyclass(module = "cdsmvs_engine", name = "View", frozen)]
+pub struct PyView {
+    /// Position in the scene.
+    #[pyo3(get)]
+    index: usize,
+    #[pyo3(get)]
+    name: String,
+    /// The image file, or ``None`` for a view built in memory.
+    #[pyo3(get)]
+    image_path: Option<PathBuf>,
+    /// Image width in pixels.
+    #[pyo3(get)]
+    width: u32,
+    /// Image height in pixels.
+    #[pyo3(get)]
+    height: u32,
+    /// ``(depth_min, interval, depth_max, num)`` as read (``depth_max`` and ``num`` may be
+    /// ``None``), or ``None`` when the view has no depth range.
+    #[pyo3(get)]
+    depth_range: Option<(f64, f64, Option<f64>, Option<u32>)>,
+    camera: Camera,
+}
+
+impl PyView {
+    fn new(v: &View, in_memory: bool) -> Self {
+        Self {
+            index: v.index,
+            name: v.name.clone(),
+            image_path: (!in_memory).then(|| v.image_path.clone()),
+            width: v.width,
+            height: v.height,
+            depth_range: v.depth.map(|r| (r.min, r.interval, r.max, r.num)),
+            camera: v.camera.clone(),
+        }
+    }
+}
+
+/// The camera's 3x3 intrinsics as a float64 array.
+pub fn k_array<'py>(py: Python<'py>, camera: &Camera) -> Bound<'py, PyArray2<f64>> {
+    Array2::from_shape_fn((3, 3), |(r, c)| camera.k[(r, c)]).to_pyarray(py)
+}
+
+/// The camera's 4x4 world-to-camera matrix as a float64 array.
+pub fn extrinsic_array<'py>(py: Python<'py>, camera: &Camera) -> Bound<'py, PyArray2<f64>> {
+    Array2::from_shape_fn((4, 4), |(r, c)| camera.extrinsic[(r, c)]).to_pyarray(py)
+}
+
+#[pymethods]
+impl PyView {
+    /// The 3x3 intrinsic matrix of the image at its stored size (float64).
+    #[getter(K)]
+    fn intrinsics<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        k_array(py, &self.camera)
+    }
+
+    /// The 4x4 world-to-camera matrix (float64).
+    #[getter]
+    fn world_to_camera<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        extrinsic_array(py, &self.camera)
+    }
+
+    fn __repr__(&self) -> String {
+        format!("View({}, {:?}, {}x{})", self.index, self.name, self.width, self.height)
+    }
+}
