@@ -1,6 +1,6 @@
 //! Micro-benchmarks of the depth estimator on the DTU scene with the published weights: one
 //! stage's warping kernels, the hypothesis schedule, each ONNX Runtime call, each native kernel,
-//! and a printed breakdown of whole estimates (native kernels, fused graphs alone, per-pair graphs).
+//! and a printed breakdown of whole estimates on each backend (native kernels, ONNX Runtime).
 //!
 //! `cargo bench --bench engine` (needs `build/official`, `make official-models`, and
 //! `../shared/data/dtu_scan24`; skips otherwise). `CDSMVS_BENCH_SIZE=WxH` (default 640x512),
@@ -11,13 +11,14 @@ use std::path::PathBuf;
 use std::sync::OnceLock;
 use std::time::Duration;
 
+use cdsmvs::engine::buffers::{AlignedVec, Pool};
 use cdsmvs::engine::cascade::stage_hypotheses;
 use cdsmvs::engine::warp::{
-    accumulate_cost, pair_entropy, pixel_major, warp_into, AlignedVec, CostSource, PaddedPixels, WarpMatrix,
+    accumulate_cost, pair_entropy, pixel_major, warp_into, CostSource, PaddedPixels, WarpMatrix,
 };
-use cdsmvs::engine::{DepthProblem, Engine, EngineOptions, Resolution, Timings, Tuning};
+use cdsmvs::engine::{BackendKind, DepthProblem, Engine, EngineOptions, Resolution, Timings, Tuning};
 use cdsmvs::io::models::ModelSet;
-use cdsmvs::native::conv::{Pool, SlabLayout};
+use cdsmvs::native::conv::SlabLayout;
 use cdsmvs::native::feature_net::{conv0_slab, conv0_weights, FeatureNet};
 use cdsmvs::native::visibility::VisNet;
 use cdsmvs::onnx::runtime::{environment, graph_constants, open_session, SessionOptions};
@@ -78,32 +79,29 @@ fn setup() -> Option<&'static Setup> {
                 threads,
                 ..Default::default()
             };
-            let engine = Engine::with_tuning(
-                models.clone(),
-                opts,
-                Tuning { legacy_graphs: true, ..Tuning::default() },
-            )
-            .expect("engine");
+            let engine = Engine::new(models.clone(), opts).expect("engine");
             let problem = engine.problem(&scene, 1).expect("problem");
             Some(Setup { models, problem, threads, size: (h as usize, w as usize) })
         })
         .as_ref()
 }
 
-fn engine(s: &Setup, legacy: bool, native: bool) -> Option<Engine> {
-    if !legacy && !s.models.has_fast_graphs() {
-        eprintln!("build/official has no fused graphs; re-export with `make official-models`");
-        return None;
-    }
+fn engine(s: &Setup, backend: BackendKind) -> Option<Engine> {
     let (h, w) = s.size;
     let opts = EngineOptions {
         resolution: Resolution::Exact(w as u32, h as u32),
         interval_scale: 1.06,
         threads: s.threads,
+        backend,
         ..Default::default()
     };
-    let tuning = Tuning { legacy_graphs: legacy, native_kernels: native, ..Tuning::from_env() };
-    Some(Engine::with_tuning(s.models.clone(), opts, tuning).expect("engine"))
+    match Engine::new(s.models.clone(), opts) {
+        Ok(e) => Some(e),
+        Err(e) => {
+            eprintln!("skipping the {backend} backend: {e}");
+            None
+        }
+    }
 }
 
 /// CPU seconds (user + system, all threads) this process has used, from `/proc/self/stat`; the
@@ -120,14 +118,14 @@ fn cpu_seconds() -> f64 {
 
 fn print_timings(label: &str, t: &Timings) {
     eprintln!(
-        "{label}: total {:.3} s = features {:.3} + warp {:.3} + pair/vis graphs {:.3} + regularisation {:.3} + refine {:.3} (other {:.3})",
+        "{label}: total {:.3} s = features {:.3} + warp {:.3} + visibility {:.3} + regularisation {:.3} + refine {:.3} (other {:.3})",
         t.total,
         t.features,
         t.warp,
-        t.pair_graphs,
+        t.visibility,
         t.regularisation,
         t.refine,
-        t.total - t.features - t.warp - t.pair_graphs - t.regularisation - t.refine
+        t.total - t.features - t.warp - t.visibility - t.regularisation - t.refine
     );
 }
 
@@ -145,14 +143,9 @@ fn bench_estimate(c: &mut Criterion) {
     let Some(s) = setup() else { return };
     let mut g = c.benchmark_group("estimate");
     g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(5));
-    for (name, legacy, native) in
-        [("native_kernels", false, true), ("fused_graphs", false, false), ("per_pair_graphs", true, false)]
-    {
-        let Some(e) = engine(s, legacy, native) else { continue };
-        if native && !e.uses_native_kernels() {
-            eprintln!("no native kernels here (no AVX-512, or build/official predates kernel_weights)");
-            continue;
-        }
+    for backend in [BackendKind::Native, BackendKind::Onnx] {
+        let name = backend.name();
+        let Some(e) = engine(s, backend) else { continue };
         e.estimate(&s.problem).expect("estimate");
         let cpu0 = cpu_seconds();
         let mut runs: Vec<Timings> =
@@ -181,7 +174,7 @@ fn smooth(c: usize, h: usize, w: usize, seed: f32) -> Array3<f32> {
 }
 
 /// One stage's warping for the four sources: the entropy pass, the cost accumulation, and the
-/// plain warp of the per-pair path for comparison.
+/// plain warp (the spec's definition) for comparison.
 fn bench_warp(c: &mut Criterion) {
     let Some(s) = setup() else { return };
     let p = &s.problem;
@@ -220,7 +213,7 @@ fn bench_warp(c: &mut Criterion) {
             b.iter(|| accumulate_cost(&sources, hyp.view(), &mut cost).expect("cost"))
         });
         let plain = smooth(ch, hs, ws, 0.0);
-        g.bench_function(BenchmarkId::new("per_pair_warp_one_source", stage + 1), |b| {
+        g.bench_function(BenchmarkId::new("plain_warp_one_source", stage + 1), |b| {
             b.iter(|| warp_into(plain.view(), hyp.view(), &mats[0], &mut cost).expect("warp"))
         });
     }
@@ -254,7 +247,7 @@ fn bench_hypotheses(c: &mut Criterion) {
 fn session(s: &Setup, key: &str) -> Option<Session> {
     let path = s.models.graph_path(key).ok()?;
     let env = environment(None).expect("onnxruntime");
-    let opts = SessionOptions { threads: s.threads, ..Tuning::from_env().session };
+    let opts = SessionOptions { threads: s.threads, ..Tuning::default().session };
     Some(open_session(env, &path, opts).expect("session"))
 }
 
@@ -307,12 +300,6 @@ fn bench_ort(c: &mut Criterion) {
             });
         }
     }
-    if let Some(mut sess) = session(s, "feature") {
-        let img = rand_array(&[2 * pairs, 3, h, w], 0.0, 1.0);
-        g.bench_function("feature_per_pair_batch", |b| {
-            b.iter(|| run(&mut sess, &[("image", &img), ("epipole", &epi)]))
-        });
-    }
     for st in 0..3 {
         let (ch, d, hs, ws) = stage_dims(s, st);
         if let Some(mut sess) = session(s, &format!("stage{}_vis", st + 1)) {
@@ -334,36 +321,12 @@ fn bench_ort(c: &mut Criterion) {
                 b.iter(|| run(&mut sess, &[("skip", &skip)]))
             });
         }
-        if let Some(mut sess) = session(s, &format!("stage{}_pair", st + 1)) {
-            let rf = rand_array(&[1, ch, hs, ws], -1.0, 1.0);
-            let wp = rand_array(&[1, ch, d, hs, ws], -1.0, 1.0);
-            let cv = rand_array(&[1, 1, hs, ws], 0.0, 1.0);
-            g.bench_function(BenchmarkId::new("per_pair_pair", st + 1), |b| {
-                b.iter(|| run(&mut sess, &[("ref_feature", &rf), ("warped", &wp), ("ref_curvature", &cv)]))
-            });
-        }
-        if let Some(mut sess) = session(s, &format!("stage{}_reg", st + 1)) {
-            let vol = rand_array(&[1, ch, d, hs, ws], -0.3, 0.3);
-            let vs = rand_array(&[1, 1, hs, ws], 1.0, 4.0);
-            let hyp = rand_array(&[1, d, hs, ws], 500.0, 900.0);
-            g.bench_function(BenchmarkId::new("per_pair_reg", st + 1), |b| {
-                b.iter(|| run(&mut sess, &[("volume", &vol), ("vis_sum", &vs), ("hypotheses", &hyp)]))
-            });
-        }
     }
     if let Some(mut sess) = session(s, "refine_res") {
         let img = rand_array(&[1, 3, hh, ww], 0.0, 1.0);
         let dep = rand_array(&[1, h, w], 500.0, 900.0);
         let dr = ArrayD::from_shape_vec(IxDyn(&[1, 3]), vec![425.0f32, 931.15, 2.65]).expect("range");
         g.bench_function("refine_residual", |b| {
-            b.iter(|| run(&mut sess, &[("image", &img), ("depth", &dep), ("depth_range", &dr)]))
-        });
-    }
-    if let Some(mut sess) = session(s, "refine") {
-        let img = rand_array(&[1, 3, hh, ww], 0.0, 1.0);
-        let dep = rand_array(&[1, h, w], 500.0, 900.0);
-        let dr = ArrayD::from_shape_vec(IxDyn(&[1, 3]), vec![425.0f32, 931.15, 2.65]).expect("range");
-        g.bench_function("per_pair_refine", |b| {
             b.iter(|| run(&mut sess, &[("image", &img), ("depth", &dep), ("depth_range", &dr)]))
         });
     }

@@ -200,12 +200,9 @@ pub struct LoadOptions {
 }
 
 impl Default for LoadOptions {
-    /// The defaults; `CDSMVS_IMAGE_CACHE_MB=N` and `CDSMVS_PREFETCH=0` override them (for
-    /// experiments).
+    /// Prefetch on, a 32 MiB cache.
     fn default() -> Self {
-        let mb = std::env::var("CDSMVS_IMAGE_CACHE_MB").ok().and_then(|v| v.trim().parse::<usize>().ok());
-        let prefetch = std::env::var("CDSMVS_PREFETCH").map_or(true, |v| v.trim() != "0");
-        Self { prefetch, cache_bytes: mb.unwrap_or(32) << 20 }
+        Self { prefetch: true, cache_bytes: 32 << 20 }
     }
 }
 

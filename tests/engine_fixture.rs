@@ -3,7 +3,7 @@
 mod common;
 
 use cdsmvs::engine::cascade::BaseRange;
-use cdsmvs::engine::{DepthProblem, Engine, EngineOptions, Tuning};
+use cdsmvs::engine::{BackendKind, DepthProblem, Engine, EngineOptions};
 use cdsmvs::io::models::ModelSet;
 use common::{fixture_camera, official_models, shared_file, Npz};
 use ndarray::{s, Array3};
@@ -41,22 +41,42 @@ fn check_fixture(name: &str) {
         view_indices: (0..v).collect(),
         content_size: None,
     };
-    // Both paths: the native kernels (where the CPU has AVX-512), also as large images run
-    // them (lean: pairs one after another, buffers freed between steps), and the ONNX graphs.
-    for (native, lean) in [(true, false), (true, true), (false, false)] {
-        let tuning = Tuning { native_kernels: native, lean_memory: Some(lean), ..Tuning::default() };
-        let options = EngineOptions { threads: 2, ..Default::default() };
-        let engine = Engine::with_tuning(ModelSet::open(&models).unwrap(), options, tuning).unwrap();
-        assert_eq!(engine.uses_native_kernels(), native && cdsmvs::native::conv::native_available());
-        if native && !engine.uses_native_kernels() {
-            eprintln!("{name}: no AVX-512 here; the native kernels are not checked");
+    // Both backends on the same problem: the native kernels (where the CPU has AVX-512) and
+    // ONNX Runtime, each also as large images run them (lean: pairs one after another, buffers
+    // freed between steps), against the fixture and against each other.
+    let mut depths = Vec::new();
+    for (backend, lean) in [
+        (BackendKind::Native, false),
+        (BackendKind::Native, true),
+        (BackendKind::Onnx, false),
+        (BackendKind::Onnx, true),
+    ] {
+        if backend == BackendKind::Native && !cdsmvs::native::NativeBackend::available() {
+            eprintln!("{name}: no AVX-512 here; the native backend is not checked");
             continue;
         }
-        check_estimate(&format!("{name} native={native} lean={lean}"), &engine, &problem, &npz);
+        let options = EngineOptions { threads: 2, backend, lean_memory: Some(lean), ..Default::default() };
+        let engine = Engine::new(ModelSet::open(&models).unwrap(), options).unwrap();
+        assert_eq!(engine.backend(), backend);
+        let depth = check_estimate(&format!("{name} {backend} lean={lean}"), &engine, &problem, &npz);
+        depths.push((backend, lean, depth));
+    }
+    // Lean or not, a backend computes the same depth; the two backends agree closely.
+    for (b, lean, d) in &depths {
+        let (_, _, first) = depths.iter().find(|(b2, _, _)| b2 == b).unwrap();
+        assert!(d == first, "{name}: {b} lean={lean} differs from {b} not lean");
+    }
+    if let [(_, _, native), .., (_, _, onnx)] = depths.as_slice() {
+        let iv = problem.range.interval;
+        let err: Vec<f64> =
+            native.iter().zip(onnx.iter()).map(|(a, b)| (f64::from(*a) - f64::from(*b)).abs() / iv).collect();
+        let p99 = percentile(err, 99.0);
+        eprintln!("{name}: native vs onnx refined depth p99 {p99:.5} intervals");
+        assert!(p99 <= 0.01, "{name}: native and onnx backends differ: p99 {p99} intervals");
     }
 }
 
-fn check_estimate(name: &str, engine: &Engine, problem: &DepthProblem, npz: &Npz) {
+fn check_estimate(name: &str, engine: &Engine, problem: &DepthProblem, npz: &Npz) -> ndarray::Array2<f32> {
     let est = engine.estimate(problem).unwrap();
     // The parallel schedule must not show in the result.
     let again = engine.estimate(problem).unwrap();
@@ -78,6 +98,7 @@ fn check_estimate(name: &str, engine: &Engine, problem: &DepthProblem, npz: &Npz
         eprintln!("{name}: stage {} confidence p99.9 {p:.2e}", s + 1);
         assert!(p <= 5e-3, "{name} stage {} confidence p99.9 {p}", s + 1);
     }
+    est.depth
 }
 
 #[test]

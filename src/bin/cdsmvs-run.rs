@@ -5,7 +5,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use cdsmvs::engine::{Engine, EngineOptions, Resolution};
+use cdsmvs::engine::{BackendKind, Engine, EngineOptions, Resolution};
 use cdsmvs::fusion::{
     fuse, parse_prob_thresholds, ConsistencyOptions, FusionMethod, FusionView, GipumaOptions,
 };
@@ -18,6 +18,13 @@ use cdsmvs::pipeline::{
 use cdsmvs::scene::Scene;
 use clap::{Parser, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Lean {
+    Auto,
+    On,
+    Off,
+}
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum Fusion {
@@ -119,6 +126,16 @@ struct Cli {
     /// The ONNX Runtime library to load [default: ORT_DYLIB_PATH, the project's .venv, system paths].
     #[arg(long)]
     ort_library: Option<PathBuf>,
+    /// How the network is computed: native (the engine's AVX-512 kernels), onnx (the exported
+    /// graphs through ONNX Runtime) or auto (native where the CPU has AVX-512).
+    #[arg(long, default_value = "auto")]
+    backend: BackendKind,
+    /// Trade time for peak memory: on, off, or auto (on above 1 MP network inputs).
+    #[arg(long, value_enum, default_value_t = Lean::Auto)]
+    lean_memory: Lean,
+    /// Load views in turn instead of the next one while the current one is estimated.
+    #[arg(long)]
+    no_prefetch: bool,
     /// More log output (-v info, -vv debug); RUST_LOG overrides.
     #[arg(short, long, action = clap::ArgAction::Count)]
     verbose: u8,
@@ -177,7 +194,17 @@ fn run(cli: Cli) -> Result<()> {
         resolution,
         threads: cli.threads,
         temperature: cli.temperature,
-        ort_library: cli.ort_library.clone(),
+        // The binary, not the library, reads the environment.
+        ort_library: cli
+            .ort_library
+            .clone()
+            .or_else(|| std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from)),
+        backend: cli.backend,
+        lean_memory: match cli.lean_memory {
+            Lean::Auto => None,
+            Lean::On => Some(true),
+            Lean::Off => Some(false),
+        },
     };
     options.validate()?;
     let prob_thresholds = parse_prob_thresholds(&cli.prob_thresholds)?;
@@ -251,7 +278,7 @@ fn run(cli: Cli) -> Result<()> {
     );
     let mut views: Vec<FusionView> = Vec::with_capacity(refs.len());
     let mut fused_index = Vec::with_capacity(refs.len());
-    let load = LoadOptions::default();
+    let load = LoadOptions { prefetch: !cli.no_prefetch, ..LoadOptions::default() };
     // Depth outputs are written (and synced) by a second thread while the next view is
     // estimated; the bounded queue holds at most two estimates.
     let (tx, rx) = std::sync::mpsc::sync_channel::<(String, cdsmvs::engine::DepthEstimate)>(2);

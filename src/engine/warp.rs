@@ -5,6 +5,7 @@ use nalgebra::Matrix4;
 use ndarray::{Array4, ArrayView3};
 use rayon::prelude::*;
 
+use crate::engine::buffers::{AlignedVec, Pool};
 use crate::error::{Error, Result};
 use crate::geometry::camera::Camera;
 use crate::native::conv::SlabLayout;
@@ -202,62 +203,6 @@ pub fn warp(src: ArrayView3<f32>, hyp: ArrayView3<f32>, m: &WarpMatrix) -> Resul
 // bilinear taps of a sample each read C contiguous values and the channel loops vectorise.
 // ------------------------------------------------------------------------------------------------
 
-/// A zero-initialised `f32` buffer whose first element is 64-byte aligned, so that pixel-major
-/// rows of 8 or 16 channels never straddle cache lines.
-#[derive(Debug, Clone, Default)]
-pub struct AlignedVec {
-    buf: Vec<f32>,
-    off: usize,
-    len: usize,
-}
-
-impl AlignedVec {
-    /// `len` zeros.
-    pub fn zeros(len: usize) -> Self {
-        Self::aligned(vec![0f32; len + 16], len)
-    }
-
-    /// `len` values from `pool`'s buffers, zeroed or not (for callers that write all of them).
-    pub fn from_pool(pool: &crate::native::conv::Pool, len: usize, zeroed: bool) -> Self {
-        Self::aligned(if zeroed { pool.zeros(len + 16) } else { pool.dirty(len + 16) }, len)
-    }
-
-    /// Return the buffer to `pool`.
-    pub fn recycle(self, pool: &crate::native::conv::Pool) {
-        pool.put(self.buf);
-    }
-
-    fn aligned(buf: Vec<f32>, len: usize) -> Self {
-        let off = (buf.as_ptr() as usize).wrapping_neg() % 64 / std::mem::size_of::<f32>();
-        Self { buf, off, len }
-    }
-}
-
-impl AlignedVec {
-    /// Make it `len` zeros, keeping the allocation when it is large enough.
-    fn reset(&mut self, len: usize) {
-        if self.buf.len() < len + 16 {
-            *self = Self::zeros(len);
-        } else {
-            self.len = len;
-            self.fill(0.0);
-        }
-    }
-}
-
-impl std::ops::Deref for AlignedVec {
-    type Target = [f32];
-    fn deref(&self) -> &[f32] {
-        &self.buf[self.off..self.off + self.len]
-    }
-}
-
-impl std::ops::DerefMut for AlignedVec {
-    fn deref_mut(&mut self) -> &mut [f32] {
-        &mut self.buf[self.off..self.off + self.len]
-    }
-}
-
 /// Feature maps of one image in pixel-major order with a one-pixel zero border:
 /// `[(H + 2) * (W + 2)][C]`, ready for [`pair_entropy`] and [`accumulate_cost`].
 #[derive(Debug, Clone)]
@@ -303,7 +248,7 @@ impl PaddedPixels {
     /// [`PaddedPixels::from_rows`] into a buffer from `pool` (give it back with
     /// [`PaddedPixels::recycle`]).
     pub fn from_rows_in<'a>(
-        pool: &crate::native::conv::Pool,
+        pool: &Pool,
         c: usize,
         h: usize,
         w: usize,
@@ -336,7 +281,7 @@ impl PaddedPixels {
     }
 
     /// Return the buffer to `pool`.
-    pub fn recycle(self, pool: &crate::native::conv::Pool) {
+    pub fn recycle(self, pool: &Pool) {
         self.data.recycle(pool);
     }
 }
@@ -353,7 +298,7 @@ pub fn pixel_major_rows<'a>(
 
 /// [`pixel_major_rows`] into a buffer from `pool`.
 pub fn pixel_major_rows_in<'a>(
-    pool: &crate::native::conv::Pool,
+    pool: &Pool,
     c: usize,
     h: usize,
     w: usize,

@@ -9,28 +9,17 @@ use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
 
-/// Graph keys the engine needs.
-pub const REQUIRED_GRAPHS: [&str; 8] = [
-    "feature",
-    "stage1_pair",
-    "stage1_reg",
-    "stage2_pair",
-    "stage2_reg",
-    "stage3_pair",
-    "stage3_reg",
-    "refine",
-];
-
-/// Graph variants the engine prefers when an export has them (`python -m cdsmvs.export` writes
-/// them since manifest version 2): the feature network split after its first layer's convolutions
-/// (`feature_stem`, which depends on the image alone, so the reference's is shared by all its
-/// pairs, and `feature_tail`), each stage's visibility network alone (the engine computes the
-/// similarity entropy while warping) and each stage's 3D U-Net in two parts: its first layer on
-/// slabs of the cost volume (`stageN_conv0`) and the rest up to its last transposed convolution
-/// (`stageN_cost_rest`; the engine computes the end, see `CostRestGraph`), and the refinement's
-/// residual alone (`refine_res`, run on bands of rows). Older
-/// exports without them still run through the graphs of [`REQUIRED_GRAPHS`], more slowly.
-pub const FAST_GRAPHS: [&str; 12] = [
+/// Graph keys the engine needs (`python -m cdsmvs.export` writes them since manifest version 3):
+/// the feature network split after its first layer's convolutions (`feature_stem`, which depends
+/// on the image alone, so the reference's is shared by all its pairs, and `feature_tail`), each
+/// stage's visibility network alone (the engine computes the similarity entropy while warping),
+/// each stage's 3D U-Net in two parts: its first layer on slabs of the cost volume
+/// (`stageN_conv0`) and the rest up to its last transposed convolution (`stageN_cost_rest`; the
+/// engine computes the end, see `CostRestGraph`), the refinement's residual alone (`refine_res`,
+/// run on bands of rows), and the weights of the native kernels as the outputs of a graph
+/// without inputs (`kernel_weights`). The ONNX backend runs all but the last, the native backend
+/// only reads the last.
+pub const REQUIRED_GRAPHS: [&str; 13] = [
     "feature_stem",
     "feature_tail",
     "stage1_vis",
@@ -43,12 +32,8 @@ pub const FAST_GRAPHS: [&str; 12] = [
     "stage3_conv0",
     "stage3_cost_rest",
     "refine_res",
+    "kernel_weights",
 ];
-
-/// Optional parts the engine uses when present (manifest version 3): the weights of its native
-/// kernels (the feature network and each 3D U-Net's first layer, see `crate::native::feature_net`) as
-/// the outputs of a graph without inputs.
-pub const NATIVE_GRAPHS: [&str; 1] = ["kernel_weights"];
 
 #[derive(Debug, Clone, Deserialize)]
 pub struct TensorSpec {
@@ -128,8 +113,7 @@ impl ModelSet {
                 manifest.channels
             )));
         }
-        let optional = FAST_GRAPHS.iter().chain(&NATIVE_GRAPHS).filter(|k| manifest.graphs.contains_key(**k));
-        for key in REQUIRED_GRAPHS.iter().chain(optional) {
+        for key in REQUIRED_GRAPHS.iter() {
             let g = manifest.graphs.get(*key).ok_or_else(|| {
                 Error::Model(format!("{}: graph {key:?} is missing; re-export the models", mpath.display()))
             })?;
@@ -154,11 +138,6 @@ impl ModelSet {
         Ok(Self { dir, manifest })
     }
 
-    /// Whether the export has every graph of [`FAST_GRAPHS`] (checked by [`ModelSet::open`]).
-    pub fn has_fast_graphs(&self) -> bool {
-        FAST_GRAPHS.iter().all(|k| self.manifest.graphs.contains_key(*k))
-    }
-
     /// Whether the export has graph `key` (checked by [`ModelSet::open`] when it is one the
     /// engine knows).
     pub fn has_graph(&self, key: &str) -> bool {
@@ -174,12 +153,9 @@ impl ModelSet {
             .ok_or_else(|| Error::Model(format!("{}: no graph {key:?}", self.dir.display())))
     }
 
-    /// The project's own models: `CDSMVS_MODELS`, then `models/` beside the executable's
-    /// project folder, then the source checkout's `models/`.
+    /// The project's own models: `models/` beside the executable's project folder, then the
+    /// source checkout's `models/`.
     pub fn default_dir() -> PathBuf {
-        if let Some(p) = std::env::var_os("CDSMVS_MODELS") {
-            return PathBuf::from(p);
-        }
         if let Ok(exe) = std::env::current_exe() {
             for anc in exe.ancestors().skip(1) {
                 let cand = anc.join("models").join("manifest.json");

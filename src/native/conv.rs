@@ -6,6 +6,7 @@
 
 use rayon::prelude::*;
 
+use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
 
 /// Output pixels per vector.
@@ -39,95 +40,6 @@ pub fn native_available() -> bool {
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
-    }
-}
-
-/// `len` zeros; large buffers are advised to the kernel as transparent huge pages (before any
-/// page is touched). The kernels read dozens of planes megabytes apart at once, which on 4 KiB
-/// pages misses the TLB on nearly every row: at 1536x1152 that halved their speed.
-pub fn zeroed(len: usize) -> Vec<f32> {
-    let v = vec![0f32; len];
-    advise_huge(&v);
-    v
-}
-
-fn advise_huge(v: &[f32]) {
-    #[cfg(target_os = "linux")]
-    {
-        const HUGE: usize = 2 << 20;
-        const MADV_HUGEPAGE: std::ffi::c_int = 14;
-        extern "C" {
-            fn madvise(addr: *mut std::ffi::c_void, len: usize, advice: std::ffi::c_int) -> std::ffi::c_int;
-        }
-        let (start, bytes) = (v.as_ptr() as usize, std::mem::size_of_val(v));
-        if bytes < 2 * HUGE {
-            return;
-        }
-        let first = start.next_multiple_of(HUGE);
-        let end = (start + bytes) / HUGE * HUGE;
-        if end > first {
-            // SAFETY: the range lies inside `v`'s allocation; the advice changes no contents.
-            // A refusal (THP off) is harmless, so the result is ignored.
-            unsafe {
-                madvise(first as *mut std::ffi::c_void, end - first, MADV_HUGEPAGE);
-            }
-        }
-    }
-    #[cfg(not(target_os = "linux"))]
-    let _ = v;
-}
-
-/// Buffers to reuse. A network's layers allocate and drop maps of a few sizes over and over;
-/// fresh allocations of that size are fresh pages from the kernel each time (page faults, zeroing),
-/// which at large images costs more than the arithmetic. Dropping the pool frees everything.
-#[derive(Debug, Default)]
-pub struct Pool {
-    free: std::sync::Mutex<Vec<Vec<f32>>>,
-}
-
-impl Pool {
-    /// A buffer of `len` values, contents unspecified (for outputs written in full).
-    pub fn dirty(&self, len: usize) -> Vec<f32> {
-        let found = {
-            let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
-            let best = free
-                .iter()
-                .enumerate()
-                .filter(|(_, v)| v.capacity() >= len)
-                .min_by_key(|(_, v)| v.capacity())
-                .map(|(i, _)| i);
-            best.map(|i| free.swap_remove(i))
-        };
-        match found {
-            Some(mut v) => {
-                if v.len() >= len {
-                    v.truncate(len);
-                } else {
-                    v.resize(len, 0.0);
-                }
-                v
-            }
-            None => zeroed(len),
-        }
-    }
-
-    /// A buffer of `len` zeros.
-    pub fn zeros(&self, len: usize) -> Vec<f32> {
-        let mut v = self.dirty(len);
-        v.par_chunks_mut(1 << 16).for_each(|c| c.fill(0.0));
-        v
-    }
-
-    /// Free the buffers given back so far.
-    pub fn clear(&self) {
-        self.free.lock().unwrap_or_else(|p| p.into_inner()).clear();
-    }
-
-    /// Give a buffer back.
-    pub fn put(&self, v: Vec<f32>) {
-        if v.capacity() > 0 {
-            self.free.lock().unwrap_or_else(|p| p.into_inner()).push(v);
-        }
     }
 }
 

@@ -13,8 +13,9 @@
 use rayon::prelude::*;
 
 use super::head::{self, HeadWeights};
+use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
-use crate::native::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded, Pool};
+use crate::native::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded};
 use crate::native::feature_net::{polyphase_weights, tensor, TensorMap};
 
 /// Bytes of polyphase planes the stride-2 convolutions hold at once (at least three slices).

@@ -9,8 +9,9 @@ use std::collections::HashMap;
 use ndarray::{Array2, ArrayView3};
 use rayon::prelude::*;
 
+use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
-use crate::native::conv::{conv, conv_serial, ConvInput, ConvOutput, ConvWeights, Padded, Pool, SlabLayout};
+use crate::native::conv::{conv, conv_serial, ConvInput, ConvOutput, ConvWeights, Padded, SlabLayout};
 pub(crate) use crate::native::simd::exp;
 
 /// Named weight tensors: shape and values.

@@ -13,8 +13,9 @@ mod prob;
 
 use rayon::prelude::*;
 
+use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
-use crate::native::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded, Pool};
+use crate::native::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded};
 
 /// Weights of the head, from the body graph's `head` output (see `CostRestGraph` in the export).
 pub(crate) struct HeadWeights {

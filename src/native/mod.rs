@@ -3,9 +3,12 @@
 
 #[macro_use]
 pub(crate) mod simd;
+mod backend;
 pub mod conv;
 pub(crate) mod cost_body;
 pub mod feature_net;
 pub(crate) mod head;
 pub mod refine;
 pub mod visibility;
+
+pub use backend::NativeBackend;

@@ -4,8 +4,9 @@
 
 use rayon::prelude::*;
 
+use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
-use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded, Pool};
+use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded};
 use crate::native::feature_net::{tensor, TensorMap};
 
 /// The refinement network's weights, folded as `cdsmvs.export.kernel_weights` folds them.

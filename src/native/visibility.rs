@@ -3,8 +3,9 @@
 
 use rayon::prelude::*;
 
+use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
-use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded, Pool};
+use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded};
 use crate::native::feature_net::{exp, tensor, TensorMap};
 
 /// One stage's visibility network.

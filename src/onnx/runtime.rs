@@ -1,7 +1,8 @@
 //! Finding and starting ONNX Runtime, and opening sessions on the exported graphs.
 //!
-//! The library is loaded at run time (`ort`'s `load-dynamic`): from `ORT_DYLIB_PATH`, then the
-//! project's virtualenv (`onnxruntime` pip wheel), then the usual system library folders.
+//! The library is loaded at run time (`ort`'s `load-dynamic`): from an explicit path (the
+//! binary passes `--ort-library` or `ORT_DYLIB_PATH`), then the project's virtualenv
+//! (`onnxruntime` pip wheel), then the usual system library folders.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -56,9 +57,6 @@ fn in_venv(venv: &Path) -> Option<PathBuf> {
 /// executable's folder and their ancestors, and this crate's source folder.
 fn venv_candidates() -> Vec<PathBuf> {
     let mut roots: Vec<PathBuf> = Vec::new();
-    if let Ok(v) = std::env::var("VIRTUAL_ENV") {
-        roots.push(PathBuf::from(v));
-    }
     let mut starts = Vec::new();
     if let Ok(cwd) = std::env::current_dir() {
         starts.push(cwd);
@@ -77,21 +75,15 @@ fn venv_candidates() -> Vec<PathBuf> {
     roots
 }
 
-/// Locate the ONNX Runtime shared library (explicit path, `ORT_DYLIB_PATH`, virtualenv, system).
+/// Locate the ONNX Runtime shared library: `explicit` (which must be a file), else the
+/// project's virtualenv (`.venv` in the working directory, the executable's folder, their
+/// ancestors or this crate's source folder), else the system library folders.
 pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
     if let Some(p) = explicit {
         return if p.is_file() {
             Ok(p.to_path_buf())
         } else {
-            Err(Error::Runtime(format!("{} does not exist; {ORT_FIX}", p.display())))
-        };
-    }
-    if let Some(v) = std::env::var_os("ORT_DYLIB_PATH") {
-        let p = PathBuf::from(v);
-        return if p.is_file() {
-            Ok(p)
-        } else {
-            Err(Error::Runtime(format!("ORT_DYLIB_PATH={} does not name a file; {ORT_FIX}", p.display())))
+            Err(Error::Runtime(format!("{} does not name a file; {ORT_FIX}", p.display())))
         };
     }
     for venv in venv_candidates() {
@@ -99,16 +91,11 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
             return Ok(p);
         }
     }
-    let mut dirs: Vec<PathBuf> = std::env::var("LD_LIBRARY_PATH")
-        .map(|v| v.split(':').filter(|s| !s.is_empty()).map(PathBuf::from).collect())
-        .unwrap_or_default();
-    for d in ["/usr/local/lib", "/usr/lib", "/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/opt/onnxruntime/lib"]
-    {
-        dirs.push(PathBuf::from(d));
-    }
+    let dirs =
+        ["/usr/local/lib", "/usr/lib", "/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/opt/onnxruntime/lib"];
     for d in dirs {
         for name in lib_names() {
-            let p = d.join(name);
+            let p = Path::new(d).join(name);
             if p.is_file() {
                 return Ok(p);
             }
@@ -233,14 +220,9 @@ unsafe fn status_result(status: ort::sys::OrtStatusPtr) -> std::result::Result<(
     Err(msg)
 }
 
-/// Size of the shared arena's first region: 8 GiB of address space (a quarter of it on 32-bit
-/// targets), overridable with `CDSMVS_ARENA_REGION_MB`.
+/// Size of the shared arena's first region: 8 GiB of address space (512 MiB on 32-bit targets).
 fn arena_region_bytes() -> usize {
-    let default_mb: usize = if cfg!(target_pointer_width = "64") { 8 << 10 } else { 512 };
-    let mb = std::env::var("CDSMVS_ARENA_REGION_MB")
-        .ok()
-        .and_then(|v| v.trim().parse().ok())
-        .unwrap_or(default_mb);
+    let mb: usize = if cfg!(target_pointer_width = "64") { 8 << 10 } else { 512 };
     mb.saturating_mul(1 << 20)
 }
 

@@ -1,0 +1,221 @@
+//! What the caller chooses: [`EngineOptions`] (validated by [`EngineOptions::validate`]) and, for
+//! benchmarks and experiments, [`Tuning`]. The library reads no environment variables.
+
+use std::fmt;
+use std::path::PathBuf;
+use std::str::FromStr;
+
+use crate::error::{Error, Result};
+use crate::onnx::runtime::SessionOptions;
+
+/// How images are brought to the network's size (both sides multiples of 64).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Resolution {
+    /// Scale so the long side is at most this many pixels, then round each side down to a
+    /// multiple of 64 (intrinsics scaled to match).
+    MaxSize(u32),
+    /// Resize to exactly `width x height` (multiples of 64).
+    Exact(u32, u32),
+    /// Keep the pixels (scaled down only past `max_size`) and pad bottom/right with zeros to a
+    /// multiple of 64; outputs are cropped back.
+    Pad { max_size: Option<u32> },
+}
+
+/// Which implementation computes the network's parts (see [`crate::engine::Backend`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BackendKind {
+    /// [`BackendKind::Native`] where the CPU has AVX-512, else [`BackendKind::Onnx`].
+    #[default]
+    Auto,
+    /// The engine's own kernels ([`crate::native`]); needs AVX-512.
+    Native,
+    /// The exported graphs through ONNX Runtime ([`crate::onnx`]).
+    Onnx,
+}
+
+impl BackendKind {
+    /// The name used on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::Native => "native",
+            Self::Onnx => "onnx",
+        }
+    }
+}
+
+impl fmt::Display for BackendKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for BackendKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "native" => Ok(Self::Native),
+            "onnx" => Ok(Self::Onnx),
+            _ => Err(invalid("backend", s, "expected native, onnx or auto")),
+        }
+    }
+}
+
+/// Options of the depth estimator. [`EngineOptions::validate`] checks them.
+#[derive(Debug, Clone)]
+pub struct EngineOptions {
+    /// Views per depth map, the reference included.
+    pub views: usize,
+    /// Base hypotheses spanning the depth range.
+    pub numdepth: u32,
+    /// Hypotheses per cascade stage.
+    pub ndepths: [usize; 3],
+    /// Interval ratios per stage (stage 1's is unused: it spans the whole range).
+    pub ratios: [f32; 3],
+    /// Factor on the cam files' depth interval (DTU evaluation 1.06).
+    pub interval_scale: f64,
+    pub resolution: Resolution,
+    /// Threads for ONNX Runtime and the Rust side (0: one per core).
+    pub threads: usize,
+    /// Softmax temperature of the dynamic convolutions; must equal the graphs' (baked in at export).
+    pub temperature: f64,
+    /// An explicit ONNX Runtime library; otherwise it is searched for (see
+    /// [`crate::onnx::runtime::find_onnxruntime`]).
+    pub ort_library: Option<PathBuf>,
+    /// Which implementation computes the network (default: native where the CPU supports it).
+    pub backend: BackendKind,
+    /// Trade time for peak memory (`None`: when the network input exceeds [`LEAN_PIXELS`]):
+    /// buffers are returned to the system after each stage instead of kept for the next view,
+    /// one pair runs at a time, and glibc returns freed blocks of 1 MiB or more at once (see
+    /// [`crate::onnx::runtime::release_large_frees`]). Pages are then faulted in again, which costs
+    /// system time. The results are the same either way.
+    pub lean_memory: Option<bool>,
+}
+
+impl Default for EngineOptions {
+    fn default() -> Self {
+        Self {
+            views: 5,
+            numdepth: 192,
+            ndepths: [48, 32, 8],
+            ratios: [4.0, 1.5, 0.75],
+            interval_scale: 1.0,
+            resolution: Resolution::MaxSize(1600),
+            threads: 0,
+            temperature: 0.01,
+            ort_library: None,
+            backend: BackendKind::Auto,
+            lean_memory: None,
+        }
+    }
+}
+
+pub(crate) fn invalid(name: &'static str, value: impl ToString, msg: impl Into<String>) -> Error {
+    Error::InvalidOption { name, value: value.to_string(), msg: msg.into() }
+}
+
+impl EngineOptions {
+    /// Check every option; the error names the option, its value and what is accepted.
+    pub fn validate(&self) -> Result<()> {
+        if self.views < 2 {
+            return Err(invalid("views", self.views, "needs the reference and at least one source view"));
+        }
+        if self.numdepth < 2 {
+            return Err(invalid("numdepth", self.numdepth, "needs at least 2 base hypotheses (default 192)"));
+        }
+        for (s, &d) in self.ndepths.iter().enumerate() {
+            if d == 0 || d % 8 != 0 {
+                return Err(invalid(
+                    "ndepths",
+                    format!("{:?}", self.ndepths),
+                    format!("stage {} has {d} hypotheses; each stage needs a positive multiple of 8", s + 1),
+                ));
+            }
+        }
+        if self.ratios.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
+            return Err(invalid("ratios", format!("{:?}", self.ratios), "interval ratios must be positive"));
+        }
+        if !(self.interval_scale.is_finite() && self.interval_scale > 0.0) {
+            return Err(invalid("interval_scale", self.interval_scale, "must be a positive number"));
+        }
+        match self.resolution {
+            Resolution::MaxSize(m) if m < 64 => {
+                return Err(invalid("max_size", m, "must be at least 64 pixels"));
+            }
+            Resolution::Exact(w, h) if w == 0 || h == 0 || w % 64 != 0 || h % 64 != 0 => {
+                return Err(invalid(
+                    "size",
+                    format!("{w}x{h}"),
+                    "both sides must be positive multiples of 64",
+                ));
+            }
+            Resolution::Pad { max_size: Some(m) } if m < 64 => {
+                return Err(invalid("max_size", m, "must be at least 64 pixels"));
+            }
+            _ => {}
+        }
+        if !(self.temperature.is_finite() && self.temperature > 0.0) {
+            return Err(invalid("temperature", self.temperature, "must be positive (default 0.01)"));
+        }
+        Ok(())
+    }
+
+    /// Whether a problem of `pixels` network pixels runs lean (see [`EngineOptions::lean_memory`]).
+    pub fn lean(&self, pixels: usize) -> bool {
+        self.lean_memory.unwrap_or(pixels > LEAN_PIXELS)
+    }
+
+    /// Whether any problem at these options could run lean.
+    pub(crate) fn may_run_lean(&self) -> bool {
+        self.lean(max_pixels(self.resolution))
+    }
+}
+
+/// Knobs for benchmarks and experiments, beyond [`EngineOptions`]: ONNX Runtime session settings
+/// and the sizes the engine works in. The defaults are the measured best; results do not depend
+/// on them. Pass them with [`crate::engine::Engine::with_tuning`].
+#[derive(Debug, Clone, Copy)]
+pub struct Tuning {
+    /// Session settings (the thread count comes from [`EngineOptions::threads`]).
+    pub session: SessionOptions,
+    /// Largest `images x height x width` (half resolution) per call of the ONNX feature network's
+    /// tail (0: all pairs' references, then all sources, in one call each). The feature network
+    /// dominates the memory at large sizes; its cost per image barely depends on the batch.
+    pub feature_pixels: usize,
+    /// Largest slab of a cost volume held at once, in bytes: the first layer of each stage's
+    /// 3D U-Net and the engine's part after the U-Net run over slabs of hypotheses of this size
+    /// (one slab at small sizes), so the whole cost volume never is in memory.
+    pub cost_slab_bytes: usize,
+    /// Largest number of full-resolution pixels per call of the refinement network (it runs on
+    /// bands of rows; one band at 640x512).
+    pub refine_pixels: usize,
+}
+
+/// An upper bound of the network pixels of problems at `resolution`.
+fn max_pixels(resolution: Resolution) -> usize {
+    match resolution {
+        Resolution::Exact(w, h) => w as usize * h as usize,
+        Resolution::MaxSize(m) | Resolution::Pad { max_size: Some(m) } => m as usize * m as usize,
+        Resolution::Pad { max_size: None } => usize::MAX,
+    }
+}
+
+/// Network inputs above this many pixels run with [`EngineOptions::lean_memory`] by default
+/// (640x512 is 0.33 M, the DTU evaluation's 1536x1152 1.77 M).
+pub const LEAN_PIXELS: usize = 1 << 20;
+
+/// Default [`Tuning::feature_pixels`]: one half-resolution image at 640x512 (smaller batches
+/// measured faster as well as lighter: less memory traffic per call).
+pub const DEFAULT_FEATURE_PIXELS: usize = 320 * 256;
+
+impl Default for Tuning {
+    fn default() -> Self {
+        Self {
+            session: SessionOptions::default(),
+            feature_pixels: DEFAULT_FEATURE_PIXELS,
+            cost_slab_bytes: 64 << 20,
+            refine_pixels: 1 << 19,
+        }
+    }
+}

@@ -1,0 +1,209 @@
+//! [`NativeBackend`]: the network's parts on the engine's own AVX-512 kernels, with the weights
+//! the export writes into `kernel_weights` (a graph without inputs, read once through ONNX
+//! Runtime).
+
+use rayon::prelude::*;
+
+use crate::engine::backend::{Backend, CostLayout, Slab, StageFeatures, Work};
+use crate::engine::options::{BackendKind, EngineOptions, Tuning};
+use crate::engine::problem::DepthProblem;
+use crate::engine::warp::{pixel_major_rows, pixel_major_rows_in, PaddedPixels};
+use crate::error::{Error, Result};
+use crate::geometry::epipole::EpipolePair;
+use crate::io::images::nearest_half;
+use crate::io::models::ModelSet;
+use crate::native::conv::{native_available, ConvWeights, SlabLayout};
+use crate::native::cost_body::Body;
+use crate::native::feature_net::{conv0_slab, conv0_weights, FeatureNet, Features};
+use crate::native::head;
+use crate::native::refine::RefineNet;
+use crate::native::visibility::VisNet;
+use crate::onnx::runtime::{environment, graph_constants, SessionOptions};
+
+/// The weights of every native kernel.
+pub struct NativeBackend {
+    features: FeatureNet,
+    conv0: [ConvWeights; 3],
+    vis: [VisNet; 3],
+    body: [Body; 3],
+    refine: RefineNet,
+}
+
+impl NativeBackend {
+    /// Whether this CPU can run the native kernels.
+    pub fn available() -> bool {
+        native_available()
+    }
+
+    /// Read the weights from `models`' `kernel_weights`; an error when the CPU lacks AVX-512 or
+    /// the export lacks a kernel's weights (says to re-export or use the ONNX backend).
+    pub fn open(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Self> {
+        if !native_available() {
+            return Err(Error::InvalidOption {
+                name: "backend",
+                value: "native".into(),
+                msg: "this CPU lacks AVX-512, which the native kernels need; use --backend onnx (or auto)"
+                    .into(),
+            });
+        }
+        let env = environment(options.ort_library.as_deref())?;
+        let path = models.graph_path("kernel_weights")?;
+        let so = SessionOptions { threads: options.threads, ..tuning.session };
+        let map = graph_constants(env, &path, so)?;
+        let fix = |e: Error| {
+            Error::Model(format!(
+                "{e}; re-export the models (`python -m cdsmvs.export`) or use --backend onnx"
+            ))
+        };
+        let features = FeatureNet::from_tensors(&map).map_err(fix)?;
+        let conv0 = [conv0_weights(&map, 1)?, conv0_weights(&map, 2)?, conv0_weights(&map, 3)?];
+        for (s, w) in conv0.iter().enumerate() {
+            if w.cin != 3 * models.manifest.channels[s] {
+                return Err(Error::Model(format!(
+                    "{}: stage{}.conv0 takes {} channels, not {}",
+                    path.display(),
+                    s + 1,
+                    w.cin / 3,
+                    models.manifest.channels[s]
+                )));
+            }
+        }
+        let vis = [VisNet::load(&map, 1)?, VisNet::load(&map, 2)?, VisNet::load(&map, 3)?];
+        let body = [
+            Body::load(&map, 1).map_err(fix)?,
+            Body::load(&map, 2).map_err(fix)?,
+            Body::load(&map, 3).map_err(fix)?,
+        ];
+        Ok(Self { features, conv0, vis, body, refine: RefineNet::load(&map)? })
+    }
+}
+
+impl Backend for NativeBackend {
+    fn kind(&self) -> BackendKind {
+        BackendKind::Native
+    }
+
+    fn features(
+        &self,
+        problem: &DepthProblem,
+        epis: &[EpipolePair],
+        work: Work<'_>,
+    ) -> Result<Vec<StageFeatures>> {
+        let net = &self.features;
+        let npairs = problem.images.len() - 1;
+        let mut stages: Vec<StageFeatures> = (0..3).map(|_| StageFeatures::default()).collect();
+        let Work { pool, lean } = work;
+        // Unless running lean, the pairs' tails run side by side: their small layers leave a
+        // core idle at each join, which the other pair's work fills.
+        let each = |f: &(dyn Fn(usize) -> Result<Features> + Sync)| -> Result<Vec<Features>> {
+            if lean {
+                (0..npairs).map(f).collect()
+            } else {
+                (0..npairs).into_par_iter().map(f).collect()
+            }
+        };
+        // The pixel-major copies outlive this step: from the pool (back after their stage)
+        // unless lean, where a pool buffer would often be a larger one (+50 MB at 1536x1152).
+        let stem = net.stem(nearest_half(&problem.images[0]), pool)?;
+        let refs = each(&|i| net.tail(&stem, epis[i].reference.to_f32(), true, pool));
+        stem.recycle(pool);
+        for f in refs? {
+            for (s, st) in stages.iter_mut().enumerate() {
+                let p = &f.features[s];
+                st.size = (p.h, p.w);
+                let row = |ch, y| p.row(ch, y);
+                st.refs.push(if lean {
+                    pixel_major_rows(p.c, p.h, p.w, row)
+                } else {
+                    pixel_major_rows_in(pool, p.c, p.h, p.w, row)
+                });
+                st.curvature.extend(f.curvature[s].iter().copied());
+            }
+            f.recycle(pool);
+        }
+        let srcs = each(&|i| {
+            let stem = net.stem(nearest_half(&problem.images[i + 1]), pool)?;
+            let f = net.tail(&stem, epis[i].source.to_f32(), false, pool);
+            stem.recycle(pool);
+            f
+        })?;
+        for f in srcs {
+            for (s, st) in stages.iter_mut().enumerate() {
+                let p = &f.features[s];
+                let row = |ch, y| p.row(ch, y);
+                st.srcs.push(if lean {
+                    PaddedPixels::from_rows(p.c, p.h, p.w, row)
+                } else {
+                    PaddedPixels::from_rows_in(pool, p.c, p.h, p.w, row)
+                });
+            }
+            f.recycle(pool);
+        }
+        if lean {
+            pool.clear();
+        }
+        Ok(stages)
+    }
+
+    fn visibility(
+        &self,
+        stage: usize,
+        entropy: &[f32],
+        curvature: &[f32],
+        pairs: usize,
+        (hs, ws): (usize, usize),
+        work: Work<'_>,
+    ) -> Result<Vec<f32>> {
+        let hw = hs * ws;
+        let mut vis: Vec<f32> = Vec::with_capacity(pairs * hw);
+        for i in 0..pairs {
+            let (e, c) = (&entropy[i * hw..(i + 1) * hw], &curvature[i * hw..(i + 1) * hw]);
+            vis.extend(self.vis[stage].run(e, c, hs, ws, work.pool)?);
+        }
+        Ok(vis)
+    }
+
+    fn cost_layout(&self) -> CostLayout {
+        CostLayout::Padded
+    }
+
+    fn conv0(
+        &self,
+        stage: usize,
+        cost: &[f32],
+        slab: Slab,
+        skip: &mut [f32],
+        _: Work<'_>,
+        _: bool,
+    ) -> Result<()> {
+        let layout = SlabLayout::new(slab.channels, slab.slices(), slab.height, slab.width);
+        conv0_slab(&self.conv0[stage], cost, layout, skip, slab.d, slab.k0)
+    }
+
+    fn logits(
+        &self,
+        stage: usize,
+        skip: &[f32],
+        (d, hs, ws): (usize, usize, usize),
+        chunk: usize,
+        work: Work<'_>,
+    ) -> Result<Vec<f32>> {
+        let body = &self.body[stage];
+        let coarse = body.coarse(skip, (d, hs, ws), work.pool)?;
+        let l = head::logits(skip, &coarse, d, hs, ws, &body.head, chunk, work.pool)?;
+        work.pool.put(coarse);
+        Ok(l)
+    }
+
+    fn refine_residual(
+        &self,
+        image: &[f32],
+        depth: &[f32],
+        size: (usize, usize),
+        range: [f32; 3],
+        work: Work<'_>,
+        _: bool,
+    ) -> Result<Vec<f32>> {
+        self.refine.residual(image, depth, size, range, work.pool)
+    }
+}
