@@ -7,7 +7,7 @@ SHARED ?= ../shared
 OFFICIAL_CKPT := $(SHARED)/weights/official/both_dtu_blended/cds_mvsnet.ckpt
 CARGO_FLAGS ?= --release
 
-.PHONY: demo test venv-runtime venv-dev build official-models rust-test python-test lint bench clean
+.PHONY: demo test venv-runtime venv-dev build official-models rust-test python-test python-engine-test lint bench clean
 
 # ONNX Runtime only (what the engine needs at run time).
 $(VENV)/.runtime:
@@ -46,13 +46,28 @@ rust-test: $(VENV)/.dev official-models
 python-test: $(VENV)/.dev
 	$(PY) -m pytest -q python/tests
 
+# The Python module over the engine (bindings/python, PyO3 + maturin), installed into $(VENV) as a
+# user would (`pip install ./bindings/python`); it builds in target/ to reuse the engine's
+# compiled dependencies. Its tests compare it with the cdsmvs-run built by `build`.
+ENGINE_SOURCES := $(shell find src bindings/python/src bindings/python/python -type f -not -name '*.pyc') Cargo.toml \
+	bindings/python/Cargo.toml bindings/python/Cargo.lock bindings/python/pyproject.toml
+$(VENV)/.engine: $(VENV)/.runtime $(ENGINE_SOURCES)
+	CARGO_TARGET_DIR=$(CURDIR)/target $(PIP) install -q ./bindings/python
+	touch $@
+
+python-engine-test: $(VENV)/.dev $(VENV)/.engine build
+	$(PY) -m pytest -q bindings/python/tests
+
 lint: $(VENV)/.dev
 	cargo fmt --check
 	cargo clippy $(CARGO_FLAGS) --all-targets -- -D warnings
 	$(VENV)/bin/ruff check python scripts
+	cd bindings/python && cargo fmt --check && $(abspath $(VENV))/bin/ruff check python tests
+	cd bindings/python && CARGO_TARGET_DIR=$(CURDIR)/target PYO3_PYTHON=$(abspath $(PY)) \
+		cargo clippy $(CARGO_FLAGS) --all-targets -- -D warnings
 
 ## make test: set up and run every test, Rust and Python
-test: lint rust-test python-test
+test: lint rust-test python-test python-engine-test
 
 ## make bench: the end-to-end comparison with the PyTorch reference and the criterion benches
 bench: $(VENV)/.dev build official-models

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use cdsmvs::engine::cascade::BaseRange;
-use cdsmvs::engine::{DepthEstimate, Engine, EngineOptions, Resolution, StageOutput, Timings};
+use cdsmvs::engine::{BackendKind, DepthEstimate, Engine, EngineOptions, Resolution, StageOutput, Timings};
 use cdsmvs::io::models::ModelSet;
 use cdsmvs::pipeline::{reference_colors, write_depth_outputs};
 use cdsmvs::Camera;
@@ -21,7 +21,9 @@ use crate::scene::{extrinsic_array, k_array, PyScene};
 /// ``models/``, or ``python -m cdsmvs.export --out DIR``). The keywords are the Rust
 /// ``EngineOptions``, those left out keep the engine's defaults: ``views`` (per depth map,
 /// reference included), ``numdepth``, ``ndepths``, ``ratios``, ``interval_scale``, ``threads``
-/// (0: one per core), ``temperature``, ``ort_library``; the network size is ``size=(w, h)``
+/// (0: one per core), ``temperature``, ``ort_library`` (default: :func:`find_onnxruntime`),
+/// ``backend`` (``"auto"``, ``"native"``, ``"onnx"``), ``lean_memory`` (``None``: above 1 MP
+/// network inputs; trades time for peak memory, same results); the network size is ``size=(w, h)``
 /// (multiples of 64), else ``max_size`` (long side, rounded down to multiples of 64), with
 /// ``pad=True`` keeping the pixels and padding instead of resizing.
 ///
@@ -67,7 +69,7 @@ impl PyEngine {
     #[new]
     #[pyo3(signature = (models, *, views=None, numdepth=None, ndepths=None, ratios=None,
                         interval_scale=None, size=None, max_size=None, pad=false, threads=None,
-                        temperature=None, ort_library=None))]
+                        temperature=None, ort_library=None, backend=None, lean_memory=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -83,6 +85,8 @@ impl PyEngine {
         threads: Option<usize>,
         temperature: Option<f64>,
         ort_library: Option<PathBuf>,
+        backend: Option<&str>,
+        lean_memory: Option<bool>,
     ) -> PyResult<Self> {
         let d = EngineOptions::default();
         // The Python side's search first (ORT_DYLIB_PATH, this interpreter's onnxruntime wheel).
@@ -102,6 +106,11 @@ impl PyEngine {
             threads: threads.unwrap_or(d.threads),
             temperature: temperature.unwrap_or(d.temperature),
             ort_library,
+            backend: match backend {
+                Some(b) => b.parse::<BackendKind>().map_err(to_py)?,
+                None => d.backend,
+            },
+            lean_memory: lean_memory.or(d.lean_memory),
             ..d
         };
         let engine = py
@@ -176,6 +185,8 @@ impl PyEngine {
         d.set_item("threads", o.threads)?;
         d.set_item("temperature", o.temperature)?;
         d.set_item("ort_library", o.ort_library.clone())?;
+        d.set_item("backend", o.backend.name())?;
+        d.set_item("lean_memory", o.lean_memory)?;
         Ok(d)
     }
 
@@ -185,10 +196,11 @@ impl PyEngine {
         self.engine.models().dir.clone()
     }
 
-    /// Whether the engine's own AVX-512 kernels run (else every layer runs in ONNX Runtime).
+    /// The backend computing the network: ``"native"`` (the engine's AVX-512 kernels) or
+    /// ``"onnx"`` (the exported graphs through ONNX Runtime); ``backend="auto"`` resolved.
     #[getter]
-    fn uses_native_kernels(&self) -> bool {
-        self.engine.uses_native_kernels()
+    fn backend(&self) -> &'static str {
+        self.engine.backend().name()
     }
 
     fn __repr__(&self) -> String {
@@ -320,7 +332,7 @@ impl PyEstimate {
         self.range.interval
     }
 
-    /// Seconds spent per part: ``features``, ``warp``, ``pair_graphs``, ``regularisation``,
+    /// Seconds spent per part: ``features``, ``warp``, ``visibility``, ``regularisation``,
     /// ``refine`` and ``total`` (the network's time, without loading the images).
     #[getter]
     fn timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
@@ -329,7 +341,7 @@ impl PyEstimate {
         for (k, v) in [
             ("features", t.features),
             ("warp", t.warp),
-            ("pair_graphs", t.pair_graphs),
+            ("visibility", t.visibility),
             ("regularisation", t.regularisation),
             ("refine", t.refine),
             ("total", t.total),

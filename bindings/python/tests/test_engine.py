@@ -6,6 +6,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 import cdsmvs_engine as ce
 from conftest import DISP_THRESH, EXAMPLE, MODELS, SIZE, VIEWS, CliRun, read_pfm
@@ -131,6 +132,7 @@ def test_two_threads_share_one_engine(engine, scene, estimates):
 def test_engine_options_and_views(engine, scene):
     o = engine.options
     assert o["views"] == VIEWS and o["size"] == SIZE and o["ndepths"] == [48, 32, 8]
+    assert o["backend"] == "auto" and engine.backend in ("native", "onnx")
     v = scene.views[3]
     assert (v.index, v.name, v.width, v.height) == (3, "3", 640, 512)
     assert v.image_path.name == "00000003.jpg"
@@ -150,3 +152,12 @@ def test_uncached_scene_and_depth_files(tmp_path):
     a = e.estimate(s, 5).depth
     out = e.estimate(s, 5).write_depth_maps(tmp_path / "d")
     assert out.name == "5.pfm" and np.array_equal(read_pfm(out), a)
+
+
+def test_backend_option(scene, estimates):
+    onnx = ce.Engine(MODELS, views=VIEWS, size=SIZE, backend="onnx")
+    assert onnx.backend == "onnx"
+    # The graphs and the engine's kernels round differently, by float noise.
+    np.testing.assert_allclose(onnx.estimate(scene, 6).depth, estimates[6].depth, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ce.InvalidOptionError, match="expected native, onnx or auto"):
+        ce.Engine(MODELS, backend="cuda")
