@@ -33,7 +33,7 @@ demo: $(VENV)/.runtime build
 	./target/release/cdsmvs-run examples/synthetic --out fused.ply --depth-dir out/demo_depth --max-size 640 --disp-thresh 0.5
 
 # The published weights exported to ONNX into a git-ignored folder (tests compare against them).
-build/official/manifest.json: $(VENV)/.dev python/cdsmvs/export.py python/cdsmvs/model.py
+build/official/manifest.json: $(VENV)/.dev $(wildcard python/cdsmvs/export/*.py) python/cdsmvs/model.py
 	@if [ -f "$(OFFICIAL_CKPT)" ]; then \
 		$(PY) -m cdsmvs.export --checkpoint $(OFFICIAL_CKPT) --out build/official; \
 	else echo "skip: $(OFFICIAL_CKPT) not found, tests that need the published weights will skip"; fi

@@ -169,16 +169,16 @@ fn missing_or_tampered_models_are_reported() {
         let e = e.unwrap();
         std::fs::copy(e.path(), models.join(e.file_name())).unwrap();
     }
-    let mut bytes = std::fs::read(models.join("refine.onnx")).unwrap();
+    let mut bytes = std::fs::read(models.join("refine_res.onnx")).unwrap();
     let n = bytes.len();
     bytes[n - 10] ^= 0x55;
-    std::fs::write(models.join("refine.onnx"), bytes).unwrap();
+    std::fs::write(models.join("refine_res.onnx"), bytes).unwrap();
     let err = fails(bin().arg(example()).arg("--models").arg(&models));
-    assert!(err.contains("refine.onnx") && err.contains("checksum"), "{err}");
+    assert!(err.contains("refine_res.onnx") && err.contains("checksum"), "{err}");
 
-    std::fs::remove_file(models.join("stage2_reg.onnx")).unwrap();
+    std::fs::remove_file(models.join("stage2_cost_rest.onnx")).unwrap();
     let err = fails(bin().arg(example()).arg("--models").arg(&models));
-    assert!(err.contains("stage2_reg.onnx"), "{err}");
+    assert!(err.contains("stage2_cost_rest.onnx"), "{err}");
 }
 
 #[test]

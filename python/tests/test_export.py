@@ -19,10 +19,8 @@ from cdsmvs.export import (
     FeatureGraph,
     FeatureStemGraph,
     FeatureTailGraph,
-    PairGraph,
     RefineGraph,
     RefineResGraph,
-    RegGraph,
     VisGraph,
     cost_head,
     export_all,
@@ -47,66 +45,21 @@ def test_manifest_describes_graphs(exported: tuple[CDSMVSNet, Path]) -> None:
     m = json.loads((out / "manifest.json").read_text())
     assert m["ndepths"] == [48, 32, 8] and m["interval_ratios"] == [4.0, 1.5, 0.75]
     assert m["temperature"] == 0.01 and m["channels"] == [32, 16, 8]
-    expected = {"feature", "refine", "refine_res", "feature_stem", "feature_tail", "kernel_weights"} | {
-        f"stage{s}_{k}" for s in (1, 2, 3) for k in ("pair", "reg", "vis", "conv0", "cost_rest")
+    expected = {"refine_res", "feature_stem", "feature_tail", "kernel_weights"} | {
+        f"stage{s}_{k}" for s in (1, 2, 3) for k in ("vis", "conv0", "cost_rest")
     }
     assert set(m["graphs"]) == expected
+    # Only the graphs the manifest lists: the per-pair graphs of manifest version 3 are gone.
+    assert {p.name for p in out.glob("*.onnx")} == {g["file"] for g in m["graphs"].values()}
     for g in m["graphs"].values():
         assert hashlib.sha256((out / g["file"]).read_bytes()).hexdigest() == g["sha256"]
-    feat = m["graphs"]["feature"]
-    assert [i["name"] for i in feat["inputs"]] == ["image", "epipole"]
-    assert feat["inputs"][0]["shape"] == ["N", 3, "H", "W"]
+    tail = m["graphs"]["feature_tail"]
+    assert [i["name"] for i in tail["inputs"]] == ["branch0", "branch1", "branch2", "epipole"]
+    assert m["graphs"]["feature_stem"]["inputs"][0]["shape"] == ["N", 3, "H", "W"]
 
 
 def frac_close(a: np.ndarray, b: np.ndarray, tol: float) -> float:
     return float((np.abs(a - b) <= tol).mean())
-
-
-@pytest.mark.parametrize("size", [(128, 192), (192, 256)])
-def test_graphs_match_pytorch(exported: tuple[CDSMVSNet, Path], size: tuple[int, int]) -> None:
-    model, out = exported
-    g = GraphSet(out, threads=2)
-    torch.manual_seed(1)
-    h, w = size
-    with torch.no_grad():
-        img = torch.rand(2, 3, h, w)
-        epi = torch.tensor([[-1357.0, 2425.0, 1.0], [0.6, 0.8, 0.0]])
-        ours = FeatureGraph(model, 0.01)(img, epi)
-        theirs = g.run("feature", image=img.numpy(), epipole=epi.numpy())
-        for a, b in zip(ours, theirs, strict=True):
-            assert a.shape == b.shape
-            assert frac_close(a.numpy(), b, 1e-4) >= 0.999
-        for s, (c, d) in enumerate(zip((32, 16, 8), (48, 32, 8), strict=True)):
-            hs, ws = h // 2 ** (3 - s), w // 2 ** (3 - s)
-            rf = torch.tanh(torch.randn(1, c, hs, ws))
-            wp = torch.tanh(torch.randn(1, c, d, hs, ws))
-            cv = torch.rand(1, 1, hs, ws)
-            a = PairGraph(model, s)(rf, wp, cv)
-            b = g.run(
-                f"stage{s + 1}_pair", ref_feature=rf.numpy(), warped=wp.numpy(), ref_curvature=cv.numpy()
-            )
-            for x, y in zip(a, b, strict=True):
-                assert frac_close(x.numpy(), y, 1e-4) >= 0.999
-            iv = 2.65
-            hyp = (425 + iv * 4 * torch.arange(d, dtype=torch.float32)).view(1, d, 1, 1).expand(1, d, hs, ws)
-            hyp = hyp.contiguous()
-            vol = torch.randn(1, c, d, hs, ws) * 0.3
-            vs = torch.rand(1, 1, hs, ws) + 1
-            dep, conf, prob = RegGraph(model, s)(vol, vs, hyp)
-            od, oc, op = g.run(
-                f"stage{s + 1}_reg", volume=vol.numpy(), vis_sum=vs.numpy(), hypotheses=hyp.numpy()
-            )
-            err = np.abs(dep.numpy() - od) / iv
-            assert np.percentile(err, 99) <= 0.01 and np.percentile(err, 99.9) <= 0.05
-            assert np.percentile(np.abs(conf.numpy() - oc), 99.9) <= 5e-3
-            assert frac_close(prob.numpy(), op, 1e-4) >= 0.999
-        im = torch.rand(1, 3, h, w)
-        dp = torch.rand(1, h // 2, w // 2) * 300 + 500
-        dr = torch.tensor([[425.0, 931.15, 2.65]])
-        a = RefineGraph(model)(im, dp, dr).numpy()
-        (b,) = g.run("refine", image=im.numpy(), depth=dp.numpy(), depth_range=dr.numpy())
-        err = np.abs(a - b) / 2.65
-        assert np.percentile(err, 99) <= 0.01 and np.percentile(err, 99.9) <= 0.05
 
 
 def _pairs_batch(h: int, w: int, p: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
