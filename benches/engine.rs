@@ -19,7 +19,8 @@ use cdsmvs::engine::warp::{
 use cdsmvs::engine::{BackendKind, DepthProblem, Engine, EngineOptions, Resolution, Timings, Tuning};
 use cdsmvs::io::models::ModelSet;
 use cdsmvs::native::conv::SlabLayout;
-use cdsmvs::native::feature_net::{conv0_slab, conv0_weights, FeatureNet};
+use cdsmvs::native::cost_conv0::{conv0_slab, conv0_weights};
+use cdsmvs::native::feature_net::FeatureNet;
 use cdsmvs::native::visibility::VisNet;
 use cdsmvs::onnx::runtime::{environment, graph_constants, open_session, SessionOptions};
 use cdsmvs::scene::Scene;

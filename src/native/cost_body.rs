@@ -16,7 +16,8 @@ use super::head::{self, HeadWeights};
 use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
 use crate::native::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded};
-use crate::native::feature_net::{polyphase_weights, tensor, TensorMap};
+use crate::native::feature_net::polyphase_weights;
+use crate::native::weights::{tensor, TensorMap};
 
 /// Bytes of polyphase planes the stride-2 convolutions hold at once (at least three slices).
 const PHASE_BYTES: usize = 32 << 20;

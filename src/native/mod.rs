@@ -6,9 +6,11 @@ pub(crate) mod simd;
 mod backend;
 pub mod conv;
 pub(crate) mod cost_body;
+pub mod cost_conv0;
 pub mod feature_net;
 pub(crate) mod head;
 pub mod refine;
 pub mod visibility;
+pub mod weights;
 
 pub use backend::NativeBackend;

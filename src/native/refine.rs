@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
 use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded};
-use crate::native::feature_net::{tensor, TensorMap};
+use crate::native::weights::{tensor, TensorMap};
 
 /// The refinement network's weights, folded as `cdsmvs.export.kernel_weights` folds them.
 #[derive(Debug, Clone)]

@@ -47,3 +47,17 @@ macro_rules! with_avx512 {
         }
     }};
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_accurate() {
+        for i in -870..880 {
+            let x = i as f32 * 0.1;
+            let (a, b) = (exp(x), x.exp());
+            assert!((a - b).abs() <= 4e-7 * b, "exp({x}) = {a}, want {b}");
+        }
+    }
+}

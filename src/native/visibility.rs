@@ -6,7 +6,8 @@ use rayon::prelude::*;
 use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
 use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded};
-use crate::native::feature_net::{exp, tensor, TensorMap};
+use crate::native::simd::exp;
+use crate::native::weights::{tensor, TensorMap};
 
 /// One stage's visibility network.
 #[derive(Debug, Clone)]

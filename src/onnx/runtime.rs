@@ -187,12 +187,12 @@ pub fn graph_constants(
     env: &Environment,
     path: &Path,
     opts: SessionOptions,
-) -> Result<crate::native::feature_net::TensorMap> {
+) -> Result<crate::native::weights::TensorMap> {
     let mut sess = open_session(env, path, opts)?;
     let fail = |e: ort::Error| Error::Model(format!("{}: {e}", path.display()));
     let none: Vec<(std::borrow::Cow<'_, str>, ort::session::SessionInputValue<'_>)> = Vec::new();
     let outputs = sess.run(none).map_err(fail)?;
-    let mut map = crate::native::feature_net::TensorMap::new();
+    let mut map = crate::native::weights::TensorMap::new();
     for (name, value) in outputs.iter() {
         let (shape, data) = value.try_extract_tensor::<f32>().map_err(fail)?;
         let shape = shape.iter().map(|&d| usize::try_from(d).unwrap_or(0)).collect();

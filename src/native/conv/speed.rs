@@ -1,0 +1,48 @@
+//! Timing of single convolutions (ignored; run by hand with `CONV_CASES`).
+
+use super::*;
+
+#[test]
+#[ignore]
+fn conv_speed() {
+    let cases: Vec<(usize, usize, usize, usize, usize, usize)> = std::env::var("CONV_CASES")
+        .ok()
+        .map(|v| {
+            v.split(';')
+                .map(|c| {
+                    let n: Vec<usize> = c.split(',').map(|x| x.parse().unwrap()).collect();
+                    (n[0], n[1], n[2], n[3], n[4], n[5])
+                })
+                .collect()
+        })
+        .unwrap_or(vec![
+            (8, 11, 7, 256, 320, 10),
+            (16, 19, 5, 128, 160, 20),
+            (48, 8, 3, 128, 160, 20),
+            (96, 8, 3, 64, 80, 40),
+        ]);
+    for &(c, cout, ks, h, w, reps) in &cases {
+        let mut p = Padded::zeros(c, h, w, (ks - 1) / 2);
+        p.rows_mut().for_each(|(i, y, row)| {
+            row.iter_mut().enumerate().for_each(|(x, v)| *v = ((i + y + x) % 7) as f32)
+        });
+        let wt = vec![0.01f32; cout * c * ks * ks];
+        let weights = ConvWeights::new(&wt, cout, c, ks, None).unwrap();
+        let mut out = vec![0f32; cout * h * w];
+        let t = std::time::Instant::now();
+        for _ in 0..reps {
+            let planes = (0..cout).map(|o| o * h * w).collect();
+            conv(
+                &p.input(-((ks as isize - 1) / 2)).unwrap(),
+                &weights,
+                h,
+                w,
+                ConvOutput { data: &mut out, planes, stride: w },
+            )
+            .unwrap();
+        }
+        let s = t.elapsed().as_secs_f64() / reps as f64;
+        let flop = 2.0 * (c * cout * ks * ks * h * w) as f64;
+        eprintln!("{c}->{cout} k{ks} {h}x{w}: {:.2} ms, {:.1} GFLOP/s", s * 1e3, flop / s / 1e9);
+    }
+}
