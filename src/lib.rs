@@ -1,15 +1,25 @@
 //! # cdsmvs
 //!
-//! CDS-MVSNet multi-view stereo on ONNX Runtime: calibrated photographs to depth maps to a fused
-//! point cloud. The network runs stage by stage as exported ONNX graphs; everything between the
-//! calls (camera maths, epipoles, homography warping, the cascade schedule, filtering, fusion) is
-//! done here in Rust.
+//! CDS-MVSNet multi-view stereo: calibrated photographs to depth maps to a fused point cloud.
+//!
+//! The modules follow the data path:
+//! - [`scene`]: MVSNet, COLMAP and Middlebury readers, view selection;
+//! - [`geometry`]: cameras, epipoles, normals;
+//! - [`engine`]: the depth estimator, one reference view at a time: the problem, the cascade
+//!   schedule, warping and cost accumulation, depth and confidence, refinement, over a
+//!   [`engine::Backend`] that computes the network's parts;
+//! - [`native`] and [`onnx`]: the two backends, the engine's own AVX-512 kernels and the exported
+//!   graphs through ONNX Runtime;
+//! - [`fusion`]: Gipuma-style and consistency fusion into one cloud;
+//! - [`io`]: images, depth maps, PLY, COLMAP dense workspaces, model folders;
+//! - [`pipeline`]: the glue the binary uses (scene -> depth files -> fusion input).
 //!
 //! The pieces, COLMAP-style: [`Scene`] (views, cameras, source lists) goes into an [`engine::Engine`]
-//! built from a checked [`models::ModelSet`] and self-validating [`engine::EngineOptions`]; each
+//! built from a checked [`io::models::ModelSet`] and self-validating [`engine::EngineOptions`]; each
 //! reference view becomes an [`engine::DepthProblem`] and then an [`engine::DepthEstimate`];
-//! [`fusion::fuse`] turns the estimates into one [`fusion::FusedCloud`], written by [`ply::write_ply`].
-//! The library never prints or exits; every failure is an [`Error`] that names the file or value.
+//! [`fusion::fuse`] turns the estimates into one [`fusion::FusedCloud`], written by
+//! [`io::ply::write_ply`]. The library never prints, exits or reads the environment; every failure
+//! is an [`Error`] that names the file or value.
 //!
 //! ```
 //! use cdsmvs::engine::{Engine, EngineOptions, Resolution};
