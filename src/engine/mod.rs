@@ -3,8 +3,8 @@
 //! [`Engine::estimate`] follows the spec: the problem's views, cameras and epipoles; the
 //! features of every pair; then per stage the hypotheses of the cascade ([`cascade`]), the
 //! warping of each source and its similarity entropy ([`warp`]), visibility, the weighted cost
-//! volume through the 3D U-Net ([`cost`]), depth and confidence ([`depth`]); last the
-//! refinement ([`refine`]). The network's parts are computed by a [`Backend`]: the engine's own
+//! volume through the 3D U-Net (`cost.rs`), depth and confidence (`depth.rs`); last the
+//! refinement (`refine.rs`). The network's parts are computed by a [`Backend`]: the engine's own
 //! kernels ([`crate::native`]) or ONNX Runtime ([`crate::onnx`]), chosen by
 //! [`EngineOptions::backend`]; nothing here depends on which.
 

@@ -45,7 +45,7 @@ pub fn native_available() -> bool {
 
 /// `c` planes of `h x w` with a zero border of `pad` on every side, row stride
 /// `round_up(w, 16) + 2 * pad` and spare zero rows, so a tile may read whole vectors and
-/// [`MAX_ROWS`] rows past any valid pixel without leaving the buffer.
+/// `MAX_ROWS` rows past any valid pixel without leaving the buffer.
 #[derive(Debug, Clone)]
 pub struct Padded {
     pub c: usize,
@@ -233,7 +233,7 @@ impl<'a> ConvInput<'a> {
 }
 
 /// Weights of a convolution with `cin` input planes and `kh x kw` taps, packed per group of
-/// output channels (see [`plan`]) as `[plane][ky][kx][g]`.
+/// output channels (see `plan`) as `[plane][ky][kx][g]`.
 #[derive(Debug, Clone)]
 pub struct ConvWeights {
     pub cin: usize,
