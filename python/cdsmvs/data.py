@@ -1,4 +1,5 @@
-"""Training data sets in the MVSNet layouts: synthetic scenes (``cdsmvs.synth``), DTU training, BlendedMVS.
+"""Training data sets in the MVSNet layouts: synthetic scenes (``cdsmvs.synth``), DTU training, BlendedMVS,
+and the real RGB-D frames of Microsoft 7-Scenes (``../shared/data/seven_scenes``).
 
 Every loader returns, per sample (a reference view and its best ``num_views - 1`` source views):
 
@@ -31,6 +32,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
@@ -53,6 +55,10 @@ __all__ = [
     "BlendedMVSDataset",
     "DTUTrainDataset",
     "MVSNetTrainDataset",
+    "SEVEN_SCENES_TRAIN",
+    "SEVEN_SCENES_VAL",
+    "SevenScenesDataset",
+    "seven_scenes_depth",
     "crop_view",
     "resize_depth_nearest",
     "resize_view",
@@ -519,3 +525,141 @@ class BlendedMVSDataset(_MVSDataset):
 
     def _depth(self, s: _Sample, image_size: tuple[int, int]) -> np.ndarray:
         return read_pfm(self.root / s.scene / "rendered_depth_maps" / f"{s.ref:08d}.pfm")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Microsoft 7-Scenes (real Kinect RGB-D video in the MVSNet layout)
+# ----------------------------------------------------------------------------------------------------------
+
+# The split of ../shared/data/seven_scenes (500 frames of one handheld video): validation is the last
+# contiguous block, where the camera turns to face a part of the room the rest of the video sees little of;
+# frames 390-399 are a gap that neither side uses, and sources never cross from one block into the other.
+SEVEN_SCENES_TRAIN = range(0, 390)
+SEVEN_SCENES_VAL = range(400, 500)
+
+# Depth cleaning (at the stored 640x480): a pixel is unreliable when it is a hole (0), within
+# ``hole_margin`` pixels of one, or within ``edge_margin`` pixels of a depth discontinuity (a jump of
+# more than ``edge_jump`` relative depth to a 4-neighbour). The Kinect depth is registered to the colour
+# image only to a few pixels, so depth next to an occluding contour may belong to the other surface.
+SEVEN_SCENES_HOLE_MARGIN = 2
+SEVEN_SCENES_EDGE_MARGIN = 4
+SEVEN_SCENES_EDGE_JUMP = 0.03
+
+
+def _disk(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def seven_scenes_depth(
+    path: PathLike,
+    cam: Cam | None = None,
+    hole_margin: int = SEVEN_SCENES_HOLE_MARGIN,
+    edge_margin: int = SEVEN_SCENES_EDGE_MARGIN,
+    edge_jump: float = SEVEN_SCENES_EDGE_JUMP,
+) -> np.ndarray:
+    """A 7-Scenes depth PNG (16-bit millimetres, 0 = unknown) in metres, unreliable pixels set to 0.
+
+    Masked: holes and ``hole_margin`` pixels around them, ``edge_margin`` pixels around depth
+    discontinuities (relative jump to a 4-neighbour above ``edge_jump``), and, with ``cam``, depth outside
+    the range of the camera file's base hypotheses (:func:`cdsmvs.io.base_depth_range`).
+    """
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise FileNotFoundError(f"{path}: depth image not found or unreadable")
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise ValueError(f"{path}: expected a 16-bit single-channel PNG, got {raw.dtype} {raw.shape}")
+    depth = raw.astype(np.float32) / 1000.0
+    valid = raw > 0
+    if hole_margin > 0:
+        valid &= cv2.erode(valid.astype(np.uint8), _disk(hole_margin), borderValue=1).astype(bool)
+    if edge_margin > 0 and edge_jump > 0:
+        d = np.where(raw > 0, depth, np.nan)
+        jump = np.zeros(depth.shape, dtype=bool)
+        with np.errstate(invalid="ignore"):
+            dy = np.abs(d[1:, :] - d[:-1, :]) > edge_jump * np.fmin(d[1:, :], d[:-1, :])
+            dx = np.abs(d[:, 1:] - d[:, :-1]) > edge_jump * np.fmin(d[:, 1:], d[:, :-1])
+        jump[1:, :] |= dy
+        jump[:-1, :] |= dy
+        jump[:, 1:] |= dx
+        jump[:, :-1] |= dx
+        near_edge = cv2.dilate(jump.astype(np.uint8), _disk(edge_margin)).astype(bool)
+        valid &= ~near_edge
+    if cam is not None and cam.depth_min is not None:
+        lo, _, hi = base_depth_range(cam)
+        valid &= (depth >= lo) & (depth <= hi)
+    return np.where(valid, depth, 0.0).astype(np.float32)
+
+
+class SevenScenesDataset(_MVSDataset):
+    """A 7-Scenes sequence in the MVSNet layout: ``root/images/%08d.jpg``, ``root/cams/%08d_cam.txt``,
+    ``root/depths/%08d.png`` (16-bit millimetres, 0 = unknown), ``root/pair.txt``.
+
+    ``frames``: the frames used, as reference views and as sources (default :data:`SEVEN_SCENES_TRAIN`;
+    :data:`SEVEN_SCENES_VAL` for validation); listed sources outside it are dropped, so a training sample
+    never sees a validation frame. Depth is in metres (the cams' units), cleaned by
+    :func:`seven_scenes_depth`. Default ``size`` 320x240 (half resolution).
+    """
+
+    def __init__(
+        self,
+        root: PathLike,
+        num_views: int = 3,
+        frames: Sequence[int] | None = None,
+        size: tuple[int, int] | None = (320, 240),
+        crop: tuple[int, int] | None = None,
+        random_crop: bool = False,
+        numdepth: int = 192,
+        interval_scale: float = 1.0,
+        seed: int = 0,
+        random_sources: bool = False,
+        source_pool: int = 5,
+        use_depth_max_field: bool = False,
+        hole_margin: int = SEVEN_SCENES_HOLE_MARGIN,
+        edge_margin: int = SEVEN_SCENES_EDGE_MARGIN,
+        edge_jump: float = SEVEN_SCENES_EDGE_JUMP,
+    ) -> None:
+        super().__init__(
+            num_views,
+            size,
+            crop,
+            random_crop,
+            numdepth,
+            interval_scale,
+            seed,
+            random_sources,
+            use_depth_max_field,
+            source_pool,
+        )
+        self.root = Path(root)
+        pair = self.root / "pair.txt"
+        if not pair.is_file():
+            raise FileNotFoundError(f"{pair}: not a 7-Scenes MVSNet folder (no pair.txt)")
+        self.frames = frozenset(int(f) for f in (SEVEN_SCENES_TRAIN if frames is None else frames))
+        self.hole_margin = hole_margin
+        self.edge_margin = edge_margin
+        self.edge_jump = edge_jump
+        self.scene = self.root.name
+        for ref, srcs in read_pair(pair):
+            if ref not in self.frames:
+                continue
+            ids = tuple(sid for sid, _ in srcs if sid in self.frames)
+            if len(ids) < self.num_views - 1:
+                self.skipped += 1
+                continue
+            self.samples.append(_Sample(scene=self.scene, ref=ref, srcs=ids))
+
+    def _image_path(self, s: _Sample, view: int) -> Path:
+        return _find_image(self.root / "images" / f"{view:08d}")
+
+    def _cam(self, s: _Sample, view: int, image_size: tuple[int, int]) -> Cam:
+        return read_cam(self.root / "cams" / f"{view:08d}_cam.txt")
+
+    def _depth(self, s: _Sample, image_size: tuple[int, int]) -> np.ndarray:
+        cam = read_cam(self.root / "cams" / f"{s.ref:08d}_cam.txt")
+        return seven_scenes_depth(
+            self.root / "depths" / f"{s.ref:08d}.png",
+            cam,
+            hole_margin=self.hole_margin,
+            edge_margin=self.edge_margin,
+            edge_jump=self.edge_jump,
+        )

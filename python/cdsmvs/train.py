@@ -1,7 +1,10 @@
 """Train CDS-MVSNet on the CPU with the paper's losses.
 
-``python -m cdsmvs.train --data DIR --out RUN [--resume]``
+``python -m cdsmvs.train --data DIR --out RUN [--seven-scenes DIR] [--resume]``
 
+``--data``: synthetic (or other MVSNet training-layout) scenes; ``--seven-scenes``: the real 7-Scenes
+frames (:class:`cdsmvs.data.SevenScenesDataset`, its training block only), drawn for a fraction
+``--real-fraction`` of the batch samples; its validation block is then validated on as well.
 Sampling is a pure function of ``(seed, step)``, so a resumed run continues exactly where the
 checkpoint left off (same next loss). Checkpoints and a JSON-lines metrics log go to ``RUN/``.
 """
@@ -51,6 +54,11 @@ class TrainConfig:
     ndepths: tuple[int, int, int] = (48, 32, 8)
     ratios: tuple[float, float, float] = (4.0, 2.0, 1.0)
     numdepth: int = 192
+    seven_scenes: str | None = None
+    real_fraction: float = 0.5
+    seven_scenes_size: tuple[int, int] = (320, 240)  # W, H the 640x480 frames are resized to
+    real_val_samples: int = 8
+    epoch_offset: int = 0  # fine-tuning: start the lr / temperature schedules at epoch 1 + this
 
 
 def temperature_at(epoch: int) -> float:
@@ -107,7 +115,7 @@ def forward_batch(
 
 class Trainer:
     def __init__(self, cfg: TrainConfig) -> None:
-        from .data import MVSNetTrainDataset
+        from .data import SEVEN_SCENES_TRAIN, SEVEN_SCENES_VAL, MVSNetTrainDataset, SevenScenesDataset
 
         self.cfg = cfg
         self.out = Path(cfg.out)
@@ -128,6 +136,17 @@ class Trainer:
         self.val_set = MVSNetTrainDataset(root, scenes=scenes[-nval:], **common) if nval else None
         self.train_scenes = scenes[: len(scenes) - nval]
         self.val_scenes = scenes[-nval:] if nval else []
+        self.real_set: SevenScenesDataset | None = None
+        self.real_val_set: SevenScenesDataset | None = None
+        if cfg.seven_scenes:
+            if not 0.0 <= cfg.real_fraction <= 1.0:
+                raise ValueError(f"real_fraction must be in [0, 1], got {cfg.real_fraction}")
+            real = dict(common, size=tuple(cfg.seven_scenes_size))
+            self.real_set = SevenScenesDataset(
+                cfg.seven_scenes, frames=SEVEN_SCENES_TRAIN, random_crop=True, random_sources=True, **real
+            )
+            if cfg.real_val_samples > 0:
+                self.real_val_set = SevenScenesDataset(cfg.seven_scenes, frames=SEVEN_SCENES_VAL, **real)
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.model = CDSMVSNet()
@@ -166,13 +185,21 @@ class Trainer:
     def sample_for(self, step: int) -> dict[str, Any]:
         """The training batch of ``step``: a pure function of ``(seed, step)``."""
         rng = np.random.default_rng([self.cfg.seed, step])
-        idx = rng.integers(0, len(self.train_set), size=self.cfg.batch_size)
         self.train_set.set_epoch(step)
-        return stack_samples([self.train_set[int(i)] for i in idx])
+        if self.real_set is None:
+            idx = rng.integers(0, len(self.train_set), size=self.cfg.batch_size)
+            return stack_samples([self.train_set[int(i)] for i in idx])
+        self.real_set.set_epoch(step)
+        samples = []
+        for _ in range(self.cfg.batch_size):
+            use_real = bool(rng.random() < self.cfg.real_fraction)
+            ds = self.real_set if use_real else self.train_set
+            samples.append(ds[int(rng.integers(0, len(ds)))])
+        return stack_samples(samples)
 
     def train_step(self) -> dict[str, Any]:
         cfg = self.cfg
-        epoch = 1 + self.step // cfg.steps_per_epoch
+        epoch = 1 + cfg.epoch_offset + self.step // cfg.steps_per_epoch
         for g in self.opt.param_groups:
             g["lr"] = lr_at(cfg, epoch)
         self.model.train()
@@ -197,15 +224,24 @@ class Trainer:
         }
 
     def validate(self) -> dict[str, Any]:
-        if self.val_set is None:
-            return {}
+        """Mean metrics per stage on the synthetic validation scenes (``stageN/...``, ``refined/...``)
+        and, with 7-Scenes, on its validation block (the same keys prefixed ``seven_scenes/``)."""
+        out: dict[str, Any] = {}
+        if self.val_set is not None:
+            out.update(self._validate_on(self.val_set, self.cfg.val_samples))
+        if self.real_val_set is not None:
+            real = self._validate_on(self.real_val_set, self.cfg.real_val_samples)
+            out.update({f"seven_scenes/{k}": v for k, v in real.items()})
+        return out
+
+    def _validate_on(self, dataset: Any, samples: int) -> dict[str, float]:
         self.model.eval()
         agg: dict[str, list[float]] = {}
-        n = min(self.cfg.val_samples, len(self.val_set))
+        n = min(samples, len(dataset))
         with torch.no_grad():
             for i in range(n):
-                idx = i * len(self.val_set) // n
-                sample = stack_samples([self.val_set[idx]])
+                idx = i * len(dataset) // n
+                sample = stack_samples([dataset[idx]])
                 res, gt = forward_batch(self.model, sample, self.cfg, 0.01, training=False)
                 gt = gt[0]
                 iv = float(sample["depth_interval"][0])
@@ -266,6 +302,13 @@ def parse_wh(text: str) -> tuple[int, int]:
     return w, h
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    w, h = (int(v) for v in text.lower().split("x"))
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"{text}: expected WxH")
+    return w, h
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cdsmvs.train", description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="folder of MVSNet-layout training scenes")
@@ -286,6 +329,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=TrainConfig.seed)
     ap.add_argument("--init", default=None, help="start from a checkpoint (fine-tuning)")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument(
+        "--epoch-offset",
+        type=int,
+        default=0,
+        help="start the lr and temperature schedules at epoch 1 + N (fine-tuning)",
+    )
+    ap.add_argument("--seven-scenes", default=None, help="7-Scenes folder (../shared/data/seven_scenes)")
+    ap.add_argument(
+        "--real-fraction",
+        type=float,
+        default=TrainConfig.real_fraction,
+        help="share of batch samples drawn from --seven-scenes",
+    )
+    ap.add_argument(
+        "--seven-scenes-size",
+        type=parse_size,
+        default=TrainConfig.seven_scenes_size,
+        help="WxH the 7-Scenes frames are resized to before cropping",
+    )
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     a = ap.parse_args(argv)
     cfg = TrainConfig(
@@ -306,6 +368,10 @@ def main(argv: list[str] | None = None) -> int:
         seed=a.seed,
         init=a.init,
         threads=a.threads,
+        seven_scenes=a.seven_scenes,
+        real_fraction=a.real_fraction,
+        seven_scenes_size=a.seven_scenes_size,
+        epoch_offset=a.epoch_offset,
     )
     torch.manual_seed(cfg.seed)
     trainer = Trainer(cfg)
