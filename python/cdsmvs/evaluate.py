@@ -1,9 +1,17 @@
-"""Depth metrics of a model on held-out synthetic scenes and on DeMoN's real two-view scenes.
+"""Depth metrics of a model on held-out synthetic scenes, DeMoN's real two-view scenes and the 7-Scenes
+validation block.
 
-``python -m cdsmvs.evaluate --models DIR`` (ONNX graphs, run by the Rust engine) or
-``--checkpoint FILE`` (PyTorch reference), ``--synthetic DIR`` and/or ``--demon DIR``.
+``python -m cdsmvs.evaluate --models DIR`` (ONNX graphs, run by the Rust engine; ``--engine`` or
+``CDSMVS_RUN`` names the binary, default ``target/release/cdsmvs-run``) or ``--checkpoint FILE`` (PyTorch
+reference), with ``--synthetic DIR``, ``--demon DIR`` and/or ``--seven-scenes DIR``.
 Prints one JSON line per data set (abs_rel, delta<1.25, precision at 2/4/8 intervals) and, with
 ``--table``, a Markdown row per data set.
+
+7-Scenes: every ``--seven-scenes-stride``-th frame of the validation block
+(:data:`cdsmvs.data.SEVEN_SCENES_VAL`, never trained on) is a reference view, its sources taken from
+``pair.txt`` but only inside the block; ground truth is the Kinect depth cleaned as for training
+(:func:`cdsmvs.data.seven_scenes_depth`: holes, depth edges and out-of-range depth masked), the depth
+range that of the frame's cam file.
 """
 
 from __future__ import annotations
@@ -79,16 +87,32 @@ def demon_to_mvsnet(demon: Path, out: Path, margin: float = 0.1) -> list[tuple[i
     return refs
 
 
+def engine_path(explicit: str | None = None) -> Path:
+    """The ``cdsmvs-run`` binary: ``explicit``, else ``$CDSMVS_RUN``, else this checkout's release build."""
+    if explicit:
+        return Path(explicit)
+    env = os.environ.get("CDSMVS_RUN")
+    return Path(env) if env else REPO / "target" / "release" / "cdsmvs-run"
+
+
 def run_depths(
-    scene: Path, refs: list[int], out: Path, models: str | None, checkpoint: str | None, size: str, views: int
+    scene: Path,
+    refs: list[int],
+    out: Path,
+    models: str | None,
+    checkpoint: str | None,
+    size: str,
+    views: int,
+    engine: str | None = None,
+    threads: int = 0,
 ) -> dict[int, np.ndarray]:
     """Depth maps of the reference views, by the Rust engine (``models``) or the PyTorch reference."""
     ref_list = ",".join(str(r) for r in refs)
     out.mkdir(parents=True, exist_ok=True)
     if models is not None:
-        exe = REPO / "target" / "release" / "cdsmvs-run"
+        exe = engine_path(engine)
         if not exe.is_file():
-            raise SystemExit(f"{exe} not found: build it with `cargo build --release`")
+            raise SystemExit(f"{exe} not found: build it with `cargo build --release` (or pass --engine)")
         cmd = [
             str(exe),
             str(scene),
@@ -108,6 +132,8 @@ def run_depths(
             "1",
             "-q",
         ]
+        if threads:
+            cmd += ["--threads", str(threads)]
         subprocess.run(cmd, check=True)
         return {r: read_pfm(out / f"{r}.pfm") for r in refs}
     from .reference import main as reference_main
@@ -126,7 +152,9 @@ def eval_synthetic(root: Path, args: argparse.Namespace, work: Path) -> dict[str
     for scene in scenes:
         refs = [r for r, _ in read_pair(scene / "pair.txt")][: args.refs_per_scene]
         out = work / scene.name
-        depths = run_depths(scene, refs, out, args.models, args.checkpoint, args.size, args.views)
+        depths = run_depths(
+            scene, refs, out, args.models, args.checkpoint, args.size, args.views, args.engine, args.threads
+        )
         for r in refs:
             gt = read_pfm(scene / "depths" / f"{r:08d}.pfm")
             pred = depths[r]
@@ -140,12 +168,69 @@ def eval_demon(root: Path, args: argparse.Namespace, work: Path) -> dict[str, fl
     scene = work / "demon_scene"
     refs = demon_to_mvsnet(root, scene)
     depths = run_depths(
-        scene, [r for r, _, _ in refs], work / "demon_out", args.models, args.checkpoint, args.size, 2
+        scene,
+        [r for r, _, _ in refs],
+        work / "demon_out",
+        args.models,
+        args.checkpoint,
+        args.size,
+        2,
+        args.engine,
+        args.threads,
     )
     parts = []
     for r, gt_path, interval in refs:
         pred = depths[r]
         gt = resize_nearest(np.load(gt_path), *pred.shape)
+        parts.append(metrics(pred, gt, interval))
+    return summarise(parts)
+
+
+def seven_scenes_val_scene(root: Path, out: Path, stride: int) -> list[int]:
+    """An MVSNet scene of the 7-Scenes validation block (images and cams linked, pair.txt restricted to
+    the block); returns the reference frames (every ``stride``-th with a source)."""
+    from .data import SEVEN_SCENES_VAL
+
+    out.mkdir(parents=True, exist_ok=True)
+    for sub in ("images", "cams"):
+        link = out / sub
+        if not link.exists():
+            link.symlink_to((root / sub).resolve(), target_is_directory=True)
+    block = set(SEVEN_SCENES_VAL)
+    pairs = []
+    for ref, srcs in read_pair(root / "pair.txt"):
+        if ref in block:
+            kept = [(s, score) for s, score in srcs if s in block]
+            if kept:
+                pairs.append((ref, kept))
+    write_pair(out / "pair.txt", pairs)
+    with_sources = {r for r, _ in pairs}
+    return [r for r in SEVEN_SCENES_VAL if r in with_sources][::stride]
+
+
+def eval_seven_scenes(root: Path, args: argparse.Namespace, work: Path) -> dict[str, float]:
+    from .data import seven_scenes_depth
+
+    scene = work / "seven_scenes_val"
+    refs = seven_scenes_val_scene(root, scene, args.seven_scenes_stride)
+    depths = run_depths(
+        scene,
+        refs,
+        work / "seven_scenes_out",
+        args.models,
+        args.checkpoint,
+        args.seven_scenes_size,
+        args.views,
+        args.engine,
+        args.threads,
+    )
+    parts = []
+    for r in refs:
+        cam = read_cam(root / "cams" / f"{r:08d}_cam.txt")
+        gt = seven_scenes_depth(root / "depths" / f"{r:08d}.png", cam)
+        pred = depths[r]
+        gt = resize_nearest(gt, *pred.shape)
+        _, interval, _ = base_depth_range(cam)
         parts.append(metrics(pred, gt, interval))
     return summarise(parts)
 
@@ -157,15 +242,26 @@ def main(argv: list[str] | None = None) -> int:
     src.add_argument("--checkpoint", help="checkpoint (run by the PyTorch reference)")
     ap.add_argument("--synthetic", type=Path, help="held-out synthetic scenes (python -m cdsmvs.synth)")
     ap.add_argument("--demon", type=Path, help="DeMoN two-view scenes (../shared/data/demon_mvs)")
+    ap.add_argument(
+        "--seven-scenes", type=Path, help="7-Scenes folder (../shared/data/seven_scenes): validation block"
+    )
     ap.add_argument("--size", default="320x256", help="network size for the synthetic scenes")
     ap.add_argument("--demon-size", default="640x448", help="network size for DeMoN (640x480 images)")
+    ap.add_argument(
+        "--seven-scenes-size", default="640x448", help="network size for 7-Scenes (640x480 images)"
+    )
+    ap.add_argument("--seven-scenes-stride", type=int, default=5, help="every Nth validation frame")
+    ap.add_argument(
+        "--engine", default=None, help="cdsmvs-run binary (default $CDSMVS_RUN or target/release)"
+    )
+    ap.add_argument("--threads", type=int, default=0, help="engine threads (0: one per core)")
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--refs-per-scene", type=int, default=3)
     ap.add_argument("--label", default=None, help="name of the weights in the table")
     ap.add_argument("--table", action="store_true", help="also print Markdown table rows")
     a = ap.parse_args(argv)
-    if a.synthetic is None and a.demon is None:
-        ap.error("give --synthetic and/or --demon")
+    if a.synthetic is None and a.demon is None and a.seven_scenes is None:
+        ap.error("give --synthetic, --demon and/or --seven-scenes")
     label = a.label or os.path.basename(os.path.normpath(a.models or a.checkpoint))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -179,6 +275,9 @@ def main(argv: list[str] | None = None) -> int:
             res = eval_demon(a.demon, a, work / "demon")
             a.size = size
             rows.append(("DeMoN MVS (real, 2 views)", res))
+        if a.seven_scenes is not None:
+            res = eval_seven_scenes(a.seven_scenes, a, work / "seven_scenes")
+            rows.append(("7-Scenes validation (real)", res))
     for name, res in rows:
         print(json.dumps({"weights": label, "data": name, **res}))
     if a.table:
