@@ -9,9 +9,10 @@ Prints one JSON line per data set (abs_rel, delta<1.25, precision at 2/4/8 inter
 
 7-Scenes: every ``--seven-scenes-stride``-th frame of the validation block
 (:data:`cdsmvs.data.SEVEN_SCENES_VAL`, never trained on) is a reference view, its sources taken from
-``pair.txt`` but only inside the block; ground truth is the Kinect depth cleaned as for training
-(:func:`cdsmvs.data.seven_scenes_depth`: holes, depth edges and out-of-range depth masked), the depth
-range that of the frame's cam file.
+``pair.txt`` but only inside the block, the colour camera's intrinsics and pose (the cam files describe
+the depth camera); ground truth is the Kinect depth registered to the colour image and cleaned as for
+training (:func:`cdsmvs.data.seven_scenes_depth`: holes, depth edges and out-of-range depth masked), the
+depth range that of the frame's cam file.
 """
 
 from __future__ import annotations
@@ -186,26 +187,32 @@ def eval_demon(root: Path, args: argparse.Namespace, work: Path) -> dict[str, fl
     return summarise(parts)
 
 
-def seven_scenes_val_scene(root: Path, out: Path, stride: int) -> list[int]:
-    """An MVSNet scene of the 7-Scenes validation block (images and cams linked, pair.txt restricted to
-    the block); returns the reference frames (every ``stride``-th with a source)."""
-    from .data import SEVEN_SCENES_VAL
+def seven_scenes_val_scene(root: Path, out: Path, stride: int) -> list[tuple[int, int]]:
+    """An MVSNet scene of the 7-Scenes validation block, its frames renumbered from 0 (the engine's
+    ``--refs`` are view indices): the images (linked), their colour cameras
+    (:func:`cdsmvs.data.seven_scenes_colour_cam`) and pair.txt restricted to the block. Returns
+    ``(view id, frame)`` of the reference views: every ``stride``-th frame with a source."""
+    from .data import SEVEN_SCENES_VAL, seven_scenes_colour_cam
 
-    out.mkdir(parents=True, exist_ok=True)
-    for sub in ("images", "cams"):
-        link = out / sub
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "cams").mkdir(parents=True, exist_ok=True)
+    frames = list(SEVEN_SCENES_VAL)
+    index = {f: i for i, f in enumerate(frames)}
+    for i, f in enumerate(frames):
+        link = out / "images" / f"{i:08d}.jpg"
         if not link.exists():
-            link.symlink_to((root / sub).resolve(), target_is_directory=True)
-    block = set(SEVEN_SCENES_VAL)
+            link.symlink_to((root / "images" / f"{f:08d}.jpg").resolve())
+        cam = seven_scenes_colour_cam(read_cam(root / "cams" / f"{f:08d}_cam.txt"))
+        write_cam(out / "cams" / f"{i:08d}_cam.txt", cam)
     pairs = []
     for ref, srcs in read_pair(root / "pair.txt"):
-        if ref in block:
-            kept = [(s, score) for s, score in srcs if s in block]
+        if ref in index:
+            kept = [(index[s], score) for s, score in srcs if s in index]
             if kept:
-                pairs.append((ref, kept))
+                pairs.append((index[ref], kept))
     write_pair(out / "pair.txt", pairs)
     with_sources = {r for r, _ in pairs}
-    return [r for r in SEVEN_SCENES_VAL if r in with_sources][::stride]
+    return [(index[f], f) for f in frames if index[f] in with_sources][::stride]
 
 
 def eval_seven_scenes(root: Path, args: argparse.Namespace, work: Path) -> dict[str, float]:
@@ -215,7 +222,7 @@ def eval_seven_scenes(root: Path, args: argparse.Namespace, work: Path) -> dict[
     refs = seven_scenes_val_scene(root, scene, args.seven_scenes_stride)
     depths = run_depths(
         scene,
-        refs,
+        [v for v, _ in refs],
         work / "seven_scenes_out",
         args.models,
         args.checkpoint,
@@ -225,10 +232,10 @@ def eval_seven_scenes(root: Path, args: argparse.Namespace, work: Path) -> dict[
         args.threads,
     )
     parts = []
-    for r in refs:
-        cam = read_cam(root / "cams" / f"{r:08d}_cam.txt")
-        gt = seven_scenes_depth(root / "depths" / f"{r:08d}.png", cam)
-        pred = depths[r]
+    for v, f in refs:
+        cam = read_cam(root / "cams" / f"{f:08d}_cam.txt")
+        gt = seven_scenes_depth(root / "depths" / f"{f:08d}.png", cam)
+        pred = depths[v]
         gt = resize_nearest(gt, *pred.shape)
         _, interval, _ = base_depth_range(cam)
         parts.append(metrics(pred, gt, interval))
