@@ -572,8 +572,8 @@ def register_depth_to_colour(depth: np.ndarray, depth_k: np.ndarray, colour_k: n
     """Resample a depth-camera depth map (metres, 0 = unknown) into the colour camera's image.
 
     For each colour pixel the depth pixel seen along its ray is found by fixed-point iteration on the
-    depth (the baseline makes the correspondence depth dependent), sampled by nearest neighbour; pixels
-    outside the depth camera's view get 0.
+    depth (the baseline makes the correspondence depth dependent; the first guess is the median depth),
+    sampled by nearest neighbour; pixels outside the depth camera's view get 0.
     """
     h, w = depth.shape
     b = np.asarray(SEVEN_SCENES_COLOUR_BASELINE, dtype=np.float64)
@@ -582,12 +582,12 @@ def register_depth_to_colour(depth: np.ndarray, depth_k: np.ndarray, colour_k: n
     vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
     xn = (uu - cxc) / fc  # colour ray: X_c / Z, Y_c / Z
     yn = (vv - cyc) / fcy
-    z = np.zeros_like(xn)
+    known = depth[depth > 0]
+    z = np.full_like(xn, float(np.median(known)) if known.size else 1.0)  # first guess: the median
     out = np.zeros((h, w), dtype=np.float32)
     for _ in range(3):
-        zi = np.where(z > 0, z, 1e9)  # first pass: no parallax
-        ud = cxd + fd * (xn - b[0] / zi)
-        vd = cyd + fdy * (yn - b[1] / zi)
+        ud = cxd + fd * (xn - b[0] / z)
+        vd = cyd + fdy * (yn - b[1] / z)
         out = cv2.remap(
             depth.astype(np.float32),
             ud.astype(np.float32),
@@ -596,7 +596,7 @@ def register_depth_to_colour(depth: np.ndarray, depth_k: np.ndarray, colour_k: n
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=0,
         )
-        z = out.astype(np.float64)
+        z = np.where(out > 0, out.astype(np.float64), z)
     return out
 
 
