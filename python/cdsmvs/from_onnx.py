@@ -36,9 +36,9 @@ from .model import CDSMVSNet
 # Graph files that between them hold every parameter (the others hold rearranged copies).
 SOURCE_GRAPHS = (
     "feature.onnx",
-    "stage1_pair.onnx",
-    "stage2_pair.onnx",
-    "stage3_pair.onnx",
+    "stage1_vis.onnx",
+    "stage2_vis.onnx",
+    "stage3_vis.onnx",
     "stage1_reg.onnx",
     "stage2_reg.onnx",
     "stage3_reg.onnx",
