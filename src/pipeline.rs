@@ -4,13 +4,13 @@ use std::path::{Path, PathBuf};
 
 use ndarray::{Array2, Array3};
 
-use crate::camera::Camera;
-use crate::cascade::BaseRange;
-use crate::depth_io::{write_confidence_png, write_depth_colour_png, write_exr, write_pfm, ExrChannel};
+use crate::engine::cascade::BaseRange;
 use crate::engine::{DepthEstimate, DepthProblem, Engine, ImageCache};
 use crate::error::{Error, Result};
 use crate::fusion::geometry::ViewGeometry;
 use crate::fusion::FusionView;
+use crate::geometry::camera::Camera;
+use crate::io::depth_maps::{write_confidence_png, write_depth_colour_png, write_exr, write_pfm, ExrChannel};
 use crate::scene::{BoundingBox, Scene};
 
 /// Colours of the problem's reference image (`[3, H, W]` in `[0, 1]`) as `[H, W, 3]` bytes,
@@ -200,12 +200,9 @@ pub struct LoadOptions {
 }
 
 impl Default for LoadOptions {
-    /// The defaults; `CDSMVS_IMAGE_CACHE_MB=N` and `CDSMVS_PREFETCH=0` override them (for
-    /// experiments).
+    /// Prefetch on, a 32 MiB cache.
     fn default() -> Self {
-        let mb = std::env::var("CDSMVS_IMAGE_CACHE_MB").ok().and_then(|v| v.trim().parse::<usize>().ok());
-        let prefetch = std::env::var("CDSMVS_PREFETCH").map_or(true, |v| v.trim() != "0");
-        Self { prefetch, cache_bytes: mb.unwrap_or(32) << 20 }
+        Self { prefetch: true, cache_bytes: 32 << 20 }
     }
 }
 

@@ -1,0 +1,361 @@
+//! The depth estimator: one reference view in, its refined depth and stage confidences out.
+//!
+//! [`Engine::estimate`] follows the spec: the problem's views, cameras and epipoles; the
+//! features of every pair; then per stage the hypotheses of the cascade ([`cascade`]), the
+//! warping of each source and its similarity entropy ([`warp`]), visibility, the weighted cost
+//! volume through the 3D U-Net ([`cost`]), depth and confidence ([`depth`]); last the
+//! refinement ([`refine`]). The network's parts are computed by a [`Backend`]: the engine's own
+//! kernels ([`crate::native`]) or ONNX Runtime ([`crate::onnx`]), chosen by
+//! [`EngineOptions::backend`]; nothing here depends on which.
+
+pub mod backend;
+pub mod buffers;
+pub mod cascade;
+mod cost;
+mod depth;
+mod estimate;
+pub mod image_cache;
+pub(crate) mod options;
+pub(crate) mod problem;
+mod refine;
+pub mod warp;
+
+use std::time::Instant;
+
+use nalgebra::Matrix4;
+use ndarray::{s, Array2, Array3, ArrayView2, ArrayView3};
+
+pub use backend::{Backend, CostLayout, Slab, StageFeatures, Work};
+pub use estimate::{DepthEstimate, StageOutput, Timings};
+pub use image_cache::ImageCache;
+pub use options::{BackendKind, EngineOptions, Resolution, Tuning, DEFAULT_FEATURE_PIXELS, LEAN_PIXELS};
+pub use problem::DepthProblem;
+pub use refine::REFINE_MARGIN;
+
+use crate::engine::buffers::Pool;
+use crate::engine::cascade::{stage_hypotheses, BaseRange};
+use crate::engine::options::invalid;
+use crate::engine::warp::{pair_entropy, CostSource, WarpMatrix};
+use crate::error::{Error, Result};
+use crate::geometry::camera::Camera;
+use crate::geometry::epipole::{half_res_epipoles, EpipolePair};
+use crate::io::models::ModelSet;
+use crate::native::NativeBackend;
+use crate::onnx::OnnxBackend;
+use crate::scene::Scene;
+
+/// Feature scale of each stage relative to the network input.
+const STAGE_SCALES: [f64; 3] = [0.125, 0.25, 0.5];
+
+/// CDS-MVSNet on one [`Backend`]. Cheap to share across threads; backend calls are serialised.
+pub struct Engine {
+    options: EngineOptions,
+    tuning: Tuning,
+    models: ModelSet,
+    backend: Box<dyn Backend>,
+    /// Buffers kept from one estimate to the next unless running lean (fresh buffers would be
+    /// fresh pages, faulted in again for every view).
+    scratch: Pool,
+}
+
+impl Engine {
+    /// Open the backend [`EngineOptions::backend`] names on `models`, with the default
+    /// [`Tuning`].
+    pub fn new(models: ModelSet, options: EngineOptions) -> Result<Self> {
+        Self::with_tuning(models, options, Tuning::default())
+    }
+
+    /// [`Engine::new`] with explicit [`Tuning`] (benchmarks, experiments).
+    pub fn with_tuning(models: ModelSet, options: EngineOptions, tuning: Tuning) -> Result<Self> {
+        options.validate()?;
+        let baked = models.manifest.temperature;
+        if (baked - options.temperature).abs() > 1e-12 * baked.abs().max(1.0) {
+            return Err(invalid(
+                "temperature",
+                options.temperature,
+                format!(
+                    "the graphs in {} were exported with temperature {baked}; re-export with \
+                     `python -m cdsmvs.export --temperature {}` or drop the option",
+                    models.dir.display(),
+                    options.temperature
+                ),
+            ));
+        }
+        if options.may_run_lean() {
+            crate::onnx::runtime::release_large_frees(1 << 20);
+        }
+        let backend = open_backend(&models, &options, &tuning)?;
+        tracing::debug!(backend = %backend.kind(), "engine");
+        Ok(Self { options, tuning, models, backend, scratch: Pool::default() })
+    }
+
+    /// The tuning the engine was opened with.
+    pub fn tuning(&self) -> &Tuning {
+        &self.tuning
+    }
+
+    /// The backend in use ([`BackendKind::Auto`] resolved).
+    pub fn backend(&self) -> BackendKind {
+        self.backend.kind()
+    }
+
+    pub fn options(&self) -> &EngineOptions {
+        &self.options
+    }
+
+    pub fn models(&self) -> &ModelSet {
+        &self.models
+    }
+
+    /// Load and resize the reference view `reference` of `scene` and its best sources.
+    pub fn problem(&self, scene: &Scene, reference: usize) -> Result<DepthProblem> {
+        self.problem_cached(scene, reference, &mut ImageCache::new(0))
+    }
+
+    /// [`Engine::problem`] taking the views' resized images from `cache` when it holds them and
+    /// keeping those it loads there (the views of neighbouring references overlap).
+    pub fn problem_cached(
+        &self,
+        scene: &Scene,
+        reference: usize,
+        cache: &mut ImageCache,
+    ) -> Result<DepthProblem> {
+        problem::load_problem(&self.options, scene, reference, cache)
+    }
+
+    /// Estimate the depth of `problem`'s reference view.
+    pub fn estimate(&self, problem: &DepthProblem) -> Result<DepthEstimate> {
+        let t_all = Instant::now();
+        let mut timings = Timings::default();
+        let (hh, ww) = check_problem(problem)?;
+        let work = Work { pool: &self.scratch, lean: self.options.lean(hh * ww) };
+
+        let t = Instant::now();
+        let epipoles: Vec<EpipolePair> =
+            problem.cameras[1..].iter().map(|src| half_res_epipoles(&problem.cameras[0], src)).collect();
+        let features = self.backend.features(problem, &epipoles, work)?;
+        timings.features += t.elapsed().as_secs_f64();
+        tracing::debug!(seconds = t.elapsed().as_secs_f64(), "features");
+
+        let mut stages: Vec<StageOutput> = Vec::with_capacity(3);
+        for (s, sf) in features.into_iter().enumerate() {
+            let prev = stages.last().map(|st| st.depth.view());
+            let out = self.stage(s, sf, problem, prev, work, &mut timings)?;
+            stages.push(out);
+        }
+
+        let t = Instant::now();
+        let range = problem.range;
+        let dr = [range.min_f32(), range.max_f32(), range.hypothesis_interval()];
+        let image = problem.images[0].view();
+        let refined = refine::refine(
+            self.backend.as_ref(),
+            image,
+            &stages[2].depth,
+            dr,
+            self.tuning.refine_pixels,
+            work,
+        )?;
+        timings.refine += t.elapsed().as_secs_f64();
+
+        let (depth, stages) = crop_to_content(problem, refined, stages);
+        timings.total = t_all.elapsed().as_secs_f64();
+        tracing::debug!(
+            view = problem.reference,
+            features = timings.features,
+            warp = timings.warp,
+            visibility = timings.visibility,
+            regularisation = timings.regularisation,
+            refine = timings.refine,
+            total = timings.total,
+            "estimate timings"
+        );
+        Ok(DepthEstimate {
+            depth,
+            camera: problem.cameras[0].clone(),
+            stages,
+            range,
+            reference: problem.reference,
+            timings,
+        })
+    }
+
+    /// One stage of the cascade: hypotheses, warping and entropy, visibility, the weighted cost
+    /// volume through the 3D U-Net, depth and confidence.
+    fn stage(
+        &self,
+        s: usize,
+        mut sf: StageFeatures,
+        problem: &DepthProblem,
+        prev: Option<ArrayView2<'_, f32>>,
+        work: Work<'_>,
+        timings: &mut Timings,
+    ) -> Result<StageOutput> {
+        let t = Instant::now();
+        let (hs, ws) = sf.size;
+        let hw = hs * ws;
+        let npairs = sf.srcs.len();
+        let c = sf.srcs.first().map_or(0, |p| p.dim().0);
+        let d = self.options.ndepths[s];
+        let hyp = self.hypotheses(&problem.range, s, prev, image_size(problem), (hs, ws))?;
+        let mats = warp_matrices(problem, s)?;
+        let mut entropy = vec![0f32; npairs * hw];
+        for (i, e) in entropy.chunks_mut(hw).enumerate() {
+            pair_entropy(&sf.srcs[i], &sf.refs[i], &mats[i], hyp.view(), e)?;
+        }
+        timings.warp += t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let vis = self.backend.visibility(s, &entropy, &sf.curvature, npairs, (hs, ws), work)?;
+        drop(entropy);
+        timings.visibility += t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        cost::weight_references(&mut sf.refs, &vis, c, ws, hw);
+        let sources: Vec<CostSource<'_>> =
+            (0..npairs).map(|i| CostSource { src: &sf.srcs[i], m: mats[i], weights: &sf.refs[i] }).collect();
+        let (skip, t_conv0) = cost::conv0_over_slabs(
+            self.backend.as_ref(),
+            s,
+            &sources,
+            hyp.view(),
+            c,
+            self.tuning.cost_slab_bytes,
+            work,
+        )?;
+        drop(sources);
+        recycle_features(sf, work);
+        timings.warp += t.elapsed().as_secs_f64() - t_conv0;
+        timings.regularisation += t_conv0;
+
+        let t = Instant::now();
+        let chunk = (self.tuning.cost_slab_bytes / ((hs + 2) * (ws + 2) * 32)).saturating_sub(2).max(1);
+        let logits = self.backend.logits(s, &skip, (d, hs, ws), chunk, work)?;
+        work.pool.put(skip);
+        let hyp_std = hyp.as_standard_layout();
+        let (depth, confidence) =
+            depth::depth_and_confidence(&logits, hyp_std.as_slice().unwrap_or(&[]), d, hs, ws)?;
+        timings.regularisation += t.elapsed().as_secs_f64();
+        tracing::debug!(stage = s + 1, conv0 = t_conv0, rest = t.elapsed().as_secs_f64(), "regularisation");
+        Ok(StageOutput { depth, confidence })
+    }
+
+    /// Stage `s`'s hypotheses `[D, hs, ws]` for an image of `image` (height, width), checked
+    /// against the stage's feature size `(hs, ws)`.
+    fn hypotheses(
+        &self,
+        range: &BaseRange,
+        s: usize,
+        prev: Option<ArrayView2<'_, f32>>,
+        (hh, ww): (usize, usize),
+        (hs, ws): (usize, usize),
+    ) -> Result<Array3<f32>> {
+        let d = self.options.ndepths[s];
+        let hyp = stage_hypotheses(range, s + 1, prev, d, self.options.ratios[s], hh, ww)?;
+        if hyp.dim() != (d, hs, ws) {
+            return Err(Error::Model(format!(
+                "stage {} features are {hs}x{ws} but the hypotheses are {:?}; the backend does not fit the engine",
+                s + 1,
+                hyp.dim()
+            )));
+        }
+        Ok(hyp)
+    }
+}
+
+/// The backend `options` asks for; `auto` is native where the CPU has AVX-512.
+fn open_backend(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Box<dyn Backend>> {
+    Ok(match options.backend {
+        BackendKind::Native => Box::new(NativeBackend::open(models, options, tuning)?),
+        BackendKind::Onnx => Box::new(OnnxBackend::open(models, options, tuning)?),
+        BackendKind::Auto if NativeBackend::available() => {
+            Box::new(NativeBackend::open(models, options, tuning)?)
+        }
+        BackendKind::Auto => {
+            tracing::info!("this CPU lacks AVX-512: the network runs through ONNX Runtime");
+            Box::new(OnnxBackend::open(models, options, tuning)?)
+        }
+    })
+}
+
+/// The network input's `(height, width)` after checking the problem's shapes.
+fn check_problem(problem: &DepthProblem) -> Result<(usize, usize)> {
+    let v = problem.images.len();
+    if v < 2 || problem.cameras.len() != v {
+        return Err(Error::Scene("a depth problem needs a reference and at least one source".into()));
+    }
+    let (_, hh, ww) = problem.images[0].dim();
+    if hh % 64 != 0 || ww % 64 != 0 {
+        return Err(invalid(
+            "image size",
+            format!("{ww}x{hh}"),
+            "network input sides must be multiples of 64",
+        ));
+    }
+    for (i, img) in problem.images.iter().enumerate() {
+        if img.dim() != (3, hh, ww) {
+            return Err(Error::Scene(format!(
+                "view {i} of the problem is {:?}, the reference is [3, {hh}, {ww}]; resize all views alike",
+                img.dim()
+            )));
+        }
+    }
+    Ok((hh, ww))
+}
+
+fn image_size(problem: &DepthProblem) -> (usize, usize) {
+    let (_, hh, ww) = problem.images[0].dim();
+    (hh, ww)
+}
+
+/// Per source, the homography of stage `s` from the reference's pixels to the source's.
+fn warp_matrices(problem: &DepthProblem, s: usize) -> Result<Vec<WarpMatrix>> {
+    let f = STAGE_SCALES[s];
+    let inv_ref = stage_projection(&problem.cameras[0], f)
+        .try_inverse()
+        .ok_or_else(|| Error::Scene(format!("reference camera of view {} is singular", problem.reference)))?;
+    Ok(problem.cameras[1..]
+        .iter()
+        .map(|cam| WarpMatrix::from_matrix(&(stage_projection(cam, f) * inv_ref)))
+        .collect())
+}
+
+fn stage_projection(cam: &Camera, f: f64) -> Matrix4<f64> {
+    cam.scaled(f, f).projection()
+}
+
+/// Gives a stage's feature buffers back to the pool, or frees them when running lean (fresh
+/// feature buffers each view were a third of the page faults at 640x512; lean runs free them
+/// before the rest of the U-Net instead).
+fn recycle_features(sf: StageFeatures, work: Work<'_>) {
+    if work.lean {
+        drop(sf);
+    } else {
+        sf.refs.into_iter().for_each(|r| r.recycle(work.pool));
+        sf.srcs.into_iter().for_each(|p| p.recycle(work.pool));
+    }
+}
+
+/// Crops the refined depth and the stages to the image content of a padded problem.
+fn crop_to_content(
+    problem: &DepthProblem,
+    refined: Array2<f32>,
+    stages: Vec<StageOutput>,
+) -> (Array2<f32>, Vec<StageOutput>) {
+    let Some((cw, ch)) = problem.content_size else { return (refined, stages) };
+    let crop = |a: &Array2<f32>, f: usize| {
+        a.slice(s![..ch.div_ceil(f).min(a.nrows()), ..cw.div_ceil(f).min(a.ncols())]).to_owned()
+    };
+    let st = stages
+        .iter()
+        .zip([8usize, 4, 2])
+        .map(|(o, f)| StageOutput { depth: crop(&o.depth, f), confidence: crop(&o.confidence, f) })
+        .collect();
+    (crop(&refined, 1), st)
+}
+
+/// Shape of a view (for tests and callers that build problems by hand).
+pub fn image_dims(img: ArrayView3<f32>) -> (usize, usize) {
+    let (_, h, w) = img.dim();
+    (h, w)
+}
