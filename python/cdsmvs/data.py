@@ -658,7 +658,9 @@ class SevenScenesDataset(_MVSDataset):
 
     ``frames``: the frames used, as reference views and as sources (default :data:`SEVEN_SCENES_TRAIN`;
     :data:`SEVEN_SCENES_VAL` for validation); listed sources outside it are dropped, so a training sample
-    never sees a validation frame. The images get the colour camera (:func:`seven_scenes_colour_cam`: the
+    never sees a validation frame. ``sizes``: instead of one ``size``, a list to draw each sample's size
+    from (reproducibly, by ``(seed, epoch, index)``), to train at several scales.
+    The images get the colour camera (:func:`seven_scenes_colour_cam`: the
     cam files describe the depth camera), the depth is registered to them and cleaned
     (:func:`seven_scenes_depth`), in metres (the cams' units). Default ``size`` 320x240 (half resolution).
     """
@@ -680,6 +682,7 @@ class SevenScenesDataset(_MVSDataset):
         hole_margin: int = SEVEN_SCENES_HOLE_MARGIN,
         edge_margin: int = SEVEN_SCENES_EDGE_MARGIN,
         edge_jump: float = SEVEN_SCENES_EDGE_JUMP,
+        sizes: Sequence[tuple[int, int]] | None = None,
     ) -> None:
         super().__init__(
             num_views,
@@ -702,6 +705,7 @@ class SevenScenesDataset(_MVSDataset):
         self.edge_margin = edge_margin
         self.edge_jump = edge_jump
         self.scene = self.root.name
+        self.sizes = [tuple(sz) for sz in sizes] if sizes else None
         for ref, srcs in read_pair(pair):
             if ref not in self.frames:
                 continue
@@ -710,6 +714,13 @@ class SevenScenesDataset(_MVSDataset):
                 self.skipped += 1
                 continue
             self.samples.append(_Sample(scene=self.scene, ref=ref, srcs=ids))
+
+    def __getitem__(self, index: int) -> dict[str, object]:
+        if not self.sizes:
+            return super().__getitem__(index)
+        pick = np.random.default_rng([self.seed, self.epoch, index, 7]).integers(0, len(self.sizes))
+        self.size = self.sizes[int(pick)]  # type: ignore[assignment]
+        return super().__getitem__(index)
 
     def _image_path(self, s: _Sample, view: int) -> Path:
         return _find_image(self.root / "images" / f"{view:08d}")

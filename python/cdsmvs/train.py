@@ -57,6 +57,7 @@ class TrainConfig:
     seven_scenes: str | None = None
     real_fraction: float = 0.5
     seven_scenes_size: tuple[int, int] = (320, 240)  # W, H the 640x480 frames are resized to
+    seven_scenes_sizes: tuple[tuple[int, int], ...] = ()  # several: each training sample draws one
     real_val_samples: int = 8
     epoch_offset: int = 0  # fine-tuning: start the lr / temperature schedules at epoch 1 + this
 
@@ -143,7 +144,12 @@ class Trainer:
                 raise ValueError(f"real_fraction must be in [0, 1], got {cfg.real_fraction}")
             real = dict(common, size=tuple(cfg.seven_scenes_size))
             self.real_set = SevenScenesDataset(
-                cfg.seven_scenes, frames=SEVEN_SCENES_TRAIN, random_crop=True, random_sources=True, **real
+                cfg.seven_scenes,
+                frames=SEVEN_SCENES_TRAIN,
+                random_crop=True,
+                random_sources=True,
+                sizes=[tuple(sz) for sz in cfg.seven_scenes_sizes] or None,
+                **real,
             )
             if cfg.real_val_samples > 0:
                 self.real_val_set = SevenScenesDataset(cfg.seven_scenes, frames=SEVEN_SCENES_VAL, **real)
@@ -346,7 +352,13 @@ def main(argv: list[str] | None = None) -> int:
         "--seven-scenes-size",
         type=parse_size,
         default=TrainConfig.seven_scenes_size,
-        help="WxH the 7-Scenes frames are resized to before cropping",
+        help="WxH the 7-Scenes frames are resized to before cropping (validation too)",
+    )
+    ap.add_argument(
+        "--seven-scenes-sizes",
+        type=lambda t: tuple(parse_size(x) for x in t.split(",")),
+        default=(),
+        help="comma-separated WxH: each 7-Scenes training sample is resized to one of them at random",
     )
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     a = ap.parse_args(argv)
@@ -371,6 +383,7 @@ def main(argv: list[str] | None = None) -> int:
         seven_scenes=a.seven_scenes,
         real_fraction=a.real_fraction,
         seven_scenes_size=a.seven_scenes_size,
+        seven_scenes_sizes=a.seven_scenes_sizes,
         epoch_offset=a.epoch_offset,
     )
     torch.manual_seed(cfg.seed)
