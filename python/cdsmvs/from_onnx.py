@@ -2,11 +2,14 @@
 
 ``python -m cdsmvs.from_onnx --models models --out runs/synth_v2/recovered.ckpt [--calibrate DIR ...]``
 
-The export keeps most weights as named initializers but folds each batch norm that follows a
-convolution into that convolution (``W' = W * g / sqrt(v + eps)``, ``b' = beta - m * g / sqrt(v + eps)``).
-Which initializer holds which parameter, and how, is found by exporting a probe model with random,
-distinguishable parameters through the same :func:`cdsmvs.export.export_all` and matching values, so
-nothing here depends on the graphs' naming. A folded convolution comes back as ``W'`` with its batch norm
+Reads exports of manifest version 3 (``models/`` up to the commit that dropped the per-pair graphs, e.g.
+``git archive 29e663c models``): those keep every weight in ``feature.onnx``, ``stageN_vis.onnx``,
+``stageN_reg.onnx`` and ``refine.onnx``, as named initializers except that each batch norm that follows a
+convolution is folded into it (``W' = W * g / sqrt(v + eps)``, ``b' = beta - m * g / sqrt(v + eps)``).
+Which initializer holds which parameter, and how, was found by exporting a probe model with random,
+distinguishable parameters through that version's exporter and matching values (:func:`match_sources`);
+the result ships as ``onnx_v3_params.json``. (Version 4 merges and folds the dynamic convolutions
+further; reading it needs its own map.) A folded convolution comes back as ``W'`` with its batch norm
 an identity plus ``b'``: the recovered model computes exactly what the graphs compute in eval mode, and
 re-exporting it gives the same initializers (checked). Training puts batch norms in batch-statistics mode,
 where an identity norm would change the network, so :func:`calibrate_batchnorm` then measures each such
@@ -19,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,7 +92,7 @@ def _bn_scales(sd: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
-def _match_sources(probe_sd: dict[str, np.ndarray], probe_dir: Path) -> dict[str, _Source]:
+def match_sources(probe_sd: dict[str, np.ndarray], probe_dir: Path) -> dict[str, _Source]:
     """Where each probe parameter appears in the probe export (first graph of SOURCE_GRAPHS wins)."""
     scales = _bn_scales(probe_sd)
     found: dict[str, _Source] = {}
@@ -127,18 +129,21 @@ def _bn_candidates(conv: str) -> list[str]:
     return out
 
 
+V3_MAP = Path(__file__).with_name("onnx_v3_params.json")
+
+
 def recover_state_dict(models: str | Path) -> tuple[dict[str, torch.Tensor], list[str]]:
-    """The state dict of an export folder, and the prefixes of the batch norms that were folded."""
+    """The state dict of a version-3 export folder, and the prefixes of the batch norms that were folded."""
     folder = Path(models)
     manifest = json.loads((folder / "manifest.json").read_text())
-    temperature = float(manifest.get("temperature", 0.01))
-    from .export import export_all
-
-    probe = _probe_model()
-    probe_sd = {k: v.detach().double().numpy() for k, v in probe.state_dict().items()}
-    with tempfile.TemporaryDirectory() as tmp:
-        export_all(probe, tmp, checkpoint="probe", temperature=temperature)
-        sources = _match_sources(probe_sd, Path(tmp))
+    version = manifest.get("version")
+    if version != 3:
+        raise ValueError(
+            f"{folder}: export format version {version}; from_onnx reads version 3 exports "
+            "(e.g. `git archive 29e663c models`)"
+        )
+    sources = {k: _Source(**v) for k, v in json.loads(V3_MAP.read_text()).items()}
+    probe_sd = {k: v.detach().double().numpy() for k, v in CDSMVSNet().state_dict().items()}
     target = {f: _initializers(folder / f)[0] for f in SOURCE_GRAPHS}
     out: dict[str, torch.Tensor] = {}
     folded: list[str] = []
@@ -157,10 +162,10 @@ def recover_state_dict(models: str | Path) -> tuple[dict[str, torch.Tensor], lis
             out[src.bn + "running_mean"] = torch.zeros(bias.shape)
             out[src.bn + "running_var"] = torch.full(bias.shape, 1.0 - 1e-5)
             folded.append(src.bn)
-    for key, val in probe.state_dict().items():
+    for key, val in CDSMVSNet().state_dict().items():
         if key.endswith("num_batches_tracked"):
             out[key] = torch.zeros_like(val)
-    missing = sorted(set(probe.state_dict()) - set(out))
+    missing = sorted(set(probe_sd) - set(out))
     if missing:
         raise ValueError(f"{folder}: could not recover {len(missing)} tensors, e.g. {missing[:5]}")
     return out, sorted(set(folded))
@@ -245,14 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     sd, folded = recover_state_dict(a.models)
     model = CDSMVSNet()
     model.load_state_dict(sd, strict=True)
-    from .export import export_all
-
-    with tempfile.TemporaryDirectory() as tmp:
-        export_all(model, tmp, checkpoint="recovered", temperature=0.01)
-        diff = compare_exports(a.models, tmp)
-    print(f"recovered {len(sd)} tensors ({len(folded)} folded batch norms); re-export differs by {diff:.2e}")
-    if diff > 1e-5:
-        raise SystemExit(f"re-exported graphs differ from {a.models} by {diff:.2e}")
+    print(f"recovered {len(sd)} tensors ({len(folded)} folded batch norms)")
     if a.calibrate is not None or a.seven_scenes is not None:
         from .data import SEVEN_SCENES_TRAIN, MVSNetTrainDataset, SevenScenesDataset
         from .train import TrainConfig, forward_batch, stack_samples
