@@ -7,7 +7,7 @@ SHARED ?= ../shared
 OFFICIAL_CKPT := $(SHARED)/weights/official/both_dtu_blended/cds_mvsnet.ckpt
 CARGO_FLAGS ?= --release
 
-.PHONY: demo test venv-runtime venv-dev build official-models rust-test python-test lint bench clean
+.PHONY: demo test venv-runtime venv-dev build official-models rust-test python-test lint fuzz bench clean
 
 # ONNX Runtime only (what the engine needs at run time).
 $(VENV)/.runtime:
@@ -51,8 +51,13 @@ lint: $(VENV)/.dev
 	cargo clippy $(CARGO_FLAGS) --all-targets -- -D warnings
 	$(VENV)/bin/ruff check python scripts
 
+# The fuzzing harness (tests/fuzz.rs): FUZZ_SECONDS per reader, 8 readers.
+FUZZ_SECONDS ?= 20
+fuzz:
+	FUZZ_SECONDS=$(FUZZ_SECONDS) cargo test $(CARGO_FLAGS) --test fuzz -- --ignored --test-threads=1 --nocapture
+
 ## make test: set up and run every test, Rust and Python
-test: lint rust-test python-test
+test: lint rust-test python-test fuzz
 
 ## make bench: the end-to-end comparison with the PyTorch reference and the criterion benches
 bench: $(VENV)/.dev build official-models

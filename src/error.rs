@@ -4,12 +4,10 @@ use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    /// The operating system's error is part of the message and not also a `source()`, so that
+    /// printing the chain (`{:#}` of anyhow) does not repeat it.
+    #[error("{path}: {error}")]
+    Io { path: PathBuf, error: std::io::Error },
     #[error("{path}:{line}: {msg}")]
     Parse { path: PathBuf, line: usize, msg: String },
     #[error("{path}: {msg}")]
@@ -23,7 +21,8 @@ pub enum Error {
     Scene(String),
     #[error("{0}")]
     Model(String),
-    #[error("ONNX Runtime: {0}")]
+    /// A message that already starts with `ONNX Runtime: ` (one wrapped twice) gets no second prefix.
+    #[error("ONNX Runtime: {}", .0.strip_prefix("ONNX Runtime: ").unwrap_or(.0))]
     Runtime(String),
     #[error("fusion: {0}")]
     Fusion(String),
@@ -38,9 +37,24 @@ pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+        Error::Io { path: path.into(), error: source }
     }
     pub fn parse(path: impl Into<PathBuf>, line: usize, msg: impl Into<String>) -> Self {
         Error::Parse { path: path.into(), line, msg: msg.into() }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn messages_say_things_once() {
+        let e = Error::io("/x", std::io::Error::from_raw_os_error(21));
+        let chain = format!("{:#}", anyhow::Error::from(e));
+        assert_eq!(chain.matches("os error 21").count(), 1, "{chain}");
+        assert!(chain.starts_with("/x: "), "{chain}");
+        let twice = Error::Runtime(Error::Runtime("/tmp does not exist".into()).to_string());
+        assert_eq!(twice.to_string(), "ONNX Runtime: /tmp does not exist");
     }
 }

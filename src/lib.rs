@@ -45,6 +45,7 @@ pub mod error;
 pub mod fusion;
 pub mod geometry;
 pub mod io;
+pub mod limits;
 pub mod onnx;
 pub mod pipeline;
 pub mod scene;

@@ -233,19 +233,43 @@ where
     std::thread::scope(|sc| {
         // A rendezvous channel: the loader blocks with one finished problem until it is taken.
         let (tx, rx) = std::sync::mpsc::sync_channel(0);
-        sc.spawn(move || {
-            let mut cache = ImageCache::new(opts.cache_bytes);
-            for &r in refs {
-                if tx.send((r, engine.problem_cached(scene, r, &mut cache))).is_err() {
-                    break; // the caller stopped
+        std::thread::Builder::new()
+            .name("cdsmvs-prefetch".into())
+            .spawn_scoped(sc, move || {
+                let mut cache = ImageCache::new(opts.cache_bytes);
+                for &r in refs {
+                    if tx.send((r, engine.problem_cached(scene, r, &mut cache))).is_err() {
+                        break; // the caller stopped
+                    }
                 }
-            }
-        });
+            })
+            .map_err(|e| Error::Scene(format!("could not start the image prefetch thread: {e}")))?;
         for (r, problem) in rx {
             each(r, problem)?;
         }
         Ok(())
     })
+}
+
+/// The reference views `--refs` names: `None` is every view of a scene of `views` views; otherwise
+/// comma-separated view indices, each below `views`. A view named twice is estimated once (in the
+/// order first named), with a warning: estimating it twice would fuse it with itself.
+pub fn parse_refs(text: Option<&str>, views: usize) -> Result<Vec<usize>> {
+    let Some(text) = text else { return Ok((0..views).collect()) };
+    let bad = |msg: String| Error::InvalidOption { name: "--refs", value: text.to_string(), msg };
+    let mut out: Vec<usize> = Vec::new();
+    for t in text.split(',') {
+        let i: usize = t.trim().parse().map_err(|_| bad(format!("`{}` is not a view index", t.trim())))?;
+        if i >= views {
+            return Err(bad(format!("view index {i} is out of range (the scene has {views} views)")));
+        }
+        if out.contains(&i) {
+            tracing::warn!("--refs names view {i} more than once; it is estimated once");
+        } else {
+            out.push(i);
+        }
+    }
+    Ok(out)
 }
 
 /// Median of the valid (positive, finite) values of a depth map, for summaries.
@@ -263,6 +287,16 @@ pub fn median_depth(depth: &Array2<f32>) -> Option<f32> {
 mod tests {
     use super::*;
     use nalgebra::{Matrix3, Matrix4, Vector3};
+
+    #[test]
+    fn refs_are_checked_and_deduplicated() {
+        assert_eq!(parse_refs(None, 3).unwrap(), vec![0, 1, 2]);
+        assert_eq!(parse_refs(Some("2, 0,2,0"), 3).unwrap(), vec![2, 0]);
+        let e = parse_refs(Some("0,3"), 3).unwrap_err().to_string();
+        assert!(e.contains("--refs") && e.contains("view index 3 is out of range"), "{e}");
+        let e = parse_refs(Some("0,x"), 3).unwrap_err().to_string();
+        assert!(e.contains("`x` is not a view index"), "{e}");
+    }
 
     #[test]
     fn mask_drops_range_ends_and_points_outside_the_volume() {

@@ -116,6 +116,9 @@ struct Cli {
     /// Also write a COLMAP dense workspace (depth and normal maps in COLMAP's .bin format) here.
     #[arg(long)]
     colmap_workspace: Option<PathBuf>,
+    /// Largest image accepted, in pixels (checked from the header before decoding; 0: no limit).
+    #[arg(long, default_value_t = cdsmvs::io::images::DEFAULT_MAX_IMAGE_PIXELS)]
+    max_image_pixels: u64,
     /// The ONNX Runtime library to load [default: ORT_DYLIB_PATH, the project's .venv, system paths].
     #[arg(long)]
     ort_library: Option<PathBuf>,
@@ -195,16 +198,17 @@ fn run(cli: Cli) -> Result<()> {
             rel_depth: cli.rel_depth,
         }),
     };
-    method.validate()?;
+    method.validate_for_stages(options.ndepths.len())?;
     let mask = DepthMask { range_end_intervals: cli.range_end_mask, crop_to_volume: !cli.no_volume_crop };
     mask.validate()?;
-    if cli.threads > 0 {
-        rayon::ThreadPoolBuilder::new().num_threads(cli.threads).build_global().ok();
+    cdsmvs::limits::init_thread_pool(cli.threads)?;
+    cdsmvs::io::images::set_max_image_pixels(cli.max_image_pixels);
+    if let Some(lib) = &cli.ort_library {
+        cdsmvs::io::elf_check::check_onnxruntime_library(lib)?;
     }
-    if let Some(parent) = cli.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        if !parent.is_dir() {
-            bail!("--out {}: folder {} does not exist", cli.out.display(), parent.display());
-        }
+    cdsmvs::io::outputs::check_output_file("--out", &cli.out)?;
+    for (opt, dir) in [("--depth-dir", &cli.depth_dir), ("--colmap-workspace", &cli.colmap_workspace)] {
+        dir.as_deref().map(|d| cdsmvs::io::outputs::check_output_dir(opt, d)).transpose()?;
     }
 
     let scene = Scene::open(
@@ -215,26 +219,8 @@ fn run(cli: Cli) -> Result<()> {
             ..Default::default()
         },
     )?;
-    let refs: Vec<usize> = match &cli.refs {
-        None => (0..scene.views.len()).collect(),
-        Some(text) => {
-            let mut v = Vec::new();
-            for t in text.split(',') {
-                let i: usize = t
-                    .trim()
-                    .parse()
-                    .with_context(|| format!("--refs {text:?}: {t:?} is not a view index"))?;
-                if i >= scene.views.len() {
-                    bail!(
-                        "--refs: view index {i} is out of range (the scene has {} views)",
-                        scene.views.len()
-                    );
-                }
-                v.push(i);
-            }
-            v
-        }
-    };
+    cdsmvs::limits::check_memory(&options, &scene, cdsmvs::limits::physical_memory().unwrap_or(u64::MAX))?;
+    let refs = cdsmvs::pipeline::parse_refs(cli.refs.as_deref(), scene.views.len())?;
     let models_dir = cli.models.clone().unwrap_or_else(ModelSet::default_dir);
     let models = ModelSet::open(&models_dir)?;
     tracing::info!(models = %models_dir.display(), checkpoint = %models.manifest.checkpoint, "models");
@@ -256,15 +242,18 @@ fn run(cli: Cli) -> Result<()> {
     // estimated; the bounded queue holds at most two estimates.
     let (tx, rx) = std::sync::mpsc::sync_channel::<(String, cdsmvs::engine::DepthEstimate)>(2);
     let writer_dir = cli.depth_dir.clone();
-    let writer = std::thread::spawn(move || -> cdsmvs::Result<()> {
-        let Some(dir) = writer_dir else { return Ok(()) };
-        for (name, est) in rx {
-            let t = Instant::now();
-            write_depth_outputs(&dir, &name, &est)?;
-            tracing::debug!(view = %name, seconds = t.elapsed().as_secs_f64(), "depth outputs written");
-        }
-        Ok(())
-    });
+    let writer = std::thread::Builder::new()
+        .name("cdsmvs-writer".into())
+        .spawn(move || -> cdsmvs::Result<()> {
+            let Some(dir) = writer_dir else { return Ok(()) };
+            for (name, est) in rx {
+                let t = Instant::now();
+                write_depth_outputs(&dir, &name, &est)?;
+                tracing::debug!(view = %name, seconds = t.elapsed().as_secs_f64(), "depth outputs written");
+            }
+            Ok(())
+        })
+        .context("could not start the depth-map writer thread")?;
     let estimated = for_each_problem(&engine, &scene, &refs, load, |r, problem| {
         let name = scene.views[r].name.clone();
         bar.set_message(name.clone());

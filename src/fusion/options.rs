@@ -123,6 +123,29 @@ impl FusionMethod {
             FusionMethod::Consistency(o) => o.validate(),
         }
     }
+
+    /// [`FusionMethod::validate`], and the per-stage thresholds checked against the `stages` the
+    /// estimates will have (one value for every stage, or one per stage), before any depth map is
+    /// computed.
+    pub fn validate_for_stages(&self, stages: usize) -> Result<()> {
+        self.validate()?;
+        let t = match self {
+            FusionMethod::Gipuma(o) => &o.prob_thresholds,
+            FusionMethod::Consistency(o) => &o.prob_thresholds,
+        };
+        if t.len() > 1 && t.len() != stages {
+            return Err(Error::InvalidOption {
+                name: "--prob-thresholds",
+                value: join(t),
+                msg: format!(
+                    "{} values for {stages} stages; give one value for every stage or one per stage (e.g. 0.5 or {})",
+                    t.len(),
+                    vec!["0.5"; stages].join(",")
+                ),
+            });
+        }
+        Ok(())
+    }
 }
 
 /// Parse `--prob-thresholds`: comma-separated numbers (`0.8,0.8,0.8`, or one value for every
@@ -211,6 +234,18 @@ mod tests {
         let msg = parse_prob_thresholds("0.8,x").unwrap_err().to_string();
         assert!(msg.contains("`x`"), "{msg}");
         assert!(parse_prob_thresholds("0.8,-1").is_err());
+    }
+
+    #[test]
+    fn thresholds_match_the_stages() {
+        let with =
+            |t: Vec<f32>| FusionMethod::Gipuma(GipumaOptions { prob_thresholds: t, ..Default::default() });
+        for ok in [vec![], vec![0.5], vec![0.5, 0.5, 0.5]] {
+            with(ok).validate_for_stages(3).unwrap();
+        }
+        let e = with(vec![0.5, 0.5]).validate_for_stages(3).unwrap_err().to_string();
+        assert!(e.contains("--prob-thresholds") && e.contains("2 values for 3 stages"), "{e}");
+        assert!(with(vec![0.5; 4]).validate_for_stages(3).is_err());
     }
 
     #[test]

@@ -71,3 +71,129 @@ impl Camera {
         self.rotation().transpose() * (pc - self.translation())
     }
 }
+
+/// Largest `|R^T R - I|` (entry-wise) taken as the rounding of a file's printed digits: the
+/// rotation is used as it is.
+pub const ROTATION_ROUNDING: f64 = 1e-3;
+/// Largest `|R^T R - I|` still repaired (with a warning) by taking the nearest rotation; anything
+/// further off, or a reflection (`det R < 0`), is not a rotation and is refused.
+pub const ROTATION_REPAIRABLE: f64 = 0.05;
+
+/// What [`check_camera`] did to a camera it accepted.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CameraCheck {
+    /// The camera is valid as it is.
+    Valid,
+    /// The rotation was off by `error` (`|R^T R - I|`) and was replaced by the nearest rotation.
+    Orthonormalised { error: f64 },
+}
+
+/// Checks a camera before any work uses it: every entry of K and of the extrinsic finite, positive
+/// focal lengths, an invertible K, and a rotation block that is a rotation (`det R = +1` and
+/// `R^T R = I` within [`ROTATION_ROUNDING`]). A rotation off by more, up to [`ROTATION_REPAIRABLE`],
+/// is replaced by the nearest rotation (`U V^T` of its SVD); one further off, singular or a
+/// reflection is refused. The error says what is wrong, for the caller to prefix with the file.
+pub fn check_camera(camera: &mut Camera) -> std::result::Result<CameraCheck, String> {
+    if let Some(v) = camera.k.iter().find(|v| !v.is_finite()) {
+        return Err(format!("the intrinsic matrix holds {v}; every entry must be a finite number"));
+    }
+    if let Some(v) = camera.extrinsic.iter().find(|v| !v.is_finite()) {
+        return Err(format!("the extrinsic matrix holds {v}; every entry must be a finite number"));
+    }
+    let (fx, fy) = (camera.k[(0, 0)], camera.k[(1, 1)]);
+    if !(fx > 0.0 && fy > 0.0) {
+        return Err(format!("the focal lengths are fx = {fx}, fy = {fy}; both must be positive (pixels)"));
+    }
+    if camera.k.try_inverse().is_none() {
+        return Err("the intrinsic matrix is singular; check the calibration".into());
+    }
+    let r = camera.rotation();
+    let det = r.determinant();
+    let error = (r.transpose() * r - Matrix3::identity()).abs().max();
+    if det <= 0.0 || error > ROTATION_REPAIRABLE {
+        return Err(format!(
+            "the extrinsic rotation is not a rotation (det {det:.4}, |R^T R - I| = {error:.2e}); a world-to-camera \
+             matrix needs an orthonormal rotation with det +1"
+        ));
+    }
+    if error <= ROTATION_ROUNDING {
+        return Ok(CameraCheck::Valid);
+    }
+    let svd = r.svd(true, true);
+    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+        return Err("the extrinsic rotation could not be decomposed (SVD failed)".into());
+    };
+    let nearest = u * v_t;
+    if nearest.determinant() <= 0.0 {
+        return Err(format!("the extrinsic rotation is not a rotation (det {det:.4})"));
+    }
+    camera.extrinsic.fixed_view_mut::<3, 3>(0, 0).copy_from(&nearest);
+    Ok(CameraCheck::Orthonormalised { error })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cam() -> Camera {
+        let k = Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0);
+        let r = nalgebra::Rotation3::from_euler_angles(0.1, -0.2, 0.3);
+        let mut e = Matrix4::identity();
+        e.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+        e[(0, 3)] = 1.0;
+        Camera::new(k, e)
+    }
+
+    #[test]
+    fn valid_camera_is_kept_as_it_is() {
+        let mut c = cam();
+        let before = c.clone();
+        assert_eq!(check_camera(&mut c), Ok(CameraCheck::Valid));
+        assert_eq!(c, before);
+    }
+
+    #[test]
+    fn bad_intrinsics_and_extrinsics_are_refused() {
+        for (r, c, v, want) in [
+            (0, 0, f64::NAN, "NaN"),
+            (1, 1, f64::INFINITY, "inf"),
+            (0, 0, -500.0, "fx = -500"),
+            (1, 1, 0.0, "fy = 0"),
+        ] {
+            let mut k = cam();
+            k.k[(r, c)] = v;
+            let e = check_camera(&mut k).unwrap_err();
+            assert!(e.contains(want), "{e}");
+        }
+        let mut t = cam();
+        t.extrinsic[(2, 3)] = f64::NAN;
+        assert!(check_camera(&mut t).unwrap_err().contains("extrinsic matrix holds NaN"));
+        // Singular (a zero row) and a reflection.
+        let mut s = cam();
+        for c in 0..3 {
+            s.extrinsic[(1, c)] = 0.0;
+        }
+        assert!(check_camera(&mut s).unwrap_err().contains("not a rotation"));
+        let mut m = cam();
+        for c in 0..3 {
+            m.extrinsic[(2, c)] = -m.extrinsic[(2, c)];
+        }
+        assert!(check_camera(&mut m).unwrap_err().contains("det -1"));
+    }
+
+    #[test]
+    fn small_rotation_errors_are_repaired() {
+        let mut c = cam();
+        c.extrinsic[(0, 0)] += 0.01;
+        let CameraCheck::Orthonormalised { error } = check_camera(&mut c).unwrap() else {
+            panic!("not repaired")
+        };
+        assert!(error > 0.005 && error < 0.05, "{error}");
+        let r = c.rotation();
+        assert!((r.transpose() * r - Matrix3::identity()).abs().max() < 1e-12);
+        assert!((r.determinant() - 1.0).abs() < 1e-12);
+        assert!((r - cam().rotation()).abs().max() < 0.01);
+        // The translation is left alone.
+        assert_eq!(c.translation(), cam().translation());
+    }
+}

@@ -276,17 +276,12 @@ pub fn write_colmap_workspace(
     prepared.par_iter().enumerate().try_for_each(|(i, p)| -> Result<()> {
         let (w, h) = (p.width, p.height);
         let img_path = images_dir.join(&names[i]);
-        let tmp = images_dir.join(format!(".{}.tmp.png", names[i]));
-        image::save_buffer_with_format(
-            &tmp,
-            &p.colors,
-            w as u32,
-            h as u32,
-            image::ExtendedColorType::Rgb8,
-            image::ImageFormat::Png,
-        )
-        .map_err(|e| out_err(&img_path, e))?;
-        fs::rename(&tmp, &img_path).map_err(|e| Error::io(&img_path, e))?;
+        crate::io::atomic::write_atomic(&img_path, |f| {
+            use image::ImageEncoder;
+            image::codecs::png::PngEncoder::new(f)
+                .write_image(&p.colors, w as u32, h as u32, image::ExtendedColorType::Rgb8)
+                .map_err(|e| out_err(&img_path, e))
+        })?;
 
         let name = &names[i];
         write_colmap_array(

@@ -2,43 +2,14 @@
 //! colourised 8-bit depth PNGs and confidence PNGs. Every writer is atomic: it writes a temporary
 //! file in the target folder and renames it, so a crash never leaves a half-written output.
 
-use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::io::Write;
+use std::path::Path;
 
 use ndarray::{Array2, Array3, ArrayView2};
 
 use crate::error::{Error, Result};
 
-static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
-fn tmp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    path.with_file_name(format!(".{name}.tmp.{}.{n}", std::process::id()))
-}
-
-/// Writes `path` atomically: `write` fills a buffered temporary file in the same folder, which is
-/// then flushed, synced and renamed over `path`. On error the temporary file is removed.
-pub fn write_atomic<F>(path: &Path, write: F) -> Result<()>
-where
-    F: FnOnce(&mut BufWriter<File>) -> Result<()>,
-{
-    let tmp = tmp_path(path);
-    let result = (|| {
-        let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        let mut w = BufWriter::new(file);
-        write(&mut w)?;
-        let file = w.into_inner().map_err(|e| Error::io(&tmp, e.into_error()))?;
-        file.sync_all().map_err(|e| Error::io(&tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
-}
+pub use crate::io::atomic::write_atomic;
 
 fn bad(path: &Path, msg: impl Into<String>) -> Error {
     Error::Image { path: path.to_path_buf(), msg: msg.into() }

@@ -2,6 +2,7 @@
 //! nearest 2x downsampling, zero padding, and the choice of the network input size.
 
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use ndarray::{Array3, Axis};
 use rayon::prelude::*;
@@ -12,12 +13,59 @@ fn img_err(path: &Path, e: impl std::fmt::Display) -> Error {
     Error::Image { path: path.to_path_buf(), msg: format!("{e}; is it a readable JPEG or PNG?") }
 }
 
-fn open_image(path: &Path) -> Result<image::DynamicImage> {
-    let reader = image::ImageReader::open(path)
+/// Largest image, in pixels, the decoders accept unless [`set_max_image_pixels`] says otherwise:
+/// 100 megapixels (a 12000x8000 photograph). A header claiming more is refused before decoding.
+pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 100_000_000;
+
+static MAX_IMAGE_PIXELS: AtomicU64 = AtomicU64::new(DEFAULT_MAX_IMAGE_PIXELS);
+
+/// Sets the pixel limit of every image decoder of the process (`--max-image-pixels`); 0 removes it.
+pub fn set_max_image_pixels(pixels: u64) {
+    MAX_IMAGE_PIXELS.store(if pixels == 0 { u64::MAX } else { pixels }, Ordering::Relaxed);
+}
+
+/// The pixel limit in force (see [`set_max_image_pixels`]).
+pub fn max_image_pixels() -> u64 {
+    MAX_IMAGE_PIXELS.load(Ordering::Relaxed)
+}
+
+/// Refuses an image whose header claims more than [`max_image_pixels`] (a decompression bomb, or
+/// garbage that would be decoded into gigabytes).
+pub fn check_image_pixels(path: &Path, width: u64, height: u64) -> Result<()> {
+    let limit = max_image_pixels();
+    let pixels = width.saturating_mul(height);
+    if pixels > limit {
+        return Err(Error::Image {
+            path: path.to_path_buf(),
+            msg: format!(
+                "the header says {width}x{height} pixels ({:.1} MP), above the limit of {:.1} MP; if the image is real, \
+                 raise the limit with --max-image-pixels {pixels}",
+                pixels as f64 / 1e6,
+                limit as f64 / 1e6
+            ),
+        });
+    }
+    Ok(())
+}
+
+fn reader(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::File>>> {
+    let mut reader = image::ImageReader::open(path)
         .map_err(|e| Error::io(path, e))?
         .with_guessed_format()
         .map_err(|e| Error::io(path, e))?;
-    reader.decode().map_err(|e| img_err(path, e))
+    // The pixel count is checked from the header; the allocation limit follows it (RGBA, 16 bits).
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(max_image_pixels().saturating_mul(8).max(512 << 20));
+    reader.limits(limits);
+    Ok(reader)
+}
+
+fn open_image(path: &Path) -> Result<image::DynamicImage> {
+    use image::ImageDecoder;
+    let decoder = reader(path)?.into_decoder().map_err(|e| img_err(path, e))?;
+    let (w, h) = decoder.dimensions();
+    check_image_pixels(path, u64::from(w), u64::from(h))?;
+    image::DynamicImage::from_decoder(decoder).map_err(|e| img_err(path, e))
 }
 
 fn is_jpeg(path: &Path) -> bool {
@@ -35,28 +83,30 @@ fn decode_jpeg(path: &Path) -> Result<Array3<u8>> {
     if !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
         return Err(img_err(path, "truncated JPEG (no end-of-image marker)"));
     }
-    let decoded = std::panic::catch_unwind(|| -> std::io::Result<(usize, usize, Vec<u8>)> {
-        let d = mozjpeg::Decompress::new_mem(&bytes)?;
-        let mut img = d.rgb()?;
+    let decoded = std::panic::catch_unwind(|| -> Result<(usize, usize, Vec<u8>)> {
+        let d = mozjpeg::Decompress::new_mem(&bytes).map_err(|e| img_err(path, e))?;
+        // The header is read: refuse a bomb before libjpeg allocates its pixels.
+        check_image_pixels(path, d.width() as u64, d.height() as u64)?;
+        let mut img = d.rgb().map_err(|e| img_err(path, e))?;
         let (w, h) = (img.width(), img.height());
-        let px: Vec<[u8; 3]> = img.read_scanlines()?;
-        img.finish()?;
+        let px: Vec<[u8; 3]> = img.read_scanlines().map_err(|e| img_err(path, e))?;
+        img.finish().map_err(|e| img_err(path, e))?;
         Ok((w, h, px.into_iter().flatten().collect()))
     });
     match decoded {
         Ok(Ok((w, h, raw))) => Array3::from_shape_vec((h, w, 3), raw).map_err(|e| img_err(path, e)),
-        Ok(Err(e)) => Err(img_err(path, e)),
+        Ok(Err(e)) => Err(e),
         Err(_) => Err(img_err(path, "corrupt JPEG data")),
     }
 }
 
 /// Width and height from the image header, without decoding the pixels.
+/// The size is checked against [`max_image_pixels`], so a scene with a bomb is refused when it
+/// is opened.
 pub fn image_size(path: &Path) -> Result<(u32, u32)> {
-    let reader = image::ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?;
-    reader.into_dimensions().map_err(|e| img_err(path, e))
+    let (w, h) = reader(path)?.into_dimensions().map_err(|e| img_err(path, e))?;
+    check_image_pixels(path, u64::from(w), u64::from(h))?;
+    Ok((w, h))
 }
 
 /// Loads an image as 8-bit RGB `[H, W, 3]`. Grey is replicated, alpha dropped; 16-bit and float

@@ -1,7 +1,10 @@
 //! Files in and out: images, depth maps, PLY clouds, COLMAP dense workspaces, model folders.
 
+pub mod atomic;
 pub mod colmap_workspace;
 pub mod depth_maps;
+pub mod elf_check;
 pub mod images;
 pub mod models;
+pub mod outputs;
 pub mod ply;

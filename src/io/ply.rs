@@ -10,8 +10,7 @@
 
 use std::fs;
 use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::fusion::FusedCloud;
@@ -96,45 +95,13 @@ pub fn write_ply_points(
     })
 }
 
-static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
-/// Write through `fill` into a temporary file beside `path`, then rename it over `path`.
+/// Write through `fill` into a temporary file beside `path`, then rename it over `path`
+/// ([`crate::io::atomic::write_atomic_io`]).
 pub(crate) fn write_atomically(
     path: &Path,
     fill: impl FnOnce(&mut BufWriter<fs::File>) -> std::io::Result<()>,
 ) -> Result<()> {
-    let name = path
-        .file_name()
-        .ok_or_else(|| Error::Output { path: path.to_path_buf(), msg: "not a file path".into() })?
-        .to_string_lossy()
-        .into_owned();
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let unique = format!("{}-{}", std::process::id(), TEMP_COUNTER.fetch_add(1, Ordering::Relaxed));
-    let tmp = dir.join(format!(".{name}.{unique}.tmp"));
-    let result = (|| -> std::io::Result<()> {
-        let file = fs::File::create(&tmp)?;
-        let mut w = BufWriter::with_capacity(1 << 20, file);
-        fill(&mut w)?;
-        let file = w.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        Ok(())
-    })();
-    if let Err(e) = result {
-        let _ = fs::remove_file(&tmp);
-        return Err(Error::io(path, e));
-    }
-    if let Err(e) = fs::rename(&tmp, path) {
-        let _ = fs::remove_file(&tmp);
-        return Err(Error::io(path, e));
-    }
-    // Make the rename durable where the platform allows it; failure here is not an error.
-    if let Ok(d) = fs::File::open(&dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
+    crate::io::atomic::write_atomic_io(path, fill)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -212,7 +179,12 @@ struct Element {
 pub fn read_ply(path: impl AsRef<Path>) -> Result<PlyData> {
     let path = path.as_ref();
     let bytes = fs::read(path).map_err(|e| Error::io(path, e))?;
-    parse_ply(&bytes).map_err(|(line, msg)| Error::parse(path, line, msg))
+    parse_ply_bytes(&bytes, path)
+}
+
+/// Parses the bytes of a PLY file (see [`read_ply`]); `path` is only used in error messages.
+pub fn parse_ply_bytes(bytes: &[u8], path: &Path) -> Result<PlyData> {
+    parse_ply(bytes).map_err(|(line, msg)| Error::parse(path, line, msg))
 }
 
 fn parse_ply(bytes: &[u8]) -> std::result::Result<PlyData, (usize, String)> {

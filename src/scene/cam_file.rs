@@ -11,7 +11,7 @@ use std::path::Path;
 use nalgebra::{Matrix3, Matrix4};
 
 use crate::error::{Error, Result};
-use crate::geometry::camera::{Camera, DepthRange};
+use crate::geometry::camera::{check_camera, Camera, CameraCheck, DepthRange};
 
 /// Reads and parses a camera file. Returns the camera and the depth range when the file has one.
 pub fn read_cam_file(path: &Path) -> Result<(Camera, Option<DepthRange>)> {
@@ -21,6 +21,8 @@ pub fn read_cam_file(path: &Path) -> Result<(Camera, Option<DepthRange>)> {
 
 /// Parses the text of a camera file; `path` is only used in error messages.
 pub fn parse_cam(text: &str, path: &Path) -> Result<(Camera, Option<DepthRange>)> {
+    // A UTF-8 byte order mark (some Windows editors write one) is not part of the first line.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let lines: Vec<(usize, Vec<&str>)> = text
         .lines()
         .enumerate()
@@ -75,14 +77,17 @@ pub fn parse_cam(text: &str, path: &Path) -> Result<(Camera, Option<DepthRange>)
         tracing::debug!("{}:{line}: ignoring text after the depth line", path.display());
     }
 
-    let camera = Camera::new(k, e);
-    let r = camera.rotation();
-    let err = (r.transpose() * r - Matrix3::identity()).abs().max();
-    if err > 1e-3 {
-        tracing::warn!(
-            "{}:{ext_line}: the extrinsic rotation is not orthonormal (|R^T R - I| = {err:.2e})",
+    let mut camera = Camera::new(k, e);
+    match check_camera(&mut camera) {
+        Ok(CameraCheck::Valid) => {}
+        Ok(CameraCheck::Orthonormalised { error }) => tracing::warn!(
+            "{}:{ext_line}: the extrinsic rotation is not orthonormal (|R^T R - I| = {error:.2e}); using the nearest rotation",
             path.display()
-        );
+        ),
+        Err(msg) => {
+            let line = if msg.contains("extrinsic") { ext_line } else { int_line };
+            return Err(Error::parse(path, line, msg));
+        }
     }
     Ok((camera, depth))
 }

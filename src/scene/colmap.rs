@@ -34,7 +34,7 @@ use nalgebra::{Matrix3, Matrix4, Quaternion, UnitQuaternion, Vector3};
 use super::view_selection::{frustum_depth_ranges, pairs_from_cameras, pairs_from_points, range_from_depths};
 use super::{unique_view_names, Scene, SceneOptions, View};
 use crate::error::{Error, Result};
-use crate::geometry::camera::Camera;
+use crate::geometry::camera::{check_camera, Camera};
 use crate::io::images::image_size;
 
 /// COLMAP's camera models, with their ids and parameter counts (`colmap/sensor/models.h`).
@@ -317,8 +317,12 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>> {
 
 /// Reads `cameras.bin`.
 pub fn read_cameras_bin(path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
-    let bytes = read_bytes(path)?;
-    let mut r = BinReader::new(path, &bytes);
+    parse_cameras_bin(&read_bytes(path)?, path)
+}
+
+/// Parses the bytes of a `cameras.bin` file; `path` is only used in error messages.
+pub fn parse_cameras_bin(bytes: &[u8], path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
+    let mut r = BinReader::new(path, bytes);
     let n = r.count("the camera count", 24)?;
     let mut out = BTreeMap::new();
     for _ in 0..n {
@@ -346,8 +350,12 @@ pub fn read_cameras_bin(path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
 
 /// Reads `images.bin`.
 pub fn read_images_bin(path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
-    let bytes = read_bytes(path)?;
-    let mut r = BinReader::new(path, &bytes);
+    parse_images_bin(&read_bytes(path)?, path)
+}
+
+/// Parses the bytes of a `images.bin` file; `path` is only used in error messages.
+pub fn parse_images_bin(bytes: &[u8], path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
+    let mut r = BinReader::new(path, bytes);
     let n = r.count("the image count", 73)?;
     let mut out = BTreeMap::new();
     for _ in 0..n {
@@ -381,8 +389,12 @@ pub fn read_images_bin(path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
 
 /// Reads `points3D.bin`.
 pub fn read_points3d_bin(path: &Path) -> Result<BTreeMap<u64, ColmapPoint3D>> {
-    let bytes = read_bytes(path)?;
-    let mut r = BinReader::new(path, &bytes);
+    parse_points3d_bin(&read_bytes(path)?, path)
+}
+
+/// Parses the bytes of a `points3d.bin` file; `path` is only used in error messages.
+pub fn parse_points3d_bin(bytes: &[u8], path: &Path) -> Result<BTreeMap<u64, ColmapPoint3D>> {
+    let mut r = BinReader::new(path, bytes);
     let n = r.count("the point count", 51)?;
     let mut out = BTreeMap::new();
     for _ in 0..n {
@@ -417,7 +429,8 @@ pub fn read_points3d_bin(path: &Path) -> Result<BTreeMap<u64, ColmapPoint3D>> {
 
 /// Lines of a text file with their 1-based numbers, trimmed.
 fn numbered_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
-    text.lines().enumerate().map(|(i, l)| (i + 1, l.trim()))
+    // A UTF-8 byte order mark (some Windows editors write one) is not part of the first line.
+    text.strip_prefix('\u{feff}').unwrap_or(text).lines().enumerate().map(|(i, l)| (i + 1, l.trim()))
 }
 
 fn is_data(line: &str) -> bool {
@@ -437,9 +450,13 @@ fn read_text(path: &Path) -> Result<String> {
 
 /// Reads `cameras.txt` (`CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]` per line, `#` comments).
 pub fn read_cameras_text(path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
-    let text = read_text(path)?;
+    parse_cameras_text(&read_text(path)?, path)
+}
+
+/// Parses the text of a `cameras.txt` file; `path` is only used in error messages.
+pub fn parse_cameras_text(text: &str, path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
     let mut out = BTreeMap::new();
-    for (ln, line) in numbered_lines(&text).filter(|(_, l)| is_data(l)) {
+    for (ln, line) in numbered_lines(text).filter(|(_, l)| is_data(l)) {
         let mut t = line.split_whitespace();
         let id: u32 = field(t.next(), path, ln, "a camera id")?;
         let name: String = field(t.next(), path, ln, "a camera model name")?;
@@ -492,8 +509,12 @@ fn split_fields(line: &str, n: usize) -> (Vec<&str>, &str) {
 /// Reads `images.txt`: per image a line `IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME` and the
 /// line after it `X Y POINT3D_ID ...` (possibly empty; `-1` for keypoints without a 3D point).
 pub fn read_images_text(path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
-    let text = read_text(path)?;
-    let mut lines = numbered_lines(&text);
+    parse_images_text(&read_text(path)?, path)
+}
+
+/// Parses the text of a `images.txt` file; `path` is only used in error messages.
+pub fn parse_images_text(text: &str, path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
+    let mut lines = numbered_lines(text);
     let mut out = BTreeMap::new();
     while let Some((ln, line)) = lines.next() {
         if !is_data(line) {
@@ -563,9 +584,13 @@ pub fn read_images_text(path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
 
 /// Reads `points3D.txt` (`POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID, POINT2D_IDX)`).
 pub fn read_points3d_text(path: &Path) -> Result<BTreeMap<u64, ColmapPoint3D>> {
-    let text = read_text(path)?;
+    parse_points3d_text(&read_text(path)?, path)
+}
+
+/// Parses the text of a `points3d.txt` file; `path` is only used in error messages.
+pub fn parse_points3d_text(text: &str, path: &Path) -> Result<BTreeMap<u64, ColmapPoint3D>> {
     let mut out = BTreeMap::new();
-    for (ln, line) in numbered_lines(&text).filter(|(_, l)| is_data(l)) {
+    for (ln, line) in numbered_lines(text).filter(|(_, l)| is_data(l)) {
         let mut t = line.split_whitespace();
         let id: u64 = field(t.next(), path, ln, "a point id")?;
         let mut xyz = [0.0; 3];
@@ -945,8 +970,28 @@ pub fn scene_from_model(
                 layout.image_dir.display()
             )));
         }
-        let (width, height) = image_size(&image_path)?;
+        let qnorm = im.qvec.iter().map(|q| q * q).sum::<f64>().sqrt();
+        if !(qnorm.is_finite() && qnorm > 1e-9) {
+            return Err(Error::Scene(format!(
+                "{}: image {} ({}) has the rotation quaternion {:?}, which is not a rotation (it must be finite and non-zero)",
+                images_path.display(),
+                im.id,
+                im.name,
+                im.qvec
+            )));
+        }
         let mut camera = Camera::new(k, im.extrinsic());
+        check_camera(&mut camera).map_err(|msg| {
+            Error::Scene(format!(
+                "{}: image {} ({}) with camera {} of {}: {msg}",
+                images_path.display(),
+                im.id,
+                im.name,
+                cam.id,
+                cameras_path.display()
+            ))
+        })?;
+        let (width, height) = image_size(&image_path)?;
         if (u64::from(width), u64::from(height)) != (cam.width, cam.height) {
             let (sx, sy) = (f64::from(width) / cam.width as f64, f64::from(height) / cam.height as f64);
             if (sx / sy - 1.0).abs() > 0.01 {

@@ -17,7 +17,7 @@ use nalgebra::{Matrix3, Matrix4, Vector3};
 use super::view_selection::{frustum_depth_ranges, pairs_from_cameras, range_between};
 use super::{unique_view_names, Scene, SceneOptions, View};
 use crate::error::{Error, Result};
-use crate::geometry::camera::Camera;
+use crate::geometry::camera::{check_camera, Camera};
 use crate::io::images::image_size;
 
 /// One camera of a `_par.txt` file.
@@ -72,6 +72,8 @@ pub fn read_par_file(path: &Path) -> Result<Vec<ParEntry>> {
 
 /// Parses the text of a `_par.txt` file; `path` is only used in messages.
 pub fn parse_par(text: &str, path: &Path) -> Result<Vec<ParEntry>> {
+    // A UTF-8 byte order mark (some Windows editors write one) is not part of the first line.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut lines =
         text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty()).peekable();
     let mut declared = None;
@@ -139,7 +141,10 @@ pub fn parse_par(text: &str, path: &Path) -> Result<Vec<ParEntry>> {
         let mut e = Matrix4::identity();
         e.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
         e.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
-        out.push(ParEntry { name: toks[0].to_string(), camera: Camera::new(k, e), line: ln });
+        let mut camera = Camera::new(k, e);
+        check_camera(&mut camera)
+            .map_err(|msg| Error::parse(path, ln, format!("the camera of {}: {msg}", toks[0])))?;
+        out.push(ParEntry { name: toks[0].to_string(), camera, line: ln });
     }
     if let Some((ln, n)) = declared {
         if n != out.len() {

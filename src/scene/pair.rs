@@ -33,6 +33,8 @@ pub fn read_pair_file(path: &Path) -> Result<PairList> {
 
 /// Parses the text of a `pair.txt`; `path` is only used in messages.
 pub fn parse_pair(text: &str, path: &Path) -> Result<PairList> {
+    // A UTF-8 byte order mark (some Windows editors write one) is not part of the first line.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut lines = text
         .lines()
         .enumerate()
@@ -45,7 +47,8 @@ pub fn parse_pair(text: &str, path: &Path) -> Result<PairList> {
     };
     let count = single_int(&toks, line, path, "the number of views")?;
 
-    let mut entries = Vec::with_capacity(count as usize);
+    // The count is the file's claim: each view takes two lines, so the text bounds the capacity.
+    let mut entries = Vec::with_capacity((count as usize).min(text.len() / 4 + 1));
     let mut seen: HashMap<u32, usize> = HashMap::new();
     for i in 0..count {
         let ended = |what: &str| {
@@ -96,7 +99,7 @@ fn parse_sources(toks: &[&str], line: usize, path: &Path, reference: u32) -> Res
         )
     })?;
     let rest = &toks[1..];
-    let with_scores = if rest.len() == 2 * n {
+    let with_scores = if n.checked_mul(2) == Some(rest.len()) {
         true
     } else if rest.len() == n {
         false
@@ -106,7 +109,7 @@ fn parse_sources(toks: &[&str], line: usize, path: &Path, reference: u32) -> Res
             line,
             format!(
                 "view {reference} declares {n} sources: expected {} fields (`id score` pairs) or {} (ids only), found {}",
-                2 * n,
+                n.saturating_mul(2),
                 n,
                 rest.len()
             ),

@@ -1,0 +1,172 @@
+//! Resource limits checked before any work: thread counts, and the memory a run's options imply
+//! (`--size`/`--max-size`, `--numdepth`, `--ndepths`, `--views`), so an impossible value is an error
+//! that names the option and the memory instead of an abort on a failed allocation.
+
+use crate::engine::{EngineOptions, Resolution};
+use crate::error::{Error, Result};
+use crate::io::images::network_size;
+use crate::scene::Scene;
+
+/// At most this many threads per core are accepted (more only adds scheduling and memory).
+pub const MAX_THREADS_PER_CORE: usize = 8;
+/// The thread limit is at least this, whatever the core count.
+pub const MIN_THREAD_LIMIT: usize = 32;
+
+/// Cores the process may use (1 when the platform cannot say).
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Checks a thread count against the machine (`cores`): 0 means one thread per core; more threads
+/// than cores is allowed with a warning; more than `MAX_THREADS_PER_CORE` per core (at least
+/// [`MIN_THREAD_LIMIT`]) is an error. Returns the number of threads to use.
+pub fn check_threads(requested: usize, cores: usize) -> Result<usize> {
+    let cores = cores.max(1);
+    if requested == 0 {
+        return Ok(cores);
+    }
+    let limit = (cores * MAX_THREADS_PER_CORE).max(MIN_THREAD_LIMIT);
+    if requested > limit {
+        return Err(Error::InvalidOption {
+            name: "--threads",
+            value: requested.to_string(),
+            msg: format!(
+                "this machine has {cores} core(s); at most {limit} threads are accepted (0, the default, uses one \
+                 per core)"
+            ),
+        });
+    }
+    if requested > cores {
+        tracing::warn!(
+            "--threads {requested} is more than the {cores} core(s) of this machine; the threads will share them"
+        );
+    }
+    Ok(requested)
+}
+
+/// Checks `requested` with [`check_threads`] and sizes rayon's global pool with it (the pool the
+/// warping, fusion and image code run on). An error building the pool (threads that could not be
+/// started, a pool built before) is returned, not ignored.
+pub fn init_thread_pool(requested: usize) -> Result<usize> {
+    let threads = check_threads(requested, available_cores())?;
+    rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().map_err(|e| {
+        Error::InvalidOption {
+            name: "--threads",
+            value: requested.to_string(),
+            msg: format!("could not start the thread pool: {e}"),
+        }
+    })?;
+    Ok(threads)
+}
+
+/// Bytes of memory a depth map of `width x height` (the network input size) with `views` views,
+/// `ndepths` hypotheses per stage and `numdepth` base hypotheses needs, roughly: the runtime and
+/// graphs (300 MB), per stage the cost volume and its regularisation (16 bytes a voxel; stage `s`
+/// runs at 1/2^(2-s) of the size), per view the features and images (40 bytes a pixel), and the
+/// base hypotheses (4 bytes each). Calibrated on the measured peak RSS of 390 MB at 640x512 and
+/// 805 MB at 1536x1152 (5 views, 48,32,8); it errs high, as a bound should.
+pub fn estimate_memory(width: u64, height: u64, views: u64, ndepths: &[usize], numdepth: u64) -> u64 {
+    const BASE: u64 = 300 << 20;
+    let stages = ndepths.len();
+    let mut bytes = BASE;
+    for (s, &d) in ndepths.iter().enumerate() {
+        let shrink = 1u64 << (stages - 1 - s).min(16);
+        let voxels = (d as u64).saturating_mul(width / shrink).saturating_mul(height / shrink);
+        bytes = bytes.saturating_add(voxels.saturating_mul(16));
+    }
+    let pixels = width.saturating_mul(height);
+    bytes = bytes.saturating_add(views.saturating_mul(pixels).saturating_mul(40));
+    bytes.saturating_add(numdepth.saturating_mul(4))
+}
+
+fn gib(bytes: u64) -> String {
+    format!("{:.1} GiB", bytes as f64 / f64::from(1u32 << 30))
+}
+
+/// The machine's physical memory in bytes (Linux: `MemTotal` of `/proc/meminfo`), or `None`.
+pub fn physical_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// Checks that the largest depth map of `scene` under `options` fits in `memory` bytes
+/// ([`estimate_memory`] at each view's network size). The error names the options and the memory
+/// they imply. Returns the estimate for the largest view.
+pub fn check_memory(options: &EngineOptions, scene: &Scene, memory: u64) -> Result<u64> {
+    let (max_size, exact) = match options.resolution {
+        Resolution::Exact(w, h) => (None, Some((w, h))),
+        Resolution::MaxSize(m) => (Some(m), None),
+        Resolution::Pad { max_size } => (max_size, None),
+    };
+    let mut worst = (0u64, 0u64, 0u64);
+    for v in &scene.views {
+        let (w, h) = match options.resolution {
+            // Padding keeps the pixels and rounds up to multiples of 64.
+            Resolution::Pad { .. } => {
+                let long = f64::from(v.width.max(v.height).max(1));
+                let s = max_size.map_or(1.0, |m| (f64::from(m) / long).min(1.0));
+                let w = (f64::from(v.width) * s).ceil() as u64;
+                let h = (f64::from(v.height) * s).ceil() as u64;
+                (w.div_ceil(64) * 64, h.div_ceil(64) * 64)
+            }
+            _ => {
+                let s = network_size(v.width, v.height, max_size, exact)?;
+                (u64::from(s.width), u64::from(s.height))
+            }
+        };
+        let bytes =
+            estimate_memory(w, h, options.views as u64, &options.ndepths, u64::from(options.numdepth));
+        if bytes > worst.0 {
+            worst = (bytes, w, h);
+        }
+    }
+    let (bytes, w, h) = worst;
+    if bytes > memory {
+        return Err(Error::InvalidOption {
+            name: "--size/--max-size, --numdepth, --ndepths, --views",
+            value: format!("{w}x{h}, {}, {:?}, {}", options.numdepth, options.ndepths, options.views),
+            msg: format!(
+                "a depth map would need about {} of memory and this machine has {}; use a smaller --size or \
+                 --max-size, fewer hypotheses (--ndepths, --numdepth) or fewer --views",
+                gib(bytes),
+                gib(memory)
+            ),
+        });
+    }
+    Ok(bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn thread_counts() {
+        assert_eq!(check_threads(0, 4).unwrap(), 4);
+        assert_eq!(check_threads(3, 4).unwrap(), 3);
+        assert_eq!(check_threads(8, 2).unwrap(), 8, "above the cores: a warning only");
+        assert_eq!(check_threads(32, 2).unwrap(), 32);
+        for absurd in [33, 10_000, usize::MAX] {
+            let e = check_threads(absurd, 2).unwrap_err().to_string();
+            assert!(e.contains("--threads") && e.contains("2 core(s)") && e.contains("at most 32"), "{e}");
+        }
+        assert!(check_threads(64, 8).is_ok());
+        assert!(check_threads(65, 8).is_err());
+    }
+
+    #[test]
+    fn memory_estimates_match_the_measurements_and_grow() {
+        let mb = |b: u64| b >> 20;
+        let small = estimate_memory(640, 512, 5, &[48, 32, 8], 192);
+        let big = estimate_memory(1536, 1152, 5, &[48, 32, 8], 192);
+        // Measured: 390 MB and 805 MB peak RSS; the estimate is a bound within a factor of 2.
+        assert!((390..800).contains(&mb(small)), "{}", mb(small));
+        assert!((805..1600).contains(&mb(big)), "{}", mb(big));
+        assert!(estimate_memory(64000, 64000, 5, &[48, 32, 8], 192) > 1 << 40);
+        assert!(estimate_memory(640, 512, 5, &[8_000_000, 8, 8], 192) > 100 << 30);
+        assert!(estimate_memory(640, 512, 5, &[48, 32, 8], u64::from(u32::MAX)) > 16 << 30);
+        assert_eq!(estimate_memory(u64::MAX, u64::MAX, u64::MAX, &[usize::MAX; 3], u64::MAX), u64::MAX);
+    }
+}
