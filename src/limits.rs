@@ -63,7 +63,7 @@ pub fn init_thread_pool(requested: usize) -> Result<usize> {
 /// `ndepths` hypotheses per stage and `numdepth` base hypotheses needs, roughly: the runtime and
 /// graphs (300 MB), per stage the cost volume and its regularisation (16 bytes a voxel; stage `s`
 /// runs at 1/2^(2-s) of the size), per view the features and images (40 bytes a pixel), and the
-/// base hypotheses (4 bytes each). Calibrated on the measured peak RSS of 390 MB at 640x512 and
+/// base hypotheses (16 bytes each: the list and its copies). Calibrated on the measured peak RSS of 390 MB at 640x512 and
 /// 805 MB at 1536x1152 (5 views, 48,32,8); it errs high, as a bound should.
 pub fn estimate_memory(width: u64, height: u64, views: u64, ndepths: &[usize], numdepth: u64) -> u64 {
     const BASE: u64 = 300 << 20;
@@ -76,7 +76,7 @@ pub fn estimate_memory(width: u64, height: u64, views: u64, ndepths: &[usize], n
     }
     let pixels = width.saturating_mul(height);
     bytes = bytes.saturating_add(views.saturating_mul(pixels).saturating_mul(40));
-    bytes.saturating_add(numdepth.saturating_mul(4))
+    bytes.saturating_add(numdepth.saturating_mul(16))
 }
 
 fn gib(bytes: u64) -> String {
@@ -166,7 +166,7 @@ mod tests {
         assert!((805..1600).contains(&mb(big)), "{}", mb(big));
         assert!(estimate_memory(64000, 64000, 5, &[48, 32, 8], 192) > 1 << 40);
         assert!(estimate_memory(640, 512, 5, &[8_000_000, 8, 8], 192) > 100 << 30);
-        assert!(estimate_memory(640, 512, 5, &[48, 32, 8], u64::from(u32::MAX)) > 16 << 30);
+        assert!(estimate_memory(640, 512, 5, &[48, 32, 8], u64::from(u32::MAX)) > 64 << 30);
         assert_eq!(estimate_memory(u64::MAX, u64::MAX, u64::MAX, &[usize::MAX; 3], u64::MAX), u64::MAX);
     }
 }

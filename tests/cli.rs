@@ -204,6 +204,7 @@ fn unwritable_depth_dir_fails_without_a_cloud() {
             .arg("--depth-dir")
             .arg(file.join("sub")),
     );
-    assert!(err.contains("writing depth maps") && err.contains("a_file"), "{err}");
+    // Checked before the first estimate (tests/reliability.rs covers a writer failing mid-run).
+    assert!(err.contains("--depth-dir") && err.contains("a_file is not a folder"), "{err}");
     assert!(!out.exists(), "a cloud was written although the depth maps were not");
 }
