@@ -218,6 +218,14 @@ fn truncated_onnxruntime_is_an_error_not_a_signal() {
         "{err}"
     );
     assert!(!out.exists());
+    // The same through ORT_DYLIB_PATH, and through the library's loader itself (this process
+    // loads no other ONNX Runtime: the runs above are child processes).
+    let err = fails(
+        bin().arg(example()).args(["--refs", "0"]).env("ORT_DYLIB_PATH", &trunc).arg("--out").arg(&out),
+    );
+    assert!(err.contains("not a usable shared library"), "{err}");
+    let e = cdsmvs::onnx::runtime::environment(Some(&trunc)).unwrap_err().to_string();
+    assert!(e.starts_with("ONNX Runtime: ") && e.contains("not a usable shared library"), "{e}");
     // A folder is named as one, with one "ONNX Runtime:" prefix.
     let err = fails(bin().arg(example()).arg("--ort-library").arg(tmp.path()).arg("--out").arg(&out));
     assert!(err.contains("is a folder"), "{err}");

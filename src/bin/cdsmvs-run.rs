@@ -230,7 +230,7 @@ fn run(cli: Cli) -> Result<()> {
     mask.validate()?;
     cdsmvs::limits::init_thread_pool(cli.threads)?;
     cdsmvs::io::images::set_max_image_pixels(cli.max_image_pixels);
-    if let Some(lib) = &cli.ort_library {
+    if let Some(lib) = &options.ort_library {
         cdsmvs::io::elf_check::check_onnxruntime_library(lib)?;
     }
     cdsmvs::io::outputs::check_output_file("--out", &cli.out)?;

@@ -89,7 +89,8 @@ fn read_at(file: &mut File, path: &Path, offset: u64, len: u64, size: u64, what:
 /// headers and every loaded segment lie inside the file, and (with `symbol`) that its dynamic
 /// symbol table defines `symbol`. A file that is not ELF at all is refused on ELF platforms.
 pub fn check_shared_library(path: &Path, symbol: Option<&str>) -> Result<()> {
-    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    let meta = std::fs::metadata(path)
+        .map_err(|e| Error::Runtime(format!("{}: {e}; {}", path.display(), crate::onnx::runtime::ORT_FIX)))?;
     if meta.is_dir() {
         return Err(Error::Runtime(format!(
             "{} is a folder; give the library file itself (e.g. {}/libonnxruntime.so.1.31.1)",

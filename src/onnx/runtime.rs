@@ -108,6 +108,8 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
 pub fn environment(explicit: Option<&Path>) -> Result<&'static Environment> {
     let res = ENVIRONMENT.get_or_init(|| {
         let path = find_onnxruntime(explicit).map_err(|e| e.to_string())?;
+        // A truncated or foreign file would be mapped by dlopen and die of SIGBUS; refuse it first.
+        crate::io::elf_check::check_onnxruntime_library(&path).map_err(|e| e.to_string())?;
         let builder = ort::init_from(&path)
             .map_err(|e| format!("could not load {}: {e}; {ORT_FIX}", path.display()))?;
         let env = builder
