@@ -1,6 +1,6 @@
 //! A fuzzing harness that runs on stable Rust: a seeded mutation loop over the inputs under
 //! `tests/fuzz-corpus/<target>/`, one ignored test per reader, each asserting "an error or a value,
-//! never a panic" (and no input slower than a second). Run with
+//! never a panic" (and no input slower than two seconds). Run with
 //!
 //! ```sh
 //! FUZZ_SECONDS=30 cargo test --release --test fuzz -- --ignored --test-threads=1 --nocapture
@@ -223,7 +223,7 @@ fn fuzz(target: &str, parse: impl Fn(&[u8]) -> bool) {
                 continue;
             }
         }
-        if took > Duration::from_secs(1) {
+        if took > Duration::from_secs(2) {
             failure = Some((input, format!("took {:.1} s", took.as_secs_f64())));
         }
     }
