@@ -330,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in refs:
             cam = read_cam(a.scene / "cams" / f"{r:08d}_cam.txt")
             _, interval, _ = base_depth_range(cam, 192, a.interval_scale)
-            ours = read_pfm(work / "rust" / f"{r}.pfm")
+            ours = read_pfm(work / "rust" / f"{r:08d}.pfm")
             theirs = read_pfm(work / "torch" / "depth_est" / f"{r:08d}.pfm")
             if ours.shape != theirs.shape:
                 raise SystemExit(

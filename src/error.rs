@@ -29,6 +29,10 @@ pub enum Error {
     Fusion(String),
     #[error("{path}: could not write output: {msg}")]
     Output { path: PathBuf, msg: String },
+    /// A depth store that does not fit this run (other settings, a missing or corrupt file); the
+    /// message says what differs and what to run.
+    #[error("depth store {path}: {msg}")]
+    Store { path: PathBuf, msg: String },
     /// Arrays whose shapes do not fit together (a caller or model output of the wrong size).
     #[error("shape mismatch: {0}")]
     Shape(String),

@@ -48,6 +48,7 @@ pub mod io;
 pub mod onnx;
 pub mod pipeline;
 pub mod scene;
+pub mod store;
 
 pub use error::{Error, Result};
 pub use geometry::camera::{Camera, DepthRange};

@@ -64,7 +64,7 @@ fn example_scene_produces_cloud_and_depth_maps() {
     let ply = cdsmvs::io::ply::read_ply(&out).unwrap();
     assert!(!ply.points.is_empty(), "no fused points");
     assert!(ply.normals.is_some() && ply.colors.is_some());
-    for name in ["0", "1", "2", "3"] {
+    for name in ["00000000", "00000001", "00000002", "00000003"] {
         for ext in ["pfm", "exr", "png"] {
             let p = depth.join(format!("{name}.{ext}"));
             assert!(p.is_file(), "{} missing", p.display());

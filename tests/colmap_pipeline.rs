@@ -380,9 +380,9 @@ fn engine_depth_on_colmap_scene_matches_mvsnet_layout_up_to_scale() {
     );
 
     let dc = read_pfm(&f.project.join("depth_colmap/00000000.pfm")).unwrap();
-    let dm = read_pfm(&f.project.join("depth_mvsnet/0.pfm")).unwrap();
+    let dm = read_pfm(&f.project.join("depth_mvsnet/00000000.pfm")).unwrap();
     let cc = read_pfm(&f.project.join("depth_colmap/00000000_conf3.pfm")).unwrap();
-    let cm = read_pfm(&f.project.join("depth_mvsnet/0_conf3.pfm")).unwrap();
+    let cm = read_pfm(&f.project.join("depth_mvsnet/00000000_conf3.pfm")).unwrap();
     assert_eq!(dc.dim(), dm.dim());
     let (rc, rm) = (colmap_scene.views[v0c].depth.unwrap(), mvs_scene.views[v0m].depth.unwrap());
     let (hc, wc) = cc.dim();

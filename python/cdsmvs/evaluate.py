@@ -109,7 +109,7 @@ def run_depths(
             "-q",
         ]
         subprocess.run(cmd, check=True)
-        return {r: read_pfm(out / f"{r}.pfm") for r in refs}
+        return {r: read_pfm(out / f"{r:08d}.pfm") for r in refs}  # named by the image stem
     from .reference import main as reference_main
 
     args = [str(scene), "--out", str(out), "--size", size, "--views", str(views), "--refs", ref_list]

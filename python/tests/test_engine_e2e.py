@@ -97,7 +97,7 @@ def test_engine_from_jpegs_matches_reference(tmp_path: Path) -> None:
     )
     interval = 2.65
     for r in (0, 30):
-        ours = read_pfm(tmp_path / "rust" / f"{r}.pfm")
+        ours = read_pfm(tmp_path / "rust" / f"{r:08d}.pfm")
         theirs = read_pfm(tmp_path / "torch" / "depth_est" / f"{r:08d}.pfm")
         err = np.abs(ours - theirs) / interval
         print(f"ref {r}: p99 {np.percentile(err, 99):.5f} p99.9 {np.percentile(err, 99.9):.5f} intervals")

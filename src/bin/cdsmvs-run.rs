@@ -1,4 +1,5 @@
-//! `cdsmvs-run SCENE --out fused.ply`: depth maps for every view of a scene, then one fused cloud.
+//! `cdsmvs-run SCENE --out fused.ply`: depth maps for every view of a scene, then one fused cloud;
+//! `cdsmvs-run estimate` / `cdsmvs-run fuse`: the same in two resumable stages over a depth store.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -6,17 +7,22 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use cdsmvs::engine::{Engine, EngineOptions, Resolution};
+use cdsmvs::fusion::streaming::{fuse_gipuma_streaming, ViewSource};
 use cdsmvs::fusion::{
     fuse, parse_prob_thresholds, ConsistencyOptions, FusionMethod, FusionView, GipumaOptions,
 };
 use cdsmvs::io::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
 use cdsmvs::io::models::ModelSet;
 use cdsmvs::io::ply::{write_ply, PlyFormat};
+use cdsmvs::io::ply_stream::PlyStream;
 use cdsmvs::pipeline::{
     for_each_problem, fusion_view_masked, median_depth, write_depth_outputs, DepthMask, LoadOptions,
 };
 use cdsmvs::scene::Scene;
-use clap::{Parser, ValueEnum};
+use cdsmvs::store::{
+    estimate_views, file_stems, DepthStore, EstimateSettings, Shard, StoredViews, ViewOutcome,
+};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -28,17 +34,105 @@ enum Fusion {
 }
 
 /// CDS-MVSNet multi-view stereo: calibrated photographs to depth maps to a fused point cloud.
+///
+/// `cdsmvs-run SCENE --out fused.ply` does everything in one run. For large scenes, resumable
+/// runs and several machines: `cdsmvs-run estimate SCENE --work DIR [--shard K/N]` writes a depth
+/// store, `cdsmvs-run fuse SCENE --work DIR --out fused.ply` fuses from it.
 #[derive(Debug, Parser)]
 #[command(name = "cdsmvs-run", version, about, long_about = None)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
 struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Estimate depth maps into a depth store (resumes: views whose record matches are skipped).
+    Estimate(EstimateCmd),
+    /// Fuse the depth maps of a depth store into one cloud, in bounded memory.
+    Fuse(FuseCmd),
+}
+
+/// The one-shot run: estimate every view in memory, then fuse against all other views.
+#[derive(Debug, Args)]
+struct RunArgs {
     /// Scene folder in the MVSNet layout: images/, cams/*_cam.txt and pair.txt.
-    scene: PathBuf,
+    #[arg(required = true)]
+    scene: Option<PathBuf>,
     /// Where to write the fused point cloud (PLY with normals and colours).
     #[arg(long, default_value = "fused.ply")]
     out: PathBuf,
-    /// Also write each view's depth (PFM and EXR), confidences and a colourised depth PNG here.
+    /// Also write each view's depth (PFM and EXR), confidences and a colourised depth PNG here,
+    /// named by the image's stem.
     #[arg(long)]
     depth_dir: Option<PathBuf>,
+    /// Also write a COLMAP dense workspace (depth and normal maps in COLMAP's .bin format) here.
+    #[arg(long)]
+    colmap_workspace: Option<PathBuf>,
+    #[command(flatten)]
+    engine: EngineArgs,
+    #[command(flatten)]
+    fusion: FusionArgs,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+
+#[derive(Debug, Args)]
+struct EstimateCmd {
+    /// Scene folder (as for the one-shot run).
+    scene: PathBuf,
+    /// The depth store folder (created when absent; shared by every shard).
+    #[arg(long)]
+    work: PathBuf,
+    /// Only shard K of N (K from 0 to N-1): every N-th view of the run, starting at the K-th.
+    #[arg(long)]
+    shard: Option<String>,
+    /// The store was made with other settings: take this run's and recompute every view.
+    #[arg(long)]
+    restart: bool,
+    #[command(flatten)]
+    engine: EngineArgs,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+
+#[derive(Debug, Args)]
+struct FuseCmd {
+    /// Scene folder the store was estimated from.
+    scene: PathBuf,
+    /// The depth store folder.
+    #[arg(long)]
+    work: PathBuf,
+    /// Where to write the fused point cloud.
+    #[arg(long, default_value = "fused.ply")]
+    out: PathBuf,
+    /// Check each view against its K best neighbours in the scene's view ranking.
+    #[arg(long, default_value_t = DEFAULT_NEIGHBOURS)]
+    neighbours: usize,
+    /// Check each view against every other view (the one-shot run's fusion; all views in memory).
+    #[arg(long)]
+    all_views: bool,
+    /// Memory for cached depth maps, e.g. 2G or 512M [default: a quarter of RAM, at most 2G].
+    #[arg(long)]
+    max_memory: Option<String>,
+    /// Only these reference views (comma-separated view indices); default all.
+    #[arg(long)]
+    refs: Option<String>,
+    #[command(flatten)]
+    fusion: FusionArgs,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+
+/// Default `fuse --neighbours` (measured on DTU scan24; see the README).
+const DEFAULT_NEIGHBOURS: usize = 10;
+
+/// Everything that changes an estimate (recorded in the depth store), and where the models are.
+#[derive(Debug, Args)]
+struct EngineArgs {
     /// Folder of exported ONNX graphs with manifest.json [default: the project's models/].
     #[arg(long)]
     models: Option<PathBuf>,
@@ -66,15 +160,24 @@ struct Cli {
     /// Keep the pixels: pad to multiples of 64 instead of resizing (still scaled down past --max-size).
     #[arg(long)]
     pad: bool,
-    /// Threads for ONNX Runtime and the Rust side (0: one per core).
-    #[arg(long, default_value_t = 0)]
-    threads: usize,
     /// Softmax temperature of the dynamic convolutions (must match the exported graphs).
     #[arg(long, default_value_t = 0.01)]
     temperature: f64,
     /// Only these reference views (comma-separated view indices); default all.
     #[arg(long)]
     refs: Option<String>,
+    /// Middlebury: grow the README's bounding box by this fraction of its size on each side; the
+    /// grown box gives the depth ranges and the volume fused points are kept in.
+    #[arg(long, default_value_t = 0.02)]
+    bbox_margin: f64,
+    /// The ONNX Runtime library to load [default: ORT_DYLIB_PATH, the project's .venv, system paths].
+    #[arg(long)]
+    ort_library: Option<PathBuf>,
+}
+
+/// Fusion settings (none of them changes the depth store).
+#[derive(Debug, Args)]
+struct FusionArgs {
     /// Fusion method.
     #[arg(long, value_enum, default_value_t = Fusion::Gipuma)]
     fusion: Fusion,
@@ -88,10 +191,6 @@ struct Cli {
     /// Keep depths outside the scene's volume (Middlebury: the README box plus --bbox-margin).
     #[arg(long)]
     no_volume_crop: bool,
-    /// Middlebury: grow the README's bounding box by this fraction of its size on each side; the
-    /// grown box gives the depth ranges and the volume fused points are kept in.
-    #[arg(long, default_value_t = 0.02)]
-    bbox_margin: f64,
     /// Gipuma: largest disparity difference (pixels, f*baseline/depth) for two views to agree.
     #[arg(long, default_value_t = 0.1)]
     disp_thresh: f32,
@@ -113,12 +212,13 @@ struct Cli {
     /// Write the PLY as ASCII instead of binary little-endian.
     #[arg(long)]
     ascii: bool,
-    /// Also write a COLMAP dense workspace (depth and normal maps in COLMAP's .bin format) here.
-    #[arg(long)]
-    colmap_workspace: Option<PathBuf>,
-    /// The ONNX Runtime library to load [default: ORT_DYLIB_PATH, the project's .venv, system paths].
-    #[arg(long)]
-    ort_library: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+struct CommonArgs {
+    /// Threads for ONNX Runtime and the Rust side (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
     /// More log output (-v info, -vv debug); RUST_LOG overrides.
     #[arg(short, long, action = clap::ArgAction::Count)]
     verbose: u8,
@@ -156,8 +256,8 @@ fn init_logging(verbose: u8) {
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 
-fn run(cli: Cli) -> Result<()> {
-    let resolution = match (&cli.size, cli.pad) {
+fn engine_options(e: &EngineArgs, threads: usize) -> Result<EngineOptions> {
+    let resolution = match (&e.size, e.pad) {
         (Some(_), true) => {
             bail!("--size and --pad exclude each other: --size resizes, --pad keeps the pixels")
         }
@@ -165,92 +265,153 @@ fn run(cli: Cli) -> Result<()> {
             let (w, h) = parse_size(s)?;
             Resolution::Exact(w, h)
         }
-        (None, true) => Resolution::Pad { max_size: Some(cli.max_size) },
-        (None, false) => Resolution::MaxSize(cli.max_size),
+        (None, true) => Resolution::Pad { max_size: Some(e.max_size) },
+        (None, false) => Resolution::MaxSize(e.max_size),
     };
     let options = EngineOptions {
-        views: cli.views,
-        numdepth: cli.numdepth,
-        ndepths: parse_list("ndepths", &cli.ndepths)?,
-        ratios: parse_list("ratios", &cli.ratios)?,
-        interval_scale: cli.interval_scale,
+        views: e.views,
+        numdepth: e.numdepth,
+        ndepths: parse_list("ndepths", &e.ndepths)?,
+        ratios: parse_list("ratios", &e.ratios)?,
+        interval_scale: e.interval_scale,
         resolution,
-        threads: cli.threads,
-        temperature: cli.temperature,
-        ort_library: cli.ort_library.clone(),
+        threads,
+        temperature: e.temperature,
+        ort_library: e.ort_library.clone(),
     };
     options.validate()?;
-    let prob_thresholds = parse_prob_thresholds(&cli.prob_thresholds)?;
-    let method = match cli.fusion {
+    Ok(options)
+}
+
+/// The fusion method, its probability thresholds and the depth mask.
+fn fusion_settings(f: &FusionArgs) -> Result<(FusionMethod, Vec<f32>, DepthMask)> {
+    let prob_thresholds = parse_prob_thresholds(&f.prob_thresholds)?;
+    let method = match f.fusion {
         Fusion::Gipuma => FusionMethod::Gipuma(GipumaOptions {
             prob_thresholds: prob_thresholds.clone(),
-            disp_thresh: cli.disp_thresh,
-            num_consistent: cli.num_consistent,
-            normal_thresh_deg: cli.normal_thresh,
+            disp_thresh: f.disp_thresh,
+            num_consistent: f.num_consistent,
+            normal_thresh_deg: f.normal_thresh,
         }),
         Fusion::Consistency => FusionMethod::Consistency(ConsistencyOptions {
             prob_thresholds: prob_thresholds.clone(),
-            min_views: cli.min_views,
-            reproj_px: cli.reproj_px,
-            rel_depth: cli.rel_depth,
+            min_views: f.min_views,
+            reproj_px: f.reproj_px,
+            rel_depth: f.rel_depth,
         }),
     };
     method.validate()?;
-    let mask = DepthMask { range_end_intervals: cli.range_end_mask, crop_to_volume: !cli.no_volume_crop };
+    let mask = DepthMask { range_end_intervals: f.range_end_mask, crop_to_volume: !f.no_volume_crop };
     mask.validate()?;
-    if cli.threads > 0 {
-        rayon::ThreadPoolBuilder::new().num_threads(cli.threads).build_global().ok();
+    Ok((method, prob_thresholds, mask))
+}
+
+fn ply_format(f: &FusionArgs) -> PlyFormat {
+    if f.ascii {
+        PlyFormat::Ascii
+    } else {
+        PlyFormat::BinaryLittleEndian
     }
-    if let Some(parent) = cli.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+}
+
+fn init_threads(threads: usize) {
+    if threads > 0 {
+        rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
+    }
+}
+
+fn check_out(out: &std::path::Path) -> Result<()> {
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         if !parent.is_dir() {
-            bail!("--out {}: folder {} does not exist", cli.out.display(), parent.display());
+            bail!("--out {}: folder {} does not exist", out.display(), parent.display());
         }
     }
+    Ok(())
+}
 
-    let scene = Scene::open(
-        &cli.scene,
-        &cdsmvs::scene::SceneOptions {
-            numdepth: cli.numdepth,
-            bbox_margin: cli.bbox_margin,
-            ..Default::default()
-        },
-    )?;
-    let refs: Vec<usize> = match &cli.refs {
-        None => (0..scene.views.len()).collect(),
-        Some(text) => {
-            let mut v = Vec::new();
-            for t in text.split(',') {
-                let i: usize = t
-                    .trim()
-                    .parse()
-                    .with_context(|| format!("--refs {text:?}: {t:?} is not a view index"))?;
-                if i >= scene.views.len() {
-                    bail!(
-                        "--refs: view index {i} is out of range (the scene has {} views)",
-                        scene.views.len()
-                    );
-                }
-                v.push(i);
-            }
-            v
+fn open_scene(path: &std::path::Path, numdepth: u32, bbox_margin: f64) -> Result<Scene> {
+    let options = cdsmvs::scene::SceneOptions { numdepth, bbox_margin, ..Default::default() };
+    Ok(Scene::open(path, &options)?)
+}
+
+/// `--refs i,j,..` as view indices (all views without it).
+fn parse_refs(refs: Option<&str>, scene: &Scene) -> Result<Vec<usize>> {
+    let Some(text) = refs else { return Ok((0..scene.views.len()).collect()) };
+    let mut v = Vec::new();
+    for t in text.split(',') {
+        let i: usize =
+            t.trim().parse().with_context(|| format!("--refs {text:?}: {t:?} is not a view index"))?;
+        if i >= scene.views.len() {
+            bail!("--refs: view index {i} is out of range (the scene has {} views)", scene.views.len());
         }
-    };
-    let models_dir = cli.models.clone().unwrap_or_else(ModelSet::default_dir);
-    let models = ModelSet::open(&models_dir)?;
-    tracing::info!(models = %models_dir.display(), checkpoint = %models.manifest.checkpoint, "models");
-    let engine = Engine::new(models, options)?;
+        v.push(i);
+    }
+    Ok(v)
+}
 
-    let t0 = Instant::now();
-    let bar = if cli.quiet { ProgressBar::hidden() } else { ProgressBar::new(refs.len() as u64) };
+fn open_models(e: &EngineArgs) -> Result<(PathBuf, ModelSet)> {
+    let dir = e.models.clone().unwrap_or_else(ModelSet::default_dir);
+    let models = ModelSet::open(&dir)?;
+    tracing::info!(models = %dir.display(), checkpoint = %models.manifest.checkpoint, "models");
+    Ok((dir, models))
+}
+
+fn progress_bar(len: usize, quiet: bool, what: &str) -> ProgressBar {
+    let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(len as u64) };
     bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} depth maps [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})",
-        )
+        ProgressStyle::with_template(&format!(
+            "{{spinner}} {what} [{{bar:30}}] {{pos}}/{{len}} {{msg}} ({{elapsed}}, eta {{eta}})"
+        ))
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> "),
     );
+    bar
+}
+
+/// `--max-memory`: `N`, `NK`, `NM` or `NG` bytes.
+fn parse_bytes(text: &str) -> Result<usize> {
+    let t = text.trim().to_ascii_uppercase();
+    let t = t.strip_suffix('B').unwrap_or(&t);
+    let (num, shift) = match t.chars().last() {
+        Some('K') => (&t[..t.len() - 1], 10),
+        Some('M') => (&t[..t.len() - 1], 20),
+        Some('G') => (&t[..t.len() - 1], 30),
+        _ => (t, 0),
+    };
+    let v: f64 =
+        num.trim().parse().ok().filter(|v: &f64| v.is_finite() && *v > 0.0).with_context(|| {
+            format!("--max-memory {text:?}: expected a size such as 2G, 512M or 1500000000")
+        })?;
+    Ok((v * (1u64 << shift) as f64) as usize)
+}
+
+/// A quarter of the machine's memory, at most 2 GiB (1 GiB where it cannot be read).
+fn default_max_memory() -> usize {
+    let total_kb = std::fs::read_to_string("/proc/meminfo").ok().and_then(|t| {
+        t.lines().find(|l| l.starts_with("MemTotal:"))?.split_whitespace().nth(1)?.parse::<usize>().ok()
+    });
+    match total_kb {
+        Some(kb) => (kb * 1024 / 4).min(2 << 30),
+        None => 1 << 30,
+    }
+}
+
+fn run_oneshot(cli: RunArgs) -> Result<()> {
+    let scene_path = cli.scene.clone().context("SCENE is required")?;
+    let options = engine_options(&cli.engine, cli.common.threads)?;
+    let (method, prob_thresholds, mask) = fusion_settings(&cli.fusion)?;
+    init_threads(cli.common.threads);
+    check_out(&cli.out)?;
+
+    let scene = open_scene(&scene_path, cli.engine.numdepth, cli.engine.bbox_margin)?;
+    let refs = parse_refs(cli.engine.refs.as_deref(), &scene)?;
+    let (_, models) = open_models(&cli.engine)?;
+    let engine = Engine::new(models, options)?;
+    let stems = file_stems(&scene);
+
+    let t0 = Instant::now();
+    let bar = progress_bar(refs.len(), cli.common.quiet, "depth maps");
     let mut views: Vec<FusionView> = Vec::with_capacity(refs.len());
-    let mut fused_index = Vec::with_capacity(refs.len());
     let load = LoadOptions::default();
     // Depth outputs are written (and synced) by a second thread while the next view is
     // estimated; the bounded queue holds at most two estimates.
@@ -285,9 +446,8 @@ fn run(cli: Cli) -> Result<()> {
             "depth map"
         );
         views.push(fusion_view_masked(&scene, &problem, &est, &mask));
-        fused_index.push(r);
         // A closed queue means the writer stopped on an error, which is reported below.
-        if cli.depth_dir.is_some() && tx.send((name, est)).is_err() {
+        if cli.depth_dir.is_some() && tx.send((stems[r].clone(), est)).is_err() {
             return Err(cdsmvs::Error::Scene("the depth-map writer stopped".into()));
         }
         bar.inc(1);
@@ -300,19 +460,18 @@ fn run(cli: Cli) -> Result<()> {
     estimated?;
     bar.finish_and_clear();
     if views.is_empty() {
-        bail!("no view of {} could be estimated (every view lacks source views)", cli.scene.display());
+        bail!("no view of {} could be estimated (every view lacks source views)", scene_path.display());
     }
     let depth_secs = t0.elapsed().as_secs_f64();
 
     // Pairs for fusion in the fused views' own numbering: all other fused views (fusibile's rule).
     let cloud = fuse(&views, None, &method)?;
-    let format = if cli.ascii { PlyFormat::Ascii } else { PlyFormat::BinaryLittleEndian };
-    write_ply(&cli.out, &cloud, format)?;
+    write_ply(&cli.out, &cloud, ply_format(&cli.fusion))?;
     if let Some(ws) = &cli.colmap_workspace {
         let opts = ColmapWorkspaceOptions { prob_thresholds, ..Default::default() };
         write_colmap_workspace(ws, &views, &opts)?;
     }
-    if !cli.quiet {
+    if !cli.common.quiet {
         eprint!("{}", cloud.summary);
         eprintln!(
             "{} depth maps in {:.1} s ({:.2} s each), {} points written to {}",
@@ -326,9 +485,124 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
+fn run_estimate(cmd: EstimateCmd) -> Result<()> {
+    let shard = match &cmd.shard {
+        Some(s) => s.parse::<Shard>()?,
+        None => Shard::ALL,
+    };
+    let options = engine_options(&cmd.engine, cmd.common.threads)?;
+    init_threads(cmd.common.threads);
+    let scene = open_scene(&cmd.scene, cmd.engine.numdepth, cmd.engine.bbox_margin)?;
+    let refs = shard.select(&parse_refs(cmd.engine.refs.as_deref(), &scene)?);
+    let (models_dir, models) = open_models(&cmd.engine)?;
+    let settings = EstimateSettings::new(&options, &models_dir, cmd.engine.bbox_margin)?;
+    let store = DepthStore::create(&cmd.work, &settings, cmd.restart)?;
+    let engine = Engine::new(models, options)?;
+
+    let t0 = Instant::now();
+    let bar = progress_bar(refs.len(), cmd.common.quiet, &format!("shard {shard}"));
+    let report =
+        estimate_views(&engine, &scene, &store, &settings, &refs, LoadOptions::default(), |r, o| {
+            let name = &scene.views[r].name;
+            bar.set_message(name.clone());
+            match o {
+                ViewOutcome::Recomputed { reason, .. } => {
+                    tracing::info!(view = %name, "recomputed: {reason}")
+                }
+                ViewOutcome::Estimated { seconds } => tracing::info!(view = %name, seconds, "depth map"),
+                _ => tracing::debug!(view = %name, outcome = ?o, "view"),
+            }
+            bar.inc(1);
+        })?;
+    bar.finish_and_clear();
+    if !cmd.common.quiet {
+        eprintln!(
+            "shard {shard}: {} views: {} skipped (record matches), {} estimated, {} recomputed (stale), {} done \
+             by another process, {} without source views; {:.1} s; store {}",
+            refs.len(),
+            report.skipped,
+            report.estimated,
+            report.recomputed,
+            report.done_elsewhere,
+            report.no_sources,
+            t0.elapsed().as_secs_f64(),
+            cmd.work.display()
+        );
+    }
+    Ok(())
+}
+
+fn run_fuse(cmd: FuseCmd) -> Result<()> {
+    let (method, _, mask) = fusion_settings(&cmd.fusion)?;
+    if cmd.neighbours == 0 && !cmd.all_views {
+        bail!("--neighbours 0: each view needs at least one neighbour to be checked against (default {DEFAULT_NEIGHBOURS})");
+    }
+    let max_memory = match &cmd.max_memory {
+        Some(t) => parse_bytes(t)?,
+        None => default_max_memory(),
+    };
+    init_threads(cmd.common.threads);
+    check_out(&cmd.out)?;
+    let (store, settings) = DepthStore::open(&cmd.work)?;
+    let scene = open_scene(&cmd.scene, settings.numdepth, settings.bbox_margin)?;
+    let refs = parse_refs(cmd.refs.as_deref(), &scene)?;
+    let stored = StoredViews::open(&store, &settings, &scene, &refs, mask)?;
+    let t0 = Instant::now();
+    let format = ply_format(&cmd.fusion);
+    let neighbours = (!cmd.all_views).then_some(cmd.neighbours);
+    let (points, summary) = match (&method, neighbours) {
+        (FusionMethod::Gipuma(opts), Some(_)) => {
+            let others = stored.neighbours(&scene, neighbours);
+            let mut ply = PlyStream::create(&cmd.out, format)?;
+            let (summary, stats) = fuse_gipuma_streaming(&stored, &others, opts, max_memory, |p| {
+                ply.write(p.points, p.normals, p.colors)
+            })?;
+            tracing::info!(
+                loads = stats.loads,
+                peak_cache_mb = stats.peak_cache_bytes >> 20,
+                peak_mark_mb = stats.peak_mark_bytes >> 20,
+                "streaming fusion"
+            );
+            (ply.finish()?, summary)
+        }
+        _ => {
+            // All views in memory: the one-shot run's fusion (and consistency fusion, which has no
+            // streaming form yet).
+            let views: Vec<FusionView> =
+                (0..stored.len()).map(|i| stored.load(i)).collect::<cdsmvs::Result<_>>()?;
+            let pairs = neighbours.map(|_| stored.neighbours(&scene, neighbours));
+            let cloud = fuse(&views, pairs.as_deref(), &method)?;
+            write_ply(&cmd.out, &cloud, format)?;
+            (cloud.len(), cloud.summary)
+        }
+    };
+    if !cmd.common.quiet {
+        eprint!("{summary}");
+        eprintln!(
+            "{} views fused in {:.1} s, {points} points written to {}",
+            stored.len(),
+            t0.elapsed().as_secs_f64(),
+            cmd.out.display()
+        );
+    }
+    Ok(())
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        None => run_oneshot(cli.run),
+        Some(Command::Estimate(cmd)) => run_estimate(cmd),
+        Some(Command::Fuse(cmd)) => run_fuse(cmd),
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_logging(cli.verbose);
+    init_logging(match &cli.command {
+        None => cli.run.common.verbose,
+        Some(Command::Estimate(c)) => c.common.verbose,
+        Some(Command::Fuse(c)) => c.common.verbose,
+    });
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -57,18 +57,18 @@ use super::{
 use crate::error::Result;
 
 /// One other view checked from the current reference view.
-struct Link<'a> {
-    other: &'a PreparedView<'a>,
+pub(super) struct Link<'a> {
+    pub(super) other: &'a PreparedView<'a>,
     /// The other view's depth and colour packed per pixel (see [`pack_texels`]).
-    texels: &'a [u64],
-    used: &'a [AtomicBool],
+    pub(super) texels: &'a [u64],
+    pub(super) used: &'a [AtomicBool],
     /// `f * b`: reference focal length times baseline.
-    fb: f64,
+    pub(super) fb: f64,
 }
 
 /// Depth (f32 bits, low 32 bits) and RGB (bits 32..56) of every pixel, so that a check reads one
 /// cache line of the other view instead of two.
-fn pack_texels(v: &PreparedView<'_>) -> Vec<u64> {
+pub(super) fn pack_texels(v: &PreparedView<'_>) -> Vec<u64> {
     let mut out = vec![0u64; v.width * v.height];
     out.par_chunks_mut(v.width).enumerate().for_each(|(y, row)| {
         for (x, t) in row.iter_mut().enumerate() {
@@ -112,11 +112,7 @@ pub fn fuse_gipuma(
             "num_consistent exceeds the number of other views: no point can be kept"
         );
     }
-    let params = Params {
-        disp_thresh: opts.disp_thresh as f64,
-        cos_normal: opts.normal_thresh_deg.map(|deg| (deg as f64).to_radians().cos()),
-        num_consistent: opts.num_consistent,
-    };
+    let params = Params::new(opts);
     let texels: Vec<Vec<u64>> = prepared.iter().map(pack_texels).collect();
     let used: Vec<Vec<AtomicBool>> = prepared
         .iter()
@@ -168,10 +164,20 @@ pub fn fuse_gipuma(
     Ok(cloud)
 }
 
-struct Params {
-    disp_thresh: f64,
-    cos_normal: Option<f64>,
-    num_consistent: usize,
+pub(super) struct Params {
+    pub(super) disp_thresh: f64,
+    pub(super) cos_normal: Option<f64>,
+    pub(super) num_consistent: usize,
+}
+
+impl Params {
+    pub(super) fn new(opts: &GipumaOptions) -> Self {
+        Self {
+            disp_thresh: opts.disp_thresh as f64,
+            cos_normal: opts.normal_thresh_deg.map(|deg| (deg as f64).to_radians().cos()),
+            num_consistent: opts.num_consistent,
+        }
+    }
 }
 
 /// A projection of a candidate into the other view whose nearest pixel is inside it.
@@ -184,7 +190,7 @@ struct Hit {
 }
 
 /// Per-thread buffers of [`fuse_tile`], indexed by the candidate's position `k` in the tile.
-struct Scratch {
+pub(super) struct Scratch {
     /// Tile positions of the pixels that are reference candidates (depth, not used), raster order.
     active: Vec<u16>,
     pos: Vec<[f64; 3]>,
@@ -196,7 +202,7 @@ struct Scratch {
 }
 
 impl Scratch {
-    fn new(links: usize) -> Self {
+    pub(super) fn new(links: usize) -> Self {
         let n = TILE;
         Self {
             active: Vec::with_capacity(n),
@@ -217,7 +223,7 @@ impl Scratch {
 /// Each candidate still receives the contributions of the views in list order, so its sums are
 /// those of a pixel-by-pixel loop.
 #[allow(clippy::too_many_arguments)]
-fn fuse_tile(
+pub(super) fn fuse_tile(
     r: usize,
     refv: &PreparedView<'_>,
     ref_texels: &[u64],

@@ -26,6 +26,7 @@ pub mod consistency;
 pub(crate) mod geometry;
 pub mod gipuma;
 pub mod options;
+pub mod streaming;
 pub mod synthetic;
 
 pub use consistency::fuse_consistency;
@@ -316,7 +317,7 @@ pub(crate) fn prepare_views<'a>(
         .collect()
 }
 
-fn prepare_view<'a>(
+pub(crate) fn prepare_view<'a>(
     i: usize,
     v: &'a FusionView,
     prob_thresholds: &[f32],

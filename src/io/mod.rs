@@ -5,3 +5,4 @@ pub mod depth_maps;
 pub mod images;
 pub mod models;
 pub mod ply;
+pub mod ply_stream;

@@ -58,42 +58,57 @@ pub fn write_ply_points(
         });
     }
     write_atomically(path, |w| {
-        let fmt = match format {
-            PlyFormat::BinaryLittleEndian => "binary_little_endian",
-            PlyFormat::Ascii => "ascii",
-        };
-        write!(
-            w,
-            "ply\nformat {fmt} 1.0\ncomment written by cdsmvs\nelement vertex {}\n\
-             property float x\nproperty float y\nproperty float z\n\
-             property float nx\nproperty float ny\nproperty float nz\n\
-             property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
-            points.len()
-        )?;
-        match format {
-            PlyFormat::BinaryLittleEndian => {
-                let mut rec = [0u8; 27];
-                for ((p, n), c) in points.iter().zip(normals).zip(colors) {
-                    for (k, v) in p.iter().chain(n.iter()).enumerate() {
-                        rec[k * 4..k * 4 + 4].copy_from_slice(&v.to_le_bytes());
-                    }
-                    rec[24..27].copy_from_slice(c);
-                    w.write_all(&rec)?;
+        write_header(w, format, points.len())?;
+        write_vertices(w, format, points, normals, colors)
+    })
+}
+
+/// The header [`write_ply_points`] writes for `count` vertices.
+pub(crate) fn write_header(w: &mut impl Write, format: PlyFormat, count: usize) -> std::io::Result<()> {
+    let fmt = match format {
+        PlyFormat::BinaryLittleEndian => "binary_little_endian",
+        PlyFormat::Ascii => "ascii",
+    };
+    write!(
+        w,
+        "ply\nformat {fmt} 1.0\ncomment written by cdsmvs\nelement vertex {count}\n\
+         property float x\nproperty float y\nproperty float z\n\
+         property float nx\nproperty float ny\nproperty float nz\n\
+         property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+}
+
+/// The vertex records of [`write_ply_points`] (the three slices have one length).
+pub(crate) fn write_vertices(
+    w: &mut impl Write,
+    format: PlyFormat,
+    points: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    colors: &[[u8; 3]],
+) -> std::io::Result<()> {
+    match format {
+        PlyFormat::BinaryLittleEndian => {
+            let mut rec = [0u8; 27];
+            for ((p, n), c) in points.iter().zip(normals).zip(colors) {
+                for (k, v) in p.iter().chain(n.iter()).enumerate() {
+                    rec[k * 4..k * 4 + 4].copy_from_slice(&v.to_le_bytes());
                 }
-            }
-            PlyFormat::Ascii => {
-                for ((p, n), c) in points.iter().zip(normals).zip(colors) {
-                    // `{}` prints the shortest text that reads back to the same f32.
-                    writeln!(
-                        w,
-                        "{} {} {} {} {} {} {} {} {}",
-                        p[0], p[1], p[2], n[0], n[1], n[2], c[0], c[1], c[2]
-                    )?;
-                }
+                rec[24..27].copy_from_slice(c);
+                w.write_all(&rec)?;
             }
         }
-        Ok(())
-    })
+        PlyFormat::Ascii => {
+            for ((p, n), c) in points.iter().zip(normals).zip(colors) {
+                // `{}` prints the shortest text that reads back to the same f32.
+                writeln!(
+                    w,
+                    "{} {} {} {} {} {} {} {} {}",
+                    p[0], p[1], p[2], n[0], n[1], n[2], c[0], c[1], c[2]
+                )?;
+            }
+        }
+    }
+    Ok(())
 }
 
 static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);

@@ -1,0 +1,133 @@
+//! Fusion from a depth store: the stored views of a scene as a [`ViewSource`], checked against the
+//! scene, and each view's neighbour list from the scene's view ranking.
+
+use rayon::prelude::*;
+
+use super::record::{sha256_file, CameraRecord, EstimateSettings, ViewOutputs};
+use super::{file_stems, DepthStore};
+use crate::error::{Error, Result};
+use crate::fusion::streaming::ViewSource;
+use crate::fusion::FusionView;
+use crate::pipeline::DepthMask;
+use crate::scene::{BoundingBox, Scene};
+
+/// The views of a store that have depth maps, in scene order, loaded on demand.
+#[derive(Debug)]
+pub struct StoredViews<'a> {
+    store: &'a DepthStore,
+    /// Scene index of each stored view.
+    pub scene_index: Vec<usize>,
+    pub names: Vec<String>,
+    pub outputs: Vec<ViewOutputs>,
+    volume: Option<BoundingBox>,
+    mask: DepthMask,
+}
+
+impl<'a> StoredViews<'a> {
+    /// The stored views of `refs` (scene indices), each record checked against the store's
+    /// `settings` and the scene (camera and image bytes). Views recorded as not estimated (no
+    /// source views) are left out, as the one-shot run leaves them out.
+    pub fn open(
+        store: &'a DepthStore,
+        settings: &EstimateSettings,
+        scene: &Scene,
+        refs: &[usize],
+        mask: DepthMask,
+    ) -> Result<Self> {
+        let stems = file_stems(scene);
+        let err = |msg: String| Error::Store { path: store.root.clone(), msg };
+        let hashes: Vec<Result<String>> =
+            refs.par_iter().map(|&r| sha256_file(&scene.views[r].image_path)).collect();
+        let mut out = Self {
+            store,
+            scene_index: Vec::new(),
+            names: Vec::new(),
+            outputs: Vec::new(),
+            volume: scene.volume,
+            mask,
+        };
+        let again = "run `cdsmvs-run estimate` on the scene and store again: it recomputes such views";
+        for (&r, hash) in refs.iter().zip(hashes) {
+            let view = &scene.views[r];
+            let stem = &stems[r];
+            let record = store.read_record(stem)?.ok_or_else(|| {
+                err(format!(
+                    "view {} has not been estimated ({} is missing); run `cdsmvs-run estimate` (it resumes \
+                     where it stopped)",
+                    view.name,
+                    store.record_path(stem).display()
+                ))
+            })?;
+            if let Some((field, was, now)) = record.settings.differences(settings).into_iter().next() {
+                return Err(err(format!(
+                    "view {} was estimated with {field} = {was}, the store with {now}; {again}",
+                    view.name
+                )));
+            }
+            if record.inputs.reference.camera != CameraRecord::from(&view.camera) {
+                return Err(err(format!(
+                    "view {}: its camera changed since it was estimated; {again}",
+                    view.name
+                )));
+            }
+            if record.inputs.reference.sha256 != hash? {
+                return Err(err(format!(
+                    "view {}: image {} changed since it was estimated; {again}",
+                    view.name,
+                    view.image_path.display()
+                )));
+            }
+            let Some(outputs) = record.outputs else { continue };
+            out.scene_index.push(r);
+            out.names.push(view.name.clone());
+            out.outputs.push(outputs);
+        }
+        if out.outputs.is_empty() {
+            return Err(err("no view of the store has a depth map".into()));
+        }
+        Ok(out)
+    }
+
+    /// Bytes of one view in memory as fusion holds it (largest view).
+    pub fn largest_view_pixels(&self) -> usize {
+        self.outputs.iter().map(|o| o.width * o.height).max().unwrap_or(0)
+    }
+
+    /// For each stored view, its first `k` neighbours in the scene's ranking that are stored too,
+    /// in stored-view numbering (`None`: all other stored views, in order).
+    pub fn neighbours(&self, scene: &Scene, k: Option<usize>) -> Vec<Vec<usize>> {
+        let n = self.scene_index.len();
+        let Some(k) = k else {
+            return (0..n).map(|r| (0..n).filter(|&j| j != r).collect()).collect();
+        };
+        let mut position = vec![usize::MAX; scene.views.len()];
+        for (i, &s) in self.scene_index.iter().enumerate() {
+            position[s] = i;
+        }
+        self.scene_index
+            .iter()
+            .enumerate()
+            .map(|(i, &s)| {
+                let mut list = Vec::new();
+                for &(j, _) in scene.pairs.get(s).map(|p| p.as_slice()).unwrap_or(&[]) {
+                    let p = position.get(j).copied().unwrap_or(usize::MAX);
+                    if p != usize::MAX && p != i && !list.contains(&p) && list.len() < k {
+                        list.push(p);
+                    }
+                }
+                list
+            })
+            .collect()
+    }
+}
+
+impl ViewSource for StoredViews<'_> {
+    fn len(&self) -> usize {
+        self.outputs.len()
+    }
+
+    fn load(&self, i: usize) -> Result<FusionView> {
+        let outputs = self.outputs.get(i).ok_or_else(|| Error::Fusion(format!("view {i} is not stored")))?;
+        self.store.load_view(&self.names[i], outputs, self.volume.as_ref(), &self.mask)
+    }
+}
