@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use cdsmvs::engine::{Engine, EngineOptions, Resolution};
+use cdsmvs::engine::{BackendKind, Engine, EngineOptions, Resolution};
 use cdsmvs::fusion::streaming::{fuse_gipuma_streaming, ViewSource};
 use cdsmvs::fusion::{
     fuse, parse_prob_thresholds, ConsistencyOptions, FusionMethod, FusionView, GipumaOptions,
@@ -24,6 +24,13 @@ use cdsmvs::store::{
 };
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Lean {
+    Auto,
+    On,
+    Off,
+}
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum Fusion {
@@ -173,6 +180,16 @@ struct EngineArgs {
     /// The ONNX Runtime library to load [default: ORT_DYLIB_PATH, the project's .venv, system paths].
     #[arg(long)]
     ort_library: Option<PathBuf>,
+    /// How the network is computed: native (the engine's AVX-512 kernels), onnx (the exported
+    /// graphs through ONNX Runtime) or auto (native where the CPU has AVX-512).
+    #[arg(long, default_value = "auto")]
+    backend: BackendKind,
+    /// Trade time for peak memory: on, off, or auto (on above 1 MP network inputs).
+    #[arg(long, value_enum, default_value_t = Lean::Auto)]
+    lean_memory: Lean,
+    /// Load views in turn instead of the next one while the current one is estimated.
+    #[arg(long)]
+    no_prefetch: bool,
 }
 
 /// Fusion settings (none of them changes the depth store).
@@ -277,7 +294,14 @@ fn engine_options(e: &EngineArgs, threads: usize) -> Result<EngineOptions> {
         resolution,
         threads,
         temperature: e.temperature,
-        ort_library: e.ort_library.clone(),
+        // The binary, not the library, reads the environment.
+        ort_library: e.ort_library.clone().or_else(|| std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from)),
+        backend: e.backend,
+        lean_memory: match e.lean_memory {
+            Lean::Auto => None,
+            Lean::On => Some(true),
+            Lean::Off => Some(false),
+        },
     };
     options.validate()?;
     Ok(options)
@@ -412,7 +436,7 @@ fn run_oneshot(cli: RunArgs) -> Result<()> {
     let t0 = Instant::now();
     let bar = progress_bar(refs.len(), cli.common.quiet, "depth maps");
     let mut views: Vec<FusionView> = Vec::with_capacity(refs.len());
-    let load = LoadOptions::default();
+    let load = LoadOptions { prefetch: !cli.engine.no_prefetch, ..LoadOptions::default() };
     // Depth outputs are written (and synced) by a second thread while the next view is
     // estimated; the bounded queue holds at most two estimates.
     let (tx, rx) = std::sync::mpsc::sync_channel::<(String, cdsmvs::engine::DepthEstimate)>(2);
@@ -501,19 +525,19 @@ fn run_estimate(cmd: EstimateCmd) -> Result<()> {
 
     let t0 = Instant::now();
     let bar = progress_bar(refs.len(), cmd.common.quiet, &format!("shard {shard}"));
-    let report =
-        estimate_views(&engine, &scene, &store, &settings, &refs, LoadOptions::default(), |r, o| {
-            let name = &scene.views[r].name;
-            bar.set_message(name.clone());
-            match o {
-                ViewOutcome::Recomputed { reason, .. } => {
-                    tracing::info!(view = %name, "recomputed: {reason}")
-                }
-                ViewOutcome::Estimated { seconds } => tracing::info!(view = %name, seconds, "depth map"),
-                _ => tracing::debug!(view = %name, outcome = ?o, "view"),
+    let load = LoadOptions { prefetch: !cmd.engine.no_prefetch, ..LoadOptions::default() };
+    let report = estimate_views(&engine, &scene, &store, &settings, &refs, load, |r, o| {
+        let name = &scene.views[r].name;
+        bar.set_message(name.clone());
+        match o {
+            ViewOutcome::Recomputed { reason, .. } => {
+                tracing::info!(view = %name, "recomputed: {reason}")
             }
-            bar.inc(1);
-        })?;
+            ViewOutcome::Estimated { seconds } => tracing::info!(view = %name, seconds, "depth map"),
+            _ => tracing::debug!(view = %name, outcome = ?o, "view"),
+        }
+        bar.inc(1);
+    })?;
     bar.finish_and_clear();
     if !cmd.common.quiet {
         eprintln!(
