@@ -18,7 +18,7 @@ $(VENV)/.runtime:
 
 # Everything for the Python side and the tests (CPU torch).
 $(VENV)/.dev: $(VENV)/.runtime python/pyproject.toml
-	$(PIP) install -q -e 'python/[dev]'
+	$(PIP) install -q -e 'python/[dev,distributed]'
 	touch $@
 
 venv-runtime: $(VENV)/.runtime

@@ -93,13 +93,17 @@ impl<'a> StoredViews<'a> {
         self.outputs.iter().map(|o| o.width * o.height).max().unwrap_or(0)
     }
 
-    /// For each stored view, its first `k` neighbours in the scene's ranking that are stored too,
-    /// in stored-view numbering (`None`: all other stored views, in order).
+    /// For each stored view, its first `k` neighbours, in stored-view numbering (`None`: all other
+    /// stored views, in order): the stored views of the scene's ranking (`pair.txt` or the
+    /// geometric view selection) first, best first; when the ranking lists fewer than `k`, the
+    /// other stored views by the distance of their camera centres, nearest first.
     pub fn neighbours(&self, scene: &Scene, k: Option<usize>) -> Vec<Vec<usize>> {
         let n = self.scene_index.len();
         let Some(k) = k else {
             return (0..n).map(|r| (0..n).filter(|&j| j != r).collect()).collect();
         };
+        let centres: Vec<nalgebra::Vector3<f64>> =
+            self.outputs.iter().map(|o| o.camera.camera().center()).collect();
         let mut position = vec![usize::MAX; scene.views.len()];
         for (i, &s) in self.scene_index.iter().enumerate() {
             position[s] = i;
@@ -114,6 +118,14 @@ impl<'a> StoredViews<'a> {
                     if p != usize::MAX && p != i && !list.contains(&p) && list.len() < k {
                         list.push(p);
                     }
+                }
+                if list.len() < k {
+                    let mut rest: Vec<(f64, usize)> = (0..n)
+                        .filter(|j| *j != i && !list.contains(j))
+                        .map(|j| ((centres[j] - centres[i]).norm(), j))
+                        .collect();
+                    rest.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                    list.extend(rest.into_iter().take(k - list.len()).map(|(_, j)| j));
                 }
                 list
             })
