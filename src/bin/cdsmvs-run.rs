@@ -135,7 +135,7 @@ struct FuseCmd {
 }
 
 /// Default `fuse --neighbours` (measured on DTU scan24; see the README).
-const DEFAULT_NEIGHBOURS: usize = 10;
+const DEFAULT_NEIGHBOURS: usize = 24;
 
 /// Everything that changes an estimate (recorded in the depth store), and where the models are.
 #[derive(Debug, Args)]

@@ -230,3 +230,35 @@ pub fn dtu_like_cap(w: usize, h: usize) -> Vec<FusionView> {
         .map(|(i, c)| render_view(&format!("{i:08}"), i as u64, c, w, h, &surfaces, &opts))
         .collect()
 }
+
+/// An aerial survey of any size: `n` oblique cameras (f = 1600 px at `w` = 1600, looking 22 degrees
+/// off nadir, 10 units above the ground) in rows 3 units apart, 3 units between shots, so that a
+/// view overlaps a dozen others whatever `n` is (as in a real survey; the all-views fusion then
+/// checks mostly views that see nothing of the reference).
+pub fn survey_cameras(n: usize, w: usize, h: usize) -> Vec<Camera> {
+    let s = w as f64 / 1600.0;
+    let k = intrinsics(1600.0 * s, w as f64 / 2.0, h as f64 / 2.0);
+    let per_row = ((n as f64).sqrt().ceil() as usize).max(1);
+    (0..n)
+        .map(|i| {
+            let (row, col) = (i / per_row, i % per_row);
+            let eye = Vector3::new(3.0 * col as f64, 3.0 * row as f64, 10.0);
+            look_at(k, eye, eye + Vector3::new(0.0, 4.0, -10.0), Vector3::new(0.0, 0.0, 1.0))
+        })
+        .collect()
+}
+
+/// The ground of [`survey_cameras`]: a plane with spheres on the camera lattice (every 3 units),
+/// those around the first camera's view only. The scene repeats with the lattice, so every
+/// survey camera sees what the first one sees: one ray-cast gives every view's depth map
+/// (colours, from world positions, still differ), which keeps a 500-view scene quick to make.
+pub fn survey_surfaces() -> Vec<Surface> {
+    let mut out = vec![Surface::Plane { point: Vector3::zeros(), normal: Vector3::new(0.0, 0.0, 1.0) }];
+    for a in -6..=6 {
+        for b in -2..=10 {
+            let c = Vector3::new(3.0 * a as f64, 3.0 * b as f64, 0.4);
+            out.push(Surface::Sphere { center: c, radius: 0.9 });
+        }
+    }
+    out
+}

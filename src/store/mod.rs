@@ -71,6 +71,21 @@ pub fn file_stems(scene: &Scene) -> Vec<String> {
     }
 }
 
+/// One view's outputs as [`DepthStore::write_parts`] takes them.
+#[derive(Debug, Clone, Copy)]
+pub struct ViewParts<'a> {
+    /// Refined depth `[H, W]`.
+    pub depth: &'a Array2<f32>,
+    /// Camera of the depth map.
+    pub camera: &'a crate::geometry::camera::Camera,
+    /// The base hypotheses searched (the range-end mask of fusion uses them).
+    pub range: &'a crate::engine::cascade::BaseRange,
+    /// Stage confidences at their own resolutions, coarse to fine.
+    pub confidences: &'a [&'a Array2<f32>],
+    /// Reference colours `[H, W, 3]`.
+    pub colors: &'a Array3<u8>,
+}
+
 /// What the store holds for a view, checked against what a run would make.
 #[derive(Debug, Clone, PartialEq)]
 pub enum ViewStatus {
@@ -261,7 +276,8 @@ impl DepthStore {
         }
     }
 
-    fn write_record(&self, stem: &str, record: &ViewRecord) -> Result<()> {
+    /// Write a view's record (atomically). Call with the view's lock held, after its files.
+    pub fn write_record(&self, stem: &str, record: &ViewRecord) -> Result<()> {
         let text = serde_json::to_string_pretty(record).map_err(|e| self.err(e.to_string()))?;
         let path = self.record_path(stem);
         write_atomic(&path, |w| {
@@ -280,26 +296,50 @@ impl DepthStore {
         est: &DepthEstimate,
     ) -> Result<ViewRecord> {
         let (h, w) = est.depth.dim();
+        let confidences: Vec<&Array2<f32>> = est.stages.iter().map(|s| &s.confidence).collect();
+        let parts = ViewParts {
+            depth: &est.depth,
+            camera: &est.camera,
+            range: &est.range,
+            confidences: &confidences,
+            colors: &reference_colors(problem, h, w),
+        };
+        self.write_parts(stem, settings, inputs, &parts)
+    }
+
+    /// [`DepthStore::write_view`] from the parts of an estimate (synthetic stores, other
+    /// estimators). Call with the view's lock held.
+    pub fn write_parts(
+        &self,
+        stem: &str,
+        settings: &EstimateSettings,
+        inputs: &ViewInputs,
+        parts: &ViewParts<'_>,
+    ) -> Result<ViewRecord> {
+        let (h, w) = parts.depth.dim();
+        if parts.colors.dim() != (h, w, 3) {
+            return Err(Error::Shape(format!("colours {:?} for a {w}x{h} depth map", parts.colors.dim())));
+        }
         let stored = |path: PathBuf| -> Result<record::StoredFile> {
             let sha256 = record::sha256_file(&path)?;
             let file = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             Ok(record::StoredFile { file, sha256 })
         };
         let depth = self.depth_path(stem);
-        write_pfm(&depth, est.depth.view())?;
+        write_pfm(&depth, parts.depth.view())?;
         let mut confidence = Vec::new();
-        for (s, st) in est.stages.iter().enumerate() {
+        for (s, c) in parts.confidences.iter().enumerate() {
             let p = self.confidence_path(stem, s);
-            write_pfm(&p, st.confidence.view())?;
+            write_pfm(&p, c.view())?;
             confidence.push(stored(p)?);
         }
         let colors_path = self.colors_path(stem);
-        write_colors_png(&colors_path, &reference_colors(problem, h, w))?;
-        let r = &est.range;
+        write_colors_png(&colors_path, parts.colors)?;
+        let r = parts.range;
         let outputs = ViewOutputs {
             width: w,
             height: h,
-            camera: (&est.camera).into(),
+            camera: parts.camera.into(),
             range: (r.depth_min, r.interval, r.depth_max, r.num),
             depth: stored(depth)?,
             confidence,
