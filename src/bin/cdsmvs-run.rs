@@ -567,6 +567,9 @@ fn run_fuse(cmd: FuseCmd) -> Result<()> {
     };
     init_threads(cmd.common.threads);
     check_out(&cmd.out)?;
+    // Views come and go from the cache: hand their buffers back to the system when freed, so the
+    // process's memory stays that of the cache (glibc would otherwise keep them in its heaps).
+    cdsmvs::onnx::runtime::release_large_frees(1 << 20);
     let (store, settings) = DepthStore::open(&cmd.work)?;
     let scene = open_scene(&cmd.scene, settings.numdepth, settings.bbox_margin)?;
     let refs = parse_refs(cmd.refs.as_deref(), &scene)?;
