@@ -59,6 +59,7 @@ pub mod limits;
 pub mod onnx;
 pub mod pipeline;
 pub mod scene;
+pub mod store;
 
 pub use error::{Error, Result};
 pub use geometry::camera::{Camera, DepthRange};

@@ -8,3 +8,4 @@ pub mod images;
 pub mod models;
 pub mod outputs;
 pub mod ply;
+pub mod ply_stream;
