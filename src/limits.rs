@@ -17,6 +17,12 @@ pub fn available_cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
+/// The most threads accepted on a machine of `cores` cores: `MAX_THREADS_PER_CORE` per core, at
+/// least [`MIN_THREAD_LIMIT`].
+pub fn thread_limit(cores: usize) -> usize {
+    cores.max(1).saturating_mul(MAX_THREADS_PER_CORE).max(MIN_THREAD_LIMIT)
+}
+
 /// Checks a thread count against the machine (`cores`): 0 means one thread per core; more threads
 /// than cores is allowed with a warning; more than `MAX_THREADS_PER_CORE` per core (at least
 /// [`MIN_THREAD_LIMIT`]) is an error. Returns the number of threads to use.
@@ -25,7 +31,7 @@ pub fn check_threads(requested: usize, cores: usize) -> Result<usize> {
     if requested == 0 {
         return Ok(cores);
     }
-    let limit = (cores * MAX_THREADS_PER_CORE).max(MIN_THREAD_LIMIT);
+    let limit = thread_limit(cores);
     if requested > limit {
         return Err(Error::InvalidOption {
             name: "--threads",
@@ -154,6 +160,11 @@ mod tests {
         }
         assert!(check_threads(64, 8).is_ok());
         assert!(check_threads(65, 8).is_err());
+        // Library users get the same bound from the options' own check.
+        let e =
+            EngineOptions { threads: usize::MAX, ..Default::default() }.validate().unwrap_err().to_string();
+        assert!(e.contains("threads") && e.contains("at most"), "{e}");
+        EngineOptions { threads: available_cores(), ..Default::default() }.validate().unwrap();
     }
 
     #[test]

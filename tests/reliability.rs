@@ -162,7 +162,7 @@ fn absurd_thread_counts_are_errors() {
     let out = tmp.path().join("o.ply");
     for n in ["18446744073709551615", "10000"] {
         let err = fails(bin().arg(example()).args(["--threads", n, "--out"]).arg(&out));
-        assert!(err.contains(&format!("invalid option --threads = {n}")) && err.contains("at most"), "{err}");
+        assert!(err.contains(&format!("threads = {n}")) && err.contains("at most"), "{err}");
     }
     assert!(!out.exists());
 }

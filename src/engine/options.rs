@@ -118,6 +118,16 @@ pub(crate) fn invalid(name: &'static str, value: impl ToString, msg: impl Into<S
 impl EngineOptions {
     /// Check every option; the error names the option, its value and what is accepted.
     pub fn validate(&self) -> Result<()> {
+        let max_threads = crate::limits::thread_limit(crate::limits::available_cores());
+        if self.threads > max_threads {
+            return Err(invalid(
+                "threads",
+                self.threads,
+                format!(
+                    "at most {max_threads} on this machine (8 per core, at least 32); 0 uses one per core"
+                ),
+            ));
+        }
         if self.views < 2 {
             return Err(invalid("views", self.views, "needs the reference and at least one source view"));
         }
