@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """End-to-end benchmark: the PyTorch reference pipeline against the Rust engine, in one run.
 
-``scripts/bench_vs_pytorch.py [SCENE] [--views 5 --size 640x512 --refs 4 --threads 2 --rounds 1]``
+``scripts/bench_vs_pytorch.py [SCENE] [--views 5 --size 640x512 --refs 4 --threads 2 --rounds 1]
+[--device cpu|cuda[:N]|tensorrt[:N]|openvino] [--backend auto|native|onnx] [--torch-device D]``
 
 Both sides get the same scene, reference views, weights (the published checkpoint and its ONNX
 export in ``build/official``), interval scale and thread count. Each runs as its own process under
@@ -21,6 +22,9 @@ export in ``build/official``), interval scale and thread count. Each runs as its
 - ``parity``: max, 99th and 99.9th percentile of |depth difference| in depth intervals, over all
   pixels of all reference views.
 - ``loadavg``: ``/proc/loadavg`` before and after every run.
+- ``device``/``backend``/``torch_device``: where each side ran. ``--device`` and ``--backend`` pass
+  through to the engine; the reference runs on ``--torch-device`` (default: the same GPU when
+  ``--device`` names one, else the CPU), so a GPU run compares both sides on the same GPU.
 
 Run from the repository root (``make bench`` does); paths default relative to it.
 """
@@ -195,7 +199,19 @@ def main(argv: list[str] | None = None) -> int:
         default=1,
         help="runs of each side, alternating which goes first (medians over all)",
     )
+    ap.add_argument("--device", default="cpu", help="the engine's --device")
+    ap.add_argument("--backend", default="auto", help="the engine's --backend")
+    ap.add_argument(
+        "--torch-device",
+        default=None,
+        help="the reference's torch device (default: cuda:N for --device cuda:N/tensorrt:N, else cpu)",
+    )
     a = ap.parse_args(argv)
+    if a.torch_device is None:
+        kind, _, index = a.device.partition(":")
+        a.torch_device = (
+            f"cuda:{index or 0}" if kind in ("cuda", "gpu", "tensorrt", "trt") else "cpu"
+        )
 
     refs = (
         [int(r) for r in a.refs.split(",") if r]
@@ -232,6 +248,9 @@ def main(argv: list[str] | None = None) -> int:
         "views": a.views,
         "refs": refs,
         "threads": a.threads,
+        "device": a.device,
+        "backend": a.backend,
+        "torch_device": a.torch_device,
     }
     loads = [loadavg()]
 
@@ -243,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
             a.python, "-m", "cdsmvs.reference", str(a.scene), "--out", str(tout), "--size", a.size,
             "--views", str(a.views), "--refs", ref_text, "--checkpoint", str(a.checkpoint),
             "--threads", threads, "--interval-scale", str(a.interval_scale),
+            "--device", a.torch_device,
         ]  # fmt: skip
         tenv = dict(
             env,
@@ -260,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
             str(a.engine), str(a.scene), "--models", str(a.models), "--size", a.size,
             "--views", str(a.views), "--refs", ref_text, "--depth-dir", str(rout),
             "--out", str(work / "fused.ply"), "--interval-scale", str(a.interval_scale),
-            "--threads", threads, "-q",
+            "--threads", threads, "--device", a.device, "--backend", a.backend, "-q",
         ]  # fmt: skip
         renv = dict(
             env,

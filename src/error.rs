@@ -25,6 +25,9 @@ pub enum Error {
     Model(String),
     #[error("ONNX Runtime: {0}")]
     Runtime(String),
+    /// A device (execution provider) that cannot run here: what is missing and how to install it.
+    #[error("device {device}: {msg}")]
+    Device { device: String, msg: String },
     #[error("fusion: {0}")]
     Fusion(String),
     #[error("{path}: could not write output: {msg}")]

@@ -245,6 +245,102 @@ where
     })
 }
 
+/// Hand each reference view in `refs` to `each` with its problem and estimate, in order. With one
+/// engine this is [`for_each_problem`] followed by [`Engine::estimate`]; with several (one per
+/// device) the views are dealt to the engines as they become free, each engine on its own thread
+/// loading its next view itself, and the results are handed on in the order of `refs`. A load
+/// error is handed to `each` as the problem's error (the estimate is then `None`); an estimate
+/// error stops the run.
+pub fn for_each_estimate<F>(
+    engines: &[Engine],
+    scene: &Scene,
+    refs: &[usize],
+    opts: LoadOptions,
+    mut each: F,
+) -> Result<()>
+where
+    F: FnMut(usize, Result<(DepthProblem, DepthEstimate)>) -> Result<()>,
+{
+    match engines {
+        [] => Err(Error::Scene("no engine to estimate with".into())),
+        [engine] => for_each_problem(engine, scene, refs, opts, |r, problem| {
+            let loaded = match problem {
+                Ok(p) => p,
+                Err(e) => return each(r, Err(e)),
+            };
+            let est = engine.estimate(&loaded)?;
+            each(r, Ok((loaded, est)))
+        }),
+        _ => deal(engines, scene, refs, opts, each),
+    }
+}
+
+type Dealt = (usize, Result<(DepthProblem, DepthEstimate)>, bool);
+
+/// [`for_each_estimate`] over several engines: a shared counter deals the views, a channel brings
+/// the results back, and a reorder buffer restores the order of `refs`.
+fn deal<F>(engines: &[Engine], scene: &Scene, refs: &[usize], opts: LoadOptions, mut each: F) -> Result<()>
+where
+    F: FnMut(usize, Result<(DepthProblem, DepthEstimate)>) -> Result<()>,
+{
+    use std::collections::BTreeMap;
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+    let next = AtomicUsize::new(0);
+    let stop = AtomicBool::new(false);
+    std::thread::scope(|sc| {
+        let (tx, rx) = std::sync::mpsc::channel::<Dealt>();
+        for engine in engines {
+            let (tx, next, stop) = (tx.clone(), &next, &stop);
+            sc.spawn(move || {
+                let mut cache = ImageCache::new(opts.cache_bytes / engines.len());
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= refs.len() || stop.load(Ordering::Relaxed) {
+                        break;
+                    }
+                    let r = refs[i];
+                    // `true`: the error is the estimate's, which stops the run.
+                    let item = match engine.problem_cached(scene, r, &mut cache) {
+                        Err(e) => (i, Err(e), false),
+                        Ok(p) => match engine.estimate(&p) {
+                            Ok(est) => (i, Ok((p, est)), false),
+                            Err(e) => (i, Err(e), true),
+                        },
+                    };
+                    if tx.send(item).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        let mut pending: BTreeMap<usize, (Result<(DepthProblem, DepthEstimate)>, bool)> = BTreeMap::new();
+        let mut want = 0;
+        let mut result = Ok(());
+        for (i, item, fatal) in rx {
+            pending.insert(i, (item, fatal));
+            while let Some((item, fatal)) = pending.remove(&want) {
+                let r = refs[want];
+                want += 1;
+                let res = match item {
+                    Err(e) if fatal => Err(e),
+                    other => each(r, other),
+                };
+                if let Err(e) = res {
+                    stop.store(true, Ordering::Relaxed);
+                    result = Err(e);
+                    break;
+                }
+            }
+            if result.is_err() {
+                break;
+            }
+        }
+        result
+    })
+}
+
 /// Median of the valid (positive, finite) values of a depth map, for summaries.
 pub fn median_depth(depth: &Array2<f32>) -> Option<f32> {
     let mut v: Vec<f32> = depth.iter().copied().filter(|d| d.is_finite() && *d > 0.0).collect();

@@ -118,7 +118,8 @@ def homography_warp(
         torch.arange(w, dtype=src_feature.dtype, device=src_feature.device),
         indexing="ij",
     )
-    xyz = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(h * w, dtype=xs.dtype)], dim=0)
+    ones = torch.ones(h * w, dtype=xs.dtype, device=xs.device)
+    xyz = torch.stack([xs.reshape(-1), ys.reshape(-1), ones], dim=0)
     rot_xyz = torch.matmul(rot, xyz.unsqueeze(0))  # [N,3,HW]
     p = rot_xyz.unsqueeze(2) * hypotheses.reshape(n, 1, d, h * w) + trans.view(n, 3, 1, 1)
     z = p[:, 2] + 1e-6

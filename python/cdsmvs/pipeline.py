@@ -48,9 +48,12 @@ def pair_epipoles(intrinsics: np.ndarray, extrinsics: np.ndarray) -> list[tuple[
 
 
 def _as_batch(
-    x: float | Sequence[float] | np.ndarray | torch.Tensor, b: int, dtype: torch.dtype
+    x: float | Sequence[float] | np.ndarray | torch.Tensor,
+    b: int,
+    dtype: torch.dtype,
+    device: torch.device | None = None,
 ) -> torch.Tensor:
-    t = torch.as_tensor(np.asarray(x, dtype=np.float64)).to(dtype).reshape(-1)
+    t = torch.as_tensor(np.asarray(x, dtype=np.float64)).to(device=device, dtype=dtype).reshape(-1)
     if t.numel() == 1 and b > 1:
         t = t.expand(b)
     if t.numel() != b:
@@ -90,6 +93,7 @@ def run_cascade(
     b, v, _, hh, ww = images.shape
     h, w = hh // 2, ww // 2
     dtype = images.dtype
+    dev = images.device
     p = v - 1
     half = nearest_half(images)  # [B,V,3,h,w]
     epis_b = [pair_epipoles(intrinsics[k], extrinsics[k]) for k in range(b)]
@@ -99,12 +103,12 @@ def run_cascade(
     srcs = half[:, 1:].reshape(b * p, 3, h, w)
     ref_epis = np.stack([e[0] for eb in epis_b for e in eb])
     src_epis = np.stack([e[1] for eb in epis_b for e in eb])
-    epi_t = torch.from_numpy(np.concatenate([ref_epis, src_epis])).to(dtype)
+    epi_t = torch.from_numpy(np.concatenate([ref_epis, src_epis])).to(device=dev, dtype=dtype)
     feats = model.feature(torch.cat([refs, srcs], dim=0), epi_t, cfg.temperature)
 
-    dmin_t = _as_batch(depth_min, b, dtype)
-    dmax_t = _as_batch(depth_max, b, dtype)
-    iv_t = _as_batch(interval, b, dtype)
+    dmin_t = _as_batch(depth_min, b, dtype, dev)
+    dmax_t = _as_batch(depth_max, b, dtype, dev)
+    iv_t = _as_batch(interval, b, dtype, dev)
 
     stages: list[StageResult] = []
     prev_depth: torch.Tensor | None = None
@@ -121,7 +125,7 @@ def run_cascade(
         )
         ref_proj = torch.from_numpy(
             np.stack([projection(scale_intrinsics(intrinsics[k, 0], f), extrinsics[k, 0]) for k in range(b)])
-        )
+        ).to(dev)
         hyp_w = hyp
         if training and gt_depth is not None:
             gt_s = torch.nn.functional.interpolate(gt_depth.unsqueeze(1), size=(hs, ws), mode="nearest")
@@ -138,7 +142,7 @@ def run_cascade(
                         for k in range(b)
                     ]
                 )
-            )
+            ).to(dev)
             warped = homography_warp(src_feat[:, i], src_proj, ref_proj, hyp_w)
             warped_gt = None
             if hyp_w is not hyp:

@@ -135,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--interval-scale", type=float, default=1.0)
     ap.add_argument("--temperature", type=float, default=DEFAULT_TEMPERATURE)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--device", default="cpu", help="torch device: cpu (default), cuda, cuda:1, ...")
     a = ap.parse_args(argv)
 
     if a.threads > 0:
@@ -154,7 +155,14 @@ def main(argv: list[str] | None = None) -> int:
         ratios=tuple(float(x) for x in a.ratios.split(",")),  # type: ignore[arg-type]
         temperature=a.temperature,
     )
-    model = load_model(ckpt)
+    try:
+        device = torch.device(a.device)
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError("this torch has no CUDA (a CPU wheel, or no GPU driver)")
+    except RuntimeError as exc:
+        print(f"error: --device {a.device}: {exc}", file=sys.stderr)
+        return 2
+    model = load_model(ckpt).to(device)
     (a.out / "depth_est").mkdir(parents=True, exist_ok=True)
     (a.out / "confidence").mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -165,13 +173,16 @@ def main(argv: list[str] | None = None) -> int:
         srcs = [s for s, _ in pairs[ref]][: a.views - 1]
         t0 = time.perf_counter()
         inputs = load_views(a.scene, ref, srcs, a.size, a.max_size, a.numdepth, a.interval_scale)
+        inputs.images = inputs.images.to(device)
         res = estimate(model, inputs, cfg)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
         dt = time.perf_counter() - t0
         timings[f"{ref:08d}"] = dt
         assert res.refined is not None
-        write_pfm(a.out / "depth_est" / f"{ref:08d}.pfm", res.refined[0].numpy())
+        write_pfm(a.out / "depth_est" / f"{ref:08d}.pfm", res.refined[0].cpu().numpy())
         for s, st in enumerate(res.stages):
-            write_pfm(a.out / "confidence" / f"{ref:08d}_stage{s + 1}.pfm", st.confidence[0].numpy())
+            write_pfm(a.out / "confidence" / f"{ref:08d}_stage{s + 1}.pfm", st.confidence[0].cpu().numpy())
         print(f"view {ref:08d}: {dt:.2f} s", file=sys.stderr)
     _write_json(
         a.out / "timings.json",
@@ -180,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
             "views": a.views,
             "size": list(inputs.images.shape[-1:-3:-1]) if refs else None,
             "threads": torch.get_num_threads(),
+            "device": str(device),
             "checkpoint": str(ckpt),
             "interval_scale": a.interval_scale,
             "ndepths": list(cfg.ndepths),

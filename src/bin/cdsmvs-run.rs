@@ -12,8 +12,9 @@ use cdsmvs::fusion::{
 use cdsmvs::io::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
 use cdsmvs::io::models::ModelSet;
 use cdsmvs::io::ply::{write_ply, PlyFormat};
+use cdsmvs::onnx::Device;
 use cdsmvs::pipeline::{
-    for_each_problem, fusion_view_masked, median_depth, write_depth_outputs, DepthMask, LoadOptions,
+    for_each_estimate, fusion_view_masked, median_depth, write_depth_outputs, DepthMask, LoadOptions,
 };
 use cdsmvs::scene::Scene;
 use clap::{Parser, ValueEnum};
@@ -130,6 +131,10 @@ struct Cli {
     /// graphs through ONNX Runtime) or auto (native where the CPU has AVX-512).
     #[arg(long, default_value = "auto")]
     backend: BackendKind,
+    /// Where the network runs: cpu, cuda[:N], tensorrt[:N], openvino or coreml; a list of GPUs
+    /// (cuda:0,1) deals the reference views over them, one engine each.
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Trade time for peak memory: on, off, or auto (on above 1 MP network inputs).
     #[arg(long, value_enum, default_value_t = Lean::Auto)]
     lean_memory: Lean,
@@ -200,13 +205,17 @@ fn run(cli: Cli) -> Result<()> {
             .clone()
             .or_else(|| std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from)),
         backend: cli.backend,
+        device: Device::Cpu,
         lean_memory: match cli.lean_memory {
             Lean::Auto => None,
             Lean::On => Some(true),
             Lean::Off => Some(false),
         },
     };
-    options.validate()?;
+    let devices = Device::parse_list(&cli.device)?;
+    for &device in &devices {
+        EngineOptions { device, ..options.clone() }.validate()?;
+    }
     let prob_thresholds = parse_prob_thresholds(&cli.prob_thresholds)?;
     let method = match cli.fusion {
         Fusion::Gipuma => FusionMethod::Gipuma(GipumaOptions {
@@ -265,7 +274,10 @@ fn run(cli: Cli) -> Result<()> {
     let models_dir = cli.models.clone().unwrap_or_else(ModelSet::default_dir);
     let models = ModelSet::open(&models_dir)?;
     tracing::info!(models = %models_dir.display(), checkpoint = %models.manifest.checkpoint, "models");
-    let engine = Engine::new(models, options)?;
+    let engines = devices
+        .iter()
+        .map(|&device| Engine::new(models.clone(), EngineOptions { device, ..options.clone() }))
+        .collect::<cdsmvs::Result<Vec<Engine>>>()?;
 
     let t0 = Instant::now();
     let bar = if cli.quiet { ProgressBar::hidden() } else { ProgressBar::new(refs.len() as u64) };
@@ -292,10 +304,10 @@ fn run(cli: Cli) -> Result<()> {
         }
         Ok(())
     });
-    let estimated = for_each_problem(&engine, &scene, &refs, load, |r, problem| {
+    let estimated = for_each_estimate(&engines, &scene, &refs, load, |r, estimated| {
         let name = scene.views[r].name.clone();
         bar.set_message(name.clone());
-        let problem = match problem {
+        let (problem, est) = match estimated {
             Ok(p) => p,
             Err(cdsmvs::Error::Scene(msg)) if scene.pairs.get(r).is_none_or(|p| p.is_empty()) => {
                 tracing::warn!("skipping view {name}: {msg}");
@@ -304,7 +316,6 @@ fn run(cli: Cli) -> Result<()> {
             }
             Err(e) => return Err(e),
         };
-        let est = engine.estimate(&problem)?;
         tracing::info!(
             view = %name,
             seconds = est.timings.total,

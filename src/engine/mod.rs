@@ -263,11 +263,14 @@ impl Engine {
     }
 }
 
-/// The backend `options` asks for; `auto` is native where the CPU has AVX-512.
+/// The backend `options` asks for; `auto` is native where the device is the CPU and it has AVX-512.
 fn open_backend(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Box<dyn Backend>> {
     Ok(match options.backend {
         BackendKind::Native => Box::new(NativeBackend::open(models, options, tuning)?),
         BackendKind::Onnx => Box::new(OnnxBackend::open(models, options, tuning)?),
+        BackendKind::Auto if !options.device.is_cpu() => {
+            Box::new(OnnxBackend::open(models, options, tuning)?)
+        }
         BackendKind::Auto if NativeBackend::available() => {
             Box::new(NativeBackend::open(models, options, tuning)?)
         }

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use std::str::FromStr;
 
 use crate::error::{Error, Result};
+use crate::onnx::device::Device;
 use crate::onnx::runtime::SessionOptions;
 
 /// How images are brought to the network's size (both sides multiples of 64).
@@ -85,6 +86,10 @@ pub struct EngineOptions {
     pub ort_library: Option<PathBuf>,
     /// Which implementation computes the network (default: native where the CPU supports it).
     pub backend: BackendKind,
+    /// Where the network runs (default: the CPU). Any other device runs the exported graphs
+    /// through that device's ONNX Runtime execution provider; opening the engine fails with
+    /// [`crate::Error::Device`] when the provider is missing, never falling back to the CPU.
+    pub device: Device,
     /// Trade time for peak memory (`None`: when the network input exceeds [`LEAN_PIXELS`]):
     /// buffers are returned to the system after each stage instead of kept for the next view,
     /// one pair runs at a time, and glibc returns freed blocks of 1 MiB or more at once (see
@@ -106,6 +111,7 @@ impl Default for EngineOptions {
             temperature: 0.01,
             ort_library: None,
             backend: BackendKind::Auto,
+            device: Device::Cpu,
             lean_memory: None,
         }
     }
@@ -154,6 +160,17 @@ impl EngineOptions {
                 return Err(invalid("max_size", m, "must be at least 64 pixels"));
             }
             _ => {}
+        }
+        if self.backend == BackendKind::Native && !self.device.is_cpu() {
+            return Err(invalid(
+                "backend",
+                self.backend,
+                format!(
+                    "the native kernels run on the CPU only; drop --backend native to run on {}, \
+                     or use --device cpu",
+                    self.device
+                ),
+            ));
         }
         if !(self.temperature.is_finite() && self.temperature > 0.0) {
             return Err(invalid("temperature", self.temperature, "must be positive (default 0.01)"));

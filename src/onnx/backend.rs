@@ -47,7 +47,7 @@ impl OnnxBackend {
     /// Load ONNX Runtime and open every graph the backend calls.
     pub fn open(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Self> {
         let env = environment(options.ort_library.as_deref())?;
-        let so = SessionOptions { threads: options.threads, ..tuning.session };
+        let so = SessionOptions { device: options.device, threads: options.threads, ..tuning.session };
         let open = |key: &str| -> Result<Mutex<Session>> {
             Ok(Mutex::new(open_session(env, &models.graph_path(key)?, so)?))
         };

@@ -1,6 +1,8 @@
 //! ONNX Runtime: finding and loading the library, sessions over the exported graphs.
 
 mod backend;
+pub mod device;
 pub mod runtime;
 
 pub use backend::OnnxBackend;
+pub use device::Device;

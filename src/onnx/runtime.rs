@@ -12,6 +12,7 @@ use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 
 use crate::error::{Error, Result};
+use crate::onnx::device::{execution_provider, Device};
 
 /// The ONNX Runtime release the graphs and the `ort` API level are built for.
 pub const ORT_VERSION: &str = "1.31.1";
@@ -55,7 +56,7 @@ fn in_venv(venv: &Path) -> Option<PathBuf> {
 
 /// Folders whose `.venv` counts as "the project's virtualenv": the working directory, the
 /// executable's folder and their ancestors, and this crate's source folder.
-fn venv_candidates() -> Vec<PathBuf> {
+pub(crate) fn venv_candidates() -> Vec<PathBuf> {
     let mut roots: Vec<PathBuf> = Vec::new();
     let mut starts = Vec::new();
     if let Ok(cwd) = std::env::current_dir() {
@@ -131,6 +132,8 @@ pub fn loaded_library() -> Option<&'static Path> {
 /// How sessions are configured.
 #[derive(Debug, Clone, Copy)]
 pub struct SessionOptions {
+    /// Where the graphs run (the execution provider; see [`crate::onnx::device`]).
+    pub device: Device,
     /// Intra-op threads (0: one per core).
     pub threads: usize,
     /// Let idle intra-op threads spin between parallel sections. Off by default: between graph
@@ -153,7 +156,14 @@ pub struct SessionOptions {
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        Self { threads: 0, spinning: false, memory_arena: false, full_optimisation: true, shared_arena: true }
+        Self {
+            device: Device::Cpu,
+            threads: 0,
+            spinning: false,
+            memory_arena: false,
+            full_optimisation: true,
+            shared_arena: true,
+        }
     }
 }
 
@@ -276,6 +286,14 @@ pub fn open_session(env: &Environment, path: &Path, opts: SessionOptions) -> Res
         register_shared_arena(env)?;
         builder = builder.with_env_allocators().map_err(|e| fail(e.to_string()))?;
     }
+    builder = execution_provider(builder, env, opts.device, threads, loaded_library())?;
+    let device_fail = |e: String| match opts.device {
+        Device::Cpu => fail(e),
+        d => Error::Device {
+            device: d.name(),
+            msg: format!("{}: could not be opened on it: {e}", path.display()),
+        },
+    };
     builder
         .with_execution_providers([ort::ep::CPU::default()
             .with_arena_allocator(opts.memory_arena || opts.shared_arena)
@@ -292,5 +310,5 @@ pub fn open_session(env: &Environment, path: &Path, opts: SessionOptions) -> Res
         .with_inter_op_spinning(false)
         .map_err(|e| fail(e.to_string()))?
         .commit_from_file(path)
-        .map_err(|e| fail(e.to_string()))
+        .map_err(|e| device_fail(e.to_string()))
 }
