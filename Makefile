@@ -7,7 +7,7 @@ SHARED ?= ../shared
 OFFICIAL_CKPT := $(SHARED)/weights/official/both_dtu_blended/cds_mvsnet.ckpt
 CARGO_FLAGS ?= --release
 
-.PHONY: demo test venv-runtime venv-dev build official-models rust-test python-test lint bench clean
+.PHONY: demo test gpu-runtime openvino-runtime venv-runtime venv-dev build official-models rust-test python-test lint bench clean
 
 # ONNX Runtime only (what the engine needs at run time).
 $(VENV)/.runtime:
@@ -20,6 +20,17 @@ $(VENV)/.runtime:
 $(VENV)/.dev: $(VENV)/.runtime python/pyproject.toml
 	$(PIP) install -q -e 'python/[dev]'
 	touch $@
+
+## make gpu-runtime: ONNX Runtime's GPU build (CUDA 13 and cuDNN 9 wheels) in the .venv, for --device cuda/tensorrt
+# The GPU wheel's files replace the CPU wheel's in site-packages/onnxruntime (it has the CPU provider
+# too); run it again after anything reinstalls onnxruntime.
+gpu-runtime: $(VENV)/.runtime
+	$(PIP) install -q 'onnxruntime-gpu[cuda,cudnn]==1.31.1'
+	$(PIP) install -q --force-reinstall --no-deps 'onnxruntime-gpu==1.31.1'
+
+## make openvino-runtime: OpenVINO's plugin for ONNX Runtime (beside onnxruntime 1.31.1), for --device openvino
+openvino-runtime: $(VENV)/.runtime
+	$(PIP) install -q --no-deps onnxruntime-ep-openvino==1.8.1
 
 venv-runtime: $(VENV)/.runtime
 venv-dev: $(VENV)/.dev

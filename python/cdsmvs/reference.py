@@ -159,6 +159,11 @@ def main(argv: list[str] | None = None) -> int:
         device = torch.device(a.device)
         if device.type == "cuda" and not torch.cuda.is_available():
             raise RuntimeError("this torch has no CUDA (a CPU wheel, or no GPU driver)")
+        if device.type == "cuda":
+            # Full f32, as on the CPU: TF32 convolutions would move the depths by more than the
+            # parity tolerances.
+            torch.backends.cuda.matmul.allow_tf32 = False
+            torch.backends.cudnn.allow_tf32 = False
     except RuntimeError as exc:
         print(f"error: --device {a.device}: {exc}", file=sys.stderr)
         return 2

@@ -338,7 +338,7 @@ pub fn execution_provider(
         Device::Cuda(id) => {
             require_builtin(device, library)?;
             preload_cuda_wheels(library);
-            with(builder, ort::ep::CUDA::default().with_device_id(gpu_index(device, id)?).build())
+            with(builder, cuda(gpu_index(device, id)?))
         }
         Device::TensorRt(id) => {
             require_builtin(device, library)?;
@@ -346,7 +346,7 @@ pub fn execution_provider(
             let id = gpu_index(device, id)?;
             // TensorRT's engines for the shapes seen, then CUDA for what TensorRT does not take.
             let b = with(builder, ort::ep::TensorRT::default().with_device_id(id).build())?;
-            with(b, ort::ep::CUDA::default().with_device_id(id).build())
+            with(b, cuda(id))
         }
         Device::CoreMl => {
             require_builtin(device, library)?;
@@ -373,6 +373,12 @@ pub fn execution_provider(
             builder.with_devices(devices, Some(&options)).map_err(|e| fail(e.into()))
         }
     }
+}
+
+/// The CUDA provider on GPU `id`, in full f32 (no TF32 convolutions: the results must meet the
+/// same tolerances as on the CPU).
+fn cuda(id: i32) -> ort::ep::ExecutionProviderDispatch {
+    ort::ep::CUDA::default().with_device_id(id).with_tf32(false).build()
 }
 
 fn gpu_index(device: Device, id: u32) -> Result<i32> {

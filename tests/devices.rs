@@ -1,0 +1,215 @@
+//! Devices: `--device` parsing and its errors, a provider the loaded ONNX Runtime lacks failing
+//! with the install command (non-zero exit, no output written), and OpenVINO's CPU runtime against
+//! the golden fixtures.
+
+mod common;
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use cdsmvs::engine::cascade::BaseRange;
+use cdsmvs::engine::{BackendKind, DepthProblem, Engine, EngineOptions};
+use cdsmvs::io::models::ModelSet;
+use cdsmvs::onnx::device::{available_providers, openvino_available};
+use cdsmvs::onnx::runtime::{environment, loaded_library};
+use cdsmvs::onnx::Device;
+use cdsmvs::Error;
+use common::{fixture_camera, official_models, shared_file, Npz};
+use ndarray::{s, Array3};
+
+#[test]
+fn device_lists_parse() {
+    let ok = [
+        ("cpu", vec![Device::Cpu]),
+        ("CUDA", vec![Device::Cuda(0)]),
+        ("cuda:1", vec![Device::Cuda(1)]),
+        ("cuda:0,1", vec![Device::Cuda(0), Device::Cuda(1)]),
+        ("cuda:0, cuda:2", vec![Device::Cuda(0), Device::Cuda(2)]),
+        ("tensorrt:1,3", vec![Device::TensorRt(1), Device::TensorRt(3)]),
+        ("cuda:0,tensorrt:1", vec![Device::Cuda(0), Device::TensorRt(1)]),
+        ("openvino", vec![Device::OpenVino]),
+        ("coreml", vec![Device::CoreMl]),
+    ];
+    for (text, want) in ok {
+        assert_eq!(Device::parse_list(text).unwrap(), want, "{text}");
+    }
+    for d in [Device::Cpu, Device::Cuda(3), Device::TensorRt(0), Device::OpenVino, Device::CoreMl] {
+        assert_eq!(d.name().parse::<Device>().unwrap(), d);
+    }
+    let bad = [
+        ("", "empty"),
+        ("cuda:0,", "empty"),
+        ("vulkan", "unknown device"),
+        ("cuda:x", "not a device index"),
+        ("cuda:-1", "not a device index"),
+        ("3", "bare index"),
+        ("cpu:0", "takes no device index"),
+        ("openvino:1", "takes no device index"),
+        ("cuda:0,0", "listed twice"),
+        ("cuda,cuda:0", "listed twice"),
+        ("cuda:0,cpu", "only GPUs"),
+        ("openvino,coreml", "only GPUs"),
+    ];
+    for (text, want) in bad {
+        match Device::parse_list(text) {
+            Err(Error::InvalidOption { name: "device", msg, .. }) => {
+                assert!(msg.contains(want), "{text:?}: {msg}")
+            }
+            other => panic!("{text:?}: expected an invalid-option error, got {other:?}"),
+        }
+    }
+}
+
+#[test]
+fn native_backend_refuses_other_devices() {
+    for device in [Device::Cuda(0), Device::OpenVino] {
+        let o = EngineOptions { backend: BackendKind::Native, device, ..Default::default() };
+        let msg = o.validate().unwrap_err().to_string();
+        assert!(msg.contains("CPU only") && msg.contains(&device.name()), "{msg}");
+    }
+    EngineOptions { backend: BackendKind::Native, ..Default::default() }.validate().unwrap();
+    EngineOptions { backend: BackendKind::Onnx, device: Device::Cuda(1), ..Default::default() }
+        .validate()
+        .unwrap();
+}
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The loaded ONNX Runtime's providers, or `None` (with a reason) when it cannot be loaded.
+fn providers() -> Option<Vec<String>> {
+    match environment(None) {
+        Ok(_) => Some(available_providers().expect("list providers")),
+        Err(e) => {
+            if std::env::var("CI").as_deref() == Ok("true") {
+                panic!("ONNX Runtime is required under CI=true: {e}");
+            }
+            eprintln!("skipping: {e}");
+            None
+        }
+    }
+}
+
+/// With the CPU build of ONNX Runtime, asking for a GPU fails before anything runs: one error
+/// line naming the missing provider and the install command, a non-zero exit, no output file.
+#[test]
+fn missing_provider_is_a_named_error_with_the_install_command() {
+    let Some(have) = providers() else { return };
+    assert!(have.iter().any(|p| p == "CPUExecutionProvider"), "{have:?}");
+    let dir = tempfile::tempdir().unwrap();
+    for (device, provider, fix) in [
+        ("cuda", "CUDAExecutionProvider", "make gpu-runtime"),
+        ("cuda:0,1", "CUDAExecutionProvider", "pip install 'onnxruntime-gpu[cuda,cudnn]==1.31.1'"),
+        ("tensorrt:1", "TensorrtExecutionProvider", "make gpu-runtime"),
+        ("coreml", "CoreMLExecutionProvider", "macOS"),
+    ] {
+        if have.iter().any(|p| p == provider) {
+            eprintln!("{device}: this ONNX Runtime has {provider}; its absence is not checked");
+            continue;
+        }
+        let out = dir.path().join(format!("{}.ply", device.replace([':', ','], "_")));
+        let depth = dir.path().join(format!("{}_depth", device.replace([':', ','], "_")));
+        let o = Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
+            .arg(repo().join("examples/synthetic"))
+            .args(["--max-size", "320", "--threads", "1", "-q", "--device", device])
+            .arg("--out")
+            .arg(&out)
+            .arg("--depth-dir")
+            .arg(&depth)
+            .current_dir(repo())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{device}: expected failure:\n{err}");
+        assert!(!err.contains("panicked"), "{device}: panic:\n{err}");
+        let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
+        assert_eq!(lines.len(), 1, "{device}: expected one error line:\n{err}");
+        let line = lines[0];
+        assert!(line.contains("device ") && line.contains(provider) && line.contains(fix), "{device}: {line}");
+        assert!(!out.exists() && !depth.exists(), "{device}: output written despite the error");
+    }
+    // The library says the same through the API, as a Device error.
+    if !have.iter().any(|p| p == "CUDAExecutionProvider") {
+        let models = repo().join("models");
+        let options = EngineOptions { device: Device::Cuda(0), threads: 1, ..Default::default() };
+        match Engine::new(ModelSet::open(&models).unwrap(), options) {
+            Err(Error::Device { device, msg }) => {
+                assert_eq!(device, "cuda:0");
+                let lib = loaded_library().unwrap().display().to_string();
+                assert!(msg.contains(&lib) && msg.contains("make gpu-runtime"), "{msg}");
+            }
+            Err(e) => panic!("expected a device error, got {e}"),
+            Ok(_) => panic!("a CUDA engine opened on {have:?}"),
+        }
+    }
+}
+
+fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() - 1) as f64 * p / 100.0).round() as usize]
+}
+
+fn fixture_problem(npz: &Npz) -> DepthProblem {
+    let images = npz.f32("images");
+    let v = images.shape()[0];
+    let dv = npz.get("depth_values");
+    let n = dv.len();
+    DepthProblem {
+        images: (0..v)
+            .map(|i| images.slice(s![i, .., .., ..]).to_owned().into_dimensionality().unwrap())
+            .collect::<Vec<Array3<f32>>>(),
+        cameras: (0..v).map(|i| fixture_camera(npz, i)).collect(),
+        range: BaseRange {
+            depth_min: dv[[0]],
+            interval: dv[[1]] - dv[[0]],
+            depth_max: dv[[n - 1]],
+            num: n as u32,
+        },
+        reference: 0,
+        view_indices: (0..v).collect(),
+        content_size: None,
+    }
+}
+
+/// OpenVINO's CPU runtime (the plugin, at f32) meets the fixtures with the tolerances of the other
+/// backends. Skips when the plugin is not installed (`make openvino-runtime`), except under CI=true.
+#[test]
+fn openvino_meets_the_golden_fixtures() {
+    let Some(models) = official_models() else { return };
+    let Ok(env) = environment(None) else { return };
+    if !openvino_available(env, loaded_library()) {
+        if std::env::var("CI").as_deref() == Ok("true") {
+            panic!("OpenVINO's plugin is required under CI=true (make openvino-runtime)");
+        }
+        eprintln!("skipping: OpenVINO's plugin is not installed (make openvino-runtime)");
+        return;
+    }
+    let options =
+        EngineOptions { threads: 2, backend: BackendKind::Onnx, device: Device::OpenVino, ..Default::default() };
+    let engine = Engine::new(ModelSet::open(&models).unwrap(), options).unwrap();
+    for name in ["dtu_scan24_ref0_640x512_v5.npz", "dtu_scan24_ref30_640x512_v5.npz"] {
+        let Some(path) = shared_file(&format!("fixtures/official/{name}")) else { return };
+        let npz = Npz::open(&path);
+        let problem = fixture_problem(&npz);
+        let est = engine.estimate(&problem).unwrap();
+        let again = engine.estimate(&problem).unwrap();
+        assert!(est.depth == again.depth, "{name}: two OpenVINO estimates of one problem differ");
+        let iv = problem.range.interval;
+        let want = npz.get("depth");
+        assert_eq!(est.depth.dim(), (want.shape()[0], want.shape()[1]));
+        let err: Vec<f64> =
+            est.depth.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs() / iv).collect();
+        let (p99, p999) = (percentile(err.clone(), 99.0), percentile(err, 99.9));
+        eprintln!("{name} openvino: refined depth |error| p99 {p99:.5} p99.9 {p999:.5} intervals");
+        assert!(p99 <= 0.01 && p999 <= 0.05, "{name} openvino: p99 {p99} p99.9 {p999}");
+        for s in 0..3 {
+            let want = npz.get(&format!("stage{}_confidence", s + 1));
+            let got = &est.stages[s].confidence;
+            let err: Vec<f64> = got.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs()).collect();
+            let p = percentile(err, 99.9);
+            eprintln!("{name} openvino: stage {} confidence p99.9 {p:.2e}", s + 1);
+            assert!(p <= 5e-3, "{name} openvino: stage {} confidence p99.9 {p}", s + 1);
+        }
+    }
+}
