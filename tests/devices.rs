@@ -126,7 +126,10 @@ fn missing_provider_is_a_named_error_with_the_install_command() {
         let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
         assert_eq!(lines.len(), 1, "{device}: expected one error line:\n{err}");
         let line = lines[0];
-        assert!(line.contains("device ") && line.contains(provider) && line.contains(fix), "{device}: {line}");
+        assert!(
+            line.contains("device ") && line.contains(provider) && line.contains(fix),
+            "{device}: {line}"
+        );
         assert!(!out.exists() && !depth.exists(), "{device}: output written despite the error");
     }
     // The library says the same through the API, as a Device error.
@@ -185,8 +188,12 @@ fn openvino_meets_the_golden_fixtures() {
         eprintln!("skipping: OpenVINO's plugin is not installed (make openvino-runtime)");
         return;
     }
-    let options =
-        EngineOptions { threads: 2, backend: BackendKind::Onnx, device: Device::OpenVino, ..Default::default() };
+    let options = EngineOptions {
+        threads: 2,
+        backend: BackendKind::Onnx,
+        device: Device::OpenVino,
+        ..Default::default()
+    };
     let engine = Engine::new(ModelSet::open(&models).unwrap(), options).unwrap();
     for name in ["dtu_scan24_ref0_640x512_v5.npz", "dtu_scan24_ref30_640x512_v5.npz"] {
         let Some(path) = shared_file(&format!("fixtures/official/{name}")) else { return };
@@ -212,4 +219,63 @@ fn openvino_meets_the_golden_fixtures() {
             assert!(p <= 5e-3, "{name} openvino: stage {} confidence p99.9 {p}", s + 1);
         }
     }
+}
+
+/// Views dealt over several engines (as `--device cuda:0,1` does, here two CPU engines) come back
+/// in the order asked for, with the same estimates as one engine gives; an error of the callback
+/// stops the run and is returned.
+#[test]
+fn dealt_views_come_back_in_order_with_the_same_estimates() {
+    use cdsmvs::engine::Resolution;
+    use cdsmvs::pipeline::{for_each_estimate, LoadOptions};
+    use cdsmvs::Scene;
+
+    if environment(None).is_err() {
+        return;
+    }
+    let scene = Scene::open_mvsnet(repo().join("examples/synthetic")).unwrap();
+    let open = || {
+        let options = EngineOptions {
+            views: 3,
+            threads: 1,
+            resolution: Resolution::Exact(192, 128),
+            backend: BackendKind::Onnx,
+            ..Default::default()
+        };
+        Engine::new(ModelSet::open(repo().join("models")).unwrap(), options).unwrap()
+    };
+    let refs = [4, 0, 6, 2, 1];
+    let run = |engines: &[Engine]| {
+        let mut got = Vec::new();
+        for_each_estimate(engines, &scene, &refs, LoadOptions::default(), |r, est| {
+            let (problem, est) = est?;
+            assert_eq!(problem.reference, r);
+            got.push((r, est.depth));
+            Ok(())
+        })
+        .unwrap();
+        got
+    };
+    let one = run(&[open()]);
+    let two = run(&[open(), open()]);
+    assert_eq!(one.iter().map(|(r, _)| *r).collect::<Vec<_>>(), refs);
+    assert_eq!(two.iter().map(|(r, _)| *r).collect::<Vec<_>>(), refs);
+    for ((r, a), (_, b)) in one.iter().zip(&two) {
+        assert!(a == b, "view {r}: two engines gave another depth than one");
+    }
+    // An estimate error stops the run and is returned; a callback error too.
+    let engines = [open(), open()];
+    let mut seen = 0;
+    let res = for_each_estimate(&engines, &scene, &refs, LoadOptions::default(), |_, _| {
+        seen += 1;
+        if seen == 2 {
+            Err(Error::Scene("stop here".into()))
+        } else {
+            Ok(())
+        }
+    });
+    assert!(matches!(res, Err(Error::Scene(m)) if m == "stop here"));
+    assert_eq!(seen, 2);
+    // No engine: an error, not a hang.
+    assert!(for_each_estimate(&[], &scene, &refs, LoadOptions::default(), |_, _| Ok(())).is_err());
 }
