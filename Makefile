@@ -29,8 +29,11 @@ gpu-runtime: $(VENV)/.runtime
 	$(PIP) install -q --force-reinstall --no-deps 'onnxruntime-gpu==1.31.1'
 
 ## make openvino-runtime: OpenVINO's plugin for ONNX Runtime (beside onnxruntime 1.31.1), for --device openvino
-openvino-runtime: $(VENV)/.runtime
+$(VENV)/.openvino: $(VENV)/.runtime
 	$(PIP) install -q --no-deps onnxruntime-ep-openvino==1.8.1
+	touch $@
+
+openvino-runtime: $(VENV)/.openvino
 
 venv-runtime: $(VENV)/.runtime
 venv-dev: $(VENV)/.dev
@@ -51,7 +54,8 @@ build/official/manifest.json: $(VENV)/.dev $(wildcard python/cdsmvs/export/*.py)
 
 official-models: build/official/manifest.json
 
-rust-test: $(VENV)/.dev official-models
+# The OpenVINO plugin for tests/devices.rs (x86-64 Linux wheels).
+rust-test: $(VENV)/.dev official-models openvino-runtime
 	cargo test $(CARGO_FLAGS) -- --test-threads=1
 
 python-test: $(VENV)/.dev
