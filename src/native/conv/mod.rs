@@ -45,7 +45,7 @@ pub fn native_available() -> bool {
 
 /// `c` planes of `h x w` with a zero border of `pad` on every side, row stride
 /// `round_up(w, 16) + 2 * pad` and spare zero rows, so a tile may read whole vectors and
-/// [`MAX_ROWS`] rows past any valid pixel without leaving the buffer.
+/// `MAX_ROWS` rows past any valid pixel without leaving the buffer.
 #[derive(Debug, Clone)]
 pub struct Padded {
     pub c: usize,
@@ -131,7 +131,7 @@ impl Padded {
     }
 }
 
-/// Layout of a slab of a cost volume for [`crate::native::feature_net::conv0_slab`]: `n` hypothesis
+/// Layout of a slab of a cost volume for [`crate::native::cost_conv0::conv0_slab`]: `n` hypothesis
 /// slices of `c` channels of `h x w`, each slice `[rows][c][wp]` with a zero border of 1 (the
 /// geometry of [`Padded`]), so that one row of every channel of a slice is one contiguous run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -233,7 +233,7 @@ impl<'a> ConvInput<'a> {
 }
 
 /// Weights of a convolution with `cin` input planes and `kh x kw` taps, packed per group of
-/// output channels (see [`plan`]) as `[plane][ky][kx][g]`.
+/// output channels (see `plan`) as `[plane][ky][kx][g]`.
 #[derive(Debug, Clone)]
 pub struct ConvWeights {
     pub cin: usize,
@@ -586,243 +586,6 @@ mod avx512 {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[allow(clippy::too_many_arguments)]
-    fn reference(
-        x: &[f32],
-        c: usize,
-        h: usize,
-        w: usize,
-        wt: &[f32],
-        cout: usize,
-        ks: usize,
-        first: isize,
-    ) -> Vec<f32> {
-        let mut out = vec![0f32; cout * h * w];
-        for o in 0..cout {
-            for y in 0..h {
-                for xx in 0..w {
-                    let mut s = 0f64;
-                    for i in 0..c {
-                        for ky in 0..ks {
-                            for kx in 0..ks {
-                                let yy = y as isize + ky as isize + first;
-                                let xs = xx as isize + kx as isize + first;
-                                if yy >= 0 && xs >= 0 && (yy as usize) < h && (xs as usize) < w {
-                                    s += (wt[((o * c + i) * ks + ky) * ks + kx]
-                                        * x[(i * h + yy as usize) * w + xs as usize])
-                                        as f64;
-                                }
-                            }
-                        }
-                    }
-                    out[(o * h + y) * w + xx] = s as f32 + 0.25 * o as f32;
-                }
-            }
-        }
-        out
-    }
-
-    #[test]
-    fn conv_matches_a_direct_sum() {
-        // 60 planes take two passes over the input (see `L1_LINES`).
-        for &(c, cout, ks, h, w) in
-            &[(3, 11, 7, 9, 37), (8, 19, 5, 6, 16), (2, 35, 1, 5, 3), (4, 8, 3, 1, 20), (60, 8, 3, 7, 21)]
-        {
-            let first = -((ks as isize - 1) / 2);
-            let x: Vec<f32> = (0..c * h * w).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
-            let wt: Vec<f32> =
-                (0..cout * c * ks * ks).map(|i| ((i * 13 % 29) as f32 - 14.0) / 30.0).collect();
-            let bias: Vec<f32> = (0..cout).map(|o| 0.25 * o as f32).collect();
-            let mut p = Padded::zeros(c, h, w, (ks - 1) / 2);
-            p.rows_mut()
-                .for_each(|(i, y, row)| row.copy_from_slice(&x[(i * h + y) * w..(i * h + y + 1) * w]));
-            let want = reference(&x, c, h, w, &wt, cout, ks, first);
-            for relu in [false, true] {
-                let mut weights = ConvWeights::new(&wt, cout, c, ks, Some(&bias)).unwrap();
-                weights.relu = relu;
-                let mut out = vec![f32::NAN; cout * h * w];
-                let planes: Vec<usize> = (0..cout).map(|o| o * h * w).collect();
-                // Both tile kernels (CPUs without AVX-512 run the portable one), in parallel,
-                // serially, and serially by bands of 2 rows from `input_from`.
-                for (simd, mode) in [(true, 0), (false, 0), (true, 1), (true, 2), (false, 2)] {
-                    out.fill(f32::NAN);
-                    if mode < 2 {
-                        let o = ConvOutput { data: &mut out, planes: planes.clone(), stride: w };
-                        conv_with(&p.input(first).unwrap(), &weights, h, w, o, simd, mode == 0).unwrap();
-                    } else {
-                        for y0 in (0..h).step_by(2) {
-                            let bh = (h - y0).min(2);
-                            let o = ConvOutput {
-                                data: &mut out,
-                                planes: planes.iter().map(|p| p + y0 * w).collect(),
-                                stride: w,
-                            };
-                            conv_with(&p.input_from(y0, first).unwrap(), &weights, bh, w, o, simd, false)
-                                .unwrap();
-                        }
-                    }
-                    for (a, b) in out.iter().zip(&want) {
-                        let b = if relu { b.max(0.0) } else { *b };
-                        assert!(
-                            (a - b).abs() < 1e-4,
-                            "{c}->{cout} k{ks} {h}x{w} relu {relu} simd {simd} mode {mode}: {a} vs {b}"
-                        );
-                    }
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn rectangular_kernels_match_a_direct_sum() {
-        // Taps from the output pixel onwards (first tap 0, the far border only), as the head's
-        // parity classes use them.
-        for &(c, cout, kh, kw, h, w) in &[(16, 8, 1, 2, 5, 21), (32, 8, 2, 1, 7, 16), (5, 3, 2, 2, 4, 40)] {
-            let x: Vec<f32> = (0..c * h * w).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
-            let wt: Vec<f32> =
-                (0..cout * c * kh * kw).map(|i| ((i * 13 % 29) as f32 - 14.0) / 30.0).collect();
-            let mut p = Padded::zeros(c, h, w, 1);
-            p.rows_mut()
-                .for_each(|(i, y, row)| row.copy_from_slice(&x[(i * h + y) * w..(i * h + y + 1) * w]));
-            let weights = ConvWeights::rect(&wt, cout, c, (kh, kw), None).unwrap();
-            let planes: Vec<usize> = (0..cout).map(|o| o * h * w).collect();
-            for simd in [true, false] {
-                let mut out = vec![f32::NAN; cout * h * w];
-                let o = ConvOutput { data: &mut out, planes: planes.clone(), stride: w };
-                conv_with(&p.input(0).unwrap(), &weights, h, w, o, simd, true).unwrap();
-                for o in 0..cout {
-                    for y in 0..h {
-                        for xx in 0..w {
-                            let mut s = 0f64;
-                            for i in 0..c {
-                                for ky in 0..kh {
-                                    for kx in 0..kw {
-                                        if y + ky < h && xx + kx < w {
-                                            s += f64::from(wt[((o * c + i) * kh + ky) * kw + kx])
-                                                * f64::from(x[(i * h + y + ky) * w + xx + kx]);
-                                        }
-                                    }
-                                }
-                            }
-                            let a = out[(o * h + y) * w + xx];
-                            assert!(
-                                (f64::from(a) - s).abs() < 1e-4,
-                                "{c}->{cout} {kh}x{kw} simd {simd}: {a} vs {s}"
-                            );
-                        }
-                    }
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn slab_clearing_leaves_only_what_is_written_or_copied() {
-        let l = SlabLayout::new(3, 5, 4, 7);
-        for (written, keep) in [(1..4, 0), (2..5, 2), (2..2, 2), (0..5, 0)] {
-            let mut buf = vec![f32::NAN; l.len()];
-            l.clear_unwritten(&mut buf, written.clone(), keep);
-            // What stays unset must be exactly the kept slices and the written interiors.
-            let mut set = vec![false; l.len()];
-            set[..keep * l.slice_len()].fill(true);
-            for j in written.clone() {
-                for ch in 0..3 {
-                    for y in 0..4 {
-                        let o = l.offset(j, ch, y);
-                        set[o..o + 7].fill(true);
-                    }
-                }
-            }
-            for (i, (v, s)) in buf.iter().zip(&set).enumerate() {
-                assert!(if *s { v.is_nan() } else { *v == 0.0 }, "{written:?} keep {keep}: value {i} is {v}");
-            }
-        }
-    }
-
-    #[test]
-    fn bad_shapes_are_errors() {
-        assert!(ConvWeights::new(&[0.0; 10], 2, 1, 3, None).is_err());
-        let p = Padded::zeros(1, 4, 4, 0);
-        let w = ConvWeights::new(&[0.0; 9], 1, 1, 3, None).unwrap();
-        let mut out = vec![0f32; 16];
-        // taps reach past a zero-width border
-        assert!(p.input(-1).is_err());
-        let q = Padded::zeros(1, 4, 4, 1);
-        let r =
-            conv(&q.input(-1).unwrap(), &w, 4, 4, ConvOutput { data: &mut out, planes: vec![4], stride: 4 });
-        assert!(r.is_err(), "output past its buffer");
-        // Two planes whose rows interleave (row stride 8, planes 4 apart) are disjoint; 2 apart
-        // they overlap.
-        let w2 = ConvWeights::new(&[0.0; 18], 2, 1, 3, None).unwrap();
-        let mut out = vec![0f32; 32];
-        let ok = conv(
-            &q.input(-1).unwrap(),
-            &w2,
-            4,
-            4,
-            ConvOutput { data: &mut out, planes: vec![0, 4], stride: 8 },
-        );
-        assert!(ok.is_ok());
-        let bad = conv(
-            &q.input(-1).unwrap(),
-            &w2,
-            4,
-            4,
-            ConvOutput { data: &mut out, planes: vec![0, 2], stride: 8 },
-        );
-        assert!(bad.is_err(), "overlapping rows");
-    }
-}
-
+mod speed;
 #[cfg(test)]
-mod speed {
-    use super::*;
-
-    #[test]
-    #[ignore]
-    fn conv_speed() {
-        let cases: Vec<(usize, usize, usize, usize, usize, usize)> = std::env::var("CONV_CASES")
-            .ok()
-            .map(|v| {
-                v.split(';')
-                    .map(|c| {
-                        let n: Vec<usize> = c.split(',').map(|x| x.parse().unwrap()).collect();
-                        (n[0], n[1], n[2], n[3], n[4], n[5])
-                    })
-                    .collect()
-            })
-            .unwrap_or(vec![
-                (8, 11, 7, 256, 320, 10),
-                (16, 19, 5, 128, 160, 20),
-                (48, 8, 3, 128, 160, 20),
-                (96, 8, 3, 64, 80, 40),
-            ]);
-        for &(c, cout, ks, h, w, reps) in &cases {
-            let mut p = Padded::zeros(c, h, w, (ks - 1) / 2);
-            p.rows_mut().for_each(|(i, y, row)| {
-                row.iter_mut().enumerate().for_each(|(x, v)| *v = ((i + y + x) % 7) as f32)
-            });
-            let wt = vec![0.01f32; cout * c * ks * ks];
-            let weights = ConvWeights::new(&wt, cout, c, ks, None).unwrap();
-            let mut out = vec![0f32; cout * h * w];
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                let planes = (0..cout).map(|o| o * h * w).collect();
-                conv(
-                    &p.input(-((ks as isize - 1) / 2)).unwrap(),
-                    &weights,
-                    h,
-                    w,
-                    ConvOutput { data: &mut out, planes, stride: w },
-                )
-                .unwrap();
-            }
-            let s = t.elapsed().as_secs_f64() / reps as f64;
-            let flop = 2.0 * (c * cout * ks * ks * h * w) as f64;
-            eprintln!("{c}->{cout} k{ks} {h}x{w}: {:.2} ms, {:.1} GFLOP/s", s * 1e3, flop / s / 1e9);
-        }
-    }
-}
+mod tests;
