@@ -7,7 +7,7 @@ SHARED ?= ../shared
 OFFICIAL_CKPT := $(SHARED)/weights/official/both_dtu_blended/cds_mvsnet.ckpt
 CARGO_FLAGS ?= --release
 
-.PHONY: demo test venv-runtime venv-dev build official-models rust-test python-test python-engine-test lint fuzz bench clean
+.PHONY: demo test gpu-runtime openvino-runtime venv-runtime venv-dev build official-models rust-test python-test python-engine-test lint fuzz bench clean
 
 # ONNX Runtime only (what the engine needs at run time).
 $(VENV)/.runtime:
@@ -20,6 +20,20 @@ $(VENV)/.runtime:
 $(VENV)/.dev: $(VENV)/.runtime python/pyproject.toml
 	$(PIP) install -q -e 'python/[dev,distributed]'
 	touch $@
+
+## make gpu-runtime: ONNX Runtime's GPU build (CUDA 13 and cuDNN 9 wheels) in the .venv, for --device cuda/tensorrt
+# The GPU wheel's files replace the CPU wheel's in site-packages/onnxruntime (it has the CPU provider
+# too); run it again after anything reinstalls onnxruntime.
+gpu-runtime: $(VENV)/.runtime
+	$(PIP) install -q 'onnxruntime-gpu[cuda,cudnn]==1.31.1'
+	$(PIP) install -q --force-reinstall --no-deps 'onnxruntime-gpu==1.31.1'
+
+## make openvino-runtime: OpenVINO's plugin for ONNX Runtime (beside onnxruntime 1.31.1), for --device openvino
+$(VENV)/.openvino: $(VENV)/.runtime
+	$(PIP) install -q --no-deps onnxruntime-ep-openvino==1.8.1
+	touch $@
+
+openvino-runtime: $(VENV)/.openvino
 
 venv-runtime: $(VENV)/.runtime
 venv-dev: $(VENV)/.dev
@@ -40,7 +54,8 @@ build/official/manifest.json: $(VENV)/.dev $(wildcard python/cdsmvs/export/*.py)
 
 official-models: build/official/manifest.json
 
-rust-test: $(VENV)/.dev official-models
+# The OpenVINO plugin for tests/devices.rs (x86-64 Linux wheels).
+rust-test: $(VENV)/.dev official-models openvino-runtime
 	cargo test $(CARGO_FLAGS) -- --test-threads=1
 
 python-test: $(VENV)/.dev

@@ -24,6 +24,9 @@ pub enum Error {
     /// A message that already starts with `ONNX Runtime: ` (one wrapped twice) gets no second prefix.
     #[error("ONNX Runtime: {}", .0.strip_prefix("ONNX Runtime: ").unwrap_or(.0))]
     Runtime(String),
+    /// A device (execution provider) that cannot run here: what is missing and how to install it.
+    #[error("device {device}: {msg}")]
+    Device { device: String, msg: String },
     #[error("fusion: {0}")]
     Fusion(String),
     #[error("{path}: could not write output: {msg}")]

@@ -15,8 +15,9 @@ use cdsmvs::io::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOption
 use cdsmvs::io::models::ModelSet;
 use cdsmvs::io::ply::{write_ply, PlyFormat};
 use cdsmvs::io::ply_stream::PlyStream;
+use cdsmvs::onnx::Device;
 use cdsmvs::pipeline::{
-    for_each_problem, fusion_view_masked, median_depth, write_depth_outputs, DepthMask, LoadOptions,
+    for_each_estimate, fusion_view_masked, median_depth, write_depth_outputs, DepthMask, LoadOptions,
 };
 use cdsmvs::scene::Scene;
 use cdsmvs::store::{
@@ -187,6 +188,11 @@ struct EngineArgs {
     /// graphs through ONNX Runtime) or auto (native where the CPU has AVX-512).
     #[arg(long, default_value = "auto")]
     backend: BackendKind,
+    /// Where the network runs: cpu, cuda[:N], tensorrt[:N], openvino or coreml; a list of GPUs
+    /// (cuda:0,1) deals the reference views over them, one engine each (one-shot runs; give each
+    /// `estimate` shard its own device).
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Trade time for peak memory: on, off, or auto (on above 1 MP network inputs).
     #[arg(long, value_enum, default_value_t = Lean::Auto)]
     lean_memory: Lean,
@@ -276,7 +282,9 @@ fn init_logging(verbose: u8) {
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 
-fn engine_options(e: &EngineArgs, threads: usize) -> Result<EngineOptions> {
+/// The engine options of `e` and the devices `--device` names (the options' `device` is the
+/// first; each device's options are validated).
+fn engine_options(e: &EngineArgs, threads: usize) -> Result<(EngineOptions, Vec<Device>)> {
     let resolution = match (&e.size, e.pad) {
         (Some(_), true) => {
             bail!("--size and --pad exclude each other: --size resizes, --pad keeps the pixels")
@@ -300,18 +308,23 @@ fn engine_options(e: &EngineArgs, threads: usize) -> Result<EngineOptions> {
         // The binary, not the library, reads the environment.
         ort_library: e.ort_library.clone().or_else(|| std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from)),
         backend: e.backend,
+        device: Device::Cpu,
         lean_memory: match e.lean_memory {
             Lean::Auto => None,
             Lean::On => Some(true),
             Lean::Off => Some(false),
         },
     };
-    options.validate()?;
+    let devices = Device::parse_list(&e.device)?;
+    for &device in &devices {
+        EngineOptions { device, ..options.clone() }.validate()?;
+    }
     if let Some(lib) = &options.ort_library {
         cdsmvs::io::elf_check::check_onnxruntime_library(lib)?;
     }
     cdsmvs::io::images::set_max_image_pixels(e.max_image_pixels);
-    Ok(options)
+    let first = devices.first().copied().unwrap_or(Device::Cpu);
+    Ok((EngineOptions { device: first, ..options }, devices))
 }
 
 /// The fusion method, its probability thresholds (checked against the estimates' `stages`) and
@@ -414,7 +427,7 @@ fn default_max_memory() -> usize {
 
 fn run_oneshot(cli: RunArgs) -> Result<()> {
     let scene_path = cli.scene.clone().context("SCENE is required")?;
-    let options = engine_options(&cli.engine, cli.common.threads)?;
+    let (options, devices) = engine_options(&cli.engine, cli.common.threads)?;
     let (method, prob_thresholds, mask) = fusion_settings(&cli.fusion, options.ndepths.len())?;
     init_threads(cli.common.threads)?;
     check_out(&cli.out)?;
@@ -426,7 +439,10 @@ fn run_oneshot(cli: RunArgs) -> Result<()> {
     cdsmvs::limits::check_memory(&options, &scene, cdsmvs::limits::physical_memory().unwrap_or(u64::MAX))?;
     let refs = parse_refs(cli.engine.refs.as_deref(), &scene)?;
     let (_, models) = open_models(&cli.engine)?;
-    let engine = Engine::new(models, options)?;
+    let engines = devices
+        .iter()
+        .map(|&device| Engine::new(models.clone(), EngineOptions { device, ..options.clone() }))
+        .collect::<cdsmvs::Result<Vec<Engine>>>()?;
     let stems = file_stems(&scene);
 
     let t0 = Instant::now();
@@ -449,10 +465,10 @@ fn run_oneshot(cli: RunArgs) -> Result<()> {
             Ok(())
         })
         .context("could not start the depth-map writer thread")?;
-    let estimated = for_each_problem(&engine, &scene, &refs, load, |r, problem| {
+    let estimated = for_each_estimate(&engines, &scene, &refs, load, |r, estimated| {
         let name = scene.views[r].name.clone();
         bar.set_message(name.clone());
-        let problem = match problem {
+        let (problem, est) = match estimated {
             Ok(p) => p,
             Err(cdsmvs::Error::Scene(msg)) if scene.pairs.get(r).is_none_or(|p| p.is_empty()) => {
                 tracing::warn!("skipping view {name}: {msg}");
@@ -461,7 +477,6 @@ fn run_oneshot(cli: RunArgs) -> Result<()> {
             }
             Err(e) => return Err(e),
         };
-        let est = engine.estimate(&problem)?;
         tracing::info!(
             view = %name,
             seconds = est.timings.total,
@@ -513,7 +528,13 @@ fn run_estimate(cmd: EstimateCmd) -> Result<()> {
         Some(s) => s.parse::<Shard>()?,
         None => Shard::ALL,
     };
-    let options = engine_options(&cmd.engine, cmd.common.threads)?;
+    let (options, devices) = engine_options(&cmd.engine, cmd.common.threads)?;
+    if devices.len() > 1 {
+        bail!(
+            "--device {}: estimate runs on one device; start one `estimate --shard K/N` per device instead",
+            cmd.engine.device
+        );
+    }
     init_threads(cmd.common.threads)?;
     let scene = open_scene(&cmd.scene, cmd.engine.numdepth, cmd.engine.bbox_margin)?;
     cdsmvs::limits::check_memory(&options, &scene, cdsmvs::limits::physical_memory().unwrap_or(u64::MAX))?;
