@@ -136,7 +136,12 @@ def run_depths(
         if threads:
             cmd += ["--threads", str(threads)]
         subprocess.run(cmd, check=True)
-        return {r: read_pfm(out / f"{r}.pfm") for r in refs}
+        # depth files are named by the image's stem (the scenes here name images %08d), or, by older
+        # engines, by the view index
+        return {
+            r: read_pfm(out / f"{r:08d}.pfm" if (out / f"{r:08d}.pfm").is_file() else out / f"{r}.pfm")
+            for r in refs
+        }
     from .reference import main as reference_main
 
     args = [str(scene), "--out", str(out), "--size", size, "--views", str(views), "--refs", ref_list]
