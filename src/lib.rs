@@ -55,9 +55,11 @@ pub mod error;
 pub mod fusion;
 pub mod geometry;
 pub mod io;
+pub mod limits;
 pub mod onnx;
 pub mod pipeline;
 pub mod scene;
+pub mod store;
 
 pub use error::{Error, Result};
 pub use geometry::camera::{Camera, DepthRange};

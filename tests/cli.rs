@@ -64,7 +64,7 @@ fn example_scene_produces_cloud_and_depth_maps() {
     let ply = cdsmvs::io::ply::read_ply(&out).unwrap();
     assert!(!ply.points.is_empty(), "no fused points");
     assert!(ply.normals.is_some() && ply.colors.is_some());
-    for name in ["0", "1", "2", "3"] {
+    for name in ["00000000", "00000001", "00000002", "00000003"] {
         for ext in ["pfm", "exr", "png"] {
             let p = depth.join(format!("{name}.{ext}"));
             assert!(p.is_file(), "{} missing", p.display());
@@ -204,6 +204,7 @@ fn unwritable_depth_dir_fails_without_a_cloud() {
             .arg("--depth-dir")
             .arg(file.join("sub")),
     );
-    assert!(err.contains("writing depth maps") && err.contains("a_file"), "{err}");
+    // Checked before the first estimate (tests/reliability.rs covers a writer failing mid-run).
+    assert!(err.contains("--depth-dir") && err.contains("a_file is not a folder"), "{err}");
     assert!(!out.exists(), "a cloud was written although the depth maps were not");
 }

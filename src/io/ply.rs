@@ -10,8 +10,7 @@
 
 use std::fs;
 use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::fusion::FusedCloud;
@@ -58,83 +57,66 @@ pub fn write_ply_points(
         });
     }
     write_atomically(path, |w| {
-        let fmt = match format {
-            PlyFormat::BinaryLittleEndian => "binary_little_endian",
-            PlyFormat::Ascii => "ascii",
-        };
-        write!(
-            w,
-            "ply\nformat {fmt} 1.0\ncomment written by cdsmvs\nelement vertex {}\n\
-             property float x\nproperty float y\nproperty float z\n\
-             property float nx\nproperty float ny\nproperty float nz\n\
-             property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
-            points.len()
-        )?;
-        match format {
-            PlyFormat::BinaryLittleEndian => {
-                let mut rec = [0u8; 27];
-                for ((p, n), c) in points.iter().zip(normals).zip(colors) {
-                    for (k, v) in p.iter().chain(n.iter()).enumerate() {
-                        rec[k * 4..k * 4 + 4].copy_from_slice(&v.to_le_bytes());
-                    }
-                    rec[24..27].copy_from_slice(c);
-                    w.write_all(&rec)?;
-                }
-            }
-            PlyFormat::Ascii => {
-                for ((p, n), c) in points.iter().zip(normals).zip(colors) {
-                    // `{}` prints the shortest text that reads back to the same f32.
-                    writeln!(
-                        w,
-                        "{} {} {} {} {} {} {} {} {}",
-                        p[0], p[1], p[2], n[0], n[1], n[2], c[0], c[1], c[2]
-                    )?;
-                }
-            }
-        }
-        Ok(())
+        write_header(w, format, points.len())?;
+        write_vertices(w, format, points, normals, colors)
     })
 }
 
-static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+/// The header [`write_ply_points`] writes for `count` vertices.
+pub(crate) fn write_header(w: &mut impl Write, format: PlyFormat, count: usize) -> std::io::Result<()> {
+    let fmt = match format {
+        PlyFormat::BinaryLittleEndian => "binary_little_endian",
+        PlyFormat::Ascii => "ascii",
+    };
+    write!(
+        w,
+        "ply\nformat {fmt} 1.0\ncomment written by cdsmvs\nelement vertex {count}\n\
+         property float x\nproperty float y\nproperty float z\n\
+         property float nx\nproperty float ny\nproperty float nz\n\
+         property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+}
 
-/// Write through `fill` into a temporary file beside `path`, then rename it over `path`.
+/// The vertex records of [`write_ply_points`] (the three slices have one length).
+pub(crate) fn write_vertices(
+    w: &mut impl Write,
+    format: PlyFormat,
+    points: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    colors: &[[u8; 3]],
+) -> std::io::Result<()> {
+    match format {
+        PlyFormat::BinaryLittleEndian => {
+            let mut rec = [0u8; 27];
+            for ((p, n), c) in points.iter().zip(normals).zip(colors) {
+                for (k, v) in p.iter().chain(n.iter()).enumerate() {
+                    rec[k * 4..k * 4 + 4].copy_from_slice(&v.to_le_bytes());
+                }
+                rec[24..27].copy_from_slice(c);
+                w.write_all(&rec)?;
+            }
+        }
+        PlyFormat::Ascii => {
+            for ((p, n), c) in points.iter().zip(normals).zip(colors) {
+                // `{}` prints the shortest text that reads back to the same f32.
+                writeln!(
+                    w,
+                    "{} {} {} {} {} {} {} {} {}",
+                    p[0], p[1], p[2], n[0], n[1], n[2], c[0], c[1], c[2]
+                )?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Write through `fill` into a temporary file beside `path`, then rename it over `path`
+/// ([`crate::io::atomic::write_atomic_io`]).
 pub(crate) fn write_atomically(
     path: &Path,
     fill: impl FnOnce(&mut BufWriter<fs::File>) -> std::io::Result<()>,
 ) -> Result<()> {
-    let name = path
-        .file_name()
-        .ok_or_else(|| Error::Output { path: path.to_path_buf(), msg: "not a file path".into() })?
-        .to_string_lossy()
-        .into_owned();
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let unique = format!("{}-{}", std::process::id(), TEMP_COUNTER.fetch_add(1, Ordering::Relaxed));
-    let tmp = dir.join(format!(".{name}.{unique}.tmp"));
-    let result = (|| -> std::io::Result<()> {
-        let file = fs::File::create(&tmp)?;
-        let mut w = BufWriter::with_capacity(1 << 20, file);
-        fill(&mut w)?;
-        let file = w.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        Ok(())
-    })();
-    if let Err(e) = result {
-        let _ = fs::remove_file(&tmp);
-        return Err(Error::io(path, e));
-    }
-    if let Err(e) = fs::rename(&tmp, path) {
-        let _ = fs::remove_file(&tmp);
-        return Err(Error::io(path, e));
-    }
-    // Make the rename durable where the platform allows it; failure here is not an error.
-    if let Ok(d) = fs::File::open(&dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
+    crate::io::atomic::write_atomic_io(path, fill)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -212,7 +194,12 @@ struct Element {
 pub fn read_ply(path: impl AsRef<Path>) -> Result<PlyData> {
     let path = path.as_ref();
     let bytes = fs::read(path).map_err(|e| Error::io(path, e))?;
-    parse_ply(&bytes).map_err(|(line, msg)| Error::parse(path, line, msg))
+    parse_ply_bytes(&bytes, path)
+}
+
+/// Parses the bytes of a PLY file (see [`read_ply`]); `path` is only used in error messages.
+pub fn parse_ply_bytes(bytes: &[u8], path: &Path) -> Result<PlyData> {
+    parse_ply(bytes).map_err(|(line, msg)| Error::parse(path, line, msg))
 }
 
 fn parse_ply(bytes: &[u8]) -> std::result::Result<PlyData, (usize, String)> {
