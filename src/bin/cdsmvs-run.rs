@@ -188,7 +188,7 @@ struct EngineArgs {
     /// graphs through ONNX Runtime) or auto (native where the CPU has AVX-512).
     #[arg(long, default_value = "auto")]
     backend: BackendKind,
-    /// Where the network runs: cpu, cuda[:N], tensorrt[:N], openvino or coreml; a list of GPUs
+    /// Where the network runs: `cpu`, `cuda[:N]`, `tensorrt[:N]`, `openvino` or `coreml`; a list of GPUs
     /// (cuda:0,1) deals the reference views over them, one engine each (one-shot runs; give each
     /// `estimate` shard its own device).
     #[arg(long, default_value = "cpu")]
