@@ -53,7 +53,7 @@ fn path_str(p: &std::path::Path) -> Value {
 pub fn to_py(e: Error) -> PyErr {
     let message = e.to_string();
     let (class, attrs): (&str, Vec<Attr>) = match &e {
-        Error::Io { path, source } => {
+        Error::Io { path, error: source } => {
             let mut a = vec![("filename", path_str(path))];
             if let Some(n) = source.raw_os_error() {
                 a.push(("errno", Value::Int(i64::from(n))));
