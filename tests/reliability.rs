@@ -504,7 +504,7 @@ fn temp_files_of_killed_runs_are_removed_at_start() {
         );
     }
     assert!(keep.exists());
-    assert!(out.exists() && depth.join("2.png").exists());
+    assert!(out.exists() && depth.join("00000002.png").exists());
 }
 
 // ---- 10. messages ---------------------------------------------------------------------------
@@ -514,7 +514,7 @@ fn os_errors_are_printed_once() {
     // An output that is a folder: renaming the written depth map over it fails with EISDIR.
     let tmp = tempfile::tempdir().unwrap();
     let (out, depth) = (tmp.path().join("o.ply"), tmp.path().join("depth"));
-    std::fs::create_dir_all(depth.join("0.pfm")).unwrap();
+    std::fs::create_dir_all(depth.join("00000000.pfm")).unwrap();
     let err = fails(
         bin()
             .arg(example())
@@ -524,7 +524,7 @@ fn os_errors_are_printed_once() {
             .arg("--depth-dir")
             .arg(&depth),
     );
-    assert!(err.contains("depth/0.pfm: Is a directory (os error 21)"), "{err}");
+    assert!(err.contains("depth/00000000.pfm: Is a directory (os error 21)"), "{err}");
     assert_eq!(err.matches("os error 21").count(), 1, "{err}");
     assert!(!out.exists());
     assert_no_temp_files(&depth);
