@@ -15,11 +15,13 @@ from conftest import DISP_THRESH, EXAMPLE, MODELS, SIZE, VIEWS, CliRun, read_pfm
 def test_depth_bit_identical_to_cdsmvs_run(cli_run: CliRun, scene: ce.Scene, estimates: list[ce.Estimate]):
     assert len(estimates) == len(scene) == 7
     for est in estimates:
-        ref = read_pfm(cli_run.depth_dir / f"{est.name}.pfm")
+        # cdsmvs-run names depth files by the image's stem (00000003.pfm for 00000003.jpg).
+        stem = scene.views[est.reference].image_path.stem
+        ref = read_pfm(cli_run.depth_dir / f"{stem}.pfm")
         assert est.depth.dtype == np.float32 and est.depth.shape == (SIZE[1], SIZE[0])
         assert np.array_equal(est.depth, ref), f"view {est.name}: depth differs from cdsmvs-run's"
         for s, conf in enumerate(est.confidences):
-            cref = read_pfm(cli_run.depth_dir / f"{est.name}_conf{s + 1}.pfm")
+            cref = read_pfm(cli_run.depth_dir / f"{stem}_conf{s + 1}.pfm")
             assert np.array_equal(conf, cref), f"view {est.name}: stage {s + 1} confidence differs"
 
 
