@@ -338,8 +338,9 @@ fn bench_ort(c: &mut Criterion) {
 /// stage's first U-Net layer on its whole cost volume, and its visibility network on one pair.
 fn bench_native(c: &mut Criterion) {
     let Some(s) = setup() else { return };
-    if !cdsmvs::native::conv::native_available() || !s.models.has_graph("kernel_weights") {
-        eprintln!("skipping the native benches: no AVX-512 or no kernel_weights graph");
+    let isa = cdsmvs::native::Isa::best();
+    if !isa.is_vector() || !s.models.has_graph("kernel_weights") {
+        eprintln!("skipping the native benches: no AVX-512 or AVX2, or no kernel_weights graph");
         return;
     }
     let env = environment(None).expect("onnxruntime");
@@ -352,11 +353,11 @@ fn bench_native(c: &mut Criterion) {
     g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(4));
     let img = smooth(3, hh / 2, ww / 2, 0.3);
     g.bench_function("feature_stem_one_image", |b| {
-        b.iter(|| net.stem(img.view(), &pool).expect("stem").recycle(&pool))
+        b.iter(|| net.stem(img.view(), isa, &pool).expect("stem").recycle(&pool))
     });
-    let stem = net.stem(img.view(), &pool).expect("stem");
+    let stem = net.stem(img.view(), isa, &pool).expect("stem");
     g.bench_function("feature_tail_one_image", |b| {
-        b.iter(|| net.tail(&stem, [700.0, -300.0, 1.0], true, &pool).expect("tail"))
+        b.iter(|| net.tail(&stem, [700.0, -300.0, 1.0], true, isa, &pool).expect("tail"))
     });
     for st in 0..3 {
         let (ch, d, h, w) = stage_dims(s, st);
@@ -365,12 +366,12 @@ fn bench_native(c: &mut Criterion) {
         let cost = rand_array(&[layout.len()], -1.0, 1.0).into_raw_vec_and_offset().0;
         let mut out = vec![0f32; 8 * d * h * w];
         g.bench_function(BenchmarkId::new("conv0_whole_volume", st + 1), |b| {
-            b.iter(|| conv0_slab(&weights, &cost, layout, &mut out, d, 0).expect("conv0"))
+            b.iter(|| conv0_slab(&weights, &cost, layout, &mut out, d, 0, isa).expect("conv0"))
         });
         let vis = VisNet::load(&map, st + 1).expect("vis");
         let (e, k) = (vec![2.0f32; h * w], vec![0.1f32; h * w]);
         g.bench_function(BenchmarkId::new("vis_one_pair", st + 1), |b| {
-            b.iter(|| vis.run(&e, &k, h, w, &pool).expect("vis"))
+            b.iter(|| vis.run(&e, &k, h, w, isa, &pool).expect("vis"))
         });
     }
     g.finish();

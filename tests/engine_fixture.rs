@@ -5,6 +5,7 @@ mod common;
 use cdsmvs::engine::cascade::BaseRange;
 use cdsmvs::engine::{BackendKind, DepthProblem, Engine, EngineOptions};
 use cdsmvs::io::models::ModelSet;
+use cdsmvs::native::CpuLevel;
 use common::{fixture_camera, official_models, shared_file, Npz};
 use ndarray::{s, Array3};
 
@@ -41,25 +42,53 @@ fn check_fixture(name: &str) {
         view_indices: (0..v).collect(),
         content_size: None,
     };
-    // Both backends on the same problem: the native kernels (where the CPU has AVX-512) and
-    // ONNX Runtime, each also as large images run them (lean: pairs one after another, buffers
-    // freed between steps), against the fixture and against each other.
+    // Both backends on the same problem: the native kernels (at the CPU's best level, where it
+    // has AVX-512 or AVX2) and ONNX Runtime, each also as large images run them (lean: pairs one
+    // after another, buffers freed between steps), against the fixture and against each other;
+    // and the native kernels forced to AVX2 + FMA (the path of CPUs without AVX-512).
     let mut depths = Vec::new();
-    for (backend, lean) in [
-        (BackendKind::Native, false),
-        (BackendKind::Native, true),
-        (BackendKind::Onnx, false),
-        (BackendKind::Onnx, true),
+    let mut avx2 = None;
+    for (backend, level, lean) in [
+        (BackendKind::Native, CpuLevel::Auto, false),
+        (BackendKind::Native, CpuLevel::Auto, true),
+        (BackendKind::Native, CpuLevel::Avx2, false),
+        (BackendKind::Onnx, CpuLevel::Auto, false),
+        (BackendKind::Onnx, CpuLevel::Auto, true),
     ] {
-        if backend == BackendKind::Native && !cdsmvs::native::NativeBackend::available() {
-            eprintln!("{name}: no AVX-512 here; the native backend is not checked");
+        if backend == BackendKind::Native && level.isa().is_err() {
+            eprintln!("{name}: no {level} here; the native backend at {level} is not checked");
             continue;
         }
-        let options = EngineOptions { threads: 2, backend, lean_memory: Some(lean), ..Default::default() };
+        if backend == BackendKind::Native && !cdsmvs::native::NativeBackend::available() {
+            eprintln!("{name}: no AVX-512 or AVX2 here; the native backend is not checked");
+            continue;
+        }
+        let options = EngineOptions {
+            threads: 2,
+            backend,
+            lean_memory: Some(lean),
+            cpu_level: level,
+            ..Default::default()
+        };
         let engine = Engine::new(ModelSet::open(&models).unwrap(), options).unwrap();
         assert_eq!(engine.backend(), backend);
-        let depth = check_estimate(&format!("{name} {backend} lean={lean}"), &engine, &problem, &npz);
-        depths.push((backend, lean, depth));
+        let depth = check_estimate(
+            &format!("{name} {backend} cpu-level={level} lean={lean}"),
+            &engine,
+            &problem,
+            &npz,
+        );
+        if level == CpuLevel::Avx2 {
+            avx2 = Some(depth);
+        } else {
+            depths.push((backend, lean, depth));
+        }
+    }
+    // Forced AVX2 computes what AVX-512 computes, bit for bit (the same fused multiply-adds in
+    // the same order; see `native::conv::tile`).
+    if let (Some(avx2), Ok(_)) = (&avx2, CpuLevel::Avx512.isa()) {
+        let (_, _, native) = &depths[0];
+        assert!(avx2 == native, "{name}: native at avx2 differs from native at avx512");
     }
     // Lean or not, a backend computes the same depth; the two backends agree closely.
     for (b, lean, d) in &depths {

@@ -184,10 +184,14 @@ struct EngineArgs {
     /// The ONNX Runtime library to load [default: ORT_DYLIB_PATH, the project's .venv, system paths].
     #[arg(long)]
     ort_library: Option<PathBuf>,
-    /// How the network is computed: native (the engine's AVX-512 kernels), onnx (the exported
-    /// graphs through ONNX Runtime) or auto (native where the CPU has AVX-512).
+    /// How the network is computed: native (the engine's AVX-512 or AVX2 kernels), onnx (the
+    /// exported graphs through ONNX Runtime) or auto (native where the CPU has AVX-512 or AVX2+FMA).
     #[arg(long, default_value = "auto")]
     backend: BackendKind,
+    /// Instruction set of the native kernels: auto (the best the CPU has), avx512, avx2 or
+    /// portable; one the CPU lacks is an error.
+    #[arg(long, default_value = "auto")]
+    cpu_level: cdsmvs::native::CpuLevel,
     /// Where the network runs: `cpu`, `cuda[:N]`, `tensorrt[:N]`, `openvino` or `coreml`; a list of GPUs
     /// (cuda:0,1) deals the reference views over them, one engine each (one-shot runs; give each
     /// `estimate` shard its own device).
@@ -308,6 +312,7 @@ fn engine_options(e: &EngineArgs, threads: usize) -> Result<(EngineOptions, Vec<
         // The binary, not the library, reads the environment.
         ort_library: e.ort_library.clone().or_else(|| std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from)),
         backend: e.backend,
+        cpu_level: e.cpu_level,
         device: Device::Cpu,
         lean_memory: match e.lean_memory {
             Lean::Auto => None,

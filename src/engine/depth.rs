@@ -29,9 +29,7 @@ pub(crate) fn depth_and_confidence(
     const BLOCK: usize = 256;
     depth.par_chunks_mut(BLOCK).zip(conf.par_chunks_mut(BLOCK)).enumerate().for_each_init(
         || vec![0f32; (d + 4) * BLOCK],
-        |scratch, (b, (dep, cf))| {
-            with_avx512!(softmax_block(logits, hyp, d, hw, b * BLOCK, dep, cf, scratch))
-        },
+        |scratch, (b, (dep, cf))| with_simd!(softmax_block(logits, hyp, d, hw, b * BLOCK, dep, cf, scratch)),
     );
     let depth = Array2::from_shape_vec((h, w), depth).map_err(|e| Error::Shape(e.to_string()))?;
     let conf = Array2::from_shape_vec((h, w), conf).map_err(|e| Error::Shape(e.to_string()))?;

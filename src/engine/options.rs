@@ -25,10 +25,10 @@ pub enum Resolution {
 /// Which implementation computes the network's parts (see [`crate::engine::Backend`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum BackendKind {
-    /// [`BackendKind::Native`] where the CPU has AVX-512, else [`BackendKind::Onnx`].
+    /// [`BackendKind::Native`] where the CPU has AVX-512 or AVX2 + FMA, else [`BackendKind::Onnx`].
     #[default]
     Auto,
-    /// The engine's own kernels ([`crate::native`]); needs AVX-512.
+    /// The engine's own kernels ([`crate::native`]); at the level of [`EngineOptions::cpu_level`].
     Native,
     /// The exported graphs through ONNX Runtime ([`crate::onnx`]).
     Onnx,
@@ -96,6 +96,9 @@ pub struct EngineOptions {
     /// [`crate::onnx::runtime::release_large_frees`]). Pages are then faulted in again, which costs
     /// system time. The results are the same either way.
     pub lean_memory: Option<bool>,
+    /// The instruction set of the native kernels (default: the best this CPU has); a level the
+    /// CPU lacks is an error. Each engine runs at its own.
+    pub cpu_level: crate::native::CpuLevel,
 }
 
 impl Default for EngineOptions {
@@ -113,6 +116,7 @@ impl Default for EngineOptions {
             backend: BackendKind::Auto,
             device: Device::Cpu,
             lean_memory: None,
+            cpu_level: crate::native::CpuLevel::Auto,
         }
     }
 }
@@ -182,6 +186,7 @@ impl EngineOptions {
                 ),
             ));
         }
+        self.cpu_level.isa()?;
         if !(self.temperature.is_finite() && self.temperature > 0.0) {
             return Err(invalid("temperature", self.temperature, "must be positive (default 0.01)"));
         }

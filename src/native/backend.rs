@@ -1,4 +1,5 @@
-//! [`NativeBackend`]: the network's parts on the engine's own AVX-512 kernels, with the weights
+//! [`NativeBackend`]: the network's parts on the engine's own kernels (AVX-512, AVX2 + FMA or
+//! portable code, as `EngineOptions::cpu_level` asks and the CPU has), with the weights
 //! the export writes into `kernel_weights` (a graph without inputs, read once through ONNX
 //! Runtime).
 
@@ -12,13 +13,14 @@ use crate::error::{Error, Result};
 use crate::geometry::epipole::EpipolePair;
 use crate::io::images::nearest_half;
 use crate::io::models::ModelSet;
-use crate::native::conv::{native_available, ConvWeights, SlabLayout};
+use crate::native::conv::{ConvWeights, SlabLayout};
 use crate::native::cost_body::Body;
 use crate::native::cost_conv0::{conv0_slab, conv0_weights};
 use crate::native::feature_net::{FeatureNet, Features};
 use crate::native::head;
 use crate::native::refine::RefineNet;
 use crate::native::visibility::VisNet;
+use crate::native::Isa;
 use crate::onnx::runtime::{environment, graph_constants, SessionOptions};
 
 /// The weights of every native kernel.
@@ -28,22 +30,34 @@ pub struct NativeBackend {
     vis: [VisNet; 3],
     body: [Body; 3],
     refine: RefineNet,
+    /// The instruction set every kernel of this backend runs with (per engine, not per process).
+    isa: Isa,
 }
 
 impl NativeBackend {
-    /// Whether this CPU can run the native kernels.
+    /// Whether this CPU has vector code of the native kernels (AVX-512, or AVX2 with FMA): where
+    /// `BackendKind::Auto` picks them.
     pub fn available() -> bool {
-        native_available()
+        Isa::best().is_vector()
     }
 
-    /// Read the weights from `models`' `kernel_weights`; an error when the CPU lacks AVX-512 or
-    /// the export lacks a kernel's weights (says to re-export or use the ONNX backend).
+    /// The instruction set the kernels run with.
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Read the weights from `models`' `kernel_weights`; an error when the CPU lacks the
+    /// instruction set `options.cpu_level` asks for, or the export lacks a kernel's weights
+    /// (says to re-export or use the ONNX backend). On a CPU with neither AVX-512 nor AVX2 the
+    /// kernels run only when asked for by `cpu_level = portable` (they are slow).
     pub fn open(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Self> {
-        if !native_available() {
+        let isa = options.cpu_level.isa()?;
+        if !isa.is_vector() && options.cpu_level != crate::native::CpuLevel::Portable {
             return Err(Error::InvalidOption {
                 name: "backend",
                 value: "native".into(),
-                msg: "this CPU lacks AVX-512, which the native kernels need; use --backend onnx (or auto)"
+                msg: "this CPU has neither AVX-512 nor AVX2 with FMA, which the native kernels need; \
+                      use --backend onnx (or auto), or --cpu-level portable for the slow portable kernels"
                     .into(),
             });
         }
@@ -75,7 +89,8 @@ impl NativeBackend {
             Body::load(&map, 2).map_err(fix)?,
             Body::load(&map, 3).map_err(fix)?,
         ];
-        Ok(Self { features, conv0, vis, body, refine: RefineNet::load(&map)? })
+        tracing::debug!("native kernels: {isa}");
+        Ok(Self { features, conv0, vis, body, refine: RefineNet::load(&map)?, isa })
     }
 }
 
@@ -105,8 +120,9 @@ impl Backend for NativeBackend {
         };
         // The pixel-major copies outlive this step: from the pool (back after their stage)
         // unless lean, where a pool buffer would often be a larger one (+50 MB at 1536x1152).
-        let stem = net.stem(nearest_half(&problem.images[0]), pool)?;
-        let refs = each(&|i| net.tail(&stem, epis[i].reference.to_f32(), true, pool));
+        let isa = self.isa;
+        let stem = net.stem(nearest_half(&problem.images[0]), isa, pool)?;
+        let refs = each(&|i| net.tail(&stem, epis[i].reference.to_f32(), true, isa, pool));
         stem.recycle(pool);
         for f in refs? {
             for (s, st) in stages.iter_mut().enumerate() {
@@ -123,8 +139,8 @@ impl Backend for NativeBackend {
             f.recycle(pool);
         }
         let srcs = each(&|i| {
-            let stem = net.stem(nearest_half(&problem.images[i + 1]), pool)?;
-            let f = net.tail(&stem, epis[i].source.to_f32(), false, pool);
+            let stem = net.stem(nearest_half(&problem.images[i + 1]), isa, pool)?;
+            let f = net.tail(&stem, epis[i].source.to_f32(), false, isa, pool);
             stem.recycle(pool);
             f
         })?;
@@ -159,7 +175,7 @@ impl Backend for NativeBackend {
         let mut vis: Vec<f32> = Vec::with_capacity(pairs * hw);
         for i in 0..pairs {
             let (e, c) = (&entropy[i * hw..(i + 1) * hw], &curvature[i * hw..(i + 1) * hw]);
-            vis.extend(self.vis[stage].run(e, c, hs, ws, work.pool)?);
+            vis.extend(self.vis[stage].run(e, c, hs, ws, self.isa, work.pool)?);
         }
         Ok(vis)
     }
@@ -178,7 +194,7 @@ impl Backend for NativeBackend {
         _: bool,
     ) -> Result<()> {
         let layout = SlabLayout::new(slab.channels, slab.slices(), slab.height, slab.width);
-        conv0_slab(&self.conv0[stage], cost, layout, skip, slab.d, slab.k0)
+        conv0_slab(&self.conv0[stage], cost, layout, skip, slab.d, slab.k0, self.isa)
     }
 
     fn logits(
@@ -190,8 +206,8 @@ impl Backend for NativeBackend {
         work: Work<'_>,
     ) -> Result<Vec<f32>> {
         let body = &self.body[stage];
-        let coarse = body.coarse(skip, (d, hs, ws), work.pool)?;
-        let l = head::logits(skip, &coarse, d, hs, ws, &body.head, chunk, work.pool)?;
+        let coarse = body.coarse(skip, (d, hs, ws), self.isa, work.pool)?;
+        let l = head::logits_at(self.isa, skip, &coarse, d, hs, ws, &body.head, chunk, work.pool)?;
         work.pool.put(coarse);
         Ok(l)
     }
@@ -205,6 +221,6 @@ impl Backend for NativeBackend {
         work: Work<'_>,
         _: bool,
     ) -> Result<Vec<f32>> {
-        self.refine.residual(image, depth, size, range, work.pool)
+        self.refine.residual(image, depth, size, range, self.isa, work.pool)
     }
 }

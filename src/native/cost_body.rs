@@ -18,6 +18,7 @@ use crate::error::{Error, Result};
 use crate::native::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded};
 use crate::native::feature_net::polyphase_weights;
 use crate::native::weights::{tensor, TensorMap};
+use crate::native::Isa;
 
 /// Bytes of polyphase planes the stride-2 convolutions hold at once (at least three slices).
 const PHASE_BYTES: usize = 32 << 20;
@@ -89,6 +90,7 @@ impl Body {
         &self,
         skip: &[f32],
         (d, h, w): (usize, usize, usize),
+        isa: Isa,
         pool: &Pool,
     ) -> Result<Vec<f32>> {
         if !(d.is_multiple_of(8) && h.is_multiple_of(8) && w.is_multiple_of(8)) || skip.len() != 8 * d * h * w
@@ -99,19 +101,19 @@ impl Body {
             )));
         }
         let dense = |c: usize, s: usize, y: usize| &skip[((c * d + s) * h + y) * w..][..w];
-        let c1 = down(dense, (d, h, w), &self.down[0], pool)?;
-        let c2 = same(&c1, &self.same[0], pool)?;
+        let c1 = down(dense, (d, h, w), &self.down[0], isa, pool)?;
+        let c2 = same(&c1, &self.same[0], isa, pool)?;
         c1.recycle(pool);
-        let c3 = down(|c, s, y| c2.row(c, s, y), c2.dims(), &self.down[1], pool)?;
-        let c4 = same(&c3, &self.same[1], pool)?;
+        let c3 = down(|c, s, y| c2.row(c, s, y), c2.dims(), &self.down[1], isa, pool)?;
+        let c4 = same(&c3, &self.same[1], isa, pool)?;
         c3.recycle(pool);
-        let c5 = down(|c, s, y| c4.row(c, s, y), c4.dims(), &self.down[2], pool)?;
-        let c6 = same(&c5, &self.same[2], pool)?;
+        let c5 = down(|c, s, y| c4.row(c, s, y), c4.dims(), &self.down[2], isa, pool)?;
+        let c6 = same(&c5, &self.same[2], isa, pool)?;
         c5.recycle(pool);
-        let x7 = up(&c6, &self.up[0], &c4, pool)?;
+        let x7 = up(&c6, &self.up[0], &c4, isa, pool)?;
         c6.recycle(pool);
         c4.recycle(pool);
-        let x9 = up(&x7, &self.up[1], &c2, pool)?;
+        let x9 = up(&x7, &self.up[1], &c2, isa, pool)?;
         x7.recycle(pool);
         c2.recycle(pool);
         let coarse = x9.to_dense(pool);
@@ -184,7 +186,7 @@ impl Vol {
 }
 
 /// `ReLU(conv)` with 3x3x3 taps, stride 1, padding 1.
-fn same(src: &Vol, wt: &ConvWeights, pool: &Pool) -> Result<Vol> {
+fn same(src: &Vol, wt: &ConvWeights, isa: Isa, pool: &Pool) -> Result<Vol> {
     let (d, h, w) = src.dims();
     let cin = src.c;
     let mut dst = Vol::new(pool, wt.cout, (d, h, w));
@@ -193,7 +195,7 @@ fn same(src: &Vol, wt: &ConvWeights, pool: &Pool) -> Result<Vol> {
         let inp = (0..cin).flat_map(|ci| (0..3).map(move |kd| src.p.plane_offset((od + kd) * cin + ci)));
         let input =
             ConvInput::new(&src.p.data, inp.collect(), (src.p.rows, src.p.stride, src.p.stride), 1, -1)?;
-        conv::conv(&input, wt, h, w, ConvOutput { data: out, planes: planes.clone(), stride })
+        conv::conv(isa, &input, wt, h, w, ConvOutput { data: out, planes: planes.clone(), stride })
     })?;
     Ok(dst)
 }
@@ -205,6 +207,7 @@ fn down<'a>(
     row: impl Fn(usize, usize, usize) -> &'a [f32] + Sync,
     (d, h, w): (usize, usize, usize),
     wt: &ConvWeights,
+    isa: Isa,
     pool: &Pool,
 ) -> Result<Vol> {
     let (cin, (d2, h2, w2)) = (wt.cin / 12, (d / 2, h / 2, w / 2));
@@ -235,7 +238,7 @@ fn down<'a>(
             });
             let inp = inp.map(|p| ph.plane_offset(p)).collect();
             let input = ConvInput::new(&ph.data, inp, (ph.rows, ph.stride, ph.stride), 1, -1)?;
-            conv::conv(&input, wt, h2, w2, ConvOutput { data: out, planes: planes.clone(), stride })
+            conv::conv(isa, &input, wt, h2, w2, ConvOutput { data: out, planes: planes.clone(), stride })
         });
         ph.recycle(pool);
         result?;
@@ -245,7 +248,7 @@ fn down<'a>(
 
 /// `skip + ReLU(deconv(src))`: the stride-2 transposed convolution of `classes` (see
 /// [`head::transposed_classes`]) to twice `src`'s sides, plus `skip` of that size.
-fn up(src: &Vol, classes: &[ConvWeights], skip: &Vol, pool: &Pool) -> Result<Vol> {
+fn up(src: &Vol, classes: &[ConvWeights], skip: &Vol, isa: Isa, pool: &Pool) -> Result<Vol> {
     let (d, h, w) = skip.dims();
     let (h2, w2, c) = (h / 2, w / 2, skip.c);
     if src.dims() != (d / 2, h2, w2) || classes[0].cout != c {
@@ -258,7 +261,7 @@ fn up(src: &Vol, classes: &[ConvWeights], skip: &Vol, pool: &Pool) -> Result<Vol
     let result = dst.slices_mut().chunks_mut(UP_BATCH * n).enumerate().try_for_each(|(k, outs)| {
         let od0 = k * UP_BATCH;
         let m = outs.len() / n;
-        head::deconv(&src.p, classes, 1, (d, h2, w2), od0 + 1, &mut par[..m * 4 * class_len])?;
+        head::deconv(&src.p, classes, 1, (d, h2, w2), od0 + 1, &mut par[..m * 4 * class_len], isa)?;
         let par = &par;
         outs.par_chunks_mut(stride).enumerate().for_each(|(r, line)| {
             let (p, yp) = (r / rows, r % rows);
@@ -401,38 +404,45 @@ mod tests {
         // Widths that leave partial vectors (w/2 = 5, 17, 21), several depths.
         let pool = Pool::default();
         let mut st = 99u32;
-        for (d, h, w) in [(2, 6, 10), (4, 10, 34), (6, 8, 42)] {
+        for (isa, (d, h, w)) in
+            Isa::here().into_iter().flat_map(|isa| [(2, 6, 10), (4, 10, 34), (6, 8, 42)].map(|s| (isa, s)))
+        {
             let (cin, cout) = (5, 7);
             let x = random(cin * d * h * w, &mut st);
             let wt = random(cout * cin * 27, &mut st);
             let b = random(cout, &mut st);
             // Stride 1.
             let cw = ConvWeights::new(&wt, cout, cin * 3, 3, Some(&b)).unwrap().with_relu();
-            let got = same(&vol(&pool, &x, cin, (d, h, w)), &cw, &pool).unwrap().to_dense(&pool);
-            close(&got, &conv3d(&x, cin, (d, h, w), &wt, &b, 1), "same");
+            let got = same(&vol(&pool, &x, cin, (d, h, w)), &cw, isa, &pool).unwrap().to_dense(&pool);
+            close(&got, &conv3d(&x, cin, (d, h, w), &wt, &b, 1), &format!("{isa} same"));
             // Stride 2.
             let cw = ConvWeights::rect(&polyphase(&wt, cout, cin), cout, cin * 12, (2, 2), Some(&b))
                 .unwrap()
                 .with_relu();
             let dense = |c: usize, s: usize, y: usize| &x[((c * d + s) * h + y) * w..][..w];
-            let got = down(dense, (d, h, w), &cw, &pool).unwrap().to_dense(&pool);
-            close(&got, &conv3d(&x, cin, (d, h, w), &wt, &b, 2), "down");
+            let got = down(dense, (d, h, w), &cw, isa, &pool).unwrap().to_dense(&pool);
+            close(&got, &conv3d(&x, cin, (d, h, w), &wt, &b, 2), &format!("{isa} down"));
             // Transposed, plus a skip of the output size.
             let (dc, hc, wc) = (d / 2, h / 2, w / 2);
             let xc = random(cin * dc * hc * wc, &mut st);
             let wt = random(cin * cout * 27, &mut st);
             let skip = random(cout * d * h * w, &mut st);
             let classes = head::transposed_classes(&wt, &vec![1.0; cout], &b, cin).unwrap();
-            let got =
-                up(&vol(&pool, &xc, cin, (dc, hc, wc)), &classes, &vol(&pool, &skip, cout, (d, h, w)), &pool)
-                    .unwrap()
-                    .to_dense(&pool);
+            let got = up(
+                &vol(&pool, &xc, cin, (dc, hc, wc)),
+                &classes,
+                &vol(&pool, &skip, cout, (d, h, w)),
+                isa,
+                &pool,
+            )
+            .unwrap()
+            .to_dense(&pool);
             let want: Vec<f64> = deconv3d(&xc, cin, (dc, hc, wc), &wt, &b)
                 .iter()
                 .zip(&skip)
                 .map(|(a, s)| a + f64::from(*s))
                 .collect();
-            close(&got, &want, "up");
+            close(&got, &want, &format!("{isa} up"));
         }
     }
 }
@@ -478,27 +488,27 @@ mod speed {
         let body = Body::load(&map, 1).unwrap();
         let skip = rnd(8 * d * h * w);
         let pool = Pool::default();
-        for _ in 0..3 {
+        for (isa, _) in Isa::here().into_iter().flat_map(|isa| [(isa, 0), (isa, 1), (isa, 2)]) {
             let t = std::time::Instant::now();
             let dense = |c: usize, s: usize, y: usize| &skip[((c * d + s) * h + y) * w..][..w];
-            let c1 = down(dense, (d, h, w), &body.down[0], &pool).unwrap();
+            let c1 = down(dense, (d, h, w), &body.down[0], isa, &pool).unwrap();
             let t1 = t.elapsed().as_secs_f64();
-            let c2 = same(&c1, &body.same[0], &pool).unwrap();
+            let c2 = same(&c1, &body.same[0], isa, &pool).unwrap();
             let t2 = t.elapsed().as_secs_f64();
-            let c3 = down(|c, s, y| c2.row(c, s, y), c2.dims(), &body.down[1], &pool).unwrap();
-            let c4 = same(&c3, &body.same[1], &pool).unwrap();
+            let c3 = down(|c, s, y| c2.row(c, s, y), c2.dims(), &body.down[1], isa, &pool).unwrap();
+            let c4 = same(&c3, &body.same[1], isa, &pool).unwrap();
             let t4 = t.elapsed().as_secs_f64();
-            let c5 = down(|c, s, y| c4.row(c, s, y), c4.dims(), &body.down[2], &pool).unwrap();
-            let c6 = same(&c5, &body.same[2], &pool).unwrap();
+            let c5 = down(|c, s, y| c4.row(c, s, y), c4.dims(), &body.down[2], isa, &pool).unwrap();
+            let c6 = same(&c5, &body.same[2], isa, &pool).unwrap();
             let t6 = t.elapsed().as_secs_f64();
-            let x7 = up(&c6, &body.up[0], &c4, &pool).unwrap();
+            let x7 = up(&c6, &body.up[0], &c4, isa, &pool).unwrap();
             let t7 = t.elapsed().as_secs_f64();
-            let x9 = up(&x7, &body.up[1], &c2, &pool).unwrap();
+            let x9 = up(&x7, &body.up[1], &c2, isa, &pool).unwrap();
             let t9 = t.elapsed().as_secs_f64();
             let dense = x9.to_dense(&pool);
             let tt = t.elapsed().as_secs_f64();
             eprintln!(
-                "conv1 {:.1} conv2 {:.1} conv3+4 {:.1} conv5+6 {:.1} conv7 {:.1} conv9 {:.1} dense {:.1} ms",
+                "{isa}: conv1 {:.1} conv2 {:.1} conv3+4 {:.1} conv5+6 {:.1} conv7 {:.1} conv9 {:.1} dense {:.1} ms",
                 t1 * 1e3,
                 (t2 - t1) * 1e3,
                 (t4 - t2) * 1e3,

@@ -4,6 +4,7 @@
 use crate::error::{Error, Result};
 use crate::native::conv::{conv, ConvInput, ConvOutput, ConvWeights, SlabLayout};
 use crate::native::weights::{tensor, TensorMap};
+use crate::native::Isa;
 
 /// Weights of the 3D U-Nets' first layers, `stage{s}.conv0` (batch norm folded in).
 pub fn conv0_weights(map: &TensorMap, stage: usize) -> Result<ConvWeights> {
@@ -25,6 +26,7 @@ pub fn conv0_slab(
     out: &mut [f32],
     d: usize,
     k0: usize,
+    isa: Isa,
 ) -> Result<()> {
     let SlabLayout { c, n, h: hs, w: ws, wp, rows } = layout;
     let hw = hs * ws;
@@ -44,7 +46,7 @@ pub fn conv0_slab(
         let planes = (0..c).flat_map(|ci| (0..3).map(move |kd| layout.origin(j + kd, ci))).collect();
         let input = ConvInput::new(cost, planes, (rows, wp, c * wp), 1, -1)?;
         let planes = (0..weights.cout).map(|o| (o * d + k0 + j) * hw).collect();
-        conv(&input, weights, hs, ws, ConvOutput { data: out, planes, stride: ws })?;
+        conv(isa, &input, weights, hs, ws, ConvOutput { data: out, planes, stride: ws })?;
     }
     Ok(())
 }

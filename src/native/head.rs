@@ -2,10 +2,10 @@
 //! transposed convolution, 16 -> 8 channels) with its batch norm and ReLU, the skip connection
 //! from `conv0` and `prob` (8 -> 1, 3x3x3).
 //!
-//! With AVX-512 both convolutions run as [`conv::conv`] over planes: the transposed convolution
-//! splits into eight output parity classes, each a 2D convolution of one or two coarse slices
-//! with 1x1 to 2x2 taps; `prob` takes its three depth taps as 24 input planes. Elsewhere the
-//! voxel-major kernels of [`portable`] run.
+//! With AVX-512 or AVX2 both convolutions run as [`conv::conv`] over planes: the transposed
+//! convolution splits into eight output parity classes, each a 2D convolution of one or two
+//! coarse slices with 1x1 to 2x2 taps; `prob` takes its three depth taps as 24 input planes
+//! ([`prob`]). Elsewhere the voxel-major kernels of [`portable`] run.
 
 mod portable;
 #[cfg(target_arch = "x86_64")]
@@ -16,6 +16,8 @@ use rayon::prelude::*;
 use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
 use crate::native::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded};
+use crate::native::isa::Level;
+use crate::native::Isa;
 
 /// Weights of the head, from the body graph's `head` output (see `CostRestGraph` in the export).
 pub(crate) struct HeadWeights {
@@ -93,10 +95,27 @@ pub(crate) fn transposed_classes(
 /// Output slices whose transposed convolution is computed at once (parity planes held).
 const BATCH: usize = 4;
 
-/// The logits `[D, H, W]` from `skip` `[8, D, H, W]` and `coarse` `[16, D/2, H/2, W/2]`,
-/// `chunk` hypotheses at a time; buffers come from (and go back to) `pool`.
+/// [`logits_at`] with the best instruction set of this CPU.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn logits(
+    skip: &[f32],
+    coarse: &[f32],
+    d: usize,
+    h: usize,
+    w: usize,
+    wt: &HeadWeights,
+    chunk: usize,
+    pool: &Pool,
+) -> Result<Vec<f32>> {
+    logits_at(Isa::best(), skip, coarse, d, h, w, wt, chunk, pool)
+}
+
+/// The logits `[D, H, W]` from `skip` `[8, D, H, W]` and `coarse` `[16, D/2, H/2, W/2]`,
+/// `chunk` hypotheses at a time, with the kernels of `isa`; buffers come from (and go back to)
+/// `pool`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn logits_at(
+    isa: Isa,
     skip: &[f32],
     coarse: &[f32],
     d: usize,
@@ -118,25 +137,26 @@ pub(crate) fn logits(
             coarse.len()
         )));
     }
-    if conv::native_available() {
-        planar(skip, coarse, (d, h, w), wt, chunk, pool, true)
-    } else {
-        Ok(portable::logits(skip, coarse, d, h, w, &wt.portable, chunk))
+    match isa.level() {
+        Level::Avx512 | Level::Avx2 => planar(skip, coarse, (d, h, w), wt, chunk, isa, pool, true),
+        Level::Portable => Ok(portable::logits(skip, coarse, d, h, w, &wt.portable, chunk, isa)),
     }
 }
 
 /// [`logits`] over planes (see the module notes).
+#[allow(clippy::too_many_arguments)]
 fn planar(
     skip: &[f32],
     coarse: &[f32],
     (d, h, w): (usize, usize, usize),
     wt: &HeadWeights,
     chunk: usize,
+    isa: Isa,
     pool: &Pool,
     fast_prob: bool,
 ) -> Result<Vec<f32>> {
-    // `prob` several slices at a time with AVX-512, else as a convolution per slice.
-    let fast_prob = fast_prob && cfg!(target_arch = "x86_64") && conv::native_available();
+    // `prob` several slices at a time with vector code, else as a convolution per slice.
+    let fast_prob = fast_prob && cfg!(target_arch = "x86_64") && isa.is_vector();
     let (d2, h2, w2) = (d / 2, h / 2, w / 2);
     // Coarse planes `(slice, channel)` with a zero slice past the end; the taps at offset 1
     // read the zero far border.
@@ -172,20 +192,20 @@ fn planar(
             for jb in (j0..nd + 2).step_by(BATCH) {
                 let n = BATCH.min(nd + 2 - jb);
                 let first = d0 + jb;
-                deconv(&z, &wt.classes, 0, (d, h2, w2), first, &mut par[..n * 4 * class_len])?;
+                deconv(&z, &wt.classes, 0, (d, h2, w2), first, &mut par[..n * 4 * class_len], isa)?;
                 add_skip(&mut y, &par, skip, (d, h, w), first, jb..jb + n);
             }
             #[cfg(target_arch = "x86_64")]
             if fast_prob {
-                // SAFETY: the CPU has AVX-512F (checked above); `y` holds nd + 2 slices.
-                unsafe { prob::prob(&y, &wt.prob_flat, lg) };
+                // SAFETY: `isa` has vector code (checked above); `y` holds nd + 2 slices.
+                unsafe { prob::prob(isa, &y, &wt.prob_flat, lg) };
                 continue;
             }
             lg.par_chunks_mut(h * w).enumerate().try_for_each(|(i, out)| {
                 let planes =
                     (0..8).flat_map(|c| (0..3).map(move |kd| (i + kd) * 8 + c)).map(|p| y.plane_offset(p));
                 let input = ConvInput::new(&y.data, planes.collect(), (y.rows, y.stride, y.stride), 1, -1)?;
-                conv::conv(&input, &wt.prob, h, w, ConvOutput { data: out, planes: vec![0], stride: w })
+                conv::conv(isa, &input, &wt.prob, h, w, ConvOutput { data: out, planes: vec![0], stride: w })
             })?;
         }
         Ok(())
@@ -213,6 +233,7 @@ pub(crate) fn deconv(
     (d, h2, w2): (usize, usize, usize),
     first: usize,
     par: &mut [f32],
+    isa: Isa,
 ) -> Result<()> {
     let (cin, cout) = (classes[0].cin, classes[0].cout);
     par.par_chunks_mut(cout * h2 * w2).enumerate().try_for_each(|(job, out)| {
@@ -230,7 +251,14 @@ pub(crate) fn deconv(
             0,
         )?;
         let planes = (0..cout).map(|co| co * h2 * w2).collect();
-        conv::conv(&input, &classes[(dd & 1) * 4 + c4], h2, w2, ConvOutput { data: out, planes, stride: w2 })
+        conv::conv(
+            isa,
+            &input,
+            &classes[(dd & 1) * 4 + c4],
+            h2,
+            w2,
+            ConvOutput { data: out, planes, stride: w2 },
+        )
     })
 }
 
@@ -272,17 +300,6 @@ mod tests {
     use super::*;
 
     /// The head written out as the definitions (transposed convolution by scattering).
-    fn planar_fast(
-        skip: &[f32],
-        coarse: &[f32],
-        dims: (usize, usize, usize),
-        wt: &HeadWeights,
-        chunk: usize,
-        pool: &Pool,
-    ) -> Result<Vec<f32>> {
-        planar(skip, coarse, dims, wt, chunk, pool, true)
-    }
-
     fn naive(skip: &[f32], coarse: &[f32], d: usize, h: usize, w: usize, flat: &[f32]) -> Vec<f32> {
         let (d2, h2, w2) = (d / 2, h / 2, w / 2);
         let n1 = 16 * 8 * 27;
@@ -364,16 +381,19 @@ mod tests {
             let coarse = random(2 * d * h * w, &mut state);
             let wt = HeadWeights::from_flat(&flat).unwrap();
             let want = naive(&skip, &coarse, d, h, w, &flat);
-            for chunk in [1, 3, d, d + 5] {
-                let planar = planar(&skip, &coarse, (d, h, w), &wt, chunk, &pool, false).unwrap();
-                let fast = planar_fast(&skip, &coarse, (d, h, w), &wt, chunk, &pool).unwrap();
-                let portable = portable::logits(&skip, &coarse, d, h, w, &wt.portable, chunk);
-                let chosen = logits(&skip, &coarse, d, h, w, &wt, chunk, &pool).unwrap();
+            for (isa, chunk) in Isa::here().into_iter().flat_map(|isa| [1, 3, d, d + 5].map(|c| (isa, c))) {
+                let fast = planar(&skip, &coarse, (d, h, w), &wt, chunk, isa, &pool, true).unwrap();
+                let planar = planar(&skip, &coarse, (d, h, w), &wt, chunk, isa, &pool, false).unwrap();
+                let portable = portable::logits(&skip, &coarse, d, h, w, &wt.portable, chunk, isa);
+                let chosen = logits_at(isa, &skip, &coarse, d, h, w, &wt, chunk, &pool).unwrap();
                 for (name, got) in
                     [("planar", planar), ("fast", fast), ("portable", portable), ("chosen", chosen)]
                 {
                     for (i, (a, b)) in got.iter().zip(&want).enumerate() {
-                        assert!((a - b).abs() < 1e-4, "{d}x{h}x{w} {name} chunk {chunk} {i}: {a} vs {b}");
+                        assert!(
+                            (a - b).abs() < 1e-4,
+                            "{isa} {d}x{h}x{w} {name} chunk {chunk} {i}: {a} vs {b}"
+                        );
                     }
                 }
             }
@@ -410,15 +430,17 @@ mod speed {
                 }
                 t.elapsed().as_secs_f64() / 5.0
             };
-            let a = time(&|| planar(&skip, &coarse, (d, h, w), &wt, chunk, &pool, true).unwrap());
-            let b = time(&|| portable::logits(&skip, &coarse, d, h, w, &wt.portable, chunk));
-            eprintln!(
-                "{d}x{h}x{w} chunk {chunk}: planar {:.2} ms ({:.0} GFLOP/s), portable {:.2} ms ({:.0} GFLOP/s)",
-                a * 1e3,
-                flop / a / 1e9,
-                b * 1e3,
-                flop / b / 1e9
-            );
+            for isa in Isa::here() {
+                let a = time(&|| planar(&skip, &coarse, (d, h, w), &wt, chunk, isa, &pool, true).unwrap());
+                let b = time(&|| portable::logits(&skip, &coarse, d, h, w, &wt.portable, chunk, isa));
+                eprintln!(
+                    "{isa} {d}x{h}x{w} chunk {chunk}: planar {:.2} ms ({:.0} GFLOP/s), portable {:.2} ms ({:.0} GFLOP/s)",
+                    a * 1e3,
+                    flop / a / 1e9,
+                    b * 1e3,
+                    flop / b / 1e9
+                );
+            }
         }
     }
 }

@@ -1,4 +1,4 @@
-//! The engine's own kernels: AVX-512 direct convolutions and the network layers built on them
+//! The engine's own kernels: AVX-512 or AVX2 direct convolutions and the network layers built on them
 //! (feature network, 3D U-Net first layer, body and head, visibility, refinement).
 
 #[macro_use]
@@ -9,8 +9,12 @@ pub(crate) mod cost_body;
 pub mod cost_conv0;
 pub mod feature_net;
 pub(crate) mod head;
+pub(crate) mod isa;
 pub mod refine;
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod vector;
 pub mod visibility;
 pub mod weights;
 
 pub use backend::NativeBackend;
+pub use isa::{CpuLevel, Isa};

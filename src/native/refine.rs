@@ -8,6 +8,7 @@ use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
 use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded};
 use crate::native::weights::{tensor, TensorMap};
+use crate::native::Isa;
 
 /// The refinement network's weights, folded as `cdsmvs.export.kernel_weights` folds them.
 #[derive(Debug, Clone)]
@@ -94,6 +95,7 @@ impl RefineNet {
         depth: &[f32],
         (h, w): (usize, usize),
         dr: [f32; 3],
+        isa: Isa,
         pool: &Pool,
     ) -> Result<Vec<f32>> {
         let (h2, w2) = (h / 2, w / 2);
@@ -112,9 +114,9 @@ impl RefineNet {
                 *v = (d / iv - lo) / (hi - lo) * 10.0;
             }
         });
-        let c1 = self.layer(&n, &self.conv1, 1, pool)?;
+        let c1 = self.layer(&n, &self.conv1, 1, isa, pool)?;
         n.recycle(pool);
-        let c2 = self.layer(&c1, &self.conv2, 1, pool)?;
+        let c2 = self.layer(&c1, &self.conv2, 1, isa, pool)?;
         c1.recycle(pool);
         // cat(b, a): planes 0..8 the upsampled branch, 8..16 the image's.
         let cb = self.conv3.cin - self.conv0.cout;
@@ -124,13 +126,13 @@ impl RefineNet {
             .for_each(|(i, y, row)| row.copy_from_slice(&image[(i * h + y) * w..(i * h + y + 1) * w]));
         let planes = (cb..self.conv3.cin).map(|o| cat.plane_offset(o) + cat.stride + 1).collect();
         let stride = cat.stride;
-        conv(&img.input(-1)?, &self.conv0, h, w, ConvOutput { data: &mut cat.data, planes, stride })?;
+        conv(isa, &img.input(-1)?, &self.conv0, h, w, ConvOutput { data: &mut cat.data, planes, stride })?;
         img.recycle(pool);
         let plane = h2 * w2;
         let mut tmp = pool.dirty(4 * cb * plane);
         for (class, wts) in self.deconv.iter().enumerate() {
             let planes = (0..cb).map(|o| (class * cb + o) * plane).collect();
-            conv(&c2.input(0)?, wts, h2, w2, ConvOutput { data: &mut tmp, planes, stride: w2 })?;
+            conv(isa, &c2.input(0)?, wts, h2, w2, ConvOutput { data: &mut tmp, planes, stride: w2 })?;
         }
         c2.recycle(pool);
         cat.rows_mut().filter(|(o, _, _)| *o < cb).for_each(|(o, y, row)| {
@@ -142,21 +144,28 @@ impl RefineNet {
             }
         });
         pool.put(tmp);
-        let c3 = self.layer(&cat, &self.conv3, 1, pool)?;
+        let c3 = self.layer(&cat, &self.conv3, 1, isa, pool)?;
         cat.recycle(pool);
         let mut out = vec![0f32; h * w];
-        conv(&c3.input(-1)?, &self.res, h, w, ConvOutput { data: &mut out, planes: vec![0], stride: w })?;
+        conv(
+            isa,
+            &c3.input(-1)?,
+            &self.res,
+            h,
+            w,
+            ConvOutput { data: &mut out, planes: vec![0], stride: w },
+        )?;
         c3.recycle(pool);
         Ok(out)
     }
 
     /// A 3x3 "same" convolution of `x` into a new buffer with border `pad`.
-    fn layer(&self, x: &Padded, wts: &ConvWeights, pad: usize, pool: &Pool) -> Result<Padded> {
+    fn layer(&self, x: &Padded, wts: &ConvWeights, pad: usize, isa: Isa, pool: &Pool) -> Result<Padded> {
         let (h, w) = (x.h, x.w);
         let mut out = Padded::bordered_in(pool, wts.cout, h, w, pad);
         let planes = (0..wts.cout).map(|o| out.plane_offset(o) + pad * out.stride + pad).collect();
         let stride = out.stride;
-        conv(&x.input(-1)?, wts, h, w, ConvOutput { data: &mut out.data, planes, stride })?;
+        conv(isa, &x.input(-1)?, wts, h, w, ConvOutput { data: &mut out.data, planes, stride })?;
         Ok(out)
     }
 }

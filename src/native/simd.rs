@@ -1,5 +1,5 @@
-//! Helpers for loops that should vectorise: a branch-free `exp` and [`with_avx512!`], which
-//! compiles a loop for AVX-512 when the CPU has it.
+//! Helpers for loops that should vectorise: a branch-free `exp` and [`with_simd!`], which
+//! compiles a loop for the vector width of the level the kernels run at.
 
 /// `exp(x)`, branch-free so that loops over it vectorise (Cephes' polynomial, ~1 ulp).
 #[inline(always)]
@@ -19,33 +19,50 @@ pub(crate) fn exp(x: f32) -> f32 {
     y * f32::from_bits(((n + 127) as u32) << 23)
 }
 
-/// Runs `$body` compiled for AVX-512 when the CPU has it (the crate itself targets baseline
-/// x86-64, where these row loops would not vectorise beyond SSE2).
-macro_rules! with_avx512 {
-    ($body:expr) => {{
+/// Runs `$body` compiled for the vector width of `$isa` (a [`crate::native::Isa`]): AVX-512, AVX2
+/// with FMA, or as the crate is compiled (baseline x86-64, where these row loops would not
+/// vectorise beyond SSE2). Without `$isa`, the best this CPU has. The loops this wraps do
+/// elementwise work and fixed-lane sums, without fused multiply-adds, so their results do not
+/// depend on the width.
+macro_rules! with_simd {
+    ($isa:expr, $body:expr) => {{
         #[cfg(target_arch = "x86_64")]
         {
             #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
-            unsafe fn fast<R>(f: impl FnOnce() -> R) -> R {
+            unsafe fn avx512<R>(f: impl FnOnce() -> R) -> R {
                 f()
             }
-            if crate::native::conv::native_available() {
-                // SAFETY: the CPU has the features `fast` is compiled for.
-                unsafe {
-                    fast(
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+                f()
+            }
+            match crate::native::Isa::level($isa) {
+                // SAFETY: an `Isa` exists only for levels the CPU has.
+                crate::native::isa::Level::Avx512 => unsafe {
+                    avx512(
                         #[inline(always)]
                         || $body,
                     )
-                }
-            } else {
-                $body
+                },
+                // SAFETY: as above.
+                crate::native::isa::Level::Avx2 => unsafe {
+                    avx2(
+                        #[inline(always)]
+                        || $body,
+                    )
+                },
+                crate::native::isa::Level::Portable => $body,
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
+            let _: crate::native::Isa = $isa;
             $body
         }
     }};
+    ($body:expr) => {
+        with_simd!(crate::native::Isa::best(), $body)
+    };
 }
 
 #[cfg(test)]

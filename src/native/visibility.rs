@@ -8,6 +8,7 @@ use crate::error::{Error, Result};
 use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded};
 use crate::native::simd::exp;
 use crate::native::weights::{tensor, TensorMap};
+use crate::native::Isa;
 
 /// One stage's visibility network.
 #[derive(Debug, Clone)]
@@ -48,6 +49,7 @@ impl VisNet {
         curvature: &[f32],
         h: usize,
         w: usize,
+        isa: Isa,
         pool: &Pool,
     ) -> Result<Vec<f32>> {
         if entropy.len() != h * w || curvature.len() != h * w {
@@ -68,12 +70,12 @@ impl VisNet {
             let mut next = Padded::bordered_in(pool, layer.cout, h, w, pad);
             let planes = (0..layer.cout).map(|o| next.plane_offset(o) + pad * next.stride + pad).collect();
             let stride = next.stride;
-            conv(&x.input(-1)?, layer, h, w, ConvOutput { data: &mut next.data, planes, stride })?;
+            conv(isa, &x.input(-1)?, layer, h, w, ConvOutput { data: &mut next.data, planes, stride })?;
             x.recycle(pool);
             x = next;
         }
         let mut out = vec![0f32; h * w];
-        conv(&x.input(0)?, &self.last, h, w, ConvOutput { data: &mut out, planes: vec![0], stride: w })?;
+        conv(isa, &x.input(0)?, &self.last, h, w, ConvOutput { data: &mut out, planes: vec![0], stride: w })?;
         x.recycle(pool);
         for v in out.iter_mut() {
             *v = 1.0 / (1.0 + exp(-*v));

@@ -1,13 +1,18 @@
 //! Direct convolutions on zero-bordered planes, for the engine's native kernels (the feature
 //! network and the first layer of each 3D U-Net). ONNX Runtime pads channels to blocks of 16 and
 //! reorders layouts around every small convolution; these kernels read planes in place, compute
-//! exactly the channels asked for, and vectorise along a row (16 pixels per AVX-512 register,
-//! two to four rows per tile so each broadcast weight feeds as many FMAs).
+//! exactly the channels asked for, and vectorise along a row (16 pixels per AVX-512 register or
+//! two AVX2 registers, two to four rows per tile so each broadcast weight feeds as many FMAs;
+//! see [`tile`]).
 
 use rayon::prelude::*;
 
 use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
+use crate::native::isa::{Isa, Level};
+
+mod tile;
+use tile::Tile;
 
 /// Output pixels per vector.
 const LANES: usize = 16;
@@ -29,18 +34,6 @@ fn plan(cout: usize) -> (Vec<usize>, usize) {
     };
     let n = cout.div_ceil(most);
     ((0..n).map(|i| (cout - i * cout / n) - (cout - (i + 1) * cout / n)).collect(), rows)
-}
-
-/// Whether the AVX-512 kernels can run here.
-pub fn native_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
 }
 
 /// `c` planes of `h x w` with a zero border of `pad` on every side, row stride
@@ -322,38 +315,39 @@ unsafe impl Sync for SendPtr {}
 /// `out[o](y, x) = bias[o] + sum_{i, ky, kx} w[o][i][ky][kx] * in[i](y + ky + first_tap, x + kx + first_tap)`
 /// for `y < h`, `x < w`.
 pub fn conv(
+    isa: Isa,
     input: &ConvInput<'_>,
     weights: &ConvWeights,
     h: usize,
     w: usize,
     out: ConvOutput<'_>,
 ) -> Result<()> {
-    conv_with(input, weights, h, w, out, native_available(), true)
+    conv_with(isa, input, weights, h, w, out, true)
 }
 
 /// [`conv`] on the calling thread alone (for callers that parallelise over bands of rows).
 pub fn conv_serial(
+    isa: Isa,
     input: &ConvInput<'_>,
     weights: &ConvWeights,
     h: usize,
     w: usize,
     out: ConvOutput<'_>,
 ) -> Result<()> {
-    conv_with(input, weights, h, w, out, native_available(), false)
+    conv_with(isa, input, weights, h, w, out, false)
 }
 
-/// [`conv`] with the AVX-512 tiles (`avx512`, where the CPU has them) or the portable ones,
-/// over row tiles in parallel or not.
+/// [`conv`] with the tiles of `isa`, over row tiles in parallel or not.
 fn conv_with(
+    isa: Isa,
     input: &ConvInput<'_>,
     weights: &ConvWeights,
     h: usize,
     w: usize,
     out: ConvOutput<'_>,
-    avx512: bool,
     parallel: bool,
 ) -> Result<()> {
-    let avx512 = avx512 && native_available();
+    let level = isa.level();
     if input.planes.len() != weights.cin || out.planes.len() != weights.cout {
         return Err(Error::Model(format!(
             "convolution of {} -> {} channels given {} input and {} output planes",
@@ -422,14 +416,16 @@ fn conv_with(
                 };
                 for x0 in (0..w).step_by(LANES) {
                     let n = (w - x0).min(LANES);
-                    // SAFETY: bounds checked above; tiles of distinct (y, x0) write distinct pixels.
+                    // SAFETY: bounds checked above; tiles of distinct (y, x0) write distinct pixels;
+                    // `isa` is a level this CPU has.
                     unsafe {
-                        #[cfg(target_arch = "x86_64")]
-                        if avx512 {
-                            avx512::dispatch(&job, x0, n);
-                            continue;
+                        match level {
+                            #[cfg(target_arch = "x86_64")]
+                            Level::Avx512 => tile::simd::avx512(&job, x0, n),
+                            #[cfg(target_arch = "x86_64")]
+                            Level::Avx2 => tile::simd::avx2(&job, x0, n),
+                            _ => job.scalar(x0, n),
                         }
-                        job.scalar(x0, n);
                     }
                 }
             }
@@ -440,149 +436,7 @@ fn conv_with(
     } else {
         (0..h.div_ceil(rows)).for_each(tile_row);
     }
-    let _ = avx512;
     Ok(())
-}
-
-/// One group of output channels on `rows` rows (`valid` of them inside the output).
-struct Tile<'a> {
-    input: &'a ConvInput<'a>,
-    /// The input planes of this pass and their weights (a chunk of all of them, see `conv`).
-    planes: &'a [usize],
-    kh: usize,
-    kw: usize,
-    weights: &'a [f32],
-    bias: &'a [f32],
-    /// First pass: start from the bias; later passes continue from the stored partial sums.
-    first: bool,
-    /// Last pass: apply the ReLU (if any).
-    relu: bool,
-    y: usize,
-    rows: usize,
-    valid: usize,
-    out: *mut f32,
-    oplanes: &'a [usize],
-    ostride: usize,
-}
-
-impl Tile<'_> {
-    /// Portable version of the AVX-512 tile.
-    unsafe fn scalar(&self, x0: usize, n: usize) {
-        let g = self.bias.len();
-        let inp = self.input;
-        let mut acc = [[[0f32; LANES]; MAX_GROUP]; MAX_ROWS];
-        for (r, rows) in acc.iter_mut().enumerate().take(self.valid) {
-            for (o, a) in rows.iter_mut().enumerate().take(g) {
-                if self.first {
-                    *a = [self.bias[o]; LANES];
-                } else {
-                    let src = self.out.add(self.oplanes[o] + (self.y + r) * self.ostride + x0);
-                    std::ptr::copy_nonoverlapping(src, a.as_mut_ptr(), n);
-                }
-            }
-        }
-        let mut wi = 0;
-        for &pl in self.planes {
-            let base = pl + (self.y + inp.origin) * inp.stride + x0 + inp.origin;
-            for ky in 0..self.kh {
-                for kx in 0..self.kw {
-                    for (r, rows) in acc.iter_mut().enumerate().take(self.valid) {
-                        let s = &inp.data[base + (ky + r) * inp.stride + kx..][..LANES];
-                        for (o, a) in rows.iter_mut().enumerate().take(g) {
-                            let wv = self.weights[wi + o];
-                            for l in 0..LANES {
-                                a[l] += wv * s[l];
-                            }
-                        }
-                    }
-                    wi += g;
-                }
-            }
-        }
-        for (r, rows) in acc.iter_mut().enumerate().take(self.valid) {
-            for (o, a) in rows.iter_mut().enumerate().take(g) {
-                if self.relu {
-                    a.iter_mut().for_each(|v| *v = v.max(0.0));
-                }
-                let dst = self.out.add(self.oplanes[o] + (self.y + r) * self.ostride + x0);
-                std::ptr::copy_nonoverlapping(a.as_ptr(), dst, n);
-            }
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-mod avx512 {
-    use std::arch::x86_64::*;
-
-    use super::{Tile, LANES};
-
-    /// How far ahead of a tile its rows are prefetched, in values.
-    const PREFETCH: usize = 4 * LANES;
-
-    pub(super) unsafe fn dispatch(t: &Tile<'_>, x0: usize, n: usize) {
-        macro_rules! go {
-            ($($r:literal: $($g:literal)*;)*) => {
-                match (t.rows, t.bias.len()) {
-                    $($(($r, $g) => tile::<$r, $g>(t, x0, n),)*)*
-                    _ => t.scalar(x0, n),
-                }
-            };
-        }
-        go!(2: 1 2 3 4 5 6 7 8 9 10 11 12; 3: 1 2 3 4 5 6 7 8; 4: 1 2 3 4 5 6;)
-    }
-
-    // Registers are indexed by row and channel on purpose: the loops unroll into fixed names.
-    #[allow(clippy::needless_range_loop)]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn tile<const R: usize, const G: usize>(t: &Tile<'_>, x0: usize, n: usize) {
-        let inp = t.input;
-        let data = inp.data.as_ptr();
-        let stride = inp.stride;
-        let mask: __mmask16 = if n >= LANES { 0xffff } else { (1u16 << n) - 1 };
-        let mut acc = [[_mm512_setzero_ps(); G]; R];
-        for (r, row) in acc.iter_mut().enumerate() {
-            for (o, a) in row.iter_mut().enumerate() {
-                *a = if t.first {
-                    _mm512_set1_ps(*t.bias.get_unchecked(o))
-                } else if r < t.valid {
-                    _mm512_maskz_loadu_ps(mask, t.out.add(t.oplanes[o] + (t.y + r) * t.ostride + x0))
-                } else {
-                    _mm512_setzero_ps()
-                };
-            }
-        }
-        let mut wp = t.weights.as_ptr();
-        for &pl in t.planes {
-            let base = data.add(pl + (t.y + inp.origin) * stride + x0 + inp.origin);
-            // The rows of many planes are more streams than the hardware prefetcher follows:
-            // fetch each row's data a few vectors ahead (a prefetch never faults).
-            for r in 0..R + t.kh - 1 {
-                _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(r * stride + PREFETCH) as *const i8);
-            }
-            for ky in 0..t.kh {
-                let r0 = base.add(ky * stride);
-                for kx in 0..t.kw {
-                    let v: [__m512; R] = std::array::from_fn(|r| _mm512_loadu_ps(r0.add(r * stride + kx)));
-                    for o in 0..G {
-                        let wv = _mm512_set1_ps(*wp.add(o));
-                        for r in 0..R {
-                            acc[r][o] = _mm512_fmadd_ps(wv, v[r], acc[r][o]);
-                        }
-                    }
-                    wp = wp.add(G);
-                }
-            }
-        }
-        let zero = _mm512_setzero_ps();
-        for (r, row) in acc.iter().enumerate().take(t.valid) {
-            for (o, a) in row.iter().enumerate() {
-                let dst = t.out.add(t.oplanes[o] + (t.y + r) * t.ostride + x0);
-                let v = if t.relu { _mm512_max_ps(*a, zero) } else { *a };
-                _mm512_mask_storeu_ps(dst, mask, v);
-            }
-        }
-    }
 }
 
 #[cfg(test)]

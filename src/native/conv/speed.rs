@@ -29,20 +29,23 @@ fn conv_speed() {
         let wt = vec![0.01f32; cout * c * ks * ks];
         let weights = ConvWeights::new(&wt, cout, c, ks, None).unwrap();
         let mut out = vec![0f32; cout * h * w];
-        let t = std::time::Instant::now();
-        for _ in 0..reps {
-            let planes = (0..cout).map(|o| o * h * w).collect();
-            conv(
-                &p.input(-((ks as isize - 1) / 2)).unwrap(),
-                &weights,
-                h,
-                w,
-                ConvOutput { data: &mut out, planes, stride: w },
-            )
-            .unwrap();
+        for isa in Isa::here().into_iter().filter(|i| i.is_vector()) {
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                let planes = (0..cout).map(|o| o * h * w).collect();
+                conv(
+                    isa,
+                    &p.input(-((ks as isize - 1) / 2)).unwrap(),
+                    &weights,
+                    h,
+                    w,
+                    ConvOutput { data: &mut out, planes, stride: w },
+                )
+                .unwrap();
+            }
+            let s = t.elapsed().as_secs_f64() / reps as f64;
+            let flop = 2.0 * (c * cout * ks * ks * h * w) as f64;
+            eprintln!("{isa} {c}->{cout} k{ks} {h}x{w}: {:.2} ms, {:.1} GFLOP/s", s * 1e3, flop / s / 1e9);
         }
-        let s = t.elapsed().as_secs_f64() / reps as f64;
-        let flop = 2.0 * (c * cout * ks * ks * h * w) as f64;
-        eprintln!("{c}->{cout} k{ks} {h}x{w}: {:.2} ms, {:.1} GFLOP/s", s * 1e3, flop / s / 1e9);
     }
 }

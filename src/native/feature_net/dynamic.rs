@@ -8,6 +8,7 @@ use crate::engine::buffers::Pool;
 use crate::error::Result;
 use crate::native::conv::{conv_serial, ConvOutput, Padded};
 use crate::native::simd::exp;
+use crate::native::Isa;
 
 /// Bytes of branch outputs one band of rows may hold (about half of a core's L2 cache).
 pub(super) const BAND_BYTES: usize = 512 << 10;
@@ -78,6 +79,7 @@ pub(super) fn dyn_rows(
     epi: [f32; 3],
     level: u32,
     want_nc: bool,
+    isa: Isa,
     pool: &Pool,
 ) -> Result<DynRows> {
     let cout = layer.cout;
@@ -102,7 +104,7 @@ pub(super) fn dyn_rows(
                         let mut buf = pool.dirty(m.cout * bh * w);
                         let planes = (0..m.cout).map(|o| o * bh * w).collect();
                         let o = ConvOutput { data: &mut buf, planes, stride: w };
-                        conv_serial(&x.input_from(y0, first)?, m, bh, w, o)?;
+                        conv_serial(isa, &x.input_from(y0, first)?, m, bh, w, o)?;
                         bufs.push(buf);
                     }
                     (bufs.iter().map(|v| &v[..]).collect(), bh * w, y0)
@@ -116,12 +118,12 @@ pub(super) fn dyn_rows(
             for (r, (row, ncr)) in ob.chunks_exact_mut(cout * w).zip(nb.chunks_exact_mut(w)).enumerate() {
                 let ncr = want_nc.then_some(ncr);
                 if k == 2 {
-                    with_avx512!(job.row::<2>(y0 + r, row, ncr, &mut scratch))
+                    with_simd!(isa, job.row::<2>(y0 + r, row, ncr, &mut scratch))
                 } else {
-                    with_avx512!(job.row::<3>(y0 + r, row, ncr, &mut scratch))
+                    with_simd!(isa, job.row::<3>(y0 + r, row, ncr, &mut scratch))
                 }
                 for (m, r) in moments.iter_mut().zip(row.chunks_exact(w)) {
-                    *m = m.merge(with_avx512!(Moments::of(r)));
+                    *m = m.merge(with_simd!(isa, Moments::of(r)));
                 }
             }
             drop(slices);
@@ -269,29 +271,37 @@ pub(super) enum Act {
 
 /// Instance norm (no affine, eps 1e-5) and the activation, of `[h][c][w]` rows into `dst`'s
 /// interior.
-pub(super) fn block(src: &[f32], c: usize, h: usize, w: usize, act: Act, dst: &mut Padded) {
-    let stats = stats_by(c, h, |y, o| &src[(y * c + o) * w..(y * c + o + 1) * w]);
+pub(super) fn block(src: &[f32], c: usize, h: usize, w: usize, act: Act, dst: &mut Padded, isa: Isa) {
+    let stats = stats_by(isa, c, h, |y, o| &src[(y * c + o) * w..(y * c + o + 1) * w]);
     dst.rows_mut().for_each(|(o, y, row)| {
-        with_avx512!(apply(&src[(y * c + o) * w..(y * c + o + 1) * w], stats[o], act, row))
+        with_simd!(isa, apply(&src[(y * c + o) * w..(y * c + o + 1) * w], stats[o], act, row))
     });
 }
 
 /// Instance norm with the statistics given and the activation, of `[h][c][w]` rows into
 /// `dst`'s interior.
-pub(super) fn normalise(src: &[f32], stats: &[(f32, f32)], h: usize, w: usize, act: Act, dst: &mut Padded) {
+pub(super) fn normalise(
+    src: &[f32],
+    stats: &[(f32, f32)],
+    h: usize,
+    w: usize,
+    act: Act,
+    dst: &mut Padded,
+    isa: Isa,
+) {
     let c = stats.len();
     debug_assert_eq!(src.len(), h * c * w);
     dst.rows_mut().for_each(|(o, y, row)| {
-        with_avx512!(apply(&src[(y * c + o) * w..(y * c + o + 1) * w], stats[o], act, row))
+        with_simd!(isa, apply(&src[(y * c + o) * w..(y * c + o + 1) * w], stats[o], act, row))
     });
 }
 
 /// [`block`] (LeakyReLU) of planes `[c][h][w]`.
-pub(super) fn block_planes(src: &[f32], h: usize, w: usize, dst: &mut Padded) {
+pub(super) fn block_planes(src: &[f32], h: usize, w: usize, dst: &mut Padded, isa: Isa) {
     let c = dst.c;
-    let stats = stats_by(c, h, |y, o| &src[(o * h + y) * w..(o * h + y + 1) * w]);
+    let stats = stats_by(isa, c, h, |y, o| &src[(o * h + y) * w..(o * h + y + 1) * w]);
     dst.rows_mut().for_each(|(o, y, row)| {
-        with_avx512!(apply(&src[(o * h + y) * w..(o * h + y + 1) * w], stats[o], Act::Leaky, row))
+        with_simd!(isa, apply(&src[(o * h + y) * w..(o * h + y + 1) * w], stats[o], Act::Leaky, row))
     });
 }
 
@@ -314,13 +324,16 @@ pub(super) fn lane_sum(r: &[f32], f: impl Fn(f32) -> f32) -> f64 {
 /// [`Moments`] merged in row order, channels in parallel (so the result does not depend on the
 /// schedule).
 pub(super) fn stats_by<'a>(
+    isa: Isa,
     c: usize,
     h: usize,
     row: impl Fn(usize, usize) -> &'a [f32] + Sync,
 ) -> Vec<(f32, f32)> {
     (0..c)
         .into_par_iter()
-        .map(|o| (0..h).fold(Moments::default(), |m, y| m.merge(with_avx512!(Moments::of(row(y, o))))).norm())
+        .map(|o| {
+            (0..h).fold(Moments::default(), |m, y| m.merge(with_simd!(isa, Moments::of(row(y, o))))).norm()
+        })
         .collect()
 }
 

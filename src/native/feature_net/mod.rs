@@ -11,6 +11,7 @@ use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
 use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded};
 use crate::native::weights::{tensor, TensorMap};
+use crate::native::Isa;
 
 mod dynamic;
 #[cfg(test)]
@@ -76,7 +77,7 @@ impl DynLayer {
     }
 
     /// Each kernel size's merged convolution of `input`: `K` buffers of `[3 + cout][h][w]`.
-    fn branches(&self, input: &Padded, pool: &Pool) -> Result<Vec<Vec<f32>>> {
+    fn branches(&self, input: &Padded, isa: Isa, pool: &Pool) -> Result<Vec<Vec<f32>>> {
         let (h, w) = (input.h, input.w);
         self.merged
             .iter()
@@ -84,7 +85,7 @@ impl DynLayer {
                 let first = -((m.kh as isize - 1) / 2);
                 let mut out = pool.dirty(m.cout * h * w);
                 let planes = (0..m.cout).map(|o| o * h * w).collect();
-                conv(&input.input(first)?, m, h, w, ConvOutput { data: &mut out, planes, stride: w })?;
+                conv(isa, &input.input(first)?, m, h, w, ConvOutput { data: &mut out, planes, stride: w })?;
                 Ok(out)
             })
             .collect()
@@ -112,7 +113,7 @@ impl Downsample {
     }
 
     /// `[cout][h/2][w/2]` of `input` (even `h`, `w`).
-    fn run(&self, input: &Padded, pool: &Pool) -> Result<Vec<f32>> {
+    fn run(&self, input: &Padded, isa: Isa, pool: &Pool) -> Result<Vec<f32>> {
         let (c, h2, w2) = (input.c, input.h / 2, input.w / 2);
         let mut phases = Padded::bordered_in(pool, c * 4, h2, w2, 1);
         phases.rows_mut().for_each(|(p, y, row)| {
@@ -125,7 +126,14 @@ impl Downsample {
         let cout = self.weights.cout;
         let mut out = pool.dirty(cout * h2 * w2);
         let planes = (0..cout).map(|o| o * h2 * w2).collect();
-        conv(&phases.input(-1)?, &self.weights, h2, w2, ConvOutput { data: &mut out, planes, stride: w2 })?;
+        conv(
+            isa,
+            &phases.input(-1)?,
+            &self.weights,
+            h2,
+            w2,
+            ConvOutput { data: &mut out, planes, stride: w2 },
+        )?;
         phases.recycle(pool);
         Ok(out)
     }
@@ -184,7 +192,7 @@ impl Inner {
     }
 
     /// Pre-normalisation output `[h][cout][w]` (row-major, as [`combine`] writes).
-    fn run(&self, coarse: &Padded, fine: &Padded, pool: &Pool) -> Result<Vec<f32>> {
+    fn run(&self, coarse: &Padded, fine: &Padded, isa: Isa, pool: &Pool) -> Result<Vec<f32>> {
         let (h, w) = (fine.h, fine.w);
         let (hc, wc) = (coarse.h, coarse.w);
         if hc * 2 != h || wc * 2 != w {
@@ -194,7 +202,7 @@ impl Inner {
         let one = |input: &Padded, wt: &ConvWeights, h: usize, w: usize| -> Result<Vec<f32>> {
             let mut out = pool.dirty(cout * h * w);
             let planes = (0..cout).map(|o| o * h * w).collect();
-            conv(&input.input(0)?, wt, h, w, ConvOutput { data: &mut out, planes, stride: w })?;
+            conv(isa, &input.input(0)?, wt, h, w, ConvOutput { data: &mut out, planes, stride: w })?;
             Ok(out)
         };
         let c = one(coarse, &self.coarse, hc, wc)?;
@@ -307,7 +315,7 @@ impl FeatureNet {
 
     /// The first layer's convolutions of a half-resolution image `[3][h][w]` (`h`, `w`
     /// multiples of 4). They depend on the image alone: a reference view's is shared by its pairs.
-    pub fn stem(&self, image: ArrayView3<f32>, pool: &Pool) -> Result<Stem> {
+    pub fn stem(&self, image: ArrayView3<f32>, isa: Isa, pool: &Pool) -> Result<Stem> {
         let (c, h, w) = image.dim();
         if c != 3 || h % 4 != 0 || w % 4 != 0 || h == 0 || w == 0 {
             return Err(Error::Model(format!(
@@ -320,7 +328,7 @@ impl FeatureNet {
                 *v = *s;
             }
         });
-        let branches = self.conv00.branches(&input, pool)?;
+        let branches = self.conv00.branches(&input, isa, pool)?;
         input.recycle(pool);
         Ok(Stem { h, w, branches })
     }
@@ -333,6 +341,7 @@ impl FeatureNet {
         stem: &Stem,
         epipole: [f32; 3],
         want_curvature: bool,
+        isa: Isa,
         pool: &Pool,
     ) -> Result<Features> {
         let (h, w) = (stem.h, stem.w);
@@ -340,45 +349,46 @@ impl FeatureNet {
         let e = epipole;
         let mut x = Padded::bordered_in(pool, self.conv00.cout, h, w, self.conv01.pad());
         let (y, nc, stats) =
-            dyn_rows(&self.conv00, Branches::Whole(&stem.branches), h, w, e, 0, false, pool)?;
-        normalise(&y, &stats, h, w, Act::Leaky, &mut x);
+            dyn_rows(&self.conv00, Branches::Whole(&stem.branches), h, w, e, 0, false, isa, pool)?;
+        normalise(&y, &stats, h, w, Act::Leaky, &mut x, isa);
         pool.put(y);
         pool.put(nc);
 
-        let c01 = self.dyn_block(&self.conv01, x, e, 0, 0, pool)?;
+        let c01 = self.dyn_block(&self.conv01, x, e, 0, 0, isa, pool)?;
         let mut x = Padded::bordered_in(pool, self.down1.weights.cout, h1, w1, self.conv10.pad());
-        let y = self.down1.run(&c01, pool)?;
-        block_planes(&y, h1, w1, &mut x);
+        let y = self.down1.run(&c01, isa, pool)?;
+        block_planes(&y, h1, w1, &mut x, isa);
         pool.put(y);
-        let x = self.dyn_block(&self.conv10, x, e, 1, self.conv11.pad(), pool)?;
-        let c11 = self.dyn_block(&self.conv11, x, e, 1, 0, pool)?;
+        let x = self.dyn_block(&self.conv10, x, e, 1, self.conv11.pad(), isa, pool)?;
+        let c11 = self.dyn_block(&self.conv11, x, e, 1, 0, isa, pool)?;
         let mut x = Padded::bordered_in(pool, self.down2.weights.cout, h2, w2, self.conv20.pad());
-        let y = self.down2.run(&c11, pool)?;
-        block_planes(&y, h2, w2, &mut x);
+        let y = self.down2.run(&c11, isa, pool)?;
+        block_planes(&y, h2, w2, &mut x, isa);
         pool.put(y);
-        let x = self.dyn_block(&self.conv20, x, e, 2, self.conv21.pad(), pool)?;
-        let c21 = self.dyn_block(&self.conv21, x, e, 2, self.out1.pad(), pool)?;
+        let x = self.dyn_block(&self.conv20, x, e, 2, self.conv21.pad(), isa, pool)?;
+        let c21 = self.dyn_block(&self.conv21, x, e, 2, self.out1.pad(), isa, pool)?;
 
-        let (f1, nc1) = self.out_layer(&self.out1, &c21, e, 2, want_curvature, pool)?;
+        let (f1, nc1) = self.out_layer(&self.out1, &c21, e, 2, want_curvature, isa, pool)?;
         let mut x = Padded::bordered_in(pool, self.inner1.fine.cout, h1, w1, self.out2.pad());
-        let y = self.inner1.run(&c21, &c11, pool)?;
-        block(&y, self.inner1.fine.cout, h1, w1, Act::Leaky, &mut x);
+        let y = self.inner1.run(&c21, &c11, isa, pool)?;
+        block(&y, self.inner1.fine.cout, h1, w1, Act::Leaky, &mut x, isa);
         pool.put(y);
         c21.recycle(pool);
         c11.recycle(pool);
-        let (f2, nc2) = self.out_layer(&self.out2, &x, e, 1, want_curvature, pool)?;
+        let (f2, nc2) = self.out_layer(&self.out2, &x, e, 1, want_curvature, isa, pool)?;
         x.recycle(pool);
         let mut x = Padded::bordered_in(pool, self.inner2.fine.cout, h, w, self.out3.pad());
-        let y = self.inner2.run(&f2, &c01, pool)?;
-        block(&y, self.inner2.fine.cout, h, w, Act::Leaky, &mut x);
+        let y = self.inner2.run(&f2, &c01, isa, pool)?;
+        block(&y, self.inner2.fine.cout, h, w, Act::Leaky, &mut x, isa);
         pool.put(y);
         c01.recycle(pool);
-        let (f3, nc3) = self.out_layer(&self.out3, &x, e, 0, want_curvature, pool)?;
+        let (f3, nc3) = self.out_layer(&self.out3, &x, e, 0, want_curvature, isa, pool)?;
         x.recycle(pool);
         Ok(Features { features: [f1, f2, f3], curvature: [nc1, nc2, nc3] })
     }
 
     /// `block(dyn(x))` into a new buffer with border `pad` (`x` goes back to the pool).
+    #[allow(clippy::too_many_arguments)]
     fn dyn_block(
         &self,
         layer: &DynLayer,
@@ -386,19 +396,21 @@ impl FeatureNet {
         epi: [f32; 3],
         level: u32,
         pad: usize,
+        isa: Isa,
         pool: &Pool,
     ) -> Result<Padded> {
         let (h, w) = (x.h, x.w);
-        let (y, nc, stats) = dyn_rows(layer, Branches::Of(&x), h, w, epi, level, false, pool)?;
+        let (y, nc, stats) = dyn_rows(layer, Branches::Of(&x), h, w, epi, level, false, isa, pool)?;
         x.recycle(pool);
         let mut out = Padded::bordered_in(pool, layer.cout, h, w, pad);
-        normalise(&y, &stats, h, w, Act::Leaky, &mut out);
+        normalise(&y, &stats, h, w, Act::Leaky, &mut out, isa);
         pool.put(y);
         pool.put(nc);
         Ok(out)
     }
 
     /// `tanh(instance_norm(dyn(x)))` (border 0) and `|NC|` (empty unless `want_nc`).
+    #[allow(clippy::too_many_arguments)]
     fn out_layer(
         &self,
         layer: &DynLayer,
@@ -406,12 +418,13 @@ impl FeatureNet {
         epi: [f32; 3],
         level: u32,
         want_nc: bool,
+        isa: Isa,
         pool: &Pool,
     ) -> Result<(Padded, Array2<f32>)> {
         let (h, w) = (x.h, x.w);
-        let (y, nc, stats) = dyn_rows(layer, Branches::Of(x), h, w, epi, level, want_nc, pool)?;
+        let (y, nc, stats) = dyn_rows(layer, Branches::Of(x), h, w, epi, level, want_nc, isa, pool)?;
         let mut out = Padded::bordered_in(pool, layer.cout, h, w, 0);
-        normalise(&y, &stats, h, w, Act::Tanh, &mut out);
+        normalise(&y, &stats, h, w, Act::Tanh, &mut out, isa);
         pool.put(y);
         let abs = if want_nc {
             Array2::from_shape_vec((h, w), nc.iter().map(|v| v.abs()).collect())

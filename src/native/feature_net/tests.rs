@@ -25,17 +25,28 @@ fn layer(k: usize, cin: usize, cout: usize) -> DynLayer {
 #[test]
 fn banded_and_whole_branches_agree() {
     let pool = Pool::default();
-    for (k, cin, cout, h, w) in [(3, 3, 8, 20, 37), (2, 16, 16, 14, 18)] {
+    let cases = [(3, 3, 8, 20, 37), (2, 16, 16, 14, 18)];
+    let mut first: Vec<Vec<f32>> = Vec::new();
+    for (isa, (case, (k, cin, cout, h, w))) in
+        Isa::here().into_iter().flat_map(|isa| cases.into_iter().enumerate().map(move |c| (isa, c)))
+    {
         let l = layer(k, cin, cout);
         let mut x = Padded::zeros(cin, h, w, l.pad());
         x.rows_mut().for_each(|(i, y, row)| {
             row.iter_mut().enumerate().for_each(|(j, v)| *v = ((i + 3 * y + j) % 11) as f32 * 0.1 - 0.5)
         });
-        let branches = l.branches(&x, &pool).unwrap();
+        let branches = l.branches(&x, isa, &pool).unwrap();
         let e = [7.0, -3.0, 1.0];
-        let (y0, n0, s0) = dyn_rows(&l, Branches::Whole(&branches), h, w, e, 0, true, &pool).unwrap();
-        let (y1, n1, s1) = dyn_rows(&l, Branches::Of(&x), h, w, e, 0, true, &pool).unwrap();
+        let (y0, n0, s0) = dyn_rows(&l, Branches::Whole(&branches), h, w, e, 0, true, isa, &pool).unwrap();
+        let (y1, n1, s1) = dyn_rows(&l, Branches::Of(&x), h, w, e, 0, true, isa, &pool).unwrap();
         assert_eq!(y0, y1, "K={k}: rows differ");
+        // The vector levels agree bit for bit (the portable one within rounding, below).
+        if isa.is_vector() {
+            match first.get(case) {
+                Some(f) => assert!(f == &y0, "{isa} K={k}: rows differ from the best level's"),
+                None => first.push(y0.clone()),
+            }
+        }
         assert_eq!(n0, n1, "K={k}: NC differs");
         assert_eq!(s0, s1, "K={k}: statistics differ");
         for (o, &(mean, inv)) in s0.iter().enumerate() {
@@ -64,13 +75,14 @@ fn dyn_layer_speed() {
         x.rows_mut().for_each(|(i, y, row)| {
             row.iter_mut().enumerate().for_each(|(j, v)| *v = ((i + 3 * y + j) % 11) as f32 * 0.1 - 0.5)
         });
-        let branches = l.branches(&x, &pool).unwrap();
+        let isa = Isa::best();
+        let branches = l.branches(&x, isa, &pool).unwrap();
         let mut times = [0f64; 2];
         for (i, t) in times.iter_mut().enumerate() {
             let start = std::time::Instant::now();
             for _ in 0..reps {
                 let src = if i == 0 { Branches::Whole(&branches) } else { Branches::Of(&x) };
-                let (y, nc, _) = dyn_rows(&l, src, h, w, [100.0, 50.0, 1.0], 0, false, &pool).unwrap();
+                let (y, nc, _) = dyn_rows(&l, src, h, w, [100.0, 50.0, 1.0], 0, false, isa, &pool).unwrap();
                 pool.put(y);
                 pool.put(nc);
             }

@@ -1,9 +1,10 @@
 //! The head computed voxel-major, the eight channels of a voxel one AVX2 vector (or eight scalar
-//! lanes): the path for CPUs without AVX-512.
+//! lanes): the portable level's path (with eight scalar lanes), kept with AVX2 for comparison.
 
 use rayon::prelude::*;
 
 use super::TAPS;
+use crate::native::Isa;
 
 /// The head's weights per kernel tap.
 pub(super) struct Weights {
@@ -195,18 +196,9 @@ unsafe fn prob_row_avx2(yp: &[[f32; 8]], wt: &Weights, dims: &Dims, od: usize, o
     }
 }
 
-fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// [`super::logits`] for CPUs without AVX-512 (shapes checked by the caller).
+/// [`super::logits`] voxel by voxel, with AVX2 + FMA unless `isa` is the portable level (shapes
+/// checked by the caller).
+#[allow(clippy::too_many_arguments)]
 pub(super) fn logits(
     skip: &[f32],
     coarse: &[f32],
@@ -215,9 +207,11 @@ pub(super) fn logits(
     w: usize,
     wt: &Weights,
     chunk: usize,
+    isa: Isa,
 ) -> Vec<f32> {
     let dims = Dims { d, h, w };
-    let avx2 = has_avx2();
+    // Both vector levels have AVX2 and FMA.
+    let avx2 = isa.is_vector();
     // The coarse volume voxel-major, with a zero far border for the taps past its end.
     let (d2, h2, w2) = (d / 2, h / 2, w / 2);
     let cplane = d2 * h2 * w2;
@@ -255,7 +249,7 @@ pub(super) fn logits(
             let out = &mut row[1..=w];
             #[cfg(target_arch = "x86_64")]
             if avx2 {
-                // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
+                // SAFETY: the CPU supports AVX2 and FMA (an `Isa` of a vector level exists).
                 unsafe { deconv_row_avx2(&z, wt, skip, &dims, dd - 1, hh - 1, out) };
                 return;
             }
