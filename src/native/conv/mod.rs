@@ -358,7 +358,7 @@ fn conv_with(
         )));
     }
     // Every tap of every (possibly phantom, last) row and whole vector stays inside the planes.
-    let rows = weights.rows;
+    let rows = if level == Level::Avx2 { tile::AVX2_ROWS } else { weights.rows };
     let need_rows = h.div_ceil(rows) * rows + weights.kh - 1 + input.origin;
     let need_cols = w.div_ceil(LANES) * LANES + weights.kw - 1 + input.origin;
     if need_rows > input.rows || need_cols > input.cols {

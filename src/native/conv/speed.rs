@@ -29,23 +29,31 @@ fn conv_speed() {
         let wt = vec![0.01f32; cout * c * ks * ks];
         let weights = ConvWeights::new(&wt, cout, c, ks, None).unwrap();
         let mut out = vec![0f32; cout * h * w];
-        for isa in Isa::here().into_iter().filter(|i| i.is_vector()) {
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                let planes = (0..cout).map(|o| o * h * w).collect();
-                conv(
-                    isa,
-                    &p.input(-((ks as isize - 1) / 2)).unwrap(),
-                    &weights,
-                    h,
-                    w,
-                    ConvOutput { data: &mut out, planes, stride: w },
-                )
-                .unwrap();
+        // The best of rounds alternating the levels (a shared host's speed drifts).
+        let isas: Vec<Isa> = Isa::here().into_iter().filter(|i| i.is_vector()).collect();
+        let mut best = vec![f64::INFINITY; isas.len()];
+        for _ in 0..7 {
+            for (k, &isa) in isas.iter().enumerate() {
+                let t = std::time::Instant::now();
+                for _ in 0..reps {
+                    let planes = (0..cout).map(|o| o * h * w).collect();
+                    conv(
+                        isa,
+                        &p.input(-((ks as isize - 1) / 2)).unwrap(),
+                        &weights,
+                        h,
+                        w,
+                        ConvOutput { data: &mut out, planes, stride: w },
+                    )
+                    .unwrap();
+                }
+                best[k] = best[k].min(t.elapsed().as_secs_f64() / reps as f64);
             }
-            let s = t.elapsed().as_secs_f64() / reps as f64;
-            let flop = 2.0 * (c * cout * ks * ks * h * w) as f64;
-            eprintln!("{isa} {c}->{cout} k{ks} {h}x{w}: {:.2} ms, {:.1} GFLOP/s", s * 1e3, flop / s / 1e9);
         }
+        let flop = 2.0 * (c * cout * ks * ks * h * w) as f64;
+        for (isa, s) in isas.iter().zip(&best) {
+            eprint!("{isa} {:.2} ms {:.1} GFLOP/s; ", s * 1e3, flop / s / 1e9);
+        }
+        eprintln!("{c}->{cout} k{ks} {h}x{w}: time ratio {:.2}", best[isas.len() - 1] / best[0]);
     }
 }

@@ -1,8 +1,8 @@
 //! The inner tile of [`super::conv`]: `rows x group` accumulators of output pixels, each input
 //! load feeding the group's channels and each broadcast weight the rows. One generic kernel
 //! ([`simd`]) serves both vector widths: AVX-512 takes a whole group at once (up to 24 of its 32
-//! registers), AVX2 (16 registers) the group in sub-groups of at most 12 accumulators and each
-//! 16-pixel block as two 8-lane halves. Every output value sees the same fused multiply-adds in
+//! registers), AVX2 (16 registers) tiles of two rows ([`AVX2_ROWS`]), the group in sub-groups of
+//! at most 6 channels (12 accumulators), and each 16-pixel block as two 8-lane halves. Every output value sees the same fused multiply-adds in
 //! the same order at either width, so the two agree bit for bit.
 
 use super::{ConvInput, LANES, MAX_GROUP, MAX_ROWS};
@@ -79,9 +79,13 @@ impl Tile<'_> {
     }
 }
 
+/// Rows of every AVX2 tile, whatever the plan's (measured: three rows of four channels left too
+/// few registers and ran 10-25 % slower than two rows of six).
+pub(super) const AVX2_ROWS: usize = 2;
+
 #[cfg(target_arch = "x86_64")]
 pub(super) mod simd {
-    use super::{Tile, LANES};
+    use super::{Tile, AVX2_ROWS, LANES};
     use crate::native::vector::{Vector, V256, V512};
 
     /// How far ahead of a tile its rows are prefetched, in values.
@@ -108,18 +112,19 @@ pub(super) mod simd {
         tile::<V512, R, G>(t, x0, n, 0, true)
     }
 
-    /// Most accumulators of an AVX2 tile (of 16 registers: the rest hold a row's inputs and a
-    /// broadcast weight).
-    const AVX2_ACC: usize = 12;
+    /// Most channels of an AVX2 tile: 12 accumulators of its 16 registers, the rest hold the
+    /// two rows' inputs and a broadcast weight.
+    const AVX2_GROUP: usize = 6;
 
-    /// The 16-pixel block at `x0` (`n` valid) with AVX2 + FMA: two 8-lane halves, the group in
-    /// sub-groups of at most [`AVX2_ACC`] / rows channels.
+    /// The 16-pixel block at `x0` (`n` valid) with AVX2 + FMA, [`AVX2_ROWS`] rows: two 8-lane
+    /// halves, the group in sub-groups of at most [`AVX2_GROUP`] channels.
     ///
     /// # Safety
     /// The CPU has AVX2 and FMA; as [`Tile::scalar`].
     pub(in crate::native::conv) unsafe fn avx2(t: &Tile<'_>, x0: usize, n: usize) {
+        debug_assert_eq!(t.rows, AVX2_ROWS);
         let g = t.bias.len();
-        let parts = g.div_ceil(AVX2_ACC / t.rows);
+        let parts = g.div_ceil(AVX2_GROUP);
         for half in 0..n.div_ceil(V256::LANES) {
             let (x, m) = (x0 + half * V256::LANES, (n - half * V256::LANES).min(V256::LANES));
             for p in 0..parts {
@@ -134,7 +139,7 @@ pub(super) mod simd {
                         }
                     };
                 }
-                go!(2: 1 2 3 4 5 6; 3: 1 2 3 4; 4: 1 2 3;)
+                go!(2: 1 2 3 4 5 6;)
             }
         }
     }
