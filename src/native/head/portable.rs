@@ -1,5 +1,7 @@
-//! The head computed voxel-major, the eight channels of a voxel one AVX2 vector (or eight scalar
-//! lanes): the portable level's path (with eight scalar lanes), kept with AVX2 for comparison.
+//! The head computed voxel-major, the eight channels of a voxel eight scalar lanes: the portable
+//! level's path. Its AVX2 variant (one vector per voxel) was the path of CPUs without AVX-512
+//! before the planar kernels ran on AVX2; it measured 1.5-3x slower than them (`head_speed`) and
+//! stays for that comparison.
 
 use rayon::prelude::*;
 
