@@ -5,6 +5,8 @@
 ``--data``: synthetic (or other MVSNet training-layout) scenes; ``--seven-scenes``: the real 7-Scenes
 frames (:class:`cdsmvs.data.SevenScenesDataset`, its training block only), drawn for a fraction
 ``--real-fraction`` of the batch samples; its validation block is then validated on as well.
+``--photo-data``: a second folder of scenes (e.g. :mod:`cdsmvs.synth_photo`'s photographic ones), drawn
+for a fraction ``--photo-fraction``; the rest of the samples come from ``--data``.
 Sampling is a pure function of ``(seed, step)``, so a resumed run continues exactly where the
 checkpoint left off (same next loss). Checkpoints and a JSON-lines metrics log go to ``RUN/``.
 """
@@ -60,6 +62,9 @@ class TrainConfig:
     seven_scenes_sizes: tuple[tuple[int, int], ...] = ()  # several: each training sample draws one
     real_val_samples: int = 8
     epoch_offset: int = 0  # fine-tuning: start the lr / temperature schedules at epoch 1 + this
+    photo_data: str | None = None
+    photo_fraction: float = 0.0
+    keep_every: int = 0  # also keep RUN/stepN.ckpt every N steps (0: only last.ckpt)
 
 
 def temperature_at(epoch: int) -> float:
@@ -153,6 +158,19 @@ class Trainer:
             )
             if cfg.real_val_samples > 0:
                 self.real_val_set = SevenScenesDataset(cfg.seven_scenes, frames=SEVEN_SCENES_VAL, **real)
+        self.photo_set: MVSNetTrainDataset | None = None
+        if cfg.photo_data:
+            if not 0.0 <= cfg.photo_fraction <= 1.0 - (cfg.real_fraction if cfg.seven_scenes else 0.0):
+                raise ValueError(
+                    f"photo_fraction {cfg.photo_fraction} must be in [0, 1 - real_fraction] (real_fraction "
+                    f"{cfg.real_fraction})"
+                )
+            photo_root = Path(cfg.photo_data)
+            if not photo_root.is_dir():
+                raise FileNotFoundError(
+                    f"{photo_root}: photo scene folder not found (python -m cdsmvs.synth_photo)"
+                )
+            self.photo_set = MVSNetTrainDataset(photo_root, random_crop=True, random_sources=True, **common)
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.model = CDSMVSNet()
@@ -192,16 +210,29 @@ class Trainer:
         """The training batch of ``step``: a pure function of ``(seed, step)``."""
         rng = np.random.default_rng([self.cfg.seed, step])
         self.train_set.set_epoch(step)
-        if self.real_set is None:
+        if self.real_set is None and self.photo_set is None:
             idx = rng.integers(0, len(self.train_set), size=self.cfg.batch_size)
             return stack_samples([self.train_set[int(i)] for i in idx])
-        self.real_set.set_epoch(step)
+        for extra in (self.real_set, self.photo_set):
+            if extra is not None:
+                extra.set_epoch(step)
         samples = []
         for _ in range(self.cfg.batch_size):
-            use_real = bool(rng.random() < self.cfg.real_fraction)
-            ds = self.real_set if use_real else self.train_set
+            # one draw per sample picks the set: without photo data this is the older real/synthetic draw
+            ds = self.dataset_for(rng.random())
             samples.append(ds[int(rng.integers(0, len(ds)))])
         return stack_samples(samples)
+
+    def dataset_for(self, u: float) -> Any:
+        """The set a sample comes from, for a uniform draw ``u``: 7-Scenes below ``real_fraction``, the
+        photo scenes in the next ``photo_fraction``, else ``--data``."""
+        real_share = self.cfg.real_fraction if self.real_set is not None else 0.0
+        photo_share = self.cfg.photo_fraction if self.photo_set is not None else 0.0
+        if u < real_share:
+            return self.real_set
+        if u < real_share + photo_share:
+            return self.photo_set
+        return self.train_set
 
     def train_step(self) -> dict[str, Any]:
         cfg = self.cfg
@@ -292,6 +323,11 @@ class Trainer:
                 sys.stderr.flush()
             if self.step % self.cfg.ckpt_every == 0 or self.step == self.cfg.steps:
                 self.save()
+            if self.cfg.keep_every and self.step % self.cfg.keep_every == 0:
+                torch.save(
+                    {"state_dict": self.model.state_dict(), "step": self.step},
+                    self.out / f"step{self.step}.ckpt",
+                )
             if self.cfg.val_every and (self.step % self.cfg.val_every == 0 or self.step == self.cfg.steps):
                 val = self.validate()
                 if val:
@@ -360,6 +396,11 @@ def main(argv: list[str] | None = None) -> int:
         default=(),
         help="comma-separated WxH: each 7-Scenes training sample is resized to one of them at random",
     )
+    ap.add_argument("--photo-data", default=None, help="second scene folder (python -m cdsmvs.synth_photo)")
+    ap.add_argument(
+        "--photo-fraction", type=float, default=0.0, help="share of batch samples drawn from --photo-data"
+    )
+    ap.add_argument("--keep-every", type=int, default=0, help="also keep RUN/stepN.ckpt every N steps")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     a = ap.parse_args(argv)
     cfg = TrainConfig(
@@ -385,6 +426,9 @@ def main(argv: list[str] | None = None) -> int:
         seven_scenes_size=a.seven_scenes_size,
         seven_scenes_sizes=a.seven_scenes_sizes,
         epoch_offset=a.epoch_offset,
+        photo_data=a.photo_data,
+        photo_fraction=a.photo_fraction,
+        keep_every=a.keep_every,
     )
     torch.manual_seed(cfg.seed)
     trainer = Trainer(cfg)
