@@ -64,6 +64,7 @@ def _parse(spec: str) -> tuple[str, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cdsmvs.average", description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="checkpoint to write")
+    ap.add_argument("--step", type=int, default=0, help="training step to record (e.g. the fine-tune's)")
     ap.add_argument("checkpoints", nargs="+", help="CKPT or CKPT:WEIGHT")
     a = ap.parse_args(argv)
     specs = [_parse(s) for s in a.checkpoints]
@@ -74,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
-    torch.save({"state_dict": avg, "step": 0, "averaged_from": [[p, w] for p, w in specs]}, tmp)
+    torch.save({"state_dict": avg, "step": a.step, "averaged_from": [[p, w] for p, w in specs]}, tmp)
     tmp.replace(out)
     print(f"wrote {out} (average of {len(specs)})")
     return 0
