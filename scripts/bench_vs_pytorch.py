@@ -2,7 +2,8 @@
 """End-to-end benchmark: the PyTorch reference pipeline against the Rust engine, in one run.
 
 ``scripts/bench_vs_pytorch.py [SCENE] [--views 5 --size 640x512 --refs 4 --threads 2 --rounds 1]
-[--device cpu|cuda[:N]|tensorrt[:N]|openvino] [--backend auto|native|onnx] [--torch-device D]``
+[--device cpu|cuda[:N]|tensorrt[:N]|openvino] [--backend auto|native|onnx] [--warp auto|host|graph]
+[--torch-device D]``
 
 Both sides get the same scene, reference views, weights (the published checkpoint and its ONNX
 export in ``build/official``), interval scale and thread count. Each runs as its own process under
@@ -22,8 +23,9 @@ export in ``build/official``), interval scale and thread count. Each runs as its
 - ``parity``: max, 99th and 99.9th percentile of |depth difference| in depth intervals, over all
   pixels of all reference views.
 - ``loadavg``: ``/proc/loadavg`` before and after every run.
-- ``device``/``backend``/``torch_device``: where each side ran. ``--device`` and ``--backend`` pass
-  through to the engine; the reference runs on ``--torch-device`` (default: the same GPU when
+- ``device``/``backend``/``warp``/``torch_device``: where each side ran. ``--device``, ``--backend``
+  and ``--warp`` (``graph``: the device path, the stages as graphs on the device) pass through to the
+  engine; the reference runs on ``--torch-device`` (default: the same GPU when
   ``--device`` names one, else the CPU), so a GPU run compares both sides on the same GPU.
 
 Run from the repository root (``make bench`` does); paths default relative to it.
@@ -201,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--device", default="cpu", help="the engine's --device")
     ap.add_argument("--backend", default="auto", help="the engine's --backend")
+    ap.add_argument("--warp", default="auto", help="the engine's --warp (auto, host or graph)")
     ap.add_argument(
         "--torch-device",
         default=None,
@@ -250,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": a.threads,
         "device": a.device,
         "backend": a.backend,
+        "warp": a.warp,
         "torch_device": a.torch_device,
     }
     loads = [loadavg()]
@@ -280,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
             str(a.engine), str(a.scene), "--models", str(a.models), "--size", a.size,
             "--views", str(a.views), "--refs", ref_text, "--depth-dir", str(rout),
             "--out", str(work / "fused.ply"), "--interval-scale", str(a.interval_scale),
-            "--threads", threads, "--device", a.device, "--backend", a.backend, "-q",
+            "--threads", threads, "--device", a.device, "--backend", a.backend, "--warp", a.warp, "-q",
         ]  # fmt: skip
         renv = dict(
             env,

@@ -48,7 +48,10 @@ def test_manifest_describes_graphs(exported: tuple[CDSMVSNet, Path]) -> None:
     expected = {"refine_res", "feature_stem", "feature_tail", "kernel_weights"} | {
         f"stage{s}_{k}" for s in (1, 2, 3) for k in ("vis", "conv0", "cost_rest")
     }
-    assert set(m["graphs"]) == expected
+    # The device path's graphs are listed as optional ones.
+    device = {f"stage{s}_{k}" for s in (1, 2, 3) for k in ("volume", "regularise")}
+    assert set(m["device_graphs"]) == device and m["version"] == 5
+    assert set(m["graphs"]) == expected | device
     # Only the graphs the manifest lists: the per-pair graphs of manifest version 3 are gone.
     assert {p.name for p in out.glob("*.onnx")} == {g["file"] for g in m["graphs"].values()}
     for g in m["graphs"].values():

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use cdsmvs::engine::{BackendKind, Engine, EngineOptions, Resolution};
+use cdsmvs::engine::{BackendKind, Engine, EngineOptions, Resolution, WarpPath};
 use cdsmvs::fusion::streaming::{fuse_gipuma_streaming, ViewSource};
 use cdsmvs::fusion::{
     fuse, parse_prob_thresholds, ConsistencyOptions, FusionMethod, FusionView, GipumaOptions,
@@ -193,6 +193,11 @@ struct EngineArgs {
     /// `estimate` shard its own device).
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Where the warping and cost volumes are computed: graph (the device path: the stages as
+    /// graphs on the device, nothing large crosses the bus; needs the onnx backend), host (the
+    /// engine's Rust kernels) or auto (graph on cuda, tensorrt and coreml).
+    #[arg(long, default_value = "auto")]
+    warp: WarpPath,
     /// Trade time for peak memory: on, off, or auto (on above 1 MP network inputs).
     #[arg(long, value_enum, default_value_t = Lean::Auto)]
     lean_memory: Lean,
@@ -314,6 +319,7 @@ fn engine_options(e: &EngineArgs, threads: usize) -> Result<(EngineOptions, Vec<
             Lean::On => Some(true),
             Lean::Off => Some(false),
         },
+        warp: e.warp,
     };
     let devices = Device::parse_list(&e.device)?;
     for &device in &devices {

@@ -6,11 +6,14 @@
 //! Two backends implement it: [`crate::native::NativeBackend`] (the engine's own AVX-512
 //! kernels) and [`crate::onnx::OnnxBackend`] (the exported graphs through ONNX Runtime).
 
+use ndarray::{Array3, ArrayView2};
+
 use crate::engine::buffers::{AlignedVec, Pool};
+use crate::engine::estimate::{StageOutput, Timings};
 use crate::engine::options::BackendKind;
 use crate::engine::problem::DepthProblem;
-use crate::engine::warp::PaddedPixels;
-use crate::error::Result;
+use crate::engine::warp::{PaddedPixels, WarpMatrix};
+use crate::error::{Error, Result};
 use crate::geometry::epipole::EpipolePair;
 
 /// One stage's features of a problem, in the layouts the warping kernels read.
@@ -63,6 +66,19 @@ pub struct Work<'a> {
     /// Trade time for memory (see [`crate::engine::EngineOptions::lean_memory`]).
     pub lean: bool,
 }
+
+/// What the engine computes for one stage of the device path ([`Backend::graph_cascade`]): the
+/// hypotheses `[D, H, W]` and, per source, the homography from the reference's pixels to the
+/// source's (the rest of the stage runs as graphs on the device).
+pub struct StagePlan {
+    pub hypotheses: Array3<f32>,
+    pub warps: Vec<WarpMatrix>,
+}
+
+/// The engine's part of each stage of the device path: called with the stage (0, 1, 2), the
+/// previous stage's depth (none for the first) and the stage's feature size `(H, W)`.
+pub type PlanStage<'a> =
+    dyn FnMut(usize, Option<ArrayView2<'_, f32>>, (usize, usize)) -> Result<StagePlan> + 'a;
 
 /// The network's parts. Every method computes the spec's result for its inputs; the layouts are
 /// the engine's (row-major maps, `[P][H * W]` for per-pair maps). `last` marks the last call of a
@@ -118,6 +134,27 @@ pub trait Backend: Send + Sync {
         chunk: usize,
         work: Work<'_>,
     ) -> Result<Vec<f32>>;
+
+    /// Whether [`Backend::graph_cascade`] runs (the ONNX backend opened for the device path).
+    fn has_graph_cascade(&self) -> bool {
+        false
+    }
+
+    /// The device path: the feature network and every stage (warping, cost volume, 3D U-Net,
+    /// depth and confidence) as graphs on the backend's device, with `plan`'s hypotheses and
+    /// homographies; returns each stage's depth and confidence (all that leaves the device).
+    fn graph_cascade(
+        &self,
+        _problem: &DepthProblem,
+        _epipoles: &[EpipolePair],
+        _plan: &mut PlanStage<'_>,
+        _timings: &mut Timings,
+    ) -> Result<Vec<StageOutput>> {
+        Err(Error::Model(format!(
+            "the {} backend has no device path (--warp graph needs --backend onnx)",
+            self.kind()
+        )))
+    }
 
     /// The refinement's residual on a band of `rows` image rows: `image` `[3][rows][W]`, `depth`
     /// the stage-3 depth of those rows `[rows / 2][W / 2]`, `range` `[min, max, interval]`;

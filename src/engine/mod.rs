@@ -25,10 +25,12 @@ use std::time::Instant;
 use nalgebra::Matrix4;
 use ndarray::{s, Array2, Array3, ArrayView2, ArrayView3};
 
-pub use backend::{Backend, CostLayout, Slab, StageFeatures, Work};
+pub use backend::{Backend, CostLayout, PlanStage, Slab, StageFeatures, StagePlan, Work};
 pub use estimate::{DepthEstimate, StageOutput, Timings};
 pub use image_cache::ImageCache;
-pub use options::{BackendKind, EngineOptions, Resolution, Tuning, DEFAULT_FEATURE_PIXELS, LEAN_PIXELS};
+pub use options::{
+    BackendKind, EngineOptions, Resolution, Tuning, WarpPath, DEFAULT_FEATURE_PIXELS, LEAN_PIXELS,
+};
 pub use problem::DepthProblem;
 pub use refine::REFINE_MARGIN;
 
@@ -130,19 +132,13 @@ impl Engine {
         let (hh, ww) = check_problem(problem)?;
         let work = Work { pool: &self.scratch, lean: self.options.lean(hh * ww) };
 
-        let t = Instant::now();
         let epipoles: Vec<EpipolePair> =
             problem.cameras[1..].iter().map(|src| half_res_epipoles(&problem.cameras[0], src)).collect();
-        let features = self.backend.features(problem, &epipoles, work)?;
-        timings.features += t.elapsed().as_secs_f64();
-        tracing::debug!(seconds = t.elapsed().as_secs_f64(), "features");
-
-        let mut stages: Vec<StageOutput> = Vec::with_capacity(3);
-        for (s, sf) in features.into_iter().enumerate() {
-            let prev = stages.last().map(|st| st.depth.view());
-            let out = self.stage(s, sf, problem, prev, work, &mut timings)?;
-            stages.push(out);
-        }
+        let stages = if self.backend.has_graph_cascade() {
+            self.graph_stages(problem, &epipoles, &mut timings)?
+        } else {
+            self.host_stages(problem, &epipoles, work, &mut timings)?
+        };
 
         let t = Instant::now();
         let range = problem.range;
@@ -178,6 +174,42 @@ impl Engine {
             reference: problem.reference,
             timings,
         })
+    }
+
+    /// The features, then every stage with the warping and cost volumes on the host.
+    fn host_stages(
+        &self,
+        problem: &DepthProblem,
+        epipoles: &[EpipolePair],
+        work: Work<'_>,
+        timings: &mut Timings,
+    ) -> Result<Vec<StageOutput>> {
+        let t = Instant::now();
+        let features = self.backend.features(problem, epipoles, work)?;
+        timings.features += t.elapsed().as_secs_f64();
+        tracing::debug!(seconds = t.elapsed().as_secs_f64(), "features");
+        let mut stages: Vec<StageOutput> = Vec::with_capacity(3);
+        for (s, sf) in features.into_iter().enumerate() {
+            let prev = stages.last().map(|st| st.depth.view());
+            let out = self.stage(s, sf, problem, prev, work, timings)?;
+            stages.push(out);
+        }
+        Ok(stages)
+    }
+
+    /// The device path: the backend runs the features and the stages as graphs; the engine
+    /// gives each stage its hypotheses and homographies.
+    fn graph_stages(
+        &self,
+        problem: &DepthProblem,
+        epipoles: &[EpipolePair],
+        timings: &mut Timings,
+    ) -> Result<Vec<StageOutput>> {
+        let mut plan = |s: usize, prev: Option<ArrayView2<'_, f32>>, size: (usize, usize)| {
+            let hypotheses = self.hypotheses(&problem.range, s, prev, image_size(problem), size)?;
+            Ok(StagePlan { hypotheses, warps: warp_matrices(problem, s)? })
+        };
+        self.backend.graph_cascade(problem, epipoles, &mut plan, timings)
     }
 
     /// One stage of the cascade: hypotheses, warping and entropy, visibility, the weighted cost
@@ -266,6 +298,8 @@ impl Engine {
 /// The backend `options` asks for; `auto` is native where the device is the CPU and it has AVX-512.
 fn open_backend(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Box<dyn Backend>> {
     Ok(match options.backend {
+        // The device path runs the exported graphs.
+        BackendKind::Auto if options.graph_warp() => Box::new(OnnxBackend::open(models, options, tuning)?),
         BackendKind::Native => Box::new(NativeBackend::open(models, options, tuning)?),
         BackendKind::Onnx => Box::new(OnnxBackend::open(models, options, tuning)?),
         BackendKind::Auto if !options.device.is_cpu() => {

@@ -63,6 +63,50 @@ impl FromStr for BackendKind {
     }
 }
 
+/// Where a stage's warping and cost volume are computed (see [`EngineOptions::warp`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum WarpPath {
+    /// [`WarpPath::Graph`] on a GPU device (CUDA, TensorRT, Core ML), else [`WarpPath::Host`].
+    #[default]
+    Auto,
+    /// The engine's Rust kernels on the CPU; the backend runs the network's parts.
+    Host,
+    /// The device path: every stage as the exported `stageN_volume` and `stageN_regularise`
+    /// graphs on the ONNX backend's device, features and cost volumes kept in its memory (ONNX
+    /// Runtime I/O binding); only the small tensors (homographies, hypotheses, depth and
+    /// confidence) cross the bus.
+    Graph,
+}
+
+impl WarpPath {
+    /// The name used on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::Host => "host",
+            Self::Graph => "graph",
+        }
+    }
+}
+
+impl fmt::Display for WarpPath {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for WarpPath {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "host" => Ok(Self::Host),
+            "graph" => Ok(Self::Graph),
+            _ => Err(invalid("warp", s, "expected auto, host or graph")),
+        }
+    }
+}
+
 /// Options of the depth estimator. [`EngineOptions::validate`] checks them.
 #[derive(Debug, Clone)]
 pub struct EngineOptions {
@@ -96,6 +140,8 @@ pub struct EngineOptions {
     /// [`crate::onnx::runtime::release_large_frees`]). Pages are then faulted in again, which costs
     /// system time. The results are the same either way.
     pub lean_memory: Option<bool>,
+    /// Where the warping and cost volumes are computed (default: on the device for GPUs).
+    pub warp: WarpPath,
 }
 
 impl Default for EngineOptions {
@@ -113,6 +159,7 @@ impl Default for EngineOptions {
             backend: BackendKind::Auto,
             device: Device::Cpu,
             lean_memory: None,
+            warp: WarpPath::Auto,
         }
     }
 }
@@ -182,10 +229,28 @@ impl EngineOptions {
                 ),
             ));
         }
+        if self.warp == WarpPath::Graph && self.backend == BackendKind::Native {
+            return Err(invalid(
+                "warp",
+                self.warp,
+                "the device path runs the exported graphs through ONNX Runtime; use --backend onnx \
+                 (or auto) with --warp graph, or --warp host with the native kernels",
+            ));
+        }
         if !(self.temperature.is_finite() && self.temperature > 0.0) {
             return Err(invalid("temperature", self.temperature, "must be positive (default 0.01)"));
         }
         Ok(())
+    }
+
+    /// Whether the stages run as graphs on the device ([`WarpPath::Auto`] resolved: on the GPU
+    /// providers).
+    pub fn graph_warp(&self) -> bool {
+        match self.warp {
+            WarpPath::Graph => true,
+            WarpPath::Host => false,
+            WarpPath::Auto => matches!(self.device, Device::Cuda(_) | Device::TensorRt(_) | Device::CoreMl),
+        }
     }
 
     /// Whether a problem of `pixels` network pixels runs lean (see [`EngineOptions::lean_memory`]).

@@ -113,29 +113,38 @@ impl ModelSet {
                 manifest.channels
             )));
         }
+        let set = Self { dir, manifest };
         for key in REQUIRED_GRAPHS.iter() {
-            let g = manifest.graphs.get(*key).ok_or_else(|| {
-                Error::Model(format!("{}: graph {key:?} is missing; re-export the models", mpath.display()))
-            })?;
-            let path = dir.join(&g.file);
-            if !path.is_file() {
-                return Err(Error::Model(format!(
-                    "{}: graph file listed in {} is missing; re-export the models",
-                    path.display(),
-                    mpath.display()
-                )));
-            }
-            let sum = sha256_file(&path)?;
-            if sum != g.sha256 {
-                return Err(Error::Model(format!(
-                    "{}: checksum {sum} does not match the manifest ({}); the file was changed or \
-                     belongs to another export — re-export the models",
-                    path.display(),
-                    g.sha256
-                )));
-            }
+            set.verify_graph(key)?;
         }
-        Ok(Self { dir, manifest })
+        Ok(set)
+    }
+
+    /// Check that graph `key` is listed, present and has the recorded checksum ([`ModelSet::open`]
+    /// does this for [`REQUIRED_GRAPHS`]; optional graphs are checked by whoever opens them).
+    pub fn verify_graph(&self, key: &str) -> Result<()> {
+        let mpath = self.dir.join("manifest.json");
+        let g = self.manifest.graphs.get(key).ok_or_else(|| {
+            Error::Model(format!("{}: graph {key:?} is missing; re-export the models", mpath.display()))
+        })?;
+        let path = self.dir.join(&g.file);
+        if !path.is_file() {
+            return Err(Error::Model(format!(
+                "{}: graph file listed in {} is missing; re-export the models",
+                path.display(),
+                mpath.display()
+            )));
+        }
+        let sum = sha256_file(&path)?;
+        if sum != g.sha256 {
+            return Err(Error::Model(format!(
+                "{}: checksum {sum} does not match the manifest ({}); the file was changed or \
+                 belongs to another export — re-export the models",
+                path.display(),
+                g.sha256
+            )));
+        }
+        Ok(())
     }
 
     /// Whether the export has graph `key` (checked by [`ModelSet::open`] when it is one the

@@ -9,24 +9,28 @@ use ndarray::{Array2, Array4, ArrayView2, ArrayView4, ArrayViewD, Axis};
 use ort::session::{RunOptions, Session};
 use ort::value::{DynValue, TensorRef};
 
-use crate::engine::backend::{Backend, CostLayout, Slab, StageFeatures, Work};
-use crate::engine::options::{BackendKind, EngineOptions, Tuning};
+use crate::engine::backend::{Backend, CostLayout, PlanStage, Slab, StageFeatures, Work};
+use crate::engine::options::{BackendKind, EngineOptions, Tuning, WarpPath};
 use crate::engine::problem::DepthProblem;
 use crate::engine::warp::{pixel_major, PaddedPixels};
+use crate::engine::{StageOutput, Timings};
 use crate::error::{Error, Result};
 use crate::geometry::epipole::EpipolePair;
 use crate::io::images::downsample_nearest2;
 use crate::io::models::ModelSet;
 use crate::native::head;
+use crate::onnx::graph_path::GraphStages;
 use crate::onnx::runtime::{environment, open_session, SessionOptions};
 
 /// Sessions over the graphs the engine calls (see [`crate::io::models::REQUIRED_GRAPHS`]).
 pub struct OnnxBackend {
-    feature_stem: Mutex<Session>,
-    feature_tail: Mutex<Session>,
-    vis: [Mutex<Session>; 3],
-    conv0: [Mutex<Session>; 3],
-    cost_rest: [Mutex<Session>; 3],
+    pub(super) feature_stem: Mutex<Session>,
+    pub(super) feature_tail: Mutex<Session>,
+    /// The stages' graphs of the host path (warping and cost volumes on the host); not opened
+    /// for the device path.
+    host: Option<HostStages>,
+    /// The stages' graphs of the device path, when [`EngineOptions::graph_warp`].
+    pub(super) graph: Option<GraphStages>,
     refine_res: Mutex<Session>,
     /// Run options: plain, and with the shared arena's shrinkage (see [`OnnxBackend::run_options`]).
     run_options: [RunOptions; 2],
@@ -34,11 +38,18 @@ pub struct OnnxBackend {
     feature_pixels: usize,
 }
 
-fn ort_err(what: &str) -> impl Fn(ort::Error) -> Error + '_ {
+/// Each stage's visibility network, 3D U-Net first layer and the rest of its U-Net.
+struct HostStages {
+    vis: [Mutex<Session>; 3],
+    conv0: [Mutex<Session>; 3],
+    cost_rest: [Mutex<Session>; 3],
+}
+
+pub(super) fn ort_err(what: &str) -> impl Fn(ort::Error) -> Error + '_ {
     move |e| Error::Runtime(format!("{what}: {e}"))
 }
 
-fn lock(m: &Mutex<Session>) -> std::sync::MutexGuard<'_, Session> {
+pub(super) fn lock(m: &Mutex<Session>) -> std::sync::MutexGuard<'_, Session> {
     // A poisoned lock only means another thread panicked mid-call; the session itself is intact.
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
@@ -56,12 +67,33 @@ impl OnnxBackend {
         if tuning.session.shared_arena {
             shrink.set("memory.enable_memory_arena_shrinkage", "cpu:0").map_err(ort_err("run options"))?;
         }
+        let graph_warp = match options.warp {
+            WarpPath::Auto if options.graph_warp() && !GraphStages::present(models) => {
+                tracing::warn!(
+                    "{}: no device graphs (exported before manifest version 5): the warping and cost \
+                     volumes run on the host; re-export with `python -m cdsmvs.export` to keep them on {}",
+                    models.dir.display(),
+                    options.device
+                );
+                false
+            }
+            _ => options.graph_warp(),
+        };
+        let (host, graph) = if graph_warp {
+            (None, Some(GraphStages::open(models, options.device, &open)?))
+        } else {
+            let host = HostStages {
+                vis: [open("stage1_vis")?, open("stage2_vis")?, open("stage3_vis")?],
+                conv0: [open("stage1_conv0")?, open("stage2_conv0")?, open("stage3_conv0")?],
+                cost_rest: [open("stage1_cost_rest")?, open("stage2_cost_rest")?, open("stage3_cost_rest")?],
+            };
+            (Some(host), None)
+        };
         Ok(Self {
             feature_stem: open("feature_stem")?,
             feature_tail: open("feature_tail")?,
-            vis: [open("stage1_vis")?, open("stage2_vis")?, open("stage3_vis")?],
-            conv0: [open("stage1_conv0")?, open("stage2_conv0")?, open("stage3_conv0")?],
-            cost_rest: [open("stage1_cost_rest")?, open("stage2_cost_rest")?, open("stage3_cost_rest")?],
+            host,
+            graph,
             refine_res: open("refine_res")?,
             run_options: [plain, shrink],
             feature_pixels: tuning.feature_pixels,
@@ -75,6 +107,13 @@ impl OnnxBackend {
     /// still reuse theirs without faulting pages in again).
     fn run_options(&self, last: bool) -> &RunOptions {
         &self.run_options[usize::from(last)]
+    }
+
+    /// The host path's stage graphs (absent when the backend was opened for the device path).
+    fn host(&self) -> Result<&HostStages> {
+        self.host.as_ref().ok_or_else(|| {
+            Error::Model("the ONNX backend was opened for the device path (--warp graph); its host-path graphs are not loaded".into())
+        })
     }
 
     /// `feature_stem` on `images` `[N, 3, h, w]`: the first layer's three branch maps.
@@ -210,7 +249,7 @@ impl Backend for OnnxBackend {
         let mut vis: Vec<f32> = Vec::with_capacity(npairs * hw);
         for first in (0..npairs).step_by(per_call) {
             let n = per_call.min(npairs - first);
-            let mut sess = lock(&self.vis[stage]);
+            let mut sess = lock(&self.host()?.vis[stage]);
             let outputs = sess
                 .run_with_options(
                     ort::inputs![
@@ -254,7 +293,7 @@ impl Backend for OnnxBackend {
     ) -> Result<()> {
         let Slab { channels: c, height: hs, width: ws, d, k0, k1 } = slab;
         let (n, hw) = (slab.slices(), hs * ws);
-        let mut sess = lock(&self.conv0[stage]);
+        let mut sess = lock(&self.host()?.conv0[stage]);
         let outputs = sess
             .run_with_options(
                 ort::inputs![
@@ -284,7 +323,7 @@ impl Backend for OnnxBackend {
         chunk: usize,
         work: Work<'_>,
     ) -> Result<Vec<f32>> {
-        let mut sess = lock(&self.cost_rest[stage]);
+        let mut sess = lock(&self.host()?.cost_rest[stage]);
         let outputs = sess
             .run_with_options(
                 ort::inputs![
@@ -302,6 +341,20 @@ impl Backend for OnnxBackend {
         };
         let weights = head::HeadWeights::from_flat(tensor("head")?)?;
         head::logits(skip, tensor("coarse")?, d, hs, ws, &weights, chunk, work.pool)
+    }
+
+    fn has_graph_cascade(&self) -> bool {
+        self.graph.is_some()
+    }
+
+    fn graph_cascade(
+        &self,
+        problem: &DepthProblem,
+        epipoles: &[EpipolePair],
+        plan: &mut PlanStage<'_>,
+        timings: &mut Timings,
+    ) -> Result<Vec<StageOutput>> {
+        crate::onnx::graph_path::cascade(self, problem, epipoles, plan, timings)
     }
 
     fn refine_residual(

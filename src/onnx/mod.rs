@@ -2,6 +2,7 @@
 
 mod backend;
 pub mod device;
+pub mod graph_path;
 pub mod runtime;
 
 pub use backend::OnnxBackend;

@@ -15,7 +15,8 @@ import torch
 import torch.nn as nn
 
 from ..model import DEFAULT_TEMPERATURE, CDSMVSNet
-from .format import CHANNELS, IR_VERSION, MANIFEST_VERSION, NDEPTHS, OPSET, RATIOS
+from .device_graphs import StageRegulariseGraph, StageVolumeGraph
+from .format import CHANNELS, DEVICE_GRAPHS, IR_VERSION, MANIFEST_VERSION, NDEPTHS, OPSET, RATIOS
 from .graphs import (
     Conv0Graph,
     CostRestGraph,
@@ -186,6 +187,7 @@ def export_all(
 
     _export_constants(kernel_weights(model, temperature), out / "kernel_weights.onnx")
     record("kernel_weights", "kernel_weights.onnx")
+    _export_device_graphs(model, out, record)
 
     manifest: dict[str, Any] = {
         "format": "cdsmvs-onnx",
@@ -200,6 +202,7 @@ def export_all(
         "size_multiple": 64,
         "epipole": "half-resolution homogeneous (x, y, w): w=1 finite, w=0 unit direction at infinity",
         "graphs": graphs,
+        "device_graphs": list(DEVICE_GRAPHS),
     }
     if extra:
         manifest.update(extra)
@@ -210,6 +213,55 @@ def export_all(
     os.chmod(tmp, 0o644)
     os.replace(tmp, out / "manifest.json")
     return manifest
+
+
+def _export_device_graphs(model: CDSMVSNet, out: Path, record: Any) -> None:
+    """The device path's graphs per stage (see :mod:`.device_graphs`), after every other graph."""
+    gen = torch.Generator().manual_seed(15)
+    for s in range(3):
+        c, d = CHANNELS[s], NDEPTHS[s]
+        p, hs, ws = 2, 16, 24
+        hyp = 500.0 + 10.0 * torch.rand(d, hs, ws, generator=gen)
+        shift = [[1.0, 0.0, 0.0, 2.0], [0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 0.0]]
+        warp = torch.tensor(shift).repeat(p, 1, 1)
+        name = f"stage{s + 1}_volume"
+        _export(
+            StageVolumeGraph(model, s),
+            (
+                torch.randn(p, c, hs, ws, generator=gen),
+                torch.rand(p, 1, hs, ws, generator=gen),
+                torch.randn(p, c, hs, ws, generator=gen),
+                warp,
+                hyp,
+            ),
+            out / f"{name}.onnx",
+            ["ref_feature", "ref_curvature", "src_feature", "warp", "hypotheses"],
+            ["cost"],
+            {
+                "ref_feature": {0: "P", 2: "H", 3: "W"},
+                "ref_curvature": {0: "P", 2: "H", 3: "W"},
+                "src_feature": {0: "P", 2: "Hs", 3: "Ws"},
+                "warp": {0: "P"},
+                "hypotheses": {0: "D", 1: "H", 2: "W"},
+                "cost": {2: "D", 3: "H", 4: "W"},
+            },
+        )
+        record(name, f"{name}.onnx")
+        name = f"stage{s + 1}_regularise"
+        _export(
+            StageRegulariseGraph(model, s),
+            (torch.randn(1, c, d, hs, ws, generator=gen), hyp),
+            out / f"{name}.onnx",
+            ["cost", "hypotheses"],
+            ["depth", "confidence"],
+            {
+                "cost": {2: "D", 3: "H", 4: "W"},
+                "hypotheses": {0: "D", 1: "H", 2: "W"},
+                "depth": {1: "H", 2: "W"},
+                "confidence": {1: "H", 2: "W"},
+            },
+        )
+        record(name, f"{name}.onnx")
 
 
 def training_record(run: Path, checkpoint: Path) -> dict[str, Any]:
