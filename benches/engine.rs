@@ -247,7 +247,7 @@ fn bench_hypotheses(c: &mut Criterion) {
 
 fn session(s: &Setup, key: &str) -> Option<Session> {
     let path = s.models.graph_path(key).ok()?;
-    let env = environment(None).expect("onnxruntime");
+    let env = environment(None, 0).expect("onnxruntime");
     let opts = SessionOptions { threads: s.threads, ..Tuning::default().session };
     Some(open_session(env, &path, opts).expect("session"))
 }
@@ -342,7 +342,7 @@ fn bench_native(c: &mut Criterion) {
         eprintln!("skipping the native benches: no AVX-512 or no kernel_weights graph");
         return;
     }
-    let env = environment(None).expect("onnxruntime");
+    let env = environment(None, 0).expect("onnxruntime");
     let path = s.models.graph_path("kernel_weights").expect("kernel_weights");
     let map = graph_constants(env, &path, Tuning::default().session).expect("kernel weights");
     let net = FeatureNet::from_tensors(&map).expect("feature network");

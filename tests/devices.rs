@@ -79,7 +79,7 @@ fn repo() -> PathBuf {
 
 /// The loaded ONNX Runtime's providers, or `None` (with a reason) when it cannot be loaded.
 fn providers() -> Option<Vec<String>> {
-    match environment(None) {
+    match environment(None, 0) {
         Ok(_) => Some(available_providers().expect("list providers")),
         Err(e) => {
             if std::env::var("CI").as_deref() == Ok("true") {
@@ -180,7 +180,7 @@ fn fixture_problem(npz: &Npz) -> DepthProblem {
 #[test]
 fn openvino_meets_the_golden_fixtures() {
     let Some(models) = official_models() else { return };
-    let Ok(env) = environment(None) else { return };
+    let Ok(env) = environment(None, 0) else { return };
     if !openvino_available(env, loaded_library()) {
         if std::env::var("CI").as_deref() == Ok("true") {
             panic!("OpenVINO's plugin is required under CI=true (make openvino-runtime)");
@@ -230,7 +230,7 @@ fn dealt_views_come_back_in_order_with_the_same_estimates() {
     use cdsmvs::pipeline::{for_each_estimate, LoadOptions};
     use cdsmvs::Scene;
 
-    if environment(None).is_err() {
+    if environment(None, 0).is_err() {
         return;
     }
     let scene = Scene::open_mvsnet(repo().join("examples/synthetic")).unwrap();

@@ -167,6 +167,51 @@ fn absurd_thread_counts_are_errors() {
     assert!(!out.exists());
 }
 
+/// The most threads `cmd`'s process had at once (sampled from /proc every 20 ms), and its output.
+#[cfg(target_os = "linux")]
+fn peak_threads(cmd: &mut Command) -> (usize, Output) {
+    let child =
+        cmd.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let status = format!("/proc/{}/status", child.id());
+    let (tx, rx) = std::sync::mpsc::channel();
+    let sampler = std::thread::spawn(move || {
+        let mut peak = 0;
+        while rx.try_recv().is_err() {
+            if let Ok(text) = std::fs::read_to_string(&status) {
+                let n =
+                    text.lines().find_map(|l| l.strip_prefix("Threads:")).and_then(|v| v.trim().parse().ok());
+                peak = peak.max(n.unwrap_or(0));
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        peak
+    });
+    let out = child.wait_with_output().unwrap();
+    tx.send(()).unwrap();
+    (sampler.join().unwrap(), out)
+}
+
+/// One ONNX Runtime pool for all sessions: `--threads N` gives about N graph threads and N of
+/// the engine's own, not N per session (13 sessions made 13 x N before).
+#[cfg(target_os = "linux")]
+#[test]
+fn thread_count_follows_threads_not_the_number_of_sessions() {
+    let tmp = tempfile::tempdir().unwrap();
+    let n = 16;
+    let (peak, out) = peak_threads(
+        bin()
+            .arg(example())
+            .args(["--backend", "onnx", "--max-size", "320", "--disp-thresh", "0.5", "-q", "--threads"])
+            .arg(n.to_string())
+            .arg("--out")
+            .arg(tmp.path().join("o.ply"))
+            .arg("--depth-dir")
+            .arg(tmp.path().join("d")),
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(peak <= 2 * n + 8, "{peak} threads for --threads {n}");
+}
+
 // ---- 3/4. sizes that imply impossible memory ------------------------------------------------
 
 #[test]
@@ -224,7 +269,7 @@ fn truncated_onnxruntime_is_an_error_not_a_signal() {
         bin().arg(example()).args(["--refs", "0"]).env("ORT_DYLIB_PATH", &trunc).arg("--out").arg(&out),
     );
     assert!(err.contains("not a usable shared library"), "{err}");
-    let e = cdsmvs::onnx::runtime::environment(Some(&trunc)).unwrap_err().to_string();
+    let e = cdsmvs::onnx::runtime::environment(Some(&trunc), 0).unwrap_err().to_string();
     assert!(e.starts_with("ONNX Runtime: ") && e.contains("not a usable shared library"), "{e}");
     // A folder is named as one, with one "ONNX Runtime:" prefix.
     let err = fails(bin().arg(example()).arg("--ort-library").arg(tmp.path()).arg("--out").arg(&out));

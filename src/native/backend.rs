@@ -47,7 +47,7 @@ impl NativeBackend {
                     .into(),
             });
         }
-        let env = environment(options.ort_library.as_deref())?;
+        let env = environment(options.ort_library.as_deref(), options.threads)?;
         let path = models.graph_path("kernel_weights")?;
         let so = SessionOptions { threads: options.threads, ..tuning.session };
         let map = graph_constants(env, &path, so)?;

@@ -46,7 +46,7 @@ fn lock(m: &Mutex<Session>) -> std::sync::MutexGuard<'_, Session> {
 impl OnnxBackend {
     /// Load ONNX Runtime and open every graph the backend calls.
     pub fn open(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Self> {
-        let env = environment(options.ort_library.as_deref())?;
+        let env = environment(options.ort_library.as_deref(), options.threads)?;
         let so = SessionOptions { device: options.device, threads: options.threads, ..tuning.session };
         let open = |key: &str| -> Result<Mutex<Session>> {
             Ok(Mutex::new(open_session(env, &models.graph_path(key)?, so)?))

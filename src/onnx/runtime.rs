@@ -21,7 +21,7 @@ pub const ORT_VERSION: &str = "1.31.1";
 pub const ORT_FIX: &str = "python3 -m venv .venv && .venv/bin/pip install onnxruntime==1.31.1 \
 (in the cdsmvs folder), or set ORT_DYLIB_PATH=/path/to/libonnxruntime.so.1.31.1";
 
-static ENVIRONMENT: OnceLock<std::result::Result<(PathBuf, Environment), String>> = OnceLock::new();
+static ENVIRONMENT: OnceLock<std::result::Result<(PathBuf, Environment, usize), String>> = OnceLock::new();
 
 fn lib_names() -> &'static [&'static str] {
     if cfg!(target_os = "macos") {
@@ -106,29 +106,55 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
 }
 
 /// Load ONNX Runtime once per process and return its environment (later calls reuse it).
-pub fn environment(explicit: Option<&Path>) -> Result<&'static Environment> {
+///
+/// The environment owns the process's one intra-op thread pool, which every session shares
+/// (sessions do not start pools of their own), so the graphs together use `threads` threads
+/// (0: one per core) however many sessions are open. The first call sizes the pool; a later call
+/// asking for another size gets the existing pool (and a debug note).
+pub fn environment(explicit: Option<&Path>, threads: usize) -> Result<&'static Environment> {
+    let threads = if threads == 0 { rayon::current_num_threads() } else { threads };
     let res = ENVIRONMENT.get_or_init(|| {
         let path = find_onnxruntime(explicit).map_err(|e| e.to_string())?;
         // A truncated or foreign file would be mapped by dlopen and die of SIGBUS; refuse it first.
         crate::io::elf_check::check_onnxruntime_library(&path).map_err(|e| e.to_string())?;
         let builder = ort::init_from(&path)
             .map_err(|e| format!("could not load {}: {e}; {ORT_FIX}", path.display()))?;
+        let pool = |e: ort::Error| format!("could not configure ONNX Runtime's thread pool: {e}");
+        // No spinning: between graph calls the engine's own threads need the cores.
+        let pool = ort::environment::GlobalThreadPoolOptions::default()
+            .with_intra_threads(threads)
+            .map_err(pool)?
+            .with_inter_threads(1)
+            .map_err(pool)?
+            .with_spin_control(false)
+            .map_err(pool)?;
         let env = builder
             .with_name("cdsmvs")
+            .with_global_thread_pool(pool)
             .build()
             .map_err(|e| format!("could not start ONNX Runtime from {}: {e}", path.display()))?;
-        tracing::debug!(path = %path.display(), "ONNX Runtime loaded");
-        Ok((path, env))
+        tracing::debug!(path = %path.display(), threads, "ONNX Runtime loaded");
+        Ok((path, env, threads))
     });
     match res {
-        Ok((_, env)) => Ok(env),
+        Ok((_, env, pool)) => {
+            if *pool != threads {
+                tracing::debug!("ONNX Runtime's thread pool has {pool} threads (asked for {threads}): one pool per process");
+            }
+            Ok(env)
+        }
         Err(msg) => Err(Error::Runtime(msg.clone())),
     }
 }
 
+/// Threads in ONNX Runtime's pool, once [`environment`] succeeded.
+pub fn pool_threads() -> Option<usize> {
+    ENVIRONMENT.get().and_then(|r| r.as_ref().ok()).map(|(_, _, t)| *t)
+}
+
 /// The library file the process loaded, once [`environment`] succeeded.
 pub fn loaded_library() -> Option<&'static Path> {
-    ENVIRONMENT.get().and_then(|r| r.as_ref().ok()).map(|(p, _)| p.as_path())
+    ENVIRONMENT.get().and_then(|r| r.as_ref().ok()).map(|(p, _, _)| p.as_path())
 }
 
 /// How sessions are configured.
