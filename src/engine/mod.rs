@@ -6,7 +6,10 @@
 //! volume through the 3D U-Net (`cost.rs`), depth and confidence (`depth.rs`); last the
 //! refinement (`refine.rs`). The network's parts are computed by a [`Backend`]: the engine's own
 //! kernels ([`crate::native`]) or ONNX Runtime ([`crate::onnx`]), chosen by
-//! [`EngineOptions::backend`]; nothing here depends on which.
+//! [`EngineOptions::backend`]; nothing here depends on which. On the device path
+//! ([`EngineOptions::warp`], [`WarpPath::Graph`]) the backend runs the features and every stage as
+//! graphs on its device ([`Backend::graph_cascade`]); the engine gives each stage its hypotheses
+//! and homographies and does the refinement.
 
 pub mod backend;
 pub mod buffers;

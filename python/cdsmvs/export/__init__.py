@@ -2,10 +2,13 @@
 
 ``python -m cdsmvs.export --checkpoint X --out DIR``
 
-Warping, the hypothesis schedule and the cost volume stay out of the graphs: the engine does them.
+The hypothesis schedule and the homographies stay out of the graphs: the engine computes them. The
+warping and the cost volume are the engine's on its host path, and graphs of their own on its device
+path (:mod:`.device_graphs`, the manifest's optional ``device_graphs``).
 """
 
-from .format import CHANNELS, IR_VERSION, MANIFEST_VERSION, NDEPTHS, OPSET, RATIOS
+from .device_graphs import StageRegulariseGraph, StageVolumeGraph
+from .format import CHANNELS, DEVICE_GRAPHS, IR_VERSION, MANIFEST_VERSION, NDEPTHS, OPSET, RATIOS
 from .graphs import (
     Conv0Graph,
     CostRestGraph,
@@ -24,6 +27,7 @@ from .writer import export_all, training_record
 
 __all__ = [
     "CHANNELS",
+    "DEVICE_GRAPHS",
     "DYNAMIC_LAYERS",
     "IR_VERSION",
     "MANIFEST_VERSION",
@@ -38,6 +42,8 @@ __all__ = [
     "FeatureTailGraph",
     "RefineGraph",
     "RefineResGraph",
+    "StageRegulariseGraph",
+    "StageVolumeGraph",
     "VisGraph",
     "cost_head",
     "export_all",
