@@ -35,12 +35,20 @@ pub enum Error {
     /// message says what differs and what to run.
     #[error("depth store {path}: {msg}")]
     Store { path: PathBuf, msg: String },
+    /// An allocation failed (the machine's memory or the process's limit ran out); the message says
+    /// what was being allocated and which options reduce the memory a depth map needs.
+    #[error("out of memory: {0}; {MEMORY_FIX}")]
+    OutOfMemory(String),
     /// Arrays whose shapes do not fit together (a caller or model output of the wrong size).
     #[error("shape mismatch: {0}")]
     Shape(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
+
+/// What reduces the memory a run needs, for out-of-memory errors.
+pub const MEMORY_FIX: &str = "use --lean-memory on, a smaller --max-size or --size, fewer --views or \
+fewer --threads, or raise the memory limit";
 
 impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {

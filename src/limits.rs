@@ -6,6 +6,7 @@ use crate::engine::{EngineOptions, Resolution};
 use crate::error::{Error, Result};
 use crate::io::images::network_size;
 use crate::scene::Scene;
+use std::path::Path;
 
 /// At most this many threads per core are accepted (more only adds scheduling and memory).
 pub const MAX_THREADS_PER_CORE: usize = 8;
@@ -85,6 +86,14 @@ pub fn estimate_memory(width: u64, height: u64, views: u64, ndepths: &[usize], n
     bytes.saturating_add(numdepth.saturating_mul(16))
 }
 
+/// [`estimate_memory`] for a lean run (`--lean-memory`): the parts that scale with the image take
+/// 0.6 of their size (measured on DTU at its default size, 5 views: peak RSS 665 and 714 MiB
+/// lean, native and ONNX backend, against 985 and 1,232 MiB).
+pub fn lean_estimate(bytes: u64) -> u64 {
+    const BASE: u64 = 300 << 20;
+    BASE + bytes.saturating_sub(BASE) / 5 * 3
+}
+
 fn gib(bytes: u64) -> String {
     format!("{:.1} GiB", bytes as f64 / f64::from(1u32 << 30))
 }
@@ -97,10 +106,89 @@ pub fn physical_memory() -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// The memory this process may use, and what sets it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MemoryLimit {
+    pub bytes: u64,
+    /// "this machine has", "the process's address-space limit (ulimit -v) is", ...
+    pub source: &'static str,
+}
+
+/// The smallest of the machine's memory, the control group's limit (cgroup v2 `memory.max`, v1
+/// `memory.limit_in_bytes`) and the process's address-space and data limits (`ulimit -v`, `-d`);
+/// `None` where none is known.
+pub fn memory_limit() -> Option<MemoryLimit> {
+    let mut found: Vec<MemoryLimit> = Vec::new();
+    if let Some(bytes) = physical_memory() {
+        found.push(MemoryLimit { bytes, source: "this machine has" });
+    }
+    if let Some(bytes) = cgroup_limit() {
+        found.push(MemoryLimit { bytes, source: "the control group's memory limit is" });
+    }
+    #[cfg(unix)]
+    {
+        // RLIMIT_AS and RLIMIT_DATA: 9 and 2 on Linux, 5 and 2 on macOS and the BSDs.
+        let (as_, data) = if cfg!(target_os = "linux") { (9, 2) } else { (5, 2) };
+        if let Some(bytes) = rlimit(as_) {
+            found.push(MemoryLimit { bytes, source: "the process's address-space limit (ulimit -v) is" });
+        }
+        if let Some(bytes) = rlimit(data) {
+            found.push(MemoryLimit { bytes, source: "the process's data limit (ulimit -d) is" });
+        }
+    }
+    found.into_iter().min_by_key(|l| l.bytes)
+}
+
+/// The soft limit of resource `resource`, or `None` when unlimited or unknown.
+#[cfg(unix)]
+fn rlimit(resource: std::ffi::c_int) -> Option<u64> {
+    #[repr(C)]
+    struct Rlimit {
+        cur: u64,
+        max: u64,
+    }
+    extern "C" {
+        fn getrlimit(resource: std::ffi::c_int, rlim: *mut Rlimit) -> std::ffi::c_int;
+    }
+    let mut r = Rlimit { cur: 0, max: 0 };
+    // SAFETY: getrlimit writes one struct rlimit (two 64-bit values on 64-bit Unix) into `r`.
+    if cfg!(target_pointer_width = "64") && unsafe { getrlimit(resource, &mut r) } == 0 {
+        // RLIM_INFINITY is all ones.
+        (r.cur != u64::MAX && r.cur < 1 << 60).then_some(r.cur)
+    } else {
+        None
+    }
+}
+
+/// The memory limit of this process's control group (Linux), or `None`.
+fn cgroup_limit() -> Option<u64> {
+    let groups = std::fs::read_to_string("/proc/self/cgroup").ok()?;
+    let mut limits = Vec::new();
+    for line in groups.lines() {
+        let mut parts = line.splitn(3, ':');
+        let (_, controllers, path) = (parts.next()?, parts.next()?, parts.next()?);
+        let path = path.trim_start_matches('/');
+        let file = if controllers.is_empty() {
+            Path::new("/sys/fs/cgroup").join(path).join("memory.max")
+        } else if controllers.split(',').any(|c| c == "memory") {
+            Path::new("/sys/fs/cgroup/memory").join(path).join("memory.limit_in_bytes")
+        } else {
+            continue;
+        };
+        if let Some(v) = std::fs::read_to_string(file).ok().and_then(|t| t.trim().parse::<u64>().ok()) {
+            // v1 reports "unlimited" as a huge page-rounded number.
+            if v < 1 << 60 {
+                limits.push(v);
+            }
+        }
+    }
+    limits.into_iter().min()
+}
+
 /// Checks that the largest depth map of `scene` under `options` fits in `memory` bytes
 /// ([`estimate_memory`] at each view's network size). The error names the options and the memory
 /// they imply. Returns the estimate for the largest view.
-pub fn check_memory(options: &EngineOptions, scene: &Scene, memory: u64) -> Result<u64> {
+pub fn check_memory(options: &EngineOptions, scene: &Scene, limit: MemoryLimit) -> Result<u64> {
     let (max_size, exact) = match options.resolution {
         Resolution::Exact(w, h) => (None, Some((w, h))),
         Resolution::MaxSize(m) => (Some(m), None),
@@ -122,22 +210,26 @@ pub fn check_memory(options: &EngineOptions, scene: &Scene, memory: u64) -> Resu
                 (u64::from(s.width), u64::from(s.height))
             }
         };
-        let bytes =
+        let mut bytes =
             estimate_memory(w, h, options.views as u64, &options.ndepths, u64::from(options.numdepth));
+        if options.lean(usize::try_from(w.saturating_mul(h)).unwrap_or(usize::MAX)) {
+            bytes = lean_estimate(bytes);
+        }
         if bytes > worst.0 {
             worst = (bytes, w, h);
         }
     }
     let (bytes, w, h) = worst;
-    if bytes > memory {
+    if bytes > limit.bytes {
         return Err(Error::InvalidOption {
             name: "--size/--max-size, --numdepth, --ndepths, --views",
             value: format!("{w}x{h}, {}, {:?}, {}", options.numdepth, options.ndepths, options.views),
             msg: format!(
-                "a depth map would need about {} of memory and this machine has {}; use a smaller --size or \
-                 --max-size, fewer hypotheses (--ndepths, --numdepth) or fewer --views",
+                "a depth map would need about {} of memory and {} {}; use a smaller --size or --max-size, \
+                 fewer hypotheses (--ndepths, --numdepth), fewer --views or --lean-memory on",
                 gib(bytes),
-                gib(memory)
+                limit.source,
+                gib(limit.bytes)
             ),
         });
     }
@@ -179,5 +271,17 @@ mod tests {
         assert!(estimate_memory(640, 512, 5, &[8_000_000, 8, 8], 192) > 100 << 30);
         assert!(estimate_memory(640, 512, 5, &[48, 32, 8], u64::from(u32::MAX)) > 64 << 30);
         assert_eq!(estimate_memory(u64::MAX, u64::MAX, u64::MAX, &[usize::MAX; 3], u64::MAX), u64::MAX);
+    }
+
+    #[test]
+    fn the_memory_limit_is_at_most_the_machine_and_lean_runs_need_less() {
+        if let (Some(limit), Some(machine)) = (memory_limit(), physical_memory()) {
+            assert!(limit.bytes <= machine && limit.bytes > 0, "{limit:?}");
+        }
+        let full = estimate_memory(1600, 1184, 5, &[48, 32, 8], 192);
+        let lean = lean_estimate(full);
+        // Measured peaks at this size: 1,232 MiB (ONNX backend), 714 MiB lean.
+        let mib = |b: u64| b >> 20;
+        assert!(lean < full && mib(lean) >= 714 && mib(full) >= 1232 * 9 / 10, "{lean} {full}");
     }
 }

@@ -8,6 +8,8 @@ use std::time::{Duration, Instant};
 
 use nalgebra::{Matrix3, UnitQuaternion};
 
+mod common;
+
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
 }
@@ -25,7 +27,13 @@ fn stderr(o: &Output) -> String {
 fn fails(cmd: &mut Command) -> String {
     let t = Instant::now();
     let o = cmd.output().expect("run cdsmvs-run");
-    let err = stderr(&o);
+    assert!(t.elapsed() < Duration::from_secs(60), "took {:?}:\n{}", t.elapsed(), stderr(&o));
+    failed_cleanly(&o)
+}
+
+/// Checks that a finished run failed cleanly (see [`fails`]); returns its stderr.
+fn failed_cleanly(o: &Output) -> String {
+    let err = stderr(o);
     assert!(
         o.status.code().is_some_and(|c| c != 0),
         "expected an exit code != 0, got {:?}:\n{err}",
@@ -34,7 +42,6 @@ fn fails(cmd: &mut Command) -> String {
     assert!(!err.contains("panicked"), "panic:\n{err}");
     let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
     assert_eq!(lines.len(), 1, "expected one error line:\n{err}");
-    assert!(t.elapsed() < Duration::from_secs(60), "took {:?}:\n{err}", t.elapsed());
     err
 }
 
@@ -239,6 +246,64 @@ fn options_implying_impossible_memory_are_errors() {
     }
     assert!(!out.exists());
     assert_no_temp_files(tmp.path());
+}
+
+/// `bin` under an address-space limit of `kb` KiB (`ulimit -v`).
+fn address_limited(kb: u64) -> Command {
+    let mut c = Command::new("bash");
+    c.arg("-c").arg(format!("ulimit -v {kb}; exec \"$0\" \"$@\"")).arg(env!("CARGO_BIN_EXE_cdsmvs-run"));
+    c
+}
+
+/// A memory limit is found (here `ulimit -v`) and options that cannot fit it are refused before
+/// any work, naming the limit.
+#[test]
+fn options_beyond_the_address_space_limit_are_refused_naming_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("o.ply");
+    let err =
+        fails(address_limited(4_000_000).arg(example()).args(["--size", "4096x4096", "--out"]).arg(&out));
+    assert!(err.contains("GiB of memory") && err.contains("ulimit -v"), "{err}");
+    assert!(!out.exists());
+}
+
+/// Case 3: default options on DTU (1600x1200 photographs) under 1.0 and 1.2 GB of address
+/// space. Each run either succeeds with complete outputs or fails with one out-of-memory error
+/// (exit status 1, no panic, no abort) leaving no partial or temporary file; at 1.0 GB both
+/// backends run out (measured: native at a 113 MiB buffer, ONNX Runtime in its arena).
+#[cfg(target_os = "linux")]
+#[test]
+fn memory_limits_end_in_an_error_or_complete_outputs() {
+    let Some(dtu) = common::shared_file("data/dtu_scan24") else { return };
+    for backend in ["native", "onnx"] {
+        for kb in [1_000_000u64, 1_200_000] {
+            let tmp = tempfile::tempdir().unwrap();
+            let (out, depth) = (tmp.path().join("o.ply"), tmp.path().join("depth"));
+            let mut cmd = address_limited(kb);
+            cmd.arg(&dtu)
+                .args(["--refs", "0", "--backend", backend, "-q", "--out"])
+                .arg(&out)
+                .arg("--depth-dir")
+                .arg(&depth);
+            let o = cmd.output().unwrap();
+            let what = format!("{backend} at {kb} KiB");
+            if o.status.success() {
+                assert!(out.is_file() && depth.join("00000000.pfm").is_file(), "{what}: outputs missing");
+            } else {
+                let err = fails(&mut cmd);
+                assert!(
+                    err.contains("error: out of memory") && err.contains("--lean-memory"),
+                    "{what}: {err}"
+                );
+                assert!(!out.exists(), "{what}: a cloud was written");
+                assert!(kb >= 1_000_000, "{what}");
+            }
+            if kb == 1_000_000 {
+                assert!(!o.status.success(), "{what}: ran in 1.0 GB; lower the limit of this test");
+            }
+            assert_no_temp_files(tmp.path());
+        }
+    }
 }
 
 // ---- 5. a broken ONNX Runtime library -------------------------------------------------------

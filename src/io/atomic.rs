@@ -11,10 +11,46 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
 
 use crate::error::{Error, Result};
 
 static COUNTER: AtomicU64 = AtomicU64::new(0);
+
+/// Temporary files being written now, for [`remove_in_flight_temps`].
+static IN_FLIGHT: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+
+fn in_flight() -> std::sync::MutexGuard<'static, Vec<PathBuf>> {
+    IN_FLIGHT.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// Lists `tmp` (a [`temp_path`]) as being written, until [`untrack`].
+pub(crate) fn track(tmp: &Path) {
+    in_flight().push(tmp.to_path_buf());
+}
+
+/// Whether `tmp` is listed by [`track`].
+#[cfg(test)]
+pub(crate) fn is_tracked(tmp: &Path) -> bool {
+    in_flight().iter().any(|p| p == tmp)
+}
+
+/// Takes `tmp` off the list of [`track`].
+pub(crate) fn untrack(tmp: &Path) {
+    let mut list = in_flight();
+    if let Some(i) = list.iter().position(|p| p == tmp) {
+        list.swap_remove(i);
+    }
+}
+
+/// Removes the temporary files this process is writing right now: for a process about to end
+/// abruptly (the binary's out-of-memory exit), so that it leaves no partial file. Never blocks:
+/// when another thread holds the list, nothing is removed (the next run's
+/// [`remove_stale_temps`] does it). Returns how many were removed.
+pub fn remove_in_flight_temps() -> usize {
+    let Ok(list) = IN_FLIGHT.try_lock() else { return 0 };
+    list.iter().filter(|p| std::fs::remove_file(p).is_ok()).count()
+}
 
 /// The temporary file a write of `path` goes through: `.<name>.tmp.<pid>.<n>` in `path`'s folder.
 pub fn temp_path(path: &Path) -> PathBuf {
@@ -45,6 +81,7 @@ where
         return Err(Error::Output { path: path.to_path_buf(), msg: "not a file path".into() });
     }
     let tmp = temp_path(path);
+    track(&tmp);
     let result = (|| {
         // Errors name the destination: the temporary file is gone when they are read.
         let file = File::create(&tmp).map_err(|e| Error::io(path, e))?;
@@ -56,8 +93,9 @@ where
     })();
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
-        return result;
     }
+    untrack(&tmp);
+    result?;
     // Make the rename durable where the platform allows it; failure here is not an error.
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     if let Ok(d) = File::open(dir) {

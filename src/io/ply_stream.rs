@@ -10,6 +10,7 @@ use std::fs::{self, File};
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
+use super::atomic::{temp_path, track, untrack};
 use super::ply::{write_atomically, write_header, write_vertices, PlyFormat};
 use crate::error::{Error, Result};
 
@@ -31,14 +32,19 @@ impl PlyStream {
             .ok_or_else(|| Error::Output { path: path.clone(), msg: "not a file path".into() })?
             .to_string_lossy()
             .into_owned();
-        let body_path = path.with_file_name(format!(".{name}.{}.body.tmp", std::process::id()));
+        // The crate's one temporary-file naming, so a killed run's body is found and removed.
+        let body_path = temp_path(&path.with_file_name(format!("{name}.body")));
+        track(&body_path);
         let file = fs::OpenOptions::new()
             .read(true)
             .write(true)
             .create(true)
             .truncate(true)
             .open(&body_path)
-            .map_err(|e| Error::io(&body_path, e))?;
+            .map_err(|e| {
+                untrack(&body_path);
+                Error::io(&body_path, e)
+            })?;
         Ok(Self { path, body_path, body: Some(BufWriter::with_capacity(1 << 20, file)), format, count: 0 })
     }
 
@@ -89,7 +95,6 @@ impl PlyStream {
             w.flush()
         })?;
         drop(file);
-        let _ = fs::remove_file(&self.body_path);
         Ok(count)
     }
 }
@@ -97,6 +102,7 @@ impl PlyStream {
 impl Drop for PlyStream {
     fn drop(&mut self) {
         let _ = fs::remove_file(&self.body_path);
+        untrack(&self.body_path);
     }
 }
 
@@ -134,5 +140,19 @@ mod tests {
             .unwrap()
             .write(&points[..2], &normals[..1], &colors[..2])
             .is_err());
+    }
+
+    /// The body file is a temporary file of the crate's one naming (so a killed run's body is
+    /// removed by the next run) and is listed as in flight while the stream is open.
+    #[test]
+    fn the_body_is_a_tracked_temp_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = PlyStream::create(dir.path().join("c.ply"), PlyFormat::Ascii).unwrap();
+        let name = s.body_path.file_name().unwrap().to_string_lossy().into_owned();
+        assert_eq!(crate::io::atomic::temp_owner(&name), Some(std::process::id()), "{name}");
+        let body = s.body_path.clone();
+        assert!(body.exists() && crate::io::atomic::is_tracked(&body));
+        drop(s);
+        assert!(!body.exists() && !crate::io::atomic::is_tracked(&body), "untracked on drop");
     }
 }

@@ -35,7 +35,7 @@ pub struct OnnxBackend {
 }
 
 fn ort_err(what: &str) -> impl Fn(ort::Error) -> Error + '_ {
-    move |e| Error::Runtime(format!("{what}: {e}"))
+    move |e| crate::onnx::runtime::call_error(what, &e)
 }
 
 fn lock(m: &Mutex<Session>) -> std::sync::MutexGuard<'_, Session> {

@@ -157,6 +157,17 @@ pub fn loaded_library() -> Option<&'static Path> {
     ENVIRONMENT.get().and_then(|r| r.as_ref().ok()).map(|(p, _, _)| p.as_path())
 }
 
+/// The error of a failed graph call: [`Error::OutOfMemory`] when ONNX Runtime could not allocate
+/// (its arena or the C++ allocator), else [`Error::Runtime`].
+pub fn call_error(what: &str, e: &ort::Error) -> Error {
+    let msg = e.to_string();
+    if msg.contains("Failed to allocate memory") || msg.contains("bad_alloc") {
+        Error::OutOfMemory(format!("ONNX Runtime could not allocate while running the {what}"))
+    } else {
+        Error::Runtime(format!("{what}: {msg}"))
+    }
+}
+
 /// How sessions are configured.
 #[derive(Debug, Clone, Copy)]
 pub struct SessionOptions {

@@ -26,6 +26,12 @@ use cdsmvs::store::{
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
+mod oom;
+
+/// Out of memory is a named error, not an abort (see [`oom`]).
+#[global_allocator]
+static ALLOCATOR: oom::ExitOnOom = oom::ExitOnOom;
+
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum Lean {
     Auto,
@@ -279,7 +285,13 @@ fn init_logging(verbose: u8) {
     };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    use std::io::IsTerminal;
+    let ansi = std::io::stderr().is_terminal();
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(ansi)
+        .try_init();
 }
 
 /// The engine options of `e` and the devices `--device` names (the options' `device` is the
@@ -436,7 +448,9 @@ fn run_oneshot(cli: RunArgs) -> Result<()> {
     }
 
     let scene = open_scene(&scene_path, cli.engine.numdepth, cli.engine.bbox_margin)?;
-    cdsmvs::limits::check_memory(&options, &scene, cdsmvs::limits::physical_memory().unwrap_or(u64::MAX))?;
+    if let Some(limit) = cdsmvs::limits::memory_limit() {
+        cdsmvs::limits::check_memory(&options, &scene, limit)?;
+    }
     let refs = parse_refs(cli.engine.refs.as_deref(), &scene)?;
     let (_, models) = open_models(&cli.engine)?;
     let engines = devices
@@ -537,7 +551,9 @@ fn run_estimate(cmd: EstimateCmd) -> Result<()> {
     }
     init_threads(cmd.common.threads)?;
     let scene = open_scene(&cmd.scene, cmd.engine.numdepth, cmd.engine.bbox_margin)?;
-    cdsmvs::limits::check_memory(&options, &scene, cdsmvs::limits::physical_memory().unwrap_or(u64::MAX))?;
+    if let Some(limit) = cdsmvs::limits::memory_limit() {
+        cdsmvs::limits::check_memory(&options, &scene, limit)?;
+    }
     let refs = shard.select(&parse_refs(cmd.engine.refs.as_deref(), &scene)?);
     let (models_dir, models) = open_models(&cmd.engine)?;
     let settings = EstimateSettings::new(&options, &models_dir, cmd.engine.bbox_margin)?;
