@@ -118,7 +118,14 @@ pub fn environment(explicit: Option<&Path>, threads: usize) -> Result<&'static E
         // A truncated or foreign file would be mapped by dlopen and die of SIGBUS; refuse it first.
         crate::io::elf_check::check_onnxruntime_library(&path).map_err(|e| e.to_string())?;
         let builder = ort::init_from(&path)
-            .map_err(|e| format!("could not load {}: {e}; {ORT_FIX}", path.display()))?;
+            .map_err(|e| {
+                format!(
+                    "could not load {p}: {e}; the file is a well-formed library, so the system could not map it: \
+                     too little memory (raise the memory limit, use fewer --threads) or a missing dependency \
+                     (see `ldd {p}`); or reinstall it: {ORT_FIX}",
+                    p = path.display()
+                )
+            })?;
         let pool = |e: ort::Error| format!("could not configure ONNX Runtime's thread pool: {e}");
         // No spinning: between graph calls the engine's own threads need the cores.
         let pool = ort::environment::GlobalThreadPoolOptions::default()
