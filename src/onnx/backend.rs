@@ -46,7 +46,7 @@ struct HostStages {
 }
 
 pub(super) fn ort_err(what: &str) -> impl Fn(ort::Error) -> Error + '_ {
-    move |e| Error::Runtime(format!("{what}: {e}"))
+    move |e| crate::onnx::runtime::call_error(what, &e)
 }
 
 pub(super) fn lock(m: &Mutex<Session>) -> std::sync::MutexGuard<'_, Session> {

@@ -118,7 +118,14 @@ pub fn environment(explicit: Option<&Path>, threads: usize) -> Result<&'static E
         // A truncated or foreign file would be mapped by dlopen and die of SIGBUS; refuse it first.
         crate::io::elf_check::check_onnxruntime_library(&path).map_err(|e| e.to_string())?;
         let builder = ort::init_from(&path)
-            .map_err(|e| format!("could not load {}: {e}; {ORT_FIX}", path.display()))?;
+            .map_err(|e| {
+                format!(
+                    "could not load {p}: {e}; the file is a well-formed library, so the system could not map it: \
+                     too little memory (raise the memory limit, use fewer --threads) or a missing dependency \
+                     (see `ldd {p}`); or reinstall it: {ORT_FIX}",
+                    p = path.display()
+                )
+            })?;
         let pool = |e: ort::Error| format!("could not configure ONNX Runtime's thread pool: {e}");
         // No spinning: between graph calls the engine's own threads need the cores.
         let pool = ort::environment::GlobalThreadPoolOptions::default()
@@ -155,6 +162,17 @@ pub fn pool_threads() -> Option<usize> {
 /// The library file the process loaded, once [`environment`] succeeded.
 pub fn loaded_library() -> Option<&'static Path> {
     ENVIRONMENT.get().and_then(|r| r.as_ref().ok()).map(|(p, _, _)| p.as_path())
+}
+
+/// The error of a failed graph call: [`Error::OutOfMemory`] when ONNX Runtime could not allocate
+/// (its arena or the C++ allocator), else [`Error::Runtime`].
+pub fn call_error(what: &str, e: &ort::Error) -> Error {
+    let msg = e.to_string();
+    if msg.contains("Failed to allocate memory") || msg.contains("bad_alloc") {
+        Error::OutOfMemory(format!("ONNX Runtime could not allocate while running the {what}"))
+    } else {
+        Error::Runtime(format!("{what}: {msg}"))
+    }
 }
 
 /// How sessions are configured.
