@@ -2,7 +2,7 @@
 """End-to-end benchmark: the PyTorch reference pipeline against the Rust engine, in one run.
 
 ``scripts/bench_vs_pytorch.py [SCENE] [--views 5 --size 640x512 --refs 4 --threads 2 --rounds 1]
-[--device cpu|cuda[:N]|tensorrt[:N]|openvino] [--backend auto|native|onnx]
+[--device cpu|cuda[:N]|tensorrt[:N]|openvino] [--backend auto|native|onnx] [--warp auto|host|graph]
 [--cpu-level auto|avx512|avx2|portable] [--torch-device D]``
 
 Both sides get the same scene, reference views, weights (the published checkpoint and its ONNX
@@ -23,8 +23,9 @@ export in ``build/official``), interval scale and thread count. Each runs as its
 - ``parity``: max, 99th and 99.9th percentile of |depth difference| in depth intervals, over all
   pixels of all reference views.
 - ``loadavg``: ``/proc/loadavg`` before and after every run.
-- ``device``/``backend``/``cpu_level``/``torch_device``: where each side ran. ``--device``,
-  ``--backend`` and ``--cpu-level`` pass through to the engine; the reference runs on ``--torch-device`` (default: the same GPU when
+- ``device``/``backend``/``warp``/``cpu_level``/``torch_device``: where each side ran. ``--device``,
+  ``--backend``, ``--warp`` (``graph``: the device path, the stages as graphs on the device) and
+  ``--cpu-level`` pass through to the engine; the reference runs on ``--torch-device`` (default: the same GPU when
   ``--device`` names one, else the CPU), so a GPU run compares both sides on the same GPU.
 
 Run from the repository root (``make bench`` does); paths default relative to it.
@@ -202,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--device", default="cpu", help="the engine's --device")
     ap.add_argument("--backend", default="auto", help="the engine's --backend")
+    ap.add_argument("--warp", default="auto", help="the engine's --warp (auto, host or graph)")
     ap.add_argument("--cpu-level", default="auto", help="the engine's --cpu-level")
     ap.add_argument(
         "--torch-device",
@@ -252,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": a.threads,
         "device": a.device,
         "backend": a.backend,
+        "warp": a.warp,
         "cpu_level": a.cpu_level,
         "torch_device": a.torch_device,
     }
@@ -283,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
             str(a.engine), str(a.scene), "--models", str(a.models), "--size", a.size,
             "--views", str(a.views), "--refs", ref_text, "--depth-dir", str(rout),
             "--out", str(work / "fused.ply"), "--interval-scale", str(a.interval_scale),
-            "--threads", threads, "--device", a.device, "--backend", a.backend,
+            "--threads", threads, "--device", a.device, "--backend", a.backend, "--warp", a.warp,
             "--cpu-level", a.cpu_level, "-q",
         ]  # fmt: skip
         renv = dict(

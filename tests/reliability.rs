@@ -8,6 +8,8 @@ use std::time::{Duration, Instant};
 
 use nalgebra::{Matrix3, UnitQuaternion};
 
+mod common;
+
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
 }
@@ -25,7 +27,13 @@ fn stderr(o: &Output) -> String {
 fn fails(cmd: &mut Command) -> String {
     let t = Instant::now();
     let o = cmd.output().expect("run cdsmvs-run");
-    let err = stderr(&o);
+    assert!(t.elapsed() < Duration::from_secs(60), "took {:?}:\n{}", t.elapsed(), stderr(&o));
+    failed_cleanly(&o)
+}
+
+/// Checks that a finished run failed cleanly (see [`fails`]); returns its stderr.
+fn failed_cleanly(o: &Output) -> String {
+    let err = stderr(o);
     assert!(
         o.status.code().is_some_and(|c| c != 0),
         "expected an exit code != 0, got {:?}:\n{err}",
@@ -34,7 +42,6 @@ fn fails(cmd: &mut Command) -> String {
     assert!(!err.contains("panicked"), "panic:\n{err}");
     let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
     assert_eq!(lines.len(), 1, "expected one error line:\n{err}");
-    assert!(t.elapsed() < Duration::from_secs(60), "took {:?}:\n{err}", t.elapsed());
     err
 }
 
@@ -167,6 +174,51 @@ fn absurd_thread_counts_are_errors() {
     assert!(!out.exists());
 }
 
+/// The most threads `cmd`'s process had at once (sampled from /proc every 20 ms), and its output.
+#[cfg(target_os = "linux")]
+fn peak_threads(cmd: &mut Command) -> (usize, Output) {
+    let child =
+        cmd.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let status = format!("/proc/{}/status", child.id());
+    let (tx, rx) = std::sync::mpsc::channel();
+    let sampler = std::thread::spawn(move || {
+        let mut peak = 0;
+        while rx.try_recv().is_err() {
+            if let Ok(text) = std::fs::read_to_string(&status) {
+                let n =
+                    text.lines().find_map(|l| l.strip_prefix("Threads:")).and_then(|v| v.trim().parse().ok());
+                peak = peak.max(n.unwrap_or(0));
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        peak
+    });
+    let out = child.wait_with_output().unwrap();
+    tx.send(()).unwrap();
+    (sampler.join().unwrap(), out)
+}
+
+/// One ONNX Runtime pool for all sessions: `--threads N` gives about N graph threads and N of
+/// the engine's own, not N per session (13 sessions made 13 x N before).
+#[cfg(target_os = "linux")]
+#[test]
+fn thread_count_follows_threads_not_the_number_of_sessions() {
+    let tmp = tempfile::tempdir().unwrap();
+    let n = 16;
+    let (peak, out) = peak_threads(
+        bin()
+            .arg(example())
+            .args(["--backend", "onnx", "--max-size", "320", "--disp-thresh", "0.5", "-q", "--threads"])
+            .arg(n.to_string())
+            .arg("--out")
+            .arg(tmp.path().join("o.ply"))
+            .arg("--depth-dir")
+            .arg(tmp.path().join("d")),
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(peak <= 2 * n + 8, "{peak} threads for --threads {n}");
+}
+
 // ---- 3/4. sizes that imply impossible memory ------------------------------------------------
 
 #[test]
@@ -194,6 +246,64 @@ fn options_implying_impossible_memory_are_errors() {
     }
     assert!(!out.exists());
     assert_no_temp_files(tmp.path());
+}
+
+/// `bin` under an address-space limit of `kb` KiB (`ulimit -v`).
+fn address_limited(kb: u64) -> Command {
+    let mut c = Command::new("bash");
+    c.arg("-c").arg(format!("ulimit -v {kb}; exec \"$0\" \"$@\"")).arg(env!("CARGO_BIN_EXE_cdsmvs-run"));
+    c
+}
+
+/// A memory limit is found (here `ulimit -v`) and options that cannot fit it are refused before
+/// any work, naming the limit.
+#[test]
+fn options_beyond_the_address_space_limit_are_refused_naming_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("o.ply");
+    let err =
+        fails(address_limited(4_000_000).arg(example()).args(["--size", "4096x4096", "--out"]).arg(&out));
+    assert!(err.contains("GiB of memory") && err.contains("ulimit -v"), "{err}");
+    assert!(!out.exists());
+}
+
+/// Case 3: default options on DTU (1600x1200 photographs) under 1.0 and 1.2 GB of address
+/// space. Each run either succeeds with complete outputs or fails with one out-of-memory error
+/// (exit status 1, no panic, no abort) leaving no partial or temporary file; at 1.0 GB both
+/// backends run out (measured: native at a 113 MiB buffer, ONNX Runtime in its arena).
+#[cfg(target_os = "linux")]
+#[test]
+fn memory_limits_end_in_an_error_or_complete_outputs() {
+    let Some(dtu) = common::shared_file("data/dtu_scan24") else { return };
+    for backend in ["native", "onnx"] {
+        for kb in [1_000_000u64, 1_200_000] {
+            let tmp = tempfile::tempdir().unwrap();
+            let (out, depth) = (tmp.path().join("o.ply"), tmp.path().join("depth"));
+            let mut cmd = address_limited(kb);
+            cmd.arg(&dtu)
+                .args(["--refs", "0", "--backend", backend, "-q", "--out"])
+                .arg(&out)
+                .arg("--depth-dir")
+                .arg(&depth);
+            let o = cmd.output().unwrap();
+            let what = format!("{backend} at {kb} KiB");
+            if o.status.success() {
+                assert!(out.is_file() && depth.join("00000000.pfm").is_file(), "{what}: outputs missing");
+            } else {
+                let err = fails(&mut cmd);
+                assert!(
+                    err.contains("error: out of memory") && err.contains("--lean-memory"),
+                    "{what}: {err}"
+                );
+                assert!(!out.exists(), "{what}: a cloud was written");
+                assert!(kb >= 1_000_000, "{what}");
+            }
+            if kb == 1_000_000 {
+                assert!(!o.status.success(), "{what}: ran in 1.0 GB; lower the limit of this test");
+            }
+            assert_no_temp_files(tmp.path());
+        }
+    }
 }
 
 // ---- 5. a broken ONNX Runtime library -------------------------------------------------------
@@ -224,7 +334,7 @@ fn truncated_onnxruntime_is_an_error_not_a_signal() {
         bin().arg(example()).args(["--refs", "0"]).env("ORT_DYLIB_PATH", &trunc).arg("--out").arg(&out),
     );
     assert!(err.contains("not a usable shared library"), "{err}");
-    let e = cdsmvs::onnx::runtime::environment(Some(&trunc)).unwrap_err().to_string();
+    let e = cdsmvs::onnx::runtime::environment(Some(&trunc), 0).unwrap_err().to_string();
     assert!(e.starts_with("ONNX Runtime: ") && e.contains("not a usable shared library"), "{e}");
     // A folder is named as one, with one "ONNX Runtime:" prefix.
     let err = fails(bin().arg(example()).arg("--ort-library").arg(tmp.path()).arg("--out").arg(&out));
