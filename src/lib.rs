@@ -8,7 +8,7 @@
 //! - [`engine`]: the depth estimator, one reference view at a time: the problem, the cascade
 //!   schedule, warping and cost accumulation, depth and confidence, refinement, over a
 //!   [`engine::Backend`] that computes the network's parts;
-//! - [`native`] and [`onnx`]: the two backends, the engine's own AVX-512 kernels and the exported
+//! - [`native`] and [`onnx`]: the two backends, the engine's own kernels (AVX-512 or AVX2+FMA) and the exported
 //!   graphs through ONNX Runtime;
 //! - [`fusion`]: Gipuma-style and consistency fusion into one cloud;
 //! - [`io`]: images, depth maps, PLY, COLMAP dense workspaces, model folders;

@@ -298,7 +298,8 @@ impl Engine {
     }
 }
 
-/// The backend `options` asks for; `auto` is native where the device is the CPU and it has AVX-512.
+/// The backend `options` asks for; `auto` is native where the device is the CPU and it has AVX-512
+/// or AVX2+FMA.
 fn open_backend(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Box<dyn Backend>> {
     Ok(match options.backend {
         // The device path runs the exported graphs.
@@ -312,7 +313,7 @@ fn open_backend(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> 
             Box::new(NativeBackend::open(models, options, tuning)?)
         }
         BackendKind::Auto => {
-            tracing::info!("this CPU lacks AVX-512: the network runs through ONNX Runtime");
+            tracing::info!("this CPU lacks AVX-512 and AVX2+FMA: the network runs through ONNX Runtime");
             Box::new(OnnxBackend::open(models, options, tuning)?)
         }
     })

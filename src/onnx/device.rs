@@ -18,7 +18,7 @@ use crate::error::{Error, Result};
 /// A device the network runs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum Device {
-    /// The CPU: the engine's own kernels where the CPU has AVX-512, else ONNX Runtime (see
+    /// The CPU: the engine's own kernels where the CPU has AVX-512 or AVX2+FMA, else ONNX Runtime (see
     /// [`crate::engine::BackendKind::Auto`]).
     #[default]
     Cpu,

@@ -3,8 +3,12 @@
 use std::path::PathBuf;
 
 use cdsmvs::engine::cascade::BaseRange;
-use cdsmvs::engine::{BackendKind, DepthEstimate, Engine, EngineOptions, Resolution, StageOutput, Timings};
+use cdsmvs::engine::{
+    BackendKind, DepthEstimate, Engine, EngineOptions, Resolution, StageOutput, Timings, WarpPath,
+};
 use cdsmvs::io::models::ModelSet;
+use cdsmvs::native::CpuLevel;
+use cdsmvs::onnx::Device;
 use cdsmvs::pipeline::{reference_colors, write_depth_outputs};
 use cdsmvs::Camera;
 use ndarray::{Array2, Array3};
@@ -23,7 +27,10 @@ use crate::scene::{extrinsic_array, k_array, PyScene};
 /// reference included), ``numdepth``, ``ndepths``, ``ratios``, ``interval_scale``, ``threads``
 /// (0: one per core), ``temperature``, ``ort_library`` (default: :func:`find_onnxruntime`),
 /// ``backend`` (``"auto"``, ``"native"``, ``"onnx"``), ``lean_memory`` (``None``: above 1 MP
-/// network inputs; trades time for peak memory, same results); the network size is ``size=(w, h)``
+/// network inputs; trades time for peak memory, same results), ``device`` (``"cpu"``,
+/// ``"cuda:0"``, ``"tensorrt:0"``, ``"openvino"``, ``"coreml"``: one device), ``warp``
+/// (``"auto"``, ``"host"``, ``"graph"``: where the cost volume is built), ``cpu_level``
+/// (``"auto"``, ``"avx512"``, ``"avx2"``, ``"portable"``: the native kernels' instructions); the network size is ``size=(w, h)``
 /// (multiples of 64), else ``max_size`` (long side, rounded down to multiples of 64), with
 /// ``pad=True`` keeping the pixels and padding instead of resizing.
 ///
@@ -69,7 +76,8 @@ impl PyEngine {
     #[new]
     #[pyo3(signature = (models, *, views=None, numdepth=None, ndepths=None, ratios=None,
                         interval_scale=None, size=None, max_size=None, pad=false, threads=None,
-                        temperature=None, ort_library=None, backend=None, lean_memory=None))]
+                        temperature=None, ort_library=None, backend=None, lean_memory=None,
+                        device=None, warp=None, cpu_level=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -87,6 +95,9 @@ impl PyEngine {
         ort_library: Option<PathBuf>,
         backend: Option<&str>,
         lean_memory: Option<bool>,
+        device: Option<&str>,
+        warp: Option<&str>,
+        cpu_level: Option<&str>,
     ) -> PyResult<Self> {
         let d = EngineOptions::default();
         // The Python side's search first (ORT_DYLIB_PATH, this interpreter's onnxruntime wheel).
@@ -111,6 +122,18 @@ impl PyEngine {
                 None => d.backend,
             },
             lean_memory: lean_memory.or(d.lean_memory),
+            device: match device {
+                Some(t) => t.parse::<Device>().map_err(to_py)?,
+                None => d.device,
+            },
+            warp: match warp {
+                Some(t) => t.parse::<WarpPath>().map_err(to_py)?,
+                None => d.warp,
+            },
+            cpu_level: match cpu_level {
+                Some(t) => t.parse::<CpuLevel>().map_err(to_py)?,
+                None => d.cpu_level,
+            },
             ..d
         };
         let engine = py
@@ -187,6 +210,9 @@ impl PyEngine {
         d.set_item("ort_library", o.ort_library.clone())?;
         d.set_item("backend", o.backend.name())?;
         d.set_item("lean_memory", o.lean_memory)?;
+        d.set_item("device", o.device.name())?;
+        d.set_item("warp", o.warp.name())?;
+        d.set_item("cpu_level", o.cpu_level.name())?;
         Ok(d)
     }
 
@@ -196,7 +222,7 @@ impl PyEngine {
         self.engine.models().dir.clone()
     }
 
-    /// The backend computing the network: ``"native"`` (the engine's AVX-512 kernels) or
+    /// The backend computing the network: ``"native"`` (the engine's AVX-512 or AVX2+FMA kernels) or
     /// ``"onnx"`` (the exported graphs through ONNX Runtime); ``backend="auto"`` resolved.
     #[getter]
     fn backend(&self) -> &'static str {

@@ -163,3 +163,17 @@ def test_backend_option(scene, estimates):
     np.testing.assert_allclose(onnx.estimate(scene, 6).depth, estimates[6].depth, rtol=1e-5, atol=1e-5)
     with pytest.raises(ce.InvalidOptionError, match="expected native, onnx or auto"):
         ce.Engine(MODELS, backend="cuda")
+
+
+def test_device_warp_and_cpu_level_options(scene, estimates):
+    # The device path (graph warping) on the CPU provider and the AVX2 kernels give the same
+    # depth as the default engine, to float noise; the options read back.
+    graph = ce.Engine(MODELS, views=VIEWS, size=SIZE, backend="onnx", device="cpu", warp="graph")
+    assert (graph.options["device"], graph.options["warp"]) == ("cpu", "graph")
+    np.testing.assert_allclose(graph.estimate(scene, 6).depth, estimates[6].depth, rtol=1e-4, atol=1e-4)
+    avx2 = ce.Engine(MODELS, views=VIEWS, size=SIZE, backend="native", cpu_level="avx2")
+    assert avx2.options["cpu_level"] == "avx2"
+    np.testing.assert_array_equal(avx2.estimate(scene, 6).depth, estimates[6].depth)
+    for bad in [dict(device="gpu"), dict(warp="device"), dict(cpu_level="sse9")]:
+        with pytest.raises(ce.InvalidOptionError):
+            ce.Engine(MODELS, **bad)

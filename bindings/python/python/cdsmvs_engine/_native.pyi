@@ -147,6 +147,9 @@ class Engine:
         ort_library: _Path | None = None,
         backend: Literal["auto", "native", "onnx"] | None = None,
         lean_memory: bool | None = None,
+        device: str | None = None,
+        warp: Literal["auto", "host", "graph"] | None = None,
+        cpu_level: Literal["auto", "avx512", "avx2", "portable"] | None = None,
     ) -> None: ...
     def estimate(self, scene: Scene, reference: int | str) -> Estimate:
         """The depth map of view ``reference`` (index or name); releases the GIL."""
