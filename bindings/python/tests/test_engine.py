@@ -174,6 +174,6 @@ def test_device_warp_and_cpu_level_options(scene, estimates):
     avx2 = ce.Engine(MODELS, views=VIEWS, size=SIZE, backend="native", cpu_level="avx2")
     assert avx2.options["cpu_level"] == "avx2"
     np.testing.assert_array_equal(avx2.estimate(scene, 6).depth, estimates[6].depth)
-    for bad in [dict(device="gpu"), dict(warp="device"), dict(cpu_level="sse9")]:
+    for bad in [dict(device="tpu"), dict(warp="device"), dict(cpu_level="sse9")]:
         with pytest.raises(ce.InvalidOptionError):
             ce.Engine(MODELS, **bad)
