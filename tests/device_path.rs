@@ -8,49 +8,22 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use cdsmvs::engine::buffers::Pool;
-use cdsmvs::engine::cascade::{stage_hypotheses, BaseRange};
+use cdsmvs::engine::cascade::stage_hypotheses;
 use cdsmvs::engine::warp::{
     accumulate_cost, pair_entropy, pixel_major, CostSource, PaddedPixels, WarpMatrix,
 };
-use cdsmvs::engine::{Backend, BackendKind, DepthProblem, Engine, EngineOptions, Tuning, WarpPath, Work};
+use cdsmvs::engine::{Backend, BackendKind, Engine, EngineOptions, Tuning, WarpPath, Work};
 use cdsmvs::io::models::ModelSet;
 use cdsmvs::onnx::graph_path::{run_stage_volume, DEVICE_GRAPHS};
 use cdsmvs::onnx::{Device, OnnxBackend};
 use cdsmvs::Error;
-use common::{fixture_camera, official_models, shared_file, Npz};
-use ndarray::{s, Array2, Array3, Array4};
+use common::{assert_meets_fixture, fixture_problem, official_models, percentile, shared_file, Npz};
+use ndarray::{s, Array2, Array4};
 
 const FIXTURE: &str = "fixtures/official/dtu_scan24_ref0_640x512_v5.npz";
 
-fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[((v.len() - 1) as f64 * p / 100.0).round() as usize]
-}
-
 fn options(warp: WarpPath) -> EngineOptions {
     EngineOptions { threads: 2, backend: BackendKind::Onnx, warp, ..Default::default() }
-}
-
-fn fixture_problem(npz: &Npz) -> DepthProblem {
-    let images = npz.f32("images");
-    let v = images.shape()[0];
-    let dv = npz.get("depth_values");
-    let n = dv.len();
-    DepthProblem {
-        images: (0..v)
-            .map(|i| images.slice(s![i, .., .., ..]).to_owned().into_dimensionality().unwrap())
-            .collect::<Vec<Array3<f32>>>(),
-        cameras: (0..v).map(|i| fixture_camera(npz, i)).collect(),
-        range: BaseRange {
-            depth_min: dv[[0]],
-            interval: dv[[1]] - dv[[0]],
-            depth_max: dv[[n - 1]],
-            num: n as u32,
-        },
-        reference: 0,
-        view_indices: (0..v).collect(),
-        content_size: None,
-    }
 }
 
 /// Deterministic feature-like values in (-1, 1).
@@ -152,24 +125,9 @@ fn check_fixture(name: &str) {
     let problem = fixture_problem(&npz);
     let open = |warp| Engine::new(ModelSet::open(&models).unwrap(), options(warp)).unwrap();
     let est = open(WarpPath::Graph).estimate(&problem).unwrap();
-    let iv = problem.range.interval;
-    let want = npz.get("depth");
-    assert_eq!(est.depth.dim(), (want.shape()[0], want.shape()[1]));
-    let err: Vec<f64> =
-        est.depth.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs() / iv).collect();
-    let (p99, p999) = (percentile(err.clone(), 99.0), percentile(err, 99.9));
-    eprintln!("{name} device path: refined depth |error| p99 {p99:.5} p99.9 {p999:.5} intervals");
-    assert!(p99 <= 0.01 && p999 <= 0.05, "{name}: p99 {p99} p99.9 {p999}");
-    for s in 0..3 {
-        let want = npz.get(&format!("stage{}_confidence", s + 1));
-        let got = &est.stages[s].confidence;
-        assert_eq!(got.len(), want.len());
-        let err: Vec<f64> = got.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs()).collect();
-        let p = percentile(err, 99.9);
-        eprintln!("{name} device path: stage {} confidence p99.9 {p:.2e}", s + 1);
-        assert!(p <= 5e-3, "{name} stage {} confidence p99.9 {p}", s + 1);
-    }
+    assert_meets_fixture(&format!("{name} device path"), &est, &problem, &npz);
     let host = open(WarpPath::Host).estimate(&problem).unwrap();
+    let iv = problem.range.interval;
     let err: Vec<f64> = est
         .depth
         .iter()

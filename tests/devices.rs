@@ -7,15 +7,13 @@ mod common;
 use std::path::PathBuf;
 use std::process::Command;
 
-use cdsmvs::engine::cascade::BaseRange;
-use cdsmvs::engine::{BackendKind, DepthProblem, Engine, EngineOptions};
+use cdsmvs::engine::{BackendKind, Engine, EngineOptions};
 use cdsmvs::io::models::ModelSet;
 use cdsmvs::onnx::device::{available_providers, openvino_available};
 use cdsmvs::onnx::runtime::{environment, loaded_library};
 use cdsmvs::onnx::Device;
 use cdsmvs::Error;
-use common::{fixture_camera, official_models, shared_file, Npz};
-use ndarray::{s, Array3};
+use common::{assert_meets_fixture, fixture_problem, official_models, shared_file, Npz};
 
 #[test]
 fn device_lists_parse() {
@@ -148,33 +146,6 @@ fn missing_provider_is_a_named_error_with_the_install_command() {
     }
 }
 
-fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[((v.len() - 1) as f64 * p / 100.0).round() as usize]
-}
-
-fn fixture_problem(npz: &Npz) -> DepthProblem {
-    let images = npz.f32("images");
-    let v = images.shape()[0];
-    let dv = npz.get("depth_values");
-    let n = dv.len();
-    DepthProblem {
-        images: (0..v)
-            .map(|i| images.slice(s![i, .., .., ..]).to_owned().into_dimensionality().unwrap())
-            .collect::<Vec<Array3<f32>>>(),
-        cameras: (0..v).map(|i| fixture_camera(npz, i)).collect(),
-        range: BaseRange {
-            depth_min: dv[[0]],
-            interval: dv[[1]] - dv[[0]],
-            depth_max: dv[[n - 1]],
-            num: n as u32,
-        },
-        reference: 0,
-        view_indices: (0..v).collect(),
-        content_size: None,
-    }
-}
-
 /// OpenVINO's CPU runtime (the plugin, at f32) meets the fixtures with the tolerances of the other
 /// backends. Skips when the plugin is not installed (`make openvino-runtime`), except under CI=true.
 #[test]
@@ -202,22 +173,7 @@ fn openvino_meets_the_golden_fixtures() {
         let est = engine.estimate(&problem).unwrap();
         let again = engine.estimate(&problem).unwrap();
         assert!(est.depth == again.depth, "{name}: two OpenVINO estimates of one problem differ");
-        let iv = problem.range.interval;
-        let want = npz.get("depth");
-        assert_eq!(est.depth.dim(), (want.shape()[0], want.shape()[1]));
-        let err: Vec<f64> =
-            est.depth.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs() / iv).collect();
-        let (p99, p999) = (percentile(err.clone(), 99.0), percentile(err, 99.9));
-        eprintln!("{name} openvino: refined depth |error| p99 {p99:.5} p99.9 {p999:.5} intervals");
-        assert!(p99 <= 0.01 && p999 <= 0.05, "{name} openvino: p99 {p99} p99.9 {p999}");
-        for s in 0..3 {
-            let want = npz.get(&format!("stage{}_confidence", s + 1));
-            let got = &est.stages[s].confidence;
-            let err: Vec<f64> = got.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs()).collect();
-            let p = percentile(err, 99.9);
-            eprintln!("{name} openvino: stage {} confidence p99.9 {p:.2e}", s + 1);
-            assert!(p <= 5e-3, "{name} openvino: stage {} confidence p99.9 {p}", s + 1);
-        }
+        assert_meets_fixture(&format!("{name} openvino"), &est, &problem, &npz);
     }
 }
 

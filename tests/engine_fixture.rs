@@ -2,18 +2,10 @@
 
 mod common;
 
-use cdsmvs::engine::cascade::BaseRange;
 use cdsmvs::engine::{BackendKind, DepthProblem, Engine, EngineOptions};
 use cdsmvs::io::models::ModelSet;
 use cdsmvs::native::CpuLevel;
-use common::{fixture_camera, official_models, shared_file, Npz};
-use ndarray::{s, Array3};
-
-fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    let idx = ((v.len() - 1) as f64 * p / 100.0).round() as usize;
-    v[idx]
-}
+use common::{assert_meets_fixture, fixture_problem, official_models, percentile, shared_file, Npz};
 
 fn check_fixture(name: &str) {
     let (Some(models), Some(path)) = (official_models(), shared_file(&format!("fixtures/official/{name}")))
@@ -21,27 +13,7 @@ fn check_fixture(name: &str) {
         return;
     };
     let npz = Npz::open(&path);
-    let images = npz.f32("images");
-    let v = images.shape()[0];
-    let problem = DepthProblem {
-        images: (0..v)
-            .map(|i| images.slice(s![i, .., .., ..]).to_owned().into_dimensionality().unwrap())
-            .collect::<Vec<Array3<f32>>>(),
-        cameras: (0..v).map(|i| fixture_camera(&npz, i)).collect(),
-        range: {
-            let dv = npz.get("depth_values");
-            let n = dv.len();
-            BaseRange {
-                depth_min: dv[[0]],
-                interval: dv[[1]] - dv[[0]],
-                depth_max: dv[[n - 1]],
-                num: n as u32,
-            }
-        },
-        reference: 0,
-        view_indices: (0..v).collect(),
-        content_size: None,
-    };
+    let problem = fixture_problem(&npz);
     // Both backends on the same problem: the native kernels (at the CPU's best level, where it
     // has AVX-512 or AVX2) and ONNX Runtime, each also as large images run them (lean: pairs one
     // after another, buffers freed between steps), against the fixture and against each other;
@@ -110,23 +82,7 @@ fn check_estimate(name: &str, engine: &Engine, problem: &DepthProblem, npz: &Npz
     // The parallel schedule must not show in the result.
     let again = engine.estimate(problem).unwrap();
     assert!(est.depth == again.depth, "{name}: two estimates of one problem differ");
-    let iv = problem.range.interval;
-    let want = npz.get("depth");
-    assert_eq!(est.depth.dim(), (want.shape()[0], want.shape()[1]));
-    let err: Vec<f64> =
-        est.depth.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs() / iv).collect();
-    let (p99, p999) = (percentile(err.clone(), 99.0), percentile(err, 99.9));
-    eprintln!("{name}: refined depth |error| p99 {p99:.5} p99.9 {p999:.5} intervals");
-    assert!(p99 <= 0.01 && p999 <= 0.05, "{name}: p99 {p99} p99.9 {p999}");
-    for s in 0..3 {
-        let want = npz.get(&format!("stage{}_confidence", s + 1));
-        let got = &est.stages[s].confidence;
-        assert_eq!(got.len(), want.len());
-        let err: Vec<f64> = got.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs()).collect();
-        let p = percentile(err, 99.9);
-        eprintln!("{name}: stage {} confidence p99.9 {p:.2e}", s + 1);
-        assert!(p <= 5e-3, "{name} stage {} confidence p99.9 {p}", s + 1);
-    }
+    assert_meets_fixture(name, &est, problem, npz);
     est.depth
 }
 

@@ -48,7 +48,9 @@ from .synth import (
     _cast,
     _local_rays,
     _look_at,
+    _parse_size,
     _random_rotation,
+    _report,
     _rotz,
     _sample_texture,
     _view_pairs,
@@ -697,23 +699,11 @@ def generate(
     else:
         pool = mp.get_context("spawn").Pool(workers)
         results = pool.imap_unordered(_run_job, jobs)
-    for n, (index, secs) in enumerate(results, 1):
-        if verbose:
-            print(f"[{n}/{len(jobs)}] scene_{index:04d} {secs:.2f}s", file=sys.stderr, flush=True)
+    _report(results, len(jobs), verbose)
     if workers > 1 and len(jobs) > 1:
         pool.close()
         pool.join()
     return [Path(out) / f"scene_{j.index:04d}" for j in jobs]
-
-
-def _parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"size must be WxH, got {text!r}") from e
-    if w < 8 or h < 8:
-        raise argparse.ArgumentTypeError(f"size too small: {text!r}")
-    return w, h
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -155,3 +155,61 @@ pub fn official_models() -> Option<PathBuf> {
     eprintln!("skipping: {} not found (run `make official-models`)", dir.display());
     None
 }
+
+// ---- The golden fixtures as engine problems, and their tolerances ----
+
+/// The value at percentile `p` (0-100) of `v`.
+pub fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() - 1) as f64 * p / 100.0).round() as usize]
+}
+
+/// The depth problem of a fixture: its exact network inputs, cameras and base hypotheses.
+pub fn fixture_problem(npz: &Npz) -> cdsmvs::engine::DepthProblem {
+    let images = npz.f32("images");
+    let v = images.shape()[0];
+    let dv = npz.get("depth_values");
+    let n = dv.len();
+    cdsmvs::engine::DepthProblem {
+        images: (0..v)
+            .map(|i| images.slice(ndarray::s![i, .., .., ..]).to_owned().into_dimensionality().unwrap())
+            .collect::<Vec<ndarray::Array3<f32>>>(),
+        cameras: (0..v).map(|i| fixture_camera(npz, i)).collect(),
+        range: cdsmvs::engine::cascade::BaseRange {
+            depth_min: dv[[0]],
+            interval: dv[[1]] - dv[[0]],
+            depth_max: dv[[n - 1]],
+            num: n as u32,
+        },
+        reference: 0,
+        view_indices: (0..v).collect(),
+        content_size: None,
+    }
+}
+
+/// Asserts `est` meets the fixture: refined depth within p99 0.01 and p99.9 0.05 depth
+/// intervals, every stage's confidence within p99.9 5e-3.
+pub fn assert_meets_fixture(
+    name: &str,
+    est: &cdsmvs::engine::DepthEstimate,
+    problem: &cdsmvs::engine::DepthProblem,
+    npz: &Npz,
+) {
+    let iv = problem.range.interval;
+    let want = npz.get("depth");
+    assert_eq!(est.depth.dim(), (want.shape()[0], want.shape()[1]));
+    let err: Vec<f64> =
+        est.depth.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs() / iv).collect();
+    let (p99, p999) = (percentile(err.clone(), 99.0), percentile(err, 99.9));
+    eprintln!("{name}: refined depth |error| p99 {p99:.5} p99.9 {p999:.5} intervals");
+    assert!(p99 <= 0.01 && p999 <= 0.05, "{name}: p99 {p99} p99.9 {p999}");
+    for s in 0..3 {
+        let want = npz.get(&format!("stage{}_confidence", s + 1));
+        let got = &est.stages[s].confidence;
+        assert_eq!(got.len(), want.len());
+        let err: Vec<f64> = got.iter().zip(want.iter()).map(|(a, b)| (f64::from(*a) - b).abs()).collect();
+        let p = percentile(err, 99.9);
+        eprintln!("{name}: stage {} confidence p99.9 {p:.2e}", s + 1);
+        assert!(p <= 5e-3, "{name} stage {} confidence p99.9 {p}", s + 1);
+    }
+}
