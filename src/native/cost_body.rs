@@ -451,15 +451,11 @@ mod tests {
 mod speed {
     use super::*;
 
-    /// `BODY_CASE="d,h,w"`: each layer's time on random weights (default the 640x512 stage 3).
+    /// Each layer's time on random weights, at the 640x512 stage 3 (`d, h, w` below).
     #[test]
     #[ignore]
     fn body_speed() {
-        let c: Vec<usize> = std::env::var("BODY_CASE")
-            .ok()
-            .map(|v| v.split(',').filter_map(|x| x.parse().ok()).collect())
-            .unwrap_or(vec![8, 256, 320]);
-        let (d, h, w) = (c[0], c[1], c[2]);
+        let (d, h, w) = (8, 256, 320);
         let mut st = 5u32;
         let mut rnd = |n: usize| {
             (0..n)

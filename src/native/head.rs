@@ -406,17 +406,12 @@ mod tests {
 mod speed {
     use super::*;
 
-    /// `HEAD_CASES="d,h,w,chunk;..."` (default: the three stages at 640x512).
+    /// The head at the three stages of a 640x512 input (`d, h, w, chunk`).
     #[test]
     #[ignore]
     fn head_speed() {
-        let cases: Vec<Vec<usize>> = std::env::var("HEAD_CASES")
-            .ok()
-            .map(|v| v.split(';').map(|c| c.split(',').filter_map(|x| x.parse().ok()).collect()).collect())
-            .unwrap_or(vec![vec![48, 64, 80, 48], vec![32, 128, 160, 32], vec![8, 256, 320, 8]]);
         let pool = Pool::default();
-        for c in cases.iter().filter(|c| c.len() == 4) {
-            let (d, h, w, chunk) = (c[0], c[1], c[2], c[3]);
+        for (d, h, w, chunk) in [(48, 64, 80, 48), (32, 128, 160, 32), (8, 256, 320, 8)] {
             let mut state = 7u32;
             let mut rnd = |n| tests::random(n, &mut state);
             let wt = HeadWeights::from_flat(&rnd(HEAD_LEN)).unwrap();

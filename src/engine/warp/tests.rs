@@ -232,11 +232,7 @@ fn stage_case(c: usize, d: usize, h: usize, w: usize, sources: usize) -> Case {
 #[test]
 #[ignore]
 fn bench_warp_kernels() {
-    let only: Option<usize> = std::env::var("BENCH_C").ok().and_then(|v| v.parse().ok());
     for (c, d, h, w) in [(32, 48, 64, 80), (16, 32, 128, 160), (8, 8, 256, 320)] {
-        if only.is_some_and(|o| o != c) {
-            continue;
-        }
         let cs = stage_case(c, d, h, w, 4);
         let sources: Vec<CostSource<'_>> =
             (0..4).map(|i| CostSource { src: &cs.srcs[i], m: cs.mats[i], weights: &cs.weights[i] }).collect();
@@ -244,9 +240,6 @@ fn bench_warp_kernels() {
         let mut slab = vec![0f32; layout.len()];
         let mut ent = vec![0f32; h * w];
         for isa in isas() {
-            if std::env::var("BENCH_ISA").is_ok_and(|v| v != format!("{isa:?}")) {
-                continue;
-            }
             let reps = 5;
             let mut te = f64::INFINITY;
             let mut tc = f64::INFINITY;

@@ -1,27 +1,19 @@
-//! Timing of single convolutions (ignored; run by hand with `CONV_CASES`).
+//! Timing of single convolutions (ignored; run by hand:
+//! `cargo test --release --lib conv_speed -- --ignored --nocapture`; edit `CASES` for others).
 
 use super::*;
 
 #[test]
 #[ignore]
 fn conv_speed() {
-    let cases: Vec<(usize, usize, usize, usize, usize, usize)> = std::env::var("CONV_CASES")
-        .ok()
-        .map(|v| {
-            v.split(';')
-                .map(|c| {
-                    let n: Vec<usize> = c.split(',').map(|x| x.parse().unwrap()).collect();
-                    (n[0], n[1], n[2], n[3], n[4], n[5])
-                })
-                .collect()
-        })
-        .unwrap_or(vec![
-            (8, 11, 7, 256, 320, 10),
-            (16, 19, 5, 128, 160, 20),
-            (48, 8, 3, 128, 160, 20),
-            (96, 8, 3, 64, 80, 40),
-        ]);
-    for &(c, cout, ks, h, w, reps) in &cases {
+    // (input channels, output channels, kernel size, height, width, repetitions).
+    const CASES: [(usize, usize, usize, usize, usize, usize); 4] = [
+        (8, 11, 7, 256, 320, 10),
+        (16, 19, 5, 128, 160, 20),
+        (48, 8, 3, 128, 160, 20),
+        (96, 8, 3, 64, 80, 40),
+    ];
+    for &(c, cout, ks, h, w, reps) in &CASES {
         let mut p = Padded::zeros(c, h, w, (ks - 1) / 2);
         p.rows_mut().for_each(|(i, y, row)| {
             row.iter_mut().enumerate().for_each(|(x, v)| *v = ((i + y + x) % 7) as f32)
