@@ -168,19 +168,14 @@ pub fn fuse(
     let method = match method {
         "gipuma" => {
             let d = GipumaOptions::default();
-            for (name, given) in [
-                ("reproj_px", reproj_px.is_some()),
-                ("rel_depth", rel_depth.is_some()),
-                ("min_views", min_views.is_some()),
-            ] {
-                if given {
-                    return Err(invalid_option(
-                        name,
-                        "given",
-                        "is a consistency-fusion option; pass method=\"consistency\"",
-                    ));
-                }
-            }
+            refuse_given(
+                [
+                    ("reproj_px", reproj_px.is_some()),
+                    ("rel_depth", rel_depth.is_some()),
+                    ("min_views", min_views.is_some()),
+                ],
+                "is a consistency-fusion option; pass method=\"consistency\"",
+            )?;
             FusionMethod::Gipuma(GipumaOptions {
                 prob_thresholds: prob_thresholds.unwrap_or(d.prob_thresholds),
                 disp_thresh: disp_thresh.unwrap_or(d.disp_thresh),
@@ -190,19 +185,14 @@ pub fn fuse(
         }
         "consistency" => {
             let d = ConsistencyOptions::default();
-            for (name, given) in [
-                ("disp_thresh", disp_thresh.is_some()),
-                ("num_consistent", num_consistent.is_some()),
-                ("normal_thresh", normal_thresh.is_some()),
-            ] {
-                if given {
-                    return Err(invalid_option(
-                        name,
-                        "given",
-                        "is a Gipuma-fusion option; pass method=\"gipuma\"",
-                    ));
-                }
-            }
+            refuse_given(
+                [
+                    ("disp_thresh", disp_thresh.is_some()),
+                    ("num_consistent", num_consistent.is_some()),
+                    ("normal_thresh", normal_thresh.is_some()),
+                ],
+                "is a Gipuma-fusion option; pass method=\"gipuma\"",
+            )?;
             FusionMethod::Consistency(ConsistencyOptions {
                 prob_thresholds: prob_thresholds.unwrap_or(d.prob_thresholds),
                 min_views: min_views.unwrap_or(d.min_views),
@@ -280,4 +270,13 @@ pub fn write_ply_points(
     ascii: bool,
 ) -> PyResult<()> {
     write_points(py, path, points, normals, colors, ascii)
+}
+
+/// An error for the first of `options` (name, given) that was given: it belongs to the other
+/// fusion method (`msg` says which).
+fn refuse_given<const N: usize>(options: [(&'static str, bool); N], msg: &str) -> PyResult<()> {
+    match options.iter().find(|(_, given)| *given) {
+        Some((name, _)) => Err(invalid_option(name, "given", msg)),
+        None => Ok(()),
+    }
 }
