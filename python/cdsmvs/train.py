@@ -6,7 +6,10 @@
 frames (:class:`cdsmvs.data.SevenScenesDataset`, its training block only), drawn for a fraction
 ``--real-fraction`` of the batch samples; its validation block is then validated on as well.
 ``--photo-data``: a second folder of scenes (e.g. :mod:`cdsmvs.synth_photo`'s photographic ones), drawn
-for a fraction ``--photo-fraction``; the rest of the samples come from ``--data``.
+for a fraction ``--photo-fraction``. ``--unlabelled``: calibrated real scenes without depth (e.g.
+``../shared/data/dtu_scan24``, :class:`cdsmvs.data.UnlabelledSceneDataset`), drawn for a fraction
+``--unlabelled-fraction`` and trained on by the self-supervised losses of :mod:`cdsmvs.photometric`; the
+rest of the samples come from ``--data``.
 Sampling is a pure function of ``(seed, step)``, so a resumed run continues exactly where the
 checkpoint left off (same next loss). Checkpoints and a JSON-lines metrics log go to ``RUN/``.
 """
@@ -29,6 +32,7 @@ import torch
 from .checkpoint import load_model, read_state_dict
 from .losses import cascade_loss, depth_metrics
 from .model import CascadeConfig, CDSMVSNet
+from .photometric import photometric_loss
 from .pipeline import run_cascade
 
 
@@ -65,6 +69,11 @@ class TrainConfig:
     photo_data: str | None = None
     photo_fraction: float = 0.0
     keep_every: int = 0  # also keep RUN/stepN.ckpt every N steps (0: only last.ckpt)
+    unlabelled: tuple[str, ...] = ()  # calibrated scene folders without depth (self-supervised)
+    unlabelled_fraction: float = 0.0
+    unlabelled_sizes: tuple[tuple[int, int], ...] = ()  # W, H each unlabelled sample is resized to
+    photometric_weight: float = 40.0
+    smoothness_weight: float = 0.1
 
 
 def temperature_at(epoch: int) -> float:
@@ -96,7 +105,29 @@ def stack_samples(samples: list[dict[str, Any]]) -> dict[str, Any]:
         out[key] = torch.stack([torch.as_tensor(s[key]) for s in samples])
     for key in ("depth_min", "depth_max", "depth_interval"):
         out[key] = [float(s[key]) for s in samples]
+    out["labelled"] = torch.tensor([bool(s.get("labelled", True)) for s in samples])
     return out
+
+
+class SceneUnion:
+    """Several data sets drawn from as one (indices run through them in order)."""
+
+    def __init__(self, sets: list[Any]) -> None:
+        self.sets = sets
+
+    def __len__(self) -> int:
+        return sum(len(d) for d in self.sets)
+
+    def __getitem__(self, index: int) -> Any:
+        for d in self.sets:
+            if index < len(d):
+                return d[index]
+            index -= len(d)
+        raise IndexError(index)
+
+    def set_epoch(self, epoch: int) -> None:
+        for d in self.sets:
+            d.set_epoch(epoch)
 
 
 def forward_batch(
@@ -121,7 +152,13 @@ def forward_batch(
 
 class Trainer:
     def __init__(self, cfg: TrainConfig) -> None:
-        from .data import SEVEN_SCENES_TRAIN, SEVEN_SCENES_VAL, MVSNetTrainDataset, SevenScenesDataset
+        from .data import (
+            SEVEN_SCENES_TRAIN,
+            SEVEN_SCENES_VAL,
+            MVSNetTrainDataset,
+            SevenScenesDataset,
+            UnlabelledSceneDataset,
+        )
 
         self.cfg = cfg
         self.out = Path(cfg.out)
@@ -171,6 +208,23 @@ class Trainer:
                     f"{photo_root}: photo scene folder not found (python -m cdsmvs.synth_photo)"
                 )
             self.photo_set = MVSNetTrainDataset(photo_root, random_crop=True, random_sources=True, **common)
+        self.unlabelled_set: SceneUnion | None = None
+        if cfg.unlabelled:
+            taken = (cfg.real_fraction if cfg.seven_scenes else 0.0) + (
+                cfg.photo_fraction if cfg.photo_data else 0.0
+            )
+            if not 0.0 <= cfg.unlabelled_fraction <= 1.0 - taken + 1e-9:
+                raise ValueError(
+                    f"unlabelled_fraction {cfg.unlabelled_fraction} must be in [0, 1 - {taken:g}] (the "
+                    "7-Scenes and photo shares take the rest)"
+                )
+            sizes = [tuple(sz) for sz in cfg.unlabelled_sizes] or None
+            self.unlabelled_set = SceneUnion(
+                [
+                    UnlabelledSceneDataset(root, random_crop=True, random_sources=True, sizes=sizes, **common)
+                    for root in cfg.unlabelled
+                ]
+            )
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.model = CDSMVSNet()
@@ -210,10 +264,10 @@ class Trainer:
         """The training batch of ``step``: a pure function of ``(seed, step)``."""
         rng = np.random.default_rng([self.cfg.seed, step])
         self.train_set.set_epoch(step)
-        if self.real_set is None and self.photo_set is None:
+        if self.real_set is None and self.photo_set is None and self.unlabelled_set is None:
             idx = rng.integers(0, len(self.train_set), size=self.cfg.batch_size)
             return stack_samples([self.train_set[int(i)] for i in idx])
-        for extra in (self.real_set, self.photo_set):
+        for extra in (self.real_set, self.photo_set, self.unlabelled_set):
             if extra is not None:
                 extra.set_epoch(step)
         samples = []
@@ -225,13 +279,17 @@ class Trainer:
 
     def dataset_for(self, u: float) -> Any:
         """The set a sample comes from, for a uniform draw ``u``: 7-Scenes below ``real_fraction``, the
-        photo scenes in the next ``photo_fraction``, else ``--data``."""
+        photo scenes in the next ``photo_fraction``, the unlabelled scenes in the next
+        ``unlabelled_fraction``, else ``--data``."""
         real_share = self.cfg.real_fraction if self.real_set is not None else 0.0
         photo_share = self.cfg.photo_fraction if self.photo_set is not None else 0.0
+        free_share = self.cfg.unlabelled_fraction if self.unlabelled_set is not None else 0.0
         if u < real_share:
             return self.real_set
         if u < real_share + photo_share:
             return self.photo_set
+        if u < real_share + photo_share + free_share:
+            return self.unlabelled_set
         return self.train_set
 
     def train_step(self) -> dict[str, Any]:
@@ -243,22 +301,40 @@ class Trainer:
         sample = self.sample_for(self.step)
         res, gt = forward_batch(self.model, sample, cfg, temperature_at(epoch), training=True)
         terms = cascade_loss(res, gt, torch.tensor(sample["depth_interval"]))
+        total = terms.total
+        photo = None
+        if self.unlabelled_set is not None:
+            photo = photometric_loss(
+                res,
+                sample["imgs"].to(torch.float32),
+                sample["intrinsics"].to(torch.float32),
+                sample["extrinsics"].to(torch.float32),
+                ~sample["labelled"],
+                cfg.photometric_weight,
+                cfg.smoothness_weight,
+            )
+            total = total + photo.total
         self.opt.zero_grad(set_to_none=True)
-        terms.total.backward()
+        total.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), 10.0)
         self.opt.step()
         self.step += 1
         metrics = depth_metrics(res.refined[0].detach(), gt[0], float(sample["depth_interval"][0]))
-        return {
+        record = {
             "step": self.step,
             "epoch": epoch,
-            "loss": float(terms.total.detach()),
+            "loss": float(total.detach()),
             "depth": terms.depth,
             "feature": terms.feature,
             "curvature": terms.curvature,
             "refine": terms.refine,
             "abs_intervals": metrics.get("abs_intervals"),
         }
+        if photo is not None:
+            record["unlabelled"] = int((~sample["labelled"]).sum())
+            record["photometric"] = photo.photometric
+            record["smoothness"] = photo.smoothness
+        return record
 
     def validate(self) -> dict[str, Any]:
         """Mean metrics per stage on the synthetic validation scenes (``stageN/...``, ``refined/...``)
@@ -400,6 +476,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--photo-fraction", type=float, default=0.0, help="share of batch samples drawn from --photo-data"
     )
+    ap.add_argument(
+        "--unlabelled",
+        action="append",
+        default=[],
+        help="calibrated scene without depth (MVSNet layout, e.g. ../shared/data/dtu_scan24) for the "
+        "self-supervised losses; repeat for several",
+    )
+    ap.add_argument(
+        "--unlabelled-fraction", type=float, default=0.0, help="share of batch samples from --unlabelled"
+    )
+    ap.add_argument(
+        "--unlabelled-sizes",
+        type=lambda t: tuple(parse_size(x) for x in t.split(",")),
+        default=(),
+        help="comma-separated WxH: each unlabelled sample is resized to one of them at random",
+    )
+    ap.add_argument("--photometric-weight", type=float, default=TrainConfig.photometric_weight)
+    ap.add_argument("--smoothness-weight", type=float, default=TrainConfig.smoothness_weight)
     ap.add_argument("--keep-every", type=int, default=0, help="also keep RUN/stepN.ckpt every N steps")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     a = ap.parse_args(argv)
@@ -429,6 +523,11 @@ def main(argv: list[str] | None = None) -> int:
         photo_data=a.photo_data,
         photo_fraction=a.photo_fraction,
         keep_every=a.keep_every,
+        unlabelled=tuple(a.unlabelled),
+        unlabelled_fraction=a.unlabelled_fraction,
+        unlabelled_sizes=a.unlabelled_sizes,
+        photometric_weight=a.photometric_weight,
+        smoothness_weight=a.smoothness_weight,
     )
     torch.manual_seed(cfg.seed)
     trainer = Trainer(cfg)

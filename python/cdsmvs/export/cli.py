@@ -31,4 +31,3 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"wrote {len(m['graphs'])} graphs and manifest.json to {a.out}")
     return 0
-

@@ -344,5 +344,3 @@ def refine_from_res(depth: torch.Tensor, res: torch.Tensor, depth_range: torch.T
     n = (depth.unsqueeze(1) / iv - dmin) / (dmax - dmin) * 10.0
     up = F.interpolate(n, scale_factor=2.0, mode="bilinear", align_corners=True)
     return (((up + res.unsqueeze(1)) / 10.0 * (dmax - dmin) + dmin) * iv).squeeze(1)
-
-

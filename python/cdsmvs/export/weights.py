@@ -99,5 +99,3 @@ def _export_constants(tensors: dict[str, torch.Tensor], path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp.onnx")
     onnx.save(proto, str(tmp))
     os.replace(tmp, path)
-
-

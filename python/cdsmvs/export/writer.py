@@ -283,5 +283,3 @@ def training_record(run: Path, checkpoint: Path) -> dict[str, Any]:
         "validation": last_val,
         "initialisation": "random" if not cfg.get("init") else cfg.get("init"),
     }
-
-
