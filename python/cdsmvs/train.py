@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_model, read_state_dict
-from .losses import cascade_loss, depth_metrics
+from .losses import DLOSSW, cascade_loss, depth_metrics
 from .model import CascadeConfig, CDSMVSNet
 from .photometric import photometric_loss
 from .pipeline import run_cascade
@@ -68,10 +68,13 @@ class TrainConfig:
     epoch_offset: int = 0  # fine-tuning: start the lr / temperature schedules at epoch 1 + this
     photo_data: str | None = None
     photo_fraction: float = 0.0
+    pseudo_data: str | None = None  # scenes with pseudo ground truth (python -m cdsmvs.pseudo_labels)
+    pseudo_fraction: float = 0.0
     keep_every: int = 0  # also keep RUN/stepN.ckpt every N steps (0: only last.ckpt)
     unlabelled: tuple[str, ...] = ()  # calibrated scene folders without depth (self-supervised)
     unlabelled_fraction: float = 0.0
     unlabelled_sizes: tuple[tuple[int, int], ...] = ()  # W, H each unlabelled sample is resized to
+    stage_weights: tuple[float, float, float] = DLOSSW  # of the supervised terms, coarse to fine
     photometric_weight: float = 40.0
     smoothness_weight: float = 0.1
 
@@ -161,6 +164,8 @@ class Trainer:
         )
 
         self.cfg = cfg
+        if len(cfg.stage_weights) != 3 or min(cfg.stage_weights) < 0:
+            raise ValueError(f"stage_weights must be three weights >= 0, got {cfg.stage_weights}")
         self.out = Path(cfg.out)
         self.out.mkdir(parents=True, exist_ok=True)
         root = Path(cfg.data)
@@ -208,15 +213,29 @@ class Trainer:
                     f"{photo_root}: photo scene folder not found (python -m cdsmvs.synth_photo)"
                 )
             self.photo_set = MVSNetTrainDataset(photo_root, random_crop=True, random_sources=True, **common)
+        self.pseudo_set: MVSNetTrainDataset | None = None
+        taken = (cfg.real_fraction if cfg.seven_scenes else 0.0) + (
+            cfg.photo_fraction if cfg.photo_data else 0.0
+        )
+        if cfg.pseudo_data:
+            if not 0.0 <= cfg.pseudo_fraction <= 1.0 - taken + 1e-9:
+                raise ValueError(
+                    f"pseudo_fraction {cfg.pseudo_fraction} must be in [0, 1 - {taken:g}] (the 7-Scenes "
+                    "and photo shares take the rest)"
+                )
+            pseudo_root = Path(cfg.pseudo_data)
+            if not pseudo_root.is_dir():
+                raise FileNotFoundError(
+                    f"{pseudo_root}: pseudo-labelled scene folder not found (python -m cdsmvs.pseudo_labels)"
+                )
+            self.pseudo_set = MVSNetTrainDataset(pseudo_root, random_crop=True, random_sources=True, **common)
+            taken += cfg.pseudo_fraction
         self.unlabelled_set: SceneUnion | None = None
         if cfg.unlabelled:
-            taken = (cfg.real_fraction if cfg.seven_scenes else 0.0) + (
-                cfg.photo_fraction if cfg.photo_data else 0.0
-            )
             if not 0.0 <= cfg.unlabelled_fraction <= 1.0 - taken + 1e-9:
                 raise ValueError(
                     f"unlabelled_fraction {cfg.unlabelled_fraction} must be in [0, 1 - {taken:g}] (the "
-                    "7-Scenes and photo shares take the rest)"
+                    "7-Scenes, photo and pseudo-label shares take the rest)"
                 )
             sizes = [tuple(sz) for sz in cfg.unlabelled_sizes] or None
             self.unlabelled_set = SceneUnion(
@@ -264,10 +283,11 @@ class Trainer:
         """The training batch of ``step``: a pure function of ``(seed, step)``."""
         rng = np.random.default_rng([self.cfg.seed, step])
         self.train_set.set_epoch(step)
-        if self.real_set is None and self.photo_set is None and self.unlabelled_set is None:
+        extras = (self.real_set, self.photo_set, self.pseudo_set, self.unlabelled_set)
+        if all(extra is None for extra in extras):
             idx = rng.integers(0, len(self.train_set), size=self.cfg.batch_size)
             return stack_samples([self.train_set[int(i)] for i in idx])
-        for extra in (self.real_set, self.photo_set, self.unlabelled_set):
+        for extra in extras:
             if extra is not None:
                 extra.set_epoch(step)
         samples = []
@@ -279,17 +299,21 @@ class Trainer:
 
     def dataset_for(self, u: float) -> Any:
         """The set a sample comes from, for a uniform draw ``u``: 7-Scenes below ``real_fraction``, the
-        photo scenes in the next ``photo_fraction``, the unlabelled scenes in the next
-        ``unlabelled_fraction``, else ``--data``."""
-        real_share = self.cfg.real_fraction if self.real_set is not None else 0.0
-        photo_share = self.cfg.photo_fraction if self.photo_set is not None else 0.0
-        free_share = self.cfg.unlabelled_fraction if self.unlabelled_set is not None else 0.0
-        if u < real_share:
-            return self.real_set
-        if u < real_share + photo_share:
-            return self.photo_set
-        if u < real_share + photo_share + free_share:
-            return self.unlabelled_set
+        photo scenes in the next ``photo_fraction``, then the pseudo-labelled scenes (``pseudo_fraction``),
+        then the unlabelled ones (``unlabelled_fraction``), else ``--data``."""
+        cfg = self.cfg
+        edge = 0.0
+        for share, ds in (
+            (cfg.real_fraction, self.real_set),
+            (cfg.photo_fraction, self.photo_set),
+            (cfg.pseudo_fraction, self.pseudo_set),
+            (cfg.unlabelled_fraction, self.unlabelled_set),
+        ):
+            if ds is None:
+                continue
+            edge += share
+            if u < edge:
+                return ds
         return self.train_set
 
     def train_step(self) -> dict[str, Any]:
@@ -300,7 +324,7 @@ class Trainer:
         self.model.train()
         sample = self.sample_for(self.step)
         res, gt = forward_batch(self.model, sample, cfg, temperature_at(epoch), training=True)
-        terms = cascade_loss(res, gt, torch.tensor(sample["depth_interval"]))
+        terms = cascade_loss(res, gt, torch.tensor(sample["depth_interval"]), tuple(cfg.stage_weights))
         total = terms.total
         photo = None
         if self.unlabelled_set is not None:
@@ -477,6 +501,14 @@ def main(argv: list[str] | None = None) -> int:
         "--photo-fraction", type=float, default=0.0, help="share of batch samples drawn from --photo-data"
     )
     ap.add_argument(
+        "--pseudo-data",
+        default=None,
+        help="scene folder with pseudo ground truth (python -m cdsmvs.pseudo_labels)",
+    )
+    ap.add_argument(
+        "--pseudo-fraction", type=float, default=0.0, help="share of batch samples drawn from --pseudo-data"
+    )
+    ap.add_argument(
         "--unlabelled",
         action="append",
         default=[],
@@ -491,6 +523,12 @@ def main(argv: list[str] | None = None) -> int:
         type=lambda t: tuple(parse_size(x) for x in t.split(",")),
         default=(),
         help="comma-separated WxH: each unlabelled sample is resized to one of them at random",
+    )
+    ap.add_argument(
+        "--stage-weights",
+        type=lambda t: tuple(float(x) for x in t.split(",")),
+        default=DLOSSW,
+        help="weights of the three stages' supervised losses, coarse to fine (the paper's 0.5,1,2)",
     )
     ap.add_argument("--photometric-weight", type=float, default=TrainConfig.photometric_weight)
     ap.add_argument("--smoothness-weight", type=float, default=TrainConfig.smoothness_weight)
@@ -523,9 +561,12 @@ def main(argv: list[str] | None = None) -> int:
         photo_data=a.photo_data,
         photo_fraction=a.photo_fraction,
         keep_every=a.keep_every,
+        pseudo_data=a.pseudo_data,
+        pseudo_fraction=a.pseudo_fraction,
         unlabelled=tuple(a.unlabelled),
         unlabelled_fraction=a.unlabelled_fraction,
         unlabelled_sizes=a.unlabelled_sizes,
+        stage_weights=a.stage_weights,
         photometric_weight=a.photometric_weight,
         smoothness_weight=a.smoothness_weight,
     )

@@ -77,3 +77,11 @@ def test_resume_continues_exactly(tiny_data: Path, tmp_path: Path) -> None:
     assert [r["step"] for r in rest] == [3, 4]
     for a, b in zip(hist[2:], rest, strict=True):
         assert abs(a["loss"] - b["loss"]) <= 1e-6 * max(1.0, abs(a["loss"])), (a["loss"], b["loss"])
+
+
+def test_stage_weights_are_three_non_negative_numbers(tiny_data: Path, tmp_path: Path) -> None:
+    cfg = config(tiny_data, tmp_path / "run", steps=1)
+    for bad in ((1.0, 2.0), (1.0, -1.0, 2.0)):
+        cfg.stage_weights = bad  # type: ignore[assignment]
+        with pytest.raises(ValueError, match="stage_weights"):
+            Trainer(cfg)
