@@ -97,12 +97,18 @@ def test_the_unlabelled_loader_reads_dtu_without_depth(dtu: Path) -> None:
         UnlabelledSceneDataset(dtu / "images")
 
 
-def test_self_supervised_training_lowers_the_photometric_error(dtu: Path, tmp_path: Path) -> None:
-    synth = tmp_path / "synth"
-    generate(synth, scenes=1, seed=3, size=(128, 128), views=4, workers=1, ss=1)
-    cfg = TrainConfig(
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("synth")
+    generate(out, scenes=1, seed=3, size=(128, 128), views=4, workers=1, ss=1)
+    return out
+
+
+def unlabelled_config(synth: Path, dtu: Path, out: Path, fraction: float) -> TrainConfig:
+    """Ten steps of batch 1 at 128x128 with ``fraction`` of the samples from DTU without depth."""
+    return TrainConfig(
         data=str(synth),
-        out=str(tmp_path / "run"),
+        out=str(out),
         steps=10,
         views=3,
         crop=(128, 128),
@@ -113,11 +119,16 @@ def test_self_supervised_training_lowers_the_photometric_error(dtu: Path, tmp_pa
         seed=4,
         lr=1e-3,
         unlabelled=(str(dtu),),
-        unlabelled_fraction=1.0,
+        unlabelled_fraction=fraction,
         unlabelled_sizes=((400, 300),),
     )
+
+
+def test_self_supervised_training_lowers_the_photometric_error(
+    dtu: Path, synth: Path, tmp_path: Path
+) -> None:
     torch.manual_seed(0)
-    trainer = Trainer(cfg)
+    trainer = Trainer(unlabelled_config(synth, dtu, tmp_path / "run", 1.0))
     batch = trainer.sample_for(0)
     assert not bool(batch["labelled"].any())
 
@@ -138,16 +149,6 @@ def test_self_supervised_training_lowers_the_photometric_error(dtu: Path, tmp_pa
     assert np.isfinite(after) and after < 0.9 * before, (before, after)
 
 
-def test_the_unlabelled_share_must_fit_beside_the_others(dtu: Path, tmp_path: Path) -> None:
-    synth = tmp_path / "synth"
-    generate(synth, scenes=1, seed=3, size=(128, 128), views=4, workers=1, ss=1)
-    cfg = TrainConfig(
-        data=str(synth),
-        out=str(tmp_path / "run"),
-        crop=(128, 128),
-        val_scenes=0,
-        unlabelled=(str(dtu),),
-        unlabelled_fraction=1.5,
-    )
+def test_the_unlabelled_share_must_fit_beside_the_others(dtu: Path, synth: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unlabelled_fraction"):
-        Trainer(cfg)
+        Trainer(unlabelled_config(synth, dtu, tmp_path / "run", 1.5))
