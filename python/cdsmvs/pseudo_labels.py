@@ -120,6 +120,11 @@ def make_scene(scene: Path, depths: Path, out: Path, opts: ConsistencyOptions) -
             np.where(np.isfinite(depth), depth, 0.0).astype(np.float32),
             scaled_cam(cam, w / w0, h / h0),
         )
+    shapes = {d.shape for d, _ in maps.values()}
+    if len(shapes) != 1:
+        raise ValueError(
+            f"{depths}: the depth maps differ in size ({sorted(shapes)}); run cdsmvs-run with one --size"
+        )
     for sub in ("images", "cams", "depths"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     kept: dict[str, float] = {}

@@ -76,5 +76,8 @@ def test_missing_depth_maps_are_named(
     (depths / "00000003.pfm").unlink()
     assert main(["--scene", str(scene), "--depths", str(depths), "--out", str(tmp_path / "out")]) == 1
     assert "00000003.pfm" in capsys.readouterr().err
+    write_pfm(depths / "00000003.pfm", np.ones((64, 64), dtype=np.float32))
+    with pytest.raises(ValueError, match="differ in size"):
+        make_scene(scene, depths, tmp_path / "out", ConsistencyOptions())
     with pytest.raises(ValueError, match="min_consistent"):
         ConsistencyOptions(sources=2, min_consistent=3).validate()
