@@ -159,8 +159,9 @@ def test_uncached_scene_and_depth_files(tmp_path):
 def test_backend_option(scene, estimates):
     onnx = ce.Engine(MODELS, views=VIEWS, size=SIZE, backend="onnx")
     assert onnx.backend == "onnx"
-    # The graphs and the engine's kernels round differently, by float noise.
-    np.testing.assert_allclose(onnx.estimate(scene, 6).depth, estimates[6].depth, rtol=1e-5, atol=1e-5)
+    # The graphs and the engine's kernels round differently, by float noise; how far it grows through the
+    # cascade depends on the weights (photo_ft4: up to 7e-5 relative on 0.7 % of the pixels).
+    np.testing.assert_allclose(onnx.estimate(scene, 6).depth, estimates[6].depth, rtol=1e-4, atol=1e-4)
     with pytest.raises(ce.InvalidOptionError, match="expected native, onnx or auto"):
         ce.Engine(MODELS, backend="cuda")
 
