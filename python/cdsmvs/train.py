@@ -112,6 +112,26 @@ def stack_samples(samples: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _check_share(name: str, share: float, taken: float) -> float:
+    """``share`` must fit beside the ``taken`` shares of the sets drawn before it; returns the new total."""
+    if not 0.0 <= share <= 1.0 - taken + 1e-9:
+        raise ValueError(
+            f"{name} {share} must be in [0, 1 - {taken:g}]: the 7-Scenes, photo and pseudo-label shares "
+            "given take the rest"
+        )
+    return taken + share
+
+
+def _scene_folder(root: str, made_by: str, common: dict[str, Any]) -> Any:
+    """A training folder of labelled scenes (``MVSNetTrainDataset``, random crops and sources)."""
+    from .data import MVSNetTrainDataset
+
+    path = Path(root)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: scene folder not found (make one with {made_by})")
+    return MVSNetTrainDataset(path, random_crop=True, random_sources=True, **common)
+
+
 class SceneUnion:
     """Several data sets drawn from as one (indices run through them in order)."""
 
@@ -200,43 +220,18 @@ class Trainer:
             )
             if cfg.real_val_samples > 0:
                 self.real_val_set = SevenScenesDataset(cfg.seven_scenes, frames=SEVEN_SCENES_VAL, **real)
+        taken = cfg.real_fraction if cfg.seven_scenes else 0.0
         self.photo_set: MVSNetTrainDataset | None = None
         if cfg.photo_data:
-            if not 0.0 <= cfg.photo_fraction <= 1.0 - (cfg.real_fraction if cfg.seven_scenes else 0.0):
-                raise ValueError(
-                    f"photo_fraction {cfg.photo_fraction} must be in [0, 1 - real_fraction] (real_fraction "
-                    f"{cfg.real_fraction})"
-                )
-            photo_root = Path(cfg.photo_data)
-            if not photo_root.is_dir():
-                raise FileNotFoundError(
-                    f"{photo_root}: photo scene folder not found (python -m cdsmvs.synth_photo)"
-                )
-            self.photo_set = MVSNetTrainDataset(photo_root, random_crop=True, random_sources=True, **common)
+            taken = _check_share("photo_fraction", cfg.photo_fraction, taken)
+            self.photo_set = _scene_folder(cfg.photo_data, "python -m cdsmvs.synth_photo", common)
         self.pseudo_set: MVSNetTrainDataset | None = None
-        taken = (cfg.real_fraction if cfg.seven_scenes else 0.0) + (
-            cfg.photo_fraction if cfg.photo_data else 0.0
-        )
         if cfg.pseudo_data:
-            if not 0.0 <= cfg.pseudo_fraction <= 1.0 - taken + 1e-9:
-                raise ValueError(
-                    f"pseudo_fraction {cfg.pseudo_fraction} must be in [0, 1 - {taken:g}] (the 7-Scenes "
-                    "and photo shares take the rest)"
-                )
-            pseudo_root = Path(cfg.pseudo_data)
-            if not pseudo_root.is_dir():
-                raise FileNotFoundError(
-                    f"{pseudo_root}: pseudo-labelled scene folder not found (python -m cdsmvs.pseudo_labels)"
-                )
-            self.pseudo_set = MVSNetTrainDataset(pseudo_root, random_crop=True, random_sources=True, **common)
-            taken += cfg.pseudo_fraction
+            taken = _check_share("pseudo_fraction", cfg.pseudo_fraction, taken)
+            self.pseudo_set = _scene_folder(cfg.pseudo_data, "python -m cdsmvs.pseudo_labels", common)
         self.unlabelled_set: SceneUnion | None = None
         if cfg.unlabelled:
-            if not 0.0 <= cfg.unlabelled_fraction <= 1.0 - taken + 1e-9:
-                raise ValueError(
-                    f"unlabelled_fraction {cfg.unlabelled_fraction} must be in [0, 1 - {taken:g}] (the "
-                    "7-Scenes, photo and pseudo-label shares take the rest)"
-                )
+            _check_share("unlabelled_fraction", cfg.unlabelled_fraction, taken)
             sizes = [tuple(sz) for sz in cfg.unlabelled_sizes] or None
             self.unlabelled_set = SceneUnion(
                 [
