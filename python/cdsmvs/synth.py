@@ -734,8 +734,20 @@ def _sample_texture(tex: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray
     return out.reshape(-1, 3)[:n]
 
 
-def _shade(scene: Scene, cam: ViewCamera, depth: np.ndarray, ids: np.ndarray, rays: Rays) -> np.ndarray:
-    """Lambertian colour image ``(H, W, 3)`` float32 for the hits in ``depth``/``ids``."""
+def _shade(
+    scene: Scene,
+    cam: ViewCamera,
+    depth: np.ndarray,
+    ids: np.ndarray,
+    rays: Rays,
+    sky_offset: float = 0.5,
+    gloss: dict[int, tuple[float, float]] | None = None,
+) -> np.ndarray:
+    """Lambertian colour image ``(H, W, 3)`` float32 for the hits in ``depth``/``ids``.
+
+    ``sky_offset`` places the sky gradient; ``gloss`` maps a primitive index to ``(strength, power)`` of a
+    Blinn-Phong specular lobe added on its lit side (:mod:`cdsmvs.synth_photo`'s glossy surfaces).
+    """
     shape = depth.shape
     img = np.empty(shape + (3,), dtype=F32)
     flat_ids = ids.ravel()
@@ -749,7 +761,10 @@ def _shade(scene: Scene, cam: ViewCamera, depth: np.ndarray, ids: np.ndarray, ra
     if len(sky_idx):
         dz = dirs[2][sky_idx]
         norm = np.sqrt(dirs[0][sky_idx] ** 2 + dirs[1][sky_idx] ** 2 + dz * dz)
-        s = np.clip(dz / norm * 2 + 0.5, 0, 1)[:, None]
+        lift = dz / norm * 2
+        if sky_offset:
+            lift = lift + sky_offset
+        s = np.clip(lift, 0, 1)[:, None]
         flat_img[sky_idx] = scene.sky[0] * (1 - s) + scene.sky[1] * s
     for k, prim in enumerate(scene.primitives):
         idx = np.flatnonzero(flat_ids == k)
@@ -761,7 +776,16 @@ def _shade(scene: Scene, cam: ViewCamera, depth: np.ndarray, ids: np.ndarray, ra
         albedo = _sample_texture(prim.texture, u, v)
         lam = np.clip(n @ light, 0.0, 1.0)
         shade = F32(scene.ambient) + F32(scene.diffuse) * lam
-        flat_img[idx] = albedo * shade[:, None] * lc
+        col = albedo * shade[:, None] * lc
+        if gloss and k in gloss:
+            strength, power = gloss[k]
+            d = np.stack([dirs[i][idx] for i in range(3)], axis=1)
+            view = -d / np.linalg.norm(d, axis=1, keepdims=True)
+            half = view + light
+            half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), F32(1e-6))
+            spec = np.clip(np.sum(n * half, axis=1), 0.0, 1.0) ** F32(power) * F32(strength)
+            col = col + (spec * (lam > 0))[:, None] * lc
+        flat_img[idx] = col
     return img
 
 

@@ -52,7 +52,7 @@ from .synth import (
     _random_rotation,
     _report,
     _rotz,
-    _sample_texture,
+    _shade,
     _view_pairs,
     write_scene,
 )
@@ -522,45 +522,8 @@ def _lit(rng: np.random.Generator, prims: list[Primitive], cams: list[ViewCamera
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Rendering: Lambertian + a specular lobe on glossy surfaces, then a camera response
+# Rendering: synth's shading (with the specular lobe on glossy surfaces), then a camera response
 # ----------------------------------------------------------------------------------------------------------
-
-
-def _shade(ps: PhotoScene, cam: ViewCamera, depth: np.ndarray, ids: np.ndarray, rays: Rays) -> np.ndarray:
-    scene = ps.scene
-    img = np.empty(depth.shape + (3,), dtype=F32)
-    flat_ids = ids.ravel()
-    flat = img.reshape(-1, 3)
-    dirs = [r.ravel() for r in rays]
-    o = cam.C.astype(F32)
-    light = scene.light_dir.astype(F32)
-    lc = scene.light_colour.astype(F32)
-    sky = np.flatnonzero(flat_ids < 0)
-    if len(sky):
-        dz = dirs[2][sky]
-        norm = np.sqrt(dirs[0][sky] ** 2 + dirs[1][sky] ** 2 + dz * dz)
-        s = np.clip(dz / norm * 2, 0, 1)[:, None]
-        flat[sky] = scene.sky[0] * (1 - s) + scene.sky[1] * s
-    for k, prim in enumerate(scene.primitives):
-        idx = np.flatnonzero(flat_ids == k)
-        if len(idx) == 0:
-            continue
-        t = depth.ravel()[idx]
-        d = np.stack([dirs[i][idx] for i in range(3)], axis=1)
-        p = o + t[:, None] * d
-        n, u, v = prim.surface(p)
-        albedo = _sample_texture(prim.texture, u, v)
-        lam = np.clip(n @ light, 0.0, 1.0)
-        col = albedo * (F32(scene.ambient) + F32(scene.diffuse) * lam)[:, None] * lc
-        if k in ps.gloss:
-            strength, power = ps.gloss[k]
-            view = -d / np.linalg.norm(d, axis=1, keepdims=True)
-            half = view + light
-            half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), F32(1e-6))
-            spec = np.clip(np.sum(n * half, axis=1), 0.0, 1.0) ** F32(power) * F32(strength)
-            col = col + (spec * (lam > 0))[:, None] * lc
-        flat[idx] = col
-    return img
 
 
 def _camera_response(ps: PhotoScene, img: np.ndarray, view: int, rng: np.random.Generator) -> np.ndarray:
@@ -632,9 +595,13 @@ def render_photo_scene(
             us = (us1[:, None] + offs[None, :]).ravel()
             vs = (vs1[:, None] + offs[None, :]).ravel()
             d2, ids2, rays2 = _cast(ps.scene, cam, us, vs)
-            img = _shade(ps, cam, d2, ids2, rays2).reshape(height, ss, width, ss, 3).mean(axis=(1, 3))
+            img = (
+                _shade(ps.scene, cam, d2, ids2, rays2, sky_offset=0.0, gloss=ps.gloss)
+                .reshape(height, ss, width, ss, 3)
+                .mean(axis=(1, 3))
+            )
         else:
-            img = _shade(ps, cam, depth, ids, rays)
+            img = _shade(ps.scene, cam, depth, ids, rays, sky_offset=0.0, gloss=ps.gloss)
         images.append(_camera_response(ps, img, v, rng))
         depths.append(np.where(np.isfinite(depth), depth, 0.0).astype(F32))
     ranges: list[tuple[float, float]] = []
