@@ -207,7 +207,7 @@ impl Backend for NativeBackend {
     ) -> Result<Vec<f32>> {
         let body = &self.body[stage];
         let coarse = body.coarse(skip, (d, hs, ws), self.isa, work.pool)?;
-        let l = head::logits_at(self.isa, skip, &coarse, d, hs, ws, &body.head, chunk, work.pool)?;
+        let l = head::logits(self.isa, skip, &coarse, d, hs, ws, &body.head, chunk, work.pool)?;
         work.pool.put(coarse);
         Ok(l)
     }

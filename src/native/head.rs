@@ -95,26 +95,11 @@ pub(crate) fn transposed_classes(
 /// Output slices whose transposed convolution is computed at once (parity planes held).
 const BATCH: usize = 4;
 
-/// [`logits_at`] with the best instruction set of this CPU.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn logits(
-    skip: &[f32],
-    coarse: &[f32],
-    d: usize,
-    h: usize,
-    w: usize,
-    wt: &HeadWeights,
-    chunk: usize,
-    pool: &Pool,
-) -> Result<Vec<f32>> {
-    logits_at(Isa::best(), skip, coarse, d, h, w, wt, chunk, pool)
-}
-
 /// The logits `[D, H, W]` from `skip` `[8, D, H, W]` and `coarse` `[16, D/2, H/2, W/2]`,
 /// `chunk` hypotheses at a time, with the kernels of `isa`; buffers come from (and go back to)
 /// `pool`.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn logits_at(
+pub(crate) fn logits(
     isa: Isa,
     skip: &[f32],
     coarse: &[f32],
@@ -385,7 +370,7 @@ mod tests {
                 let fast = planar(&skip, &coarse, (d, h, w), &wt, chunk, isa, &pool, true).unwrap();
                 let planar = planar(&skip, &coarse, (d, h, w), &wt, chunk, isa, &pool, false).unwrap();
                 let portable = portable::logits(&skip, &coarse, d, h, w, &wt.portable, chunk, isa);
-                let chosen = logits_at(isa, &skip, &coarse, d, h, w, &wt, chunk, &pool).unwrap();
+                let chosen = logits(isa, &skip, &coarse, d, h, w, &wt, chunk, &pool).unwrap();
                 for (name, got) in
                     [("planar", planar), ("fast", fast), ("portable", portable), ("chosen", chosen)]
                 {
@@ -397,7 +382,7 @@ mod tests {
                     }
                 }
             }
-            assert!(logits(&skip, &coarse[1..], d, h, w, &wt, 4, &pool).is_err());
+            assert!(logits(Isa::best(), &skip, &coarse[1..], d, h, w, &wt, 4, &pool).is_err());
         }
     }
 }

@@ -19,6 +19,7 @@ use crate::geometry::epipole::EpipolePair;
 use crate::io::images::downsample_nearest2;
 use crate::io::models::ModelSet;
 use crate::native::head;
+use crate::native::isa::Isa;
 use crate::onnx::graph_path::GraphStages;
 use crate::onnx::runtime::{environment, open_session, SessionOptions};
 
@@ -340,7 +341,7 @@ impl Backend for OnnxBackend {
                 .map_err(ort_err("regularisation output"))
         };
         let weights = head::HeadWeights::from_flat(tensor("head")?)?;
-        head::logits(skip, tensor("coarse")?, d, hs, ws, &weights, chunk, work.pool)
+        head::logits(Isa::best(), skip, tensor("coarse")?, d, hs, ws, &weights, chunk, work.pool)
     }
 
     fn has_graph_cascade(&self) -> bool {
