@@ -93,11 +93,9 @@ def find_depth(depths: Path, stem: str) -> Path:
     return p
 
 
-def write_view(out: Path, stem: str, image: Path, cam: Cam, shape: tuple[int, ...]) -> None:
-    """The image resized to ``shape`` (H, W) as PNG (area averaging: a photograph's look, no aliasing)
-    and its (already scaled) camera."""
-    img = cv2.resize(load_image(image), (int(shape[1]), int(shape[0])), interpolation=cv2.INTER_AREA)
-    rgb8 = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+def write_view(out: Path, stem: str, rgb: np.ndarray, cam: Cam) -> None:
+    """A view's image (float RGB, already at the depth maps' size) as PNG and its (scaled) camera."""
+    rgb8 = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
     cv2.imwrite(str(out / "images" / f"{stem}.png"), cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR))
     write_cam(out / "cams" / f"{stem}_cam.txt", cam)
 
@@ -108,14 +106,17 @@ def make_scene(scene: Path, depths: Path, out: Path, opts: ConsistencyOptions) -
     pairs = read_pair(scene / "pair.txt")
     images = {p.stem: p for p in (scene / "images").iterdir() if p.suffix.lower() in (".jpg", ".png")}
     maps: dict[int, tuple[np.ndarray, Cam]] = {}
+    pictures: dict[int, np.ndarray] = {}
     for view in sorted({r for r, _ in pairs} | {s for _, srcs in pairs for s, _ in srcs}):
         stem = f"{view:08d}"
         if stem not in images:
             raise FileNotFoundError(f"{scene / 'images'}/{stem}.jpg: image of view {view} not found")
         depth = read_pfm(find_depth(depths, stem))
         cam = read_cam(scene / "cams" / f"{stem}_cam.txt")
-        h0, w0 = cv2.imread(str(images[stem]), cv2.IMREAD_UNCHANGED).shape[:2]
-        h, w = depth.shape
+        img = load_image(images[stem])
+        (h0, w0), (h, w) = img.shape[:2], depth.shape
+        # area averaging when shrinking: a photograph's look, no aliasing
+        pictures[view] = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
         maps[view] = (
             np.where(np.isfinite(depth), depth, 0.0).astype(np.float32),
             scaled_cam(cam, w / w0, h / h0),
@@ -127,6 +128,8 @@ def make_scene(scene: Path, depths: Path, out: Path, opts: ConsistencyOptions) -
         )
     for sub in ("images", "cams", "depths"):
         (out / sub).mkdir(parents=True, exist_ok=True)
+    for view, (_, cam) in maps.items():  # sources need images and cameras too
+        write_view(out, f"{view:08d}", pictures[view], cam)
     kept: dict[str, float] = {}
     total_kept = total = 0
     for ref, srcs in pairs:
@@ -135,19 +138,11 @@ def make_scene(scene: Path, depths: Path, out: Path, opts: ConsistencyOptions) -
         if len(others) < opts.min_consistent:
             continue
         keep = consistent_count(depth, cam, others, opts) >= opts.min_consistent
-        label = np.where(keep, depth, 0.0).astype(np.float32)
         stem = f"{ref:08d}"
-        write_view(out, stem, images[stem], cam, depth.shape)
-        write_pfm(out / "depths" / f"{stem}.pfm", label)
+        write_pfm(out / "depths" / f"{stem}.pfm", np.where(keep, depth, 0.0).astype(np.float32))
         kept[stem] = float(keep.mean())
         total_kept += int(keep.sum())
         total += keep.size
-    # sources must have images and cameras too: write the views that are only ever sources
-    for view, (depth, cam) in maps.items():
-        stem = f"{view:08d}"
-        if stem in kept:
-            continue
-        write_view(out, stem, images[stem], cam, depth.shape)
     write_pair(out / "pair.txt", [(r, s) for r, s in pairs if f"{r:08d}" in kept])
     return {"kept": total_kept / max(total, 1), **kept}
 
