@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdsmvs.io import read_cam, read_pfm, write_pfm
-from cdsmvs.pseudo_labels import ConsistencyOptions, main, make_scene
+from cdsmvs.io import Cam, read_cam, read_pfm, write_pfm
+from cdsmvs.pseudo_labels import ConsistencyOptions, consistent_count, main, make_scene, scaled_cam
 from cdsmvs.synth import generate
 from cdsmvs.train import TrainConfig, Trainer
 
@@ -81,3 +81,26 @@ def test_missing_depth_maps_are_named(
         make_scene(scene, depths, tmp_path / "out", ConsistencyOptions())
     with pytest.raises(ValueError, match="min_consistent"):
         ConsistencyOptions(sources=2, min_consistent=3).validate()
+
+
+def test_each_consistency_bound_drops_a_wrong_depth_on_its_own(scene: Path) -> None:
+    truth = read_pfm(scene / "depths" / "00000000.pfm")
+    cam = read_cam(scene / "cams" / "00000000_cam.txt")
+    others = [
+        (read_pfm(scene / "depths" / f"{v:08d}.pfm"), read_cam(scene / "cams" / f"{v:08d}_cam.txt"))
+        for v in (1, 2, 3)
+    ]
+    wrong = truth * np.float32(1.05)
+    only_relative = ConsistencyOptions(sources=3, min_consistent=2, max_pixel=1e9, max_relative=0.01)
+    only_pixel = ConsistencyOptions(sources=3, min_consistent=2, max_pixel=1.0, max_relative=1e9)
+    for opts in (only_relative, only_pixel):
+        right = (consistent_count(truth, cam, others, opts) >= opts.min_consistent).mean()
+        off = (consistent_count(wrong, cam, others, opts) >= opts.min_consistent).mean()
+        assert right > 0.6 and off < 0.1 * right, (opts, right, off)
+
+
+def test_cameras_scale_row_by_row() -> None:
+    k = np.array([[100.0, 0.5, 64.0], [0.0, 90.0, 48.0], [0.0, 0.0, 1.0]])
+    cam = scaled_cam(Cam(np.eye(4), k, 1.0, 0.1, 192, 20.0), 0.5, 0.25)
+    assert np.allclose(cam.intrinsic, [[50.0, 0.25, 32.0], [0.0, 22.5, 12.0], [0.0, 0.0, 1.0]])
+    assert cam.depth_min == 1.0 and cam.depth_max == 20.0
