@@ -152,6 +152,17 @@ pub struct DepthFiles {
     pub confidence: Vec<PathBuf>,
 }
 
+/// The files [`write_depth_outputs`] writes for view `name` into `dir` (three confidence stages),
+/// for checking them against the inputs before any work
+/// ([`crate::io::outputs::check_files_not_input`]).
+pub fn depth_output_paths(dir: &Path, name: &str) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> =
+        ["pfm", "exr", "png"].iter().map(|ext| dir.join(format!("{name}.{ext}"))).collect();
+    v.extend((1..=3).map(|s| dir.join(format!("{name}_conf{s}.pfm"))));
+    v.push(dir.join(format!("{name}_conf.png")));
+    v
+}
+
 /// Write `NAME.pfm` and `NAME.exr` (refined depth), `NAME.png` (colourised depth),
 /// `NAME_conf{1,2,3}.pfm` and `NAME_conf.png` (finest stage confidence) into `dir`, atomically.
 pub fn write_depth_outputs(dir: &Path, name: &str, est: &DepthEstimate) -> Result<DepthFiles> {

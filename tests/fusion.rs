@@ -472,3 +472,22 @@ fn colmap_workspace_layout() {
     assert_eq!(f64::from_le_bytes(cams[32..40].try_into().unwrap()), views[0].camera.k[(0, 0)]);
     assert_eq!(cams.len(), 8 + 5 * (4 + 4 + 8 + 8 + 32));
 }
+
+/// The same depth map given twice would agree with itself and double its points: refused,
+/// naming the view, by both methods.
+#[test]
+fn the_same_view_twice_is_refused() {
+    let mut views = five_views(&[plane()], 64, 48, 0.0, false);
+    views.truncate(3);
+    let once = fuse(&views, None, &FusionMethod::Gipuma(GipumaOptions::default())).unwrap();
+    assert!(!once.points.is_empty());
+    let mut twice = views.clone();
+    twice.push(views[1].clone());
+    for method in [
+        FusionMethod::Gipuma(GipumaOptions::default()),
+        FusionMethod::Consistency(ConsistencyOptions::default()),
+    ] {
+        let e = fuse(&twice, None, &method).unwrap_err().to_string();
+        assert!(e.contains(&views[1].name) && e.contains("twice"), "{e}");
+    }
+}

@@ -6,7 +6,8 @@
 //! FUZZ_SECONDS=30 cargo test --release --test fuzz -- --ignored --test-threads=1 --nocapture
 //! ```
 //!
-//! (`make fuzz`). `FUZZ_SECONDS` is the budget per target (default 30); `FUZZ_SEED` repeats a run
+//! (`make fuzz`). Besides the file readers, the depth store's view records and `store.json` are
+//! fuzzed through the store's own readers (a record's files are verified and loaded). `FUZZ_SECONDS` is the budget per target (default 30); `FUZZ_SEED` repeats a run
 //! (each target prints its seed and the number of inputs it ran). An input that panics is saved
 //! under `target/fuzz-failures/` and named in the failure; add it to the corpus once fixed.
 
@@ -314,5 +315,120 @@ fn fuzz_images() {
     fuzz("image", |b| {
         std::fs::write(&path, b).unwrap();
         cdsmvs::io::images::load_rgb8(&path).is_ok()
+    });
+}
+
+/// A store with one view written from fixed arrays (the same bytes, so the same hashes, as the
+/// record in `tests/fuzz-corpus/store_record/`), its settings and its inputs.
+fn fuzz_store(
+    root: &Path,
+) -> (cdsmvs::store::DepthStore, cdsmvs::store::EstimateSettings, cdsmvs::store::ViewInputs) {
+    use cdsmvs::engine::cascade::BaseRange;
+    use cdsmvs::store::record::{CameraRecord, ImageInput};
+    use cdsmvs::store::{DepthStore, EstimateSettings, ViewInputs, ViewParts};
+    let settings = EstimateSettings {
+        engine_version: "0.1.0".into(),
+        models_manifest_sha256: "00".repeat(32),
+        views: 3,
+        numdepth: 192,
+        ndepths: [48, 32, 8],
+        ratios: [4.0, 1.5, 0.75],
+        interval_scale: 1.06,
+        resolution: "exact 16x8".into(),
+        temperature: 0.01,
+        bbox_margin: 0.02,
+    };
+    let camera = cdsmvs::Camera::new(
+        nalgebra::Matrix3::new(20.0, 0.0, 8.0, 0.0, 20.0, 4.0, 0.0, 0.0, 1.0),
+        nalgebra::Matrix4::identity(),
+    );
+    let image = |view: &str| ImageInput {
+        view: view.into(),
+        file: format!("{view}.jpg"),
+        sha256: "11".repeat(32),
+        camera: CameraRecord::from(&camera),
+        depth_range: Some((1.0, 0.01, Some(2.92), Some(192))),
+    };
+    let inputs = ViewInputs { reference: image("0"), sources: vec![image("1"), image("2")] };
+    let store = DepthStore::create(root, &settings, false).unwrap();
+    let depth = ndarray::Array2::from_shape_fn((8, 16), |(y, x)| 1.0 + 0.01 * (y * 16 + x) as f32);
+    let conf: Vec<ndarray::Array2<f32>> =
+        [(2, 4), (4, 8), (8, 16)].iter().map(|&s| ndarray::Array2::from_elem(s, 0.75f32)).collect();
+    let colors = ndarray::Array3::from_shape_fn((8, 16, 3), |(y, x, c)| (y * 16 + x + c) as u8);
+    let range = BaseRange { depth_min: 1.0, interval: 0.0106, depth_max: 3.0246, num: 192 };
+    let parts = ViewParts {
+        depth: &depth,
+        camera: &camera,
+        range: &range,
+        confidences: &conf.iter().collect::<Vec<_>>(),
+        colors: &colors,
+    };
+    store.write_parts("0", &settings, &inputs, &parts).unwrap();
+    (store, settings, inputs)
+}
+
+/// The corpus of the two store targets is what [`fuzz_store`] writes (so the record's hashes are
+/// those of the files the fuzz targets write): checked here, written with `FUZZ_WRITE_CORPUS=1`
+/// when the store's layout changes.
+#[test]
+fn store_corpus_is_what_the_store_writes() {
+    let dir = tempfile::tempdir().unwrap();
+    fuzz_store(dir.path());
+    let corpus = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz-corpus");
+    for (from, target, name) in
+        [("records/0.json", "store_record", "view.json"), ("store.json", "store_json", "store.json")]
+    {
+        let want = std::fs::read(dir.path().join(from)).unwrap();
+        let path = corpus.join(target).join(name);
+        if std::env::var("FUZZ_WRITE_CORPUS").is_ok_and(|v| v == "1") {
+            std::fs::create_dir_all(corpus.join(target)).unwrap();
+            std::fs::write(&path, &want).unwrap();
+        }
+        let have = std::fs::read(&path).unwrap_or_default();
+        assert!(
+            have == want,
+            "{} is not what the store writes; rerun with FUZZ_WRITE_CORPUS=1",
+            path.display()
+        );
+    }
+}
+
+#[test]
+#[ignore = "fuzzing: make fuzz"]
+fn fuzz_store_records() {
+    // A view's record as fuse and estimate read it: parsed, checked against the run, its files
+    // verified and loaded (a mutated record still names the real files, with their real hashes).
+    let dir = tempfile::tempdir().unwrap();
+    let (store, settings, inputs) = fuzz_store(dir.path());
+    let path = store.record_path("0");
+    fuzz("store_record", |b| {
+        std::fs::write(&path, b).unwrap();
+        let status = store.status("0", &settings, &inputs);
+        let Ok(Some(record)) = store.read_record("0") else { return false };
+        let mut fine = matches!(status, cdsmvs::store::ViewStatus::Current(_));
+        if let Some(out) = &record.outputs {
+            let mask = cdsmvs::pipeline::DepthMask::default();
+            fine &= store.load_view("0", out, None, &mask).is_ok();
+        }
+        fine
+    });
+}
+
+#[test]
+#[ignore = "fuzzing: make fuzz"]
+fn fuzz_store_json() {
+    // store.json as `fuse` (open) and `estimate` (create, with and without --restart) read it.
+    let dir = tempfile::tempdir().unwrap();
+    let (store, settings, _) = fuzz_store(dir.path());
+    let path = store.root.join("store.json");
+    fuzz("store_json", |b| {
+        std::fs::write(&path, b).unwrap();
+        let opened = cdsmvs::store::DepthStore::open(&store.root).is_ok();
+        let created = cdsmvs::store::DepthStore::create(&store.root, &settings, false).is_ok();
+        // --restart recovers from any store.json, and leaves one that opens with its settings.
+        cdsmvs::store::DepthStore::create(&store.root, &settings, true).expect("--restart always recovers");
+        let (_, back) = cdsmvs::store::DepthStore::open(&store.root).expect("a store after --restart");
+        assert_eq!(back, settings);
+        opened && created
     });
 }

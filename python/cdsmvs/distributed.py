@@ -10,6 +10,12 @@ worker dies is simply run again by the scheduler (``distributed.scheduler.allowe
 finds the views already finished and redoes only the one that was cut off. When every shard is
 done, ``cdsmvs-run fuse`` runs once, here, and writes the cloud.
 
+Before any task is submitted the runner checks that the binary runs (``--version``), that the
+estimate options parse, that the scheduler answers within ``--connect-timeout`` seconds and that the
+workers start (``--local N``) or exist (``--scheduler``) within ``--worker-timeout``; after, that every
+shard printed its summary and that the cloud exists and has points. A failure ends in one
+``error:`` line (a shard's own error line, not clap's ``For more information``) and exit status 1.
+
 Options after ``--`` go to every estimate task (``--models``, ``--max-size``, ``--views``, ..);
 ``--fuse-options`` to the fusion (``--disp-thresh 0.5 --neighbours 10``). ``dask[distributed]``
 is the optional extra ``distributed`` of this package (``pip install 'cdsmvs[distributed]'``).
@@ -33,6 +39,65 @@ SUMMARY = re.compile(
     r"(\d+) views: (\d+) skipped \(record matches\), (\d+) estimated, (\d+) recomputed \(stale\), "
     r"(\d+) done by another process, (\d+) without source views"
 )
+
+
+class RunError(RuntimeError):
+    """A check or a task of the distributed run failed; ``str(e)`` says which and what to do."""
+
+
+def error_line(stderr: str, fallback: str) -> str:
+    """The first ``error:`` line of a cdsmvs-run's stderr (clap puts usage and ``For more
+    information, try '--help'`` after it), without the prefix; else its last line; else
+    ``fallback``."""
+    lines = [ln.strip() for ln in stderr.splitlines() if ln.strip()]
+    for ln in lines:
+        if ln.startswith("error:"):
+            return ln[len("error:") :].strip()
+    return lines[-1] if lines else fallback
+
+
+def check_binary(binary: str, timeout: float = 30.0) -> str:
+    """Runs ``binary --version``: it must exit 0 within ``timeout`` and name itself cdsmvs-run.
+    Returns the version line."""
+    try:
+        proc = subprocess.run([binary, "--version"], capture_output=True, text=True, timeout=timeout)
+    except FileNotFoundError:
+        raise RunError(f"{binary}: not found; pass --binary PATH to cdsmvs-run") from None
+    except PermissionError:
+        raise RunError(f"{binary}: not executable (chmod +x it, or pass another --binary)") from None
+    except OSError as e:
+        raise RunError(f"{binary}: cannot be run ({e}); pass cdsmvs-run with --binary") from None
+    except subprocess.TimeoutExpired:
+        raise RunError(f"{binary} --version did not finish within {timeout:g} s; is it cdsmvs-run?") from None
+    line = proc.stdout.strip().splitlines()[0] if proc.stdout.strip() else ""
+    if proc.returncode != 0 or not line.startswith("cdsmvs-run"):
+        got = line or error_line(proc.stderr, f"exit status {proc.returncode}, no output")
+        raise RunError(f"{binary} is not cdsmvs-run (`--version` gave: {got}); pass cdsmvs-run with --binary")
+    return line
+
+
+#: A scene path that cannot exist: the options check runs `estimate` on it, so it stops right after
+#: the options were parsed and validated, at the scene.
+PROBE_SCENE = "/nonexistent/cdsmvs-distributed-options-check"
+
+
+def check_estimate_options(binary: str, options: Sequence[str], timeout: float = 60.0) -> None:
+    """Runs ``binary estimate`` with ``options`` on a scene that does not exist: options that do not
+    parse (clap's exit status 2) or that the engine refuses fail here, before any task is submitted,
+    with the binary's own error line."""
+    for own in ("-q", "--quiet", "--shard", "--work"):
+        if any(o == own or o.startswith(own + "=") for o in options):
+            raise RunError(
+                f"estimate options: {own} is the runner's own (it reads each shard's summary); drop it"
+            )
+    cmd = [binary, "estimate", PROBE_SCENE, "--work", PROBE_SCENE + "-work", "--shard", "0/1", *options, "-q"]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        raise RunError(f"the options check took over {timeout:g} s: {shlex.join(options)}") from None
+    if proc.returncode == 0 or PROBE_SCENE not in proc.stderr:
+        line = error_line(proc.stderr, f"exit status {proc.returncode}")
+        raise RunError(f"estimate options {shlex.join(options) or '(none)'}: {line}")
 
 
 def find_binary(explicit: str | None = None) -> str:
@@ -59,18 +124,23 @@ class ShardResult:
 
 
 def run_shard(binary: str, scene: str, work: str, k: int, n: int, options: Sequence[str]) -> ShardResult:
-    """One task: ``cdsmvs-run estimate --shard k/n`` on this worker; raises with its error line."""
+    """One task: ``cdsmvs-run estimate --shard k/n`` on this worker; raises with its error line,
+    and when it printed no summary (a binary that did nothing)."""
     cmd = [binary, "estimate", scene, "--work", work, "--shard", f"{k}/{n}", *options]
     proc = subprocess.run(cmd, capture_output=True, text=True)
+    host = os.uname().nodename
     if proc.returncode != 0:
-        lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-        raise RuntimeError(f"shard {k}/{n}: {lines[-1] if lines else f'exit status {proc.returncode}'}")
-    res = ShardResult(shard=f"{k}/{n}", host=os.uname().nodename)
+        line = error_line(proc.stderr, f"exit status {proc.returncode}")
+        raise RunError(f"shard {k}/{n} on {host}: {line}")
     m = SUMMARY.search(proc.stderr)
-    if m:
-        res.views, res.skipped, res.estimated, res.recomputed, res.done_elsewhere = (
-            int(g) for g in m.groups()[:5]
+    if m is None:
+        raise RunError(
+            f"shard {k}/{n} on {host}: {binary} exited 0 without its summary line (options with -q, or not "
+            f"cdsmvs-run?); stderr: {error_line(proc.stderr, '(empty)')}"
         )
+    res = ShardResult(shard=f"{k}/{n}", host=host)
+    counts = (int(g) for g in m.groups()[:5])
+    res.views, res.skipped, res.estimated, res.recomputed, res.done_elsewhere = counts
     return res
 
 
@@ -78,6 +148,50 @@ def run_shard(binary: str, scene: str, work: str, k: int, n: int, options: Seque
 class RunReport:
     shards: list[ShardResult] = field(default_factory=list)
     fuse_stderr: str = ""
+
+
+def start_cluster(n_workers: int, timeout: float) -> tuple[object, object]:
+    """A LocalCluster of ``n_workers`` single-threaded worker processes and its client; raises when
+    they do not all start within ``timeout`` seconds (the cluster is closed then)."""
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(n_workers=0, threads_per_worker=1, processes=True, dashboard_address=None)
+    client = Client(cluster)
+    try:
+        cluster.scale(n_workers)
+        wait_for_workers(client, n_workers, timeout, "--local")
+    except BaseException:
+        client.close()
+        cluster.close()
+        raise
+    return cluster, client
+
+
+def wait_for_workers(client: object, n: int, timeout: float, option: str) -> None:
+    """Waits until ``n`` workers are connected; raises naming ``option`` after ``timeout`` s."""
+    try:
+        client.wait_for_workers(n, timeout=timeout)  # type: ignore[attr-defined]
+    except (TimeoutError, OSError):
+        have = len(client.scheduler_info().get("workers", {}))  # type: ignore[attr-defined]
+        raise RunError(
+            f"{option}: {have} of {n} worker(s) running after {timeout:g} s (--worker-timeout); ask for "
+            f"fewer workers or start them (dask worker ADDRESS)"
+        ) from None
+
+
+def connect(address: str, timeout: float) -> object:
+    """A client of the scheduler at ``address``; raises naming the address and the timeout when it
+    does not answer within ``timeout`` seconds."""
+    from distributed import Client
+
+    try:
+        return Client(address, timeout=timeout)
+    except (OSError, TimeoutError, ValueError) as e:
+        why = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise RunError(
+            f"--scheduler {address}: no answer within {timeout:g} s (--connect-timeout): {why}; check the "
+            f"address (tcp://HOST:8786) and that `dask scheduler` runs there"
+        ) from None
 
 
 def build_store(
@@ -106,15 +220,41 @@ def build_store(
         done.append(res)
         if on_done:
             on_done(res, len(done), shards)
-    return sorted(done, key=lambda r: int(r.shard.split("/")[0]))
+    got = sorted(done, key=lambda r: int(r.shard.split("/")[0]))
+    if [r.shard for r in got] != [f"{k}/{shards}" for k in range(shards)]:
+        reported = ", ".join(r.shard for r in got)
+        raise RunError(f"only shards {reported} of {shards} reported; run again (it resumes)")
+    return got
+
+
+def ply_vertex_count(path: Path) -> int | None:
+    """The vertex count in a PLY's header; ``None`` when ``path`` is missing or no PLY."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return None
+    if not head.startswith(b"ply"):
+        return None
+    m = re.search(rb"element vertex (\d+)", head)
+    return int(m.group(1)) if m else None
 
 
 def fuse_store(binary: str, scene: Path, work: Path, out: Path, fuse_options: Sequence[str]) -> str:
-    """``cdsmvs-run fuse`` here; returns its stderr (raises with it on failure)."""
+    """``cdsmvs-run fuse`` here; returns its stderr. Raises with its error line when it fails, and
+    when the cloud is missing or has no points."""
     cmd = [binary, "fuse", str(scene), "--work", str(work), "--out", str(out), *fuse_options]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise RuntimeError(f"fuse failed:\n{proc.stderr}")
+        raise RunError(f"fuse: {error_line(proc.stderr, f'exit status {proc.returncode}')}")
+    n = ply_vertex_count(out)
+    if n is None:
+        raise RunError(f"fuse exited 0 but wrote no point cloud at {out}; is {binary} cdsmvs-run?")
+    if n == 0:
+        raise RunError(
+            f"fuse wrote {out} with no point: no depth agreed across views (loosen --fuse-options, e.g. "
+            f"--disp-thresh 0.5 or a lower --num-consistent)"
+        )
     return proc.stderr
 
 
@@ -145,26 +285,55 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shards", type=int, help="estimate tasks [default: 4 per worker thread]")
     ap.add_argument("--fuse-options", default="", help="options for `cdsmvs-run fuse`, one string")
     ap.add_argument("--binary", help="the cdsmvs-run executable (the same path on every worker)")
+    ap.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                    help="seconds the scheduler has to answer [default: 10]")  # fmt: skip
+    ap.add_argument("--worker-timeout", type=float, default=60.0, metavar="S",
+                    help="seconds for the workers to start (--local) or be there (--scheduler) "
+                    "[default: 60]")  # fmt: skip
     a = ap.parse_args(argv)
     try:
-        from distributed import Client, LocalCluster
+        import distributed  # noqa: F401
     except ImportError:
         print("error: dask.distributed is not installed: pip install 'cdsmvs[distributed]'", file=sys.stderr)
         return 1
     if a.shards is not None and a.shards < 1:
         print(f"error: --shards {a.shards}: need at least 1", file=sys.stderr)
         return 1
+    n_local = 2 if a.local is None else a.local
+    most = max(1, 4 * (os.cpu_count() or 1))
+    if not a.scheduler and not 1 <= n_local <= most:
+        print(
+            f"error: --local {n_local}: start between 1 and {most} worker processes (4 per core of this "
+            f"machine); use --scheduler for a larger cluster",
+            file=sys.stderr,
+        )
+        return 1
+    for name, t in (("--connect-timeout", a.connect_timeout), ("--worker-timeout", a.worker_timeout)):
+        if not t > 0:
+            print(f"error: {name} {t}: must be a positive number of seconds", file=sys.stderr)
+            return 1
     binary = find_binary(a.binary)
     scene, work, out = a.scene.resolve(), a.work.resolve(), a.out.resolve()
-    if a.scheduler:
-        client = Client(a.scheduler)
-        cluster = None
-    else:
-        cluster = LocalCluster(n_workers=a.local or 2, threads_per_worker=1, processes=True)
-        client = Client(cluster)
+    try:
+        check_binary(binary)
+        check_estimate_options(binary, estimate_options)
+        if a.scheduler:
+            client = connect(a.scheduler, a.connect_timeout)
+            cluster = None
+            try:
+                wait_for_workers(client, 1, a.worker_timeout, "--scheduler")
+            except RunError:
+                client.close()  # type: ignore[attr-defined]
+                raise
+        else:
+            cluster, client = start_cluster(n_local, a.worker_timeout)
+    except RunError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     try:
         shards = a.shards or default_shards(client)
-        print(f"{shards} estimate tasks on {client.dashboard_link}", file=sys.stderr)
+        address = client.scheduler.address  # type: ignore[attr-defined]
+        print(f"{shards} estimate tasks on {address}", file=sys.stderr)
 
         def progress(res: ShardResult, i: int, n: int) -> None:
             print(
@@ -177,14 +346,14 @@ def main(argv: list[str] | None = None) -> int:
         try:
             build_store(client, scene, work, shards, estimate_options, binary, progress)
             log = fuse_store(binary, scene, work, out, shlex.split(a.fuse_options))
-        except RuntimeError as e:
+        except RuntimeError as e:  # RunError, and a task's error re-raised by Dask
             print(f"error: {e}", file=sys.stderr)
             return 1
         print(log, end="", file=sys.stderr)
     finally:
-        client.close()
+        client.close()  # type: ignore[attr-defined]
         if cluster is not None:
-            cluster.close()
+            cluster.close()  # type: ignore[attr-defined]
     return 0
 
 

@@ -61,6 +61,9 @@ pub struct Engine {
     /// Buffers kept from one estimate to the next unless running lean (fresh buffers would be
     /// fresh pages, faulted in again for every view).
     scratch: Pool,
+    /// The memory the process may use ([`crate::limits::memory_limit`], read when the engine
+    /// opens); each problem is checked against it before its images are loaded.
+    memory_limit: Option<crate::limits::MemoryLimit>,
 }
 
 impl Engine {
@@ -91,7 +94,8 @@ impl Engine {
         }
         let backend = open_backend(&models, &options, &tuning)?;
         tracing::debug!(backend = %backend.kind(), "engine");
-        Ok(Self { options, tuning, models, backend, scratch: Pool::default() })
+        let memory_limit = crate::limits::memory_limit();
+        Ok(Self { options, tuning, models, backend, scratch: Pool::default(), memory_limit })
     }
 
     /// The tuning the engine was opened with.
@@ -119,13 +123,32 @@ impl Engine {
 
     /// [`Engine::problem`] taking the views' resized images from `cache` when it holds them and
     /// keeping those it loads there (the views of neighbouring references overlap).
+    ///
+    /// First the options are checked against the memory limit for the scene's largest view
+    /// ([`crate::limits::check_memory`]): sizes that cannot fit are an error here, before any
+    /// buffer is allocated, for every caller (the command line, the Python module, embedders).
     pub fn problem_cached(
         &self,
         scene: &Scene,
         reference: usize,
         cache: &mut ImageCache,
     ) -> Result<DepthProblem> {
+        self.check_memory(scene)?;
         problem::load_problem(&self.options, scene, reference, cache)
+    }
+
+    /// Checks that the largest depth map of `scene` fits in the memory limit the engine found (or
+    /// was given with [`Engine::set_memory_limit`]); returns the estimate in bytes (0: no limit).
+    pub fn check_memory(&self, scene: &Scene) -> Result<u64> {
+        match self.memory_limit {
+            Some(limit) => crate::limits::check_memory(&self.options, scene, limit),
+            None => Ok(0),
+        }
+    }
+
+    /// Replaces the memory limit problems are checked against (`None`: no check).
+    pub fn set_memory_limit(&mut self, limit: Option<crate::limits::MemoryLimit>) {
+        self.memory_limit = limit;
     }
 
     /// Estimate the depth of `problem`'s reference view.

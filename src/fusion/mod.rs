@@ -448,6 +448,19 @@ pub(crate) fn resolve_others(n: usize, pairs: Option<&[Vec<usize>]>) -> Result<V
 
 /// Run the given method (see [`fuse_gipuma`] and [`fuse_consistency`]).
 pub fn fuse(views: &[FusionView], pairs: Option<&[Vec<usize>]>, method: &FusionMethod) -> Result<FusedCloud> {
+    // The same view twice would agree with itself and give each of its points twice.
+    let mut seen = std::collections::HashMap::new();
+    for (i, v) in views.iter().enumerate() {
+        if v.name.is_empty() {
+            continue;
+        }
+        if let Some(first) = seen.insert(v.name.as_str(), i) {
+            return Err(Error::Fusion(format!(
+                "view {} is given twice (depth maps {first} and {i}); give each view's depth map once",
+                v.name
+            )));
+        }
+    }
     match method {
         FusionMethod::Gipuma(o) => fuse_gipuma(views, pairs, o),
         FusionMethod::Consistency(o) => fuse_consistency(views, pairs, o),

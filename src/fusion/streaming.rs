@@ -122,6 +122,20 @@ pub fn fuse_gipuma_streaming(
         return Err(Error::Fusion("no views to fuse".into()));
     }
     let others = resolve_others(n, Some(others))?;
+    // A point needs `num_consistent` agreeing neighbours: with fewer, the cloud would be empty.
+    let max_others = others.iter().map(Vec::len).max().unwrap_or(0);
+    if opts.num_consistent > max_others {
+        return Err(Error::InvalidOption {
+            name: "--num-consistent",
+            value: opts.num_consistent.to_string(),
+            msg: format!(
+                "each view is checked against at most {max_others} other views (--neighbours, or the views \
+                 there are), so no point could reach {} agreeing views and the cloud would be empty; lower \
+                 --num-consistent or raise --neighbours",
+                opts.num_consistent
+            ),
+        });
+    }
     let params = Params::new(opts);
     let precompute_normals = opts.normal_thresh_deg.is_some();
     let mut cache = Cache { entries: HashMap::new(), bytes: 0, clock: 0, largest: 0 };
@@ -314,5 +328,25 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Fewer neighbours than `num_consistent` can keep no point: refused, not an empty cloud.
+    #[test]
+    fn neighbours_below_num_consistent_are_refused() {
+        let views = dtu_like_cap(80, 60);
+        let opts = GipumaOptions { num_consistent: 3, ..Default::default() };
+        let mut points = 0;
+        let e = fuse_gipuma_streaming(&views, &nearest(&views, 2), &opts, 1 << 30, |o| {
+            points += o.points.len();
+            Ok(())
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("--num-consistent") && e.contains("--neighbours") && e.contains("at most 2"),
+            "{e}"
+        );
+        assert_eq!(points, 0);
+        fuse_gipuma_streaming(&views, &nearest(&views, 3), &opts, 1 << 30, |_| Ok(())).unwrap();
     }
 }

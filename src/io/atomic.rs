@@ -52,6 +52,12 @@ pub fn remove_in_flight_temps() -> usize {
     list.iter().filter(|p| std::fs::remove_file(p).is_ok()).count()
 }
 
+/// [`remove_in_flight_temps`] that waits for the list: for an ordinary thread ending the process
+/// (the binary's SIGTERM/SIGINT handler thread), where waiting is safe.
+pub fn remove_in_flight_temps_wait() -> usize {
+    in_flight().iter().filter(|p| std::fs::remove_file(p).is_ok()).count()
+}
+
 /// The temporary file a write of `path` goes through: `.<name>.tmp.<pid>.<n>` in `path`'s folder.
 pub fn temp_path(path: &Path) -> PathBuf {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();

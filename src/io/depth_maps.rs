@@ -107,7 +107,8 @@ pub enum ExrChannel {
     Z,
 }
 
-/// Writes a single-channel 32-bit float EXR (lossless ZIP compression).
+/// Writes a single-channel 32-bit float EXR (lossless ZIP compression); the same depth gives the
+/// same bytes.
 pub fn write_exr(path: &Path, depth: ArrayView2<f32>, channel: ExrChannel) -> Result<()> {
     use exr::prelude::*;
     let (h, w) = depth.dim();
@@ -119,8 +120,10 @@ pub fn write_exr(path: &Path, depth: ArrayView2<f32>, channel: ExrChannel) -> Re
     let ch = AnyChannel::new(name, FlatSamples::F32(samples));
     let mut list = SmallVec::new();
     list.push(ch);
-    let layer =
-        Layer::new((w, h), LayerAttributes::named("depth"), Encoding::FAST_LOSSLESS, AnyChannels::sort(list));
+    // Blocks in increasing line order: with `Unspecified` the parallel compressor writes them as
+    // its threads finish, so the same depth gave different bytes from run to run.
+    let encoding = Encoding { line_order: LineOrder::Increasing, ..Encoding::FAST_LOSSLESS };
+    let layer = Layer::new((w, h), LayerAttributes::named("depth"), encoding, AnyChannels::sort(list));
     let image = Image::from_layer(layer);
     write_atomic(path, |f| {
         image
@@ -287,6 +290,23 @@ mod tests {
             _ => panic!("not f32"),
         };
         assert_eq!(v, vec![1.5, 2.0, 0.0, 900.25]);
+    }
+
+    /// The same depth written twice gives the same bytes: the compressed blocks go in line order,
+    /// not in the order the compressing threads finish them.
+    #[test]
+    fn exr_is_byte_identical_from_run_to_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let a =
+            Array2::from_shape_fn((512, 640), |(y, x)| ((y * 640 + x) as f32 * 0.37).sin() * 100.0 + 400.0);
+        let first = dir.path().join("a.exr");
+        write_exr(&first, a.view(), ExrChannel::Z).unwrap();
+        let want = std::fs::read(&first).unwrap();
+        for i in 0..8 {
+            let p = dir.path().join(format!("b{i}.exr"));
+            write_exr(&p, a.view(), ExrChannel::Z).unwrap();
+            assert!(std::fs::read(&p).unwrap() == want, "write {i} differs from the first");
+        }
     }
 
     #[test]

@@ -72,6 +72,8 @@ pub fn check_output_file(option: &str, path: &Path) -> Result<()> {
     probe(option, &dir, path)?;
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     remove_stale_temps_of(&dir, Some(&name))?;
+    // The vertex body of a streamed PLY ([`crate::io::ply_stream`]).
+    remove_stale_temps_of(&dir, Some(&format!("{name}.body")))?;
     Ok(())
 }
 
@@ -107,6 +109,113 @@ pub fn check_output_dir(option: &str, path: &Path) -> Result<usize> {
     Ok(removed)
 }
 
+/// `path` made absolute with its symbolic links resolved, also when it does not exist yet: its
+/// nearest existing ancestor canonicalized, then the rest with `.` and `..` applied.
+fn resolved(path: &Path) -> PathBuf {
+    let abs = if path.is_absolute() {
+        path.to_path_buf()
+    } else {
+        std::env::current_dir().map(|d| d.join(path)).unwrap_or_else(|_| path.to_path_buf())
+    };
+    let mut base = abs.as_path();
+    let mut rest = Vec::new();
+    let canon = loop {
+        if let Ok(c) = base.canonicalize() {
+            break c;
+        }
+        match (base.parent(), base.file_name()) {
+            (Some(parent), Some(name)) => {
+                rest.push(name.to_os_string());
+                base = parent;
+            }
+            // `..` or the root: keep what is left as it is.
+            _ => break base.to_path_buf(),
+        }
+    };
+    let mut out = canon;
+    for part in rest.iter().rev() {
+        match part.to_str() {
+            Some("..") => {
+                out.pop();
+            }
+            Some(".") => {}
+            _ => out.push(part),
+        }
+    }
+    out
+}
+
+/// The inputs of a run (files and folders) resolved once, to check outputs against.
+#[derive(Debug, Clone, Default)]
+pub struct Inputs {
+    paths: Vec<(PathBuf, PathBuf)>,
+}
+
+impl Inputs {
+    /// `paths` (files or folders: a scene's [`crate::Scene::input_files`], a models folder, a
+    /// depth store's own files) as given and resolved.
+    pub fn new<P: AsRef<Path>>(paths: impl IntoIterator<Item = P>) -> Self {
+        Self { paths: paths.into_iter().map(|p| (p.as_ref().to_path_buf(), resolved(p.as_ref()))).collect() }
+    }
+
+    /// Adds more inputs.
+    pub fn extend<P: AsRef<Path>>(&mut self, paths: impl IntoIterator<Item = P>) {
+        self.paths.extend(paths.into_iter().map(|p| (p.as_ref().to_path_buf(), resolved(p.as_ref()))));
+    }
+
+    /// The input that `output` is or lies inside, as given.
+    fn holding(&self, output: &Path) -> Option<&Path> {
+        let out = resolved(output);
+        self.paths.iter().find(|(_, r)| out.starts_with(r)).map(|(p, _)| p.as_path())
+    }
+
+    /// The first input inside the folder `dir` (or `dir` itself), as given.
+    fn inside(&self, dir: &Path) -> Option<&Path> {
+        let d = resolved(dir);
+        self.paths.iter().find(|(_, r)| r.starts_with(&d)).map(|(p, _)| p.as_path())
+    }
+}
+
+/// Refuses an output file (`option` names it) that is, or lies inside, one of `inputs`: writing it
+/// would destroy an input. The error names both paths.
+pub fn check_not_input(option: &str, path: &Path, inputs: &Inputs) -> Result<()> {
+    match inputs.holding(path) {
+        Some(input) => Err(refuse(
+            option,
+            path,
+            format!(
+                "is the input {} or lies inside it, and writing it would overwrite the input; name another file",
+                input.display()
+            ),
+        )),
+        None => Ok(()),
+    }
+}
+
+/// [`check_not_input`] for each of the files a writer makes (`files`).
+pub fn check_files_not_input(
+    option: &str,
+    files: impl IntoIterator<Item = PathBuf>,
+    inputs: &Inputs,
+) -> Result<()> {
+    files.into_iter().try_for_each(|f| check_not_input(option, &f, inputs))
+}
+
+/// Refuses an output folder (`option` names it) that lies inside an input, or that holds one (a
+/// writer of a whole tree, such as a COLMAP workspace, would write over or beside it). The error
+/// names both paths.
+pub fn check_dir_not_input(option: &str, dir: &Path, inputs: &Inputs) -> Result<()> {
+    check_not_input(option, dir, inputs)?;
+    match inputs.inside(dir) {
+        Some(input) => Err(refuse(
+            option,
+            dir,
+            format!("holds the input {}; write the outputs to a folder of their own", input.display()),
+        )),
+        None => Ok(()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -125,6 +234,59 @@ mod tests {
         }
         // Nothing is left by the checks.
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        // A killed run's temporary files of this output, the streamed PLY's body included, go.
+        if cfg!(target_os = "linux") {
+            for stale in [".a.ply.tmp.999999999.0", ".a.ply.body.tmp.999999999.1"] {
+                std::fs::write(dir.path().join(stale), b"x").unwrap();
+            }
+            std::fs::write(dir.path().join(".b.ply.body.tmp.999999999.1"), b"x").unwrap();
+            check_output_file("--out", &dir.path().join("a.ply")).unwrap();
+            let left: Vec<String> = std::fs::read_dir(dir.path())
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect();
+            assert_eq!(left, [".b.ply.body.tmp.999999999.1"], "another output's are left");
+        }
+    }
+
+    #[test]
+    fn outputs_that_are_or_lie_in_inputs_are_refused_naming_both() {
+        let dir = tempfile::tempdir().unwrap();
+        let image = dir.path().join("images/0.png");
+        std::fs::create_dir_all(image.parent().unwrap()).unwrap();
+        std::fs::write(&image, b"png").unwrap();
+        let store = dir.path().join("work");
+        std::fs::create_dir_all(store.join("depth")).unwrap();
+        let inputs = Inputs::new([image.clone(), store.join("depth"), store.join("store.json")]);
+        for bad in [
+            image.clone(),
+            dir.path().join("images/../images/./0.png"),
+            store.join("store.json"),
+            store.join("depth/0.pfm"),
+            store.join("depth/new/x.ply"),
+        ] {
+            let e = check_not_input("--out", &bad, &inputs).unwrap_err().to_string();
+            assert!(e.contains("--out") && e.contains("overwrite the input"), "{e}");
+            assert!(e.contains(&bad.display().to_string()), "names the output: {e}");
+        }
+        let e = check_not_input("--out", &store.join("depth/0.pfm"), &inputs).unwrap_err().to_string();
+        assert!(e.contains(&store.join("depth").display().to_string()), "names the input: {e}");
+        for fine in [dir.path().join("images/0.ply"), store.join("fused.ply"), dir.path().join("fused.ply")] {
+            check_not_input("--out", &fine, &inputs).unwrap();
+        }
+        // A symbolic link to an input is the input.
+        #[cfg(unix)]
+        {
+            let link = dir.path().join("link.png");
+            std::os::unix::fs::symlink(&image, &link).unwrap();
+            assert!(check_not_input("--out", &link, &inputs).is_err());
+            let dlink = dir.path().join("imgs");
+            std::os::unix::fs::symlink(image.parent().unwrap(), &dlink).unwrap();
+            assert!(check_not_input("--out", &dlink.join("0.png"), &inputs).is_err());
+        }
+        let e = check_dir_not_input("--colmap-workspace", dir.path(), &inputs).unwrap_err().to_string();
+        assert!(e.contains("holds the input"), "{e}");
+        check_dir_not_input("--colmap-workspace", &dir.path().join("ws"), &inputs).unwrap();
     }
 
     #[test]

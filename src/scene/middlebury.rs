@@ -354,5 +354,7 @@ pub fn open(path: &Path, opts: &SceneOptions) -> Result<Scene> {
         }
     }
     let volume = bbox.map(|b| b.expanded(opts.bbox_margin));
-    Ok(Scene { root: path.to_path_buf(), views, pairs, volume })
+    let dir = par.parent().unwrap_or(Path::new("."));
+    let inputs = std::iter::once(par.clone()).chain(find_readme(dir)).collect();
+    Ok(Scene { root: path.to_path_buf(), views, pairs, volume, inputs })
 }

@@ -46,6 +46,9 @@ pub struct Scene {
     /// bounding box grown by [`SceneOptions::bbox_margin`], the box its depth ranges come from).
     /// Depths whose point falls outside it are dropped before fusion ([`crate::pipeline::DepthMask`]).
     pub volume: Option<BoundingBox>,
+    /// The files the scene was read from besides its images (cam files and `pair.txt`, the COLMAP
+    /// model, Middlebury's parameters and README); see [`Scene::input_files`].
+    pub inputs: Vec<PathBuf>,
 }
 
 /// How [`Scene::open`] reads scenes that do not carry depth ranges and view selection (COLMAP,
@@ -178,6 +181,15 @@ impl Scene {
             SceneKind::Colmap => colmap::open(path, options),
             SceneKind::Middlebury => middlebury::open(path, options),
         }
+    }
+
+    /// Every file the scene was read from: the images, then [`Scene::inputs`]. Outputs are checked
+    /// against this list before any work ([`crate::io::outputs::check_not_input`]).
+    pub fn input_files(&self) -> Vec<PathBuf> {
+        let mut files: Vec<PathBuf> = self.views.iter().map(|v| v.image_path.clone()).collect();
+        files.extend(self.inputs.iter().cloned());
+        files.dedup();
+        files
     }
 
     /// Opens an MVSNet-layout scene (`images/`, `cams/<stem>_cam.txt`, `pair.txt`); see

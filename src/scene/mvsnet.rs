@@ -178,7 +178,11 @@ pub fn open(root: &Path) -> Result<Scene> {
         geometric_pairs(&views, GEOMETRIC_SOURCES)
     };
 
-    Ok(Scene { root: root.to_path_buf(), views, pairs, volume: None })
+    let mut inputs: Vec<PathBuf> = cams.iter().map(|(_, p)| p.clone()).collect();
+    if pair_path.is_file() {
+        inputs.push(pair_path);
+    }
+    Ok(Scene { root: root.to_path_buf(), views, pairs, volume: None, inputs })
 }
 
 /// Ranks the sources of every view from the cameras alone, best first, at most `max_sources`.

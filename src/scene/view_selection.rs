@@ -207,11 +207,15 @@ pub fn range_from_depths(mut depths: Vec<f64>, opts: &SceneOptions) -> Option<De
     Some(range_between(near, far, opts.numdepth))
 }
 
+/// The smallest triangulation angle a guessed depth range extends to ([`frustum_depth_ranges`]).
+pub const MIN_TRIANGULATION_DEG: f64 = 2.0;
+
 /// Depth ranges from the overlap of the view frustums. Along the rays of a 7x7 grid of pixels of
 /// view `i`, depths are sampled log-spaced over six decades around the camera spacing; each sample
 /// counts the other views that see it (in front, inside the image; with more than 48 views, the 48
 /// with the nearest centres). The range spans the samples seen by at least half of the best count,
-/// one sample wider on each side. `None` for a view whose rays no other view sees.
+/// one sample wider on each side, and no farther than where the baseline to the nearest other camera
+/// subtends [`MIN_TRIANGULATION_DEG`]. `None` for a view whose rays no other view sees.
 pub fn frustum_depth_ranges(views: &[View], numdepth: u32) -> Vec<Option<DepthRange>> {
     const GRID: usize = 7;
     const SAMPLES: usize = 181;
@@ -279,7 +283,18 @@ pub fn frustum_depth_ranges(views: &[View], numdepth: u32) -> Vec<Option<DepthRa
             let first = counts.iter().position(|&c| c >= need)?;
             let last = counts.iter().rposition(|&c| c >= need)?;
             let near = depths[first] / step;
-            let far = depths[last] * step;
+            let mut far = depths[last] * step;
+            // Nearly parallel views overlap out to the end of the samples, far beyond any depth they
+            // can triangulate: bound the far end where the nearest other camera's baseline subtends
+            // MIN_TRIANGULATION_DEG.
+            let baseline =
+                others.iter().map(|&j| (centres[j] - centres[i]).norm()).fold(f64::INFINITY, f64::min);
+            if baseline.is_finite() && baseline > 0.0 {
+                let bound = baseline / MIN_TRIANGULATION_DEG.to_radians().tan();
+                if far > bound && bound > near * step {
+                    far = bound;
+                }
+            }
             Some(range_between(near, far, numdepth))
         })
         .collect()

@@ -105,6 +105,7 @@ pub fn estimate_views(
             Ok(p) => p,
             Err(Error::Scene(msg)) if scene.pairs.get(r).is_none_or(|p| p.is_empty()) => {
                 tracing::warn!("skipping view {}: {msg}", scene.views[r].name);
+                store.check_settings(settings)?;
                 store.write_skipped(stem, settings, &job.inputs, &msg)?;
                 return Ok(ViewOutcome::NoSources);
             }
@@ -123,6 +124,8 @@ pub fn estimate_views(
             )));
         }
         let est = engine.estimate(&problem)?;
+        // Under the view's lock: a concurrent --restart may have switched the store's settings.
+        store.check_settings(settings)?;
         store.write_view(stem, settings, &job.inputs, &problem, &est)?;
         let seconds = est.timings.total;
         Ok(match &job.reason {
@@ -154,5 +157,7 @@ pub fn estimate_views(
         report.count(&outcome);
         each(r, &outcome);
     }
+    // Skipped views were checked against the settings read at the start: check they still hold.
+    store.check_settings(settings)?;
     Ok(report)
 }

@@ -147,7 +147,19 @@ impl DepthStore {
             }
         }
         let want = Manifest { format: STORE_FORMAT, settings: settings.clone() };
-        match store.read_manifest()? {
+        let have = match store.read_manifest() {
+            // An unreadable store.json is rewritten with --restart: the records and depth maps stay,
+            // and each view whose record still matches is skipped.
+            Err(Error::Store { .. }) if restart => {
+                tracing::warn!(
+                    "{}: not valid; rewriting it with this run's settings",
+                    store.manifest_path().display()
+                );
+                None
+            }
+            other => other?,
+        };
+        match have {
             Some(have) if have == want => {}
             Some(have) if !restart => {
                 let (field, was, now) = if have.format != STORE_FORMAT {
@@ -189,12 +201,52 @@ impl DepthStore {
         }
     }
 
+    /// The store's own files and folders (`store.json`, `depth/`, `records/`, `locks/`): inputs
+    /// that no output of a run may be or lie in ([`crate::io::outputs::check_not_input`]).
+    pub fn own_files(&self) -> Vec<PathBuf> {
+        vec![
+            self.manifest_path(),
+            self.root.join("depth"),
+            self.root.join("records"),
+            self.root.join("locks"),
+        ]
+    }
+
+    /// Checks that `store.json` still holds `settings`: a concurrent run with `--restart` may have
+    /// switched the store to other settings, after which this run's views would be stale.
+    pub fn check_settings(&self, settings: &EstimateSettings) -> Result<()> {
+        let changed = |what: String| {
+            self.err(format!(
+                "its settings changed while this run was estimating ({what}; another run with --restart?): the \
+                 views this run writes would not match the store; run `cdsmvs-run estimate` again with the store's \
+                 settings, or with --restart to switch it back"
+            ))
+        };
+        match self.read_manifest()? {
+            None => Err(changed("store.json was removed".into())),
+            Some(m) if m.format != STORE_FORMAT => Err(changed(format!("format is now {}", m.format))),
+            Some(m) => match m.settings.differences(settings).into_iter().next() {
+                Some((field, now, ours)) => Err(changed(format!(
+                    "store.json now has {field} = {now}, this run {ours} (set by {})",
+                    record::flag_of(&field)
+                ))),
+                None => Ok(()),
+            },
+        }
+    }
+
     fn read_manifest(&self) -> Result<Option<Manifest>> {
         let path = self.manifest_path();
         match std::fs::read(&path) {
             Ok(bytes) => serde_json::from_slice(&bytes)
                 .map(Some)
-                .map_err(|e| self.err(format!("{}: {e}; remove the folder to start over", path.display()))),
+                .map_err(|e| {
+                    self.err(format!(
+                        "{} is not valid ({e}); add --restart to `cdsmvs-run estimate`: it writes a new one and keeps \
+                         the depth maps, skipping every view whose record still matches",
+                        path.display()
+                    ))
+                }),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
             Err(e) => Err(Error::io(&path, e)),
         }

@@ -7,16 +7,17 @@ use cdsmvs::engine::{
     BackendKind, DepthEstimate, Engine, EngineOptions, Resolution, StageOutput, Timings, WarpPath,
 };
 use cdsmvs::io::models::ModelSet;
+use cdsmvs::io::outputs::{check_files_not_input, Inputs};
 use cdsmvs::native::CpuLevel;
 use cdsmvs::onnx::Device;
-use cdsmvs::pipeline::{reference_colors, write_depth_outputs};
+use cdsmvs::pipeline::{depth_output_paths, reference_colors, write_depth_outputs};
 use cdsmvs::Camera;
 use ndarray::{Array2, Array3};
 use numpy::{PyArray2, PyArray3, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use crate::errors::{invalid_data, invalid_option, to_py};
+use crate::errors::{invalid_data, invalid_option, number, to_py};
 use crate::scene::{extrinsic_array, k_array, PyScene};
 
 /// CDS-MVSNet on ONNX Runtime: depth maps of the views of a :class:`Scene`.
@@ -82,16 +83,16 @@ impl PyEngine {
     fn new(
         py: Python<'_>,
         models: PathBuf,
-        views: Option<usize>,
-        numdepth: Option<u32>,
-        ndepths: Option<[usize; 3]>,
-        ratios: Option<[f32; 3]>,
-        interval_scale: Option<f64>,
-        size: Option<(u32, u32)>,
-        max_size: Option<u32>,
+        #[pyo3(from_py_with = number)] views: Option<usize>,
+        #[pyo3(from_py_with = number)] numdepth: Option<u32>,
+        #[pyo3(from_py_with = number)] ndepths: Option<[usize; 3]>,
+        #[pyo3(from_py_with = number)] ratios: Option<[f32; 3]>,
+        #[pyo3(from_py_with = number)] interval_scale: Option<f64>,
+        #[pyo3(from_py_with = number)] size: Option<(u32, u32)>,
+        #[pyo3(from_py_with = number)] max_size: Option<u32>,
         pad: bool,
-        threads: Option<usize>,
-        temperature: Option<f64>,
+        #[pyo3(from_py_with = number)] threads: Option<usize>,
+        #[pyo3(from_py_with = number)] temperature: Option<f64>,
         ort_library: Option<PathBuf>,
         backend: Option<&str>,
         lean_memory: Option<bool>,
@@ -184,7 +185,9 @@ impl PyEngine {
             })
             .map_err(to_py)?;
         let name = scene.scene.views[reference].name.clone();
-        Ok(PyEstimate::new(py, est, colors, view_indices, name))
+        let mut est = PyEstimate::new(py, est, colors, view_indices, name);
+        est.inputs = scene.scene.input_files();
+        Ok(est)
     }
 
     /// The options in force, as a dict of the Rust ``EngineOptions`` fields.
@@ -265,6 +268,8 @@ pub struct PyEstimate {
     pub camera: Camera,
     pub range: BaseRange,
     timings: Timings,
+    /// The files of the scene it was estimated from, which no output may overwrite.
+    pub inputs: Vec<PathBuf>,
 }
 
 impl PyEstimate {
@@ -293,6 +298,7 @@ impl PyEstimate {
             camera,
             range,
             timings,
+            inputs: Vec::new(),
         }
     }
 
@@ -378,7 +384,11 @@ impl PyEstimate {
     }
 
     /// Stage ``stage``'s confidence (0, 1 or 2) resized, nearest, to the depth map's grid.
-    fn confidence_full<'py>(&self, py: Python<'py>, stage: usize) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    fn confidence_full<'py>(
+        &self,
+        py: Python<'py>,
+        #[pyo3(from_py_with = number)] stage: usize,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let n = self.confidences.len();
         if stage >= n {
             return Err(invalid_option("stage", stage, &format!("the estimate has stages 0..{n}")));
@@ -394,7 +404,13 @@ impl PyEstimate {
     fn write_depth_maps(&self, py: Python<'_>, directory: PathBuf) -> PyResult<PathBuf> {
         let (est, _) = self.to_rust(py)?;
         let name = self.name.clone();
-        let files = py.detach(|| write_depth_outputs(&directory, &name, &est)).map_err(to_py)?;
+        let inputs = Inputs::new(&self.inputs);
+        let files = py
+            .detach(|| -> cdsmvs::Result<_> {
+                check_files_not_input("directory", depth_output_paths(&directory, &name), &inputs)?;
+                write_depth_outputs(&directory, &name, &est)
+            })
+            .map_err(to_py)?;
         Ok(files.pfm)
     }
 

@@ -33,6 +33,26 @@ fn raise(py: Python<'_>, class: &str, message: String, attrs: Vec<Attr>) -> PyEr
     }
 }
 
+/// A numeric argument (`#[pyo3(from_py_with = number)]`): Python's `OverflowError` (an int too large
+/// for the option, a negative one where a count is meant, an int beyond a float's range) becomes
+/// the module's `InvalidOptionError`; PyO3 adds the argument's name as a note.
+pub fn number<'a, 'py, T>(obj: &'a Bound<'py, PyAny>) -> PyResult<T>
+where
+    T: FromPyObject<'a, 'py>,
+    T::Error: Into<PyErr>,
+{
+    obj.extract::<T>().map_err(|e| {
+        let e: PyErr = e.into();
+        let py = obj.py();
+        if !e.is_instance_of::<pyo3::exceptions::PyOverflowError>(py) {
+            return e;
+        }
+        let value = obj.repr().map(|r| r.to_string()).unwrap_or_else(|_| "the value".into());
+        let message = format!("{value} is out of range ({e}); give a smaller number, and no negative count");
+        raise(py, "InvalidOptionError", message, vec![("value", Value::Str(value))])
+    })
+}
+
 /// A binding-side check of data the caller gave (shapes, values) that failed: `InvalidDataError`.
 pub fn invalid_data(message: impl Into<String>) -> PyErr {
     let message = message.into();
@@ -76,6 +96,8 @@ pub fn to_py(e: Error) -> PyErr {
         Error::Model(_) => ("ModelError", Vec::new()),
         Error::Runtime(_) => ("OnnxRuntimeError", Vec::new()),
         Error::Fusion(_) => ("FusionError", Vec::new()),
+        Error::OutOfMemory(_) => ("OutOfMemoryError", Vec::new()),
+        Error::Store { path, .. } => ("IoError", vec![("filename", path_str(path))]),
         // Variants the library gains later are still `cdsmvs_engine.Error`s.
         #[allow(unreachable_patterns)]
         _ => ("Error", Vec::new()),

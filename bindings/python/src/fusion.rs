@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use cdsmvs::fusion::{
     fuse as fuse_views, ConsistencyOptions, FusedCloud, FusionMethod, FusionView, GipumaOptions,
 };
+use cdsmvs::io::outputs::{check_not_input, Inputs};
 use cdsmvs::io::ply::{self, PlyFormat};
 use cdsmvs::pipeline::{mask_depth, DepthMask};
 use ndarray::{Array1, Array2};
@@ -12,7 +13,7 @@ use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArray
 use pyo3::prelude::*;
 
 use crate::engine::PyEstimate;
-use crate::errors::{invalid_data, invalid_option, to_py};
+use crate::errors::{invalid_data, invalid_option, number, to_py};
 use crate::scene::PyScene;
 
 /// A fused point cloud: one row per point of ``points`` (float32 ``[N, 3]``, world frame),
@@ -36,6 +37,8 @@ pub struct PyCloud {
     /// What fusion did, per view (the text ``cdsmvs-run`` prints).
     #[pyo3(get)]
     summary: String,
+    /// The files of the scene it was fused from, which :meth:`write_ply` must not overwrite.
+    inputs: Vec<PathBuf>,
 }
 
 /// `n x 3` rows as an `[n, 3]` array, the Vec's buffer reused.
@@ -45,7 +48,7 @@ fn rows<T: Clone>(v: Vec<[T; 3]>) -> Array2<T> {
 }
 
 impl PyCloud {
-    fn new(py: Python<'_>, cloud: FusedCloud) -> Self {
+    fn new(py: Python<'_>, cloud: FusedCloud, inputs: Vec<PathBuf>) -> Self {
         let summary = cloud.summary.to_string();
         let origins: Vec<[u32; 4]> =
             cloud.origins.iter().map(|o| [o.view, o.x, o.y, o.num_consistent]).collect();
@@ -58,6 +61,7 @@ impl PyCloud {
             origins: PyArray2::from_owned_array(py, origins).unbind(),
             kept_fraction: PyArray1::from_owned_array(py, Array1::from(cloud.per_view_kept)).unbind(),
             summary,
+            inputs,
         }
     }
 }
@@ -101,6 +105,7 @@ fn format(ascii: bool) -> PlyFormat {
 fn write_points(
     py: Python<'_>,
     path: PathBuf,
+    inputs: &[PathBuf],
     points: &Bound<'_, PyAny>,
     normals: &Bound<'_, PyAny>,
     colors: &Bound<'_, PyAny>,
@@ -109,7 +114,12 @@ fn write_points(
     let p = float_rows(points, "points")?;
     let n = float_rows(normals, "normals")?;
     let c = byte_rows(colors, "colors")?;
-    py.detach(|| ply::write_ply_points(&path, &p, &n, &c, format(ascii))).map_err(to_py)
+    let inputs = Inputs::new(inputs);
+    py.detach(|| {
+        check_not_input("path", &path, &inputs)?;
+        ply::write_ply_points(&path, &p, &n, &c, format(ascii))
+    })
+    .map_err(to_py)
 }
 
 #[pymethods]
@@ -121,6 +131,7 @@ impl PyCloud {
         write_points(
             py,
             path,
+            &self.inputs,
             self.points.bind(py).as_any(),
             self.normals.bind(py).as_any(),
             self.colors.bind(py).as_any(),
@@ -154,14 +165,14 @@ pub fn fuse(
     scene: &Bound<'_, PyScene>,
     estimates: Vec<Bound<'_, PyEstimate>>,
     method: &str,
-    prob_thresholds: Option<Vec<f32>>,
-    disp_thresh: Option<f32>,
-    num_consistent: Option<usize>,
-    normal_thresh: Option<f32>,
-    reproj_px: Option<f32>,
-    rel_depth: Option<f32>,
-    min_views: Option<usize>,
-    range_end_mask: Option<f64>,
+    #[pyo3(from_py_with = number)] prob_thresholds: Option<Vec<f32>>,
+    #[pyo3(from_py_with = number)] disp_thresh: Option<f32>,
+    #[pyo3(from_py_with = number)] num_consistent: Option<usize>,
+    #[pyo3(from_py_with = number)] normal_thresh: Option<f32>,
+    #[pyo3(from_py_with = number)] reproj_px: Option<f32>,
+    #[pyo3(from_py_with = number)] rel_depth: Option<f32>,
+    #[pyo3(from_py_with = number)] min_views: Option<usize>,
+    #[pyo3(from_py_with = number)] range_end_mask: Option<f64>,
     volume_crop: bool,
 ) -> PyResult<PyCloud> {
     let scene = &scene.get().scene;
@@ -247,7 +258,7 @@ pub fn fuse(
             fuse_views(&views, None, &method)
         })
         .map_err(to_py)?;
-    Ok(PyCloud::new(py, cloud))
+    Ok(PyCloud::new(py, cloud, scene.input_files()))
 }
 
 /// Writes ``cloud`` (a :class:`Cloud`) as PLY; see :meth:`Cloud.write_ply`.
@@ -269,7 +280,7 @@ pub fn write_ply_points(
     colors: &Bound<'_, PyAny>,
     ascii: bool,
 ) -> PyResult<()> {
-    write_points(py, path, points, normals, colors, ascii)
+    write_points(py, path, &[], points, normals, colors, ascii)
 }
 
 /// An error for the first of `options` (name, given) that was given: it belongs to the other

@@ -13,7 +13,7 @@ use ndarray::{Array2, Array3};
 use numpy::{PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray3, PyUntypedArrayMethods, ToPyArray};
 use pyo3::prelude::*;
 
-use crate::errors::{invalid_data, invalid_option, to_py};
+use crate::errors::{invalid_data, invalid_option, number, to_py};
 
 /// Where the pixels of a scene's views come from.
 pub enum Images {
@@ -147,6 +147,57 @@ fn view_image(obj: &Bound<'_, PyAny>, i: usize) -> PyResult<Array3<u8>> {
     Ok(img.as_array().as_standard_layout().into_owned())
 }
 
+/// A view name must be a plain file name: the depth maps of the view are written as `NAME.pfm`
+/// and so on, so `../x`, `a/b`, absolute paths, `.`/`..`, hidden or empty names would put files
+/// outside the folder given, or nowhere sensible.
+fn check_name(i: usize, name: &str) -> PyResult<()> {
+    let why = if name.is_empty() {
+        Some("is empty")
+    } else if name.contains(['/', '\\']) {
+        Some("contains a path separator")
+    } else if name.starts_with('.') {
+        Some("starts with '.' (hidden files, '.' and '..')")
+    } else if name.contains('\0') || name.chars().any(char::is_control) {
+        Some("contains control characters")
+    } else if name.len() > 200 {
+        Some("is longer than 200 bytes")
+    } else {
+        None
+    };
+    match why {
+        Some(why) => Err(invalid_data(format!(
+            "names[{i}] = {name:?} {why}; view names name output files, so each must be a plain file name \
+             (letters, digits, '_', '-', '.' inside)"
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// A Python `UserWarning` naming the guessed depth ranges: they come from the overlap of the
+/// view frustums, bounded by the cameras' baselines, and can be far from the scene's depths.
+fn warn_guessed_ranges(py: Python<'_>, scene: &cdsmvs::Scene) -> PyResult<()> {
+    let shown: Vec<String> = scene
+        .views
+        .iter()
+        .take(4)
+        .map(|v| match v.depth {
+            Some(d) => format!("{} {:.4}..{:.4}", v.name, d.min, d.max.unwrap_or(f64::NAN)),
+            None => format!("{} none", v.name),
+        })
+        .collect();
+    let more = if scene.views.len() > 4 { ", .." } else { "" };
+    let msg = format!(
+        "depth_ranges not given: guessed from the overlap of the view frustums, no farther than where the \
+         nearest camera's baseline subtends {} degrees ({}{more}); such guesses can be far from the scene's \
+         depths: pass depth_ranges=[(near, far), ..] for exact ones",
+        cdsmvs::scene::view_selection::MIN_TRIANGULATION_DEG,
+        shown.join(", ")
+    );
+    let category = py.get_type::<pyo3::exceptions::PyUserWarning>();
+    let msg = std::ffi::CString::new(msg).map_err(|e| invalid_data(e.to_string()))?;
+    PyErr::warn(py, &category, &msg, 1)
+}
+
 fn type_name(obj: &Bound<'_, PyAny>) -> String {
     obj.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "an object".into())
 }
@@ -167,14 +218,14 @@ impl PyScene {
         py: Python<'_>,
         path: PathBuf,
         kind: Option<&str>,
-        numdepth: Option<u32>,
-        max_sources: Option<usize>,
-        depth_percentile: Option<f64>,
-        depth_margin: Option<f64>,
+        #[pyo3(from_py_with = number)] numdepth: Option<u32>,
+        #[pyo3(from_py_with = number)] max_sources: Option<usize>,
+        #[pyo3(from_py_with = number)] depth_percentile: Option<f64>,
+        #[pyo3(from_py_with = number)] depth_margin: Option<f64>,
         image_dir: Option<PathBuf>,
         use_bounding_box: Option<bool>,
-        bbox_margin: Option<f64>,
-        cache_mb: usize,
+        #[pyo3(from_py_with = number)] bbox_margin: Option<f64>,
+        #[pyo3(from_py_with = number)] cache_mb: usize,
     ) -> PyResult<Self> {
         let d = SceneOptions::default();
         let options = SceneOptions {
@@ -212,11 +263,11 @@ impl PyScene {
         images: Vec<Bound<'_, PyAny>>,
         intrinsics: Vec<Bound<'_, PyAny>>,
         extrinsics: Vec<Bound<'_, PyAny>>,
-        depth_ranges: Option<Vec<(f64, f64)>>,
+        #[pyo3(from_py_with = number)] depth_ranges: Option<Vec<(f64, f64)>>,
         names: Option<Vec<String>>,
-        pairs: Option<Vec<Vec<usize>>>,
-        numdepth: Option<u32>,
-        max_sources: Option<usize>,
+        #[pyo3(from_py_with = number)] pairs: Option<Vec<Vec<usize>>>,
+        #[pyo3(from_py_with = number)] numdepth: Option<u32>,
+        #[pyo3(from_py_with = number)] max_sources: Option<usize>,
     ) -> PyResult<Self> {
         let d = SceneOptions::default();
         let numdepth = numdepth.unwrap_or(d.numdepth);
@@ -287,6 +338,9 @@ impl PyScene {
             pixels.push(Arc::new(rgb));
         }
         if let Some(names) = &names {
+            for (i, name) in names.iter().enumerate() {
+                check_name(i, name)?;
+            }
             let mut seen = std::collections::HashSet::new();
             if let Some(dup) = names.iter().find(|n| !seen.insert(n.as_str())) {
                 return Err(invalid_data(format!(
@@ -294,8 +348,9 @@ impl PyScene {
                 )));
             }
         }
+        let guessed = depth_ranges.is_none();
         let scene = py.detach(|| -> PyResult<cdsmvs::Scene> {
-            if depth_ranges.is_none() {
+            if guessed {
                 let ranges = frustum_depth_ranges(&views, numdepth);
                 for (v, r) in views.iter_mut().zip(ranges) {
                     v.depth = r;
@@ -329,8 +384,17 @@ impl PyScene {
                 }
                 None => pairs_from_cameras(&views, None, &SelectionParams::default(), max_sources),
             };
-            Ok(cdsmvs::Scene { root: PathBuf::from("<in memory>"), views, pairs, volume: None })
+            Ok(cdsmvs::Scene {
+                root: PathBuf::from("<in memory>"),
+                views,
+                pairs,
+                volume: None,
+                inputs: Vec::new(),
+            })
         })?;
+        if guessed {
+            warn_guessed_ranges(py, &scene)?;
+        }
         Ok(Self { scene, images: Images::Memory(pixels) })
     }
 
@@ -374,7 +438,11 @@ impl PyScene {
 
     /// View ``index``'s image as the engine decodes it: ``[H, W, 3]`` uint8 RGB (grey and RGBA
     /// converted, 16-bit scaled to 8 bits; JPEGs decoded by libjpeg-turbo, as OpenCV does).
-    fn image<'py>(&self, py: Python<'py>, index: usize) -> PyResult<Bound<'py, PyArray3<u8>>> {
+    fn image<'py>(
+        &self,
+        py: Python<'py>,
+        #[pyo3(from_py_with = number)] index: usize,
+    ) -> PyResult<Bound<'py, PyArray3<u8>>> {
         let view = self.scene.views.get(index).ok_or_else(|| {
             invalid_data(format!("view index {index} is not in the scene ({} views)", self.scene.views.len()))
         })?;

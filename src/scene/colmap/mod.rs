@@ -681,5 +681,10 @@ pub fn scene_from_model(
             tracing::warn!("image {}: no usable source view (it shares no sparse point with another image); it will be skipped", v.name);
         }
     }
-    Ok(Scene { root: root.to_path_buf(), views, pairs, volume: None })
+    let inputs = ["cameras", "images", "points3D"]
+        .iter()
+        .map(|f| layout.model_dir.join(format!("{f}.{ext}")))
+        .filter(|p| p.is_file())
+        .collect();
+    Ok(Scene { root: root.to_path_buf(), views, pairs, volume: None, inputs })
 }

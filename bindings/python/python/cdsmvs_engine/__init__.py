@@ -25,6 +25,7 @@ from ._errors import (
     IoError,
     ModelError,
     OnnxRuntimeError,
+    OutOfMemoryError,
 )
 from ._native import (
     ORT_VERSION,
@@ -54,6 +55,7 @@ __all__ = [
     "IoError",
     "ModelError",
     "OnnxRuntimeError",
+    "OutOfMemoryError",
     "Scene",
     "View",
     "enable_logging",

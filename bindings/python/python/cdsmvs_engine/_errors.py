@@ -46,6 +46,10 @@ class OnnxRuntimeError(Error, RuntimeError):
     """ONNX Runtime could not be loaded, or a graph call failed."""
 
 
+class OutOfMemoryError(Error, MemoryError):
+    """An allocation the options imply failed, or would exceed the memory limit."""
+
+
 __all__ = [
     "Error",
     "FusionError",
@@ -54,4 +58,5 @@ __all__ = [
     "IoError",
     "ModelError",
     "OnnxRuntimeError",
+    "OutOfMemoryError",
 ]
