@@ -32,30 +32,23 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .synth import (
-    F32,
+from .synth.cli import _parse_size, _report
+from .synth.layout import Scene, ViewCamera, _build_scene, _look_at
+from .synth.pairs import _view_pairs
+from .synth.primitives import (
     Box,
     Cylinder,
     GroundPlane,
     Primitive,
     Rays,
-    Scene,
-    SceneRender,
     Sphere,
-    ViewCamera,
-    _blur_wrap,
-    _build_scene,
-    _cast,
     _local_rays,
-    _look_at,
-    _parse_size,
     _random_rotation,
-    _report,
     _rotz,
-    _shade,
-    _view_pairs,
-    write_scene,
 )
+from .synth.render import SceneRender, _cast, _shade
+from .synth.textures import F32, _blur_wrap
+from .synth.write import write_scene
 
 __all__ = [
     "KINDS",
