@@ -1,11 +1,9 @@
-//! Resource limits checked before any work: thread counts, and the memory a run's options imply
-//! (`--size`/`--max-size`, `--numdepth`, `--ndepths`, `--views`), so an impossible value is an error
-//! that names the option and the memory instead of an abort on a failed allocation.
+//! Resource limits checked before any work, in plain numbers: thread counts, the memory this
+//! process may use, and the memory a depth map of a given size and hypothesis count needs. The
+//! engine applies them to its options ([`crate::engine::check_memory`]), so an impossible value is
+//! an error that names the option and the memory instead of an abort on a failed allocation.
 
-use crate::engine::{EngineOptions, Resolution};
 use crate::error::{Error, Result};
-use crate::io::images::network_size;
-use crate::scene::Scene;
 use std::path::Path;
 
 /// At most this many threads per core are accepted (more only adds scheduling and memory).
@@ -94,7 +92,7 @@ pub fn lean_estimate(bytes: u64) -> u64 {
     BASE + bytes.saturating_sub(BASE) / 5 * 3
 }
 
-fn gib(bytes: u64) -> String {
+pub(crate) fn gib(bytes: u64) -> String {
     format!("{:.1} GiB", bytes as f64 / f64::from(1u32 << 30))
 }
 
@@ -185,57 +183,6 @@ fn cgroup_limit() -> Option<u64> {
     limits.into_iter().min()
 }
 
-/// Checks that the largest depth map of `scene` under `options` fits in `memory` bytes
-/// ([`estimate_memory`] at each view's network size). The error names the options and the memory
-/// they imply. Returns the estimate for the largest view.
-pub fn check_memory(options: &EngineOptions, scene: &Scene, limit: MemoryLimit) -> Result<u64> {
-    let (max_size, exact) = match options.resolution {
-        Resolution::Exact(w, h) => (None, Some((w, h))),
-        Resolution::MaxSize(m) => (Some(m), None),
-        Resolution::Pad { max_size } => (max_size, None),
-    };
-    let mut worst = (0u64, 0u64, 0u64);
-    for v in &scene.views {
-        let (w, h) = match options.resolution {
-            // Padding keeps the pixels and rounds up to multiples of 64.
-            Resolution::Pad { .. } => {
-                let long = f64::from(v.width.max(v.height).max(1));
-                let s = max_size.map_or(1.0, |m| (f64::from(m) / long).min(1.0));
-                let w = (f64::from(v.width) * s).ceil() as u64;
-                let h = (f64::from(v.height) * s).ceil() as u64;
-                (w.div_ceil(64) * 64, h.div_ceil(64) * 64)
-            }
-            _ => {
-                let s = network_size(v.width, v.height, max_size, exact)?;
-                (u64::from(s.width), u64::from(s.height))
-            }
-        };
-        let mut bytes =
-            estimate_memory(w, h, options.views as u64, &options.ndepths, u64::from(options.numdepth));
-        if options.lean(usize::try_from(w.saturating_mul(h)).unwrap_or(usize::MAX)) {
-            bytes = lean_estimate(bytes);
-        }
-        if bytes > worst.0 {
-            worst = (bytes, w, h);
-        }
-    }
-    let (bytes, w, h) = worst;
-    if bytes > limit.bytes {
-        return Err(Error::InvalidOption {
-            name: "--size/--max-size, --numdepth, --ndepths, --views",
-            value: format!("{w}x{h}, {}, {:?}, {}", options.numdepth, options.ndepths, options.views),
-            msg: format!(
-                "a depth map would need about {} of memory and {} {}; use a smaller --size or --max-size, \
-                 fewer hypotheses (--ndepths, --numdepth), fewer --views or --lean-memory on",
-                gib(bytes),
-                limit.source,
-                gib(limit.bytes)
-            ),
-        });
-    }
-    Ok(bytes)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -252,11 +199,6 @@ mod tests {
         }
         assert!(check_threads(64, 8).is_ok());
         assert!(check_threads(65, 8).is_err());
-        // Library users get the same bound from the options' own check.
-        let e =
-            EngineOptions { threads: usize::MAX, ..Default::default() }.validate().unwrap_err().to_string();
-        assert!(e.contains("threads") && e.contains("at most"), "{e}");
-        EngineOptions { threads: available_cores(), ..Default::default() }.validate().unwrap();
     }
 
     #[test]

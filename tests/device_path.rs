@@ -14,7 +14,7 @@ use cdsmvs::engine::warp::{
 };
 use cdsmvs::engine::{Backend, BackendKind, Engine, EngineOptions, Tuning, WarpPath, Work};
 use cdsmvs::io::models::ModelSet;
-use cdsmvs::onnx::graph_path::{run_stage_volume, DEVICE_GRAPHS};
+use cdsmvs::onnx::graph_path::DEVICE_GRAPHS;
 use cdsmvs::onnx::{Device, OnnxBackend};
 use cdsmvs::Error;
 use common::{assert_meets_fixture, fixture_problem, official_models, percentile, shared_file, Npz};
@@ -101,7 +101,7 @@ fn volume_graph_matches_rust_warp_and_cost() {
         accumulate_cost(&sources, hyp.view(), &mut want).unwrap();
 
         let got =
-            run_stage_volume(&graph, s, refs.view(), curv.view(), srcs.view(), &warps, hyp.view()).unwrap();
+            graph.run_stage_volume(s, refs.view(), curv.view(), srcs.view(), &warps, hyp.view()).unwrap();
         assert_eq!(got.shape(), &[1, c, d, hs, ws]);
         let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
         let zeros = want.iter().filter(|v| **v == 0.0).count();

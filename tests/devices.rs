@@ -9,7 +9,7 @@ use std::process::Command;
 
 use cdsmvs::engine::{BackendKind, Engine, EngineOptions};
 use cdsmvs::io::models::ModelSet;
-use cdsmvs::onnx::device::{available_providers, openvino_available};
+use cdsmvs::onnx::device::{available_providers, openvino_available, openvino_cpu};
 use cdsmvs::onnx::runtime::{environment, loaded_library};
 use cdsmvs::onnx::Device;
 use cdsmvs::Error;
@@ -146,10 +146,18 @@ fn missing_provider_is_a_named_error_with_the_install_command() {
     }
 }
 
-/// OpenVINO's CPU runtime (the plugin, at f32) meets the fixtures with the tolerances of the other
-/// backends. Skips when the plugin is not installed (`make openvino-runtime`), except under CI=true.
+/// The host CPU's vendor as the kernel reports it (`/proc/cpuinfo`), independent of ONNX Runtime.
+fn host_is_intel() -> bool {
+    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|t| t.contains("GenuineIntel"))
+}
+
+/// OpenVINO through its ONNX Runtime plugin, in whichever case the host allows: on an Intel CPU
+/// (the only vendor the plugin offers) it meets the golden fixtures with the tolerances of the
+/// other backends; on any other CPU, the engine and the binary refuse `--device openvino` with the
+/// named error that says so and what to use instead. Skips when the plugin is not installed
+/// (`make openvino-runtime`), except under CI=true. It prints which case it ran.
 #[test]
-fn openvino_meets_the_golden_fixtures() {
+fn openvino_meets_the_golden_fixtures_or_names_the_cpu_it_cannot_serve() {
     let Some(models) = official_models() else { return };
     let Ok(env) = environment(None, 0) else { return };
     if !openvino_available(env, loaded_library()) {
@@ -165,6 +173,37 @@ fn openvino_meets_the_golden_fixtures() {
         device: Device::OpenVino,
         ..Default::default()
     };
+    if !host_is_intel() {
+        eprintln!("case: a non-Intel CPU, which the plugin does not offer: checking the named error");
+        assert!(openvino_cpu(env, loaded_library()).is_err(), "the plugin offers a non-Intel CPU");
+        match Engine::new(ModelSet::open(&models).unwrap(), options) {
+            Err(Error::Device { device, msg }) => {
+                assert_eq!(device, "openvino");
+                assert!(msg.contains("offers only Intel devices") && msg.contains("--device cpu"), "{msg}");
+            }
+            Err(e) => panic!("expected a device error, got {e}"),
+            Ok(_) => panic!("an OpenVINO engine opened on a CPU the plugin does not offer"),
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let (out, depth) = (dir.path().join("ov.ply"), dir.path().join("ov_depth"));
+        let o = Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
+            .arg(repo().join("examples/synthetic"))
+            .args(["--max-size", "320", "--threads", "1", "-q", "--device", "openvino"])
+            .arg("--out")
+            .arg(&out)
+            .arg("--depth-dir")
+            .arg(&depth)
+            .current_dir(repo())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && !err.contains("panicked"), "{err}");
+        assert!(err.contains("offers only Intel devices"), "{err}");
+        assert!(!out.exists() && !depth.exists(), "output written despite the error");
+        return;
+    }
+    eprintln!("case: an Intel CPU, which the plugin offers: checking the golden fixtures");
+    openvino_cpu(env, loaded_library()).expect("the plugin offers this Intel CPU");
     let engine = Engine::new(ModelSet::open(&models).unwrap(), options).unwrap();
     for name in ["dtu_scan24_ref0_640x512_v5.npz", "dtu_scan24_ref30_640x512_v5.npz"] {
         let Some(path) = shared_file(&format!("fixtures/official/{name}")) else { return };
@@ -174,6 +213,54 @@ fn openvino_meets_the_golden_fixtures() {
         let again = engine.estimate(&problem).unwrap();
         assert!(est.depth == again.depth, "{name}: two OpenVINO estimates of one problem differ");
         assert_meets_fixture(&format!("{name} openvino"), &est, &problem, &npz);
+    }
+}
+
+/// A relative `--ort-library` is made absolute before anything is derived from it: the run works
+/// from the folder it is relative to, and OpenVINO's plugin (found beside it) loads instead of
+/// being looked for inside ONNX Runtime's own folder.
+#[test]
+fn a_relative_ort_library_is_made_absolute() {
+    let Some(_) = providers() else { return };
+    let lib = loaded_library().expect("loaded").to_path_buf();
+    let root = repo();
+    let Ok(relative) = lib.strip_prefix(&root) else {
+        eprintln!("skipping: ONNX Runtime {} is not inside the checkout", lib.display());
+        return;
+    };
+    assert!(relative.is_relative());
+    let found = cdsmvs::onnx::runtime::find_onnxruntime(Some(relative));
+    // Resolved against the working directory, which for tests is the checkout.
+    assert_eq!(found.unwrap(), lib);
+    let dir = tempfile::tempdir().unwrap();
+    let run = |device: &str, name: &str| {
+        let out = dir.path().join(format!("{name}.ply"));
+        let o = Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
+            .arg("examples/synthetic")
+            .args(["--max-size", "192", "--views", "3", "--threads", "1", "-q", "--backend", "onnx"])
+            .args(["--refs", "0", "--num-consistent", "1", "--device", device, "--ort-library"])
+            .arg(relative)
+            .arg("--out")
+            .arg(&out)
+            .current_dir(&root)
+            .env_remove("ORT_DYLIB_PATH")
+            .output()
+            .unwrap();
+        (o.status.success(), String::from_utf8_lossy(&o.stderr).into_owned(), out)
+    };
+    let (ok, err, out) = run("cpu", "cpu");
+    assert!(ok && out.is_file(), "relative --ort-library on the CPU provider failed:\n{err}");
+    let env = environment(None, 0).unwrap();
+    if !openvino_available(env, loaded_library()) {
+        eprintln!("OpenVINO's plugin is not installed: only the CPU provider was checked");
+        return;
+    }
+    let (ok, err, _) = run("openvino", "ov");
+    assert!(!err.contains("cannot open shared object"), "the plugin's path was not absolute:\n{err}");
+    if host_is_intel() {
+        assert!(ok, "OpenVINO with a relative --ort-library failed:\n{err}");
+    } else {
+        assert!(!ok && err.contains("offers only Intel devices"), "{err}");
     }
 }
 

@@ -341,7 +341,7 @@ fn truncated_onnxruntime_is_an_error_not_a_signal() {
     assert!(err.contains("is a folder"), "{err}");
     assert_eq!(err.matches("ONNX Runtime:").count(), 1, "{err}");
     // The real library passes the check.
-    cdsmvs::io::elf_check::check_onnxruntime_library(&lib).unwrap();
+    cdsmvs::onnx::library_check::check_onnxruntime_library(&lib).unwrap();
 }
 
 // ---- 6. --refs 0,0 --------------------------------------------------------------------------

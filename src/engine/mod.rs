@@ -18,6 +18,7 @@ mod cost;
 mod depth;
 mod estimate;
 pub mod image_cache;
+mod memory;
 pub(crate) mod options;
 pub(crate) mod problem;
 mod refine;
@@ -31,6 +32,7 @@ use ndarray::{s, Array2, Array3, ArrayView2, ArrayView3};
 pub use backend::{Backend, CostLayout, PlanStage, Slab, StageFeatures, StagePlan, Work};
 pub use estimate::{DepthEstimate, StageOutput, Timings};
 pub use image_cache::ImageCache;
+pub use memory::check_memory;
 pub use options::{
     BackendKind, EngineOptions, Resolution, Tuning, WarpPath, DEFAULT_FEATURE_PIXELS, LEAN_PIXELS,
 };

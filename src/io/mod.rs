@@ -3,7 +3,6 @@
 pub mod atomic;
 pub mod colmap_workspace;
 pub mod depth_maps;
-pub mod elf_check;
 pub mod images;
 pub mod models;
 pub mod outputs;

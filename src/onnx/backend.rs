@@ -5,14 +5,14 @@
 
 use std::sync::Mutex;
 
-use ndarray::{Array2, Array4, ArrayView2, ArrayView4, ArrayViewD, Axis};
+use ndarray::{Array2, Array4, ArrayD, ArrayView2, ArrayView3, ArrayView4, ArrayViewD, Axis};
 use ort::session::{RunOptions, Session};
 use ort::value::{DynValue, TensorRef};
 
 use crate::engine::backend::{Backend, CostLayout, PlanStage, Slab, StageFeatures, Work};
 use crate::engine::options::{BackendKind, EngineOptions, Tuning, WarpPath};
 use crate::engine::problem::DepthProblem;
-use crate::engine::warp::{pixel_major, PaddedPixels};
+use crate::engine::warp::{pixel_major, PaddedPixels, WarpMatrix};
 use crate::engine::{StageOutput, Timings};
 use crate::error::{Error, Result};
 use crate::geometry::epipole::EpipolePair;
@@ -20,18 +20,18 @@ use crate::io::images::downsample_nearest2;
 use crate::io::models::ModelSet;
 use crate::native::head;
 use crate::native::isa::Isa;
-use crate::onnx::graph_path::GraphStages;
-use crate::onnx::runtime::{environment, open_session, SessionOptions};
+use crate::onnx::graph_path::{stage_volume, FeatureSessions, GraphStages};
+use crate::onnx::runtime::{environment, lock, open_session, ort_err, SessionOptions};
 
 /// Sessions over the graphs the engine calls (see [`crate::io::models::REQUIRED_GRAPHS`]).
 pub struct OnnxBackend {
-    pub(super) feature_stem: Mutex<Session>,
-    pub(super) feature_tail: Mutex<Session>,
+    feature_stem: Mutex<Session>,
+    feature_tail: Mutex<Session>,
     /// The stages' graphs of the host path (warping and cost volumes on the host); not opened
     /// for the device path.
     host: Option<HostStages>,
     /// The stages' graphs of the device path, when [`EngineOptions::graph_warp`].
-    pub(super) graph: Option<GraphStages>,
+    graph: Option<GraphStages>,
     refine_res: Mutex<Session>,
     /// Run options: plain, and with the shared arena's shrinkage (see [`OnnxBackend::run_options`]).
     run_options: [RunOptions; 2],
@@ -46,16 +46,32 @@ struct HostStages {
     cost_rest: [Mutex<Session>; 3],
 }
 
-pub(super) fn ort_err(what: &str) -> impl Fn(ort::Error) -> Error + '_ {
-    move |e| crate::onnx::runtime::call_error(what, &e)
-}
-
-pub(super) fn lock(m: &Mutex<Session>) -> std::sync::MutexGuard<'_, Session> {
-    // A poisoned lock only means another thread panicked mid-call; the session itself is intact.
-    m.lock().unwrap_or_else(|p| p.into_inner())
-}
-
 impl OnnxBackend {
+    /// The device path's stage graphs (absent when the backend was opened for the host path).
+    fn device_graphs(&self) -> Result<&GraphStages> {
+        self.graph.as_ref().ok_or_else(|| {
+            Error::Model("the ONNX backend was not opened for the device path (--warp graph)".into())
+        })
+    }
+
+    /// One stage's `stageN_volume` graph on host arrays, as the device path runs it: the cost
+    /// volume `[1, C, D, H, W]` of `ref_features` `[P, C, H, W]`, `ref_curvature` `[P, 1, H, W]`,
+    /// `src_features` `[P, C, Hs, Ws]`, the homographies `warps` and the hypotheses `hyp`
+    /// `[D, H, W]` (tests and tools compare it with the engine's Rust warping). The backend must
+    /// have been opened for the device path.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_stage_volume(
+        &self,
+        stage: usize,
+        ref_features: ArrayView4<'_, f32>,
+        ref_curvature: ArrayView4<'_, f32>,
+        src_features: ArrayView4<'_, f32>,
+        warps: &[WarpMatrix],
+        hyp: ArrayView3<'_, f32>,
+    ) -> Result<ArrayD<f32>> {
+        stage_volume(self.device_graphs()?, stage, ref_features, ref_curvature, src_features, warps, hyp)
+    }
+
     /// Load ONNX Runtime and open every graph the backend calls.
     pub fn open(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Self> {
         let env = environment(options.ort_library.as_deref(), options.threads)?;
@@ -355,7 +371,8 @@ impl Backend for OnnxBackend {
         plan: &mut PlanStage<'_>,
         timings: &mut Timings,
     ) -> Result<Vec<StageOutput>> {
-        crate::onnx::graph_path::cascade(self, problem, epipoles, plan, timings)
+        let features = FeatureSessions { stem: &self.feature_stem, tail: &self.feature_tail };
+        crate::onnx::graph_path::cascade(&features, self.device_graphs()?, problem, epipoles, plan, timings)
     }
 
     fn refine_residual(

@@ -270,7 +270,7 @@ fn preload_cuda_wheels(library: Option<&Path>) -> usize {
 /// else in the project's virtualenvs.
 fn find_openvino_plugin(library: Option<&Path>) -> Option<PathBuf> {
     let mut roots: Vec<PathBuf> = library.and_then(site_packages).into_iter().collect();
-    for venv in crate::onnx::runtime::venv_candidates() {
+    for venv in crate::onnx::locate::venv_candidates() {
         let lib = venv.join("lib");
         for py in std::fs::read_dir(&lib).into_iter().flatten().flatten() {
             roots.push(py.path().join("site-packages"));
@@ -302,6 +302,47 @@ fn register_openvino(env: &Environment, library: Option<&Path>) -> Result<()> {
 /// Whether OpenVINO's plugin can be registered (it is installed and loads).
 pub fn openvino_available(env: &Environment, library: Option<&Path>) -> bool {
     register_openvino(env, library).is_ok()
+}
+
+/// The PCI vendor name of the devices OpenVINO's plugin offers: its device discovery skips every
+/// device whose vendor is not Intel (0x8086), whatever OpenVINO itself could run on.
+pub const OPENVINO_VENDOR: &str = "Intel";
+
+/// Whether OpenVINO's plugin (registered) offers this host's CPU. `Err` says why not: the plugin
+/// is missing, or it offers only Intel devices and this CPU is another vendor's.
+pub fn openvino_cpu(env: &Environment, library: Option<&Path>) -> Result<()> {
+    register_openvino(env, library)?;
+    let offered = env.devices().any(|d| {
+        d.ep().is_ok_and(|n| n == ort::ep::OpenVINO::NAME)
+            && d.hardware_device().ty() == ort::memory::DeviceType::CPU
+    });
+    if offered {
+        Ok(())
+    } else {
+        Err(device_err(Device::OpenVino, openvino_no_device(env)))
+    }
+}
+
+/// Why the registered plugin offers no CPU device, naming the CPU's vendor as ONNX Runtime sees it.
+fn openvino_no_device(env: &Environment) -> String {
+    let vendor = env
+        .devices()
+        .map(|d| d.hardware_device())
+        .find(|h| h.ty() == ort::memory::DeviceType::CPU)
+        .and_then(|h| h.vendor().ok().map(str::to_string))
+        .unwrap_or_else(|| "unknown".to_string());
+    if vendor != OPENVINO_VENDOR {
+        format!(
+            "OpenVINO's ONNX Runtime plugin offers only {OPENVINO_VENDOR} devices, and this CPU's vendor is \
+             {vendor}, so --device openvino cannot run on it; use --device cpu (the engine's own kernels, or \
+             ONNX Runtime's CPU provider with --backend onnx)"
+        )
+    } else {
+        format!(
+            "OpenVINO's plugin is loaded but offers no CPU device on this {vendor} CPU; check that OpenVINO \
+             supports it (x86-64 with SSE4.2 or ARM64), or use --device cpu"
+        )
+    }
 }
 
 /// OpenVINO settings: full precision (on CPUs with AMX or AVX-512 BF16 it would otherwise compute
@@ -362,11 +403,7 @@ pub fn execution_provider(
                 })
                 .collect();
             if devices.is_empty() {
-                return Err(device_err(
-                    device,
-                    "OpenVINO's plugin is loaded but offers no CPU device; check that OpenVINO \
-                     supports this CPU (x86-64 with SSE4.2 or ARM64)",
-                ));
+                return Err(device_err(device, openvino_no_device(env)));
             }
             let options =
                 [(format!("{}.load_config", ort::ep::OpenVINO::NAME), openvino_config(threads.max(1)))];

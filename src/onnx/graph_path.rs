@@ -22,8 +22,8 @@ use crate::error::{Error, Result};
 use crate::geometry::epipole::EpipolePair;
 use crate::io::images::downsample_nearest2;
 use crate::io::models::ModelSet;
-use crate::onnx::backend::{lock, ort_err, OnnxBackend};
 use crate::onnx::device::Device;
+use crate::onnx::runtime::{lock, ort_err};
 
 /// The device path's graphs (optional in a model set: written since manifest version 5).
 pub const DEVICE_GRAPHS: [&str; 6] = [
@@ -176,10 +176,16 @@ struct DeviceFeatures {
     curvatures: Vec<DynValue>,
 }
 
+/// The feature network's two graphs (the stem, then the tail with the epipoles).
+pub(crate) struct FeatureSessions<'a> {
+    pub stem: &'a Mutex<Session>,
+    pub tail: &'a Mutex<Session>,
+}
+
 /// The feature network on `images` `[N, 3, h, w]` (N = 1: the reference, shared by every pair) with
 /// `epipoles` `[P, 3]`, outputs left on the device.
 fn device_features(
-    backend: &OnnxBackend,
+    backend: &FeatureSessions<'_>,
     images: Array4<f32>,
     epipoles: Array2<f32>,
     curvatures: bool,
@@ -187,7 +193,7 @@ fn device_features(
 ) -> Result<DeviceFeatures> {
     let image = host_tensor(images, "feature input")?;
     let branches = run_bound(
-        &backend.feature_stem,
+        backend.stem,
         &[("image", &image)],
         &["branch0", "branch1", "branch2"],
         memory,
@@ -201,7 +207,7 @@ fn device_features(
         &["feature1", "feature2", "feature3"]
     };
     let mut out = run_bound(
-        &backend.feature_tail,
+        backend.tail,
         &[
             ("branch0", &branches[0]),
             ("branch1", &branches[1]),
@@ -218,15 +224,13 @@ fn device_features(
 
 /// [`crate::engine::Backend::graph_cascade`] of the ONNX backend.
 pub(crate) fn cascade(
-    backend: &OnnxBackend,
+    backend: &FeatureSessions<'_>,
+    g: &GraphStages,
     problem: &DepthProblem,
     epis: &[EpipolePair],
     plan: &mut PlanStage<'_>,
     timings: &mut Timings,
 ) -> Result<Vec<StageOutput>> {
-    let g = backend.graph.as_ref().ok_or_else(|| {
-        Error::Model("the ONNX backend was not opened for the device path (--warp graph)".into())
-    })?;
     let (memory, host) = (g.device_memory()?, host_memory()?);
     let t = Instant::now();
     let npairs = problem.images.len() - 1;
@@ -293,10 +297,9 @@ pub(crate) fn cascade(
 /// One stage's `stageN_volume` graph on host arrays, as the device path runs it: the cost volume
 /// `[1, C, D, H, W]` of `ref_features` `[P, C, H, W]`, `ref_curvature` `[P, 1, H, W]`,
 /// `src_features` `[P, C, Hs, Ws]`, the homographies `warps` and the hypotheses `hyp`
-/// `[D, H, W]` (tests and tools compare it with the engine's Rust warping). `backend` must have
-/// been opened for the device path.
-pub fn run_stage_volume(
-    backend: &OnnxBackend,
+/// `[D, H, W]` (see [`crate::onnx::OnnxBackend::run_stage_volume`]).
+pub(crate) fn stage_volume(
+    g: &GraphStages,
     stage: usize,
     ref_features: ArrayView4<'_, f32>,
     ref_curvature: ArrayView4<'_, f32>,
@@ -304,9 +307,6 @@ pub fn run_stage_volume(
     warps: &[WarpMatrix],
     hyp: ArrayView3<'_, f32>,
 ) -> Result<ArrayD<f32>> {
-    let g = backend.graph.as_ref().ok_or_else(|| {
-        Error::Model("the ONNX backend was not opened for the device path (--warp graph)".into())
-    })?;
     let sess = g.volume.get(stage).ok_or_else(|| Error::Model(format!("no stage {}", stage + 1)))?;
     let inputs = [
         host_tensor(ref_features.to_owned(), "stage input")?,

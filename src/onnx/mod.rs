@@ -3,6 +3,8 @@
 mod backend;
 pub mod device;
 pub mod graph_path;
+pub mod library_check;
+pub mod locate;
 pub mod runtime;
 
 pub use backend::OnnxBackend;

@@ -1,8 +1,7 @@
 //! Finding and starting ONNX Runtime, and opening sessions on the exported graphs.
 //!
-//! The library is loaded at run time (`ort`'s `load-dynamic`): from an explicit path (the
-//! binary passes `--ort-library` or `ORT_DYLIB_PATH`), then the project's virtualenv
-//! (`onnxruntime` pip wheel), then the usual system library folders.
+//! The library is loaded at run time (`ort`'s `load-dynamic`) from where
+//! [`crate::onnx::locate`] finds it.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -14,96 +13,10 @@ use ort::session::Session;
 use crate::error::{Error, Result};
 use crate::onnx::device::{execution_provider, Device};
 
-/// The ONNX Runtime release the graphs and the `ort` API level are built for.
-pub const ORT_VERSION: &str = "1.31.1";
-
-/// What to run when ONNX Runtime cannot be found.
-pub const ORT_FIX: &str = "python3 -m venv .venv && .venv/bin/pip install onnxruntime==1.31.1 \
-(in the cdsmvs folder), or set ORT_DYLIB_PATH=/path/to/libonnxruntime.so.1.31.1";
+pub use crate::onnx::library_check::{ORT_FIX, ORT_VERSION};
+pub use crate::onnx::locate::find_onnxruntime;
 
 static ENVIRONMENT: OnceLock<std::result::Result<(PathBuf, Environment, usize), String>> = OnceLock::new();
-
-fn lib_names() -> &'static [&'static str] {
-    if cfg!(target_os = "macos") {
-        &["libonnxruntime.dylib", "libonnxruntime.1.31.1.dylib"]
-    } else if cfg!(windows) {
-        &["onnxruntime.dll"]
-    } else {
-        &["libonnxruntime.so.1.31.1", "libonnxruntime.so.1", "libonnxruntime.so"]
-    }
-}
-
-/// `site-packages/onnxruntime/capi/<lib>` inside a virtualenv folder.
-fn in_venv(venv: &Path) -> Option<PathBuf> {
-    let lib = venv.join("lib");
-    let entries = std::fs::read_dir(&lib).ok()?;
-    let mut pythons: Vec<PathBuf> = entries
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("python")))
-        .collect();
-    pythons.sort();
-    for py in pythons {
-        let capi = py.join("site-packages").join("onnxruntime").join("capi");
-        for name in lib_names() {
-            let p = capi.join(name);
-            if p.is_file() {
-                return Some(p);
-            }
-        }
-    }
-    None
-}
-
-/// Folders whose `.venv` counts as "the project's virtualenv": the working directory, the
-/// executable's folder and their ancestors, and this crate's source folder.
-pub(crate) fn venv_candidates() -> Vec<PathBuf> {
-    let mut roots: Vec<PathBuf> = Vec::new();
-    let mut starts = Vec::new();
-    if let Ok(cwd) = std::env::current_dir() {
-        starts.push(cwd);
-    }
-    if let Ok(exe) = std::env::current_exe() {
-        if let Some(dir) = exe.parent() {
-            starts.push(dir.to_path_buf());
-        }
-    }
-    starts.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
-    for s in starts {
-        for anc in s.ancestors() {
-            roots.push(anc.join(".venv"));
-        }
-    }
-    roots
-}
-
-/// Locate the ONNX Runtime shared library: `explicit` (which must be a file), else the
-/// project's virtualenv (`.venv` in the working directory, the executable's folder, their
-/// ancestors or this crate's source folder), else the system library folders.
-pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
-    if let Some(p) = explicit {
-        return if p.is_file() {
-            Ok(p.to_path_buf())
-        } else {
-            Err(Error::Runtime(format!("{} does not name a file; {ORT_FIX}", p.display())))
-        };
-    }
-    for venv in venv_candidates() {
-        if let Some(p) = in_venv(&venv) {
-            return Ok(p);
-        }
-    }
-    let dirs =
-        ["/usr/local/lib", "/usr/lib", "/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/opt/onnxruntime/lib"];
-    for d in dirs {
-        for name in lib_names() {
-            let p = Path::new(d).join(name);
-            if p.is_file() {
-                return Ok(p);
-            }
-        }
-    }
-    Err(Error::Runtime(format!("ONNX Runtime {ORT_VERSION} was not found; {ORT_FIX}")))
-}
 
 /// Load ONNX Runtime once per process and return its environment (later calls reuse it).
 ///
@@ -116,7 +29,7 @@ pub fn environment(explicit: Option<&Path>, threads: usize) -> Result<&'static E
     let res = ENVIRONMENT.get_or_init(|| {
         let path = find_onnxruntime(explicit).map_err(|e| e.to_string())?;
         // A truncated or foreign file would be mapped by dlopen and die of SIGBUS; refuse it first.
-        crate::io::elf_check::check_onnxruntime_library(&path).map_err(|e| e.to_string())?;
+        crate::onnx::library_check::check_onnxruntime_library(&path).map_err(|e| e.to_string())?;
         let builder = ort::init_from(&path)
             .map_err(|e| {
                 format!(
@@ -162,6 +75,17 @@ pub fn pool_threads() -> Option<usize> {
 /// The library file the process loaded, once [`environment`] succeeded.
 pub fn loaded_library() -> Option<&'static Path> {
     ENVIRONMENT.get().and_then(|r| r.as_ref().ok()).map(|(p, _, _)| p.as_path())
+}
+
+/// [`call_error`] for `what`, as a `map_err` argument.
+pub(crate) fn ort_err(what: &str) -> impl Fn(ort::Error) -> Error + '_ {
+    move |e| call_error(what, &e)
+}
+
+/// Locks a session's mutex. A poisoned lock only means another thread panicked mid-call; the
+/// session itself is intact.
+pub(crate) fn lock(m: &std::sync::Mutex<Session>) -> std::sync::MutexGuard<'_, Session> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// The error of a failed graph call: [`Error::OutOfMemory`] when ONNX Runtime could not allocate

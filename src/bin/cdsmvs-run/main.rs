@@ -343,7 +343,7 @@ fn engine_options(e: &EngineArgs, threads: usize) -> Result<(EngineOptions, Vec<
         EngineOptions { device, ..options.clone() }.validate()?;
     }
     if let Some(lib) = &options.ort_library {
-        cdsmvs::io::elf_check::check_onnxruntime_library(lib)?;
+        cdsmvs::onnx::library_check::check_onnxruntime_library(lib)?;
     }
     cdsmvs::io::images::set_max_image_pixels(e.max_image_pixels);
     let first = devices.first().copied().unwrap_or(Device::Cpu);
@@ -460,7 +460,7 @@ fn run_oneshot(cli: RunArgs) -> Result<()> {
 
     let scene = open_scene(&scene_path, cli.engine.numdepth, cli.engine.bbox_margin)?;
     if let Some(limit) = cdsmvs::limits::memory_limit() {
-        cdsmvs::limits::check_memory(&options, &scene, limit)?;
+        cdsmvs::engine::check_memory(&options, &scene, limit)?;
     }
     let refs = parse_refs(cli.engine.refs.as_deref(), &scene)?;
     let (_, models) = open_models(&cli.engine)?;
@@ -563,7 +563,7 @@ fn run_estimate(cmd: EstimateCmd) -> Result<()> {
     init_threads(cmd.common.threads)?;
     let scene = open_scene(&cmd.scene, cmd.engine.numdepth, cmd.engine.bbox_margin)?;
     if let Some(limit) = cdsmvs::limits::memory_limit() {
-        cdsmvs::limits::check_memory(&options, &scene, limit)?;
+        cdsmvs::engine::check_memory(&options, &scene, limit)?;
     }
     let refs = shard.select(&parse_refs(cmd.engine.refs.as_deref(), &scene)?);
     let (models_dir, models) = open_models(&cmd.engine)?;

@@ -5,7 +5,7 @@
 //!
 //! The library's allocations are infallible (as Rust's collections are), and the options that
 //! size the big buffers are checked against the memory limit before any work
-//! (`cdsmvs::limits::check_memory`); this catches what the estimate cannot foresee: a limit on
+//! (`cdsmvs::engine::check_memory`); this catches what the estimate cannot foresee: a limit on
 //! address space that thread stacks and allocator arenas also use, or other processes' memory.
 
 use std::alloc::{GlobalAlloc, Layout, System};

@@ -13,6 +13,13 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 
+/// The ONNX Runtime release the graphs and the `ort` API level are built for.
+pub const ORT_VERSION: &str = "1.31.1";
+
+/// What to run when ONNX Runtime cannot be found.
+pub const ORT_FIX: &str = "python3 -m venv .venv && .venv/bin/pip install onnxruntime==1.31.1 \
+(in the cdsmvs folder), or set ORT_DYLIB_PATH=/path/to/libonnxruntime.so.1.31.1";
+
 /// The symbol every ONNX Runtime library exports (the entry point `ort` looks up).
 pub const ORT_ENTRY_SYMBOL: &str = "OrtGetApiBase";
 
@@ -90,7 +97,7 @@ fn read_at(file: &mut File, path: &Path, offset: u64, len: u64, size: u64, what:
 /// symbol table defines `symbol`. A file that is not ELF at all is refused on ELF platforms.
 pub fn check_shared_library(path: &Path, symbol: Option<&str>) -> Result<()> {
     let meta = std::fs::metadata(path)
-        .map_err(|e| Error::Runtime(format!("{}: {e}; {}", path.display(), crate::onnx::runtime::ORT_FIX)))?;
+        .map_err(|e| Error::Runtime(format!("{}: {e}; {}", path.display(), ORT_FIX)))?;
     if meta.is_dir() {
         return Err(Error::Runtime(format!(
             "{} is a folder; give the library file itself (e.g. {}/libonnxruntime.so.1.31.1)",
