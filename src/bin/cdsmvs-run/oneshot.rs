@@ -1,0 +1,145 @@
+//! `cdsmvs-run SCENE --out fused.ply`: every view estimated in memory, then fused against all
+//! other views.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use cdsmvs::engine::{Engine, EngineOptions};
+use cdsmvs::fusion::{fuse, FusionView};
+use cdsmvs::io::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
+use cdsmvs::io::ply::write_ply;
+use cdsmvs::pipeline::{
+    for_each_estimate, fusion_view_masked, median_depth, write_depth_outputs, LoadOptions,
+};
+use cdsmvs::store::file_stems;
+use clap::Args;
+
+use crate::args::{
+    check_out, engine_options, fusion_settings, init_threads, open_models, open_scene, parse_refs,
+    ply_format, progress_bar, CommonArgs, EngineArgs, FusionArgs,
+};
+
+/// The one-shot run: estimate every view in memory, then fuse against all other views.
+#[derive(Debug, Args)]
+pub(crate) struct RunArgs {
+    /// Scene folder in the MVSNet layout: images/, cams/*_cam.txt and pair.txt.
+    #[arg(required = true)]
+    pub(crate) scene: Option<PathBuf>,
+    /// Where to write the fused point cloud (PLY with normals and colours).
+    #[arg(long, default_value = "fused.ply")]
+    pub(crate) out: PathBuf,
+    /// Also write each view's depth (PFM and EXR), confidences and a colourised depth PNG here,
+    /// named by the image's stem.
+    #[arg(long)]
+    pub(crate) depth_dir: Option<PathBuf>,
+    /// Also write a COLMAP dense workspace (depth and normal maps in COLMAP's .bin format) here.
+    #[arg(long)]
+    pub(crate) colmap_workspace: Option<PathBuf>,
+    #[command(flatten)]
+    pub(crate) engine: EngineArgs,
+    #[command(flatten)]
+    pub(crate) fusion: FusionArgs,
+    #[command(flatten)]
+    pub(crate) common: CommonArgs,
+}
+
+pub(crate) fn run(cli: RunArgs) -> Result<()> {
+    let scene_path = cli.scene.clone().context("SCENE is required")?;
+    let (options, devices) = engine_options(&cli.engine, cli.common.threads)?;
+    let (method, prob_thresholds, mask) = fusion_settings(&cli.fusion, options.ndepths.len())?;
+    init_threads(cli.common.threads)?;
+    check_out(&cli.out)?;
+    for (opt, dir) in [("--depth-dir", &cli.depth_dir), ("--colmap-workspace", &cli.colmap_workspace)] {
+        dir.as_deref().map(|d| cdsmvs::io::outputs::check_output_dir(opt, d)).transpose()?;
+    }
+
+    let scene = open_scene(&scene_path, cli.engine.numdepth, cli.engine.bbox_margin)?;
+    if let Some(limit) = cdsmvs::limits::memory_limit() {
+        cdsmvs::engine::check_memory(&options, &scene, limit)?;
+    }
+    let refs = parse_refs(cli.engine.refs.as_deref(), &scene)?;
+    let (_, models) = open_models(&cli.engine)?;
+    let engines = devices
+        .iter()
+        .map(|&device| Engine::new(models.clone(), EngineOptions { device, ..options.clone() }))
+        .collect::<cdsmvs::Result<Vec<Engine>>>()?;
+    let stems = file_stems(&scene);
+
+    let t0 = Instant::now();
+    let bar = progress_bar(refs.len(), cli.common.quiet, "depth maps");
+    let mut views: Vec<FusionView> = Vec::with_capacity(refs.len());
+    let load = LoadOptions { prefetch: !cli.engine.no_prefetch, ..LoadOptions::default() };
+    // Depth outputs are written (and synced) by a second thread while the next view is
+    // estimated; the bounded queue holds at most two estimates.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<(String, cdsmvs::engine::DepthEstimate)>(2);
+    let writer_dir = cli.depth_dir.clone();
+    let writer = std::thread::Builder::new()
+        .name("cdsmvs-writer".into())
+        .spawn(move || -> cdsmvs::Result<()> {
+            let Some(dir) = writer_dir else { return Ok(()) };
+            for (name, est) in rx {
+                let t = Instant::now();
+                write_depth_outputs(&dir, &name, &est)?;
+                tracing::debug!(view = %name, seconds = t.elapsed().as_secs_f64(), "depth outputs written");
+            }
+            Ok(())
+        })
+        .context("could not start the depth-map writer thread")?;
+    let estimated = for_each_estimate(&engines, &scene, &refs, load, |r, estimated| {
+        let name = scene.views[r].name.clone();
+        bar.set_message(name.clone());
+        let (problem, est) = match estimated {
+            Ok(p) => p,
+            Err(cdsmvs::Error::Scene(msg)) if scene.pairs.get(r).is_none_or(|p| p.is_empty()) => {
+                tracing::warn!("skipping view {name}: {msg}");
+                bar.inc(1);
+                return Ok(());
+            }
+            Err(e) => return Err(e),
+        };
+        tracing::info!(
+            view = %name,
+            seconds = est.timings.total,
+            median_depth = median_depth(&est.depth).unwrap_or(0.0),
+            "depth map"
+        );
+        views.push(fusion_view_masked(&scene, &problem, &est, &mask));
+        // A closed queue means the writer stopped on an error, which is reported below.
+        if cli.depth_dir.is_some() && tx.send((stems[r].clone(), est)).is_err() {
+            return Err(cdsmvs::Error::Scene("the depth-map writer stopped".into()));
+        }
+        bar.inc(1);
+        Ok(())
+    });
+    drop(tx);
+    let written = writer.join().map_err(|_| anyhow::anyhow!("the depth-map writer thread panicked"))?;
+    // A write error explains a stopped run better than the stop itself.
+    written.context("writing depth maps")?;
+    estimated?;
+    bar.finish_and_clear();
+    if views.is_empty() {
+        bail!("no view of {} could be estimated (every view lacks source views)", scene_path.display());
+    }
+    let depth_secs = t0.elapsed().as_secs_f64();
+
+    // Pairs for fusion in the fused views' own numbering: all other fused views (fusibile's rule).
+    let cloud = fuse(&views, None, &method)?;
+    write_ply(&cli.out, &cloud, ply_format(&cli.fusion))?;
+    if let Some(ws) = &cli.colmap_workspace {
+        let opts = ColmapWorkspaceOptions { prob_thresholds, ..Default::default() };
+        write_colmap_workspace(ws, &views, &opts)?;
+    }
+    if !cli.common.quiet {
+        eprint!("{}", cloud.summary);
+        eprintln!(
+            "{} depth maps in {:.1} s ({:.2} s each), {} points written to {}",
+            views.len(),
+            depth_secs,
+            depth_secs / views.len() as f64,
+            cloud.len(),
+            cli.out.display()
+        );
+    }
+    Ok(())
+}
