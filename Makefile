@@ -74,6 +74,7 @@ python-engine-test: $(VENV)/.dev $(VENV)/.engine build
 	$(PY) -m pytest -q bindings/python/tests
 
 lint: $(VENV)/.dev
+	python3 scripts/module_cycles.py src
 	cargo fmt --check
 	cargo clippy $(CARGO_FLAGS) --all-targets -- -D warnings
 	$(VENV)/bin/ruff check python scripts

@@ -16,8 +16,8 @@ import sys
 from pathlib import Path
 
 PATH = re.compile(r"\bcrate((?:::[A-Za-z_][A-Za-z0-9_]*)++)(?!::\{)")
-USE_GROUP = re.compile(r"\buse\s+crate::([A-Za-z0-9_:]*)\{([^;]*)\};", re.S)
-REEXPORT = re.compile(r"\bpub(?:\([a-z]+\))?\s+use\s+([A-Za-z0-9_:]+)(?:::\{([^;]*)\}|::([A-Za-z0-9_]+))\s*;", re.S)
+USE_GROUP = re.compile(r"\buse\s+crate::([A-Za-z0-9_:]*)\{([^;]*)\};", re.DOTALL)
+REEXPORT = re.compile(r"\bpub(?:\([a-z]+\))?\s+use\s+([A-Za-z0-9_:]+)(?:::\{([^;]*)\}|::([A-Za-z0-9_]+))\s*;", re.DOTALL)
 
 
 def module_files(src: Path) -> dict[tuple[str, ...], Path]:
@@ -36,7 +36,7 @@ def module_files(src: Path) -> dict[tuple[str, ...], Path]:
 
 def strip_comments(text: str) -> str:
     text = re.sub(r"//[^\n]*", "", text)
-    return re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+    return re.sub(r"/\*.*?\*/", "", text, flags=re.DOTALL)
 
 
 def reexports(mods: dict[tuple[str, ...], Path]) -> dict[tuple[str, ...], dict[str, tuple[str, ...]]]:
@@ -140,7 +140,7 @@ def main() -> int:
     mods = module_files(src)
     graph = edges(mods, reexports(mods))
     found = cycles(graph)
-    name = lambda m: str(mods[m].relative_to(src))  # noqa: E731
+    name = lambda m: str(mods[m].relative_to(src))
     for comp in found:
         members = set(comp)
         print("circle: " + ", ".join(name(m) for m in comp))
