@@ -5,7 +5,7 @@
 //!
 //! The scene is the bundled example's 7 views repeated in groups, each group's world shifted (so
 //! the groups' clouds lie side by side), at 64x64 on the native backend with one thread per
-//! process. `SOAK_GROUPS` (default 30: 210 views), `SOAK_KILLS` (default 40 kills in all) and
+//! process. `SOAK_GROUPS` (default 30: 210 views), `SOAK_KILLS` (default 60 kills in all) and
 //! `SOAK_SEED` change it; the test prints its numbers.
 
 use std::collections::BTreeMap;
@@ -167,7 +167,7 @@ struct Shard {
 #[test]
 fn two_shards_killed_at_random_many_times_give_the_uninterrupted_store_and_cloud() {
     let groups = env_or("SOAK_GROUPS", 30) as usize;
-    let max_kills = env_or("SOAK_KILLS", 40) as usize;
+    let max_kills = env_or("SOAK_KILLS", 60) as usize;
     let seed = env_or("SOAK_SEED", 20261220) | 1;
     let tmp = tempfile::tempdir().unwrap();
     let scene = tmp.path().join("scene");

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use cdsmvs::engine::{Engine, EngineOptions, Resolution};
+use cdsmvs::engine::{BackendKind, Engine, EngineOptions, Resolution};
 use cdsmvs::io::models::ModelSet;
 use cdsmvs::pipeline::LoadOptions;
 use cdsmvs::scene::{Scene, SceneOptions};
@@ -17,8 +17,12 @@ fn root() -> PathBuf {
 fn setup() -> (Engine, Scene, EstimateSettings) {
     let scene = Scene::open(root().join("examples/synthetic"), &SceneOptions::default()).expect("example");
     let models = ModelSet::open(root().join("models")).expect("bundled models");
-    let opts =
-        EngineOptions { resolution: Resolution::Exact(128, 128), views: 3, ..EngineOptions::default() };
+    let opts = EngineOptions {
+        resolution: Resolution::Exact(128, 128),
+        views: 3,
+        backend: BackendKind::Native,
+        ..EngineOptions::default()
+    };
     let settings = EstimateSettings::new(&opts, &root().join("models"), 0.02).unwrap();
     (Engine::new(models, opts).expect("engine"), scene, settings)
 }

@@ -127,7 +127,7 @@ impl Engine {
     /// keeping those it loads there (the views of neighbouring references overlap).
     ///
     /// First the options are checked against the memory limit for the scene's largest view
-    /// ([`crate::limits::check_memory`]): sizes that cannot fit are an error here, before any
+    /// ([`check_memory`]): sizes that cannot fit are an error here, before any
     /// buffer is allocated, for every caller (the command line, the Python module, embedders).
     pub fn problem_cached(
         &self,
@@ -143,7 +143,7 @@ impl Engine {
     /// was given with [`Engine::set_memory_limit`]); returns the estimate in bytes (0: no limit).
     pub fn check_memory(&self, scene: &Scene) -> Result<u64> {
         match self.memory_limit {
-            Some(limit) => crate::limits::check_memory(&self.options, scene, limit),
+            Some(limit) => memory::check_memory(&self.options, scene, limit),
             None => Ok(0),
         }
     }

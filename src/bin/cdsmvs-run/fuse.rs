@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use cdsmvs::fusion::streaming::{fuse_gipuma_streaming, ViewSource};
 use cdsmvs::fusion::{fuse, FusionMethod, FusionView};
+use cdsmvs::io::outputs::{check_not_input, Inputs};
 use cdsmvs::io::ply::write_ply;
 use cdsmvs::io::ply_stream::PlyStream;
 use cdsmvs::store::{DepthStore, StoredViews};
@@ -65,6 +66,10 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     let (store, settings) = DepthStore::open(&cmd.work)?;
     let scene = open_scene(&cmd.scene, settings.numdepth, settings.bbox_margin)?;
     let refs = parse_refs(cmd.refs.as_deref(), &scene)?;
+    // The cloud must not replace an input image or cam file, or a file of the store.
+    let mut inputs = Inputs::new(scene.input_files());
+    inputs.extend(store.own_files());
+    check_not_input("--out", &cmd.out, &inputs)?;
     let stored = StoredViews::open(&store, &settings, &scene, &refs, mask)?;
     let t0 = Instant::now();
     let format = ply_format(&cmd.fusion);

@@ -12,6 +12,7 @@ mod estimate;
 mod fuse;
 mod oneshot;
 mod oom;
+mod signals;
 
 /// Out of memory is a named error, not an abort (see [`oom`]).
 #[global_allocator]
@@ -66,6 +67,8 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 fn main() -> ExitCode {
+    // Before any other thread starts: they inherit the blocked signals.
+    signals::install();
     let cli = Cli::parse();
     init_logging(match &cli.command {
         None => cli.run.common.verbose,

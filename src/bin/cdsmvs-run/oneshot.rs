@@ -8,7 +8,9 @@ use anyhow::{bail, Context, Result};
 use cdsmvs::engine::{Engine, EngineOptions};
 use cdsmvs::fusion::{fuse, FusionView};
 use cdsmvs::io::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
+use cdsmvs::io::outputs::{check_dir_not_input, check_files_not_input, check_not_input, Inputs};
 use cdsmvs::io::ply::write_ply;
+use cdsmvs::pipeline::depth_output_paths;
 use cdsmvs::pipeline::{
     for_each_estimate, fusion_view_masked, median_depth, write_depth_outputs, LoadOptions,
 };
@@ -59,12 +61,23 @@ pub(crate) fn run(cli: RunArgs) -> Result<()> {
         cdsmvs::engine::check_memory(&options, &scene, limit)?;
     }
     let refs = parse_refs(cli.engine.refs.as_deref(), &scene)?;
-    let (_, models) = open_models(&cli.engine)?;
+    let (models_dir, models) = open_models(&cli.engine)?;
     let engines = devices
         .iter()
         .map(|&device| Engine::new(models.clone(), EngineOptions { device, ..options.clone() }))
         .collect::<cdsmvs::Result<Vec<Engine>>>()?;
     let stems = file_stems(&scene);
+    // No output may replace an input: an image, a cam file, a model file.
+    let mut inputs = Inputs::new(scene.input_files());
+    inputs.extend([&models_dir]);
+    check_not_input("--out", &cli.out, &inputs)?;
+    if let Some(dir) = &cli.depth_dir {
+        let files = refs.iter().flat_map(|&r| depth_output_paths(dir, &stems[r]));
+        check_files_not_input("--depth-dir", files, &inputs)?;
+    }
+    if let Some(ws) = &cli.colmap_workspace {
+        check_dir_not_input("--colmap-workspace", ws, &inputs)?;
+    }
 
     let t0 = Instant::now();
     let bar = progress_bar(refs.len(), cli.common.quiet, "depth maps");
