@@ -68,77 +68,10 @@ fn path_str(p: &std::path::Path) -> Value {
     Value::Str(p.display().to_string())
 }
 
-/// The command line's options that are keywords of this module, as the module spells them.
-const KEYWORDS: &[(&str, &str)] = &[
-    ("--lean-memory on", "lean_memory=True"),
-    ("--lean-memory", "lean_memory"),
-    ("--size", "size"),
-    ("--max-size", "max_size"),
-    ("--numdepth", "numdepth"),
-    ("--ndepths", "ndepths"),
-    ("--ratios", "ratios"),
-    ("--views", "views"),
-    ("--threads", "threads"),
-    ("--interval-scale", "interval_scale"),
-    ("--temperature", "temperature"),
-    ("--backend", "backend"),
-    ("--device", "device"),
-    ("--warp", "warp"),
-    ("--cpu-level", "cpu_level"),
-    ("--pad", "pad"),
-    ("--ort-library", "ort_library"),
-    ("--models", "models"),
-    ("--prob-thresholds", "prob_thresholds"),
-    ("--disp-thresh", "disp_thresh"),
-    ("--num-consistent", "num_consistent"),
-    ("--normal-thresh", "normal_thresh"),
-    ("--reproj-px", "reproj_px"),
-    ("--rel-depth", "rel_depth"),
-    ("--min-views", "min_views"),
-    ("--range-end-mask", "range_end_mask"),
-    ("--bbox-margin", "bbox_margin"),
-];
-
-/// `text` with the command line's option names replaced by this module's keywords, so a message
-/// names options the caller can give (`--max-size` is `max_size=` here); other words are kept.
-pub fn pythonic(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    let mut rest = text;
-    'outer: while let Some(i) = rest.find("--") {
-        out.push_str(&rest[..i]);
-        let tail = &rest[i..];
-        // An option starts a word (not `a--b` in a path).
-        if out.ends_with(|c: char| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-            out.push_str("--");
-            rest = &tail[2..];
-            continue;
-        }
-        // Longest match first, and only whole option names.
-        let mut best: Option<(&str, &str)> = None;
-        for &(flag, kw) in KEYWORDS {
-            let whole = tail.strip_prefix(flag).is_some_and(|after| {
-                !after.starts_with(|c: char| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-            });
-            if whole && best.is_none_or(|(b, _)| flag.len() > b.len()) {
-                best = Some((flag, kw));
-            }
-        }
-        if let Some((flag, kw)) = best {
-            out.push_str(kw);
-            rest = &tail[flag.len()..];
-            continue 'outer;
-        }
-        out.push_str("--");
-        rest = &tail[2..];
-    }
-    out.push_str(rest);
-    out
-}
-
 /// The engine's error as its Python exception: options and data are `ValueError`s, files
 /// `OSError`s, ONNX Runtime `RuntimeError`s; `str(e)` is the engine's message.
 pub fn to_py(e: Error) -> PyErr {
-    let message = pythonic(&e.to_string());
+    let message = e.to_string();
     let (class, attrs): (&str, Vec<Attr>) = match &e {
         Error::Io { path, error: source } => {
             let mut a = vec![("filename", path_str(path))];
@@ -157,7 +90,7 @@ pub fn to_py(e: Error) -> PyErr {
         }
         Error::InvalidOption { name, value, .. } => (
             "InvalidOptionError",
-            vec![("option", Value::Str(pythonic(name))), ("value", Value::Str(value.clone()))],
+            vec![("option", Value::Str((*name).to_string())), ("value", Value::Str(value.clone()))],
         ),
         Error::Scene(_) | Error::Shape(_) => ("InvalidDataError", Vec::new()),
         Error::Model(_) => ("ModelError", Vec::new()),

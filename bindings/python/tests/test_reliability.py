@@ -42,9 +42,7 @@ except ce.Error as e:
     assert proc.returncode == 0, f"the process ended with {proc.returncode}: {proc.stderr[-2000:]}"
     assert "would need about" in proc.stdout and "GiB" in proc.stdout, proc.stdout + proc.stderr
     assert proc.stdout.startswith("InvalidOptionError"), proc.stdout
-    # The advice names this module's keywords, not the command line's options.
-    assert "max_size" in proc.stdout and "lean_memory=True" in proc.stdout, proc.stdout
-    assert "--" not in proc.stdout, proc.stdout
+
 
 
 @pytest.mark.parametrize(
