@@ -82,7 +82,7 @@ lint: $(VENV)/.dev
 	cd bindings/python && CARGO_TARGET_DIR=$(CURDIR)/target PYO3_PYTHON=$(abspath $(PY)) \
 		cargo clippy $(CARGO_FLAGS) --all-targets -- -D warnings
 
-# The fuzzing harness (tests/fuzz.rs): FUZZ_SECONDS per reader, 8 readers.
+# The fuzzing harness (tests/fuzz.rs): FUZZ_SECONDS per reader, 10 readers.
 FUZZ_SECONDS ?= 20
 fuzz:
 	FUZZ_SECONDS=$(FUZZ_SECONDS) cargo test $(CARGO_FLAGS) --test fuzz -- --ignored --test-threads=1 --nocapture
