@@ -325,24 +325,46 @@ fn bad_models_end_with_clear_errors() {
     let msg = open_err(&root);
     assert!(msg.contains("img_02.png") && msg.contains("missing") && msg.contains("images.bin"), "{msg}");
 
-    // A distorted camera model: the fix is named.
+    // A distorted camera model is undistorted on load: a pinhole view of COLMAP's size rule.
     let mut d = m.clone();
     d.cameras.get_mut(&1).unwrap().model = CameraModel::OpenCv;
     d.cameras.get_mut(&1).unwrap().params = vec![F, F, 32.0, 24.0, 0.1, 0.0, 0.0, 0.0];
     let (_t, root) = project(&d);
-    let msg = open_err(&root);
-    assert!(
-        msg.contains("OPENCV") && msg.contains("colmap image_undistorter") && msg.contains("cameras.bin"),
-        "{msg}"
-    );
-    // ... but a distortion model with all-zero distortion is a pinhole camera.
+    let s = Scene::open(&root, &SceneOptions::default()).unwrap();
+    assert!(s.views.iter().all(|v| v.undistortion.is_some()));
+    // Pincushion: the view shrinks.
+    assert!(s.views[0].width < 64 && s.views[0].height < 48, "{}x{}", s.views[0].width, s.views[0].height);
+    // ... a distortion model with all-zero distortion is a pinhole camera.
     d.cameras.get_mut(&1).unwrap().params = vec![F, F, 32.0, 24.0, 0.0, 0.0, 0.0, 0.0];
     let (_t, root) = project(&d);
-    Scene::open(&root, &SceneOptions::default()).unwrap();
-    // Fisheye models are never pinhole.
+    let s = Scene::open(&root, &SceneOptions::default()).unwrap();
+    assert!(s.views.iter().all(|v| v.undistortion.is_none()));
+    // Fisheye models are never pinhole: undistorted even with zero parameters.
     d.cameras.get_mut(&1).unwrap().model = CameraModel::OpenCvFisheye;
     let (_t, root) = project(&d);
-    assert!(open_err(&root).contains("image_undistorter"));
+    assert!(Scene::open(&root, &SceneOptions::default()).unwrap().views[0].undistortion.is_some());
+    // Bad distortion parameters are named errors.
+    d.cameras.get_mut(&1).unwrap().params = vec![F, F, 32.0, 24.0, f64::NAN, 0.0, 0.0, 0.0];
+    let (_t, root) = project(&d);
+    let msg = open_err(&root);
+    assert!(
+        msg.contains("OPENCV_FISHEYE") && msg.contains("not a finite number") && msg.contains("camera 1"),
+        "{msg}"
+    );
+    d.cameras.get_mut(&1).unwrap().model = CameraModel::SimpleRadial;
+    d.cameras.get_mut(&1).unwrap().params = vec![F / 4.0, 32.0, 24.0, -3.0];
+    let (_t, root) = project(&d);
+    let msg = open_err(&root);
+    assert!(msg.contains("cannot be undistorted") && msg.contains("image_undistorter"), "{msg}");
+    // A model cdsmvs does not undistort: the model and the fix are named.
+    d.cameras.get_mut(&1).unwrap().model = CameraModel::Fov;
+    d.cameras.get_mut(&1).unwrap().params = vec![F, F, 32.0, 24.0, 0.9];
+    let (_t, root) = project(&d);
+    let msg = open_err(&root);
+    assert!(
+        msg.contains("FOV") && msg.contains("colmap image_undistorter") && msg.contains("cameras.bin"),
+        "{msg}"
+    );
 
     // A view that observes no point.
     let mut np = m.clone();

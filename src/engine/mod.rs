@@ -157,7 +157,22 @@ impl Engine {
         )?;
         timings.refine += t.elapsed().as_secs_f64();
 
-        let (depth, stages) = crop_to_content(problem, refined, stages);
+        let (mut depth, stages) = crop_to_content(problem, refined, stages);
+        if let Some(mask) = &problem.mask {
+            if mask.dim() != depth.dim() {
+                return Err(Error::Shape(format!(
+                    "the mask of view {} is {:?}, its depth map {:?}; give the problem a mask of the depth map's size",
+                    problem.reference,
+                    mask.dim(),
+                    depth.dim()
+                )));
+            }
+            depth.zip_mut_with(mask, |d, &masked| {
+                if masked {
+                    *d = 0.0;
+                }
+            });
+        }
         timings.total = t_all.elapsed().as_secs_f64();
         tracing::debug!(
             view = problem.reference,

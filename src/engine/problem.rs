@@ -12,7 +12,7 @@ use crate::engine::image_cache::{ImageCache, ImageKey};
 use crate::engine::options::{EngineOptions, Resolution};
 use crate::error::{Error, Result};
 use crate::geometry::camera::Camera;
-use crate::io::images::{load_rgb8, network_size, pad_to_multiple, resize_rgb8};
+use crate::io::images::{network_size, pad_to_multiple, resize_rgb8};
 use crate::scene::Scene;
 
 /// The inputs of one depth map: view 0 is the reference.
@@ -30,6 +30,9 @@ pub struct DepthProblem {
     pub view_indices: Vec<usize>,
     /// `(width, height)` of the image content when it was padded; outputs are cropped to it.
     pub content_size: Option<(usize, usize)>,
+    /// The reference view's mask at the depth map's size (`[H, W]` of the content, `true`: no
+    /// depth there); `None`: nothing masked. The images are not masked: the network sees them whole.
+    pub mask: Option<ndarray::Array2<bool>>,
 }
 
 /// [`crate::engine::Engine::problem_cached`]: the problem of `reference`, taking the views' resized images from `cache` when it holds them and
@@ -114,7 +117,7 @@ pub(crate) fn load_problem(
             }
             let rgb = match dec {
                 Some(rgb) => rgb,
-                None => Arc::new(load_rgb8(&scene.views[i].image_path)?),
+                None => Arc::new(scene.views[i].load_rgb8()?),
             };
             let (h0, w0, _) = rgb.dim();
             let img = resize_rgb8(&rgb, th, tw);
@@ -153,5 +156,6 @@ pub(crate) fn load_problem(
         seconds = t_load.elapsed().as_secs_f64(),
         "problem"
     );
-    Ok(DepthProblem { images, cameras, range, reference, view_indices: indices, content_size })
+    let mask = ref_view.load_mask()?.map(|m| crate::scene::mask::resize_mask(&m, th, tw));
+    Ok(DepthProblem { images, cameras, range, reference, view_indices: indices, content_size, mask })
 }

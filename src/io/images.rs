@@ -60,7 +60,7 @@ fn reader(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::
     Ok(reader)
 }
 
-fn open_image(path: &Path) -> Result<image::DynamicImage> {
+pub(crate) fn open_image(path: &Path) -> Result<image::DynamicImage> {
     use image::ImageDecoder;
     let decoder = reader(path)?.into_decoder().map_err(|e| img_err(path, e))?;
     let (w, h) = decoder.dimensions();

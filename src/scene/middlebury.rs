@@ -305,6 +305,8 @@ pub fn open(path: &Path, opts: &SceneOptions) -> Result<Scene> {
             width,
             height,
             depth: None,
+            undistortion: None,
+            mask: None,
         });
     }
 

@@ -3,6 +3,7 @@
 pub mod cam_file;
 pub mod colmap;
 pub mod detect;
+pub mod mask;
 pub mod middlebury;
 pub mod mvsnet;
 pub mod pair;
@@ -10,8 +11,11 @@ pub mod view_selection;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
+pub use colmap::undistort::Undistortion;
 pub use detect::{detect, SceneKind};
+pub use mask::MaskSource;
 pub use middlebury::BoundingBox;
 pub use view_selection::SelectionParams;
 
@@ -33,6 +37,11 @@ pub struct View {
     pub height: u32,
     /// Depth range searched in this view, when known.
     pub depth: Option<DepthRange>,
+    /// How the image file is resampled to `camera` when it is loaded (a distorted COLMAP camera,
+    /// see [`colmap::undistort`]); `None`: the file is the view as it is.
+    pub undistortion: Option<Arc<Undistortion>>,
+    /// Where the view may give no depth ([`mask`]); `None`: nowhere masked.
+    pub mask: Option<MaskSource>,
 }
 
 /// A set of views plus the source views to use for each reference view (best first, with scores).
@@ -67,6 +76,9 @@ pub struct SceneOptions {
     pub depth_margin: f64,
     /// COLMAP: the folder the model's image names are relative to (default: found next to the model).
     pub image_dir: Option<PathBuf>,
+    /// The folder of the views' masks (`--masks`); `None`: `masks/` beside the images when it
+    /// exists (see [`mask`]).
+    pub masks: Option<PathBuf>,
     /// Middlebury: use the README's bounding box for the depth ranges (else the frustum overlap).
     pub use_bounding_box: bool,
     /// Middlebury: the box is enlarged by this fraction of its size on each side first. The READMEs'
@@ -85,6 +97,7 @@ impl Default for SceneOptions {
             depth_percentile: 1.0,
             depth_margin: 0.25,
             image_dir: None,
+            masks: None,
             use_bounding_box: true,
             bbox_margin: 0.02,
         }
@@ -170,14 +183,20 @@ impl Scene {
             None => detect(path)?,
         };
         tracing::info!(scene = %path.display(), ?kind, "opening scene");
-        match kind {
-            SceneKind::Mvsnet => mvsnet::open(path),
-            SceneKind::Colmap if path.is_file() => {
-                colmap::open(path.parent().unwrap_or(Path::new(".")), options)
+        let dir = if path.is_file() { path.parent().unwrap_or(Path::new(".")) } else { path };
+        let (mut scene, image_dir) = match kind {
+            SceneKind::Mvsnet => (mvsnet::open(path)?, path.join("images")),
+            SceneKind::Colmap => {
+                let scene = colmap::open(dir, options)?;
+                let image_dir = colmap::locate(dir, options.image_dir.as_deref())
+                    .map(|l| l.image_dir)
+                    .unwrap_or_else(|| dir.join("images"));
+                (scene, image_dir)
             }
-            SceneKind::Colmap => colmap::open(path, options),
-            SceneKind::Middlebury => middlebury::open(path, options),
-        }
+            SceneKind::Middlebury => (middlebury::open(path, options)?, dir.to_path_buf()),
+        };
+        mask::attach_masks(&mut scene, &image_dir, options.masks.as_deref())?;
+        Ok(scene)
     }
 
     /// Opens an MVSNet-layout scene (`images/`, `cams/<stem>_cam.txt`, `pair.txt`); see

@@ -142,6 +142,8 @@ pub fn open(root: &Path) -> Result<Scene> {
             width,
             height,
             depth,
+            undistortion: None,
+            mask: None,
         });
     }
     let mut orphans: Vec<&PathBuf> =

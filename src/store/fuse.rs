@@ -36,8 +36,13 @@ impl<'a> StoredViews<'a> {
     ) -> Result<Self> {
         let stems = file_stems(scene);
         let err = |msg: String| Error::Store { path: store.root.clone(), msg };
-        let hashes: Vec<Result<String>> =
-            refs.par_iter().map(|&r| sha256_file(&scene.views[r].image_path)).collect();
+        let hashes: Vec<Result<(String, Option<String>)>> = refs
+            .par_iter()
+            .map(|&r| {
+                let v = &scene.views[r];
+                Ok((sha256_file(&v.image_path)?, v.mask.as_ref().map(|m| m.sha256()).transpose()?))
+            })
+            .collect();
         let mut out = Self {
             store,
             scene_index: Vec::new(),
@@ -70,7 +75,14 @@ impl<'a> StoredViews<'a> {
                     view.name
                 )));
             }
-            if record.inputs.reference.sha256 != hash? {
+            let (hash, mask_hash) = hash?;
+            if record.inputs.reference.mask_sha256 != mask_hash {
+                return Err(err(format!(
+                    "view {}: its mask changed (or was added or removed) since it was estimated; {again}",
+                    view.name
+                )));
+            }
+            if record.inputs.reference.sha256 != hash {
                 return Err(err(format!(
                     "view {}: image {} changed since it was estimated; {again}",
                     view.name,

@@ -149,6 +149,14 @@ pub struct ImageInput {
     pub camera: CameraRecord,
     /// `[min, interval, max or null, num or null]` from the cam file.
     pub depth_range: Option<(f64, f64, Option<f64>, Option<u32>)>,
+    /// The lens the image was undistorted from ([`crate::scene::Undistortion::describe`]), when
+    /// the view's camera distorts (absent otherwise, so records of pinhole views stay as they were).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub undistorted_from: Option<String>,
+    /// SHA-256 of the reference view's mask ([`crate::scene::MaskSource::sha256`]), when it has one
+    /// (sources' masks do not change the reference's depth and are not recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mask_sha256: Option<String>,
 }
 
 /// Everything about one reference view that its estimate depends on besides the settings.
@@ -220,8 +228,17 @@ impl ViewRecord {
             let (a, b) = (&self.inputs.reference, &inputs.reference);
             let what = if a.sha256 != b.sha256 {
                 format!("image {} changed (sha256 {} -> {})", b.file, short(&a.sha256), short(&b.sha256))
-            } else if a.camera != b.camera || a.depth_range != b.depth_range {
+            } else if a.camera != b.camera
+                || a.depth_range != b.depth_range
+                || a.undistorted_from != b.undistorted_from
+            {
                 "its camera changed".to_string()
+            } else if a.mask_sha256 != b.mask_sha256 {
+                match (&a.mask_sha256, &b.mask_sha256) {
+                    (None, _) => "it now has a mask".to_string(),
+                    (_, None) => "it no longer has a mask".to_string(),
+                    (Some(x), Some(y)) => format!("its mask changed (sha256 {} -> {})", short(x), short(y)),
+                }
             } else {
                 format!("its image file is now {}", b.file)
             };
@@ -245,7 +262,7 @@ pub struct InputHasher {
 }
 
 impl InputHasher {
-    fn image(&mut self, scene: &Scene, i: usize) -> Result<ImageInput> {
+    fn image(&mut self, scene: &Scene, i: usize, reference: bool) -> Result<ImageInput> {
         let v = &scene.views[i];
         let sha256 = match self.hashes.get(&v.image_path) {
             Some(h) => h.clone(),
@@ -262,19 +279,24 @@ impl InputHasher {
             sha256,
             camera: CameraRecord::from(&v.camera),
             depth_range: v.depth.map(|d: DepthRange| (d.min, d.interval, d.max, d.num)),
+            undistorted_from: v.undistortion.as_ref().map(|u| u.describe()),
+            mask_sha256: match (&v.mask, reference) {
+                (Some(m), true) => Some(m.sha256()?),
+                _ => None,
+            },
         })
     }
 
     /// The inputs of reference view `r` with `views` views per depth map (the engine's sources:
     /// the first `views - 1` of the scene's ranking).
     pub fn inputs(&mut self, scene: &Scene, r: usize, views: usize) -> Result<ViewInputs> {
-        let reference = self.image(scene, r)?;
+        let reference = self.image(scene, r, true)?;
         let source_ids: Vec<usize> = scene
             .pairs
             .get(r)
             .map(|p| p.iter().map(|(i, _)| *i).take(views.saturating_sub(1)).collect())
             .unwrap_or_default();
-        let sources = source_ids.into_iter().map(|s| self.image(scene, s)).collect::<Result<_>>()?;
+        let sources = source_ids.into_iter().map(|s| self.image(scene, s, false)).collect::<Result<_>>()?;
         Ok(ViewInputs { reference, sources })
     }
 

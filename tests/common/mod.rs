@@ -184,6 +184,7 @@ pub fn fixture_problem(npz: &Npz) -> cdsmvs::engine::DepthProblem {
         reference: 0,
         view_indices: (0..v).collect(),
         content_size: None,
+        mask: None,
     }
 }
 

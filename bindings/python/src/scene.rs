@@ -283,6 +283,8 @@ impl PyScene {
                 width: too_big(w)?,
                 height: too_big(h)?,
                 depth,
+                            undistortion: None,
+                mask: None,
             });
             pixels.push(Arc::new(rgb));
         }

@@ -11,8 +11,12 @@
 //! PROJECT/dense/0/{sparse,images}/             an automatic_reconstructor project (preferred over sparse/)
 //! ```
 //!
-//! Cameras must be pinhole (`PINHOLE`, `SIMPLE_PINHOLE`, or a model whose distortion parameters are
-//! all zero); anything else is refused with the `colmap image_undistorter` command that fixes it.
+//! Pinhole cameras (`PINHOLE`, `SIMPLE_PINHOLE`, or a model whose distortion parameters are all
+//! zero) are read as they are. Distorted ones (`SIMPLE_RADIAL`, `RADIAL`, `OPENCV`, `FULL_OPENCV`,
+//! `OPENCV_FISHEYE`, `SIMPLE_RADIAL_FISHEYE`, `RADIAL_FISHEYE`, `THIN_PRISM_FISHEYE`) become the
+//! pinhole views `colmap image_undistorter` would make ([`undistort`]): the view's camera is the
+//! undistorted one and its image is resampled when loaded. Other models (`FOV`,
+//! `RAD_TAN_THIN_PRISM_FISHEYE`) are refused with the `colmap image_undistorter` command that fixes it.
 //! K is taken as COLMAP stores it, with no half-pixel shift: COLMAP's own dense stereo, the
 //! colmap2mvsnet convention and [`crate::io::colmap_workspace`] all use the pixel `(col, row)` as the
 //! image point `(col, row)`, so a workspace written by `--colmap-workspace` reopens with the same
@@ -28,6 +32,7 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use nalgebra::{Matrix3, Matrix4, Quaternion, UnitQuaternion, Vector3};
 
@@ -36,9 +41,12 @@ use super::{unique_view_names, Scene, SceneOptions, View};
 use crate::error::{Error, Result};
 use crate::geometry::camera::{check_camera, Camera};
 use crate::io::images::image_size;
+use undistort::{LensCamera, UndistortOptions, Undistortion};
 
 mod binary;
+pub mod distortion;
 mod text;
+pub mod undistort;
 
 pub use binary::*;
 pub use text::*;
@@ -540,21 +548,10 @@ pub fn scene_from_model(
     let names = unique_view_names(images.iter().map(|im| im.name.as_str()));
 
     let mut views = Vec::with_capacity(images.len());
+    // One undistortion per camera and image size, shared by its views.
+    let mut lenses: HashMap<(u32, u32, u32), Arc<Undistortion>> = HashMap::new();
     for (index, im) in images.iter().enumerate() {
         let cam = &model.cameras[&im.camera_id];
-        let k = cam.pinhole_k().ok_or_else(|| {
-            Error::Scene(format!(
-                "{}: camera {} (used by image {}) is a {} camera with parameters {:?}; cdsmvs needs undistorted pinhole \
-                 images: run `colmap image_undistorter --image_path {} --input_path {} --output_path DENSE` and open DENSE",
-                cameras_path.display(),
-                cam.id,
-                im.name,
-                cam.model.name(),
-                cam.params,
-                layout.image_dir.display(),
-                layout.model_dir.display()
-            ))
-        })?;
         let image_path = layout.image_dir.join(&im.name);
         if !image_path.is_file() {
             return Err(Error::Scene(format!(
@@ -577,6 +574,30 @@ pub fn scene_from_model(
                 im.qvec
             )));
         }
+        let (width, height) = image_size(&image_path)?;
+        let (k, undistortion, width, height) = match cam.pinhole_k() {
+            Some(k) => (k, None, width, height),
+            None => {
+                let key = (cam.id, width, height);
+                let u = match lenses.get(&key) {
+                    Some(u) => u.clone(),
+                    None => {
+                        let u = Arc::new(undistortion_of(
+                            cam,
+                            &cameras_path,
+                            &image_path,
+                            (width, height),
+                            layout,
+                        )?);
+                        lenses.insert(key, u.clone());
+                        u
+                    }
+                };
+                let t = u.target;
+                crate::io::images::check_image_pixels(&image_path, u64::from(t.width), u64::from(t.height))?;
+                (t.k(), Some(u), t.width, t.height)
+            }
+        };
         let mut camera = Camera::new(k, im.extrinsic());
         check_camera(&mut camera).map_err(|msg| {
             Error::Scene(format!(
@@ -588,8 +609,7 @@ pub fn scene_from_model(
                 cameras_path.display()
             ))
         })?;
-        let (width, height) = image_size(&image_path)?;
-        if (u64::from(width), u64::from(height)) != (cam.width, cam.height) {
+        if undistortion.is_none() && (u64::from(width), u64::from(height)) != (cam.width, cam.height) {
             let (sx, sy) = (f64::from(width) / cam.width as f64, f64::from(height) / cam.height as f64);
             if (sx / sy - 1.0).abs() > 0.01 {
                 return Err(Error::Scene(format!(
@@ -618,6 +638,8 @@ pub fn scene_from_model(
             width,
             height,
             depth: None,
+            undistortion,
+            mask: None,
         });
     }
 
@@ -682,4 +704,80 @@ pub fn scene_from_model(
         }
     }
     Ok(Scene { root: root.to_path_buf(), views, pairs, volume: None })
+}
+
+/// The undistortion of camera `cam` for its image `image_path` of `size`: the lens scaled to the
+/// image (same aspect ratio as the camera, else an error) and COLMAP's pinhole view of it. Errors
+/// name the camera, the model and what to do.
+fn undistortion_of(
+    cam: &ColmapCamera,
+    cameras_path: &Path,
+    image_path: &Path,
+    size: (u32, u32),
+    layout: &ColmapLayout,
+) -> Result<Undistortion> {
+    let fix = format!(
+        "run `colmap image_undistorter --image_path {} --input_path {} --output_path DENSE` and open DENSE",
+        layout.image_dir.display(),
+        layout.model_dir.display()
+    );
+    let lens = LensCamera::from_colmap(cam).map_err(|why| {
+        Error::Scene(format!(
+            "{}: camera {} ({} {}x{}, parameters {:?}): {why}; fix the model, or {fix}",
+            cameras_path.display(),
+            cam.id,
+            cam.model.name(),
+            cam.width,
+            cam.height,
+            cam.params
+        ))
+    })?;
+    let (width, height) = size;
+    let lens = if (width, height) == (lens.width, lens.height) {
+        lens
+    } else {
+        let (sx, sy) = (f64::from(width) / f64::from(lens.width), f64::from(height) / f64::from(lens.height));
+        if (sx / sy - 1.0).abs() > 0.01 {
+            return Err(Error::Scene(format!(
+                "{}: is {width}x{height}, but camera {} of the model is {}x{} (another aspect ratio); use the images \
+                 the model was made from",
+                image_path.display(),
+                cam.id,
+                cam.width,
+                cam.height
+            )));
+        }
+        tracing::warn!(
+            "{}: is {width}x{height}, camera {} is {}x{}; intrinsics scaled to the image",
+            image_path.display(),
+            cam.id,
+            cam.width,
+            cam.height
+        );
+        lens.resized(width, height)
+    };
+    let target = lens.undistorted(&UndistortOptions::default()).map_err(|why| {
+        Error::Scene(format!(
+            "{}: camera {} ({} {}x{}) cannot be undistorted: {why}; fix its parameters, or {fix}",
+            cameras_path.display(),
+            cam.id,
+            cam.model.name(),
+            cam.width,
+            cam.height
+        ))
+    })?;
+    tracing::info!(
+        camera = cam.id,
+        model = cam.model.name(),
+        "undistorted {}x{} -> PINHOLE {}x{} (fx {:.3}, fy {:.3}, cx {:.3}, cy {:.3})",
+        lens.width,
+        lens.height,
+        target.width,
+        target.height,
+        target.fx,
+        target.fy,
+        target.cx,
+        target.cy
+    );
+    Ok(Undistortion { source: lens, target })
 }
