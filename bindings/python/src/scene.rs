@@ -4,9 +4,8 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use cdsmvs::engine::ImageCache;
-use cdsmvs::io::images::load_rgb8;
 use cdsmvs::scene::view_selection::{frustum_depth_ranges, pairs_from_cameras, range_between};
-use cdsmvs::scene::{SceneKind, SceneOptions, SelectionParams};
+use cdsmvs::scene::{MaskSource, SceneKind, SceneOptions, SelectionParams};
 use cdsmvs::{Camera, View};
 use nalgebra::{Matrix3, Matrix4};
 use ndarray::{Array2, Array3};
@@ -147,6 +146,24 @@ fn view_image(obj: &Bound<'_, PyAny>, i: usize) -> PyResult<Array3<u8>> {
     Ok(img.as_array().as_standard_layout().into_owned())
 }
 
+/// A mask array: `HxW` of the image's size, any numeric or bool dtype; 0 (`False`) = masked.
+fn view_mask(py: Python<'_>, obj: &Bound<'_, PyAny>, i: usize, (h, w): (usize, usize)) -> PyResult<Array2<u8>> {
+    let np = py.import("numpy")?;
+    let arr = np.call_method1("asarray", (obj,))?;
+    let shape: Vec<usize> = arr.getattr("shape")?.extract()?;
+    if shape != [h, w] {
+        return Err(invalid_data(format!(
+            "masks[{i}]: expected an {h}x{w} array (the size of images[{i}]), got shape {shape:?}"
+        )));
+    }
+    let ne = arr.call_method1("__ne__", (0,))?;
+    let kept = np.call_method1("asarray", (ne, "uint8"))?;
+    let kept = kept.cast_into::<numpy::PyArray2<u8>>().map_err(|_| {
+        invalid_data(format!("masks[{i}]: expected a 2-D array of numbers or booleans, got {}", type_name(obj)))
+    })?;
+    Ok(kept.to_owned_array())
+}
+
 fn type_name(obj: &Bound<'_, PyAny>) -> String {
     obj.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "an object".into())
 }
@@ -156,12 +173,14 @@ impl PyScene {
     /// Opens the scene at ``path``: an MVSNet folder (``images/``, ``cams/``, ``pair.txt``), a
     /// COLMAP model (with its images) or a Middlebury folder, detected unless ``kind`` names it.
     /// The other keywords are those of the Rust ``SceneOptions`` (COLMAP and Middlebury scenes get
-    /// depth ranges and view selection from them); ``cache_mb`` bounds the images kept between
-    /// estimates of the scene's views.
+    /// depth ranges and view selection from them); ``masks`` is the folder of per-image masks
+    /// (default: ``masks/`` beside ``images/`` when it exists; see docs/masks.md); ``cache_mb``
+    /// bounds the images kept between estimates of the scene's views. Distorted COLMAP cameras are
+    /// undistorted on load as ``colmap image_undistorter`` does (docs/colmap-input.md).
     #[staticmethod]
     #[pyo3(signature = (path, *, kind=None, numdepth=None, max_sources=None, depth_percentile=None,
                         depth_margin=None, image_dir=None, use_bounding_box=None, bbox_margin=None,
-                        cache_mb=32))]
+                        masks=None, cache_mb=32))]
     #[allow(clippy::too_many_arguments)]
     fn open(
         py: Python<'_>,
@@ -174,6 +193,7 @@ impl PyScene {
         image_dir: Option<PathBuf>,
         use_bounding_box: Option<bool>,
         bbox_margin: Option<f64>,
+        masks: Option<PathBuf>,
         cache_mb: usize,
     ) -> PyResult<Self> {
         let d = SceneOptions::default();
@@ -186,6 +206,7 @@ impl PyScene {
             image_dir,
             use_bounding_box: use_bounding_box.unwrap_or(d.use_bounding_box),
             bbox_margin: bbox_margin.unwrap_or(d.bbox_margin),
+            masks,
             ..d
         };
         let scene = py.detach(|| cdsmvs::Scene::open(&path, &options)).map_err(to_py)?;
@@ -202,10 +223,12 @@ impl PyScene {
     /// ``depth_ranges``: per view ``(near, far)`` searched in ``numdepth`` base intervals, or
     /// ``None`` for ranges from the overlap of the view frustums. ``pairs``: per view its source
     /// view indices, best first, or ``None`` to rank them from the camera geometry (at most
-    /// ``max_sources``). ``names`` default to the view indices.
+    /// ``max_sources``). ``names`` default to the view indices. ``masks``: per view ``None`` or an
+    /// ``HxW`` array of the image's size (bool or integers), zero / ``False`` where the view may give
+    /// no depth.
     #[staticmethod]
     #[pyo3(signature = (images, intrinsics, extrinsics, depth_ranges=None, *, names=None, pairs=None,
-                        numdepth=None, max_sources=None))]
+                        numdepth=None, max_sources=None, masks=None))]
     #[allow(clippy::too_many_arguments)]
     fn from_arrays(
         py: Python<'_>,
@@ -217,6 +240,7 @@ impl PyScene {
         pairs: Option<Vec<Vec<usize>>>,
         numdepth: Option<u32>,
         max_sources: Option<usize>,
+        masks: Option<Vec<Option<Bound<'_, PyAny>>>>,
     ) -> PyResult<Self> {
         let d = SceneOptions::default();
         let numdepth = numdepth.unwrap_or(d.numdepth);
@@ -253,6 +277,9 @@ impl PyScene {
         if let Some(p) = &pairs {
             count("source lists (pairs)", p.len())?;
         }
+        if let Some(m) = &masks {
+            count("masks", m.len())?;
+        }
         let mut pixels = Vec::with_capacity(n);
         let mut views = Vec::with_capacity(n);
         for i in 0..n {
@@ -284,7 +311,10 @@ impl PyScene {
                 height: too_big(h)?,
                 depth,
                             undistortion: None,
-                mask: None,
+                mask: match masks.as_ref().and_then(|m| m[i].as_ref()) {
+                    None => None,
+                    Some(obj) => Some(MaskSource::Pixels(Arc::new(view_mask(py, obj, i, (h, w))?))),
+                },
             });
             pixels.push(Arc::new(rgb));
         }
@@ -375,16 +405,27 @@ impl PyScene {
     }
 
     /// View ``index``'s image as the engine decodes it: ``[H, W, 3]`` uint8 RGB (grey and RGBA
-    /// converted, 16-bit scaled to 8 bits; JPEGs decoded by libjpeg-turbo, as OpenCV does).
+    /// converted, 16-bit scaled to 8 bits; JPEGs decoded by libjpeg-turbo, as OpenCV does;
+    /// undistorted when the view's camera distorts).
     fn image<'py>(&self, py: Python<'py>, index: usize) -> PyResult<Bound<'py, PyArray3<u8>>> {
         let view = self.scene.views.get(index).ok_or_else(|| {
             invalid_data(format!("view index {index} is not in the scene ({} views)", self.scene.views.len()))
         })?;
         let rgb = match &self.images {
             Images::Memory(images) => images[index].as_ref().clone(),
-            Images::Files(_) => py.detach(|| load_rgb8(&view.image_path)).map_err(to_py)?,
+            Images::Files(_) => py.detach(|| view.load_rgb8()).map_err(to_py)?,
         };
         Ok(PyArray3::from_owned_array(py, rgb))
+    }
+
+    /// View ``index``'s mask at the view's size as ``[H, W]`` uint8 (0 = masked, 1 = kept), or
+    /// ``None`` when the view has none.
+    fn mask<'py>(&self, py: Python<'py>, index: usize) -> PyResult<Option<Bound<'py, PyArray2<u8>>>> {
+        let view = self.scene.views.get(index).ok_or_else(|| {
+            invalid_data(format!("view index {index} is not in the scene ({} views)", self.scene.views.len()))
+        })?;
+        let mask = py.detach(|| view.load_mask()).map_err(to_py)?;
+        Ok(mask.map(|m| PyArray2::from_owned_array(py, m.mapv(|masked| u8::from(!masked)))))
     }
 
     /// The index of the view named ``name``.

@@ -178,3 +178,44 @@ def test_device_warp_and_cpu_level_options(scene, estimates):
     for bad in [dict(device="tpu"), dict(warp="device"), dict(cpu_level="sse9")]:
         with pytest.raises(ce.InvalidOptionError):
             ce.Engine(MODELS, **bad)
+
+
+def test_masks_from_arrays_and_by_path(engine: ce.Engine, scene: ce.Scene, estimates, tmp_path):
+    views = scene.views
+    images = [scene.image(i) for i in range(len(scene))]
+    h, w = images[0].shape[:2]
+    ranges = [(v.depth_range[0], v.depth_range[2]) for v in views]
+    pairs = [[j for j, _ in p] for p in scene.pairs]
+    keep = np.ones((h, w), dtype=bool)
+    keep[:, : w // 2] = False  # the left half of view 0 gives no depth
+    masked = ce.Scene.from_arrays(
+        images, [v.K for v in views], [v.world_to_camera for v in views], ranges,
+        names=[v.name for v in views], pairs=pairs, masks=[keep] + [None] * (len(views) - 1),
+    )
+    assert np.array_equal(masked.mask(0), keep.astype(np.uint8)) and masked.mask(1) is None
+    est = engine.estimate(masked, 0)
+    dh, dw = est.depth.shape
+    assert not np.any(est.depth[:, : dw // 2 - 1]), "depth in the masked half"
+    # Outside the mask the depth is the unmasked one: the network saw the whole image.
+    right = slice(dw // 2 + 1, None)
+    assert np.array_equal(est.depth[:, right], estimates[0].depth[:, right])
+    # A mask of the wrong size is a named error.
+    with pytest.raises(ValueError, match=r"masks\[0\]: expected an"):
+        ce.Scene.from_arrays(images, [v.K for v in views], [v.world_to_camera for v in views], ranges,
+                             masks=[keep[1:]] + [None] * (len(views) - 1))
+    # By path: masks/ beside images/ (COLMAP's NAME.png naming), or a folder given.
+    import shutil
+    copy = tmp_path / "scene"
+    shutil.copytree(EXAMPLE, copy)
+    first = Path(views[0].image_path).name
+    from PIL import Image  # noqa: PLC0415
+    (copy / "masks").mkdir()
+    Image.fromarray(keep.astype(np.uint8) * 255).save(copy / "masks" / f"{first}.png")
+    opened = ce.Scene.open(copy)
+    assert np.array_equal(opened.mask(0), keep.astype(np.uint8)) and opened.mask(1) is None
+    est2 = engine.estimate(opened, 0)
+    assert np.array_equal(est2.depth, est.depth)
+    elsewhere = ce.Scene.open(EXAMPLE, masks=copy / "masks")
+    assert np.array_equal(elsewhere.mask(0), keep.astype(np.uint8))
+    with pytest.raises(ValueError, match="--masks"):
+        ce.Scene.open(EXAMPLE, masks=copy / "nonexistent")

@@ -51,10 +51,12 @@ class Scene:
         image_dir: _Path | None = None,
         use_bounding_box: bool | None = None,
         bbox_margin: float | None = None,
+        masks: _Path | None = None,
         cache_mb: int = 32,
     ) -> Scene:
-        """Opens an MVSNet folder, a COLMAP model or a Middlebury folder (detected unless
-        ``kind`` names it); the keywords are the Rust ``SceneOptions``."""
+        """Opens an MVSNet folder, a COLMAP model (distorted cameras undistorted on load) or a
+        Middlebury folder (detected unless ``kind`` names it); the keywords are the Rust
+        ``SceneOptions``; ``masks``: the mask folder (default ``masks/`` beside ``images/``)."""
     @staticmethod
     def from_arrays(
         images: Sequence[NDArray[np.uint8]],
@@ -66,10 +68,12 @@ class Scene:
         pairs: Sequence[Sequence[int]] | None = None,
         numdepth: int | None = None,
         max_sources: int | None = None,
+        masks: Sequence[ArrayLike | None] | None = None,
     ) -> Scene:
         """A scene from ``HxWx3`` uint8 images, 3x3 ``K`` and 4x4 world-to-camera matrices and
         ``(near, far)`` depth ranges (``None``: from the frustums' overlap); ``pairs`` (source
-        indices per view, best first) default to a ranking from the camera geometry."""
+        indices per view, best first) default to a ranking from the camera geometry; ``masks``:
+        per view ``None`` or an ``HxW`` array, 0 / ``False`` where the view gives no depth."""
     @property
     def views(self) -> list[View]: ...
     @property
@@ -86,6 +90,8 @@ class Scene:
         """``(min corner, max corner)`` of the box the scene declares (Middlebury), or ``None``."""
     def image(self, index: int) -> NDArray[np.uint8]:
         """View ``index``'s image as the engine decodes it, ``[H, W, 3]`` RGB."""
+    def mask(self, index: int) -> NDArray[np.uint8] | None:
+        """View ``index``'s mask ``[H, W]`` (0 = masked, 1 = kept), or ``None``."""
     def index(self, name: str) -> int: ...
     def __len__(self) -> int: ...
 
