@@ -47,7 +47,8 @@ impl MaskSource {
         bytes.extend((h as u64).to_le_bytes());
         bytes.extend((w as u64).to_le_bytes());
         bytes.extend(m.iter().map(|&v| u8::from(v != 0)));
-        Ok(crate::store::record::sha256_hex(&bytes))
+        use sha2::Digest;
+        Ok(sha2::Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
     }
 
     /// For messages.

@@ -72,6 +72,10 @@ pub(crate) struct EngineArgs {
     /// Largest image accepted, in pixels (checked from the header before decoding; 0: no limit).
     #[arg(long, default_value_t = cdsmvs::io::images::DEFAULT_MAX_IMAGE_PIXELS)]
     pub(crate) max_image_pixels: u64,
+    /// Folder of per-image masks (MASKS/NAME.png for images/NAME, or NAME with its extension
+    /// replaced by .png; 0 = no depth there) [default: masks/ beside images/ when it exists].
+    #[arg(long)]
+    pub(crate) masks: Option<PathBuf>,
     /// The ONNX Runtime library to load [default: ORT_DYLIB_PATH, the project's .venv, system paths].
     #[arg(long)]
     pub(crate) ort_library: Option<PathBuf>,
@@ -259,8 +263,18 @@ pub(crate) fn check_out(out: &Path) -> Result<()> {
     Ok(cdsmvs::io::outputs::check_output_file("--out", out)?)
 }
 
-pub(crate) fn open_scene(path: &Path, numdepth: u32, bbox_margin: f64) -> Result<Scene> {
-    let options = cdsmvs::scene::SceneOptions { numdepth, bbox_margin, ..Default::default() };
+pub(crate) fn open_scene(
+    path: &Path,
+    numdepth: u32,
+    bbox_margin: f64,
+    masks: Option<&Path>,
+) -> Result<Scene> {
+    let options = cdsmvs::scene::SceneOptions {
+        numdepth,
+        bbox_margin,
+        masks: masks.map(Path::to_path_buf),
+        ..Default::default()
+    };
     Ok(Scene::open(path, &options)?)
 }
 

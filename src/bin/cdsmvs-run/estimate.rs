@@ -46,7 +46,8 @@ pub(crate) fn run(cmd: EstimateCmd) -> Result<()> {
         );
     }
     init_threads(cmd.common.threads)?;
-    let scene = open_scene(&cmd.scene, cmd.engine.numdepth, cmd.engine.bbox_margin)?;
+    let scene =
+        open_scene(&cmd.scene, cmd.engine.numdepth, cmd.engine.bbox_margin, cmd.engine.masks.as_deref())?;
     if let Some(limit) = cdsmvs::limits::memory_limit() {
         cdsmvs::engine::check_memory(&options, &scene, limit)?;
     }

@@ -38,6 +38,10 @@ pub(crate) struct FuseCmd {
     /// Only these reference views (comma-separated view indices); default all.
     #[arg(long)]
     pub(crate) refs: Option<String>,
+    /// The mask folder the views were estimated with (`estimate --masks`) [default: masks/ beside
+    /// images/ when it exists]; a view whose mask differs from its record is an error.
+    #[arg(long)]
+    pub(crate) masks: Option<PathBuf>,
     #[command(flatten)]
     pub(crate) fusion: FusionArgs,
     #[command(flatten)]
@@ -63,7 +67,7 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     // process's memory stays that of the cache (glibc would otherwise keep them in its heaps).
     cdsmvs::onnx::runtime::release_large_frees(1 << 20);
     let (store, settings) = DepthStore::open(&cmd.work)?;
-    let scene = open_scene(&cmd.scene, settings.numdepth, settings.bbox_margin)?;
+    let scene = open_scene(&cmd.scene, settings.numdepth, settings.bbox_margin, cmd.masks.as_deref())?;
     let refs = parse_refs(cmd.refs.as_deref(), &scene)?;
     let stored = StoredViews::open(&store, &settings, &scene, &refs, mask)?;
     let t0 = Instant::now();

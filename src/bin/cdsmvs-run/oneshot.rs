@@ -54,7 +54,8 @@ pub(crate) fn run(cli: RunArgs) -> Result<()> {
         dir.as_deref().map(|d| cdsmvs::io::outputs::check_output_dir(opt, d)).transpose()?;
     }
 
-    let scene = open_scene(&scene_path, cli.engine.numdepth, cli.engine.bbox_margin)?;
+    let scene =
+        open_scene(&scene_path, cli.engine.numdepth, cli.engine.bbox_margin, cli.engine.masks.as_deref())?;
     if let Some(limit) = cdsmvs::limits::memory_limit() {
         cdsmvs::engine::check_memory(&options, &scene, limit)?;
     }
