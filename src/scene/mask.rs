@@ -168,32 +168,6 @@ pub fn attach_masks(scene: &mut Scene, image_dir: &Path, explicit: Option<&Path>
 }
 
 impl View {
-    /// The size of the image file (before undistortion).
-    pub fn source_size(&self) -> (u32, u32) {
-        match &self.undistortion {
-            Some(u) => (u.source.width, u.source.height),
-            None => (self.width, self.height),
-        }
-    }
-
-    /// The view's photograph as 8-bit RGB `[height, width, 3]`: the image file, undistorted when
-    /// the view's camera distorts.
-    pub fn load_rgb8(&self) -> Result<ndarray::Array3<u8>> {
-        let rgb = crate::io::images::load_rgb8(&self.image_path)?;
-        let Some(u) = &self.undistortion else { return Ok(rgb) };
-        let (h, w, _) = rgb.dim();
-        if (w as u32, h as u32) != (u.source.width, u.source.height) {
-            return Err(Error::Image {
-                path: self.image_path.clone(),
-                msg: format!(
-                    "is {w}x{h}, but the scene was opened with it at {}x{}; the file changed: open the scene again",
-                    u.source.width, u.source.height
-                ),
-            });
-        }
-        Ok(u.image(&rgb))
-    }
-
     /// The view's mask at the view's size (`[height, width]`, `true` = masked), or `None` when it
     /// has none. A mask of another size than the photograph is an error.
     pub fn load_mask(&self) -> Result<Option<Array2<bool>>> {

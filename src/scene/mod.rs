@@ -44,6 +44,34 @@ pub struct View {
     pub mask: Option<MaskSource>,
 }
 
+impl View {
+    /// The size of the image file (before undistortion).
+    pub fn source_size(&self) -> (u32, u32) {
+        match &self.undistortion {
+            Some(u) => (u.source.width, u.source.height),
+            None => (self.width, self.height),
+        }
+    }
+
+    /// The view's photograph as 8-bit RGB `[height, width, 3]`: the image file, undistorted when
+    /// the view's camera distorts.
+    pub fn load_rgb8(&self) -> Result<ndarray::Array3<u8>> {
+        let rgb = crate::io::images::load_rgb8(&self.image_path)?;
+        let Some(u) = &self.undistortion else { return Ok(rgb) };
+        let (h, w, _) = rgb.dim();
+        if (w as u32, h as u32) != (u.source.width, u.source.height) {
+            return Err(Error::Image {
+                path: self.image_path.clone(),
+                msg: format!(
+                    "is {w}x{h}, but the scene was opened with it at {}x{}; the file changed: open the scene again",
+                    u.source.width, u.source.height
+                ),
+            });
+        }
+        Ok(u.image(&rgb))
+    }
+}
+
 /// A set of views plus the source views to use for each reference view (best first, with scores).
 #[derive(Debug, Clone)]
 pub struct Scene {

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import shutil
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 import cdsmvs_engine as ce
 from conftest import DISP_THRESH, EXAMPLE, MODELS, SIZE, VIEWS, CliRun, read_pfm
@@ -204,11 +207,9 @@ def test_masks_from_arrays_and_by_path(engine: ce.Engine, scene: ce.Scene, estim
         ce.Scene.from_arrays(images, [v.K for v in views], [v.world_to_camera for v in views], ranges,
                              masks=[keep[1:]] + [None] * (len(views) - 1))
     # By path: masks/ beside images/ (COLMAP's NAME.png naming), or a folder given.
-    import shutil
     copy = tmp_path / "scene"
     shutil.copytree(EXAMPLE, copy)
     first = Path(views[0].image_path).name
-    from PIL import Image  # noqa: PLC0415
     (copy / "masks").mkdir()
     Image.fromarray(keep.astype(np.uint8) * 255).save(copy / "masks" / f"{first}.png")
     opened = ce.Scene.open(copy)
