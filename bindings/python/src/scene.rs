@@ -147,7 +147,12 @@ fn view_image(obj: &Bound<'_, PyAny>, i: usize) -> PyResult<Array3<u8>> {
 }
 
 /// A mask array: `HxW` of the image's size, any numeric or bool dtype; 0 (`False`) = masked.
-fn view_mask(py: Python<'_>, obj: &Bound<'_, PyAny>, i: usize, (h, w): (usize, usize)) -> PyResult<Array2<u8>> {
+fn view_mask(
+    py: Python<'_>,
+    obj: &Bound<'_, PyAny>,
+    i: usize,
+    (h, w): (usize, usize),
+) -> PyResult<Array2<u8>> {
     let np = py.import("numpy")?;
     let arr = np.call_method1("asarray", (obj,))?;
     let shape: Vec<usize> = arr.getattr("shape")?.extract()?;
@@ -159,7 +164,10 @@ fn view_mask(py: Python<'_>, obj: &Bound<'_, PyAny>, i: usize, (h, w): (usize, u
     let ne = arr.call_method1("__ne__", (0,))?;
     let kept = np.call_method1("asarray", (ne, "uint8"))?;
     let kept = kept.cast_into::<numpy::PyArray2<u8>>().map_err(|_| {
-        invalid_data(format!("masks[{i}]: expected a 2-D array of numbers or booleans, got {}", type_name(obj)))
+        invalid_data(format!(
+            "masks[{i}]: expected a 2-D array of numbers or booleans, got {}",
+            type_name(obj)
+        ))
     })?;
     Ok(kept.to_owned_array())
 }
@@ -310,7 +318,7 @@ impl PyScene {
                 width: too_big(w)?,
                 height: too_big(h)?,
                 depth,
-                            undistortion: None,
+                undistortion: None,
                 mask: match masks.as_ref().and_then(|m| m[i].as_ref()) {
                     None => None,
                     Some(obj) => Some(MaskSource::Pixels(Arc::new(view_mask(py, obj, i, (h, w))?))),
