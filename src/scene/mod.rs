@@ -3,6 +3,7 @@
 pub mod cam_file;
 pub mod colmap;
 pub mod detect;
+pub mod mask;
 pub mod middlebury;
 pub mod mvsnet;
 pub mod pair;
@@ -10,8 +11,11 @@ pub mod view_selection;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
+pub use colmap::undistort::Undistortion;
 pub use detect::{detect, SceneKind};
+pub use mask::MaskSource;
 pub use middlebury::BoundingBox;
 pub use view_selection::SelectionParams;
 
@@ -33,6 +37,39 @@ pub struct View {
     pub height: u32,
     /// Depth range searched in this view, when known.
     pub depth: Option<DepthRange>,
+    /// How the image file is resampled to `camera` when it is loaded (a distorted COLMAP camera,
+    /// see [`colmap::undistort`]); `None`: the file is the view as it is.
+    pub undistortion: Option<Arc<Undistortion>>,
+    /// Where the view may give no depth ([`mask`]); `None`: nowhere masked.
+    pub mask: Option<MaskSource>,
+}
+
+impl View {
+    /// The size of the image file (before undistortion).
+    pub fn source_size(&self) -> (u32, u32) {
+        match &self.undistortion {
+            Some(u) => (u.source.width, u.source.height),
+            None => (self.width, self.height),
+        }
+    }
+
+    /// The view's photograph as 8-bit RGB `[height, width, 3]`: the image file, undistorted when
+    /// the view's camera distorts.
+    pub fn load_rgb8(&self) -> Result<ndarray::Array3<u8>> {
+        let rgb = crate::io::images::load_rgb8(&self.image_path)?;
+        let Some(u) = &self.undistortion else { return Ok(rgb) };
+        let (h, w, _) = rgb.dim();
+        if (w as u32, h as u32) != (u.source.width, u.source.height) {
+            return Err(Error::Image {
+                path: self.image_path.clone(),
+                msg: format!(
+                    "is {w}x{h}, but the scene was opened with it at {}x{}; the file changed: open the scene again",
+                    u.source.width, u.source.height
+                ),
+            });
+        }
+        Ok(u.image(&rgb))
+    }
 }
 
 /// A set of views plus the source views to use for each reference view (best first, with scores).
@@ -70,6 +107,9 @@ pub struct SceneOptions {
     pub depth_margin: f64,
     /// COLMAP: the folder the model's image names are relative to (default: found next to the model).
     pub image_dir: Option<PathBuf>,
+    /// The folder of the views' masks (`--masks`); `None`: `masks/` beside the images when it
+    /// exists (see [`mask`]).
+    pub masks: Option<PathBuf>,
     /// Middlebury: use the README's bounding box for the depth ranges (else the frustum overlap).
     pub use_bounding_box: bool,
     /// Middlebury: the box is enlarged by this fraction of its size on each side first. The READMEs'
@@ -88,6 +128,7 @@ impl Default for SceneOptions {
             depth_percentile: 1.0,
             depth_margin: 0.25,
             image_dir: None,
+            masks: None,
             use_bounding_box: true,
             bbox_margin: 0.02,
         }
@@ -173,20 +214,31 @@ impl Scene {
             None => detect(path)?,
         };
         tracing::info!(scene = %path.display(), ?kind, "opening scene");
-        match kind {
-            SceneKind::Mvsnet => mvsnet::open(path),
-            SceneKind::Colmap if path.is_file() => {
-                colmap::open(path.parent().unwrap_or(Path::new(".")), options)
+        let dir = if path.is_file() { path.parent().unwrap_or(Path::new(".")) } else { path };
+        let (mut scene, image_dir) = match kind {
+            SceneKind::Mvsnet => (mvsnet::open(path)?, path.join("images")),
+            SceneKind::Colmap => {
+                let scene = colmap::open(dir, options)?;
+                let image_dir = colmap::locate(dir, options.image_dir.as_deref())
+                    .map(|l| l.image_dir)
+                    .unwrap_or_else(|| dir.join("images"));
+                (scene, image_dir)
             }
-            SceneKind::Colmap => colmap::open(path, options),
-            SceneKind::Middlebury => middlebury::open(path, options),
-        }
+            SceneKind::Middlebury => (middlebury::open(path, options)?, dir.to_path_buf()),
+        };
+        mask::attach_masks(&mut scene, &image_dir, options.masks.as_deref())?;
+        Ok(scene)
     }
 
-    /// Every file the scene was read from: the images, then [`Scene::inputs`]. Outputs are checked
-    /// against this list before any work ([`crate::io::outputs::check_not_input`]).
+    /// Every file the scene was read from: the images, their mask files, then [`Scene::inputs`].
+    /// Outputs are checked against this list before any work
+    /// ([`crate::io::outputs::check_not_input`]).
     pub fn input_files(&self) -> Vec<PathBuf> {
         let mut files: Vec<PathBuf> = self.views.iter().map(|v| v.image_path.clone()).collect();
+        files.extend(self.views.iter().filter_map(|v| match &v.mask {
+            Some(mask::MaskSource::File(p)) => Some(p.clone()),
+            _ => None,
+        }));
         files.extend(self.inputs.iter().cloned());
         files.dedup();
         files
