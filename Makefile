@@ -7,7 +7,7 @@ SHARED ?= ../shared
 OFFICIAL_CKPT := $(SHARED)/weights/official/both_dtu_blended/cds_mvsnet.ckpt
 CARGO_FLAGS ?= --release
 
-.PHONY: demo test gpu-runtime openvino-runtime venv-runtime venv-dev build official-models rust-test python-test python-engine-test lint fuzz bench clean
+.PHONY: demo test gpu-runtime openvino-runtime venv-runtime venv-dev build official-models published-models rust-test python-test python-engine-test lint fuzz bench clean
 
 # ONNX Runtime only (what the engine needs at run time).
 $(VENV)/.runtime:
@@ -53,6 +53,15 @@ build/official/manifest.json: $(VENV)/.dev $(wildcard python/cdsmvs/export/*.py)
 	else echo "skip: $(OFFICIAL_CKPT) not found, tests that need the published weights will skip"; fi
 
 official-models: build/official/manifest.json
+
+## make published-models [PUBLISHED=both_dtu_blended|dtu_only|fine_tuning_on_blended] [PUBLISHED_URL=BASE]:
+## download the authors' checkpoint (BASE/pretrained/NAME/...), check its pinned SHA-256 and export it
+## into build/published/NAME (the --models folder; see docs/outputs.md)
+PUBLISHED ?= both_dtu_blended
+PUBLISHED_URL ?= https://raw.githubusercontent.com/TruongKhang/cds-mvsnet/main
+PUBLISHED_OUT ?= build/published
+published-models: $(VENV)/.dev
+	$(PY) -m cdsmvs.published --name "$(PUBLISHED)" --base-url "$(PUBLISHED_URL)" --out "$(PUBLISHED_OUT)"
 
 # The OpenVINO plugin for tests/devices.rs (x86-64 Linux wheels).
 rust-test: $(VENV)/.dev official-models openvino-runtime

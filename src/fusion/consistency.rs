@@ -33,7 +33,7 @@ use super::geometry::nearest_pixel;
 use super::options::ConsistencyOptions;
 use super::{
     prepare_views, resolve_others, tiles, FusedCloud, FusionView, PointBatch, PointOrigin, PreparedView,
-    Sums, Tile, ViewSummary,
+    Sums, Tile, TrackElement, Tracks, ViewSummary,
 };
 use crate::error::Result;
 
@@ -43,6 +43,16 @@ pub fn fuse_consistency(
     pairs: Option<&[Vec<usize>]>,
     opts: &ConsistencyOptions,
 ) -> Result<FusedCloud> {
+    fuse_consistency_impl(views, pairs, opts, false)
+}
+
+/// [`fuse_consistency`], with [`FusedCloud::tracks`] recorded when `record_tracks`.
+pub(super) fn fuse_consistency_impl(
+    views: &[FusionView],
+    pairs: Option<&[Vec<usize>]>,
+    opts: &ConsistencyOptions,
+    record_tracks: bool,
+) -> Result<FusedCloud> {
     opts.validate()?;
     let start = Instant::now();
     let prepared = prepare_views(views, &opts.prob_thresholds, false)?;
@@ -51,12 +61,27 @@ pub fn fuse_consistency(
     let rel = opts.rel_depth as f64;
 
     let mut cloud = FusedCloud::empty("consistency");
+    if record_tracks {
+        cloud.tracks = Some(Tracks::default());
+    }
     let mut summaries = Vec::with_capacity(views.len());
     for (r, refv) in prepared.iter().enumerate() {
         let sources: Vec<&PreparedView<'_>> = others[r].iter().map(|&j| &prepared[j]).collect();
         let parts: Vec<PointBatch> = tiles(refv.width, refv.height)
             .into_par_iter()
-            .map(|tile| consistency_tile(r, refv, &sources, tile, reproj, rel, opts.min_views))
+            .map(|tile| {
+                consistency_tile(
+                    r,
+                    refv,
+                    &sources,
+                    &others[r],
+                    tile,
+                    reproj,
+                    rel,
+                    opts.min_views,
+                    record_tracks,
+                )
+            })
             .collect();
         let mut summary =
             ViewSummary { name: views[r].name.clone(), valid_pixels: 0, skipped_used: 0, kept: 0 };
@@ -77,14 +102,17 @@ pub fn fuse_consistency(
     Ok(cloud)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn consistency_tile(
     r: usize,
     refv: &PreparedView<'_>,
     sources: &[&PreparedView<'_>],
+    source_ids: &[usize],
     tile: Tile,
     reproj: f64,
     rel: f64,
     min_views: usize,
+    record_tracks: bool,
 ) -> PointBatch {
     let mut out = PointBatch::default();
     let w = refv.width;
@@ -103,7 +131,11 @@ fn consistency_tile(
         let mut acc = Sums::default();
         acc.add(&p, color(refv, idx));
         let mut count = 0usize;
-        for s in sources {
+        let track_start = out.track_elements.len();
+        if record_tracks {
+            out.track_elements.push(TrackElement { view: r as u32, x: x as u32, y: y as u32 });
+        }
+        for (s, &sid) in sources.iter().zip(source_ids) {
             let (u, v, d_proj) = s.geom.project(&p);
             if d_proj <= 0.0 {
                 continue;
@@ -136,6 +168,9 @@ fn consistency_tile(
             }
             acc.add(&pq, color(s, q));
             count += 1;
+            if record_tracks {
+                out.track_elements.push(TrackElement { view: sid as u32, x: qx as u32, y: qy as u32 });
+            }
         }
         if count >= min_views {
             out.push_mean(
@@ -143,6 +178,11 @@ fn consistency_tile(
                 refv.normal(idx),
                 PointOrigin { view: r as u32, x: x as u32, y: y as u32, num_consistent: count as u32 },
             );
+            if record_tracks {
+                out.track_lens.push((count + 1) as u32);
+            }
+        } else {
+            out.track_elements.truncate(track_start);
         }
     }
     out

@@ -52,12 +52,14 @@ use super::geometry::nearest_pixel;
 use super::options::GipumaOptions;
 use super::{
     prepare_views, resolve_others, tiles, FusedCloud, FusionView, PointBatch, PointOrigin, PreparedView,
-    Sums, Tile, ViewSummary, TILE,
+    Sums, Tile, TrackElement, Tracks, ViewSummary, TILE,
 };
 use crate::error::Result;
 
 /// One other view checked from the current reference view.
 pub(super) struct Link<'a> {
+    /// Index of the other view in the fusion input.
+    pub(super) view: u32,
     pub(super) other: &'a PreparedView<'a>,
     /// The other view's depth and colour packed per pixel (see [`pack_texels`]).
     pub(super) texels: &'a [u64],
@@ -100,6 +102,16 @@ pub fn fuse_gipuma(
     pairs: Option<&[Vec<usize>]>,
     opts: &GipumaOptions,
 ) -> Result<FusedCloud> {
+    fuse_gipuma_impl(views, pairs, opts, false)
+}
+
+/// [`fuse_gipuma`], with [`FusedCloud::tracks`] recorded when `record_tracks`.
+pub(super) fn fuse_gipuma_impl(
+    views: &[FusionView],
+    pairs: Option<&[Vec<usize>]>,
+    opts: &GipumaOptions,
+    record_tracks: bool,
+) -> Result<FusedCloud> {
     opts.validate()?;
     let start = Instant::now();
     let prepared = prepare_views(views, &opts.prob_thresholds, opts.normal_thresh_deg.is_some())?;
@@ -112,7 +124,7 @@ pub fn fuse_gipuma(
             "num_consistent exceeds the number of other views: no point can be kept"
         );
     }
-    let params = Params::new(opts);
+    let params = Params::new(opts, record_tracks);
     let texels: Vec<Vec<u64>> = prepared.iter().map(pack_texels).collect();
     let used: Vec<Vec<AtomicBool>> = prepared
         .iter()
@@ -120,12 +132,16 @@ pub fn fuse_gipuma(
         .collect();
 
     let mut cloud = FusedCloud::empty("gipuma");
+    if record_tracks {
+        cloud.tracks = Some(Tracks::default());
+    }
     let mut summaries = Vec::with_capacity(views.len());
     for (r, refv) in prepared.iter().enumerate() {
         let t0 = Instant::now();
         let links: Vec<Link<'_>> = others[r]
             .iter()
             .map(|&j| Link {
+                view: j as u32,
                 other: &prepared[j],
                 texels: &texels[j],
                 used: &used[j],
@@ -168,14 +184,16 @@ pub(super) struct Params {
     pub(super) disp_thresh: f64,
     pub(super) cos_normal: Option<f64>,
     pub(super) num_consistent: usize,
+    pub(super) record_tracks: bool,
 }
 
 impl Params {
-    pub(super) fn new(opts: &GipumaOptions) -> Self {
+    pub(super) fn new(opts: &GipumaOptions, record_tracks: bool) -> Self {
         Self {
             disp_thresh: opts.disp_thresh as f64,
             cos_normal: opts.normal_thresh_deg.map(|deg| (deg as f64).to_radians().cos()),
             num_consistent: opts.num_consistent,
+            record_tracks,
         }
     }
 }
@@ -199,6 +217,8 @@ pub(super) struct Scratch {
     gathered: Vec<u64>,
     /// Per link: `(k, q)` for each candidate that view agrees with, `q` its pixel in that view.
     agree: Vec<Vec<(u16, u32)>>,
+    /// With tracks: where candidate `k`'s track starts in the tile's elements, and how many are filled.
+    track_at: Vec<u32>,
 }
 
 impl Scratch {
@@ -211,6 +231,7 @@ impl Scratch {
             hits: Vec::with_capacity(n),
             gathered: Vec::with_capacity(n),
             agree: (0..links).map(|_| Vec::with_capacity(n)).collect(),
+            track_at: Vec::new(),
         }
     }
 }
@@ -317,6 +338,9 @@ pub(super) fn fuse_tile(
             PointOrigin { view: r as u32, x: x as u32, y: y as u32, num_consistent: sums.pixels - 1 };
         out.push_mean(sums, refv.normal(idx_of(k)), origin);
     }
+    if params.record_tracks {
+        record_tracks(r, tile, links, s, &mut out, keep);
+    }
     for (li, link) in links.iter().enumerate() {
         for &(k, q) in &s.agree[li] {
             if keep(&s.sums[k as usize]) {
@@ -326,6 +350,45 @@ pub(super) fn fuse_tile(
         }
     }
     out
+}
+
+/// The tracks of the tile's kept points, in the order the points were pushed: the reference pixel,
+/// then each agreeing pixel in link order (the pixels [`Sums::add`] averaged).
+fn record_tracks(
+    r: usize,
+    tile: Tile,
+    links: &[Link<'_>],
+    s: &mut Scratch,
+    out: &mut PointBatch,
+    keep: impl Fn(&Sums) -> bool,
+) {
+    let tw = tile.x1 - tile.x0;
+    s.track_at.resize(TILE, 0);
+    let base = out.track_elements.len();
+    let mut total = 0u32;
+    for &k in &s.active {
+        let sums = &s.sums[k as usize];
+        if keep(sums) {
+            let (x, y) = (tile.x0 + k as usize % tw, tile.y0 + k as usize / tw);
+            out.track_lens.push(sums.pixels);
+            out.track_elements.push(TrackElement { view: r as u32, x: x as u32, y: y as u32 });
+            out.track_elements
+                .resize(out.track_elements.len() + sums.pixels as usize - 1, TrackElement::default());
+            s.track_at[k as usize] = total + 1;
+            total += sums.pixels;
+        }
+    }
+    for (li, link) in links.iter().enumerate() {
+        let w = link.other.width as u32;
+        for &(k, q) in &s.agree[li] {
+            if keep(&s.sums[k as usize]) {
+                let at = &mut s.track_at[k as usize];
+                out.track_elements[base + *at as usize] =
+                    TrackElement { view: link.view, x: q % w, y: q / w };
+                *at += 1;
+            }
+        }
+    }
 }
 
 /// Angle between two normals below the threshold (`cos(angle) > cos_t`); zero normals never agree.

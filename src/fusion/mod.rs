@@ -64,6 +64,55 @@ pub struct PointOrigin {
     pub num_consistent: u32,
 }
 
+/// One observation of a fused point: a view and the pixel of its depth map that confirmed the point.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+pub struct TrackElement {
+    /// Index of the view in the fusion input.
+    pub view: u32,
+    pub x: u32,
+    pub y: u32,
+}
+
+/// For every fused point, the views and pixels that made it: the reference pixel first, then the
+/// agreeing pixels of the other views in the order they were checked (the pixels averaged into
+/// the point). Stored flat: point `i` owns `elements[offsets[i]..offsets[i + 1]]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tracks {
+    pub offsets: Vec<usize>,
+    pub elements: Vec<TrackElement>,
+}
+
+impl Default for Tracks {
+    fn default() -> Self {
+        Self { offsets: vec![0], elements: Vec::new() }
+    }
+}
+
+impl Tracks {
+    /// Number of points.
+    pub fn len(&self) -> usize {
+        self.offsets.len() - 1
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The track of point `i`.
+    pub fn get(&self, i: usize) -> &[TrackElement] {
+        &self.elements[self.offsets[i]..self.offsets[i + 1]]
+    }
+
+    pub(crate) fn extend(&mut self, lens: &[u32], elements: &[TrackElement]) {
+        let mut end = *self.offsets.last().unwrap_or(&0);
+        for &n in lens {
+            end += n as usize;
+            self.offsets.push(end);
+        }
+        self.elements.extend_from_slice(elements);
+    }
+}
+
 /// Per-view statistics of one fusion run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ViewSummary {
@@ -131,6 +180,8 @@ pub struct FusedCloud {
     pub normals: Vec<[f32; 3]>,
     pub colors: Vec<[u8; 3]>,
     pub origins: Vec<PointOrigin>,
+    /// Which views and pixels confirmed each point; only when asked for ([`fuse_with_tracks`]).
+    pub tracks: Option<Tracks>,
     /// Per view: [`ViewSummary::kept_fraction`].
     pub per_view_kept: Vec<f32>,
     pub summary: FusionSummary,
@@ -151,6 +202,7 @@ impl FusedCloud {
             normals: Vec::new(),
             colors: Vec::new(),
             origins: Vec::new(),
+            tracks: None,
             per_view_kept: Vec::new(),
             summary: FusionSummary { method, num_points: 0, views: Vec::new(), elapsed: Duration::ZERO },
         }
@@ -161,6 +213,9 @@ impl FusedCloud {
         self.normals.extend(part.normals);
         self.colors.extend(part.colors);
         self.origins.extend(part.origins);
+        if let Some(t) = self.tracks.as_mut() {
+            t.extend(&part.track_lens, &part.track_elements);
+        }
     }
 
     pub(crate) fn finish(&mut self, views: Vec<ViewSummary>, elapsed: Duration) {
@@ -205,6 +260,9 @@ pub(crate) struct PointBatch {
     pub normals: Vec<[f32; 3]>,
     pub colors: Vec<[u8; 3]>,
     pub origins: Vec<PointOrigin>,
+    /// Track length of each point and the elements, when tracks are recorded (else empty).
+    pub track_lens: Vec<u32>,
+    pub track_elements: Vec<TrackElement>,
     pub valid: usize,
     pub skipped_used: usize,
 }
@@ -451,6 +509,19 @@ pub fn fuse(views: &[FusionView], pairs: Option<&[Vec<usize>]>, method: &FusionM
     match method {
         FusionMethod::Gipuma(o) => fuse_gipuma(views, pairs, o),
         FusionMethod::Consistency(o) => fuse_consistency(views, pairs, o),
+    }
+}
+
+/// [`fuse`], also recording which views and pixels confirmed each point ([`FusedCloud::tracks`]);
+/// the points, normals, colours and origins are those of [`fuse`], bit for bit.
+pub fn fuse_with_tracks(
+    views: &[FusionView],
+    pairs: Option<&[Vec<usize>]>,
+    method: &FusionMethod,
+) -> Result<FusedCloud> {
+    match method {
+        FusionMethod::Gipuma(o) => gipuma::fuse_gipuma_impl(views, pairs, o, true),
+        FusionMethod::Consistency(o) => consistency::fuse_consistency_impl(views, pairs, o, true),
     }
 }
 

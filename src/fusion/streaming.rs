@@ -59,6 +59,10 @@ pub struct PointsOut<'a> {
     pub points: &'a [[f32; 3]],
     pub normals: &'a [[f32; 3]],
     pub colors: &'a [[u8; 3]],
+    /// With [`fuse_gipuma_streaming_with_tracks`]: each point's track length, and the elements of
+    /// all tracks one after another (see [`super::Tracks`]); empty otherwise.
+    pub track_lens: &'a [u32],
+    pub track_elements: &'a [super::TrackElement],
 }
 
 struct Loaded {
@@ -113,6 +117,29 @@ pub fn fuse_gipuma_streaming(
     others: &[Vec<usize>],
     opts: &GipumaOptions,
     max_memory: usize,
+    sink: impl FnMut(PointsOut<'_>) -> Result<()>,
+) -> Result<(FusionSummary, StreamStats)> {
+    streaming_impl(source, others, opts, max_memory, false, sink)
+}
+
+/// [`fuse_gipuma_streaming`], handing the sink each point's track as well
+/// ([`PointsOut::track_lens`]); the points are the same.
+pub fn fuse_gipuma_streaming_with_tracks(
+    source: &dyn ViewSource,
+    others: &[Vec<usize>],
+    opts: &GipumaOptions,
+    max_memory: usize,
+    sink: impl FnMut(PointsOut<'_>) -> Result<()>,
+) -> Result<(FusionSummary, StreamStats)> {
+    streaming_impl(source, others, opts, max_memory, true, sink)
+}
+
+fn streaming_impl(
+    source: &dyn ViewSource,
+    others: &[Vec<usize>],
+    opts: &GipumaOptions,
+    max_memory: usize,
+    record_tracks: bool,
     mut sink: impl FnMut(PointsOut<'_>) -> Result<()>,
 ) -> Result<(FusionSummary, StreamStats)> {
     opts.validate()?;
@@ -122,7 +149,7 @@ pub fn fuse_gipuma_streaming(
         return Err(Error::Fusion("no views to fuse".into()));
     }
     let others = resolve_others(n, Some(others))?;
-    let params = Params::new(opts);
+    let params = Params::new(opts, record_tracks);
     let precompute_normals = opts.normal_thresh_deg.is_some();
     let mut cache = Cache { entries: HashMap::new(), bytes: 0, clock: 0, largest: 0 };
     let mut stats = StreamStats::default();
@@ -210,6 +237,7 @@ pub fn fuse_gipuma_streaming(
                 .iter()
                 .zip(&linked)
                 .map(|(&j, l)| Link {
+                    view: j as u32,
                     other: &l.prep,
                     texels: &l.texels,
                     used: match &marks[j] {
@@ -238,7 +266,13 @@ pub fn fuse_gipuma_streaming(
             summary.valid_pixels += part.valid;
             summary.skipped_used += part.skipped_used;
             summary.kept += part.points.len();
-            sink(PointsOut { points: &part.points, normals: &part.normals, colors: &part.colors })?;
+            sink(PointsOut {
+                points: &part.points,
+                normals: &part.normals,
+                colors: &part.colors,
+                track_lens: &part.track_lens,
+                track_elements: &part.track_elements,
+            })?;
         }
         num_points += summary.kept;
         tracing::debug!(

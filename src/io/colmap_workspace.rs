@@ -9,7 +9,18 @@
 //! DIR/stereo/consistency_graphs/           (empty)
 //! DIR/stereo/fusion.cfg                    one image name a line
 //! DIR/stereo/patch-match.cfg               per image: its name, then its source names
+//! DIR/fused.ply, DIR/fused.ply.vis         the fused cloud and which images saw each point
+//!                                          ([`write_fused_with_visibility`])
 //! ```
+//!
+//! Images keep their own names ([`ColmapWorkspaceOptions::image_names`], e.g. `00000003.jpg`), as
+//! `colmap image_undistorter` keeps them: a `.jpg`/`.jpeg` name holds a JPEG (quality 95), any
+//! other a PNG (COLMAP reads images by their content, not their extension).
+//!
+//! `fused.ply.vis` is COLMAP's visibility file, what `colmap delaunay_mesher --input_type dense`
+//! reads beside `fused.ply`: little-endian `uint64` point count, then per point a `uint32` count
+//! and that many `uint32` image indices (0-based positions in `sparse/images.bin`, here the view
+//! order). `colmap poisson_mesher` needs `fused.ply` only (it uses the normals).
 //!
 //! Array files (`.bin` depth and normal maps) are COLMAP's `mvs::Mat<float>` format: the ASCII
 //! header `width&height&channels&`, directly followed by `width*height*channels` float32
@@ -37,8 +48,9 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::fusion::geometry::nearest_pixel;
-use crate::fusion::{prepare_views, resolve_others, FusionView, PreparedView};
-use crate::io::ply::write_atomically;
+use crate::fusion::{prepare_views, resolve_others, FusedCloud, FusionView, PreparedView};
+use crate::geometry::camera::Camera;
+use crate::io::ply::{write_atomically, write_ply, PlyFormat};
 
 /// How to write the workspace.
 #[derive(Debug, Clone, PartialEq)]
@@ -50,11 +62,14 @@ pub struct ColmapWorkspaceOptions {
     pub pairs: Option<Vec<Vec<usize>>>,
     /// About how many sparse points to make per view (at least one per view with depth).
     pub sparse_points_per_view: usize,
+    /// Image name of each view in the workspace (the input images' own names, e.g.
+    /// `00000003.jpg`); `None`: [`colmap_image_name`] of the view names.
+    pub image_names: Option<Vec<String>>,
 }
 
 impl Default for ColmapWorkspaceOptions {
     fn default() -> Self {
-        Self { prob_thresholds: Vec::new(), pairs: None, sparse_points_per_view: 1000 }
+        Self { prob_thresholds: Vec::new(), pairs: None, sparse_points_per_view: 1000, image_names: None }
     }
 }
 
@@ -205,17 +220,158 @@ fn sparse_points_of_view(r: usize, views: &[PreparedView<'_>], per_view: usize) 
     out
 }
 
-fn rotation_of(i: usize, view: &FusionView) -> Result<Rotation3<f64>> {
-    let r: Matrix3<f64> = view.camera.rotation();
+/// The camera's rotation, checked to be one.
+pub(crate) fn rotation_of_camera(i: usize, name: &str, camera: &Camera) -> Result<Rotation3<f64>> {
+    let r: Matrix3<f64> = camera.rotation();
     let det = r.determinant();
     let ortho = (r.transpose() * r - Matrix3::identity()).norm();
     if !(det > 0.0 && ortho < 1e-3) {
         return Err(Error::Fusion(format!(
-            "view {i} ({}): extrinsic rotation is not a rotation (det {det:.6}, |R^T R - I| = {ortho:.2e})",
-            view.name
+            "view {i} ({name}): extrinsic rotation is not a rotation (det {det:.6}, |R^T R - I| = {ortho:.2e})"
         )));
     }
     Ok(Rotation3::from_matrix(&r))
+}
+
+/// K must be of COLMAP's PINHOLE form. PINHOLE has no skew; a skew that moves no pixel of an
+/// image `height` rows high by more than 0.01 px (DTU's cams carry about 1e-4 px) is dropped,
+/// anything larger is an error.
+pub(crate) fn pinhole_check(i: usize, name: &str, camera: &Camera, height: usize) -> Result<()> {
+    let k = &camera.k;
+    let skew_px = k[(0, 1)].abs() * height as f64 / k[(1, 1)].abs().max(f64::MIN_POSITIVE);
+    if skew_px > 0.01 || k[(1, 0)] != 0.0 || k[(2, 0)] != 0.0 || k[(2, 1)] != 0.0 || k[(2, 2)] != 1.0 {
+        return Err(Error::Fusion(format!(
+            "view {i} ({name}): K is not of the PINHOLE form [[fx,0,cx],[0,fy,cy],[0,0,1]]"
+        )));
+    }
+    Ok(())
+}
+
+/// Checks workspace image names: one per view, unique, relative file names without `..`.
+fn check_image_names(names: &[String], views: usize) -> Result<()> {
+    if names.len() != views {
+        return Err(Error::Fusion(format!(
+            "{} image names for {views} views (need one per view)",
+            names.len()
+        )));
+    }
+    for n in names {
+        let p = Path::new(n);
+        let bad = n.is_empty()
+            || n.contains('\0')
+            || p.is_absolute()
+            || p.components().any(|c| !matches!(c, std::path::Component::Normal(_)));
+        if bad {
+            return Err(Error::Fusion(format!(
+                "image name {n:?} is not a relative file name inside the workspace's images/ folder"
+            )));
+        }
+    }
+    let mut sorted: Vec<&String> = names.iter().collect();
+    sorted.sort();
+    if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
+        return Err(Error::Fusion(format!("two views map to the COLMAP image name {}", w[0])));
+    }
+    Ok(())
+}
+
+/// Writes RGB `colors` (`w x h`) to `path`, JPEG for a `.jpg`/`.jpeg` name, PNG otherwise.
+fn write_image(path: &Path, colors: &[u8], w: usize, h: usize) -> Result<()> {
+    use image::ImageEncoder;
+    let lower = path.to_string_lossy().to_ascii_lowercase();
+    let jpeg = lower.ends_with(".jpg") || lower.ends_with(".jpeg");
+    crate::io::atomic::write_atomic(path, |f| {
+        if jpeg {
+            image::codecs::jpeg::JpegEncoder::new_with_quality(f, 95).write_image(
+                colors,
+                w as u32,
+                h as u32,
+                image::ExtendedColorType::Rgb8,
+            )
+        } else {
+            image::codecs::png::PngEncoder::new(f).write_image(
+                colors,
+                w as u32,
+                h as u32,
+                image::ExtendedColorType::Rgb8,
+            )
+        }
+        .map_err(|e| out_err(path, e))
+    })
+}
+
+/// Write `cloud` as `root/fused.ply` with `root/fused.ply.vis` (see the module documentation);
+/// the cloud must have been fused with tracks ([`crate::fusion::fuse_with_tracks`]) from the
+/// views of the workspace, in their order. Returns the two paths.
+pub fn write_fused_with_visibility(
+    root: impl AsRef<Path>,
+    cloud: &FusedCloud,
+    num_images: usize,
+    format: PlyFormat,
+) -> Result<(PathBuf, PathBuf)> {
+    let root = root.as_ref();
+    let ply = root.join("fused.ply");
+    let vis = root.join("fused.ply.vis");
+    let tracks = cloud.tracks.as_ref().ok_or_else(|| Error::Output {
+        path: vis.clone(),
+        msg: "the fused cloud has no tracks; fuse with fuse_with_tracks to write fused.ply.vis".into(),
+    })?;
+    if tracks.len() != cloud.len() {
+        return Err(out_err(&vis, format!("{} tracks for {} points", tracks.len(), cloud.len())));
+    }
+    if let Some(e) = tracks.elements.iter().find(|e| e.view as usize >= num_images) {
+        return Err(out_err(
+            &vis,
+            format!("a track names view {} of a {num_images}-image workspace", e.view),
+        ));
+    }
+    fs::create_dir_all(root).map_err(|e| Error::io(root, e))?;
+    write_ply(&ply, cloud, format)?;
+    write_atomically(&vis, |w| {
+        w.write_all(&(tracks.len() as u64).to_le_bytes())?;
+        let mut seen: Vec<u32> = Vec::new();
+        for i in 0..tracks.len() {
+            seen.clear();
+            for e in tracks.get(i) {
+                if !seen.contains(&e.view) {
+                    seen.push(e.view);
+                }
+            }
+            w.write_all(&(seen.len() as u32).to_le_bytes())?;
+            for v in &seen {
+                w.write_all(&v.to_le_bytes())?;
+            }
+        }
+        Ok(())
+    })?;
+    Ok((ply, vis))
+}
+
+/// Reads a `fused.ply.vis` file: per point, its image indices.
+pub fn read_visibility(path: impl AsRef<Path>) -> Result<Vec<Vec<u32>>> {
+    let path = path.as_ref();
+    let bytes = fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bad = |msg: String| Error::parse(path, 1, msg);
+    let mut pos = 0usize;
+    let mut take = |n: usize| -> Result<&[u8]> {
+        let s = bytes.get(pos..pos + n).ok_or_else(|| bad(format!("file ends at byte {pos}")))?;
+        pos += n;
+        Ok(s)
+    };
+    let count = u64::from_le_bytes(take(8)?.try_into().unwrap_or([0; 8])) as usize;
+    let mut out = Vec::with_capacity(count.min(1 << 24));
+    for _ in 0..count {
+        let n = u32::from_le_bytes(take(4)?.try_into().unwrap_or([0; 4])) as usize;
+        let mut v = Vec::with_capacity(n.min(1 << 16));
+        for _ in 0..n {
+            v.push(u32::from_le_bytes(take(4)?.try_into().unwrap_or([0; 4])));
+        }
+        out.push(v);
+    }
+    if pos != bytes.len() {
+        return Err(bad(format!("{} bytes after the last point", bytes.len() - pos)));
+    }
+    Ok(out)
 }
 
 fn out_err(path: &Path, e: impl std::fmt::Display) -> Error {
@@ -235,28 +391,16 @@ pub fn write_colmap_workspace(
     let root = dir.as_ref().to_path_buf();
     let prepared = prepare_views(views, &opts.prob_thresholds, true)?;
     let sources = resolve_others(views.len(), opts.pairs.as_deref())?;
-    let names: Vec<String> = views.iter().map(|v| colmap_image_name(&v.name)).collect();
-    {
-        let mut sorted = names.clone();
-        sorted.sort();
-        if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
-            return Err(Error::Fusion(format!("two views map to the COLMAP image name {}", w[0])));
-        }
-    }
+    let names: Vec<String> = match &opts.image_names {
+        Some(n) => n.clone(),
+        None => views.iter().map(|v| colmap_image_name(&v.name)).collect(),
+    };
+    check_image_names(&names, views.len())?;
     let mut rotations = Vec::with_capacity(views.len());
     for (i, v) in views.iter().enumerate() {
-        let k = &v.camera.k;
-        // PINHOLE has no skew; a skew that moves no pixel by more than 0.01 px (DTU's cams carry
-        // about 1e-4 px) is dropped, anything larger is an error.
         let (_, h) = v.depth.dim();
-        let skew_px = k[(0, 1)].abs() * h as f64 / k[(1, 1)].abs().max(f64::MIN_POSITIVE);
-        if skew_px > 0.01 || k[(1, 0)] != 0.0 || k[(2, 0)] != 0.0 || k[(2, 1)] != 0.0 || k[(2, 2)] != 1.0 {
-            return Err(Error::Fusion(format!(
-                "view {i} ({}): K is not of the PINHOLE form [[fx,0,cx],[0,fy,cy],[0,0,1]]",
-                v.name
-            )));
-        }
-        rotations.push(rotation_of(i, v)?);
+        pinhole_check(i, &v.name, &v.camera, h)?;
+        rotations.push(rotation_of_camera(i, &v.name, &v.camera)?);
     }
 
     let images_dir = root.join("images");
@@ -275,15 +419,14 @@ pub fn write_colmap_workspace(
     // Images, depth maps and normal maps, views in parallel.
     prepared.par_iter().enumerate().try_for_each(|(i, p)| -> Result<()> {
         let (w, h) = (p.width, p.height);
-        let img_path = images_dir.join(&names[i]);
-        crate::io::atomic::write_atomic(&img_path, |f| {
-            use image::ImageEncoder;
-            image::codecs::png::PngEncoder::new(f)
-                .write_image(&p.colors, w as u32, h as u32, image::ExtendedColorType::Rgb8)
-                .map_err(|e| out_err(&img_path, e))
-        })?;
-
         let name = &names[i];
+        for d in [images_dir.clone(), stereo_dir.join("depth_maps"), stereo_dir.join("normal_maps")] {
+            if let Some(parent) = d.join(name).parent() {
+                fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+            }
+        }
+        write_image(&images_dir.join(name), &p.colors, w, h)?;
+
         write_colmap_array(
             stereo_dir.join("depth_maps").join(format!("{name}.geometric.bin")),
             w,

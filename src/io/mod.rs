@@ -1,6 +1,7 @@
 //! Files in and out: images, depth maps, PLY clouds, COLMAP dense workspaces, model folders.
 
 pub mod atomic;
+pub mod colmap_sparse;
 pub mod colmap_workspace;
 pub mod depth_maps;
 pub mod elf_check;

@@ -1,0 +1,293 @@
+//! The fused cloud as a COLMAP sparse model: what Gaussian-splatting and NeRF trainers take as
+//! their cameras and initial points.
+//!
+//! ```text
+//! DIR/cameras.bin    one PINHOLE camera per image (COLMAP 3.x binary)
+//! DIR/images.bin     poses, image names, and per image the pixels of the tracks (points2D)
+//! DIR/points3D.bin   the fused points: position, colour, mean reprojection error, track
+//! DIR/points3D.ply   the same points with normals: float x y z nx ny nz, uchar red green blue
+//! ```
+//!
+//! Each point's track is the views, and their pixels, that confirmed it in fusion
+//! ([`crate::fusion::Tracks`]: the reference pixel and every agreeing pixel, the pixels averaged
+//! into the point). Pixels are written in each image's own camera ([`SparseImage::camera`]): a
+//! track pixel `(x, y)` of the depth map's camera becomes `K_image K_depth^-1 (x, y, 1)`. The
+//! pixel convention is the one of [`crate::scene`]'s COLMAP reader and of
+//! [`crate::io::colmap_workspace`]: K as stored, pixel `(col, row)` is the image point `(col, row)`,
+//! so a model written here reopens as a scene with the same cameras.
+//!
+//! Sizes: `points3D.bin` holds 51 bytes a point plus 8 a track element, `images.bin` 24 bytes a
+//! track element, `points3D.ply` 27 bytes a point ([`SparseModelOptions::max_points`] bounds them).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+
+use crate::error::{Error, Result};
+use crate::fusion::FusedCloud;
+use crate::geometry::camera::Camera;
+use crate::io::colmap_workspace::{pinhole_check, rotation_of_camera};
+use crate::io::ply::{write_atomically, write_ply_points, PlyFormat};
+
+/// One image of the model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SparseImage {
+    /// The image's name as the trainer finds it in its image folder (e.g. `00000003.jpg`).
+    pub name: String,
+    /// Camera of the image at `width x height` (written to `cameras.bin`).
+    pub camera: Camera,
+    pub width: u32,
+    pub height: u32,
+    /// Camera of the depth map whose pixels the cloud's tracks name (same pose as `camera`).
+    pub track_camera: Camera,
+}
+
+/// How to write the model.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SparseModelOptions {
+    /// At most this many points (`--sparse-max-points`); a larger cloud is thinned to exactly this
+    /// many, evenly over the fusion order (`floor(k * len / max)`, deterministic). `None`: all.
+    pub max_points: Option<usize>,
+}
+
+impl SparseModelOptions {
+    pub fn validate(&self) -> Result<()> {
+        if self.max_points == Some(0) {
+            return Err(Error::InvalidOption {
+                name: "--sparse-max-points",
+                value: "0".into(),
+                msg: "must be at least 1 (leave it out to keep every point)".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// What was written.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SparseModel {
+    pub root: PathBuf,
+    pub num_images: usize,
+    pub num_points: usize,
+    /// Track elements over all points (= points2D over all images).
+    pub num_observations: usize,
+    /// Bytes of the four files.
+    pub bytes: u64,
+}
+
+fn model_err(root: &Path, msg: impl std::fmt::Display) -> Error {
+    Error::Output { path: root.to_path_buf(), msg: msg.to_string() }
+}
+
+/// The indices kept under a budget of `max` points out of `len` (all when `max >= len`).
+pub fn subsample_indices(len: usize, max: Option<usize>) -> Vec<usize> {
+    match max {
+        Some(m) if m < len => (0..m).map(|k| ((k as u128 * len as u128) / m as u128) as usize).collect(),
+        _ => (0..len).collect(),
+    }
+}
+
+/// Write `cloud` (fused with tracks, [`crate::fusion::fuse_with_tracks`]) as a COLMAP sparse
+/// model of `images` (one per fusion view, in the views' order) into `dir`.
+pub fn write_sparse_model(
+    dir: impl AsRef<Path>,
+    images: &[SparseImage],
+    cloud: &FusedCloud,
+    opts: &SparseModelOptions,
+) -> Result<SparseModel> {
+    opts.validate()?;
+    let root = dir.as_ref().to_path_buf();
+    let tracks = cloud.tracks.as_ref().ok_or_else(|| {
+        model_err(&root, "the fused cloud has no tracks; fuse with fuse_with_tracks to write a sparse model")
+    })?;
+    if tracks.len() != cloud.len() {
+        return Err(model_err(&root, format!("{} tracks for {} points", tracks.len(), cloud.len())));
+    }
+    if images.is_empty() {
+        return Err(model_err(&root, "no images"));
+    }
+    let mut names: Vec<&str> = images.iter().map(|i| i.name.as_str()).collect();
+    names.sort_unstable();
+    if let Some(w) = names.windows(2).find(|w| w[0] == w[1]) {
+        return Err(model_err(&root, format!("two images are named {}; image names must be unique", w[0])));
+    }
+    let mut maps = Vec::with_capacity(images.len());
+    let mut quats = Vec::with_capacity(images.len());
+    for (i, im) in images.iter().enumerate() {
+        if im.name.is_empty() || im.name.contains('\0') {
+            return Err(model_err(&root, format!("image {i}: name {:?} is empty or holds a NUL", im.name)));
+        }
+        if im.width == 0 || im.height == 0 {
+            return Err(model_err(
+                &root,
+                format!("image {} has no pixels ({}x{})", im.name, im.width, im.height),
+            ));
+        }
+        pinhole_check(i, &im.name, &im.camera, im.height as usize)?;
+        let rot = rotation_of_camera(i, &im.name, &im.camera)?;
+        let pose_gap = (im.camera.extrinsic - im.track_camera.extrinsic).abs().max();
+        if !(pose_gap < 1e-6 * (1.0 + im.camera.translation().norm())) {
+            return Err(model_err(
+                &root,
+                format!("image {}: the depth map's camera has another pose than the image's", im.name),
+            ));
+        }
+        let inv = im.track_camera.k.try_inverse().ok_or_else(|| {
+            model_err(&root, format!("image {}: the depth map's intrinsics are singular", im.name))
+        })?;
+        maps.push(im.camera.k * inv);
+        quats.push(UnitQuaternion::from_rotation_matrix(&rot));
+    }
+    let keep = subsample_indices(cloud.len(), opts.max_points);
+    for &p in &keep {
+        if let Some(e) = tracks.get(p).iter().find(|e| e.view as usize >= images.len()) {
+            return Err(model_err(
+                &root,
+                format!("point {p} names view {} but there are {} images", e.view, images.len()),
+            ));
+        }
+    }
+    std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
+
+    // points2D of every image: (x, y, point3D id), in point order.
+    let map_px = |m: &Matrix3<f64>, x: u32, y: u32| {
+        let q = m * Vector3::new(x as f64, y as f64, 1.0);
+        (q.x / q.z, q.y / q.z)
+    };
+    let mut points2d: Vec<Vec<(f64, f64, u64)>> = vec![Vec::new(); images.len()];
+    let mut observations = 0usize;
+    for (n, &p) in keep.iter().enumerate() {
+        for e in tracks.get(p) {
+            let (x, y) = map_px(&maps[e.view as usize], e.x, e.y);
+            points2d[e.view as usize].push((x, y, n as u64 + 1));
+            observations += 1;
+        }
+    }
+
+    let cameras_path = root.join("cameras.bin");
+    write_atomically(&cameras_path, |w| {
+        w.write_all(&(images.len() as u64).to_le_bytes())?;
+        for (i, im) in images.iter().enumerate() {
+            let k = &im.camera.k;
+            w.write_all(&((i + 1) as u32).to_le_bytes())?;
+            w.write_all(&1i32.to_le_bytes())?; // PINHOLE
+            w.write_all(&(im.width as u64).to_le_bytes())?;
+            w.write_all(&(im.height as u64).to_le_bytes())?;
+            for v in [k[(0, 0)], k[(1, 1)], k[(0, 2)], k[(1, 2)]] {
+                w.write_all(&v.to_le_bytes())?;
+            }
+        }
+        Ok(())
+    })?;
+
+    let images_path = root.join("images.bin");
+    write_atomically(&images_path, |w| {
+        w.write_all(&(images.len() as u64).to_le_bytes())?;
+        for (i, im) in images.iter().enumerate() {
+            let q = &quats[i];
+            let t = im.camera.translation();
+            w.write_all(&((i + 1) as u32).to_le_bytes())?;
+            for c in [q.w, q.i, q.j, q.k, t.x, t.y, t.z] {
+                w.write_all(&c.to_le_bytes())?;
+            }
+            w.write_all(&((i + 1) as u32).to_le_bytes())?;
+            w.write_all(im.name.as_bytes())?;
+            w.write_all(&[0])?;
+            w.write_all(&(points2d[i].len() as u64).to_le_bytes())?;
+            for &(x, y, id) in &points2d[i] {
+                w.write_all(&x.to_le_bytes())?;
+                w.write_all(&y.to_le_bytes())?;
+                w.write_all(&id.to_le_bytes())?;
+            }
+        }
+        Ok(())
+    })?;
+
+    // points3D.bin: track element k of image j is that image's next points2D entry (point order).
+    let points_path = root.join("points3D.bin");
+    let mut next2d = vec![0u32; images.len()];
+    write_atomically(&points_path, |w| {
+        w.write_all(&(keep.len() as u64).to_le_bytes())?;
+        for (n, &p) in keep.iter().enumerate() {
+            let xyz = cloud.points[p];
+            let world = Vector3::new(xyz[0] as f64, xyz[1] as f64, xyz[2] as f64);
+            let track = tracks.get(p);
+            let mut err = 0.0;
+            for e in track {
+                let im = &images[e.view as usize];
+                let c = im.camera.rotation() * world + im.camera.translation();
+                let u = im.camera.k * c;
+                let (x, y) = map_px(&maps[e.view as usize], e.x, e.y);
+                err += ((u.x / u.z - x).powi(2) + (u.y / u.z - y).powi(2)).sqrt();
+            }
+            err /= track.len().max(1) as f64;
+            w.write_all(&(n as u64 + 1).to_le_bytes())?;
+            for c in [world.x, world.y, world.z] {
+                w.write_all(&c.to_le_bytes())?;
+            }
+            w.write_all(&cloud.colors[p])?;
+            w.write_all(&err.to_le_bytes())?;
+            w.write_all(&(track.len() as u64).to_le_bytes())?;
+            for e in track {
+                let j = e.view as usize;
+                w.write_all(&((j + 1) as u32).to_le_bytes())?;
+                w.write_all(&next2d[j].to_le_bytes())?;
+                next2d[j] += 1;
+            }
+        }
+        Ok(())
+    })?;
+
+    let ply_path = root.join("points3D.ply");
+    let pick = |v: &[[f32; 3]]| keep.iter().map(|&p| v[p]).collect::<Vec<_>>();
+    let colors: Vec<[u8; 3]> = keep.iter().map(|&p| cloud.colors[p]).collect();
+    write_ply_points(
+        &ply_path,
+        &pick(&cloud.points),
+        &pick(&cloud.normals),
+        &colors,
+        PlyFormat::BinaryLittleEndian,
+    )?;
+
+    let mut bytes = 0;
+    for p in [&cameras_path, &images_path, &points_path, &ply_path] {
+        bytes += std::fs::metadata(p).map_err(|e| Error::io(p, e))?.len();
+    }
+    tracing::info!(
+        root = %root.display(),
+        points = keep.len(),
+        of = cloud.len(),
+        observations,
+        bytes,
+        "COLMAP sparse model written"
+    );
+    Ok(SparseModel {
+        root,
+        num_images: images.len(),
+        num_points: keep.len(),
+        num_observations: observations,
+        bytes,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn subsample_is_even_and_exact() {
+        assert_eq!(subsample_indices(5, None), vec![0, 1, 2, 3, 4]);
+        assert_eq!(subsample_indices(5, Some(9)), vec![0, 1, 2, 3, 4]);
+        assert_eq!(subsample_indices(10, Some(4)), vec![0, 2, 5, 7]);
+        let s = subsample_indices(1_000_003, Some(1000));
+        assert_eq!(s.len(), 1000);
+        assert!(s.windows(2).all(|w| w[0] < w[1]));
+    }
+
+    #[test]
+    fn zero_budget_is_a_named_error() {
+        let e = SparseModelOptions { max_points: Some(0) }.validate().unwrap_err();
+        assert!(e.to_string().contains("--sparse-max-points"), "{e}");
+    }
+}
