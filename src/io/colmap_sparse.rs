@@ -76,6 +76,58 @@ pub struct SparseModel {
     pub bytes: u64,
 }
 
+/// The image names of `scene`'s views `refs` for a workspace or a sparse model: each image file's
+/// own name (e.g. `00000003.jpg`); where two views' files share a name (images in several
+/// folders), or a view has no file (an in-memory scene), the view names with the file's extension.
+pub fn image_names(scene: &crate::Scene, refs: &[usize]) -> Vec<String> {
+    let own: Vec<Option<String>> = refs
+        .iter()
+        .map(|&r| {
+            let p = &scene.views[r].image_path;
+            p.is_file().then(|| p.file_name().map(|n| n.to_string_lossy().into_owned())).flatten()
+        })
+        .collect();
+    let mut sorted: Vec<&String> = own.iter().flatten().collect();
+    sorted.sort();
+    let unique = own.iter().all(Option::is_some) && sorted.windows(2).all(|w| w[0] != w[1]);
+    if unique {
+        return own.into_iter().flatten().collect();
+    }
+    refs.iter()
+        .map(|&r| {
+            let v = &scene.views[r];
+            match v.image_path.extension().filter(|_| v.image_path.is_file()) {
+                Some(ext) => format!("{}.{}", v.name, ext.to_string_lossy()),
+                None => format!("{}.png", v.name),
+            }
+        })
+        .collect()
+}
+
+/// The images of a sparse model of the fusion `views`, view `i` estimated from scene view
+/// `refs[i]`: each image's own name ([`image_names`]), its camera at its stored size, and the
+/// depth map's camera for the tracks.
+pub fn sparse_images(
+    scene: &crate::Scene,
+    refs: &[usize],
+    views: &[crate::fusion::FusionView],
+) -> Vec<SparseImage> {
+    image_names(scene, refs)
+        .into_iter()
+        .zip(refs.iter().zip(views))
+        .map(|(name, (&r, fv))| {
+            let v = &scene.views[r];
+            SparseImage {
+                name,
+                camera: v.camera.clone(),
+                width: v.width,
+                height: v.height,
+                track_camera: fv.camera.clone(),
+            }
+        })
+        .collect()
+}
+
 fn model_err(root: &Path, msg: impl std::fmt::Display) -> Error {
     Error::Output { path: root.to_path_buf(), msg: msg.to_string() }
 }

@@ -3,9 +3,11 @@
 use std::path::PathBuf;
 
 use cdsmvs::fusion::{
-    fuse as fuse_views, ConsistencyOptions, FusedCloud, FusionMethod, FusionView, GipumaOptions,
+    fuse_with_tracks, ConsistencyOptions, FusedCloud, FusionMethod, FusionView, GipumaOptions, Tracks,
 };
+use cdsmvs::io::colmap_sparse::{image_names, write_sparse_model, SparseImage, SparseModelOptions};
 use cdsmvs::io::ply::{self, PlyFormat};
+use cdsmvs::Camera;
 use cdsmvs::pipeline::{mask_depth, DepthMask};
 use ndarray::{Array1, Array2};
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
@@ -19,7 +21,9 @@ use crate::scene::PyScene;
 /// ``normals`` (unit, float32 ``[N, 3]``; zero where none could be estimated), ``colors``
 /// (uint8 ``[N, 3]`` RGB) and ``origins`` (uint32 ``[N, 4]``: the position of the reference
 /// estimate in the list given to :func:`fuse`, pixel x, pixel y, the number of other views that
-/// agreed).
+/// agreed). ``track_offsets`` (uint64 ``[N + 1]``) and ``track_elements`` (uint32 ``[M, 3]``:
+/// estimate position, pixel x, pixel y) say which views and pixels confirmed each point: point
+/// ``i`` owns rows ``track_offsets[i]:track_offsets[i + 1]``, its reference pixel first.
 #[pyclass(module = "cdsmvs_engine", name = "Cloud", frozen)]
 pub struct PyCloud {
     #[pyo3(get)]
@@ -36,6 +40,14 @@ pub struct PyCloud {
     /// What fusion did, per view (the text ``cdsmvs-run`` prints).
     #[pyo3(get)]
     summary: String,
+    #[pyo3(get)]
+    track_offsets: Py<PyArray1<u64>>,
+    #[pyo3(get)]
+    track_elements: Py<PyArray2<u32>>,
+    /// The cloud as fused, for the sparse model (tracks and colours read from here).
+    fused: FusedCloud,
+    /// Per fused estimate: its scene view and the depth map's camera.
+    sources: Vec<(usize, Camera)>,
 }
 
 /// `n x 3` rows as an `[n, 3]` array, the Vec's buffer reused.
@@ -45,8 +57,21 @@ fn rows<T: Clone>(v: Vec<[T; 3]>) -> Array2<T> {
 }
 
 impl PyCloud {
-    fn new(py: Python<'_>, cloud: FusedCloud) -> Self {
+    fn new(py: Python<'_>, mut cloud: FusedCloud, sources: Vec<(usize, Camera)>) -> Self {
         let summary = cloud.summary.to_string();
+        let tracks = cloud.tracks.clone().unwrap_or_default();
+        let offsets = Array1::from(tracks.offsets.iter().map(|&o| o as u64).collect::<Vec<_>>());
+        let elements: Vec<[u32; 3]> = tracks.elements.iter().map(|e| [e.view, e.x, e.y]).collect();
+        // The arrays below take the cloud's vectors; the kept copy holds what the model needs.
+        let fused = FusedCloud {
+            points: cloud.points.clone(),
+            normals: cloud.normals.clone(),
+            colors: cloud.colors.clone(),
+            origins: Vec::new(),
+            tracks: cloud.tracks.take().or_else(|| Some(Tracks::default())),
+            per_view_kept: Vec::new(),
+            summary: cloud.summary.clone(),
+        };
         let origins: Vec<[u32; 4]> =
             cloud.origins.iter().map(|o| [o.view, o.x, o.y, o.num_consistent]).collect();
         let n = origins.len();
@@ -58,6 +83,10 @@ impl PyCloud {
             origins: PyArray2::from_owned_array(py, origins).unbind(),
             kept_fraction: PyArray1::from_owned_array(py, Array1::from(cloud.per_view_kept)).unbind(),
             summary,
+            track_offsets: PyArray1::from_owned_array(py, offsets).unbind(),
+            track_elements: PyArray2::from_owned_array(py, rows(elements)).unbind(),
+            fused,
+            sources,
         }
     }
 }
@@ -126,6 +155,49 @@ impl PyCloud {
             self.colors.bind(py).as_any(),
             ascii,
         )
+    }
+
+    /// Writes the cloud as a COLMAP sparse model into the folder ``path`` (``cameras.bin``,
+    /// ``images.bin``, ``points3D.bin`` and ``points3D.ply`` with normals; what ``cdsmvs-run
+    /// --sparse-out`` writes, readable by ``pycolmap.Reconstruction(path)``): the images of the
+    /// fused views of ``scene`` (the scene given to :func:`fuse`) with their own names and cameras,
+    /// the points with their colours and tracks. ``max_points`` keeps at most that many points,
+    /// evenly over the cloud. Returns the numbers of images, points and track elements written.
+    #[pyo3(signature = (path, scene, *, max_points=None))]
+    fn write_sparse_model(
+        &self,
+        py: Python<'_>,
+        path: PathBuf,
+        scene: &Bound<'_, PyScene>,
+        max_points: Option<usize>,
+    ) -> PyResult<(usize, usize, usize)> {
+        let scene = &scene.get().scene;
+        let refs: Vec<usize> = self.sources.iter().map(|(r, _)| *r).collect();
+        if let Some(&r) = refs.iter().find(|&&r| r >= scene.views.len()) {
+            return Err(invalid_data(format!(
+                "the cloud was fused from view {r}, but this scene has {} views; pass the scene given to fuse()",
+                scene.views.len()
+            )));
+        }
+        let names = image_names(scene, &refs);
+        let images: Vec<SparseImage> = self
+            .sources
+            .iter()
+            .zip(names)
+            .map(|((r, cam), name)| {
+                let v = &scene.views[*r];
+                SparseImage {
+                    name,
+                    camera: v.camera.clone(),
+                    width: v.width,
+                    height: v.height,
+                    track_camera: cam.clone(),
+                }
+            })
+            .collect();
+        let opts = SparseModelOptions { max_points };
+        let model = py.detach(|| write_sparse_model(&path, &images, &self.fused, &opts)).map_err(to_py)?;
+        Ok((model.num_images, model.num_points, model.num_observations))
     }
 
     fn __len__(&self, py: Python<'_>) -> usize {
@@ -213,6 +285,7 @@ pub fn fuse(
         return Err(invalid_data("fuse: no estimates given"));
     }
     let mut inputs = Vec::with_capacity(estimates.len());
+    let mut sources = Vec::with_capacity(estimates.len());
     for e in &estimates {
         let e = e.get();
         let same = scene.views.get(e.reference).is_some_and(|v| v.name == e.name);
@@ -224,7 +297,9 @@ pub fn fuse(
                 scene.views.len()
             )));
         }
-        inputs.push(e.to_rust(py)?);
+        let (est, colors) = e.to_rust(py)?;
+        sources.push((est.reference, est.camera.clone()));
+        inputs.push((est, colors));
     }
     let cloud = py
         .detach(|| {
@@ -244,10 +319,11 @@ pub fn fuse(
                     }
                 })
                 .collect();
-            fuse_views(&views, None, &method)
+            // Tracks leave the points as `fuse` makes them; they feed `write_sparse_model`.
+            fuse_with_tracks(&views, None, &method)
         })
         .map_err(to_py)?;
-    Ok(PyCloud::new(py, cloud))
+    Ok(PyCloud::new(py, cloud, sources))
 }
 
 /// Writes ``cloud`` (a :class:`Cloud`) as PLY; see :meth:`Cloud.write_ply`.

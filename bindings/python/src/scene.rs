@@ -194,6 +194,61 @@ impl PyScene {
         Ok(Self { scene, images: Images::Files(Mutex::new(ImageCache::new(budget))) })
     }
 
+    /// The scene of a ``pycolmap.Reconstruction`` (pycolmap from PyPI) whose image names are
+    /// relative to ``image_dir``: the same scene as :meth:`Scene.open` on that model written to disk
+    /// with those images (registered images in name order, depth ranges and sources from the 3D
+    /// points). The other keywords are those of :meth:`Scene.open`.
+    #[staticmethod]
+    #[pyo3(signature = (reconstruction, image_dir, *, numdepth=None, max_sources=None,
+                        depth_percentile=None, depth_margin=None, cache_mb=32))]
+    #[allow(clippy::too_many_arguments)]
+    fn from_pycolmap(
+        py: Python<'_>,
+        reconstruction: &Bound<'_, PyAny>,
+        image_dir: PathBuf,
+        numdepth: Option<u32>,
+        max_sources: Option<usize>,
+        depth_percentile: Option<f64>,
+        depth_margin: Option<f64>,
+        cache_mb: usize,
+    ) -> PyResult<Self> {
+        if !reconstruction.hasattr("write_binary")? || !reconstruction.hasattr("images")? {
+            return Err(invalid_data(format!(
+                "from_pycolmap: expected a pycolmap.Reconstruction, got {}",
+                type_name(reconstruction)
+            )));
+        }
+        if !image_dir.is_dir() {
+            return Err(invalid_data(format!(
+                "from_pycolmap: the image folder {} does not exist (the reconstruction's image names are relative to it)",
+                image_dir.display()
+            )));
+        }
+        // The model goes through COLMAP's binary files, the format pycolmap and the engine share.
+        let tmp = py.import("tempfile")?.call_method1("mkdtemp", ("cdsmvs-pycolmap-",))?;
+        let tmp: PathBuf = tmp.extract()?;
+        let result = (|| -> PyResult<Self> {
+            reconstruction.call_method1("write_binary", (tmp.to_string_lossy().into_owned(),))?;
+            let mut scene = Self::open(
+                py,
+                tmp.clone(),
+                Some("colmap"),
+                numdepth,
+                max_sources,
+                depth_percentile,
+                depth_margin,
+                Some(image_dir.clone()),
+                None,
+                None,
+                cache_mb,
+            )?;
+            scene.scene.root = image_dir.clone();
+            Ok(scene)
+        })();
+        let _ = std::fs::remove_dir_all(&tmp);
+        result
+    }
+
     /// Builds a scene from images and cameras in memory; nothing is written to disk.
     ///
     /// ``images``: per view an ``HxWx3`` ``uint8`` RGB array (views may differ in size).

@@ -3,7 +3,7 @@
 from collections.abc import Sequence
 from os import PathLike
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -55,6 +55,18 @@ class Scene:
     ) -> Scene:
         """Opens an MVSNet folder, a COLMAP model or a Middlebury folder (detected unless
         ``kind`` names it); the keywords are the Rust ``SceneOptions``."""
+    @staticmethod
+    def from_pycolmap(
+        reconstruction: Any,
+        image_dir: _Path,
+        *,
+        numdepth: int | None = None,
+        max_sources: int | None = None,
+        depth_percentile: float | None = None,
+        depth_margin: float | None = None,
+        cache_mb: int = 32,
+    ) -> Scene:
+        """The scene of a ``pycolmap.Reconstruction`` whose image names are relative to ``image_dir``."""
     @staticmethod
     def from_arrays(
         images: Sequence[NDArray[np.uint8]],
@@ -179,7 +191,18 @@ class Cloud:
     def kept_fraction(self) -> NDArray[np.float32]: ...
     @property
     def summary(self) -> str: ...
+    @property
+    def track_offsets(self) -> NDArray[np.uint64]:
+        """``[N + 1]``: point ``i``'s track is ``track_elements[track_offsets[i]:track_offsets[i + 1]]``."""
+    @property
+    def track_elements(self) -> NDArray[np.uint32]:
+        """``[M, 3]``: estimate position in the list fused, pixel x, pixel y (reference pixel first)."""
     def write_ply(self, path: _Path, *, ascii: bool = False) -> None: ...
+    def write_sparse_model(
+        self, path: _Path, scene: Scene, *, max_points: int | None = None
+    ) -> tuple[int, int, int]:
+        """Writes a COLMAP sparse model (cameras/images/points3D.bin, points3D.ply); returns
+        (images, points, track elements)."""
     def __len__(self) -> int: ...
 
 def fuse(
