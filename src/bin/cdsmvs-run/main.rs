@@ -9,9 +9,13 @@ use anyhow::{bail, Context, Result};
 use cdsmvs::engine::{BackendKind, Engine, EngineOptions, Resolution, WarpPath};
 use cdsmvs::fusion::streaming::{fuse_gipuma_streaming, ViewSource};
 use cdsmvs::fusion::{
-    fuse, parse_prob_thresholds, ConsistencyOptions, FusionMethod, FusionView, GipumaOptions,
+    fuse, fuse_with_tracks, parse_prob_thresholds, ConsistencyOptions, FusionMethod, FusionView,
+    GipumaOptions,
 };
-use cdsmvs::io::colmap_workspace::{write_colmap_workspace, ColmapWorkspaceOptions};
+use cdsmvs::io::colmap_sparse::{self, SparseModelOptions};
+use cdsmvs::io::colmap_workspace::{
+    write_colmap_workspace, write_fused_with_visibility, ColmapWorkspaceOptions,
+};
 use cdsmvs::io::models::ModelSet;
 use cdsmvs::io::ply::{write_ply, PlyFormat};
 use cdsmvs::io::ply_stream::PlyStream;
@@ -83,9 +87,17 @@ struct RunArgs {
     /// named by the image's stem.
     #[arg(long)]
     depth_dir: Option<PathBuf>,
-    /// Also write a COLMAP dense workspace (depth and normal maps in COLMAP's .bin format) here.
+    /// Also write a COLMAP dense workspace (depth and normal maps in COLMAP's .bin format, images
+    /// under their own names, fused.ply with fused.ply.vis for COLMAP's meshers) here.
     #[arg(long)]
     colmap_workspace: Option<PathBuf>,
+    /// Also write the fused cloud as a COLMAP sparse model here (cameras.bin, images.bin,
+    /// points3D.bin with tracks, points3D.ply with normals): initial points for Gaussian splatting.
+    #[arg(long)]
+    sparse_out: Option<PathBuf>,
+    /// At most this many points in --sparse-out (evenly thinned, deterministic) [default: all].
+    #[arg(long)]
+    sparse_max_points: Option<usize>,
     #[command(flatten)]
     engine: EngineArgs,
     #[command(flatten)]
@@ -454,8 +466,17 @@ fn run_oneshot(cli: RunArgs) -> Result<()> {
     let (method, prob_thresholds, mask) = fusion_settings(&cli.fusion, options.ndepths.len())?;
     init_threads(cli.common.threads)?;
     check_out(&cli.out)?;
-    for (opt, dir) in [("--depth-dir", &cli.depth_dir), ("--colmap-workspace", &cli.colmap_workspace)] {
+    for (opt, dir) in [
+        ("--depth-dir", &cli.depth_dir),
+        ("--colmap-workspace", &cli.colmap_workspace),
+        ("--sparse-out", &cli.sparse_out),
+    ] {
         dir.as_deref().map(|d| cdsmvs::io::outputs::check_output_dir(opt, d)).transpose()?;
+    }
+    let sparse_opts = SparseModelOptions { max_points: cli.sparse_max_points };
+    sparse_opts.validate()?;
+    if cli.sparse_max_points.is_some() && cli.sparse_out.is_none() {
+        bail!("--sparse-max-points limits the --sparse-out model; give --sparse-out DIR too");
     }
 
     let scene = open_scene(&scene_path, cli.engine.numdepth, cli.engine.bbox_margin)?;
@@ -473,6 +494,8 @@ fn run_oneshot(cli: RunArgs) -> Result<()> {
     let t0 = Instant::now();
     let bar = progress_bar(refs.len(), cli.common.quiet, "depth maps");
     let mut views: Vec<FusionView> = Vec::with_capacity(refs.len());
+    // The scene view of each fused view (views without sources are skipped).
+    let mut fused_refs: Vec<usize> = Vec::with_capacity(refs.len());
     let load = LoadOptions { prefetch: !cli.engine.no_prefetch, ..LoadOptions::default() };
     // Depth outputs are written (and synced) by a second thread while the next view is
     // estimated; the bounded queue holds at most two estimates.
@@ -509,6 +532,7 @@ fn run_oneshot(cli: RunArgs) -> Result<()> {
             "depth map"
         );
         views.push(fusion_view_masked(&scene, &problem, &est, &mask));
+        fused_refs.push(r);
         // A closed queue means the writer stopped on an error, which is reported below.
         if cli.depth_dir.is_some() && tx.send((stems[r].clone(), est)).is_err() {
             return Err(cdsmvs::Error::Scene("the depth-map writer stopped".into()));
@@ -528,11 +552,28 @@ fn run_oneshot(cli: RunArgs) -> Result<()> {
     let depth_secs = t0.elapsed().as_secs_f64();
 
     // Pairs for fusion in the fused views' own numbering: all other fused views (fusibile's rule).
-    let cloud = fuse(&views, None, &method)?;
+    // Tracks (which views confirmed each point) only where an output needs them; the points are the same.
+    let cloud = if cli.colmap_workspace.is_some() || cli.sparse_out.is_some() {
+        fuse_with_tracks(&views, None, &method)?
+    } else {
+        fuse(&views, None, &method)?
+    };
     write_ply(&cli.out, &cloud, ply_format(&cli.fusion))?;
     if let Some(ws) = &cli.colmap_workspace {
-        let opts = ColmapWorkspaceOptions { prob_thresholds, ..Default::default() };
+        let image_names = Some(colmap_sparse::image_names(&scene, &fused_refs));
+        let opts = ColmapWorkspaceOptions { prob_thresholds, image_names, ..Default::default() };
         write_colmap_workspace(ws, &views, &opts)?;
+        write_fused_with_visibility(ws, &cloud, views.len(), ply_format(&cli.fusion))?;
+    }
+    if let Some(dir) = &cli.sparse_out {
+        let images = colmap_sparse::sparse_images(&scene, &fused_refs, &views);
+        let model = colmap_sparse::write_sparse_model(dir, &images, &cloud, &sparse_opts)?;
+        tracing::info!(
+            points = model.num_points,
+            bytes = model.bytes,
+            "sparse model written to {}",
+            dir.display()
+        );
     }
     if !cli.common.quiet {
         eprint!("{}", cloud.summary);
