@@ -179,7 +179,8 @@ pub fn write_sparse_model(
         pinhole_check(i, &im.name, &im.camera, im.height as usize)?;
         let rot = rotation_of_camera(i, &im.name, &im.camera)?;
         let pose_gap = (im.camera.extrinsic - im.track_camera.extrinsic).abs().max();
-        if !(pose_gap < 1e-6 * (1.0 + im.camera.translation().norm())) {
+        let same_pose = pose_gap < 1e-6 * (1.0 + im.camera.translation().norm());
+        if !same_pose {
             return Err(model_err(
                 &root,
                 format!("image {}: the depth map's camera has another pose than the image's", im.name),

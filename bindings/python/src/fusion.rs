@@ -7,8 +7,8 @@ use cdsmvs::fusion::{
 };
 use cdsmvs::io::colmap_sparse::{image_names, write_sparse_model, SparseImage, SparseModelOptions};
 use cdsmvs::io::ply::{self, PlyFormat};
-use cdsmvs::Camera;
 use cdsmvs::pipeline::{mask_depth, DepthMask};
+use cdsmvs::Camera;
 use ndarray::{Array1, Array2};
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
