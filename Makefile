@@ -7,7 +7,7 @@ SHARED ?= ../shared
 OFFICIAL_CKPT := $(SHARED)/weights/official/both_dtu_blended/cds_mvsnet.ckpt
 CARGO_FLAGS ?= --release
 
-.PHONY: demo test gpu-runtime openvino-runtime venv-runtime venv-dev build official-models rust-test python-test python-engine-test lint fuzz bench clean
+.PHONY: demo test wheel gpu-runtime openvino-runtime venv-runtime venv-dev build official-models rust-test python-test python-engine-test lint fuzz bench clean
 
 # ONNX Runtime only (what the engine needs at run time).
 $(VENV)/.runtime:
@@ -70,7 +70,24 @@ $(VENV)/.engine: $(VENV)/.runtime $(ENGINE_SOURCES)
 	CARGO_TARGET_DIR=$(CURDIR)/target $(PIP) install -q ./bindings/python
 	touch $@
 
-python-engine-test: $(VENV)/.dev $(VENV)/.engine build
+## make wheel: one wheel in dist/ with the Python module, the cdsmvs-run command and the default models
+# maturin builds the module in target/ (reusing the engine's compiled dependencies); the command is
+# the one `build` makes, copied in with its line tables stripped (as maturin strips the module), and
+# the models are models/. The wheel is for the interpreter $(PY) (CPython X.Y) and this machine's
+# glibc; see docs/install.md.
+WHEEL_DATA := bindings/python/cdsmvs_engine._native.data
+wheel: build $(VENV)/.runtime
+	$(PIP) install -q 'maturin>=1.9,<2'
+	rm -rf $(WHEEL_DATA) && mkdir -p $(WHEEL_DATA)/scripts $(WHEEL_DATA)/data/share/cdsmvs
+	objcopy --strip-debug target/release/cdsmvs-run $(WHEEL_DATA)/scripts/cdsmvs-run
+	cp -r models $(WHEEL_DATA)/data/share/cdsmvs/models
+	rm -f dist/cdsmvs_engine-*.whl
+	cd bindings/python && CARGO_TARGET_DIR=$(CURDIR)/target $(abspath $(VENV))/bin/maturin build -q \
+		--release --interpreter $(abspath $(PY)) --out $(CURDIR)/dist
+	rm -rf $(WHEEL_DATA)
+	@ls -l dist/cdsmvs_engine-*.whl
+
+python-engine-test: $(VENV)/.dev $(VENV)/.engine build wheel
 	$(PY) -m pytest -q bindings/python/tests
 
 lint: $(VENV)/.dev

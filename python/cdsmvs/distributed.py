@@ -24,6 +24,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import sysconfig
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,14 +36,35 @@ SUMMARY = re.compile(
 )
 
 
+COMMAND = "cdsmvs-run"
+
+
 def find_binary(explicit: str | None = None) -> str:
-    """``explicit``, else ``$CDSMVS_RUN``, else ``cdsmvs-run`` on PATH, else this checkout's build."""
-    for cand in (explicit, os.environ.get("CDSMVS_RUN"), shutil.which("cdsmvs-run")):
+    """``explicit``, else ``$CDSMVS_RUN`` (a path used as given on every worker), else the bare name
+    ``cdsmvs-run`` when it is installed here (each worker then finds its own, see
+    :func:`resolve_binary`), else this checkout's build."""
+    for cand in (explicit, os.environ.get("CDSMVS_RUN")):
         if cand:
             return cand
+    if resolve_binary(COMMAND):
+        return COMMAND
     if REPO_BINARY.is_file():
         return str(REPO_BINARY)
-    raise SystemExit("error: cdsmvs-run not found: pass --binary, set CDSMVS_RUN or put it on PATH")
+    raise SystemExit(
+        f"error: {COMMAND} not found: pip install the cdsmvs_engine wheel, pass --binary or set CDSMVS_RUN"
+    )
+
+
+def resolve_binary(binary: str) -> str | None:
+    """A path as given; a bare name from this process's PATH, else from this interpreter's scripts
+    folder (where pip installed the wheel's command, also when the environment is not activated)."""
+    if os.sep in binary:
+        return binary
+    found = shutil.which(binary)
+    if found:
+        return found
+    scripts = Path(sysconfig.get_path("scripts")) / binary
+    return str(scripts) if scripts.is_file() and os.access(scripts, os.X_OK) else None
 
 
 @dataclass
@@ -60,7 +82,13 @@ class ShardResult:
 
 def run_shard(binary: str, scene: str, work: str, k: int, n: int, options: Sequence[str]) -> ShardResult:
     """One task: ``cdsmvs-run estimate --shard k/n`` on this worker; raises with its error line."""
-    cmd = [binary, "estimate", scene, "--work", work, "--shard", f"{k}/{n}", *options]
+    exe = resolve_binary(binary)
+    if exe is None:
+        raise RuntimeError(
+            f"shard {k}/{n}: {binary} not found on {os.uname().nodename} (PATH, "
+            f"{sysconfig.get_path('scripts')}): pip install the cdsmvs_engine wheel on every worker"
+        )
+    cmd = [exe, "estimate", scene, "--work", work, "--shard", f"{k}/{n}", *options]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
@@ -111,7 +139,8 @@ def build_store(
 
 def fuse_store(binary: str, scene: Path, work: Path, out: Path, fuse_options: Sequence[str]) -> str:
     """``cdsmvs-run fuse`` here; returns its stderr (raises with it on failure)."""
-    cmd = [binary, "fuse", str(scene), "--work", str(work), "--out", str(out), *fuse_options]
+    exe = resolve_binary(binary) or binary
+    cmd = [exe, "fuse", str(scene), "--work", str(work), "--out", str(out), *fuse_options]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise RuntimeError(f"fuse failed:\n{proc.stderr}")
@@ -144,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     where.add_argument("--local", type=int, metavar="N", help="start a local cluster of N worker processes")
     ap.add_argument("--shards", type=int, help="estimate tasks [default: 4 per worker thread]")
     ap.add_argument("--fuse-options", default="", help="options for `cdsmvs-run fuse`, one string")
-    ap.add_argument("--binary", help="the cdsmvs-run executable (the same path on every worker)")
+    ap.add_argument("--binary", help="cdsmvs-run, the same path on every worker [default: each worker's own]")
     a = ap.parse_args(argv)
     try:
         from distributed import Client, LocalCluster

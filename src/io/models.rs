@@ -162,6 +162,7 @@ impl ModelSet {
             .ok_or_else(|| Error::Model(format!("{}: no graph {key:?}", self.dir.display())))
     }
 
+
     /// The project's own models: `models/` beside the executable's project folder, then the
     /// source checkout's `models/`.
     pub fn default_dir() -> PathBuf {
@@ -174,5 +175,114 @@ impl ModelSet {
             }
         }
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models")
+    }
+}
+
+/// Where a program is installed, for [`default_models_search`]: the caller says (the library
+/// reads neither the environment nor the process's own path).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ModelsSearch<'a> {
+    /// Model folders installed with a package, tried first (the Python module passes the
+    /// `share/cdsmvs/models` its wheel installed).
+    pub installed: &'a [PathBuf],
+    /// The running executable (the binary passes `std::env::current_exe()`).
+    pub exe: Option<&'a Path>,
+    /// The working directory.
+    pub cwd: Option<&'a Path>,
+}
+
+/// Folder levels above the executable's folder searched for a checkout's `models/`: a build in
+/// `target/release/` or `target/<triple>/release/`.
+const BUILD_TREE_DEPTH: usize = 3;
+
+/// The folders [`default_models_search`] tries, in order: each of `installed`; `share/cdsmvs/models`
+/// beside the executable's folder (`<exe dir>/../share/cdsmvs/models`: where the wheel puts them
+/// beside its `bin/cdsmvs-run`, and where to put them for `cargo install` or a copied binary);
+/// `models/` up to three folders above the executable's (a build inside a checkout); `models/` in
+/// the working directory.
+pub fn default_models_candidates(search: &ModelsSearch<'_>) -> Vec<PathBuf> {
+    let mut dirs: Vec<PathBuf> = search.installed.to_vec();
+    if let Some(bin) = search.exe.and_then(Path::parent) {
+        if let Some(prefix) = bin.parent() {
+            dirs.push(prefix.join("share").join("cdsmvs").join("models"));
+        }
+        dirs.extend(bin.ancestors().skip(1).take(BUILD_TREE_DEPTH).map(|a| a.join("models")));
+    }
+    if let Some(cwd) = search.cwd {
+        dirs.push(cwd.join("models"));
+    }
+    let mut seen = std::collections::HashSet::new();
+    dirs.retain(|d| seen.insert(d.clone()));
+    dirs
+}
+
+/// The models folder to open: `explicit` when given (`--models`, `models=`; it is then not
+/// checked here, [`ModelSet::open`] says what is wrong with it), else the first of
+/// [`default_models_candidates`] holding a `manifest.json`, else [`Error::Model`] listing every
+/// folder tried.
+pub fn default_models_search(explicit: Option<&Path>, search: &ModelsSearch<'_>) -> Result<PathBuf> {
+    if let Some(dir) = explicit {
+        return Ok(dir.to_path_buf());
+    }
+    let tried = default_models_candidates(search);
+    if let Some(dir) = tried.iter().find(|d| d.join("manifest.json").is_file()) {
+        return Ok(dir.clone());
+    }
+    let list: Vec<String> = tried.iter().map(|d| d.display().to_string()).collect();
+    Err(Error::Model(format!(
+        "no default models found (looked in: {}); give a folder written by `python -m cdsmvs.export` \
+         with --models (Python: Engine(models=...)), or put the default models in one of those folders \
+         (see docs/install.md)",
+        if list.is_empty() { "nowhere: no install location was given".to_string() } else { list.join(", ") }
+    )))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with_manifest(dir: &Path) -> PathBuf {
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(dir.join("manifest.json"), "{}").unwrap();
+        dir.to_path_buf()
+    }
+
+    #[test]
+    fn explicit_first_then_installed_then_beside_the_binary_then_build_tree_then_cwd() {
+        let t = tempfile::tempdir().unwrap();
+        let exe = t.path().join("x/prefix/bin/cdsmvs-run");
+        let installed = vec![t.path().join("site/share/cdsmvs/models")];
+        let cwd = t.path().join("here");
+        let search = ModelsSearch { installed: &installed, exe: Some(&exe), cwd: Some(&cwd) };
+        let want = [
+            t.path().join("site/share/cdsmvs/models"),
+            t.path().join("x/prefix/share/cdsmvs/models"),
+            t.path().join("x/prefix/models"),
+            t.path().join("x/models"),
+            t.path().join("models"),
+            t.path().join("here/models"),
+        ];
+        assert_eq!(default_models_candidates(&search), want);
+        // Each found only once the ones before it are gone.
+        for dir in want.iter().rev() {
+            with_manifest(dir);
+            assert_eq!(&default_models_search(None, &search).unwrap(), dir);
+        }
+        let other = t.path().join("mine");
+        assert_eq!(default_models_search(Some(&other), &search).unwrap(), other);
+    }
+
+    #[test]
+    fn nothing_found_names_every_folder_tried() {
+        let t = tempfile::tempdir().unwrap();
+        let exe = t.path().join("a/b/c/d/bin/cdsmvs-run");
+        let search = ModelsSearch { exe: Some(&exe), ..ModelsSearch::default() };
+        let err = default_models_search(None, &search).unwrap_err().to_string();
+        for dir in default_models_candidates(&search) {
+            assert!(err.contains(&dir.display().to_string()), "{err}");
+        }
+        assert!(err.contains("--models"), "{err}");
+        let err = default_models_search(None, &ModelsSearch::default()).unwrap_err().to_string();
+        assert!(err.contains("no default models"), "{err}");
     }
 }

@@ -6,7 +6,7 @@ use cdsmvs::engine::cascade::BaseRange;
 use cdsmvs::engine::{
     BackendKind, DepthEstimate, Engine, EngineOptions, Resolution, StageOutput, Timings, WarpPath,
 };
-use cdsmvs::io::models::ModelSet;
+use cdsmvs::io::models::{default_models_search, ModelSet, ModelsSearch};
 use cdsmvs::native::CpuLevel;
 use cdsmvs::onnx::Device;
 use cdsmvs::pipeline::{reference_colors, write_depth_outputs};
@@ -21,8 +21,9 @@ use crate::scene::{extrinsic_array, k_array, PyScene};
 
 /// CDS-MVSNet on ONNX Runtime: depth maps of the views of a :class:`Scene`.
 ///
-/// ``models`` is a folder of exported graphs with their ``manifest.json`` (the repository's
-/// ``models/``, or ``python -m cdsmvs.export --out DIR``). The keywords are the Rust
+/// ``models`` is a folder of exported graphs with their ``manifest.json`` (``python -m
+/// cdsmvs.export --out DIR``, ``make published-models``); left out, the default models installed
+/// with this package (the wheel's ``share/cdsmvs/models``). The keywords are the Rust
 /// ``EngineOptions``, those left out keep the engine's defaults: ``views`` (per depth map,
 /// reference included), ``numdepth``, ``ndepths``, ``ratios``, ``interval_scale``, ``threads``
 /// (0: one per core), ``temperature``, ``ort_library`` (default: :func:`find_onnxruntime`),
@@ -74,14 +75,14 @@ fn resolution(size: Option<(u32, u32)>, max_size: Option<u32>, pad: bool) -> PyR
 #[pymethods]
 impl PyEngine {
     #[new]
-    #[pyo3(signature = (models, *, views=None, numdepth=None, ndepths=None, ratios=None,
+    #[pyo3(signature = (models=None, *, views=None, numdepth=None, ndepths=None, ratios=None,
                         interval_scale=None, size=None, max_size=None, pad=false, threads=None,
                         temperature=None, ort_library=None, backend=None, lean_memory=None,
                         device=None, warp=None, cpu_level=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
-        models: PathBuf,
+        models: Option<PathBuf>,
         views: Option<usize>,
         numdepth: Option<u32>,
         ndepths: Option<[usize; 3]>,
@@ -100,6 +101,13 @@ impl PyEngine {
         cpu_level: Option<&str>,
     ) -> PyResult<Self> {
         let d = EngineOptions::default();
+        // The models the wheel installed (found by the Python side from the package's record).
+        let installed: Vec<PathBuf> = match &models {
+            Some(_) => Vec::new(),
+            None => py.import("cdsmvs_engine._install")?.call_method0("installed_models")?.extract()?,
+        };
+        let search = ModelsSearch { installed: &installed, ..ModelsSearch::default() };
+        let models = default_models_search(models.as_deref(), &search).map_err(to_py)?;
         // The Python side's search first (ORT_DYLIB_PATH, this interpreter's onnxruntime wheel).
         let ort_library = match ort_library.or(d.ort_library.clone()) {
             Some(p) => Some(p),

@@ -132,7 +132,7 @@ class Engine:
 
     def __init__(
         self,
-        models: _Path,
+        models: _Path | None = None,
         *,
         views: int | None = None,
         numdepth: int | None = None,
