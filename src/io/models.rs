@@ -233,7 +233,7 @@ pub fn default_models_search(explicit: Option<&Path>, search: &ModelsSearch<'_>)
         "no default models found (looked in: {}); give a folder written by `python -m cdsmvs.export` \
          with --models (Python: Engine(models=...)), or put the default models in one of those folders \
          (see docs/install.md)",
-        if list.is_empty() { "nowhere: no install location was given".to_string() } else { list.join(", ") }
+        if list.is_empty() { "nowhere: this installation has no default models".to_string() } else { list.join(", ") }
     )))
 }
 

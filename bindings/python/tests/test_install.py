@@ -78,7 +78,7 @@ class Installed:
 
     def run(self, cmd: list[str], log: str | None = None) -> subprocess.CompletedProcess[str]:
         """`cmd` from `work`, with the checkout hidden behind an empty folder (`log`: RUST_LOG)."""
-        hide = ["unshare", "-rm", "sh", "-c", 'mount --bind "$0" "$1" && shift 2 && exec "$@"']
+        hide = ["unshare", "-rm", "sh", "-c", 'mount --bind "$0" "$1" && shift && exec "$@"']
         env = self.env()
         if log:
             env["RUST_LOG"] = log

@@ -6,7 +6,7 @@ numbers as ``cdsmvs-run``::
     import cdsmvs_engine as ce
 
     scene = ce.Scene.open("examples/synthetic")          # MVSNet, COLMAP or Middlebury, detected
-    engine = ce.Engine("models", views=3, size=(320, 256))
+    engine = ce.Engine(views=3, size=(320, 256))          # the default models installed with it
     estimates = [engine.estimate(scene, i) for i in range(len(scene))]
     print(estimates[0].depth.shape, estimates[0].confidences[2].max())
     cloud = ce.fuse(scene, estimates, disp_thresh=0.5)

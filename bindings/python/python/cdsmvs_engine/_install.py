@@ -23,13 +23,12 @@ def _files() -> list[importlib.metadata.PackagePath]:
 
 
 def installed_models() -> list[str]:
-    """The default models folder(s) installed with this package (none when it was installed
-    without them, e.g. ``pip install ./bindings/python`` from a checkout)."""
-    found = []
-    for f in _files():
-        if tuple(f.parts[-len(MODELS_RECORD_SUFFIX) :]) == MODELS_RECORD_SUFFIX:
-            manifest = Path(str(f.locate()))
-            if manifest.is_file():
-                found.append(str(manifest.parent.resolve()))
-    return found
+    """Where this package installed its default models, as its record says (also when the folder
+    was removed since, so that the engine's error names it); none when it was installed without
+    them (``pip install ./bindings/python`` from a checkout)."""
+    return [
+        str(Path(str(f.locate())).parent.resolve())
+        for f in _files()
+        if tuple(f.parts[-len(MODELS_RECORD_SUFFIX) :]) == MODELS_RECORD_SUFFIX
+    ]
 
