@@ -61,13 +61,12 @@ rust-test: $(VENV)/.dev official-models openvino-runtime
 python-test: $(VENV)/.dev
 	$(PY) -m pytest -q python/tests
 
-# The Python module over the engine (bindings/python, PyO3 + maturin), installed into $(VENV) as a
-# user would (`pip install ./bindings/python`); it builds in target/ to reuse the engine's
-# compiled dependencies. Its tests compare it with the cdsmvs-run built by `build`.
-ENGINE_SOURCES := $(shell find src bindings/python/src bindings/python/python -type f -not -name '*.pyc') Cargo.toml \
-	bindings/python/Cargo.toml bindings/python/Cargo.lock bindings/python/pyproject.toml
-$(VENV)/.engine: $(VENV)/.runtime $(ENGINE_SOURCES)
-	CARGO_TARGET_DIR=$(CURDIR)/target $(PIP) install -q ./bindings/python
+# The Python module over the engine (bindings/python, PyO3 + maturin): the wheel of `make wheel`
+# installed into $(VENV) as a user installs it (a plain `pip install ./bindings/python` gives the
+# module alone, without the command and the models). Its tests compare it with the cdsmvs-run
+# built by `build`, and install it into a fresh virtualenv (bindings/python/tests/test_install.py).
+$(VENV)/.engine: $(VENV)/.runtime wheel
+	$(PIP) install -q --force-reinstall --no-deps dist/cdsmvs_engine-*.whl
 	touch $@
 
 ## make wheel: one wheel in dist/ with the Python module, the cdsmvs-run command and the default models
@@ -87,7 +86,7 @@ wheel: build $(VENV)/.runtime
 	rm -rf $(WHEEL_DATA)
 	@ls -l dist/cdsmvs_engine-*.whl
 
-python-engine-test: $(VENV)/.dev $(VENV)/.engine build wheel
+python-engine-test: $(VENV)/.dev $(VENV)/.engine build
 	$(PY) -m pytest -q bindings/python/tests
 
 lint: $(VENV)/.dev
