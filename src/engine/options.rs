@@ -125,8 +125,8 @@ pub struct EngineOptions {
     pub threads: usize,
     /// Softmax temperature of the dynamic convolutions; must equal the graphs' (baked in at export).
     pub temperature: f64,
-    /// An explicit ONNX Runtime library; otherwise it is searched for (see
-    /// [`crate::onnx::runtime::find_onnxruntime`]).
+    /// The ONNX Runtime library; otherwise the system's library folders are searched (a program
+    /// passes what [`crate::onnx::runtime::find_onnxruntime`] finds for where it is installed).
     pub ort_library: Option<PathBuf>,
     /// Which implementation computes the network (default: native where the CPU supports it).
     pub backend: BackendKind,

@@ -161,21 +161,6 @@ impl ModelSet {
             .map(|g| self.dir.join(&g.file))
             .ok_or_else(|| Error::Model(format!("{}: no graph {key:?}", self.dir.display())))
     }
-
-
-    /// The project's own models: `models/` beside the executable's project folder, then the
-    /// source checkout's `models/`.
-    pub fn default_dir() -> PathBuf {
-        if let Ok(exe) = std::env::current_exe() {
-            for anc in exe.ancestors().skip(1) {
-                let cand = anc.join("models").join("manifest.json");
-                if cand.is_file() {
-                    return anc.join("models");
-                }
-            }
-        }
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models")
-    }
 }
 
 /// Where a program is installed, for [`default_models_search`]: the caller says (the library
@@ -233,7 +218,11 @@ pub fn default_models_search(explicit: Option<&Path>, search: &ModelsSearch<'_>)
         "no default models found (looked in: {}); give a folder written by `python -m cdsmvs.export` \
          with --models (Python: Engine(models=...)), or put the default models in one of those folders \
          (see docs/install.md)",
-        if list.is_empty() { "nowhere: this installation has no default models".to_string() } else { list.join(", ") }
+        if list.is_empty() {
+            "nowhere: this installation has no default models".to_string()
+        } else {
+            list.join(", ")
+        }
     )))
 }
 

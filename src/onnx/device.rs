@@ -266,17 +266,10 @@ fn preload_cuda_wheels(library: Option<&Path>) -> usize {
     })
 }
 
-/// Where OpenVINO's plugin is: beside the ONNX Runtime wheel (`site-packages/onnxruntime_ep_openvino`),
-/// else in the project's virtualenvs.
+/// Where OpenVINO's plugin is: beside the ONNX Runtime wheel (`site-packages/onnxruntime_ep_openvino`).
 fn find_openvino_plugin(library: Option<&Path>) -> Option<PathBuf> {
-    let mut roots: Vec<PathBuf> = library.and_then(site_packages).into_iter().collect();
-    for venv in crate::onnx::locate::venv_candidates() {
-        let lib = venv.join("lib");
-        for py in std::fs::read_dir(&lib).into_iter().flatten().flatten() {
-            roots.push(py.path().join("site-packages"));
-        }
-    }
-    roots.into_iter().map(|s| s.join("onnxruntime_ep_openvino").join(OPENVINO_PLUGIN)).find(|p| p.is_file())
+    let plugin = library.and_then(site_packages)?.join("onnxruntime_ep_openvino").join(OPENVINO_PLUGIN);
+    plugin.is_file().then_some(plugin)
 }
 
 /// Register OpenVINO's plugin with the environment once per process; the error says what to install.

@@ -17,8 +17,9 @@ use crate::error::{Error, Result};
 pub const ORT_VERSION: &str = "1.31.1";
 
 /// What to run when ONNX Runtime cannot be found.
-pub const ORT_FIX: &str = "python3 -m venv .venv && .venv/bin/pip install onnxruntime==1.31.1 \
-(in the cdsmvs folder), or set ORT_DYLIB_PATH=/path/to/libonnxruntime.so.1.31.1";
+pub const ORT_FIX: &str = "pip install onnxruntime==1.31.1 into the environment cdsmvs-run is \
+installed in (the cdsmvs_engine wheel requires it), or in a checkout python3 -m venv .venv && \
+.venv/bin/pip install onnxruntime==1.31.1, or set ORT_DYLIB_PATH=/path/to/libonnxruntime.so.1.31.1";
 
 /// The symbol every ONNX Runtime library exports (the entry point `ort` looks up).
 pub const ORT_ENTRY_SYMBOL: &str = "OrtGetApiBase";

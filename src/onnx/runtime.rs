@@ -14,11 +14,13 @@ use crate::error::{Error, Result};
 use crate::onnx::device::{execution_provider, Device};
 
 pub use crate::onnx::library_check::{ORT_FIX, ORT_VERSION};
-pub use crate::onnx::locate::find_onnxruntime;
+pub use crate::onnx::locate::{find_onnxruntime, onnxruntime_candidates, OrtSearch};
 
 static ENVIRONMENT: OnceLock<std::result::Result<(PathBuf, Environment, usize), String>> = OnceLock::new();
 
-/// Load ONNX Runtime once per process and return its environment (later calls reuse it).
+/// Load ONNX Runtime once per process and return its environment (later calls reuse it): the
+/// library `explicit` names, else the first in the system's folders (the binary and the Python
+/// module pass the file their own search found, see [`find_onnxruntime`]).
 ///
 /// The environment owns the process's one intra-op thread pool, which every session shares
 /// (sessions do not start pools of their own), so the graphs together use `threads` threads
@@ -27,7 +29,8 @@ static ENVIRONMENT: OnceLock<std::result::Result<(PathBuf, Environment, usize), 
 pub fn environment(explicit: Option<&Path>, threads: usize) -> Result<&'static Environment> {
     let threads = if threads == 0 { rayon::current_num_threads() } else { threads };
     let res = ENVIRONMENT.get_or_init(|| {
-        let path = find_onnxruntime(explicit).map_err(|e| e.to_string())?;
+        // No install location: a program that has one searches first and passes the file found.
+        let path = find_onnxruntime(explicit, &OrtSearch::default()).map_err(|e| e.to_string())?;
         // A truncated or foreign file would be mapped by dlopen and die of SIGBUS; refuse it first.
         crate::onnx::library_check::check_onnxruntime_library(&path).map_err(|e| e.to_string())?;
         let builder = ort::init_from(&path)

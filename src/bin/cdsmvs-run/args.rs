@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use cdsmvs::engine::{BackendKind, EngineOptions, Resolution, WarpPath};
 use cdsmvs::fusion::{parse_prob_thresholds, ConsistencyOptions, FusionMethod, GipumaOptions};
-use cdsmvs::io::models::ModelSet;
+use cdsmvs::io::models::{default_models_search, ModelSet, ModelsSearch};
 use cdsmvs::io::ply::PlyFormat;
+use cdsmvs::onnx::runtime::{find_onnxruntime, OrtSearch};
 use cdsmvs::onnx::Device;
 use cdsmvs::pipeline::DepthMask;
 use cdsmvs::scene::Scene;
@@ -32,7 +33,8 @@ pub(crate) enum Fusion {
 /// Everything that changes an estimate (recorded in the depth store), and where the models are.
 #[derive(Debug, Args)]
 pub(crate) struct EngineArgs {
-    /// Folder of exported ONNX graphs with manifest.json [default: the project's models/].
+    /// Folder of exported ONNX graphs with manifest.json [default: the installed models,
+    /// <exe dir>/../share/cdsmvs/models, else a checkout's models/; see docs/install.md].
     #[arg(long)]
     pub(crate) models: Option<PathBuf>,
     /// Views per depth map, the reference included.
@@ -72,7 +74,8 @@ pub(crate) struct EngineArgs {
     /// Largest image accepted, in pixels (checked from the header before decoding; 0: no limit).
     #[arg(long, default_value_t = cdsmvs::io::images::DEFAULT_MAX_IMAGE_PIXELS)]
     pub(crate) max_image_pixels: u64,
-    /// The ONNX Runtime library to load [default: ORT_DYLIB_PATH, the project's .venv, system paths].
+    /// The ONNX Runtime library to load [default: ORT_DYLIB_PATH, the onnxruntime wheel beside
+    /// the command, the project's .venv, system paths; see docs/install.md].
     #[arg(long)]
     pub(crate) ort_library: Option<PathBuf>,
     /// How the network is computed: native (the engine's AVX-512 or AVX2 kernels), onnx (the
@@ -194,8 +197,7 @@ pub(crate) fn engine_options(e: &EngineArgs, threads: usize) -> Result<(EngineOp
         resolution,
         threads,
         temperature: e.temperature,
-        // The binary, not the library, reads the environment.
-        ort_library: e.ort_library.clone().or_else(|| std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from)),
+        ort_library: Some(onnxruntime_library(e)?),
         backend: e.backend,
         cpu_level: e.cpu_level,
         device: Device::Cpu,
@@ -269,8 +271,25 @@ pub(crate) fn parse_refs(refs: Option<&str>, scene: &Scene) -> Result<Vec<usize>
     Ok(cdsmvs::pipeline::parse_refs(refs, scene.views.len())?)
 }
 
+/// The binary, not the library, reads the environment: where the binary is and the working
+/// directory, for the searches of the models and of ONNX Runtime.
+fn install_location() -> (Option<PathBuf>, Option<PathBuf>) {
+    (std::env::current_exe().ok(), std::env::current_dir().ok())
+}
+
+/// `--ort-library`, else `ORT_DYLIB_PATH`, else the search beside this binary (docs/install.md).
+fn onnxruntime_library(e: &EngineArgs) -> Result<PathBuf> {
+    let env = std::env::var_os("ORT_DYLIB_PATH").filter(|v| !v.is_empty()).map(PathBuf::from);
+    let explicit = e.ort_library.clone().or(env);
+    let (exe, cwd) = install_location();
+    let search = OrtSearch { exe: exe.as_deref(), cwd: cwd.as_deref() };
+    Ok(find_onnxruntime(explicit.as_deref(), &search)?)
+}
+
 pub(crate) fn open_models(e: &EngineArgs) -> Result<(PathBuf, ModelSet)> {
-    let dir = e.models.clone().unwrap_or_else(ModelSet::default_dir);
+    let (exe, cwd) = install_location();
+    let search = ModelsSearch { exe: exe.as_deref(), cwd: cwd.as_deref(), ..ModelsSearch::default() };
+    let dir = default_models_search(e.models.as_deref(), &search)?;
     let models = ModelSet::open(&dir)?;
     tracing::info!(models = %dir.display(), checkpoint = %models.manifest.checkpoint, "models");
     Ok((dir, models))
