@@ -22,7 +22,9 @@ use cdsmvs::native::conv::SlabLayout;
 use cdsmvs::native::cost_conv0::{conv0_slab, conv0_weights};
 use cdsmvs::native::feature_net::FeatureNet;
 use cdsmvs::native::visibility::VisNet;
-use cdsmvs::onnx::runtime::{environment, graph_constants, open_session, SessionOptions};
+use cdsmvs::onnx::runtime::{
+    environment, find_onnxruntime, graph_constants, open_session, OrtSearch, SessionOptions,
+};
 use cdsmvs::scene::Scene;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use ndarray::{Array, Array3, ArrayD, IxDyn};
@@ -78,6 +80,7 @@ fn setup() -> Option<&'static Setup> {
                 resolution: Resolution::Exact(w, h),
                 interval_scale: 1.06,
                 threads,
+                ort_library: ort_library(),
                 ..Default::default()
             };
             let engine = Engine::new(models.clone(), opts).expect("engine");
@@ -245,9 +248,15 @@ fn bench_hypotheses(c: &mut Criterion) {
     g.finish();
 }
 
+/// ONNX Runtime from this checkout's `.venv` (the library itself searches only the system's folders).
+fn ort_library() -> Option<PathBuf> {
+    let search = OrtSearch { exe: None, cwd: Some(std::path::Path::new(env!("CARGO_MANIFEST_DIR"))) };
+    find_onnxruntime(None, &search).ok()
+}
+
 fn session(s: &Setup, key: &str) -> Option<Session> {
     let path = s.models.graph_path(key).ok()?;
-    let env = environment(None, 0).expect("onnxruntime");
+    let env = environment(ort_library().as_deref(), 0).expect("onnxruntime");
     let opts = SessionOptions { threads: s.threads, ..Tuning::default().session };
     Some(open_session(env, &path, opts).expect("session"))
 }
@@ -343,7 +352,7 @@ fn bench_native(c: &mut Criterion) {
         eprintln!("skipping the native benches: no AVX-512 or AVX2, or no kernel_weights graph");
         return;
     }
-    let env = environment(None, 0).expect("onnxruntime");
+    let env = environment(ort_library().as_deref(), 0).expect("onnxruntime");
     let path = s.models.graph_path("kernel_weights").expect("kernel_weights");
     let map = graph_constants(env, &path, Tuning::default().session).expect("kernel weights");
     let net = FeatureNet::from_tensors(&map).expect("feature network");

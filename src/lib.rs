@@ -25,13 +25,19 @@
 //! use cdsmvs::engine::{Engine, EngineOptions, Resolution};
 //! use cdsmvs::fusion::{fuse, FusionMethod, GipumaOptions};
 //! use cdsmvs::io::models::ModelSet;
+//! use cdsmvs::onnx::runtime::{find_onnxruntime, OrtSearch};
 //! use cdsmvs::pipeline::fusion_view;
 //! use cdsmvs::Scene;
 //!
 //! # fn main() -> cdsmvs::Result<()> {
 //! let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
 //! let scene = Scene::open_mvsnet(root.join("examples/synthetic"))?;
-//! let options = EngineOptions { views: 3, resolution: Resolution::Exact(320, 256), ..Default::default() };
+//! // The library loads the ONNX Runtime it is given (else it looks in the system's folders only):
+//! // here the project's `.venv` (`make venv-runtime`), searched as an installed program does.
+//! let search = OrtSearch { exe: None, cwd: Some(root) };
+//! let ort_library = Some(find_onnxruntime(None, &search)?);
+//! let options =
+//!     EngineOptions { views: 3, resolution: Resolution::Exact(320, 256), ort_library, ..Default::default() };
 //! let engine = Engine::new(ModelSet::open(root.join("models"))?, options)?;
 //!
 //! let mut views = Vec::new();

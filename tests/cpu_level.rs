@@ -1,5 +1,7 @@
 //! `cpu_level` (`--cpu-level`): the native kernels at a chosen instruction set, per engine.
 
+mod common;
+
 use std::path::PathBuf;
 use std::process::Command;
 
@@ -19,6 +21,7 @@ fn engine(level: CpuLevel) -> Engine {
         threads: 2,
         backend: BackendKind::Native,
         cpu_level: level,
+        ort_library: common::ort_library(),
         ..EngineOptions::default()
     };
     Engine::new(ModelSet::open(root().join("models")).expect("bundled models"), opts).expect("engine")

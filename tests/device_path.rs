@@ -23,7 +23,13 @@ use ndarray::{s, Array2, Array4};
 const FIXTURE: &str = "fixtures/official/dtu_scan24_ref0_640x512_v5.npz";
 
 fn options(warp: WarpPath) -> EngineOptions {
-    EngineOptions { threads: 2, backend: BackendKind::Onnx, warp, ..Default::default() }
+    EngineOptions {
+        threads: 2,
+        backend: BackendKind::Onnx,
+        warp,
+        ort_library: common::ort_library(),
+        ..Default::default()
+    }
 }
 
 /// Deterministic feature-like values in (-1, 1).

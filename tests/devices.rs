@@ -77,7 +77,7 @@ fn repo() -> PathBuf {
 
 /// The loaded ONNX Runtime's providers, or `None` (with a reason) when it cannot be loaded.
 fn providers() -> Option<Vec<String>> {
-    match environment(None, 0) {
+    match environment(common::ort_library().as_deref(), 0) {
         Ok(_) => Some(available_providers().expect("list providers")),
         Err(e) => {
             if std::env::var("CI").as_deref() == Ok("true") {
@@ -133,7 +133,12 @@ fn missing_provider_is_a_named_error_with_the_install_command() {
     // The library says the same through the API, as a Device error.
     if !have.iter().any(|p| p == "CUDAExecutionProvider") {
         let models = repo().join("models");
-        let options = EngineOptions { device: Device::Cuda(0), threads: 1, ..Default::default() };
+        let options = EngineOptions {
+            device: Device::Cuda(0),
+            threads: 1,
+            ort_library: common::ort_library(),
+            ..Default::default()
+        };
         match Engine::new(ModelSet::open(&models).unwrap(), options) {
             Err(Error::Device { device, msg }) => {
                 assert_eq!(device, "cuda:0");
@@ -159,7 +164,7 @@ fn host_is_intel() -> bool {
 #[test]
 fn openvino_meets_the_golden_fixtures_or_names_the_cpu_it_cannot_serve() {
     let Some(models) = official_models() else { return };
-    let Ok(env) = environment(None, 0) else { return };
+    let Ok(env) = environment(common::ort_library().as_deref(), 0) else { return };
     if !openvino_available(env, loaded_library()) {
         if std::env::var("CI").as_deref() == Ok("true") {
             panic!("OpenVINO's plugin is required under CI=true (make openvino-runtime)");
@@ -171,6 +176,7 @@ fn openvino_meets_the_golden_fixtures_or_names_the_cpu_it_cannot_serve() {
         threads: 2,
         backend: BackendKind::Onnx,
         device: Device::OpenVino,
+        ort_library: common::ort_library(),
         ..Default::default()
     };
     if !host_is_intel() {
@@ -229,7 +235,7 @@ fn a_relative_ort_library_is_made_absolute() {
         return;
     };
     assert!(relative.is_relative());
-    let found = cdsmvs::onnx::runtime::find_onnxruntime(Some(relative));
+    let found = cdsmvs::onnx::runtime::find_onnxruntime(Some(relative), &Default::default());
     // Resolved against the working directory, which for tests is the checkout.
     assert_eq!(found.unwrap(), lib);
     let dir = tempfile::tempdir().unwrap();
@@ -250,7 +256,7 @@ fn a_relative_ort_library_is_made_absolute() {
     };
     let (ok, err, out) = run("cpu", "cpu");
     assert!(ok && out.is_file(), "relative --ort-library on the CPU provider failed:\n{err}");
-    let env = environment(None, 0).unwrap();
+    let env = environment(common::ort_library().as_deref(), 0).unwrap();
     if !openvino_available(env, loaded_library()) {
         eprintln!("OpenVINO's plugin is not installed: only the CPU provider was checked");
         return;
@@ -273,7 +279,7 @@ fn dealt_views_come_back_in_order_with_the_same_estimates() {
     use cdsmvs::pipeline::{for_each_estimate, LoadOptions};
     use cdsmvs::Scene;
 
-    if environment(None, 0).is_err() {
+    if environment(common::ort_library().as_deref(), 0).is_err() {
         return;
     }
     let scene = Scene::open_mvsnet(repo().join("examples/synthetic")).unwrap();
@@ -283,6 +289,7 @@ fn dealt_views_come_back_in_order_with_the_same_estimates() {
             threads: 1,
             resolution: Resolution::Exact(192, 128),
             backend: BackendKind::Onnx,
+            ort_library: common::ort_library(),
             ..Default::default()
         };
         Engine::new(ModelSet::open(repo().join("models")).unwrap(), options).unwrap()

@@ -40,6 +40,7 @@ fn check_fixture(name: &str) {
             backend,
             lean_memory: Some(lean),
             cpu_level: level,
+            ort_library: common::ort_library(),
             ..Default::default()
         };
         let engine = Engine::new(ModelSet::open(&models).unwrap(), options).unwrap();

@@ -1,6 +1,8 @@
 //! Views whose pixels are only in memory: an image cache holding their decoded images gives the
 //! problems a scene read from files gives, and the image files are never opened.
 
+mod common;
+
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -24,8 +26,11 @@ fn decoded_images_in_a_cache_stand_in_for_the_files() {
     // Downscaled (the cache then keeps the smaller resized inputs) and at the images' own size.
     for resolution in [Resolution::MaxSize(320), Resolution::Pad { max_size: None }] {
         let models = ModelSet::open(root.join("models")).expect("bundled models");
-        let engine = Engine::new(models, EngineOptions { resolution, views: 3, ..Default::default() })
-            .expect("engine");
+        let engine = Engine::new(
+            models,
+            EngineOptions { resolution, views: 3, ort_library: common::ort_library(), ..Default::default() },
+        )
+        .expect("engine");
         let mut cache = ImageCache::new(bytes);
         for (i, p) in pixels.iter().enumerate() {
             assert!(cache.insert_decoded(i, p.clone()));

@@ -1,5 +1,7 @@
 //! The view loader: cached and prefetched problems equal freshly loaded ones.
 
+mod common;
+
 use std::path::PathBuf;
 
 use cdsmvs::engine::{Engine, EngineOptions, ImageCache, Resolution};
@@ -16,7 +18,12 @@ fn setup_at(resolution: Resolution) -> (Engine, Scene) {
     let scene =
         Scene::open(root.join("examples/synthetic"), &SceneOptions::default()).expect("example scene");
     let models = ModelSet::open(root.join("models")).expect("bundled models");
-    let opts = EngineOptions { resolution, views: 3, ..EngineOptions::default() };
+    let opts = EngineOptions {
+        resolution,
+        views: 3,
+        ort_library: common::ort_library(),
+        ..EngineOptions::default()
+    };
     (Engine::new(models, opts).expect("engine"), scene)
 }
 

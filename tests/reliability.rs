@@ -310,7 +310,7 @@ fn memory_limits_end_in_an_error_or_complete_outputs() {
 
 #[test]
 fn truncated_onnxruntime_is_an_error_not_a_signal() {
-    let Ok(lib) = cdsmvs::onnx::runtime::find_onnxruntime(None) else {
+    let Some(lib) = common::ort_library() else {
         assert!(std::env::var("CI").as_deref() != Ok("true"), "ONNX Runtime is missing under CI=true");
         eprintln!("skipping: ONNX Runtime not found");
         return;

@@ -84,11 +84,12 @@ pub fn find_onnxruntime(explicit: Option<&Path>, search: &OrtSearch<'_>) -> Resu
     if let Some(p) = explicit {
         // Absolute first: ONNX Runtime resolves plugin paths derived from it against its own folder.
         let p = std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
-        return if p.is_file() {
-            Ok(p)
-        } else {
-            Err(Error::Runtime(format!("{} does not name a file; {ORT_FIX}", p.display())))
-        };
+        if !p.is_file() {
+            // The check says what is there instead (a folder, nothing).
+            crate::onnx::library_check::check_onnxruntime_library(&p)?;
+            return Err(Error::Runtime(format!("{} does not name a file; {ORT_FIX}", p.display())));
+        }
+        return Ok(p);
     }
     let dirs = onnxruntime_candidates(search);
     for d in &dirs {
@@ -137,7 +138,7 @@ mod tests {
         }
         let explicit = t.path().join("mine.so");
         let err = find_onnxruntime(Some(&explicit), &search).unwrap_err().to_string();
-        assert!(err.contains("does not name a file"), "{err}");
+        assert!(err.contains("mine.so") && err.contains("pip install onnxruntime"), "{err}");
     }
 
     #[test]

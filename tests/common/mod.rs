@@ -213,3 +213,12 @@ pub fn assert_meets_fixture(
         assert!(p <= 5e-3, "{name} stage {} confidence p99.9 {p}", s + 1);
     }
 }
+
+/// The ONNX Runtime library for tests that open an engine through the library (which itself
+/// searches only the system's folders, see `cdsmvs::onnx::locate`): the search an installed
+/// program makes, from this checkout (its `.venv` of `make venv-runtime`), else the system's.
+pub fn ort_library() -> Option<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let search = cdsmvs::onnx::runtime::OrtSearch { exe: None, cwd: Some(root) };
+    cdsmvs::onnx::runtime::find_onnxruntime(None, &search).ok()
+}

@@ -145,6 +145,7 @@ def test_installed_command_is_the_checkout_build(installed: Installed, tmp_path:
 
 def test_command_without_models_gives_the_checkout_builds_depth_maps(installed: Installed, cli_run: CliRun):
     out = installed.work / "cli"
+    out.mkdir()
     start = time.monotonic()
     done = installed.run(
         ["cdsmvs-run", "scene", *ESTIMATE, "--disp-thresh", str(DISP_THRESH),
