@@ -111,7 +111,10 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Installed:
     # The Dockerfile's install steps.
     install = ["sh", str(REPO / "docker" / "install.sh"), str(venv / "bin" / "python"), str(wheel)]
     subprocess.run([*install, str(runner)], check=True, cwd=root, timeout=1200)
-    return Installed(root, venv, work, scene, empty, install_s=time.monotonic() - start)
+    inst = Installed(root, venv, work, scene, empty, install_s=time.monotonic() - start)
+    seen = inst.run(["ls", "-A", str(REPO)])
+    assert seen.returncode == 0 and seen.stdout == "", f"the checkout is visible: {seen.stdout[:200]}"
+    return inst
 
 
 def installed_models(inst: Installed) -> Path:
