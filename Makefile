@@ -7,7 +7,7 @@ SHARED ?= ../shared
 OFFICIAL_CKPT := $(SHARED)/weights/official/both_dtu_blended/cds_mvsnet.ckpt
 CARGO_FLAGS ?= --release
 
-.PHONY: demo test gpu-runtime openvino-runtime venv-runtime venv-dev build official-models published-models rust-test python-test python-engine-test lint fuzz bench clean
+.PHONY: demo test wheel gpu-runtime openvino-runtime venv-runtime venv-dev build official-models published-models rust-test python-test python-engine-test lint fuzz bench clean
 
 # ONNX Runtime only (what the engine needs at run time).
 $(VENV)/.runtime:
@@ -70,14 +70,30 @@ rust-test: $(VENV)/.dev official-models openvino-runtime
 python-test: $(VENV)/.dev
 	$(PY) -m pytest -q python/tests
 
-# The Python module over the engine (bindings/python, PyO3 + maturin), installed into $(VENV) as a
-# user would (`pip install ./bindings/python`); it builds in target/ to reuse the engine's
-# compiled dependencies. Its tests compare it with the cdsmvs-run built by `build`.
-ENGINE_SOURCES := $(shell find src bindings/python/src bindings/python/python -type f -not -name '*.pyc') Cargo.toml \
-	bindings/python/Cargo.toml bindings/python/Cargo.lock bindings/python/pyproject.toml
-$(VENV)/.engine: $(VENV)/.runtime $(ENGINE_SOURCES)
-	CARGO_TARGET_DIR=$(CURDIR)/target $(PIP) install -q ./bindings/python
+# The Python module over the engine (bindings/python, PyO3 + maturin): the wheel of `make wheel`
+# installed into $(VENV) as a user installs it (a plain `pip install ./bindings/python` gives the
+# module alone, without the command and the models). Its tests compare it with the cdsmvs-run
+# built by `build`, and install it into a fresh virtualenv (bindings/python/tests/test_install.py).
+$(VENV)/.engine: $(VENV)/.runtime wheel
+	$(PIP) install -q --force-reinstall --no-deps dist/cdsmvs_engine-*.whl
 	touch $@
+
+## make wheel: one wheel in dist/ with the Python module, the cdsmvs-run command and the default models
+# maturin builds the module in target/ (reusing the engine's compiled dependencies); the command is
+# the one `build` makes, copied in with its line tables stripped (as maturin strips the module), and
+# the models are models/. The wheel is for the interpreter $(PY) (CPython X.Y) and this machine's
+# glibc; see docs/install.md.
+WHEEL_DATA := bindings/python/cdsmvs_engine._native.data
+wheel: build $(VENV)/.runtime
+	$(PIP) install -q 'maturin>=1.9,<2'
+	rm -rf $(WHEEL_DATA) && mkdir -p $(WHEEL_DATA)/scripts $(WHEEL_DATA)/data/share/cdsmvs
+	objcopy --strip-debug target/release/cdsmvs-run $(WHEEL_DATA)/scripts/cdsmvs-run
+	cp -r models $(WHEEL_DATA)/data/share/cdsmvs/models
+	rm -f dist/cdsmvs_engine-*.whl
+	cd bindings/python && CARGO_TARGET_DIR=$(CURDIR)/target $(abspath $(VENV))/bin/maturin build -q \
+		--release --interpreter $(abspath $(PY)) --out $(CURDIR)/dist
+	rm -rf $(WHEEL_DATA)
+	@ls -l dist/cdsmvs_engine-*.whl
 
 python-engine-test: $(VENV)/.dev $(VENV)/.engine build
 	$(PY) -m pytest -q bindings/python/tests

@@ -150,7 +150,7 @@ class Engine:
 
     def __init__(
         self,
-        models: _Path,
+        models: _Path | None = None,
         *,
         views: int | None = None,
         numdepth: int | None = None,
