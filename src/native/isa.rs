@@ -156,6 +156,64 @@ impl fmt::Display for Isa {
     }
 }
 
+/// Proof that this CPU has AVX512_BF16 (with AVX-512 F, BW and DQ), which the bf16 convolution
+/// tiles need: only [`Bf16::here`] and [`Bf16::for_isa`] (which check the CPU) make one, so
+/// weights holding one may run those tiles wherever they exist.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Bf16(());
+
+impl Bf16 {
+    /// The proof, where this CPU has AVX512_BF16.
+    pub fn here() -> Option<Self> {
+        has_bf16().then_some(Self(()))
+    }
+
+    /// The proof for kernels running at `isa`: an error naming what the CPU has when it lacks
+    /// AVX512_BF16, or when `isa` is below AVX-512 (`--cpu-level avx2` or `portable`).
+    pub fn for_isa(isa: Isa) -> Result<Self> {
+        Self::pick(isa, has_bf16())
+    }
+
+    fn pick(isa: Isa, cpu_has: bool) -> Result<Self> {
+        let best = Isa::best();
+        if !cpu_has {
+            return Err(Error::InvalidOption {
+                name: "precision",
+                value: "bf16".into(),
+                msg: format!(
+                    "this CPU lacks AVX512_BF16 (it has {}{}); use --precision fp32",
+                    best,
+                    if best.level == Level::Avx512 { " without BF16" } else { "" }
+                ),
+            });
+        }
+        if isa.level != Level::Avx512 {
+            return Err(Error::InvalidOption {
+                name: "precision",
+                value: "bf16".into(),
+                msg: format!(
+                    "bf16 runs on the AVX-512 kernels, not on {isa} (use --cpu-level auto or avx512 \
+                     with --precision bf16, or --precision fp32)"
+                ),
+            });
+        }
+        Ok(Self(()))
+    }
+}
+
+fn has_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        has(Level::Avx512)
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 fn has(level: Level) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -224,5 +282,22 @@ mod tests {
         let e = CpuLevel::Avx2.pick(none).unwrap_err().to_string();
         assert!(e.contains("lacks AVX2 with FMA") && e.contains("portable"), "{e}");
         assert!(CpuLevel::Avx512.pick(none).is_err());
+    }
+
+    /// bf16 is granted exactly on a CPU with AVX512_BF16 at the AVX-512 level, else refused
+    /// with a named error that says what the CPU has.
+    #[test]
+    fn bf16_is_granted_only_with_the_instructions() {
+        let avx512 = Isa { level: Level::Avx512 };
+        let avx2 = Isa { level: Level::Avx2 };
+        assert!(Bf16::pick(avx512, true).is_ok());
+        let e = Bf16::pick(avx512, false).unwrap_err().to_string();
+        assert!(e.starts_with("invalid option precision = bf16: this CPU lacks AVX512_BF16 (it has "), "{e}");
+        assert!(e.contains(&Isa::best().to_string()) && e.contains("--precision fp32"), "{e}");
+        let e = Bf16::pick(avx2, true).unwrap_err().to_string();
+        assert!(e.contains("not on AVX2+FMA") && e.contains("--cpu-level"), "{e}");
+        assert!(Bf16::pick(Isa::portable(), true).is_err());
+        assert_eq!(Bf16::here().is_some(), has_bf16());
+        assert_eq!(Bf16::for_isa(Isa::best()).is_ok(), has_bf16());
     }
 }

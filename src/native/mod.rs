@@ -1,4 +1,4 @@
-//! The engine's own kernels: AVX-512 or AVX2 direct convolutions and the network layers built on them
+//! The engine's own kernels: AVX-512 (fp32 or bf16) or AVX2 direct convolutions and the network layers built on them
 //! (feature network, 3D U-Net first layer, body and head, visibility, refinement).
 
 #[macro_use]
@@ -10,6 +10,7 @@ pub mod cost_conv0;
 pub mod feature_net;
 pub(crate) mod head;
 pub(crate) mod isa;
+pub mod precision;
 pub mod refine;
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod vector;
@@ -17,4 +18,5 @@ pub mod visibility;
 pub mod weights;
 
 pub use backend::NativeBackend;
-pub use isa::{CpuLevel, Isa};
+pub use isa::{Bf16, CpuLevel, Isa};
+pub use precision::Precision;

@@ -11,8 +11,13 @@ use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
 use crate::native::isa::{Isa, Level};
 
+mod bf16;
 mod tile;
 use tile::Tile;
+
+use crate::native::isa::Bf16;
+#[cfg(test)]
+use bf16::{from_bf16, to_bf16};
 
 /// Output pixels per vector.
 const LANES: usize = 16;
@@ -239,6 +244,16 @@ pub struct ConvWeights {
     bias: Vec<f32>,
     /// Clamp outputs at zero as they are stored (a folded batch norm's ReLU).
     pub relu: bool,
+    /// The groups' weights as bf16 pairs (see [`ConvWeights::into_bf16`]).
+    bf16: Option<Bf16Weights>,
+}
+
+/// The bf16 form of a convolution's weights: per group `[pair of planes][ky][kx][g]`.
+#[derive(Debug, Clone)]
+struct Bf16Weights {
+    groups: Vec<Vec<u32>>,
+    /// The CPU's AVX512_BF16, for the vector tiles (`None`: the portable bf16 tile, for checks).
+    cpu: Option<Bf16>,
 }
 
 impl ConvWeights {
@@ -284,7 +299,35 @@ impl ConvWeights {
             o0 += g;
         }
         let bias = bias.map_or_else(|| vec![0.0; cout], <[f32]>::to_vec);
-        Ok(Self { cin, cout, kh, kw, groups, rows, bias, relu: false })
+        Ok(Self { cin, cout, kh, kw, groups, rows, bias, relu: false, bf16: None })
+    }
+
+    /// The same convolution in bf16 (weights and inputs rounded to bf16, fp32 accumulation): it
+    /// then runs the AVX512_BF16 tiles at whatever `isa` [`conv`] is given. Kernels wider than
+    /// 16 taps keep fp32.
+    pub fn into_bf16(self, cpu: Bf16) -> Self {
+        self.with_bf16(Some(cpu))
+    }
+
+    /// [`ConvWeights::into_bf16`] on the portable bf16 tile (any CPU; for checks).
+    #[cfg(test)]
+    pub(crate) fn into_bf16_portable(self) -> Self {
+        self.with_bf16(None)
+    }
+
+    fn with_bf16(mut self, cpu: Option<Bf16>) -> Self {
+        if self.kw <= bf16::MAX_KW {
+            let (cin, taps) = (self.cin, self.kh * self.kw);
+            let groups =
+                self.groups.iter().map(|(_, g, packed)| bf16::pack_pairs(packed, cin, taps, *g)).collect();
+            self.bf16 = Some(Bf16Weights { groups, cpu });
+        }
+        self
+    }
+
+    /// Whether this convolution runs in bf16.
+    pub fn is_bf16(&self) -> bool {
+        self.bf16.is_some()
     }
 
     /// The same, with outputs clamped at zero.
@@ -358,7 +401,8 @@ fn conv_with(
         )));
     }
     // Every tap of every (possibly phantom, last) row and whole vector stays inside the planes.
-    let rows = if level == Level::Avx2 { tile::AVX2_ROWS } else { weights.rows };
+    let bf16 = weights.bf16.as_ref();
+    let rows = if level == Level::Avx2 && bf16.is_none() { tile::AVX2_ROWS } else { weights.rows };
     let need_rows = h.div_ceil(rows) * rows + weights.kh - 1 + input.origin;
     let need_cols = w.div_ceil(LANES) * LANES + weights.kw - 1 + input.origin;
     if need_rows > input.rows || need_cols > input.cols {
@@ -390,14 +434,49 @@ fn conv_with(
     // rows one tile reads (two cache lines per plane and row) stay within L1.
     let taps = weights.kh * weights.kw;
     let chunk = (L1_LINES / (2 * (rows + weights.kh - 1))).max(1);
+    // bf16 tiles take planes in pairs: chunks of whole pairs.
+    let chunk = if bf16.is_some() { (chunk & !1).max(2) } else { chunk };
     let tile_row = |t: usize| {
         let y = rows * t;
         let valid = (h - y).min(rows);
         let p = ptr;
         for (ci, planes) in input.planes.chunks(chunk).enumerate() {
             let last = (ci + 1) * chunk >= input.planes.len();
-            for (o0, g, packed) in &weights.groups {
+            for (gi, (o0, g, packed)) in weights.groups.iter().enumerate() {
                 let wlen = taps * g;
+                if let Some(bw) = bf16 {
+                    let pairs =
+                        &bw.groups[gi][ci * chunk / 2 * wlen..(ci * chunk + planes.len()).div_ceil(2) * wlen];
+                    let job = Tile {
+                        input,
+                        planes,
+                        kh: weights.kh,
+                        kw: weights.kw,
+                        weights: pairs,
+                        bias: &weights.bias[*o0..*o0 + *g],
+                        first: ci == 0,
+                        relu: weights.relu && last,
+                        y,
+                        rows,
+                        valid,
+                        out: p.0,
+                        oplanes: &oplanes[*o0..*o0 + *g],
+                        ostride,
+                    };
+                    for x0 in (0..w).step_by(LANES) {
+                        let n = (w - x0).min(LANES);
+                        // SAFETY: as below; the vector tiles run only with the CPU's AVX512_BF16
+                        // proof, and `kw <= MAX_KW` (`with_bf16`).
+                        unsafe {
+                            match bw.cpu {
+                                #[cfg(target_arch = "x86_64")]
+                                Some(_) => bf16::simd::avx512bf16(&job, x0, n),
+                                _ => job.scalar(x0, n),
+                            }
+                        }
+                    }
+                    continue;
+                }
                 let job = Tile {
                     input,
                     planes,

@@ -1,6 +1,7 @@
 //! The tiles against a direct definition, on every ISA here, and against each other.
 
 use super::*;
+use crate::native::isa::Bf16;
 
 #[allow(clippy::too_many_arguments)]
 fn reference(
@@ -250,4 +251,194 @@ fn avx2_tiles_match_portable_and_avx512() {
             }
         }
     }
+}
+
+/// `conv` of the pattern of [`run_tiles`] with weights rounded to bf16 and inputs rounded as the
+/// tiles round them, summed in f64: the value and the sum of the terms' magnitudes per output.
+fn bf16_reference(
+    (c, cout, kh, kw, h, w): (usize, usize, usize, usize, usize, usize),
+    x: &[f32],
+    wt: &[f32],
+    bias: &[f32],
+) -> Vec<(f64, f64)> {
+    let q = |v: f32| f64::from(from_bf16(to_bf16(v)));
+    let (fy, fx) = (-((kh as isize - 1) / 2), -((kw as isize - 1) / 2));
+    let mut out = Vec::with_capacity(cout * h * w);
+    for o in 0..cout {
+        for y in 0..h {
+            for xx in 0..w {
+                let (mut s, mut m) = (f64::from(bias[o]), f64::from(bias[o]).abs());
+                for i in 0..c {
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let (yy, xs) = (y as isize + ky as isize + fy, xx as isize + kx as isize + fx);
+                            if yy >= 0 && xs >= 0 && (yy as usize) < h && (xs as usize) < w {
+                                let t = q(wt[((o * c + i) * kh + ky) * kw + kx])
+                                    * q(x[(i * h + yy as usize) * w + xs as usize]);
+                                s += t;
+                                m += t.abs();
+                            }
+                        }
+                    }
+                }
+                out.push((s, m));
+            }
+        }
+    }
+    out
+}
+
+/// Tile shapes for the bf16 tiles: every group of the plan, odd and even plane counts, several
+/// passes over the planes (with an odd last pass), kernels from 1x1 to 7x7 and rectangular ones.
+fn bf16_cases() -> Vec<(usize, usize, usize, usize, usize, usize)> {
+    let mut cases: Vec<_> = (1..=24).map(|cout| (3 + cout % 2, cout, 3, 3, 5, 29)).collect();
+    cases.extend([
+        (100, 12, 3, 3, 4, 9),
+        (61, 5, 3, 3, 9, 24),
+        (17, 5, 1, 1, 6, 8),
+        (40, 3, 5, 5, 3, 40),
+        (3, 11, 7, 7, 9, 37),
+        (2, 19, 7, 7, 2, 1),
+        (24, 16, 2, 2, 7, 21),
+        (9, 8, 1, 2, 5, 33),
+        (32, 8, 2, 1, 6, 16),
+    ]);
+    cases
+}
+
+/// `conv` with bf16 weights `into` makes (the portable or the AVX512_BF16 tiles), with values
+/// of both signs and magnitudes that bf16 rounds; also the inputs and weights.
+#[allow(clippy::type_complexity)]
+fn run_bf16(
+    case: (usize, usize, usize, usize, usize, usize),
+    relu: bool,
+    parallel: bool,
+    into: &dyn Fn(ConvWeights) -> ConvWeights,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (c, cout, kh, kw, h, w) = case;
+    let x: Vec<f32> = (0..c * h * w).map(|i| ((i * 37 % 101) as f32 - 50.3) / 47.1).collect();
+    let wt: Vec<f32> = (0..cout * c * kh * kw).map(|i| ((i * 13 % 29) as f32 - 14.2) / 31.7).collect();
+    let bias: Vec<f32> = (0..cout).map(|o| 0.25 * o as f32 - 1.0).collect();
+    let pad = (kh.max(kw) - 1) / 2;
+    let mut p = Padded::zeros(c, h, w, pad.max(1));
+    p.rows_mut().for_each(|(i, y, row)| row.copy_from_slice(&x[(i * h + y) * w..(i * h + y + 1) * w]));
+    let mut weights = into(ConvWeights::rect(&wt, cout, c, (kh, kw), Some(&bias)).unwrap());
+    assert!(weights.is_bf16());
+    weights.relu = relu;
+    let mut out = vec![f32::NAN; cout * (h + 1) * w];
+    let planes = (0..cout).map(|o| o * (h + 1) * w).collect();
+    let o = ConvOutput { data: &mut out, planes, stride: w };
+    // Square kernels centred; rectangular ones start at the output pixel, as the callers use them.
+    let first = if kh == kw { -((kh as isize - 1) / 2) } else { 0 };
+    conv_with(Isa::best(), &p.input(first).unwrap(), &weights, h, w, o, parallel).unwrap();
+    (out, x, wt, bias)
+}
+
+/// The bf16 tiles (portable, and AVX512_BF16 where the CPU has it) against the bf16 reference
+/// within fp32 accumulation's rounding, nothing written outside the output, the same bits in
+/// parallel and serially; and within bf16's rounding of the fp32 result.
+#[test]
+fn bf16_tiles_match_a_bf16_reference() {
+    let mut kinds: Vec<(&str, Box<dyn Fn(ConvWeights) -> ConvWeights>)> =
+        vec![("portable", Box::new(ConvWeights::into_bf16_portable))];
+    match Bf16::here() {
+        Some(cpu) => kinds.push(("AVX512_BF16", Box::new(move |w: ConvWeights| w.into_bf16(cpu)))),
+        None => eprintln!("no AVX512_BF16 here; only the portable bf16 tile is checked"),
+    }
+    for case in bf16_cases() {
+        let (_, _, kh, kw, h, w) = case;
+        // Rectangular kernels start at the output pixel: the reference's centring is wrong for them.
+        let centred = kh == kw;
+        for relu in [false, true] {
+            for (name, into) in &kinds {
+                let (got, x, wt, bias) = run_bf16(case, relu, true, into);
+                let (serial, ..) = run_bf16(case, relu, false, into);
+                assert!(
+                    got.iter().zip(&serial).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{name} {case:?}: parallel and serial runs differ"
+                );
+                if !centred {
+                    continue;
+                }
+                let want = bf16_reference(case, &x, &wt, &bias);
+                let fp32 = reference(&x, case.0, h, w, &wt, case.1, kh, -((kh as isize - 1) / 2));
+                for (i, a) in got.iter().enumerate() {
+                    let (o, rem) = (i / ((h + 1) * w), i % ((h + 1) * w));
+                    if rem / w == h {
+                        assert!(a.is_nan(), "{name} {case:?}: wrote past plane {o} at {i}");
+                        continue;
+                    }
+                    let (s, m) = want[o * h * w + rem];
+                    let s = if relu { s.max(0.0) } else { s };
+                    let tol = 2e-6 * (1.0 + m);
+                    assert!(
+                        (f64::from(*a) - s).abs() <= tol,
+                        "{name} {case:?} relu {relu} value {i}: {a} vs {s}"
+                    );
+                    // The fp32 reference (bias 0.25 o) differs by the bias and bf16's rounding.
+                    let f = f64::from(fp32[o * h * w + rem]) - 0.25 * o as f64 + f64::from(bias[o]);
+                    let f = if relu { f.max(0.0) } else { f };
+                    assert!(
+                        (f64::from(*a) - f).abs() <= 8e-3 * (1.0 + m),
+                        "{name} {case:?}: {a} vs fp32 {f}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// Rectangular bf16 kernels (first tap at the output pixel) against their fp32 counterparts
+/// within bf16 rounding, and the AVX512_BF16 tiles against the portable bf16 tile.
+#[test]
+fn bf16_rectangular_kernels_match_fp32() {
+    for case in bf16_cases().into_iter().filter(|c| c.2 != c.3) {
+        let (c, cout, kh, kw, h, w) = case;
+        let (port, x, wt, bias) = run_bf16(case, false, true, &ConvWeights::into_bf16_portable);
+        let mut p = Padded::zeros(c, h, w, 1);
+        p.rows_mut().for_each(|(i, y, row)| row.copy_from_slice(&x[(i * h + y) * w..(i * h + y + 1) * w]));
+        let weights = ConvWeights::rect(&wt, cout, c, (kh, kw), Some(&bias)).unwrap();
+        let mut fp = vec![f32::NAN; cout * (h + 1) * w];
+        let planes = (0..cout).map(|o| o * (h + 1) * w).collect();
+        conv_with(
+            Isa::best(),
+            &p.input(0).unwrap(),
+            &weights,
+            h,
+            w,
+            ConvOutput { data: &mut fp, planes, stride: w },
+            true,
+        )
+        .unwrap();
+        let scale = (c * kh * kw) as f32;
+        for (a, b) in port.iter().zip(&fp) {
+            assert!(
+                a.is_nan() == b.is_nan() && (a.is_nan() || (a - b).abs() <= 8e-3 * scale),
+                "{case:?}: {a} vs {b}"
+            );
+        }
+        if let Some(cpu) = Bf16::here() {
+            let (simd, ..) = run_bf16(case, false, true, &move |w: ConvWeights| w.into_bf16(cpu));
+            for (a, b) in simd.iter().zip(&port) {
+                assert!(
+                    a.is_nan() == b.is_nan() && (a.is_nan() || (a - b).abs() <= 1e-5 * scale),
+                    "{case:?}: {a} vs {b}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn bf16_rounding_is_nearest_even() {
+    assert_eq!(to_bf16(1.0), 0x3f80);
+    // 1 + 2^-8 is a tie: to even (1.0); 1 + 3 * 2^-8 rounds up to 1 + 2^-6.
+    assert_eq!(to_bf16(1.0 + 1.0 / 256.0), 0x3f80);
+    assert_eq!(to_bf16(1.0 + 3.0 / 256.0), 0x3f82);
+    assert_eq!(to_bf16(-2.5), 0xc020);
+    assert_eq!(to_bf16(1e-40), 0);
+    assert_eq!(to_bf16(-1e-40), 0x8000);
+    assert!(from_bf16(to_bf16(f32::NAN)).is_nan());
+    assert_eq!(from_bf16(to_bf16(f32::INFINITY)), f32::INFINITY);
+    assert_eq!(from_bf16(to_bf16(f32::MAX)), f32::INFINITY);
 }

@@ -7,15 +7,16 @@
 
 use super::{ConvInput, LANES, MAX_GROUP, MAX_ROWS};
 
-/// One group of output channels on `rows` rows (`valid` of them inside the output).
-pub(super) struct Tile<'a> {
+/// One group of output channels on `rows` rows (`valid` of them inside the output), with weights
+/// `W`: `f32`, or pairs of bf16 for [`super::bf16`]'s tiles.
+pub(super) struct Tile<'a, W = f32> {
     pub(super) input: &'a ConvInput<'a>,
     /// The input planes of this pass and their weights (a chunk of all of them, see `conv`).
     pub(super) planes: &'a [usize],
     pub(super) kh: usize,
     pub(super) kw: usize,
-    /// `[plane][ky][kx][channel of the group]`.
-    pub(super) weights: &'a [f32],
+    /// `[plane][ky][kx][channel of the group]` (bf16: `[pair of planes][ky][kx][channel]`).
+    pub(super) weights: &'a [W],
     pub(super) bias: &'a [f32],
     /// First pass: start from the bias; later passes continue from the stored partial sums.
     pub(super) first: bool,
@@ -29,7 +30,7 @@ pub(super) struct Tile<'a> {
     pub(super) ostride: usize,
 }
 
-impl Tile<'_> {
+impl Tile<'_, f32> {
     /// Portable version of the vector tiles (not bit-identical to them: no fused multiply-add).
     ///
     /// # Safety
