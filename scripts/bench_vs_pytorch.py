@@ -3,7 +3,7 @@
 
 ``scripts/bench_vs_pytorch.py [SCENE] [--views 5 --size 640x512 --refs 4 --threads 2 --rounds 1]
 [--device cpu|cuda[:N]|tensorrt[:N]|openvino] [--backend auto|native|onnx] [--warp auto|host|graph]
-[--cpu-level auto|avx512|avx2|portable] [--torch-device D]``
+[--cpu-level auto|avx512|avx2|portable] [--precision fp32|bf16] [--torch-device D]``
 
 Both sides get the same scene, reference views, weights (the published checkpoint and its ONNX
 export in ``build/official``), interval scale and thread count. Each runs as its own process under
@@ -27,6 +27,12 @@ export in ``build/official``), interval scale and thread count. Each runs as its
   ``--backend``, ``--warp`` (``graph``: the device path, the stages as graphs on the device) and
   ``--cpu-level`` pass through to the engine; the reference runs on ``--torch-device`` (default: the same GPU when
   ``--device`` names one, else the CPU), so a GPU run compares both sides on the same GPU.
+
+``--precision bf16`` runs the engine twice per round, fp32 and bf16 (``--precision bf16``; CPUs with
+AVX512_BF16), alternating with the reference, and prints two JSON lines from the same runs: the fp32
+one, then the bf16 one with ``speedup_vs_fp32`` (fp32 ``rust_s`` / bf16 ``rust_s``),
+``estimate_speedup_vs_fp32``, ``rss_vs_fp32`` and ``parity_vs_fp32`` (|bf16 - fp32| depth in
+intervals). Each line has ``precision``.
 
 Run from the repository root (``make bench`` does); paths default relative to it.
 """
@@ -206,6 +212,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warp", default="auto", help="the engine's --warp (auto, host or graph)")
     ap.add_argument("--cpu-level", default="auto", help="the engine's --cpu-level")
     ap.add_argument(
+        "--precision",
+        choices=["fp32", "bf16"],
+        default="fp32",
+        help="bf16: also run the engine with --precision bf16 (alternating) and print both lines",
+    )
+    ap.add_argument(
         "--torch-device",
         default=None,
         help="the reference's torch device (default: cuda:N for --device cuda:N/tensorrt:N, else cpu)",
@@ -279,27 +291,26 @@ def main(argv: list[str] | None = None) -> int:
         return [times[f"{r:08d}"] for r in refs], rss / 1024, wall
 
     def run_rust(
-        rnd: int,
+        rnd: int, precision: str
     ) -> tuple[list[float], list[float], float, float, dict[str, list[float]]]:
-        rout = work / "rust"
+        rout = work / ("rust" if precision == "fp32" else f"rust-{precision}")
         cmd = [
             str(a.engine), str(a.scene), "--models", str(a.models), "--size", a.size,
             "--views", str(a.views), "--refs", ref_text, "--depth-dir", str(rout),
             "--out", str(work / "fused.ply"), "--interval-scale", str(a.interval_scale),
             "--threads", threads, "--device", a.device, "--backend", a.backend, "--warp", a.warp,
-            "--cpu-level", a.cpu_level, "-q",
+            "--cpu-level", a.cpu_level, "--precision", precision, "-q",
         ]  # fmt: skip
         renv = dict(
             env,
             RUST_LOG="cdsmvs=info,cdsmvs::engine=debug,cdsmvs_run=info",
             NO_COLOR="1",
         )
-        wall, rss, log = run_measured(cmd, renv, work / f"rust{rnd}.log")
+        log_path = work / f"rust-{precision}{rnd}.log"
+        wall, rss, log = run_measured(cmd, renv, log_path)
         est, gaps = engine_view_times(log)
         if any(n not in est for n in names):
-            raise SystemExit(
-                f"error: the engine log {work / f'rust{rnd}.log'} lacks per-view timings"
-            )
+            raise SystemExit(f"error: the engine log {log_path} lacks per-view timings")
         return (
             [gaps.get(n, est[n]) for n in names],
             [est[n] for n in names],
@@ -314,13 +325,18 @@ def main(argv: list[str] | None = None) -> int:
             t for times in per_round for t in (times[1:] if len(times) > 1 else times)
         ]
 
-    sides = [s for s in ("torch", "rust") if a.only in (None, s)]
+    precisions = ["fp32"] if a.precision == "fp32" else ["fp32", a.precision]
+    sides = ["torch"] if a.only in (None, "torch") else []
+    if a.only in (None, "rust"):
+        sides += [f"rust-{p}" for p in precisions]
     tt: list[list[float]] = []
-    gg: list[list[float]] = []
-    ee: list[list[float]] = []
-    parts: dict[str, list[float]] = {}
+    gg: dict[str, list[list[float]]] = {p: [] for p in precisions}
+    ee: dict[str, list[list[float]]] = {p: [] for p in precisions}
+    parts: dict[str, dict[str, list[float]]] = {p: {} for p in precisions}
+    rss_of: dict[str, float] = {}
+    wall_of: dict[str, float] = {}
     for rnd in range(a.rounds):
-        # Alternate which side goes first, so a drift of the machine's speed affects both alike.
+        # Alternate the order of the sides, so a drift of the machine's speed affects all alike.
         for side in sides if rnd % 2 == 0 else sides[::-1]:
             if side == "torch":
                 times, rss, wall = run_torch(rnd)
@@ -330,43 +346,64 @@ def main(argv: list[str] | None = None) -> int:
                 )  # type: ignore[arg-type]
                 result["torch_wall_s"] = wall
             else:
-                gaps, est, rss, wall, bd = run_rust(rnd)
-                gg.append(gaps)
-                ee.append(est)
+                p = side.removeprefix("rust-")
+                gaps, est, rss, wall, bd = run_rust(rnd, p)
+                gg[p].append(gaps)
+                ee[p].append(est)
                 for k, v in bd.items():
-                    parts.setdefault(k, []).extend(v[1:] if len(v) > 1 else v)
-                result["rust_rss_mb"] = max(rss, float(result.get("rust_rss_mb", 0.0)))  # type: ignore[arg-type]
-                result["rust_wall_s"] = wall
+                    parts[p].setdefault(k, []).extend(v[1:] if len(v) > 1 else v)
+                rss_of[p] = max(rss, rss_of.get(p, 0.0))
+                wall_of[p] = wall
             loads.append(loadavg())
     if tt:
         result["torch_s"] = statistics.median(after_warmup(tt))
         result["torch_per_view_s"] = tt
-    if gg:
-        result["rust_s"] = statistics.median(after_warmup(gg))
-        result["rust_estimate_s"] = statistics.median(after_warmup(ee))
-        result["rust_per_view_s"] = gg
-        result["rust_breakdown_s"] = {
-            k: round(statistics.median(v), 4) for k, v in parts.items()
-        }
     result["rounds"] = a.rounds
 
-    if a.only is None:
-        result["time_ratio"] = result["rust_s"] / result["torch_s"]  # type: ignore[operator]
-        result["rss_ratio"] = result["rust_rss_mb"] / result["torch_rss_mb"]  # type: ignore[operator]
+    def depth_errors(ours_dir: Path, theirs_dir: Path) -> dict[str, float]:
         errs = []
         for r in refs:
             cam = read_cam(a.scene / "cams" / f"{r:08d}_cam.txt")
             _, interval, _ = base_depth_range(cam, 192, a.interval_scale)
-            ours = read_pfm(work / "rust" / f"{r:08d}.pfm")
-            theirs = read_pfm(work / "torch" / "depth_est" / f"{r:08d}.pfm")
+            ours = read_pfm(ours_dir / f"{r:08d}.pfm")
+            theirs = read_pfm(theirs_dir / f"{r:08d}.pfm")
             if ours.shape != theirs.shape:
                 raise SystemExit(
                     f"error: view {r}: depth maps are {ours.shape} and {theirs.shape}"
                 )
             errs.append((np.abs(ours.astype(np.float64) - theirs) / interval).ravel())
-        result["parity"] = percentiles(np.concatenate(errs))
-    result["loadavg"] = loads
-    print(json.dumps(result))
+        return percentiles(np.concatenate(errs))
+
+    lines: list[dict[str, object]] = []
+    for p in precisions if gg["fp32"] else []:
+        line = dict(result, precision=p)
+        line["rust_s"] = statistics.median(after_warmup(gg[p]))
+        line["rust_estimate_s"] = statistics.median(after_warmup(ee[p]))
+        line["rust_per_view_s"] = gg[p]
+        line["rust_breakdown_s"] = {
+            k: round(statistics.median(v), 4) for k, v in parts[p].items()
+        }
+        line["rust_rss_mb"] = rss_of[p]
+        line["rust_wall_s"] = wall_of[p]
+        out_dir = work / ("rust" if p == "fp32" else f"rust-{p}")
+        if a.only is None:
+            line["time_ratio"] = line["rust_s"] / result["torch_s"]  # type: ignore[operator]
+            line["rss_ratio"] = line["rust_rss_mb"] / result["torch_rss_mb"]  # type: ignore[operator]
+            line["parity"] = depth_errors(out_dir, work / "torch" / "depth_est")
+        if p != "fp32":
+            base = lines[0]
+            line["speedup_vs_fp32"] = base["rust_s"] / line["rust_s"]  # type: ignore[operator]
+            line["estimate_speedup_vs_fp32"] = (
+                base["rust_estimate_s"] / line["rust_estimate_s"]  # type: ignore[operator]
+            )
+            line["rss_vs_fp32"] = line["rust_rss_mb"] / base["rust_rss_mb"]  # type: ignore[operator]
+            line["parity_vs_fp32"] = depth_errors(out_dir, work / "rust")
+        lines.append(line)
+    if not lines:
+        lines.append(result)
+    for line in lines:
+        line["loadavg"] = loads
+        print(json.dumps(line))
     if tmp_ctx:
         tmp_ctx.cleanup()
     return 0

@@ -145,6 +145,9 @@ pub struct EngineOptions {
     pub cpu_level: crate::native::CpuLevel,
     /// Where the warping and cost volumes are computed (default: on the device for GPUs).
     pub warp: WarpPath,
+    /// The precision of the native convolutions (default fp32); bf16 needs AVX512_BF16 and
+    /// the native backend (see docs/precision.md).
+    pub precision: crate::native::Precision,
 }
 
 impl Default for EngineOptions {
@@ -164,6 +167,7 @@ impl Default for EngineOptions {
             lean_memory: None,
             cpu_level: crate::native::CpuLevel::Auto,
             warp: WarpPath::Auto,
+            precision: crate::native::Precision::Fp32,
         }
     }
 }
@@ -233,7 +237,18 @@ impl EngineOptions {
                 ),
             ));
         }
-        self.cpu_level.isa()?;
+        let isa = self.cpu_level.isa()?;
+        if self.precision == crate::native::Precision::Bf16 {
+            if self.backend == BackendKind::Onnx || self.warp == WarpPath::Graph || !self.device.is_cpu() {
+                return Err(invalid(
+                    "precision",
+                    self.precision,
+                    "bf16 runs on the native kernels only; use --backend native (or auto) on the CPU, \
+                     or --precision fp32",
+                ));
+            }
+            self.precision.bf16_for(isa)?;
+        }
         if self.warp == WarpPath::Graph && self.backend == BackendKind::Native {
             return Err(invalid(
                 "warp",

@@ -23,6 +23,19 @@ use crate::native::visibility::VisNet;
 use crate::native::Isa;
 use crate::onnx::runtime::{environment, graph_constants, SessionOptions};
 
+// The layers `Precision::Bf16` runs in bf16: those that met the accuracy goal (DTU depth
+// against fp32 within p99 0.05 and p99.9 0.2 depth intervals) together. Each other layer of the
+// feature network or the 3D U-Nets alone moved depth by more (its curvature attention, a softmax
+// at temperature 0.01, and the cost softmax amplify bf16's rounding); docs/precision.md has
+// every layer's measurement. Softmax, soft-argmax, confidence, the visibility network, the
+// refinement and fusion are fp32 always.
+/// Feature network layers in bf16 (their curvature channels stay fp32, see `FeatureNet::use_bf16`).
+const BF16_FEATURE_LAYERS: &[&str] = &["inner1", "out2", "inner2", "out3"];
+/// 3D U-Net layers (`convK` of each stage) in bf16.
+const BF16_BODY_LAYERS: &[usize] = &[11];
+/// Whether each U-Net's `conv0` (on the cost volume) runs in bf16.
+const BF16_CONV0: bool = false;
+
 /// The weights of every native kernel.
 pub struct NativeBackend {
     features: FeatureNet,
@@ -70,8 +83,9 @@ impl NativeBackend {
                 "{e}; re-export the models (`python -m cdsmvs.export`) or use --backend onnx"
             ))
         };
-        let features = FeatureNet::from_tensors(&map).map_err(fix)?;
-        let conv0 = [conv0_weights(&map, 1)?, conv0_weights(&map, 2)?, conv0_weights(&map, 3)?];
+        let bf16 = options.precision.bf16_for(isa)?;
+        let mut features = FeatureNet::from_tensors(&map).map_err(fix)?;
+        let mut conv0 = [conv0_weights(&map, 1)?, conv0_weights(&map, 2)?, conv0_weights(&map, 3)?];
         for (s, w) in conv0.iter().enumerate() {
             if w.cin != 3 * models.manifest.channels[s] {
                 return Err(Error::Model(format!(
@@ -84,12 +98,19 @@ impl NativeBackend {
             }
         }
         let vis = [VisNet::load(&map, 1)?, VisNet::load(&map, 2)?, VisNet::load(&map, 3)?];
-        let body = [
+        let mut body = [
             Body::load(&map, 1).map_err(fix)?,
             Body::load(&map, 2).map_err(fix)?,
             Body::load(&map, 3).map_err(fix)?,
         ];
-        tracing::debug!("native kernels: {isa}");
+        if let Some(cpu) = bf16 {
+            features.use_bf16(cpu, BF16_FEATURE_LAYERS);
+            if BF16_CONV0 {
+                conv0.iter_mut().for_each(|w| w.use_bf16(cpu, 0));
+            }
+            body.iter_mut().for_each(|b| b.use_bf16(cpu, BF16_BODY_LAYERS));
+        }
+        tracing::debug!("native kernels: {isa}, {}", options.precision);
         Ok(Self { features, conv0, vis, body, refine: RefineNet::load(&map)?, isa })
     }
 }

@@ -18,7 +18,7 @@ use crate::error::{Error, Result};
 use crate::native::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded};
 use crate::native::feature_net::polyphase_weights;
 use crate::native::weights::{tensor, TensorMap};
-use crate::native::Isa;
+use crate::native::{Bf16, Isa};
 
 /// Bytes of polyphase planes the stride-2 convolutions hold at once (at least three slices).
 const PHASE_BYTES: usize = 32 << 20;
@@ -83,6 +83,26 @@ impl Body {
         let [s2, s4, s6]: [ConvWeights; 3] = same.try_into().map_err(|_| Error::Model("body".into()))?;
         let [u7, u9]: [Vec<ConvWeights>; 2] = up.try_into().map_err(|_| Error::Model("body".into()))?;
         Ok(Self { down: [d1, d3, d5], same: [s2, s4, s6], up: [u7, u9], head })
+    }
+
+    /// Runs the layers `conv1` .. `conv9` and the head's `conv11` numbered in `layers` in bf16
+    /// (see [`ConvWeights::use_bf16`]); `prob` (the logits of the softmax) stays fp32.
+    pub(crate) fn use_bf16(&mut self, cpu: Bf16, layers: &[usize]) {
+        let on = |k: usize| layers.contains(&k);
+        let plain = [1, 3, 5].into_iter().zip(self.down.iter_mut());
+        for (k, w) in plain.chain([2, 4, 6].into_iter().zip(self.same.iter_mut())) {
+            if on(k) {
+                w.use_bf16(cpu, 0);
+            }
+        }
+        for (k, classes) in [7, 9].into_iter().zip(self.up.iter_mut()) {
+            if on(k) {
+                classes.iter_mut().for_each(|w| w.use_bf16(cpu, 0));
+            }
+        }
+        if on(11) {
+            self.head.use_bf16(cpu);
+        }
     }
 
     /// `coarse` `[16][D/2][H/2][W/2]` from `skip` `[8][D][H][W]` (sides multiples of 8).
@@ -481,10 +501,20 @@ mod speed {
             map.insert(format!("stage1.conv{k}.bias"), (vec![bias], rnd(bias)));
         }
         map.insert("stage1.head".into(), (vec![head::HEAD_LEN], rnd(head::HEAD_LEN)));
-        let body = Body::load(&map, 1).unwrap();
+        let fp32 = Body::load(&map, 1).unwrap();
+        let mut bf16 = Body::load(&map, 1).unwrap();
+        let mut runs = vec![("fp32", &fp32)];
+        if let Some(cpu) = crate::native::Bf16::here() {
+            bf16.use_bf16(cpu, &[1, 2, 3, 4, 5, 6, 7, 9, 11]);
+            runs.push(("bf16", &bf16));
+        }
         let skip = rnd(8 * d * h * w);
         let pool = Pool::default();
-        for (isa, _) in Isa::here().into_iter().flat_map(|isa| [(isa, 0), (isa, 1), (isa, 2)]) {
+        // Alternating, three rounds; bf16 at the best level only.
+        let cases = (0..3).flat_map(|_| {
+            Isa::here().into_iter().flat_map(|isa| runs.iter().map(move |r| (isa, *r))).collect::<Vec<_>>()
+        });
+        for (isa, (name, body)) in cases.filter(|(isa, (name, _))| *name == "fp32" || *isa == Isa::best()) {
             let t = std::time::Instant::now();
             let dense = |c: usize, s: usize, y: usize| &skip[((c * d + s) * h + y) * w..][..w];
             let c1 = down(dense, (d, h, w), &body.down[0], isa, &pool).unwrap();
@@ -504,7 +534,7 @@ mod speed {
             let dense = x9.to_dense(&pool);
             let tt = t.elapsed().as_secs_f64();
             eprintln!(
-                "{isa}: conv1 {:.1} conv2 {:.1} conv3+4 {:.1} conv5+6 {:.1} conv7 {:.1} conv9 {:.1} dense {:.1} ms",
+                "{isa} {name}: conv1 {:.1} conv2 {:.1} conv3+4 {:.1} conv5+6 {:.1} conv7 {:.1} conv9 {:.1} dense {:.1} ms",
                 t1 * 1e3,
                 (t2 - t1) * 1e3,
                 (t4 - t2) * 1e3,

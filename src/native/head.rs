@@ -49,6 +49,11 @@ impl HeadWeights {
         prob_flat.copy_from_slice(&h[n1 + 16..]);
         Ok(Self { classes, prob, prob_flat, portable: portable::Weights::from_flat(h) })
     }
+
+    /// Runs `conv11` (the parity classes) in bf16; `prob` stays fp32.
+    pub(crate) fn use_bf16(&mut self, cpu: crate::native::Bf16) {
+        self.classes.iter_mut().for_each(|w| w.use_bf16(cpu, 0));
+    }
 }
 
 /// Per output parity: the (input offset, kernel index) taps of a stride-2, padding-1,

@@ -7,7 +7,7 @@ use cdsmvs::engine::{
     BackendKind, DepthEstimate, Engine, EngineOptions, Resolution, StageOutput, Timings, WarpPath,
 };
 use cdsmvs::io::models::ModelSet;
-use cdsmvs::native::CpuLevel;
+use cdsmvs::native::{CpuLevel, Precision};
 use cdsmvs::onnx::Device;
 use cdsmvs::pipeline::{reference_colors, write_depth_outputs};
 use cdsmvs::Camera;
@@ -30,7 +30,8 @@ use crate::scene::{extrinsic_array, k_array, PyScene};
 /// network inputs; trades time for peak memory, same results), ``device`` (``"cpu"``,
 /// ``"cuda:0"``, ``"tensorrt:0"``, ``"openvino"``, ``"coreml"``: one device), ``warp``
 /// (``"auto"``, ``"host"``, ``"graph"``: where the cost volume is built), ``cpu_level``
-/// (``"auto"``, ``"avx512"``, ``"avx2"``, ``"portable"``: the native kernels' instructions); the network size is ``size=(w, h)``
+/// (``"auto"``, ``"avx512"``, ``"avx2"``, ``"portable"``: the native kernels' instructions), ``precision``
+/// (``"fp32"``, ``"bf16"``: the native convolutions' number format, bf16 on CPUs with AVX512_BF16); the network size is ``size=(w, h)``
 /// (multiples of 64), else ``max_size`` (long side, rounded down to multiples of 64), with
 /// ``pad=True`` keeping the pixels and padding instead of resizing.
 ///
@@ -77,7 +78,7 @@ impl PyEngine {
     #[pyo3(signature = (models, *, views=None, numdepth=None, ndepths=None, ratios=None,
                         interval_scale=None, size=None, max_size=None, pad=false, threads=None,
                         temperature=None, ort_library=None, backend=None, lean_memory=None,
-                        device=None, warp=None, cpu_level=None))]
+                        device=None, warp=None, cpu_level=None, precision=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -98,6 +99,7 @@ impl PyEngine {
         device: Option<&str>,
         warp: Option<&str>,
         cpu_level: Option<&str>,
+        precision: Option<&str>,
     ) -> PyResult<Self> {
         let d = EngineOptions::default();
         // The Python side's search first (ORT_DYLIB_PATH, this interpreter's onnxruntime wheel).
@@ -133,6 +135,10 @@ impl PyEngine {
             cpu_level: match cpu_level {
                 Some(t) => t.parse::<CpuLevel>().map_err(to_py)?,
                 None => d.cpu_level,
+            },
+            precision: match precision {
+                Some(t) => t.parse::<Precision>().map_err(to_py)?,
+                None => d.precision,
             },
             ..d
         };
@@ -213,6 +219,7 @@ impl PyEngine {
         d.set_item("device", o.device.name())?;
         d.set_item("warp", o.warp.name())?;
         d.set_item("cpu_level", o.cpu_level.name())?;
+        d.set_item("precision", o.precision.name())?;
         Ok(d)
     }
 

@@ -198,6 +198,10 @@ struct EngineArgs {
     /// portable; one the CPU lacks is an error.
     #[arg(long, default_value = "auto")]
     cpu_level: cdsmvs::native::CpuLevel,
+    /// Precision of the native convolutions: fp32, or bf16 (bf16 weights and inputs, fp32
+    /// accumulation; CPUs with AVX512_BF16, native backend; see docs/precision.md).
+    #[arg(long, default_value = "fp32")]
+    precision: cdsmvs::native::Precision,
     /// Where the network runs: `cpu`, `cuda[:N]`, `tensorrt[:N]`, `openvino` or `coreml`; a list of GPUs
     /// (cuda:0,1) deals the reference views over them, one engine each (one-shot runs; give each
     /// `estimate` shard its own device).
@@ -330,6 +334,7 @@ fn engine_options(e: &EngineArgs, threads: usize) -> Result<(EngineOptions, Vec<
         ort_library: e.ort_library.clone().or_else(|| std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from)),
         backend: e.backend,
         cpu_level: e.cpu_level,
+        precision: e.precision,
         device: Device::Cpu,
         lean_memory: match e.lean_memory {
             Lean::Auto => None,

@@ -248,10 +248,11 @@ pub struct ConvWeights {
     bf16: Option<Bf16Weights>,
 }
 
-/// The bf16 form of a convolution's weights: per group `[pair of planes][ky][kx][g]`.
+/// The bf16 form of a convolution's weights: per group `[pair of planes][ky][kx][g]`, or `None`
+/// for a group that stays fp32.
 #[derive(Debug, Clone)]
 struct Bf16Weights {
-    groups: Vec<Vec<u32>>,
+    groups: Vec<Option<Vec<u32>>>,
     /// The CPU's AVX512_BF16, for the vector tiles (`None`: the portable bf16 tile, for checks).
     cpu: Option<Bf16>,
 }
@@ -305,24 +306,72 @@ impl ConvWeights {
     /// The same convolution in bf16 (weights and inputs rounded to bf16, fp32 accumulation): it
     /// then runs the AVX512_BF16 tiles at whatever `isa` [`conv`] is given. Kernels wider than
     /// 16 taps keep fp32.
-    pub fn into_bf16(self, cpu: Bf16) -> Self {
-        self.with_bf16(Some(cpu))
-    }
-
-    /// [`ConvWeights::into_bf16`] on the portable bf16 tile (any CPU; for checks).
-    #[cfg(test)]
-    pub(crate) fn into_bf16_portable(self) -> Self {
-        self.with_bf16(None)
-    }
-
-    fn with_bf16(mut self, cpu: Option<Bf16>) -> Self {
-        if self.kw <= bf16::MAX_KW {
-            let (cin, taps) = (self.cin, self.kh * self.kw);
-            let groups =
-                self.groups.iter().map(|(_, g, packed)| bf16::pack_pairs(packed, cin, taps, *g)).collect();
-            self.bf16 = Some(Bf16Weights { groups, cpu });
-        }
+    pub fn into_bf16(mut self, cpu: Bf16) -> Self {
+        self.set_bf16(Some(cpu), 0);
         self
+    }
+
+    /// [`ConvWeights::into_bf16`] in place, but the first `fp32` output channels stay fp32 (in
+    /// groups of their own, computed as the fp32 tiles at AVX-512 compute them).
+    pub fn use_bf16(&mut self, cpu: Bf16, fp32: usize) {
+        self.set_bf16(Some(cpu), fp32);
+    }
+
+    /// [`ConvWeights::use_bf16`] on the portable bf16 tile (any CPU; for checks).
+    #[cfg(test)]
+    pub(crate) fn into_bf16_portable(mut self, fp32: usize) -> Self {
+        self.set_bf16(None, fp32);
+        self
+    }
+
+    fn set_bf16(&mut self, cpu: Option<Bf16>, fp32: usize) {
+        if self.kw > bf16::MAX_KW {
+            return;
+        }
+        let fp32 = fp32.min(self.cout);
+        if fp32 > 0 && !self.groups.iter().any(|(o0, _, _)| *o0 == fp32) {
+            self.regroup(fp32);
+        }
+        let (cin, taps) = (self.cin, self.kh * self.kw);
+        let groups = self
+            .groups
+            .iter()
+            .map(|(o0, g, packed)| (*o0 >= fp32).then(|| bf16::pack_pairs(packed, cin, taps, *g)))
+            .collect();
+        self.bf16 = Some(Bf16Weights { groups, cpu });
+    }
+
+    /// Groups that split at output channel `at`: each side in groups of at most the plan's
+    /// size for its rows.
+    fn regroup(&mut self, at: usize) {
+        let most = match self.rows {
+            4 => 6,
+            3 => 8,
+            _ => MAX_GROUP,
+        };
+        let (cin, taps) = (self.cin, self.kh * self.kw);
+        let weight = |o: usize, i: usize, t: usize| {
+            let (o0, g, packed) =
+                self.groups.iter().find(|(o0, g, _)| (*o0..o0 + g).contains(&o)).expect("channel");
+            packed[(i * taps + t) * g + o - o0]
+        };
+        let mut groups = Vec::new();
+        for (lo, hi) in [(0, at), (at, self.cout)] {
+            let n = (hi - lo).div_ceil(most);
+            let mut o0 = lo;
+            for k in 0..n {
+                let g = (hi - lo) * (k + 1) / n - (hi - lo) * k / n;
+                let mut packed = Vec::with_capacity(cin * taps * g);
+                for i in 0..cin {
+                    for t in 0..taps {
+                        packed.extend((o0..o0 + g).map(|o| weight(o, i, t)));
+                    }
+                }
+                groups.push((o0, g, packed));
+                o0 += g;
+            }
+        }
+        self.groups = groups;
     }
 
     /// Whether this convolution runs in bf16.
@@ -390,7 +439,13 @@ fn conv_with(
     out: ConvOutput<'_>,
     parallel: bool,
 ) -> Result<()> {
-    let level = isa.level();
+    let bf16 = weights.bf16.as_ref();
+    // Beside bf16 groups, fp32 groups run the AVX-512 tiles (the bf16 proof implies AVX-512).
+    let level = match bf16 {
+        Some(Bf16Weights { cpu: Some(_), .. }) => Level::Avx512,
+        Some(_) => Level::Portable,
+        None => isa.level(),
+    };
     if input.planes.len() != weights.cin || out.planes.len() != weights.cout {
         return Err(Error::Model(format!(
             "convolution of {} -> {} channels given {} input and {} output planes",
@@ -401,8 +456,7 @@ fn conv_with(
         )));
     }
     // Every tap of every (possibly phantom, last) row and whole vector stays inside the planes.
-    let bf16 = weights.bf16.as_ref();
-    let rows = if level == Level::Avx2 && bf16.is_none() { tile::AVX2_ROWS } else { weights.rows };
+    let rows = if level == Level::Avx2 { tile::AVX2_ROWS } else { weights.rows };
     let need_rows = h.div_ceil(rows) * rows + weights.kh - 1 + input.origin;
     let need_cols = w.div_ceil(LANES) * LANES + weights.kw - 1 + input.origin;
     if need_rows > input.rows || need_cols > input.cols {
@@ -444,9 +498,8 @@ fn conv_with(
             let last = (ci + 1) * chunk >= input.planes.len();
             for (gi, (o0, g, packed)) in weights.groups.iter().enumerate() {
                 let wlen = taps * g;
-                if let Some(bw) = bf16 {
-                    let pairs =
-                        &bw.groups[gi][ci * chunk / 2 * wlen..(ci * chunk + planes.len()).div_ceil(2) * wlen];
+                if let Some((bw, Some(pairs))) = bf16.map(|bw| (bw, &bw.groups[gi])) {
+                    let pairs = &pairs[ci * chunk / 2 * wlen..(ci * chunk + planes.len()).div_ceil(2) * wlen];
                     let job = Tile {
                         input,
                         planes,

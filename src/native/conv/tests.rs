@@ -340,7 +340,7 @@ fn run_bf16(
 #[test]
 fn bf16_tiles_match_a_bf16_reference() {
     let mut kinds: Vec<(&str, Box<dyn Fn(ConvWeights) -> ConvWeights>)> =
-        vec![("portable", Box::new(ConvWeights::into_bf16_portable))];
+        vec![("portable", Box::new(|w: ConvWeights| w.into_bf16_portable(0)))];
     match Bf16::here() {
         Some(cpu) => kinds.push(("AVX512_BF16", Box::new(move |w: ConvWeights| w.into_bf16(cpu)))),
         None => eprintln!("no AVX512_BF16 here; only the portable bf16 tile is checked"),
@@ -394,7 +394,7 @@ fn bf16_tiles_match_a_bf16_reference() {
 fn bf16_rectangular_kernels_match_fp32() {
     for case in bf16_cases().into_iter().filter(|c| c.2 != c.3) {
         let (c, cout, kh, kw, h, w) = case;
-        let (port, x, wt, bias) = run_bf16(case, false, true, &ConvWeights::into_bf16_portable);
+        let (port, x, wt, bias) = run_bf16(case, false, true, &|w: ConvWeights| w.into_bf16_portable(0));
         let mut p = Padded::zeros(c, h, w, 1);
         p.rows_mut().for_each(|(i, y, row)| row.copy_from_slice(&x[(i * h + y) * w..(i * h + y + 1) * w]));
         let weights = ConvWeights::rect(&wt, cout, c, (kh, kw), Some(&bias)).unwrap();

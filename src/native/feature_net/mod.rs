@@ -11,13 +11,16 @@ use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
 use crate::native::conv::{conv, ConvOutput, ConvWeights, Padded};
 use crate::native::weights::{tensor, TensorMap};
-use crate::native::Isa;
+use crate::native::{Bf16, Isa};
 
 mod dynamic;
 #[cfg(test)]
 mod tests;
 
 use dynamic::*;
+
+/// Outputs of each merged branch that are the curvature convolution's `(a0, a1, a2)`.
+const ATTENTION: usize = 3;
 
 /// A dynamic convolution (spec section 3) with each kernel size's attention and feature
 /// convolutions merged into one of `3 + cout` outputs.
@@ -311,6 +314,41 @@ impl FeatureNet {
             )));
         }
         Ok(net)
+    }
+
+    /// Runs the convolutions of the layers named in `layers` (`conv00` .. `out3`,
+    /// `downsample1`, `downsample2`, `inner1`, `inner2`) in bf16 (see
+    /// [`ConvWeights::use_bf16`]), but the dynamic layers' curvature channels (the first
+    /// [`ATTENTION`] of each branch: the attention's softmax at temperature 0.01 turns their
+    /// rounding into other kernel choices).
+    pub fn use_bf16(&mut self, cpu: Bf16, layers: &[&str]) {
+        let on = |name: &str| layers.contains(&name);
+        for (name, l) in [
+            ("conv00", &mut self.conv00),
+            ("conv01", &mut self.conv01),
+            ("conv10", &mut self.conv10),
+            ("conv11", &mut self.conv11),
+            ("conv20", &mut self.conv20),
+            ("conv21", &mut self.conv21),
+            ("out1", &mut self.out1),
+            ("out2", &mut self.out2),
+            ("out3", &mut self.out3),
+        ] {
+            if on(name) {
+                l.merged.iter_mut().for_each(|m| m.use_bf16(cpu, ATTENTION));
+            }
+        }
+        for (name, d) in [("downsample1", &mut self.down1), ("downsample2", &mut self.down2)] {
+            if on(name) {
+                d.weights.use_bf16(cpu, 0);
+            }
+        }
+        for (name, i) in [("inner1", &mut self.inner1), ("inner2", &mut self.inner2)] {
+            if on(name) {
+                i.coarse.use_bf16(cpu, 0);
+                i.fine.use_bf16(cpu, 0);
+            }
+        }
     }
 
     /// The first layer's convolutions of a half-resolution image `[3][h][w]` (`h`, `w`
