@@ -30,9 +30,9 @@ use crate::onnx::runtime::{environment, graph_constants, SessionOptions};
 // every layer's measurement. Softmax, soft-argmax, confidence, the visibility network, the
 // refinement and fusion are fp32 always.
 /// Feature network layers in bf16 (their curvature channels stay fp32, see `FeatureNet::use_bf16`).
-const BF16_FEATURE_LAYERS: &[&str] = &["inner1", "out2", "inner2", "out3"];
+const BF16_FEATURE_LAYERS: &[&str] = &["inner2", "out3"];
 /// 3D U-Net layers (`convK` of each stage) in bf16.
-const BF16_BODY_LAYERS: &[usize] = &[11];
+const BF16_BODY_LAYERS: &[usize] = &[];
 /// Whether each U-Net's `conv0` (on the cost volume) runs in bf16.
 const BF16_CONV0: bool = false;
 

@@ -442,3 +442,43 @@ fn bf16_rounding_is_nearest_even() {
     assert_eq!(from_bf16(to_bf16(f32::INFINITY)), f32::INFINITY);
     assert_eq!(from_bf16(to_bf16(f32::MAX)), f32::INFINITY);
 }
+
+/// Weights whose first channels stay fp32 (the feature network's curvature channels): those
+/// channels are the fp32 tiles' bits at AVX-512 (the portable tile without it), the others the
+/// bf16 tiles'.
+#[test]
+fn mixed_fp32_and_bf16_channels() {
+    let fp32_level = if Bf16::here().is_some() { Isa::best() } else { Isa::portable() };
+    for case in [(3, 11, 7, 7, 9, 37), (16, 19, 3, 3, 6, 20), (8, 4, 5, 5, 5, 17)] {
+        let (_, cout, _, _, h, w) = case;
+        let plane = (h + 1) * w;
+        let into: Box<dyn Fn(ConvWeights) -> ConvWeights> = match Bf16::here() {
+            Some(cpu) => Box::new(move |w: ConvWeights| {
+                let mut w = w;
+                w.use_bf16(cpu, 3);
+                w
+            }),
+            None => Box::new(|w: ConvWeights| w.into_bf16_portable(3)),
+        };
+        let (mixed, x, wt, bias) = run_bf16(case, true, true, &into);
+        let all_bf16: Box<dyn Fn(ConvWeights) -> ConvWeights> = match Bf16::here() {
+            Some(cpu) => Box::new(move |w: ConvWeights| w.into_bf16(cpu)),
+            None => Box::new(|w: ConvWeights| w.into_bf16_portable(0)),
+        };
+        let (bf16, ..) = run_bf16(case, true, true, &all_bf16);
+        // The same convolution in fp32 at the level the mixed weights' fp32 groups run.
+        let (c, _, k, _, _, _) = case;
+        let mut p = Padded::zeros(c, h, w, (k - 1) / 2);
+        p.rows_mut().for_each(|(i, y, row)| row.copy_from_slice(&x[(i * h + y) * w..(i * h + y + 1) * w]));
+        let weights = ConvWeights::new(&wt, cout, c, k, Some(&bias)).unwrap().with_relu();
+        let mut fp = vec![f32::NAN; cout * plane];
+        let planes = (0..cout).map(|o| o * plane).collect();
+        let first = -((k as isize - 1) / 2);
+        let o = ConvOutput { data: &mut fp, planes, stride: w };
+        conv_with(fp32_level, &p.input(first).unwrap(), &weights, h, w, o, true).unwrap();
+        let bits = |v: &[f32]| v.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&mixed[..3 * plane]), bits(&fp[..3 * plane]), "{case:?}: fp32 channels");
+        assert_eq!(bits(&mixed[3 * plane..]), bits(&bf16[3 * plane..]), "{case:?}: bf16 channels");
+        assert_ne!(bits(&mixed[3 * plane..]), bits(&fp[3 * plane..]), "{case:?}: bf16 channels are fp32's");
+    }
+}
