@@ -24,10 +24,11 @@ use cdsmvs::native::feature_net::FeatureNet;
 use cdsmvs::native::visibility::VisNet;
 use cdsmvs::onnx::runtime::{environment, graph_constants, open_session, SessionOptions};
 use cdsmvs::scene::Scene;
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use ndarray::{Array, Array3, ArrayD, IxDyn};
 use ort::session::Session;
 use ort::value::TensorRef;
+use rayon::prelude::*;
 
 const CHANNELS: [usize; 3] = [32, 16, 8];
 const NDEPTHS: [usize; 3] = [48, 32, 8];
@@ -377,5 +378,45 @@ fn bench_native(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_estimate, bench_warp, bench_hypotheses, bench_ort, bench_native);
+/// Single convolutions on the fp32 tiles (the best level here) and the bf16 tiles (where the CPU
+/// has AVX512_BF16); the throughput is in multiply-add flops ("elem/s" reads as FLOP/s).
+fn bench_tiles(c: &mut Criterion) {
+    use cdsmvs::native::conv::{conv, ConvOutput, ConvWeights, Padded};
+    let isa = cdsmvs::native::Isa::best();
+    let mut g = c.benchmark_group("conv_tiles");
+    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(2));
+    // (input channels, output channels, kernel size, height, width), as the feature network and
+    // the 3D U-Nets have them at 640x512.
+    for (cin, cout, ks, h, w) in
+        [(8, 11, 7, 256, 320), (16, 19, 5, 128, 160), (48, 8, 3, 128, 160), (96, 8, 3, 64, 80)]
+    {
+        let mut p = Padded::zeros(cin, h, w, (ks - 1) / 2);
+        p.rows_mut().for_each(|(i, y, row)| {
+            row.iter_mut().enumerate().for_each(|(x, v)| *v = ((i + y + x) % 7) as f32 * 0.1)
+        });
+        let wt = vec![0.01f32; cout * cin * ks * ks];
+        let fp32 = ConvWeights::new(&wt, cout, cin, ks, None).expect("weights");
+        let mut kinds = vec![("fp32", fp32.clone())];
+        match cdsmvs::native::Bf16::here() {
+            Some(cpu) => kinds.push(("bf16", fp32.into_bf16(cpu))),
+            None => eprintln!("no AVX512_BF16 here: the bf16 tiles are not benched"),
+        }
+        let mut out = vec![0f32; cout * h * w];
+        g.throughput(Throughput::Elements(2 * (cin * cout * ks * ks * h * w) as u64));
+        for (name, weights) in &kinds {
+            let case = format!("{cin}-{cout}-k{ks}-{h}x{w}");
+            g.bench_function(BenchmarkId::new(*name, case), |b| {
+                b.iter(|| {
+                    let planes = (0..cout).map(|o| o * h * w).collect();
+                    let input = p.input(-((ks as isize - 1) / 2)).expect("input");
+                    conv(isa, &input, weights, h, w, ConvOutput { data: &mut out, planes, stride: w })
+                        .expect("conv")
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_estimate, bench_warp, bench_hypotheses, bench_ort, bench_native, bench_tiles);
 criterion_main!(benches);

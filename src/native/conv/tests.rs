@@ -306,6 +306,9 @@ fn bf16_cases() -> Vec<(usize, usize, usize, usize, usize, usize)> {
     cases
 }
 
+/// Turns fp32 weights into bf16 ones (portable or AVX512_BF16).
+type IntoBf16 = Box<dyn Fn(ConvWeights) -> ConvWeights>;
+
 /// `conv` with bf16 weights `into` makes (the portable or the AVX512_BF16 tiles), with values
 /// of both signs and magnitudes that bf16 rounds; also the inputs and weights.
 #[allow(clippy::type_complexity)]
@@ -339,7 +342,7 @@ fn run_bf16(
 /// parallel and serially; and within bf16's rounding of the fp32 result.
 #[test]
 fn bf16_tiles_match_a_bf16_reference() {
-    let mut kinds: Vec<(&str, Box<dyn Fn(ConvWeights) -> ConvWeights>)> =
+    let mut kinds: Vec<(&str, IntoBf16)> =
         vec![("portable", Box::new(|w: ConvWeights| w.into_bf16_portable(0)))];
     match Bf16::here() {
         Some(cpu) => kinds.push(("AVX512_BF16", Box::new(move |w: ConvWeights| w.into_bf16(cpu)))),
@@ -452,7 +455,7 @@ fn mixed_fp32_and_bf16_channels() {
     for case in [(3, 11, 7, 7, 9, 37), (16, 19, 3, 3, 6, 20), (8, 4, 5, 5, 5, 17)] {
         let (_, cout, _, _, h, w) = case;
         let plane = (h + 1) * w;
-        let into: Box<dyn Fn(ConvWeights) -> ConvWeights> = match Bf16::here() {
+        let into: IntoBf16 = match Bf16::here() {
             Some(cpu) => Box::new(move |w: ConvWeights| {
                 let mut w = w;
                 w.use_bf16(cpu, 3);
@@ -461,7 +464,7 @@ fn mixed_fp32_and_bf16_channels() {
             None => Box::new(|w: ConvWeights| w.into_bf16_portable(3)),
         };
         let (mixed, x, wt, bias) = run_bf16(case, true, true, &into);
-        let all_bf16: Box<dyn Fn(ConvWeights) -> ConvWeights> = match Bf16::here() {
+        let all_bf16: IntoBf16 = match Bf16::here() {
             Some(cpu) => Box::new(move |w: ConvWeights| w.into_bf16(cpu)),
             None => Box::new(|w: ConvWeights| w.into_bf16_portable(0)),
         };
