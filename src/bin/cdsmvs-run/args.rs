@@ -90,6 +90,10 @@ pub(crate) struct EngineArgs {
     /// portable; one the CPU lacks is an error.
     #[arg(long, default_value = "auto")]
     pub(crate) cpu_level: cdsmvs::native::CpuLevel,
+    /// Precision of the native convolutions: fp32, or bf16 (bf16 weights and inputs, fp32
+    /// accumulation, in the layers docs/precision.md lists; CPUs with AVX512_BF16, native backend).
+    #[arg(long, default_value = "fp32")]
+    pub(crate) precision: cdsmvs::native::Precision,
     /// Where the network runs: `cpu`, `cuda[:N]`, `tensorrt[:N]`, `openvino` or `coreml`; a list of GPUs
     /// (cuda:0,1) deals the reference views over them, one engine each (one-shot runs; give each
     /// `estimate` shard its own device).
@@ -204,6 +208,7 @@ pub(crate) fn engine_options(e: &EngineArgs, threads: usize) -> Result<(EngineOp
         ort_library: Some(onnxruntime_library(e)?),
         backend: e.backend,
         cpu_level: e.cpu_level,
+        precision: e.precision,
         device: Device::Cpu,
         lean_memory: match e.lean_memory {
             Lean::Auto => None,

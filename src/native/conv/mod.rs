@@ -3,7 +3,8 @@
 //! reorders layouts around every small convolution; these kernels read planes in place, compute
 //! exactly the channels asked for, and vectorise along a row (16 pixels per AVX-512 register or
 //! two AVX2 registers, two to four rows per tile so each broadcast weight feeds as many FMAs;
-//! see [`tile`]).
+//! see [`tile`]). Weights made bf16 ([`ConvWeights::into_bf16`]) run the bf16 tiles of [`bf16`]
+//! instead, on CPUs with AVX512_BF16.
 
 use rayon::prelude::*;
 
@@ -11,8 +12,13 @@ use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
 use crate::native::isa::{Isa, Level};
 
+mod bf16;
 mod tile;
 use tile::Tile;
+
+use crate::native::isa::Bf16;
+#[cfg(test)]
+use bf16::{from_bf16, to_bf16};
 
 /// Output pixels per vector.
 const LANES: usize = 16;
@@ -239,6 +245,17 @@ pub struct ConvWeights {
     bias: Vec<f32>,
     /// Clamp outputs at zero as they are stored (a folded batch norm's ReLU).
     pub relu: bool,
+    /// The groups' weights as bf16 pairs (see [`ConvWeights::into_bf16`]).
+    bf16: Option<Bf16Weights>,
+}
+
+/// The bf16 form of a convolution's weights: per group `[pair of planes][ky][kx][g]`, or `None`
+/// for a group that stays fp32.
+#[derive(Debug, Clone)]
+struct Bf16Weights {
+    groups: Vec<Option<Vec<u32>>>,
+    /// The CPU's AVX512_BF16, for the vector tiles (`None`: the portable bf16 tile, for checks).
+    cpu: Option<Bf16>,
 }
 
 impl ConvWeights {
@@ -284,7 +301,83 @@ impl ConvWeights {
             o0 += g;
         }
         let bias = bias.map_or_else(|| vec![0.0; cout], <[f32]>::to_vec);
-        Ok(Self { cin, cout, kh, kw, groups, rows, bias, relu: false })
+        Ok(Self { cin, cout, kh, kw, groups, rows, bias, relu: false, bf16: None })
+    }
+
+    /// The same convolution in bf16 (weights and inputs rounded to bf16, fp32 accumulation): it
+    /// then runs the AVX512_BF16 tiles at whatever `isa` [`conv`] is given. Kernels wider than
+    /// 16 taps keep fp32.
+    pub fn into_bf16(mut self, cpu: Bf16) -> Self {
+        self.set_bf16(Some(cpu), 0);
+        self
+    }
+
+    /// [`ConvWeights::into_bf16`] in place, but the first `fp32` output channels stay fp32 (in
+    /// groups of their own, computed as the fp32 tiles at AVX-512 compute them).
+    pub fn use_bf16(&mut self, cpu: Bf16, fp32: usize) {
+        self.set_bf16(Some(cpu), fp32);
+    }
+
+    /// [`ConvWeights::use_bf16`] on the portable bf16 tile (any CPU; for checks).
+    #[cfg(test)]
+    pub(crate) fn into_bf16_portable(mut self, fp32: usize) -> Self {
+        self.set_bf16(None, fp32);
+        self
+    }
+
+    fn set_bf16(&mut self, cpu: Option<Bf16>, fp32: usize) {
+        if self.kw > bf16::MAX_KW {
+            return;
+        }
+        let fp32 = fp32.min(self.cout);
+        if fp32 > 0 && !self.groups.iter().any(|(o0, _, _)| *o0 == fp32) {
+            self.regroup(fp32);
+        }
+        let (cin, taps) = (self.cin, self.kh * self.kw);
+        let groups = self
+            .groups
+            .iter()
+            .map(|(o0, g, packed)| (*o0 >= fp32).then(|| bf16::pack_pairs(packed, cin, taps, *g)))
+            .collect();
+        self.bf16 = Some(Bf16Weights { groups, cpu });
+    }
+
+    /// Groups that split at output channel `at`: each side in groups of at most the plan's
+    /// size for its rows.
+    fn regroup(&mut self, at: usize) {
+        let most = match self.rows {
+            4 => 6,
+            3 => 8,
+            _ => MAX_GROUP,
+        };
+        let (cin, taps) = (self.cin, self.kh * self.kw);
+        let weight = |o: usize, i: usize, t: usize| {
+            let (o0, g, packed) =
+                self.groups.iter().find(|(o0, g, _)| (*o0..o0 + g).contains(&o)).expect("channel");
+            packed[(i * taps + t) * g + o - o0]
+        };
+        let mut groups = Vec::new();
+        for (lo, hi) in [(0, at), (at, self.cout)] {
+            let n = (hi - lo).div_ceil(most);
+            let mut o0 = lo;
+            for k in 0..n {
+                let g = (hi - lo) * (k + 1) / n - (hi - lo) * k / n;
+                let mut packed = Vec::with_capacity(cin * taps * g);
+                for i in 0..cin {
+                    for t in 0..taps {
+                        packed.extend((o0..o0 + g).map(|o| weight(o, i, t)));
+                    }
+                }
+                groups.push((o0, g, packed));
+                o0 += g;
+            }
+        }
+        self.groups = groups;
+    }
+
+    /// Whether this convolution runs in bf16.
+    pub fn is_bf16(&self) -> bool {
+        self.bf16.is_some()
     }
 
     /// The same, with outputs clamped at zero.
@@ -347,7 +440,13 @@ fn conv_with(
     out: ConvOutput<'_>,
     parallel: bool,
 ) -> Result<()> {
-    let level = isa.level();
+    let bf16 = weights.bf16.as_ref();
+    // Beside bf16 groups, fp32 groups run the AVX-512 tiles (the bf16 proof implies AVX-512).
+    let level = match bf16 {
+        Some(Bf16Weights { cpu: Some(_), .. }) => Level::Avx512,
+        Some(_) => Level::Portable,
+        None => isa.level(),
+    };
     if input.planes.len() != weights.cin || out.planes.len() != weights.cout {
         return Err(Error::Model(format!(
             "convolution of {} -> {} channels given {} input and {} output planes",
@@ -390,14 +489,48 @@ fn conv_with(
     // rows one tile reads (two cache lines per plane and row) stay within L1.
     let taps = weights.kh * weights.kw;
     let chunk = (L1_LINES / (2 * (rows + weights.kh - 1))).max(1);
+    // bf16 tiles take planes in pairs: chunks of whole pairs.
+    let chunk = if bf16.is_some() { (chunk & !1).max(2) } else { chunk };
     let tile_row = |t: usize| {
         let y = rows * t;
         let valid = (h - y).min(rows);
         let p = ptr;
         for (ci, planes) in input.planes.chunks(chunk).enumerate() {
             let last = (ci + 1) * chunk >= input.planes.len();
-            for (o0, g, packed) in &weights.groups {
+            for (gi, (o0, g, packed)) in weights.groups.iter().enumerate() {
                 let wlen = taps * g;
+                if let Some((bw, Some(pairs))) = bf16.map(|bw| (bw, &bw.groups[gi])) {
+                    let pairs = &pairs[ci * chunk / 2 * wlen..(ci * chunk + planes.len()).div_ceil(2) * wlen];
+                    let job = Tile {
+                        input,
+                        planes,
+                        kh: weights.kh,
+                        kw: weights.kw,
+                        weights: pairs,
+                        bias: &weights.bias[*o0..*o0 + *g],
+                        first: ci == 0,
+                        relu: weights.relu && last,
+                        y,
+                        rows,
+                        valid,
+                        out: p.0,
+                        oplanes: &oplanes[*o0..*o0 + *g],
+                        ostride,
+                    };
+                    for x0 in (0..w).step_by(LANES) {
+                        let n = (w - x0).min(LANES);
+                        // SAFETY: as below; the vector tiles run only with the CPU's AVX512_BF16
+                        // proof, and `kw <= MAX_KW` (`with_bf16`).
+                        unsafe {
+                            match bw.cpu {
+                                #[cfg(target_arch = "x86_64")]
+                                Some(_) => bf16::simd::avx512bf16(&job, x0, n),
+                                _ => job.scalar(x0, n),
+                            }
+                        }
+                    }
+                    continue;
+                }
                 let job = Tile {
                     input,
                     planes,
