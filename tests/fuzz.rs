@@ -348,6 +348,8 @@ fn fuzz_store(
         sha256: "11".repeat(32),
         camera: CameraRecord::from(&camera),
         depth_range: Some((1.0, 0.01, Some(2.92), Some(192))),
+        undistorted_from: None,
+        mask_sha256: None,
     };
     let inputs = ViewInputs { reference: image("0"), sources: vec![image("1"), image("2")] };
     let store = DepthStore::create(root, &settings, false).unwrap();

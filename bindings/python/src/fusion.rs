@@ -5,8 +5,8 @@ use std::path::PathBuf;
 use cdsmvs::fusion::{
     fuse_with_tracks, ConsistencyOptions, FusedCloud, FusionMethod, FusionView, GipumaOptions, Tracks,
 };
-use cdsmvs::io::outputs::{check_dir_not_input, check_not_input, Inputs};
 use cdsmvs::io::colmap_sparse::{image_names, write_sparse_model, SparseImage, SparseModelOptions};
+use cdsmvs::io::outputs::{check_dir_not_input, check_not_input, Inputs};
 use cdsmvs::io::ply::{self, PlyFormat};
 use cdsmvs::pipeline::{mask_depth, DepthMask};
 use cdsmvs::Camera;
@@ -60,7 +60,12 @@ fn rows<T: Clone>(v: Vec<[T; 3]>) -> Array2<T> {
 }
 
 impl PyCloud {
-    fn new(py: Python<'_>, mut cloud: FusedCloud, sources: Vec<(usize, Camera)>, inputs: Vec<PathBuf>) -> Self {
+    fn new(
+        py: Python<'_>,
+        mut cloud: FusedCloud,
+        sources: Vec<(usize, Camera)>,
+        inputs: Vec<PathBuf>,
+    ) -> Self {
         let summary = cloud.summary.to_string();
         let tracks = cloud.tracks.clone().unwrap_or_default();
         let offsets = Array1::from(tracks.offsets.iter().map(|&o| o as u64).collect::<Vec<_>>());
