@@ -76,6 +76,9 @@ fn build(model: &str) -> Option<Fixture> {
         let o = Command::new("colmap")
             .args(["mapper", "--database_path", db_s, "--image_path", img_s, "--output_path"])
             .arg(raw.join("sparse"))
+            // DTU's neighbouring views are about 10 degrees apart: below the default initial pair's
+            // 16 degrees and 100 inliers, the mapper often finds no pair at all.
+            .args(["--Mapper.init_min_tri_angle", "4", "--Mapper.init_min_num_inliers", "50"])
             .env("QT_QPA_PLATFORM", "offscreen")
             .output()
             .expect("colmap could not be started");

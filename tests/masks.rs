@@ -12,6 +12,8 @@
 //! * wrong size, unreadable, no match at all, a missing `--masks` folder: named errors; images
 //!   without a mask are unmasked with a warning naming them.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -61,7 +63,12 @@ fn engine() -> Engine {
     let models = ModelSet::open(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models")).unwrap();
     Engine::new(
         models,
-        EngineOptions { resolution: Resolution::MaxSize(320), views: 3, ..Default::default() },
+        EngineOptions {
+            resolution: Resolution::MaxSize(320),
+            views: 3,
+            ort_library: common::ort_library(),
+            ..Default::default()
+        },
     )
     .unwrap()
 }

@@ -24,6 +24,7 @@ fn options(precision: Precision, threads: usize) -> EngineOptions {
         backend: BackendKind::Native,
         lean_memory: Some(false),
         precision,
+        ort_library: common::ort_library(),
         ..Default::default()
     }
 }

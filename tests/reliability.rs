@@ -545,11 +545,17 @@ fn full_disk_under_colmap_workspace_leaves_no_partial_file() {
             .arg("--colmap-workspace")
             .arg(&ws),
     );
-    assert!(err.contains("ws/images/") && err.contains(".png"), "{err}");
+    // The first file past the limit (a depth map or an image) is named.
+    assert!(err.contains("ws/stereo/") || err.contains("ws/images/"), "{err}");
     assert!(err.contains("File too large"), "{err}");
     assert_no_temp_files(&ws);
-    let pngs: Vec<PathBuf> = files(&ws.join("images"));
-    assert!(pngs.is_empty(), "partial images: {pngs:?}");
+    // Files written before the failure are whole; the one that failed is not there at all.
+    for f in files(&ws.join("images")) {
+        assert!(image::open(&f).is_ok(), "partial image {}", f.display());
+    }
+    let failed = err.split_whitespace().find(|w| w.contains("/ws/")).map(|w| w.trim_end_matches(':'));
+    let failed = PathBuf::from(failed.expect("the error names the file"));
+    assert!(!failed.exists(), "{} was left behind", failed.display());
 }
 
 #[test]

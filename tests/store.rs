@@ -310,3 +310,55 @@ fn stale_views_are_recomputed_and_bad_stores_are_named() {
     assert!(err.contains("not a depth store"), "{err}");
     assert!(!fused.with_file_name("never.ply").exists());
 }
+
+/// `fuse --sparse-out`: with `--all-views`, byte for byte the one-shot run's sparse model; streamed
+/// (K neighbours), a model with one point per PLY vertex whose tracks name the stored views.
+#[test]
+fn fuse_writes_the_sparse_model_of_the_one_shot_run() {
+    let (work, _) = reference();
+    let tmp = tempfile::tempdir().unwrap();
+    let one = tmp.path().join("one");
+    ok(bin()
+        .arg(example())
+        .args(SIZE)
+        .args(FUSE)
+        .arg("-q")
+        .arg("--out")
+        .arg(tmp.path().join("one.ply"))
+        .arg("--sparse-out")
+        .arg(&one));
+    let two = tmp.path().join("two");
+    ok(fuse(&example(), work, &tmp.path().join("two.ply")).arg("--all-views").arg("--sparse-out").arg(&two));
+    for f in ["cameras.bin", "images.bin", "points3D.bin", "points3D.ply"] {
+        let (a, b) = (std::fs::read(one.join(f)).unwrap(), std::fs::read(two.join(f)).unwrap());
+        assert!(a == b, "{f} differs between the one-shot run and fuse --all-views");
+    }
+    let k = tmp.path().join("k");
+    let ply = tmp.path().join("k.ply");
+    ok(fuse(&example(), work, &ply).args(["--neighbours", "3", "--max-memory", "1M", "--sparse-out"]).arg(&k));
+    let n = cdsmvs::io::ply::read_ply(&ply).unwrap().points.len();
+    let sparse = cdsmvs::io::ply::read_ply(k.join("points3D.ply")).unwrap().points.len();
+    assert!(n > 1000 && sparse == n, "{sparse} sparse points for {n} fused");
+    // points3D.bin: u64 count, then per point id, xyz, rgb, error, track length and (image, point2D).
+    let bin = std::fs::read(k.join("points3D.bin")).unwrap();
+    let count = u64::from_le_bytes(bin[..8].try_into().unwrap()) as usize;
+    assert_eq!(count, n);
+    let (mut at, mut images) = (8, std::collections::BTreeSet::new());
+    for _ in 0..count {
+        at += 8 + 24 + 3 + 8;
+        let len = u64::from_le_bytes(bin[at..at + 8].try_into().unwrap()) as usize;
+        assert!(len >= 2, "a track of {len} views");
+        at += 8;
+        for e in 0..len {
+            images.insert(u32::from_le_bytes(bin[at + 8 * e..at + 8 * e + 4].try_into().unwrap()));
+        }
+        at += 8 * len;
+    }
+    assert_eq!(at, bin.len());
+    assert!(images.iter().all(|&i| (1..=7).contains(&i)) && images.len() > 3, "{images:?}");
+    // Its options are checked before any work.
+    let e = fails(fuse(&example(), work, &ply).args(["--sparse-max-points", "10"]));
+    assert!(e.contains("--sparse-out"), "{e}");
+    let e = fails(fuse(&example(), work, &ply).arg("--sparse-out").arg(work));
+    assert!(e.contains("--sparse-out"), "{e}");
+}

@@ -2,6 +2,8 @@
 //! concurrent `--restart`), and `--restart` recovers from an invalid `store.json` keeping the
 //! views whose records still match.
 
+mod common;
+
 use std::path::PathBuf;
 
 use cdsmvs::engine::{BackendKind, Engine, EngineOptions, Resolution};
@@ -21,6 +23,7 @@ fn setup() -> (Engine, Scene, EstimateSettings) {
         resolution: Resolution::Exact(128, 128),
         views: 3,
         backend: BackendKind::Native,
+        ort_library: common::ort_library(),
         ..EngineOptions::default()
     };
     let settings = EstimateSettings::new(&opts, &root().join("models"), 0.02).unwrap();

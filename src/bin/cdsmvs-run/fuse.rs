@@ -5,9 +5,10 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use cdsmvs::fusion::streaming::{fuse_gipuma_streaming, ViewSource};
-use cdsmvs::fusion::{fuse, FusionMethod, FusionView};
-use cdsmvs::io::outputs::{check_not_input, Inputs};
+use cdsmvs::fusion::streaming::{fuse_gipuma_streaming, fuse_gipuma_streaming_with_tracks, ViewSource};
+use cdsmvs::fusion::{fuse, fuse_with_tracks, FusedCloud, FusionMethod, FusionView, Tracks};
+use cdsmvs::io::colmap_sparse::{self, SparseImage, SparseModelOptions};
+use cdsmvs::io::outputs::{check_dir_not_input, check_not_input, Inputs};
 use cdsmvs::io::ply::write_ply;
 use cdsmvs::io::ply_stream::PlyStream;
 use cdsmvs::store::{DepthStore, StoredViews};
@@ -43,6 +44,13 @@ pub(crate) struct FuseCmd {
     /// images/ when it exists]; a view whose mask differs from its record is an error.
     #[arg(long)]
     pub(crate) masks: Option<PathBuf>,
+    /// Also write the fused cloud as a COLMAP sparse model here (cameras.bin, images.bin,
+    /// points3D.bin with tracks, points3D.ply with normals); the points are kept in memory.
+    #[arg(long)]
+    pub(crate) sparse_out: Option<PathBuf>,
+    /// At most this many points in --sparse-out (evenly thinned, deterministic) [default: all].
+    #[arg(long)]
+    pub(crate) sparse_max_points: Option<usize>,
     #[command(flatten)]
     pub(crate) fusion: FusionArgs,
     #[command(flatten)]
@@ -62,8 +70,16 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
         Some(t) => parse_bytes(t)?,
         None => default_max_memory(),
     };
+    let sparse_opts = SparseModelOptions { max_points: cmd.sparse_max_points };
+    sparse_opts.validate()?;
+    if cmd.sparse_max_points.is_some() && cmd.sparse_out.is_none() {
+        bail!("--sparse-max-points limits the --sparse-out model; give --sparse-out DIR too");
+    }
     init_threads(cmd.common.threads)?;
     check_out(&cmd.out)?;
+    if let Some(dir) = &cmd.sparse_out {
+        cdsmvs::io::outputs::check_output_dir("--sparse-out", dir)?;
+    }
     // Views come and go from the cache: hand their buffers back to the system when freed, so the
     // process's memory stays that of the cache (glibc would otherwise keep them in its heaps).
     cdsmvs::onnx::runtime::release_large_frees(1 << 20);
@@ -74,17 +90,33 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     let mut inputs = Inputs::new(scene.input_files());
     inputs.extend(store.own_files());
     check_not_input("--out", &cmd.out, &inputs)?;
+    if let Some(dir) = &cmd.sparse_out {
+        check_dir_not_input("--sparse-out", dir, &inputs)?;
+    }
+    let tracks = cmd.sparse_out.is_some();
     let stored = StoredViews::open(&store, &settings, &scene, &refs, mask)?;
     let t0 = Instant::now();
     let format = ply_format(&cmd.fusion);
     let neighbours = (!cmd.all_views).then_some(cmd.neighbours);
+    // With --sparse-out the points and their tracks are also gathered (the depth maps still stream).
+    let kept: Option<FusedCloud>;
     let (points, summary) = match (&method, neighbours) {
         (FusionMethod::Gipuma(opts), Some(_)) => {
             let others = stored.neighbours(&scene, neighbours);
             let mut ply = PlyStream::create(&cmd.out, format)?;
-            let (summary, stats) = fuse_gipuma_streaming(&stored, &others, opts, max_memory, |p| {
+            let mut gathered = tracks.then(empty_cloud);
+            let sink = |p: cdsmvs::fusion::streaming::PointsOut<'_>| {
+                if let Some(c) = gathered.as_mut() {
+                    gather(c, &p);
+                }
                 ply.write(p.points, p.normals, p.colors)
-            })?;
+            };
+            let (summary, stats) = if tracks {
+                fuse_gipuma_streaming_with_tracks(&stored, &others, opts, max_memory, sink)?
+            } else {
+                fuse_gipuma_streaming(&stored, &others, opts, max_memory, sink)?
+            };
+            kept = gathered;
             tracing::info!(
                 loads = stats.loads,
                 peak_cache_mb = stats.peak_cache_bytes >> 20,
@@ -99,11 +131,22 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
             let views: Vec<FusionView> =
                 (0..stored.len()).map(|i| stored.load(i)).collect::<cdsmvs::Result<_>>()?;
             let pairs = neighbours.map(|_| stored.neighbours(&scene, neighbours));
-            let cloud = fuse(&views, pairs.as_deref(), &method)?;
+            let cloud = if tracks {
+                fuse_with_tracks(&views, pairs.as_deref(), &method)?
+            } else {
+                fuse(&views, pairs.as_deref(), &method)?
+            };
             write_ply(&cmd.out, &cloud, format)?;
-            (cloud.len(), cloud.summary)
+            let out = (cloud.len(), cloud.summary.clone());
+            kept = tracks.then_some(cloud);
+            out
         }
     };
+    if let (Some(dir), Some(cloud)) = (&cmd.sparse_out, &kept) {
+        let images = sparse_images(&scene, &stored);
+        let model = colmap_sparse::write_sparse_model(dir, &images, cloud, &sparse_opts)?;
+        tracing::info!(points = model.num_points, bytes = model.bytes, "sparse model written to {}", dir.display());
+    }
     if !cmd.common.quiet {
         eprint!("{summary}");
         eprintln!(
@@ -114,6 +157,56 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
         );
     }
     Ok(())
+}
+
+fn empty_cloud() -> FusedCloud {
+    FusedCloud {
+        points: Vec::new(),
+        normals: Vec::new(),
+        colors: Vec::new(),
+        origins: Vec::new(),
+        tracks: Some(Tracks::default()),
+        per_view_kept: Vec::new(),
+        summary: cdsmvs::fusion::FusionSummary {
+            method: "gipuma",
+            num_points: 0,
+            views: Vec::new(),
+            elapsed: std::time::Duration::ZERO,
+        },
+    }
+}
+
+/// Appends a tile of streamed points and their tracks to `cloud`.
+fn gather(cloud: &mut FusedCloud, p: &cdsmvs::fusion::streaming::PointsOut<'_>) {
+    cloud.points.extend_from_slice(p.points);
+    cloud.normals.extend_from_slice(p.normals);
+    cloud.colors.extend_from_slice(p.colors);
+    if let Some(t) = cloud.tracks.as_mut() {
+        t.elements.extend_from_slice(p.track_elements);
+        for &len in p.track_lens {
+            let last = *t.offsets.last().unwrap_or(&0);
+            t.offsets.push(last + len as usize);
+        }
+    }
+}
+
+/// The sparse model's images: the stored views under their own image names, each with its scene
+/// camera and the depth map's camera (the tracks' pixels are in the depth map's).
+fn sparse_images(scene: &cdsmvs::Scene, stored: &StoredViews<'_>) -> Vec<SparseImage> {
+    colmap_sparse::image_names(scene, &stored.scene_index)
+        .into_iter()
+        .zip(stored.scene_index.iter().zip(&stored.outputs))
+        .map(|(name, (&r, out))| {
+            let v = &scene.views[r];
+            SparseImage {
+                name,
+                camera: v.camera.clone(),
+                width: v.width,
+                height: v.height,
+                track_camera: out.camera.camera(),
+            }
+        })
+        .collect()
 }
 
 /// `--max-memory`: `N`, `NK`, `NM` or `NG` bytes.
