@@ -335,7 +335,9 @@ fn fuse_writes_the_sparse_model_of_the_one_shot_run() {
     }
     let k = tmp.path().join("k");
     let ply = tmp.path().join("k.ply");
-    ok(fuse(&example(), work, &ply).args(["--neighbours", "3", "--max-memory", "1M", "--sparse-out"]).arg(&k));
+    ok(fuse(&example(), work, &ply)
+        .args(["--neighbours", "3", "--max-memory", "1M", "--sparse-out"])
+        .arg(&k));
     let n = cdsmvs::io::ply::read_ply(&ply).unwrap().points.len();
     let sparse = cdsmvs::io::ply::read_ply(k.join("points3D.ply")).unwrap().points.len();
     assert!(n > 1000 && sparse == n, "{sparse} sparse points for {n} fused");

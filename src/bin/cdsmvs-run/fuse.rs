@@ -145,7 +145,12 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     if let (Some(dir), Some(cloud)) = (&cmd.sparse_out, &kept) {
         let images = sparse_images(&scene, &stored);
         let model = colmap_sparse::write_sparse_model(dir, &images, cloud, &sparse_opts)?;
-        tracing::info!(points = model.num_points, bytes = model.bytes, "sparse model written to {}", dir.display());
+        tracing::info!(
+            points = model.num_points,
+            bytes = model.bytes,
+            "sparse model written to {}",
+            dir.display()
+        );
     }
     if !cmd.common.quiet {
         eprint!("{summary}");
