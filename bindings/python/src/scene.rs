@@ -280,7 +280,7 @@ impl PyScene {
     /// points). The other keywords are those of :meth:`Scene.open`.
     #[staticmethod]
     #[pyo3(signature = (reconstruction, image_dir, *, numdepth=None, max_sources=None,
-                        depth_percentile=None, depth_margin=None, cache_mb=32))]
+                        depth_percentile=None, depth_margin=None, masks=None, cache_mb=32))]
     #[allow(clippy::too_many_arguments)]
     fn from_pycolmap(
         py: Python<'_>,
@@ -290,6 +290,7 @@ impl PyScene {
         max_sources: Option<usize>,
         depth_percentile: Option<f64>,
         depth_margin: Option<f64>,
+        masks: Option<PathBuf>,
         cache_mb: usize,
     ) -> PyResult<Self> {
         if !reconstruction.hasattr("write_binary")? || !reconstruction.hasattr("images")? {
@@ -320,6 +321,7 @@ impl PyScene {
                 Some(image_dir.clone()),
                 None,
                 None,
+                masks.clone(),
                 cache_mb,
             )?;
             scene.scene.root = image_dir.clone();

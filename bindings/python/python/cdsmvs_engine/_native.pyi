@@ -66,9 +66,11 @@ class Scene:
         max_sources: int | None = None,
         depth_percentile: float | None = None,
         depth_margin: float | None = None,
+        masks: _Path | None = None,
         cache_mb: int = 32,
     ) -> Scene:
-        """The scene of a ``pycolmap.Reconstruction`` whose image names are relative to ``image_dir``."""
+        """The scene of a ``pycolmap.Reconstruction`` whose image names are relative to ``image_dir``;
+        ``masks``: the mask folder (default ``masks/`` beside ``image_dir``)."""
     @staticmethod
     def from_arrays(
         images: Sequence[NDArray[np.uint8]],
