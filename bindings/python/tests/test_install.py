@@ -203,7 +203,7 @@ def test_dask_local_cluster_runs_the_installed_command(installed: Installed):
     subprocess.run([exe, "fuse", str(EXAMPLE), *store, "--out", str(ref_ply), *fuse], check=True)
     done = installed.run(
         ["python", "-m", "cdsmvs.distributed", "scene", "--work", "store", "--out", "dask.ply",
-         "--local", "2", "--shards", "2", "--fuse-options", " ".join(fuse), "--", *STORE, "-q"],
+         "--local", "2", "--shards", "2", "--fuse-options", " ".join(fuse), "--", *STORE],
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert "[2/2] shard" in done.stderr, done.stderr
