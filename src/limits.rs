@@ -64,6 +64,10 @@ pub fn init_thread_pool(requested: usize) -> Result<usize> {
     Ok(threads)
 }
 
+/// The part of [`estimate_memory`] that does not scale with the depth map: the program, ONNX
+/// Runtime and the models, loaded before the first view.
+pub const BASE_MEMORY: u64 = 300 << 20;
+
 /// Bytes of memory a depth map of `width x height` (the network input size) with `views` views,
 /// `ndepths` hypotheses per stage and `numdepth` base hypotheses needs, roughly: the runtime and
 /// graphs (300 MB), per stage the cost volume and its regularisation (16 bytes a voxel; stage `s`
@@ -71,7 +75,7 @@ pub fn init_thread_pool(requested: usize) -> Result<usize> {
 /// base hypotheses (16 bytes each: the list and its copies). Calibrated on the measured peak RSS of 390 MB at 640x512 and
 /// 805 MB at 1536x1152 (5 views, 48,32,8); it errs high, as a bound should.
 pub fn estimate_memory(width: u64, height: u64, views: u64, ndepths: &[usize], numdepth: u64) -> u64 {
-    const BASE: u64 = 300 << 20;
+    const BASE: u64 = BASE_MEMORY;
     let stages = ndepths.len();
     let mut bytes = BASE;
     for (s, &d) in ndepths.iter().enumerate() {
@@ -88,7 +92,7 @@ pub fn estimate_memory(width: u64, height: u64, views: u64, ndepths: &[usize], n
 /// 0.6 of their size (measured on DTU at its default size, 5 views: peak RSS 665 and 714 MiB
 /// lean, native and ONNX backend, against 985 and 1,232 MiB).
 pub fn lean_estimate(bytes: u64) -> u64 {
-    const BASE: u64 = 300 << 20;
+    const BASE: u64 = BASE_MEMORY;
     BASE + bytes.saturating_sub(BASE) / 5 * 3
 }
 

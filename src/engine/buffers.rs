@@ -79,6 +79,12 @@ impl Pool {
         v
     }
 
+    /// Bytes of the buffers given back and not handed out again.
+    pub fn held_bytes(&self) -> u64 {
+        let free = self.free.lock().unwrap_or_else(|p| p.into_inner());
+        free.iter().map(|v| (v.capacity() * std::mem::size_of::<f32>()) as u64).sum()
+    }
+
     /// Free the buffers given back so far.
     pub fn clear(&self) {
         self.free.lock().unwrap_or_else(|p| p.into_inner()).clear();

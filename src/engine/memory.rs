@@ -32,11 +32,7 @@ pub fn check_memory(options: &EngineOptions, scene: &Scene, limit: MemoryLimit) 
                 (u64::from(s.width), u64::from(s.height))
             }
         };
-        let mut bytes =
-            estimate_memory(w, h, options.views as u64, &options.ndepths, u64::from(options.numdepth));
-        if options.lean(usize::try_from(w.saturating_mul(h)).unwrap_or(usize::MAX)) {
-            bytes = lean_estimate(bytes);
-        }
+        let bytes = view_estimate(options, w, h);
         if bytes > worst.0 {
             worst = (bytes, w, h);
         }
@@ -58,12 +54,81 @@ pub fn check_memory(options: &EngineOptions, scene: &Scene, limit: MemoryLimit) 
     Ok(bytes)
 }
 
+/// [`estimate_memory`] for one depth map of `w`x`h` network pixels under `options` (lean runs
+/// need less).
+pub(crate) fn view_estimate(options: &EngineOptions, w: u64, h: u64) -> u64 {
+    let bytes = estimate_memory(w, h, options.views as u64, &options.ndepths, u64::from(options.numdepth));
+    if options.lean(usize::try_from(w.saturating_mul(h)).unwrap_or(usize::MAX)) {
+        lean_estimate(bytes)
+    } else {
+        bytes
+    }
+}
+
+/// Asks the system for `bytes` of memory and gives them back at once, without touching a page:
+/// whether the buffers of a depth map can be allocated now. The check against the limits
+/// ([`check_memory`]) sees the limits, not what the process already uses (an embedding
+/// interpreter's own memory, other engines); the buffers themselves are allocated as Rust
+/// allocates, which aborts the process on failure, so this asks first and fails with
+/// [`Error::OutOfMemory`] instead. Memory taken by others between this call and the allocations
+/// is not covered.
+pub fn reserve(bytes: u64, what: &str) -> Result<()> {
+    if bytes == 0 {
+        return Ok(());
+    }
+    let fail = || {
+        Error::OutOfMemory(format!(
+            "{what} needs about {} more than the process already holds, and the system refused it \
+             (the address-space, data or control-group limit, or the machine's memory)",
+            gib(bytes)
+        ))
+    };
+    let len = usize::try_from(bytes).map_err(|_| fail())?;
+    #[cfg(unix)]
+    {
+        // mmap directly: the allocator of a program (cdsmvs-run's ends the process on a failed
+        // allocation) is not asked, and an untouched mapping costs no page.
+        // SAFETY: a fresh private anonymous mapping, unmapped before return, never accessed.
+        unsafe {
+            let p = libc::mmap(
+                std::ptr::null_mut(),
+                len,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
+                -1,
+                0,
+            );
+            if p == libc::MAP_FAILED {
+                return Err(fail());
+            }
+            libc::munmap(p, len);
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let mut probe: Vec<u8> = Vec::new();
+        probe.try_reserve_exact(len).map_err(|_| fail())?;
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use crate::engine::EngineOptions;
     use crate::limits::available_cores;
 
     /// Library users get the thread bound of `limits::check_threads` from the options' own check.
+    /// A reservation the address space cannot hold is the named error, not an abort; one it can
+    /// hold succeeds and is given back.
+    #[test]
+    fn reservations_fail_with_the_out_of_memory_error() {
+        super::reserve(64 << 20, "a test").unwrap();
+        super::reserve(0, "nothing").unwrap();
+        let e = super::reserve(u64::MAX / 2, "a depth map of 9999999x9999999").unwrap_err().to_string();
+        assert!(e.starts_with("out of memory: a depth map of 9999999x9999999 needs about"), "{e}");
+        assert!(e.contains("--lean-memory"), "{e}");
+    }
+
     #[test]
     fn the_options_bound_threads_as_the_limits_do() {
         let e =

@@ -159,6 +159,12 @@ impl Engine {
         let mut timings = Timings::default();
         let (hh, ww) = check_problem(problem)?;
         let work = Work { pool: &self.scratch, lean: self.options.lean(hh * ww) };
+        // What the buffers of this depth map will take beyond what the process holds: asked of the
+        // system first, so that a failure is an error and not an abort (see memory::reserve).
+        let need = memory::view_estimate(&self.options, ww as u64, hh as u64)
+            .saturating_sub(crate::limits::BASE_MEMORY)
+            .saturating_sub(self.scratch.held_bytes());
+        memory::reserve(need, &format!("the depth map of view {} at {ww}x{hh}", problem.reference))?;
 
         let epipoles: Vec<EpipolePair> =
             problem.cameras[1..].iter().map(|src| half_res_epipoles(&problem.cameras[0], src)).collect();

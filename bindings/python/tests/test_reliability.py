@@ -44,6 +44,37 @@ except ce.Error as e:
     assert proc.stdout.startswith("InvalidOptionError"), proc.stdout
 
 
+def test_memory_the_process_already_holds_is_an_out_of_memory_error_not_an_abort():
+    # The limit check sees the address-space limit, not what the interpreter already holds: here
+    # 4 GiB of untouched mappings stand for it, with 150 MiB left under the limit. The engine asks
+    # the system for a depth map's buffers before allocating them (before the fix: SIGABRT), and
+    # stays usable once the memory is back.
+    code = f"""
+import mmap, resource
+import cdsmvs_engine as ce
+scene = ce.Scene.open({str(EXAMPLE)!r})
+engine = ce.Engine({str(MODELS)!r}, views=3, size=(1536, 1152), backend="native", lean_memory=False)
+held = mmap.mmap(-1, 4 << 30)
+vm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmSize:")) << 10
+soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+resource.setrlimit(resource.RLIMIT_AS, (vm + (150 << 20), hard))
+try:
+    engine.estimate(scene, 0)
+    print("no error")
+except ce.Error as e:
+    print(type(e).__name__, "|", e)
+held.close()
+resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+print("then", engine.estimate(scene, 0).depth.shape)
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, f"the process ended with {proc.returncode}: {proc.stderr[-2000:]}"
+    first, then = proc.stdout.splitlines()[:2]
+    want = "OutOfMemoryError | out of memory: the depth map of view 0 at 1536x1152"
+    assert first.startswith(want), proc.stdout
+    assert "--lean-memory" in first, first
+    assert then.startswith("then ("), proc.stdout
+
 
 @pytest.mark.parametrize(
     ("call", "argument"),
