@@ -106,6 +106,7 @@ def run_depths(
     views: int,
     engine: str | None = None,
     threads: int = 0,
+    precision: str = "fp32",
 ) -> dict[int, np.ndarray]:
     """Depth maps of the reference views, by the Rust engine (``models``) or the PyTorch reference."""
     ref_list = ",".join(str(r) for r in refs)
@@ -135,6 +136,8 @@ def run_depths(
         ]
         if threads:
             cmd += ["--threads", str(threads)]
+        if precision != "fp32":
+            cmd += ["--precision", precision]
         subprocess.run(cmd, check=True)
         return {r: read_pfm(out / f"{r:08d}.pfm") for r in refs}  # named by the image stem
     from .reference import main as reference_main
@@ -154,8 +157,9 @@ def eval_synthetic(root: Path, args: argparse.Namespace, work: Path) -> dict[str
         refs = [r for r, _ in read_pair(scene / "pair.txt")][: args.refs_per_scene]
         out = work / scene.name
         depths = run_depths(
-            scene, refs, out, args.models, args.checkpoint, args.size, args.views, args.engine, args.threads
-        )
+            scene, refs, out, args.models, args.checkpoint, args.size, args.views, args.engine, args.threads,
+            args.precision,
+        )  # fmt: skip
         for r in refs:
             gt = read_pfm(scene / "depths" / f"{r:08d}.pfm")
             pred = depths[r]
@@ -178,6 +182,7 @@ def eval_demon(root: Path, args: argparse.Namespace, work: Path) -> dict[str, fl
         2,
         args.engine,
         args.threads,
+        args.precision,
     )
     parts = []
     for r, gt_path, interval in refs:
@@ -230,6 +235,7 @@ def eval_seven_scenes(root: Path, args: argparse.Namespace, work: Path) -> dict[
         args.views,
         args.engine,
         args.threads,
+        args.precision,
     )
     parts = []
     for v, f in refs:
@@ -262,6 +268,9 @@ def main(argv: list[str] | None = None) -> int:
         "--engine", default=None, help="cdsmvs-run binary (default $CDSMVS_RUN or target/release)"
     )
     ap.add_argument("--threads", type=int, default=0, help="engine threads (0: one per core)")
+    ap.add_argument(
+        "--precision", choices=["fp32", "bf16"], default="fp32", help="the engine's --precision (--models)"
+    )
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--refs-per-scene", type=int, default=3)
     ap.add_argument("--label", default=None, help="name of the weights in the table")
@@ -269,6 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.synthetic is None and a.demon is None and a.seven_scenes is None:
         ap.error("give --synthetic, --demon and/or --seven-scenes")
+    if a.precision != "fp32" and a.models is None:
+        ap.error("--precision bf16 is the engine's: give --models (the PyTorch reference runs in fp32)")
     label = a.label or os.path.basename(os.path.normpath(a.models or a.checkpoint))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
