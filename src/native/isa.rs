@@ -107,7 +107,7 @@ impl Level {
 }
 
 /// An instruction set this CPU supports. Only [`Isa::best`], [`CpuLevel::isa`] and
-/// [`Isa::portable`] (which check the CPU) make one, so code compiled for [`Isa::level`] may run wherever an `Isa` exists.
+/// [`Isa::portable`] (which check the CPU) make one, so code compiled for `Isa::level` may run wherever an `Isa` exists.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Isa {
     level: Level,

@@ -34,7 +34,7 @@ pub(crate) enum Fusion {
 #[derive(Debug, Args)]
 pub(crate) struct EngineArgs {
     /// Folder of exported ONNX graphs with manifest.json [default: the installed models,
-    /// <exe dir>/../share/cdsmvs/models, else a checkout's models/; see docs/install.md].
+    /// share/cdsmvs/models beside the command's bin/, else a checkout's models/; see docs/install.md].
     #[arg(long)]
     pub(crate) models: Option<PathBuf>,
     /// Views per depth map, the reference included.

@@ -3,7 +3,7 @@
 //! reorders layouts around every small convolution; these kernels read planes in place, compute
 //! exactly the channels asked for, and vectorise along a row (16 pixels per AVX-512 register or
 //! two AVX2 registers, two to four rows per tile so each broadcast weight feeds as many FMAs;
-//! see [`tile`]). Weights made bf16 ([`ConvWeights::into_bf16`]) run the bf16 tiles of [`bf16`]
+//! see `tile`). Weights made bf16 ([`ConvWeights::into_bf16`]) run the bf16 tiles of `bf16`
 //! instead, on CPUs with AVX512_BF16.
 
 use rayon::prelude::*;

@@ -319,7 +319,7 @@ impl FeatureNet {
     /// Runs the convolutions of the layers named in `layers` (`conv00` .. `out3`,
     /// `downsample1`, `downsample2`, `inner1`, `inner2`) in bf16 (see
     /// [`ConvWeights::use_bf16`]), but the dynamic layers' curvature channels (the first
-    /// [`ATTENTION`] of each branch: the attention's softmax at temperature 0.01 turns their
+    /// `ATTENTION` of each branch: the attention's softmax at temperature 0.01 turns their
     /// rounding into other kernel choices).
     pub fn use_bf16(&mut self, cpu: Bf16, layers: &[&str]) {
         let on = |name: &str| layers.contains(&name);
