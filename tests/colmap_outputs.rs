@@ -14,8 +14,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
 
+#[path = "common/colmap_tool.rs"]
+mod colmap_tool;
+
 use cdsmvs::io::colmap_workspace::read_visibility;
 use cdsmvs::io::ply::read_ply;
+use colmap_tool::{colmap_output, require_colmap as colmap};
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
@@ -23,39 +27,6 @@ fn bin() -> Command {
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn skip(reason: &str) -> Option<()> {
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("{reason} (CI=true requires it)");
-    }
-    eprintln!("skipping: {reason}");
-    None
-}
-
-fn colmap() -> Option<()> {
-    let ok = Command::new("colmap").arg("help").output().is_ok_and(|o| o.status.success());
-    if ok {
-        Some(())
-    } else {
-        skip("`colmap` is not on PATH (apt-get install colmap)")
-    }
-}
-
-fn run_colmap(args: &[&str]) -> String {
-    let out = Command::new("colmap")
-        .args(args)
-        .env("QT_QPA_PLATFORM", "offscreen")
-        .output()
-        .expect("colmap could not be started");
-    let text = format!("{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(
-        out.status.success(),
-        "colmap {} failed:\n{}",
-        args.join(" "),
-        &text[text.len().saturating_sub(3000)..]
-    );
-    text
 }
 
 fn check(o: &Output) {
@@ -112,17 +83,20 @@ fn poisson_mesher_meshes_the_workspace_cloud() {
     let mesh = run.dir.join("meshed-poisson.ply");
     // The example's 25k points are sparse for Poisson's default trim (10: every vertex of this
     // cloud has a density value below it); depth 9 and trim 5 keep the run short and the mesh.
-    run_colmap(&[
-        "poisson_mesher",
-        "--input_path",
-        ws.join("fused.ply").to_str().unwrap(),
-        "--output_path",
-        mesh.to_str().unwrap(),
-        "--PoissonMeshing.depth",
-        "9",
-        "--PoissonMeshing.trim",
-        "5",
-    ]);
+    colmap_output(
+        &[
+            "poisson_mesher",
+            "--input_path",
+            ws.join("fused.ply").to_str().unwrap(),
+            "--output_path",
+            mesh.to_str().unwrap(),
+            "--PoissonMeshing.depth",
+            "9",
+            "--PoissonMeshing.trim",
+            "5",
+        ],
+        None,
+    );
     let faces = ply_faces(&mesh);
     eprintln!("poisson mesh of the example scene: {faces} faces");
     assert!(faces > 100, "{faces} faces");
@@ -147,17 +121,20 @@ fn visibility_files_match_colmaps_own() {
 
     // COLMAP's fusion of the same workspace writes its .vis in the layout our reader reads.
     let theirs_ply = run.dir.join("colmap-fused.ply");
-    run_colmap(&[
-        "stereo_fusion",
-        "--workspace_path",
-        ws.to_str().unwrap(),
-        "--workspace_format",
-        "COLMAP",
-        "--input_type",
-        "geometric",
-        "--output_path",
-        theirs_ply.to_str().unwrap(),
-    ]);
+    colmap_output(
+        &[
+            "stereo_fusion",
+            "--workspace_path",
+            ws.to_str().unwrap(),
+            "--workspace_format",
+            "COLMAP",
+            "--input_type",
+            "geometric",
+            "--output_path",
+            theirs_ply.to_str().unwrap(),
+        ],
+        None,
+    );
     let theirs = read_visibility(run.dir.join("colmap-fused.ply.vis")).unwrap();
     let theirs_cloud = read_ply(&theirs_ply).unwrap();
     assert!(!theirs.is_empty());
@@ -178,7 +155,7 @@ fn colmap_reads_the_sparse_model() {
     let Some(()) = colmap() else { return };
     let run = example_run();
     let sparse = run.dir.join("sparse");
-    let text = run_colmap(&["model_analyzer", "--path", sparse.to_str().unwrap()]);
+    let text = colmap_output(&["model_analyzer", "--path", sparse.to_str().unwrap()], None);
     let ply = read_ply(sparse.join("points3D.ply")).unwrap();
     assert_eq!(analyzer_count(&text, "Images"), Some(7), "{text}");
     assert_eq!(analyzer_count(&text, "Points"), Some(ply.points.len()), "{text}");
@@ -186,15 +163,18 @@ fn colmap_reads_the_sparse_model() {
     // And converts it to text, naming the images by their own names.
     let txt = run.dir.join("sparse-txt");
     std::fs::create_dir_all(&txt).unwrap();
-    run_colmap(&[
-        "model_converter",
-        "--input_path",
-        sparse.to_str().unwrap(),
-        "--output_path",
-        txt.to_str().unwrap(),
-        "--output_type",
-        "TXT",
-    ]);
+    colmap_output(
+        &[
+            "model_converter",
+            "--input_path",
+            sparse.to_str().unwrap(),
+            "--output_path",
+            txt.to_str().unwrap(),
+            "--output_type",
+            "TXT",
+        ],
+        None,
+    );
     let images = std::fs::read_to_string(txt.join("images.txt")).unwrap();
     assert!(images.contains(" 00000003.jpg"), "{}", &images[..images.len().min(2000)]);
 }

@@ -14,6 +14,8 @@
 //! (`make official-models`); each test skips with a reason when one is missing, except under
 //! `CI=true`, where that fails.
 
+#[path = "common/colmap_tool.rs"]
+mod colmap_tool;
 mod common;
 
 use std::path::{Path, PathBuf};
@@ -25,6 +27,7 @@ use cdsmvs::io::depth_maps::read_pfm;
 use cdsmvs::io::images::{load_rgb, resize_bilinear};
 use cdsmvs::scene::cam_file::read_cam_file;
 use cdsmvs::scene::{Scene, SceneOptions};
+use colmap_tool::run_colmap;
 use common::shared_file;
 use ndarray::Array2;
 
@@ -55,22 +58,6 @@ fn official_models() -> Option<PathBuf> {
     }
     skip(&format!("{} not found (run `make official-models`)", dir.display()))?;
     None
-}
-
-fn run_colmap(args: &[&str], log: &Path) {
-    let out = Command::new("colmap")
-        .args(args)
-        .env("QT_QPA_PLATFORM", "offscreen")
-        .output()
-        .expect("colmap could not be started");
-    let text = format!("{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    std::fs::write(log, &text).unwrap();
-    assert!(
-        out.status.success(),
-        "colmap {} failed:\n{}",
-        args.join(" "),
-        &text[text.len().saturating_sub(3000)..]
-    );
 }
 
 struct Fixture {

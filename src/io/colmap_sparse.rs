@@ -112,18 +112,22 @@ pub fn sparse_images(
     refs: &[usize],
     views: &[crate::fusion::FusionView],
 ) -> Vec<SparseImage> {
+    sparse_images_of(scene, refs, views.iter().map(|v| v.camera.clone()))
+}
+
+/// [`sparse_images`] with the depth maps' cameras given one per view of `refs` (a depth store's
+/// records, say).
+pub fn sparse_images_of(
+    scene: &crate::Scene,
+    refs: &[usize],
+    depth_cameras: impl IntoIterator<Item = Camera>,
+) -> Vec<SparseImage> {
     image_names(scene, refs)
         .into_iter()
-        .zip(refs.iter().zip(views))
-        .map(|(name, (&r, fv))| {
+        .zip(refs.iter().zip(depth_cameras))
+        .map(|(name, (&r, track_camera))| {
             let v = &scene.views[r];
-            SparseImage {
-                name,
-                camera: v.camera.clone(),
-                width: v.width,
-                height: v.height,
-                track_camera: fv.camera.clone(),
-            }
+            SparseImage { name, camera: v.camera.clone(), width: v.width, height: v.height, track_camera }
         })
         .collect()
 }

@@ -26,17 +26,26 @@ pub fn require_colmap() -> Option<()> {
 
 /// Runs `colmap ARGS` headless, its output kept in `log`; panics with the output's tail on failure.
 pub fn run_colmap(args: &[&str], log: &Path) {
+    colmap_output(args, Some(log));
+}
+
+/// Runs `colmap ARGS` headless and returns its stdout and stderr (kept in `log` too, when given,
+/// before the check); panics with the output's tail on failure.
+pub fn colmap_output(args: &[&str], log: Option<&Path>) -> String {
     let out = Command::new("colmap")
         .args(args)
         .env("QT_QPA_PLATFORM", "offscreen")
         .output()
         .expect("colmap could not be started");
     let text = format!("{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    std::fs::write(log, &text).unwrap();
+    if let Some(log) = log {
+        std::fs::write(log, &text).unwrap();
+    }
     assert!(
         out.status.success(),
         "colmap {} failed:\n{}",
         args.join(" "),
         &text[text.len().saturating_sub(3000)..]
     );
+    text
 }

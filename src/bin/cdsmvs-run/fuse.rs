@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use cdsmvs::fusion::streaming::{fuse_gipuma_streaming, fuse_gipuma_streaming_with_tracks, ViewSource};
 use cdsmvs::fusion::{fuse, fuse_with_tracks, FusedCloud, FusionMethod, FusionView, Tracks};
-use cdsmvs::io::colmap_sparse::{self, SparseImage, SparseModelOptions};
+use cdsmvs::io::colmap_sparse::{self, SparseModelOptions};
 use cdsmvs::io::outputs::{check_dir_not_input, check_not_input, Inputs};
 use cdsmvs::io::ply::write_ply;
 use cdsmvs::io::ply_stream::PlyStream;
@@ -143,7 +143,8 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
         }
     };
     if let (Some(dir), Some(cloud)) = (&cmd.sparse_out, &kept) {
-        let images = sparse_images(&scene, &stored);
+        let cameras = stored.outputs.iter().map(|o| o.camera.camera());
+        let images = colmap_sparse::sparse_images_of(&scene, &stored.scene_index, cameras);
         let model = colmap_sparse::write_sparse_model(dir, &images, cloud, &sparse_opts)?;
         tracing::info!(
             points = model.num_points,
@@ -193,25 +194,6 @@ fn gather(cloud: &mut FusedCloud, p: &cdsmvs::fusion::streaming::PointsOut<'_>) 
             t.offsets.push(last + len as usize);
         }
     }
-}
-
-/// The sparse model's images: the stored views under their own image names, each with its scene
-/// camera and the depth map's camera (the tracks' pixels are in the depth map's).
-fn sparse_images(scene: &cdsmvs::Scene, stored: &StoredViews<'_>) -> Vec<SparseImage> {
-    colmap_sparse::image_names(scene, &stored.scene_index)
-        .into_iter()
-        .zip(stored.scene_index.iter().zip(&stored.outputs))
-        .map(|(name, (&r, out))| {
-            let v = &scene.views[r];
-            SparseImage {
-                name,
-                camera: v.camera.clone(),
-                width: v.width,
-                height: v.height,
-                track_camera: out.camera.camera(),
-            }
-        })
-        .collect()
 }
 
 /// `--max-memory`: `N`, `NK`, `NM` or `NG` bytes.

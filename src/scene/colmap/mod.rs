@@ -609,26 +609,10 @@ pub fn scene_from_model(
                 cameras_path.display()
             ))
         })?;
-        if undistortion.is_none() && (u64::from(width), u64::from(height)) != (cam.width, cam.height) {
-            let (sx, sy) = (f64::from(width) / cam.width as f64, f64::from(height) / cam.height as f64);
-            if (sx / sy - 1.0).abs() > 0.01 {
-                return Err(Error::Scene(format!(
-                    "{}: is {width}x{height}, but camera {} of the model is {}x{} (another aspect ratio); use the images \
-                     the model was made from",
-                    image_path.display(),
-                    cam.id,
-                    cam.width,
-                    cam.height
-                )));
+        if undistortion.is_none() {
+            if let Some((sx, sy)) = size_scale(&image_path, (width, height), cam)? {
+                camera = camera.scaled(sx, sy);
             }
-            tracing::warn!(
-                "{}: is {width}x{height}, camera {} is {}x{}; intrinsics scaled to the image",
-                image_path.display(),
-                cam.id,
-                cam.width,
-                cam.height
-            );
-            camera = camera.scaled(sx, sy);
         }
         views.push(View {
             index,
@@ -711,6 +695,38 @@ pub fn scene_from_model(
     Ok(Scene { root: root.to_path_buf(), views, pairs, volume: None, inputs })
 }
 
+/// The scale from camera `cam`'s size to its image's `(width, height)`, `None` when they agree: an
+/// image of another size (a resized copy) is warned about and the camera scaled to it; one of
+/// another aspect ratio is an error.
+fn size_scale(
+    image_path: &Path,
+    (width, height): (u32, u32),
+    cam: &ColmapCamera,
+) -> Result<Option<(f64, f64)>> {
+    if (u64::from(width), u64::from(height)) == (cam.width, cam.height) {
+        return Ok(None);
+    }
+    let (sx, sy) = (f64::from(width) / cam.width as f64, f64::from(height) / cam.height as f64);
+    if (sx / sy - 1.0).abs() > 0.01 {
+        return Err(Error::Scene(format!(
+            "{}: is {width}x{height}, but camera {} of the model is {}x{} (another aspect ratio); use the images \
+             the model was made from",
+            image_path.display(),
+            cam.id,
+            cam.width,
+            cam.height
+        )));
+    }
+    tracing::warn!(
+        "{}: is {width}x{height}, camera {} is {}x{}; intrinsics scaled to the image",
+        image_path.display(),
+        cam.id,
+        cam.width,
+        cam.height
+    );
+    Ok(Some((sx, sy)))
+}
+
 /// The undistortion of camera `cam` for its image `image_path` of `size`: the lens scaled to the
 /// image (same aspect ratio as the camera, else an error) and COLMAP's pinhole view of it. Errors
 /// name the camera, the model and what to do.
@@ -738,28 +754,9 @@ fn undistortion_of(
         ))
     })?;
     let (width, height) = size;
-    let lens = if (width, height) == (lens.width, lens.height) {
-        lens
-    } else {
-        let (sx, sy) = (f64::from(width) / f64::from(lens.width), f64::from(height) / f64::from(lens.height));
-        if (sx / sy - 1.0).abs() > 0.01 {
-            return Err(Error::Scene(format!(
-                "{}: is {width}x{height}, but camera {} of the model is {}x{} (another aspect ratio); use the images \
-                 the model was made from",
-                image_path.display(),
-                cam.id,
-                cam.width,
-                cam.height
-            )));
-        }
-        tracing::warn!(
-            "{}: is {width}x{height}, camera {} is {}x{}; intrinsics scaled to the image",
-            image_path.display(),
-            cam.id,
-            cam.width,
-            cam.height
-        );
-        lens.resized(width, height)
+    let lens = match size_scale(image_path, (width, height), cam)? {
+        None => lens,
+        Some(_) => lens.resized(width, height),
     };
     let target = lens.undistorted(&UndistortOptions::default()).map_err(|why| {
         Error::Scene(format!(
