@@ -1,13 +1,13 @@
 //! Raw (distorted) COLMAP models against COLMAP's own undistorted workspace: COLMAP (CPU)
-//! reconstructs 8 images of DTU scan 24 at 640x480 with a `SIMPLE_RADIAL` and with an `OPENCV`
+//! reconstructs 12 images of DTU scan 24 at 800x600 with a `SIMPLE_RADIAL` and with an `OPENCV`
 //! camera; `cdsmvs-run` then runs on the raw model (undistorting on load) and on the workspace
 //! `colmap image_undistorter` made of it, with the same settings.
 //!
 //! * the views' cameras and sizes are COLMAP's undistorted ones (to 1e-9);
 //! * depth maps: over pixels with depth in both runs, the relative difference has p99 below 1 %
-//!   (measured: p50 1.4e-4, p99 3.6e-3 with OPENCV)
+//!   (measured: p50 1.2e-4, p99 3.0e-3 with OPENCV)
 //!   (the inputs differ only by COLMAP's and our rounding: within one grey level);
-//! * the fused clouds' point counts agree within 5 % (measured: 2 %; Gipuma's thresholds flip
+//! * the fused clouds' point counts agree within 5 % (measured: 0.4-1.2 %; Gipuma's thresholds flip
 //!   pixels near them), and the `--colmap-workspace` written from the
 //!   raw model has COLMAP's undistorted cameras;
 //! * `estimate` + `fuse --all-views` read the raw model the same way (the one-shot run's cloud, 1 %).
@@ -29,7 +29,7 @@ use cdsmvs::scene::{Scene, SceneOptions};
 use colmap_tool::run_colmap;
 
 /// View 0 of DTU and its neighbours on the first two arcs.
-const DTU_VIEWS: [u32; 8] = [0, 1, 2, 3, 9, 10, 11, 12];
+const DTU_VIEWS: [u32; 12] = [0, 1, 2, 3, 7, 8, 9, 10, 11, 12, 13, 14];
 
 /// COLMAP project (`raw/`: images, database, sparse/0) and its undistorted workspace.
 struct Fixture {
@@ -47,7 +47,7 @@ fn build(model: &str) -> Option<Fixture> {
     std::fs::create_dir_all(&images).unwrap();
     for id in DTU_VIEWS {
         let img = image::open(dtu.join(format!("images/{id:08}.jpg"))).unwrap().to_rgb8();
-        let small = image::imageops::resize(&img, 640, 480, image::imageops::FilterType::Triangle);
+        let small = image::imageops::resize(&img, 800, 600, image::imageops::FilterType::Triangle);
         // PNG: image_undistorter writes the format it reads, and JPEG would add its own noise.
         small.save(images.join(format!("{id:08}.png"))).unwrap();
     }
@@ -66,7 +66,7 @@ fn build(model: &str) -> Option<Fixture> {
         &["exhaustive_matcher", "--database_path", db_s, "--SiftMatching.use_gpu", "0"],
         &root.join("exhaustive_matcher.log"),
     );
-    // The mapper's RANSAC is not deterministic and 8 views are few for an 8-parameter camera: it
+    // The mapper's RANSAC is not deterministic and 12 views are few for an 8-parameter camera: it
     // sometimes finds no initial pair; such a run is tried again (three times at most).
     let mut tries = 0;
     loop {
