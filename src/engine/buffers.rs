@@ -3,13 +3,62 @@
 
 use rayon::prelude::*;
 
+use crate::error::{Error, Result};
+
 /// `len` zeros; large buffers are advised to the kernel as transparent huge pages (before any
 /// page is touched). The kernels read dozens of planes megabytes apart at once, which on 4 KiB
 /// pages misses the TLB on nearly every row: at 1536x1152 that halved their speed.
+///
+/// An allocation the system refuses unwinds with [`AllocFailed`] (without the panic hook), which
+/// [`catch_alloc_failure`] turns into [`Error::OutOfMemory`]: Rust's own collections would abort the
+/// process, taking an embedding interpreter with it.
 pub fn zeroed(len: usize) -> Vec<f32> {
-    let v = vec![0f32; len];
+    let v =
+        try_zeroed(len).unwrap_or_else(|bytes| std::panic::resume_unwind(Box::new(AllocFailed { bytes })));
     advise_huge(&v);
     v
+}
+
+/// `len` zeros from the global allocator's zeroed pages, or the bytes it refused.
+fn try_zeroed(len: usize) -> std::result::Result<Vec<f32>, usize> {
+    if len == 0 {
+        return Ok(Vec::new());
+    }
+    let layout = std::alloc::Layout::array::<f32>(len).map_err(|_| usize::MAX)?;
+    // SAFETY: the layout's size is not zero; a non-null block of it holds `len` zeroed f32s, allocated
+    // by the global allocator with the layout a Vec<f32> of capacity `len` has, so the Vec owns it.
+    unsafe {
+        let p = std::alloc::alloc_zeroed(layout).cast::<f32>();
+        if p.is_null() {
+            return Err(layout.size());
+        }
+        Ok(Vec::from_raw_parts(p, len, len))
+    }
+}
+
+/// The unwinding payload of an engine buffer the system refused ([`zeroed`]).
+#[derive(Debug)]
+pub struct AllocFailed {
+    pub bytes: usize,
+}
+
+/// Runs `f`, turning a refused engine buffer ([`AllocFailed`], raised on any thread of a rayon
+/// operation inside `f` and carried back by it) into [`Error::OutOfMemory`]; any other panic goes on.
+pub fn catch_alloc_failure<T>(what: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(payload) => match payload.downcast::<AllocFailed>() {
+            Ok(a) => Err(Error::OutOfMemory(format!(
+                "a buffer of {} for {what} could not be allocated",
+                if a.bytes == usize::MAX {
+                    "more than the address space".to_string()
+                } else {
+                    format!("{} MiB", a.bytes.div_ceil(1 << 20))
+                }
+            ))),
+            Err(other) => std::panic::resume_unwind(other),
+        },
+    }
 }
 
 fn advise_huge(v: &[f32]) {
@@ -110,7 +159,7 @@ pub struct AlignedVec {
 impl AlignedVec {
     /// `len` zeros.
     pub fn zeros(len: usize) -> Self {
-        Self::aligned(vec![0f32; len + 16], len)
+        Self::aligned(zeroed(len + 16), len)
     }
 
     /// `len` values from `pool`'s buffers, zeroed or not (for callers that write all of them).
@@ -151,5 +200,31 @@ impl std::ops::Deref for AlignedVec {
 impl std::ops::DerefMut for AlignedVec {
     fn deref_mut(&mut self) -> &mut [f32] {
         &mut self.buf[self.off..self.off + self.len]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A refused buffer, on the calling thread or a rayon worker, is the out-of-memory error; the
+    /// pool works afterwards.
+    #[test]
+    fn refused_buffers_are_the_out_of_memory_error() {
+        let pool = Pool::default();
+        let huge = 1usize << 58; // 1 EiB of f32
+        let e = catch_alloc_failure("a test", || Ok(pool.dirty(huge).len())).unwrap_err().to_string();
+        assert!(e.starts_with("out of memory: a buffer of 1099511627776 MiB for a test"), "{e}");
+        let e = catch_alloc_failure("a test", || {
+            let n: usize =
+                (0..4usize).into_par_iter().map(|i| if i == 2 { zeroed(huge).len() } else { i }).sum();
+            Ok(n)
+        })
+        .unwrap_err();
+        assert!(matches!(e, Error::OutOfMemory(_)), "{e}");
+        assert_eq!(catch_alloc_failure("a test", || Ok(pool.zeros(1000).len())).unwrap(), 1000);
+        let other =
+            std::panic::catch_unwind(|| catch_alloc_failure("a test", || -> Result<()> { panic!("other") }));
+        assert!(other.is_err(), "other panics go on");
     }
 }

@@ -155,6 +155,12 @@ impl Engine {
 
     /// Estimate the depth of `problem`'s reference view.
     pub fn estimate(&self, problem: &DepthProblem) -> Result<DepthEstimate> {
+        let what = format!("the depth map of view {}", problem.reference);
+        buffers::catch_alloc_failure(&what, || self.estimate_unguarded(problem))
+    }
+
+    /// [`Engine::estimate`], a refused buffer unwinding ([`buffers::AllocFailed`]).
+    fn estimate_unguarded(&self, problem: &DepthProblem) -> Result<DepthEstimate> {
         let t_all = Instant::now();
         let mut timings = Timings::default();
         let (hh, ww) = check_problem(problem)?;
