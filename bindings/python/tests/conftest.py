@@ -47,7 +47,8 @@ class CliRun:
 
 @pytest.fixture(scope="session")
 def cli_run(tmp_path_factory: pytest.TempPathFactory) -> CliRun:
-    """`cdsmvs-run` on the example: depth maps (PFM) and the fused cloud, default threads."""
+    """`cdsmvs-run` on the example: depth maps (PFM), the fused cloud and its `--sparse-out` model
+    (`sparse/` beside them), default threads."""
     exe = cdsmvs_run()
     if not exe.is_file():
         pytest.fail(f"{exe} not found: build it first (`make build` or `cargo build --release`)")
@@ -55,8 +56,9 @@ def cli_run(tmp_path_factory: pytest.TempPathFactory) -> CliRun:
     cmd = [
         str(exe), str(EXAMPLE), "--models", str(MODELS), "--views", str(VIEWS),
         "--size", f"{SIZE[0]}x{SIZE[1]}", "--disp-thresh", str(DISP_THRESH),
-        "--depth-dir", str(out / "depth"), "--out", str(out / "fused.ply"), "-q",
-    ]
+        "--depth-dir", str(out / "depth"), "--out", str(out / "fused.ply"),
+        "--sparse-out", str(out / "sparse"), "-q",
+    ]  # fmt: skip
     env = dict(os.environ)
     ort = ce.find_onnxruntime()
     if ort:

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import os
-import subprocess
 from pathlib import Path
 from types import ModuleType
 
@@ -12,7 +11,7 @@ import numpy as np
 import pytest
 
 import cdsmvs_engine as ce
-from conftest import DISP_THRESH, EXAMPLE, MODELS, SIZE, VIEWS, cdsmvs_run, read_pfm
+from conftest import DISP_THRESH, EXAMPLE, CliRun, read_pfm
 
 
 def _pycolmap() -> ModuleType:
@@ -35,24 +34,10 @@ def _pose(image: object) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.fixture(scope="module")
-def sparse_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    exe = cdsmvs_run()
-    if not exe.is_file():
-        pytest.fail(f"{exe} not found: build it first (`make build` or `cargo build --release`)")
-    out = tmp_path_factory.mktemp("sparse")
-    cmd = [
-        str(exe), str(EXAMPLE), "--models", str(MODELS), "--views", str(VIEWS),
-        "--size", f"{SIZE[0]}x{SIZE[1]}", "--disp-thresh", str(DISP_THRESH),
-        "--depth-dir", str(out / "depth"), "--out", str(out / "fused.ply"),
-        "--sparse-out", str(out / "sparse"), "-q",
-    ]  # fmt: skip
-    env = dict(os.environ)
-    ort = ce.find_onnxruntime()
-    if ort:
-        env["ORT_DYLIB_PATH"] = ort
-    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
-    assert done.returncode == 0, done.stderr
-    return out
+def sparse_run(cli_run: CliRun) -> Path:
+    """conftest's `cdsmvs-run` on the example: `depth/`, `fused.ply` and the `--sparse-out` model
+    `sparse/`."""
+    return cli_run.ply.parent
 
 
 def _ply_vertices(path: Path) -> int:
