@@ -84,6 +84,11 @@ impl ViewGeometry {
         z[0] * p[0] + z[1] * p[1] + z[2] * p[2] + z[3]
     }
 
+    /// Row `axis` of `R^T K^-1`: `X[axis] = C[axis] + d * (row . [x, y, 1])`.
+    pub fn ray_row(&self, axis: usize) -> [f64; 3] {
+        self.ray[axis]
+    }
+
     /// Distance between the two camera centres.
     pub fn baseline(&self, other: &ViewGeometry) -> f64 {
         let d = [

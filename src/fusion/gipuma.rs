@@ -64,6 +64,9 @@ pub(super) struct Link<'a> {
     /// The other view's depth and colour packed per pixel (see [`pack_texels`]).
     pub(super) texels: &'a [u64],
     pub(super) used: &'a [AtomicBool],
+    /// A part of the cloud only ([`super::parts`]): the other view's *unsure* marks, set by points
+    /// whose own used-mark this part cannot decide.
+    pub(super) unsure: Option<&'a [AtomicBool]>,
     /// `f * b`: reference focal length times baseline.
     pub(super) fb: f64,
 }
@@ -145,6 +148,7 @@ pub(super) fn fuse_gipuma_impl(
                 other: &prepared[j],
                 texels: &texels[j],
                 used: &used[j],
+                unsure: None,
                 fb: refv.geom.fx * refv.geom.baseline(&prepared[j].geom),
             })
             .collect();
@@ -153,7 +157,7 @@ pub(super) fn fuse_gipuma_impl(
             .into_par_iter()
             .map_init(
                 || Scratch::new(links.len()),
-                |scratch, tile| fuse_tile(r, refv, &texels[r], used_r, &links, tile, &params, scratch),
+                |scratch, tile| fuse_tile(r, refv, &texels[r], used_r, &links, tile, &params, None, scratch),
             )
             .collect();
         let mut summary =
@@ -198,6 +202,56 @@ impl Params {
     }
 }
 
+/// What a part of the cloud ([`super::parts`]) adds to the pass of one reference view: only
+/// candidates whose back-projection `X` has `X[axis]` in `[lo, hi]` are fused (the part's slab
+/// widened by its margin), and only those in `[own_lo, own_hi)` are output.
+///
+/// A candidate is *unsure* when its used-mark may depend on candidates outside `[lo, hi]`: it
+/// carries an unsure mark, or a point that could mark it (any candidate of a view checked against
+/// this one, by the disparity test) could lie outside `[lo, hi]`. Such a point lies within
+/// [`PartPass::reach`] of `X[axis]`. Unsure candidates that are kept set unsure marks, never used
+/// marks; an unsure candidate that is owned and kept is counted in [`PointBatch::unresolved`].
+pub(super) struct PartPass<'a> {
+    pub(super) axis: usize,
+    pub(super) lo: f64,
+    pub(super) hi: f64,
+    pub(super) own_lo: f64,
+    pub(super) own_hi: f64,
+    /// The reference view's unsure marks.
+    pub(super) unsure_r: &'a [AtomicBool],
+    /// The smallest `f * b` of the views whose lists hold this view (`INFINITY`: none, nothing can
+    /// mark this view), `f` their focal length, `b` the baseline to this view.
+    pub(super) fb_min: f64,
+    /// `disp_thresh`.
+    pub(super) t: f64,
+    /// `0.5 * (|M[axis][0]| + |M[axis][1]|)` with `M = R^T K^-1` of the reference view: how far
+    /// `X[axis]` moves per unit depth across half a pixel.
+    pub(super) lateral: f64,
+    /// The reference camera centre's `axis` coordinate.
+    pub(super) center: f64,
+}
+
+impl PartPass<'_> {
+    /// An upper bound on `|X'[axis] - X[axis]|` for every point `X'` whose checks could mark the
+    /// pixel at depth `d` with back-projection `X`: `X'` projects into that pixel's square with a
+    /// depth `d'` where `fb |d - d'| < t d d'`, so `d' < d fb / (fb - t d)` and
+    /// `|d' - d| < t d^2 / (fb - t d)`; infinite when `fb <= t d` (then any `d'` beyond passes).
+    #[inline(always)]
+    pub(super) fn reach(&self, d: f64, x_axis: f64) -> f64 {
+        if self.fb_min == f64::INFINITY {
+            return 0.0;
+        }
+        let den = self.fb_min - self.t * d;
+        if den <= 0.0 {
+            return f64::INFINITY;
+        }
+        let along = (x_axis - self.center).abs() / d;
+        let bound = (self.t * d * d * along + d * self.fb_min * self.lateral) / den;
+        // Rounding slack: the bound only has to be at least the true distance.
+        bound * (1.0 + 1e-6) + 1e-9 * (x_axis.abs() + d)
+    }
+}
+
 /// A projection of a candidate into the other view whose nearest pixel is inside it.
 #[derive(Debug, Clone, Copy)]
 struct Hit {
@@ -219,6 +273,8 @@ pub(super) struct Scratch {
     agree: Vec<Vec<(u16, u32)>>,
     /// With tracks: where candidate `k`'s track starts in the tile's elements, and how many are filled.
     track_at: Vec<u32>,
+    /// A part only: whether candidate `k` is unsure ([`PartPass`]).
+    unsure: Vec<bool>,
 }
 
 impl Scratch {
@@ -232,6 +288,7 @@ impl Scratch {
             gathered: Vec::with_capacity(n),
             agree: (0..links).map(|_| Vec::with_capacity(n)).collect(),
             track_at: Vec::new(),
+            unsure: vec![false; n],
         }
     }
 }
@@ -252,6 +309,7 @@ pub(super) fn fuse_tile(
     links: &[Link<'_>],
     tile: Tile,
     params: &Params,
+    part: Option<&PartPass<'_>>,
     s: &mut Scratch,
 ) -> PointBatch {
     let mut out = PointBatch::default();
@@ -266,13 +324,26 @@ pub(super) fn fuse_tile(
             if d <= 0.0 {
                 continue;
             }
+            let k = (y - tile.y0) * tw + (x - tile.x0);
+            let p = refv.geom.back_project(x as f64, y as f64, d as f64);
+            if let Some(pp) = part {
+                let a = p[pp.axis];
+                // `!(..)` also drops a NaN coordinate, as no slab holds it.
+                if !(a >= pp.lo && a <= pp.hi) {
+                    continue;
+                }
+            }
             out.valid += 1;
             if used_r[idx].load(Ordering::Relaxed) {
                 out.skipped_used += 1;
                 continue;
             }
-            let k = (y - tile.y0) * tw + (x - tile.x0);
-            let p = refv.geom.back_project(x as f64, y as f64, d as f64);
+            if let Some(pp) = part {
+                let a = p[pp.axis];
+                let reach = pp.reach(d as f64, a);
+                s.unsure[k] =
+                    pp.unsure_r[idx].load(Ordering::Relaxed) || !(a - reach >= pp.lo && a + reach <= pp.hi);
+            }
             s.pos[k] = p;
             s.sums[k] = Sums::default();
             s.sums[k].add(&p, texel_color(t));
@@ -327,6 +398,9 @@ pub(super) fn fuse_tile(
         }
     }
     let keep = |sums: &Sums| (sums.pixels as usize - 1) >= params.num_consistent;
+    if let Some(pp) = part {
+        return finish_part_tile(r, refv, links, tile, params, pp, s, out);
+    }
     for &k in &s.active {
         let k = k as usize;
         let sums = &s.sums[k];
@@ -346,6 +420,57 @@ pub(super) fn fuse_tile(
             if keep(&s.sums[k as usize]) {
                 // Only views j != r are written; see the module documentation.
                 link.used[q as usize].store(true, Ordering::Relaxed);
+            }
+        }
+    }
+    out
+}
+
+/// The end of [`fuse_tile`] for a part: the owned, sure, kept candidates become points; kept
+/// candidates set used marks when sure, unsure marks otherwise.
+#[allow(clippy::too_many_arguments)]
+fn finish_part_tile(
+    r: usize,
+    refv: &PreparedView<'_>,
+    links: &[Link<'_>],
+    tile: Tile,
+    params: &Params,
+    pp: &PartPass<'_>,
+    s: &mut Scratch,
+    mut out: PointBatch,
+) -> PointBatch {
+    let tw = tile.x1 - tile.x0;
+    let w = refv.width;
+    let idx_of = |k: usize| (tile.y0 + k / tw) * w + tile.x0 + k % tw;
+    let keep = |sums: &Sums| (sums.pixels as usize - 1) >= params.num_consistent;
+    for &k in &s.active {
+        let k = k as usize;
+        let sums = &s.sums[k];
+        if !keep(sums) {
+            continue;
+        }
+        let a = s.pos[k][pp.axis];
+        if !(a >= pp.own_lo && a < pp.own_hi) {
+            continue;
+        }
+        if s.unsure[k] {
+            out.unresolved += 1;
+            continue;
+        }
+        let (x, y) = (tile.x0 + k % tw, tile.y0 + k / tw);
+        let origin =
+            PointOrigin { view: r as u32, x: x as u32, y: y as u32, num_consistent: sums.pixels - 1 };
+        out.push_mean(sums, refv.normal(idx_of(k)), origin);
+    }
+    for (li, link) in links.iter().enumerate() {
+        for &(k, q) in &s.agree[li] {
+            let k = k as usize;
+            if keep(&s.sums[k]) {
+                let marks = match link.unsure {
+                    Some(u) if s.unsure[k] => u,
+                    _ => link.used,
+                };
+                marks[q as usize].store(true, Ordering::Relaxed);
             }
         }
     }

@@ -26,6 +26,7 @@ pub mod consistency;
 pub(crate) mod geometry;
 pub mod gipuma;
 pub mod options;
+pub mod parts;
 pub mod streaming;
 pub mod synthetic;
 
@@ -265,6 +266,8 @@ pub(crate) struct PointBatch {
     pub track_elements: Vec<TrackElement>,
     pub valid: usize,
     pub skipped_used: usize,
+    /// A part only: owned kept candidates whose used-mark the part could not decide.
+    pub unresolved: usize,
 }
 
 impl PointBatch {

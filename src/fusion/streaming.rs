@@ -17,7 +17,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use super::gipuma::{fuse_tile, pack_texels, Link, Params, Scratch};
+use super::gipuma::{fuse_tile, pack_texels, Link, Params, PartPass, Scratch};
 use super::options::GipumaOptions;
 use super::{prepare_view, resolve_others, tiles, FusionSummary, FusionView, PreparedView, ViewSummary};
 use crate::error::{Error, Result};
@@ -52,6 +52,11 @@ pub struct StreamStats {
     pub peak_cache_bytes: usize,
     /// Largest number of bytes of used-marks at once.
     pub peak_mark_bytes: usize,
+    /// A part only: owned kept candidates whose used-mark could not be decided (the run stops at
+    /// the end of the first reference view that has any; see [`super::parts`]).
+    pub unresolved: usize,
+    /// A part only: reference views fused (the others cannot hold a point of the part).
+    pub reference_views: usize,
 }
 
 /// Points of one tile, handed to the sink.
@@ -59,6 +64,8 @@ pub struct PointsOut<'a> {
     pub points: &'a [[f32; 3]],
     pub normals: &'a [[f32; 3]],
     pub colors: &'a [[u8; 3]],
+    /// The reference view and pixel of each point.
+    pub origins: &'a [super::PointOrigin],
     /// With [`fuse_gipuma_streaming_with_tracks`]: each point's track length, and the elements of
     /// all tracks one after another (see [`super::Tracks`]); empty otherwise.
     pub track_lens: &'a [u32],
@@ -119,7 +126,7 @@ pub fn fuse_gipuma_streaming(
     max_memory: usize,
     sink: impl FnMut(PointsOut<'_>) -> Result<()>,
 ) -> Result<(FusionSummary, StreamStats)> {
-    streaming_impl(source, others, opts, max_memory, false, sink)
+    streaming_impl(source, others, opts, max_memory, false, None, sink)
 }
 
 /// [`fuse_gipuma_streaming`], handing the sink each point's track as well
@@ -131,7 +138,35 @@ pub fn fuse_gipuma_streaming_with_tracks(
     max_memory: usize,
     sink: impl FnMut(PointsOut<'_>) -> Result<()>,
 ) -> Result<(FusionSummary, StreamStats)> {
-    streaming_impl(source, others, opts, max_memory, true, sink)
+    streaming_impl(source, others, opts, max_memory, true, None, sink)
+}
+
+/// The slab of space one part of the cloud fuses (see [`super::parts`] and [`PartPass`]).
+#[derive(Debug, Clone)]
+pub(super) struct PartScope {
+    pub axis: usize,
+    /// Candidates fused: `X[axis]` in `[lo, hi]`.
+    pub lo: f64,
+    pub hi: f64,
+    /// Candidates output: `X[axis]` in `[own_lo, own_hi)`.
+    pub own_lo: f64,
+    pub own_hi: f64,
+    /// Views that can hold a candidate in `[lo, hi]` (the others are not reference views here).
+    pub refs: Vec<bool>,
+    /// Per view: the smallest `f * b` of the views whose lists hold it ([`PartPass::fb_min`]).
+    pub fb_min: Vec<f64>,
+}
+
+/// A part's streamed fusion: [`fuse_gipuma_streaming`] restricted to `scope`.
+pub(super) fn fuse_part_streaming(
+    source: &dyn ViewSource,
+    others: &[Vec<usize>],
+    opts: &GipumaOptions,
+    max_memory: usize,
+    scope: &PartScope,
+    sink: impl FnMut(PointsOut<'_>) -> Result<()>,
+) -> Result<(FusionSummary, StreamStats)> {
+    streaming_impl(source, others, opts, max_memory, false, Some(scope), sink)
 }
 
 fn streaming_impl(
@@ -140,6 +175,7 @@ fn streaming_impl(
     opts: &GipumaOptions,
     max_memory: usize,
     record_tracks: bool,
+    scope: Option<&PartScope>,
     mut sink: impl FnMut(PointsOut<'_>) -> Result<()>,
 ) -> Result<(FusionSummary, StreamStats)> {
     opts.validate()?;
@@ -168,13 +204,30 @@ fn streaming_impl(
     let mut cache = Cache { entries: HashMap::new(), bytes: 0, clock: 0, largest: 0 };
     let mut stats = StreamStats::default();
     let mut marks: Vec<Option<Vec<AtomicBool>>> = (0..n).map(|_| None).collect();
+    // A part's unsure marks, allocated and freed with the used marks.
+    let mut unsure: Vec<Option<Vec<AtomicBool>>> = (0..n).map(|_| None).collect();
     let mut mark_bytes = 0usize;
     let mut sink_marks: Vec<AtomicBool> = Vec::new();
+    let mut sink_unsure: Vec<AtomicBool> = Vec::new();
+    let is_ref = |i: usize| scope.is_none_or(|s| s.refs.get(i).copied().unwrap_or(false));
+    if let Some(s) = scope {
+        if s.refs.len() != n || s.fb_min.len() != n {
+            return Err(Error::Fusion(format!(
+                "a part's scope covers {} views, the source has {n}",
+                s.refs.len()
+            )));
+        }
+    }
     let mut warned = false;
     let mut summaries = Vec::with_capacity(n);
     let mut num_points = 0usize;
 
     for r in 0..n {
+        if !is_ref(r) {
+            summaries.push(ViewSummary { name: String::new(), valid_pixels: 0, skipped_used: 0, kept: 0 });
+            continue;
+        }
+        stats.reference_views += 1;
         let t0 = Instant::now();
         let mut needed = vec![r];
         needed.extend(&others[r]);
@@ -224,7 +277,7 @@ fn streaming_impl(
         let linked: Vec<Arc<Loaded>> = others[r].iter().map(|&j| view(j)).collect::<Result<_>>()?;
         // Marks: the reference's own (read) and those of later views (written).
         for &i in &needed {
-            if i >= r && marks[i].is_none() {
+            if i >= r && marks[i].is_none() && is_ref(i) {
                 let px = if i == r {
                     refv.prep.width * refv.prep.height
                 } else {
@@ -233,18 +286,25 @@ fn streaming_impl(
                 };
                 marks[i] = Some((0..px).into_par_iter().map(|_| AtomicBool::new(false)).collect());
                 mark_bytes += px;
+                if scope.is_some() {
+                    unsure[i] = Some((0..px).into_par_iter().map(|_| AtomicBool::new(false)).collect());
+                    mark_bytes += px;
+                }
             }
         }
         stats.peak_mark_bytes = stats.peak_mark_bytes.max(mark_bytes);
         let sink_px = others[r]
             .iter()
             .zip(&linked)
-            .filter(|(&j, _)| j < r)
+            .filter(|(&j, _)| j < r || !is_ref(j))
             .map(|(_, l)| l.prep.width * l.prep.height)
             .max()
             .unwrap_or(0);
         if sink_marks.len() < sink_px {
             sink_marks = (0..sink_px).map(|_| AtomicBool::new(false)).collect();
+            if scope.is_some() {
+                sink_unsure = (0..sink_px).map(|_| AtomicBool::new(false)).collect();
+            }
         }
         let parts = {
             let links: Vec<Link<'_>> = others[r]
@@ -258,16 +318,48 @@ fn streaming_impl(
                         Some(m) if j > r => m,
                         _ => &sink_marks[..l.prep.width * l.prep.height],
                     },
+                    unsure: scope.map(|_| match &unsure[j] {
+                        Some(m) if j > r => &m[..],
+                        _ => &sink_unsure[..l.prep.width * l.prep.height],
+                    }),
                     fb: refv.prep.geom.fx * refv.prep.geom.baseline(&l.prep.geom),
                 })
                 .collect();
             let used_r = marks[r].as_deref().ok_or_else(|| Error::Fusion("marks missing".into()))?;
+            let pass = match scope {
+                Some(sc) => Some(PartPass {
+                    axis: sc.axis,
+                    lo: sc.lo,
+                    hi: sc.hi,
+                    own_lo: sc.own_lo,
+                    own_hi: sc.own_hi,
+                    unsure_r: unsure[r].as_deref().ok_or_else(|| Error::Fusion("marks missing".into()))?,
+                    fb_min: sc.fb_min[r],
+                    t: opts.disp_thresh as f64,
+                    lateral: {
+                        let row = refv.prep.geom.ray_row(sc.axis);
+                        0.5 * (row[0].abs() + row[1].abs())
+                    },
+                    center: refv.prep.geom.center[sc.axis],
+                }),
+                None => None,
+            };
             tiles(refv.prep.width, refv.prep.height)
                 .into_par_iter()
                 .map_init(
                     || Scratch::new(links.len()),
                     |scratch, tile| {
-                        fuse_tile(r, &refv.prep, &refv.texels, used_r, &links, tile, &params, scratch)
+                        fuse_tile(
+                            r,
+                            &refv.prep,
+                            &refv.texels,
+                            used_r,
+                            &links,
+                            tile,
+                            &params,
+                            pass.as_ref(),
+                            scratch,
+                        )
                     },
                 )
                 .collect::<Vec<_>>()
@@ -275,15 +367,20 @@ fn streaming_impl(
         if let Some(m) = marks[r].take() {
             mark_bytes -= m.len();
         }
+        if let Some(m) = unsure[r].take() {
+            mark_bytes -= m.len();
+        }
         let mut summary = ViewSummary { name: refv.name.clone(), valid_pixels: 0, skipped_used: 0, kept: 0 };
         for part in parts {
             summary.valid_pixels += part.valid;
             summary.skipped_used += part.skipped_used;
             summary.kept += part.points.len();
+            stats.unresolved += part.unresolved;
             sink(PointsOut {
                 points: &part.points,
                 normals: &part.normals,
                 colors: &part.colors,
+                origins: &part.origins,
                 track_lens: &part.track_lens,
                 track_elements: &part.track_elements,
             })?;
@@ -298,6 +395,10 @@ fn streaming_impl(
             "gipuma (streaming): reference view fused"
         );
         summaries.push(summary);
+        if stats.unresolved > 0 {
+            // The part cannot be exact with this margin; its caller widens it and starts again.
+            break;
+        }
     }
     let summary = FusionSummary { method: "gipuma", num_points, views: summaries, elapsed: start.elapsed() };
     tracing::info!(

@@ -145,6 +145,42 @@ impl<'a> StoredViews<'a> {
     }
 }
 
+impl StoredViews<'_> {
+    /// The cameras of the stored views (at their depth maps' resolution).
+    pub fn cameras(&self) -> Vec<crate::geometry::camera::Camera> {
+        self.outputs.iter().map(|o| o.camera.camera()).collect()
+    }
+
+    /// The footprints of the stored views ([`crate::fusion::parts::footprint`] of each depth
+    /// map as stored, hash-checked), cached in the store's `parts/footprints.json`.
+    pub fn footprints(&self) -> Result<Vec<Option<crate::fusion::parts::Footprint>>> {
+        // A footprint depends on the depth map and the camera.
+        let keys: Vec<(String, String)> = self
+            .names
+            .iter()
+            .zip(&self.outputs)
+            .map(|(n, o)| {
+                let camera = serde_json::to_string(&o.camera).unwrap_or_default();
+                (n.clone(), super::record::sha256_hex(format!("{}{camera}", o.depth.sha256).as_bytes()))
+            })
+            .collect();
+        self.store.footprints(&keys, |i| {
+            let o = &self.outputs[i];
+            let path = self.store.root.join("depth").join(&o.depth.file);
+            let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+            if super::record::sha256_hex(&bytes) != o.depth.sha256 {
+                return Err(Error::Store {
+                    path: path.clone(),
+                    msg: "differs from its record; run `cdsmvs-run estimate` again, it recomputes the view"
+                        .into(),
+                });
+            }
+            let depth = crate::io::depth_maps::parse_pfm(&bytes, &path)?;
+            Ok(crate::fusion::parts::footprint(&o.camera.camera(), &depth))
+        })
+    }
+}
+
 impl ViewSource for StoredViews<'_> {
     fn len(&self) -> usize {
         self.outputs.len()

@@ -31,6 +31,7 @@ use crate::scene::{BoundingBox, Scene};
 pub mod estimate;
 pub mod fuse;
 pub mod lock;
+pub mod parts;
 pub mod record;
 pub mod shard;
 

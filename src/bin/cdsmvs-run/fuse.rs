@@ -51,6 +51,13 @@ pub(crate) struct FuseCmd {
     /// At most this many points in --sparse-out (evenly thinned, deterministic) [default: all].
     #[arg(long)]
     pub(crate) sparse_max_points: Option<usize>,
+    /// Fuse only part K of N (K from 0, as --shard): the points whose reference back-projection
+    /// lies in slab K of the scene; `--merge N` joins the N parts into the cloud one fuse writes.
+    #[arg(long, value_name = "K/N", conflicts_with = "merge")]
+    pub(crate) part: Option<String>,
+    /// Merge the N parts fused with --part K/N (same options) into --out.
+    #[arg(long, value_name = "N")]
+    pub(crate) merge: Option<usize>,
     #[command(flatten)]
     pub(crate) fusion: FusionArgs,
     #[command(flatten)]
@@ -95,6 +102,21 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     }
     let tracks = cmd.sparse_out.is_some();
     let stored = StoredViews::open(&store, &settings, &scene, &refs, mask)?;
+    if cmd.part.is_some() || cmd.merge.is_some() {
+        let setup = crate::parts::PartSetup {
+            store: &store,
+            scene: &scene,
+            stored: &stored,
+            method: &method,
+            mask,
+            max_memory,
+        };
+        return match (&cmd.part, cmd.merge) {
+            (Some(p), _) => crate::parts::run_part(&cmd, p, &setup),
+            (None, Some(n)) => crate::parts::run_merge(&cmd, n, &setup),
+            (None, None) => Ok(()),
+        };
+    }
     let t0 = Instant::now();
     let format = ply_format(&cmd.fusion);
     let neighbours = (!cmd.all_views).then_some(cmd.neighbours);

@@ -12,6 +12,7 @@ mod estimate;
 mod fuse;
 mod oneshot;
 mod oom;
+mod parts;
 mod signals;
 
 /// Out of memory is a named error, not an abort (see [`oom`]).
