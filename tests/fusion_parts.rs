@@ -46,10 +46,14 @@ fn in_parts(
     others: &[Vec<usize>],
     opts: &GipumaOptions,
     n: usize,
+    margin: Option<f64>,
 ) -> (Vec<Point>, usize) {
     let cameras: Vec<_> = views.iter().map(|v| v.camera.clone()).collect();
     let fps: Vec<_> = views.iter().map(|v| footprint(&v.camera, &v.depth)).collect();
-    let plan = PartPlan::new(&fps, n).unwrap();
+    let mut plan = PartPlan::new(&fps, n).unwrap();
+    if let Some(m) = margin {
+        plan.margin = m;
+    }
     let mut merged = Vec::new();
     let mut attempts = 0;
     for k in 0..n {
@@ -110,8 +114,12 @@ fn parts_of_an_object_scene_merge_to_the_whole_cloud() {
         let opts = GipumaOptions { normal_thresh_deg: normal, ..Default::default() };
         let want = whole(&views, &others, &opts);
         assert!(want.len() > 5000, "{} points", want.len());
+        // A margin too narrow for any part: each starts again, wider, until it is exact.
+        let (got, attempts) = in_parts(&views, &others, &opts, 3, Some(1e-4));
+        assert!(attempts > 3, "{attempts} attempts");
+        assert!(got == want, "k {k}, a margin widened: the merged parts differ from one fusion");
         for n in [1, 2, 3, 5] {
-            let (got, attempts) = in_parts(&views, &others, &opts, n);
+            let (got, attempts) = in_parts(&views, &others, &opts, n, None);
             eprintln!("object: k {k}, {n} parts, {attempts} attempts");
             assert_eq!(got.len(), want.len(), "k {k}, {n} parts ({attempts} attempts)");
             assert!(got == want, "k {k}, {n} parts: the merged parts differ from one fusion");
@@ -134,7 +142,7 @@ fn parts_of_a_survey_merge_to_the_whole_cloud_and_read_fewer_views() {
     let want = whole(&views, &others, &opts);
     assert!(want.len() > 5000, "{} points", want.len());
     for n in [2, 4, 6] {
-        let (got, attempts) = in_parts(&views, &others, &opts, n);
+        let (got, attempts) = in_parts(&views, &others, &opts, n, None);
         eprintln!("survey: {n} parts, {attempts} attempts");
         assert_eq!(got.len(), want.len(), "{n} parts");
         assert!(got == want, "{n} parts: the merged parts differ from one fusion");

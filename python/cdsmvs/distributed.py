@@ -1,14 +1,16 @@
-"""A depth store built on a Dask cluster, then one fusion.
+"""A depth store built on a Dask cluster, then one fusion (or a fusion in parts on the cluster).
 
     python -m cdsmvs.distributed SCENE --work DIR --out fused.ply [--scheduler ADDRESS | --local N]
-        [--shards N] [--fuse-options "..."] [-- ESTIMATE OPTIONS]
+        [--shards N] [--fuse-parts N] [--fuse-options "..."] [-- ESTIMATE OPTIONS]
 
 Each task runs ``cdsmvs-run estimate SCENE --work DIR --shard K/N OPTIONS`` on a worker; DIR and
 SCENE must be the same paths on every worker (a shared file system). The store makes this safe
 and exact: each view is written under a per-view lock and its record last, so a task whose
 worker dies is simply run again by the scheduler (``distributed.scheduler.allowed-failures``),
 finds the views already finished and redoes only the one that was cut off. When every shard is
-done, ``cdsmvs-run fuse`` runs once, here, and writes the cloud.
+done, ``cdsmvs-run fuse`` runs once, here, and writes the cloud; with ``--fuse-parts N`` the fusion
+runs as N tasks ``cdsmvs-run fuse --part K/N`` on the workers (exact parts of one cloud, written to
+``DIR/parts/``) and only their streaming merge (``fuse --merge N``) runs here.
 
 Before any task is submitted the runner checks that the binary runs (``--version``), that the
 estimate options parse, that the scheduler answers within ``--connect-timeout`` seconds and that the
@@ -287,6 +289,94 @@ def fuse_store(binary: str, scene: Path, work: Path, out: Path, fuse_options: Se
     return proc.stderr
 
 
+#: Options of ``fuse`` the part runner sets itself.
+PART_OWN = ("--out", "--part", "--merge", "--sparse-out", "--all-views")
+
+
+@dataclass
+class PartResult:
+    """What one ``fuse --part`` task did (from the part's record in the store)."""
+
+    part: str
+    host: str
+    points: int
+    reference_views: int
+    margin: float
+    attempts: int
+
+
+def part_file(work: Path, k: int, n: int) -> Path:
+    """Where part ``k`` of ``n`` is written: beside its record in the store's ``parts/`` folder."""
+    return work / "parts" / f"part-{k}-of-{n}.ply"
+
+
+def run_part(binary: str, scene: str, work: str, k: int, n: int, options: Sequence[str]) -> PartResult:
+    """One task: ``cdsmvs-run fuse --part k/n`` on this worker (a part already fused with these
+    options is skipped by the binary); raises with its error line."""
+    import json
+
+    exe = resolve_binary(binary)
+    host = os.uname().nodename
+    if exe is None:
+        raise RunError(
+            f"part {k}/{n}: {binary} not found on {host}: pip install the cdsmvs_engine wheel on every worker"
+        )
+    out = part_file(Path(work), k, n)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [exe, "fuse", scene, "--work", work, "--part", f"{k}/{n}", "--out", str(out), *options]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RunError(f"part {k}/{n} on {host}: {error_line(proc.stderr, f'exit status {proc.returncode}')}")
+    try:
+        rec = json.loads((Path(work) / "parts" / f"part-{k}-of-{n}.json").read_text())
+    except (OSError, ValueError) as e:
+        raise RunError(f"part {k}/{n} on {host}: fuse exited 0 but its record is unreadable ({e})") from None
+    return PartResult(
+        part=f"{k}/{n}", host=host, points=int(rec["points"]), reference_views=int(rec["reference_views"]),
+        margin=float(rec["margin"]), attempts=int(rec["attempts"]),
+    )  # fmt: skip
+
+
+def fuse_parts(
+    client: object,
+    binary: str,
+    scene: Path,
+    work: Path,
+    out: Path,
+    parts: int,
+    fuse_options: Sequence[str],
+    on_done: Callable[[PartResult, int, int], None] | None = None,
+) -> list[PartResult]:
+    """Fuse the store in ``parts`` Dask tasks (``fuse --part K/N`` on the workers), then merge the
+    parts into ``out`` here (``fuse --merge N``: a streaming k-way merge, memory independent of the
+    cloud). A task whose worker dies is run again by the scheduler; a part that finished is skipped."""
+    from distributed import as_completed
+
+    for own in PART_OWN:
+        if any(o == own or o.startswith(own + "=") for o in fuse_options):
+            raise RunError(f"fuse options: {own} is set by --fuse-parts (or not available with it); drop it")
+    futures = [
+        client.submit(  # type: ignore[attr-defined]
+            run_part, binary, str(scene), str(work), k, parts, list(fuse_options),
+            key=f"cdsmvs-fuse-part-{k}-of-{parts}-{work.name}", pure=False,
+        )
+        for k in range(parts)
+    ]  # fmt: skip
+    done: list[PartResult] = []
+    for fut in as_completed(futures):
+        res = fut.result()
+        done.append(res)
+        if on_done:
+            on_done(res, len(done), parts)
+    exe = resolve_binary(binary) or binary
+    merge = ["--merge", str(parts), "--out", str(out)]
+    cmd = [exe, "fuse", str(scene), "--work", str(work), *merge, *fuse_options]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RunError(f"merge: {error_line(proc.stderr, f'exit status {proc.returncode}')}")
+    return sorted(done, key=lambda r: int(r.part.split("/")[0]))
+
+
 def default_shards(client: object) -> int:
     """Four tasks per worker thread: small tasks balance the load and lose little to a dead worker."""
     info = client.scheduler_info()  # type: ignore[attr-defined]
@@ -313,6 +403,9 @@ def main(argv: list[str] | None = None) -> int:
     where.add_argument("--local", type=int, metavar="N", help="start a local cluster of N worker processes")
     ap.add_argument("--shards", type=int, help="estimate tasks [default: 4 per worker thread]")
     ap.add_argument("--fuse-options", default="", help="options for `cdsmvs-run fuse`, one string")
+    ap.add_argument("--fuse-parts", type=int, metavar="N",
+                    help="fuse in N parts as Dask tasks on the workers, merged here "
+                    "[default: one fuse here]")  # fmt: skip
     ap.add_argument("--binary", help="cdsmvs-run, the same path on every worker [default: each worker's own]")
     ap.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                     help="seconds the scheduler has to answer [default: 10]")  # fmt: skip
@@ -324,6 +417,9 @@ def main(argv: list[str] | None = None) -> int:
         import distributed  # noqa: F401
     except ImportError:
         print("error: dask.distributed is not installed: pip install 'cdsmvs[distributed]'", file=sys.stderr)
+        return 1
+    if a.fuse_parts is not None and a.fuse_parts < 1:
+        print(f"error: --fuse-parts {a.fuse_parts}: need at least 1", file=sys.stderr)
         return 1
     if a.shards is not None and a.shards < 1:
         print(f"error: --shards {a.shards}: need at least 1", file=sys.stderr)
@@ -376,7 +472,23 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             build_store(client, scene, work, shards, estimate_options, binary, progress)
-            log = fuse_store(binary, scene, work, out, shlex.split(a.fuse_options))
+            if a.fuse_parts:
+
+                def part_done(res: PartResult, i: int, n: int) -> None:
+                    print(
+                        f"[{i}/{n}] part {res.part} on {res.host}: {res.points} points from "
+                        f"{res.reference_views} views",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+
+                fuse_parts(
+                    client, binary, scene, work, out, a.fuse_parts, shlex.split(a.fuse_options), part_done
+                )
+                n_points = ply_vertex_count(out)
+                log = f"{a.fuse_parts} parts merged: {n_points} points written to {out}\n"
+            else:
+                log = fuse_store(binary, scene, work, out, shlex.split(a.fuse_options))
         except RuntimeError as e:  # RunError, and a task's error re-raised by Dask
             print(f"error: {e}", file=sys.stderr)
             return 1

@@ -68,7 +68,7 @@ pub fn footprint(camera: &Camera, depth: &ndarray::Array2<f32>) -> Option<Footpr
                 min[a] = min[a].min(p[a]);
                 max[a] = max[a].max(p[a]);
             }
-            if pixels % 13 == 0 {
+            if pixels.is_multiple_of(13) {
                 for a in 0..3 {
                     samples[a].push(p[a]);
                 }

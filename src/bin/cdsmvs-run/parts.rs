@@ -77,7 +77,7 @@ fn plan_and_key(
 }
 
 fn absolute(p: &Path) -> Result<PathBuf> {
-    Ok(std::path::absolute(p).with_context(|| format!("{}: cannot make the path absolute", p.display()))?)
+    std::path::absolute(p).with_context(|| format!("{}: cannot make the path absolute", p.display()))
 }
 
 /// `fuse --part K/N`.
