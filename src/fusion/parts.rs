@@ -100,9 +100,9 @@ pub struct PartPlan {
 }
 
 impl PartPlan {
-    /// Cuts balancing the candidates: along the axis where the views' quantiles spread most, at
-    /// the quantiles `1/N, 2/N, ..` of all views' quantiles weighted by their pixel counts. The
-    /// margin starts at 2 % of the central 90 % of that spread.
+    /// Cuts balancing the candidates: at the quantiles `1/N, 2/N, ..` of all views' quantiles
+    /// weighted by their pixel counts, along the axis where the parts read the fewest views. The
+    /// margin starts at 2 % of the central 90 % of the candidates' spread along it.
     pub fn new(footprints: &[Option<Footprint>], count: usize) -> Result<Self> {
         if count == 0 {
             return Err(Error::InvalidOption {
@@ -132,17 +132,29 @@ impl PartPlan {
             }
             v.last().map_or(0.0, |e| e.0)
         };
-        let spread = |a: usize| {
-            let v = weighted(a);
-            quantile(&v, 0.95) - quantile(&v, 0.05)
+        let along = |axis: usize| {
+            let v = weighted(axis);
+            let spread = quantile(&v, 0.95) - quantile(&v, 0.05);
+            let cuts: Vec<f64> = (1..count).map(|k| quantile(&v, k as f64 / count as f64)).collect();
+            let lo = fps.iter().map(|f| f.min[axis]).fold(f64::INFINITY, f64::min);
+            let hi = fps.iter().map(|f| f.max[axis]).fold(f64::NEG_INFINITY, f64::max);
+            let margin = (0.02 * spread).max(1e-9 * (hi - lo).abs()).max(f64::MIN_POSITIVE);
+            Self { count, axis, cuts, lo, hi, margin }
         };
-        let axis = (0..3).max_by(|&a, &b| spread(a).total_cmp(&spread(b)).then(b.cmp(&a))).unwrap_or(0);
-        let v = weighted(axis);
-        let cuts: Vec<f64> = (1..count).map(|k| quantile(&v, k as f64 / count as f64)).collect();
-        let lo = fps.iter().map(|f| f.min[axis]).fold(f64::INFINITY, f64::min);
-        let hi = fps.iter().map(|f| f.max[axis]).fold(f64::NEG_INFINITY, f64::max);
-        let margin = (0.02 * spread(axis)).max(1e-9 * (hi - lo).abs()).max(f64::MIN_POSITIVE);
-        Ok(Self { count, axis, cuts, lo, hi, margin })
+        // The axis along which the views are read by the fewest parts (a view is read by every
+        // part whose widened slab its footprint meets); ties: the first axis.
+        let reads = |plan: &Self| -> usize {
+            (0..count)
+                .map(|k| {
+                    let (o_lo, o_hi) = plan.owned(k);
+                    let (lo, hi) = (o_lo - plan.margin, o_hi + plan.margin);
+                    fps.iter().filter(|f| f.max[plan.axis] >= lo && f.min[plan.axis] <= hi).count()
+                })
+                .sum()
+        };
+        let plans: Vec<Self> = (0..3).map(along).collect();
+        let best = (0..3).min_by_key(|&a| (reads(&plans[a]), a)).unwrap_or(0);
+        Ok(plans[best].clone())
     }
 
     /// The slab part `k` owns: `[own_lo, own_hi)`.
