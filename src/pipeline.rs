@@ -13,6 +13,33 @@ use crate::geometry::camera::Camera;
 use crate::io::depth_maps::{write_confidence_png, write_depth_colour_png, write_exr, write_pfm, ExrChannel};
 use crate::scene::{BoundingBox, Scene};
 
+/// Refuses a fusion that kept no point, saying why: a cloud without points is never a result.
+/// `summary` is the fusion's ([`crate::fusion::FusedCloud::summary`]).
+pub fn check_cloud_not_empty(summary: &crate::fusion::FusionSummary) -> Result<()> {
+    if summary.num_points > 0 {
+        return Ok(());
+    }
+    let views = summary.views.len();
+    let valid: usize = summary.views.iter().map(|v| v.valid_pixels).sum();
+    let why = if views == 0 {
+        "no view was fused".to_string()
+    } else if valid == 0 {
+        format!(
+            "none of the {views} depth maps has a depth left to fuse: every pixel is masked (the masks' 0 pixels), \
+             within --range-end-mask of its depth range's ends, outside the scene's volume (--no-volume-crop keeps \
+             those) or below --prob-thresholds; check the masks and the cameras' depth ranges"
+        )
+    } else {
+        format!(
+            "{valid} depths of {views} depth maps were fused, but none was confirmed by enough other views: the \
+             views may see nothing in common (cameras that look away from the scene, wrong poses or depth ranges), \
+             or the fusion thresholds are too strict (gipuma: --num-consistent, --disp-thresh; consistency: \
+             --min-views, --reproj-px, --rel-depth)"
+        )
+    };
+    Err(Error::Fusion(format!("the fused cloud has no point: {why}")))
+}
+
 /// Colours of the problem's reference image (`[3, H, W]` in `[0, 1]`) as `[H, W, 3]` bytes,
 /// cropped to `(h, w)`.
 pub fn reference_colors(problem: &DepthProblem, h: usize, w: usize) -> Array3<u8> {

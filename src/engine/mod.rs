@@ -350,22 +350,27 @@ impl Engine {
     }
 }
 
-/// The backend `options` asks for; `auto` is native where the device is the CPU and it has AVX-512
-/// or AVX2+FMA.
-fn open_backend(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Box<dyn Backend>> {
-    Ok(match options.backend {
+/// The backend an engine with `options` runs ([`BackendKind::Native`] or [`BackendKind::Onnx`]):
+/// `auto` is native where the device is the CPU, the stages are not graphs, and the CPU has
+/// AVX-512 or AVX2+FMA. The depth store records it (its results differ from the other's).
+pub fn resolved_backend(options: &EngineOptions) -> BackendKind {
+    match options.backend {
         // The device path runs the exported graphs.
-        BackendKind::Auto if options.graph_warp() => Box::new(OnnxBackend::open(models, options, tuning)?),
+        BackendKind::Auto if options.graph_warp() || !options.device.is_cpu() => BackendKind::Onnx,
+        BackendKind::Auto if NativeBackend::available() => BackendKind::Native,
+        BackendKind::Auto => BackendKind::Onnx,
+        other => other,
+    }
+}
+
+/// The backend `options` asks for (see [`resolved_backend`]).
+fn open_backend(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Box<dyn Backend>> {
+    Ok(match resolved_backend(options) {
         BackendKind::Native => Box::new(NativeBackend::open(models, options, tuning)?),
-        BackendKind::Onnx => Box::new(OnnxBackend::open(models, options, tuning)?),
-        BackendKind::Auto if !options.device.is_cpu() => {
-            Box::new(OnnxBackend::open(models, options, tuning)?)
-        }
-        BackendKind::Auto if NativeBackend::available() => {
-            Box::new(NativeBackend::open(models, options, tuning)?)
-        }
-        BackendKind::Auto => {
-            tracing::info!("this CPU lacks AVX-512 and AVX2+FMA: the network runs through ONNX Runtime");
+        _ => {
+            if options.backend == BackendKind::Auto && options.device.is_cpu() && !options.graph_warp() {
+                tracing::info!("this CPU lacks AVX-512 and AVX2+FMA: the network runs through ONNX Runtime");
+            }
             Box::new(OnnxBackend::open(models, options, tuning)?)
         }
     })

@@ -365,6 +365,7 @@ pub(crate) fn prepare_views<'a>(
     prob_thresholds: &[f32],
     precompute_normals: bool,
 ) -> Result<Vec<PreparedView<'a>>> {
+    check_views_once(views)?;
     if views.is_empty() {
         return Err(Error::Fusion("no views to fuse".into()));
     }
@@ -504,9 +505,9 @@ pub(crate) fn resolve_others(n: usize, pairs: Option<&[Vec<usize>]>) -> Result<V
     }
 }
 
-/// Run the given method (see [`fuse_gipuma`] and [`fuse_consistency`]).
-pub fn fuse(views: &[FusionView], pairs: Option<&[Vec<usize>]>, method: &FusionMethod) -> Result<FusedCloud> {
-    // The same view twice would agree with itself and give each of its points twice.
+/// The same view twice would agree with itself and give each of its points twice (every fusion
+/// prepares its views through [`prepare_views`], which checks this first).
+fn check_views_once(views: &[FusionView]) -> Result<()> {
     let mut seen = std::collections::HashMap::new();
     for (i, v) in views.iter().enumerate() {
         if v.name.is_empty() {
@@ -519,6 +520,11 @@ pub fn fuse(views: &[FusionView], pairs: Option<&[Vec<usize>]>, method: &FusionM
             )));
         }
     }
+    Ok(())
+}
+
+/// Run the given method (see [`fuse_gipuma`] and [`fuse_consistency`]).
+pub fn fuse(views: &[FusionView], pairs: Option<&[Vec<usize>]>, method: &FusionMethod) -> Result<FusedCloud> {
     match method {
         FusionMethod::Gipuma(o) => fuse_gipuma(views, pairs, o),
         FusionMethod::Consistency(o) => fuse_consistency(views, pairs, o),

@@ -131,9 +131,91 @@ pub fn check_camera(camera: &mut Camera) -> std::result::Result<CameraCheck, Str
     Ok(CameraCheck::Orthonormalised { error })
 }
 
+/// Focal lengths beyond this many times the image's long side are no lens (a field of view under
+/// 0.0006 degrees); the products of the warping overflow long before f64 does.
+pub const MAX_FOCAL_PER_SIDE: f64 = 1e5;
+/// Focal lengths under this fraction of the long side are no pinhole lens either (a field of view
+/// past 179.98 degrees).
+pub const MIN_FOCAL_PER_SIDE: f64 = 1e-4;
+/// A camera farther than this from the origin (in the scene's units) leaves f64 no digits for the
+/// scene's detail.
+pub const MAX_CAMERA_DISTANCE: f64 = 1e15;
+
+/// Checks a camera against the image it calibrates (`width x height` pixels), beyond
+/// [`check_camera`]: a non-empty image, focal lengths that are a lens's for that size, a principal
+/// point near the image, a skew below the focal length and a position f64 can hold. The error says
+/// what is wrong, for the caller to prefix with the view.
+pub fn check_camera_for_image(camera: &Camera, width: u32, height: u32) -> std::result::Result<(), String> {
+    if width == 0 || height == 0 {
+        return Err(format!("the image is {width}x{height} pixels; a view needs an image with pixels"));
+    }
+    if let Some(v) = camera.k.iter().chain(camera.extrinsic.iter()).find(|v| !v.is_finite()) {
+        return Err(format!("the camera holds {v}; every entry must be a finite number"));
+    }
+    let side = f64::from(width.max(height));
+    let (fx, fy) = (camera.k[(0, 0)], camera.k[(1, 1)]);
+    for (name, f) in [("fx", fx), ("fy", fy)] {
+        if !(f >= MIN_FOCAL_PER_SIDE * side && f <= MAX_FOCAL_PER_SIDE * side) {
+            return Err(format!(
+                "the focal length {name} = {f:e} pixels is no lens's for a {width}x{height} image (accepted: \
+                 {:e} to {:e}, {MIN_FOCAL_PER_SIDE:e} to {MAX_FOCAL_PER_SIDE:e} times its long side); check the \
+                 calibration's units (pixels) and the image it belongs to",
+                MIN_FOCAL_PER_SIDE * side,
+                MAX_FOCAL_PER_SIDE * side
+            ));
+        }
+    }
+    let (cx, cy) = (camera.k[(0, 2)], camera.k[(1, 2)]);
+    let (w, h) = (f64::from(width), f64::from(height));
+    if cx.abs() > 100.0 * w || cy.abs() > 100.0 * h {
+        return Err(format!(
+            "the principal point ({cx:e}, {cy:e}) lies more than 100 image sizes from a {width}x{height} image; check \
+             the calibration's units (pixels)"
+        ));
+    }
+    let skew = camera.k[(0, 1)];
+    if skew.abs() > fx.abs() {
+        return Err(format!("the skew {skew:e} exceeds the focal length {fx:e}; check the calibration"));
+    }
+    let bottom = [camera.k[(2, 0)], camera.k[(2, 1)], camera.k[(2, 2)]];
+    if bottom != [0.0, 0.0, 1.0] {
+        return Err(format!("the intrinsic matrix's last row is {bottom:?}, not [0, 0, 1]"));
+    }
+    let distance = camera.center().norm();
+    if !(distance <= MAX_CAMERA_DISTANCE) {
+        return Err(format!(
+            "the camera is {distance:e} units from the origin (at most {MAX_CAMERA_DISTANCE:e}), where f64 keeps no \
+             digit of the scene's detail; check the extrinsic's translation"
+        ));
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cameras_that_are_no_lens_for_their_image_are_refused() {
+        let c = cam();
+        check_camera_for_image(&c, 640, 480).unwrap();
+        assert!(check_camera_for_image(&c, 0, 480).unwrap_err().contains("0x480"));
+        let mut big = c.clone();
+        big.k[(0, 0)] = 1e300;
+        assert!(check_camera_for_image(&big, 640, 480).unwrap_err().contains("fx = 1e300"));
+        let mut tiny = c.clone();
+        tiny.k[(1, 1)] = 1e-9;
+        assert!(check_camera_for_image(&tiny, 640, 480).unwrap_err().contains("fy"));
+        let mut far = c.clone();
+        far.extrinsic[(0, 3)] = 1e300;
+        assert!(check_camera_for_image(&far, 640, 480).unwrap_err().contains("from the origin"));
+        let mut pp = c.clone();
+        pp.k[(0, 2)] = 1e9;
+        assert!(check_camera_for_image(&pp, 640, 480).unwrap_err().contains("principal point"));
+        let mut nan = c;
+        nan.k[(0, 1)] = f64::NAN;
+        assert!(check_camera_for_image(&nan, 640, 480).unwrap_err().contains("NaN"));
+    }
 
     fn cam() -> Camera {
         let k = Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0);

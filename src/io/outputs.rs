@@ -149,18 +149,42 @@ fn resolved(path: &Path) -> PathBuf {
 #[derive(Debug, Clone, Default)]
 pub struct Inputs {
     paths: Vec<(PathBuf, PathBuf)>,
+    /// Folders a scene reads by listing or by name (its images', its masks'): no output folder may
+    /// be one of them, or its files would be read as images or masks by the next run.
+    folders: Vec<(PathBuf, PathBuf)>,
+}
+
+fn with_resolved<P: AsRef<Path>>(paths: impl IntoIterator<Item = P>) -> Vec<(PathBuf, PathBuf)> {
+    paths.into_iter().map(|p| (p.as_ref().to_path_buf(), resolved(p.as_ref()))).collect()
 }
 
 impl Inputs {
     /// `paths` (files or folders: a scene's [`crate::Scene::input_files`], a models folder, a
     /// depth store's own files) as given and resolved.
     pub fn new<P: AsRef<Path>>(paths: impl IntoIterator<Item = P>) -> Self {
-        Self { paths: paths.into_iter().map(|p| (p.as_ref().to_path_buf(), resolved(p.as_ref()))).collect() }
+        Self { paths: with_resolved(paths), folders: Vec::new() }
+    }
+
+    /// The inputs of `scene`: its files ([`crate::Scene::input_files`]) and the folders of its
+    /// images and masks ([`crate::Scene::input_folders`]).
+    pub fn of_scene(scene: &crate::Scene) -> Self {
+        Self { paths: with_resolved(scene.input_files()), folders: with_resolved(scene.input_folders()) }
     }
 
     /// Adds more inputs.
     pub fn extend<P: AsRef<Path>>(&mut self, paths: impl IntoIterator<Item = P>) {
-        self.paths.extend(paths.into_iter().map(|p| (p.as_ref().to_path_buf(), resolved(p.as_ref()))));
+        self.paths.extend(with_resolved(paths));
+    }
+
+    /// Adds folders of images or masks (see [`Inputs::of_scene`]).
+    pub fn extend_folders<P: AsRef<Path>>(&mut self, folders: impl IntoIterator<Item = P>) {
+        self.folders.extend(with_resolved(folders));
+    }
+
+    /// The image or mask folder that `dir` is, as given.
+    fn folder(&self, dir: &Path) -> Option<&Path> {
+        let d = resolved(dir);
+        self.folders.iter().find(|(_, r)| *r == d).map(|(p, _)| p.as_path())
     }
 
     /// The input that `output` is or lies inside, as given.
@@ -214,6 +238,114 @@ pub fn check_dir_not_input(option: &str, dir: &Path, inputs: &Inputs) -> Result<
         )),
         None => Ok(()),
     }
+}
+
+/// What an output writes at its path.
+#[derive(Debug, Clone, PartialEq)]
+pub enum OutputKind {
+    /// One file (`--out`, `--report`).
+    File,
+    /// These files, directly in the folder at the path (`--depth-dir`: each view's depth files;
+    /// the depth store's own files).
+    Files(Vec<PathBuf>),
+    /// A folder it fills, subfolders included (`--colmap-workspace`, `--sparse-out`): every path
+    /// inside it is the output's.
+    Tree,
+}
+
+/// One output of a run: the option that names it (for messages), its path and what it writes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Output {
+    pub option: &'static str,
+    pub path: PathBuf,
+    pub kind: OutputKind,
+}
+
+impl Output {
+    pub fn file(option: &'static str, path: impl Into<PathBuf>) -> Self {
+        Self { option, path: path.into(), kind: OutputKind::File }
+    }
+
+    pub fn files(option: &'static str, dir: impl Into<PathBuf>, files: impl IntoIterator<Item = PathBuf>) -> Self {
+        Self { option, path: dir.into(), kind: OutputKind::Files(files.into_iter().collect()) }
+    }
+
+    pub fn tree(option: &'static str, dir: impl Into<PathBuf>) -> Self {
+        Self { option, path: dir.into(), kind: OutputKind::Tree }
+    }
+
+    /// Against the inputs: a file output is no input; a folder output is no image or mask folder,
+    /// none of its files is an input, and a tree holds no input.
+    fn check_inputs(&self, inputs: &Inputs) -> Result<()> {
+        if let (OutputKind::Files(_) | OutputKind::Tree, Some(folder)) = (&self.kind, inputs.folder(&self.path)) {
+            return Err(refuse(
+                self.option,
+                &self.path,
+                format!(
+                    "is the scene's folder of images or masks {}; its files would be read as images or masks by \
+                     the next run: write the outputs to a folder of their own",
+                    folder.display()
+                ),
+            ));
+        }
+        match &self.kind {
+            OutputKind::File => check_not_input(self.option, &self.path, inputs),
+            OutputKind::Files(files) => check_files_not_input(self.option, files.iter().cloned(), inputs),
+            OutputKind::Tree => check_dir_not_input(self.option, &self.path, inputs),
+        }
+    }
+
+    /// The path of this output's that `other` writes too, if any (paths resolved).
+    fn overlap(&self, other: &Output) -> Option<PathBuf> {
+        use OutputKind::*;
+        let (a, b) = (resolved(&self.path), resolved(&other.path));
+        let files = |o: &Output| match &o.kind {
+            Files(f) => f.iter().map(|p| resolved(p)).collect::<Vec<_>>(),
+            _ => Vec::new(),
+        };
+        match (&self.kind, &other.kind) {
+            // A file where a folder output makes its folder, or a file of a folder output.
+            (File, File) => (a == b).then_some(a),
+            (File, Files(_)) => (a == b || files(other).contains(&a)).then_some(a),
+            (Files(_), File) => other.overlap(self),
+            (File, Tree) | (Files(_), Tree) => (a.starts_with(&b)).then_some(a),
+            (Tree, File) | (Tree, Files(_)) => other.overlap(self),
+            (Files(_), Files(_)) => {
+                let theirs = files(other);
+                files(self).into_iter().find(|f| theirs.contains(f))
+            }
+            (Tree, Tree) => (a.starts_with(&b) || b.starts_with(&a)).then_some(a),
+        }
+    }
+}
+
+/// Checks a run's outputs before any work: none is or lies in an input (see [`Output::check_inputs`]
+/// and [`check_not_input`]), and none writes a path another writes (`--out X/cameras.bin
+/// --sparse-out X`, `--out WS/fused.ply --colmap-workspace WS`). A new output of a command is one
+/// more entry in `outputs`.
+pub fn check_outputs(outputs: &[Output], inputs: &Inputs) -> Result<()> {
+    for o in outputs {
+        o.check_inputs(inputs)?;
+    }
+    for (i, a) in outputs.iter().enumerate() {
+        for b in &outputs[i + 1..] {
+            if let Some(p) = a.overlap(b) {
+                let msg = if p == resolved(&a.path) && p == resolved(&b.path) {
+                    format!("{} names the same path; give each output its own", b.option)
+                } else {
+                    format!(
+                        "{} {} writes {} too, and one output would replace the other; give each output its own \
+                         path (a folder output's folder is its own)",
+                        b.option,
+                        b.path.display(),
+                        p.display()
+                    )
+                };
+                return Err(refuse(a.option, &a.path, msg));
+            }
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -287,6 +419,50 @@ mod tests {
         let e = check_dir_not_input("--colmap-workspace", dir.path(), &inputs).unwrap_err().to_string();
         assert!(e.contains("holds the input"), "{e}");
         check_dir_not_input("--colmap-workspace", &dir.path().join("ws"), &inputs).unwrap();
+    }
+
+    #[test]
+    fn outputs_that_write_each_others_paths_are_refused_naming_both() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let none = Inputs::default();
+        let depth = |p: &Path| Output::files("--depth-dir", p, [p.join("0.pfm"), p.join("0.png")]);
+        let bad: Vec<Vec<Output>> = vec![
+            // The issue's case: the cloud lost to the sparse model's cameras.bin.
+            vec![Output::file("--out", d.join("x/cameras.bin")), Output::tree("--sparse-out", d.join("x"))],
+            vec![Output::file("--out", d.join("ws/fused.ply")), Output::tree("--colmap-workspace", d.join("ws"))],
+            vec![Output::file("--out", d.join("dd/0.png")), depth(&d.join("dd"))],
+            vec![Output::file("--out", d.join("dd")), depth(&d.join("dd"))],
+            vec![Output::file("--out", d.join("a.ply")), Output::file("--report", d.join("./a.ply"))],
+            vec![Output::tree("--colmap-workspace", d.join("ws")), Output::tree("--sparse-out", d.join("ws/sparse"))],
+            vec![Output::tree("--sparse-out", d.join("s")), Output::tree("--colmap-workspace", d.join("s"))],
+            vec![depth(&d.join("ws/images")), Output::tree("--colmap-workspace", d.join("ws"))],
+        ];
+        for outputs in &bad {
+            let e = check_outputs(outputs, &none).unwrap_err().to_string();
+            assert!(e.contains(outputs[0].option) && e.contains(outputs[1].option), "{e}");
+            // Either order.
+            let rev: Vec<Output> = outputs.iter().rev().cloned().collect();
+            assert!(check_outputs(&rev, &none).is_err(), "{rev:?}");
+        }
+        let fine = vec![
+            Output::file("--out", d.join("fused.ply")),
+            depth(&d.join("depth")),
+            Output::tree("--colmap-workspace", d.join("ws")),
+            Output::tree("--sparse-out", d.join("sparse/0")),
+            Output::file("--report", d.join("report.html")),
+        ];
+        check_outputs(&fine, &none).unwrap();
+        // A depth folder that is the scene's image (or mask) folder is refused, whatever it writes.
+        let images = d.join("images");
+        std::fs::create_dir_all(&images).unwrap();
+        let mut inputs = Inputs::new([images.join("0.jpg")]);
+        inputs.extend_folders([&images]);
+        let e = check_outputs(&[depth(&images)], &inputs).unwrap_err().to_string();
+        assert!(e.contains("folder of images or masks"), "{e}");
+        let e = check_outputs(&[Output::tree("--sparse-out", d.join("images/."))], &inputs).unwrap_err().to_string();
+        assert!(e.contains("folder of images or masks"), "{e}");
+        check_outputs(&[depth(&d.join("images/depth"))], &inputs).unwrap();
     }
 
     #[test]

@@ -105,6 +105,24 @@ fn candidates(mask_dir: &Path, image_dir: &Path, image_path: &Path) -> Vec<PathB
     out
 }
 
+/// `Some(path)` when the mask candidate `path` is a file, `None` when nothing is there; a name that
+/// is there but is no readable file (a folder, a dangling or looping symbolic link) is an error
+/// naming what it is, not a missing mask.
+fn mask_candidate(path: &Path) -> Result<Option<PathBuf>> {
+    let bad = |msg: String| Err(Error::Image { path: path.to_path_buf(), msg });
+    let Ok(link) = std::fs::symlink_metadata(path) else { return Ok(None) };
+    match std::fs::metadata(path) {
+        Ok(m) if m.is_file() => Ok(Some(path.to_path_buf())),
+        Ok(m) if m.is_dir() => bad("is where this image's mask would be, but it is a folder; make it a mask image".into()),
+        Ok(_) => bad("is where this image's mask would be, but it is not a regular file".into()),
+        Err(e) if link.file_type().is_symlink() => bad(format!(
+            "is where this image's mask would be, but it is a symbolic link that cannot be followed (a dangling link \
+             or a loop): {e}"
+        )),
+        Err(e) => bad(format!("is where this image's mask would be, but it cannot be read: {e}")),
+    }
+}
+
 /// Finds the views' masks (see the module documentation): in `explicit` if given (an error if it
 /// is not a folder), else in [`default_mask_dir`] of `image_dir` if that exists. Returns the folder
 /// used, if any. Views keep a mask they already have.
@@ -129,14 +147,44 @@ pub fn attach_masks(scene: &mut Scene, image_dir: &Path, explicit: Option<&Path>
             d
         }
     };
+    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    };
+    if same(&dir, image_dir) {
+        return Err(Error::InvalidOption {
+            name: "--masks",
+            value: dir.display().to_string(),
+            msg: "is the scene's image folder: each image would be read as its own mask (or a depth map as a mask); \
+                  give the folder of the masks (MASKS/NAME.png for images/NAME, 0 = masked)"
+                .into(),
+        });
+    }
+    let images: Vec<PathBuf> = scene.views.iter().filter_map(|v| v.image_path.canonicalize().ok()).collect();
     let mut missing = Vec::new();
     let mut found = 0;
     for v in &mut scene.views {
         if v.mask.is_some() {
             continue;
         }
-        match candidates(&dir, image_dir, &v.image_path).into_iter().find(|c| c.is_file()) {
+        let mut chosen = None;
+        for c in candidates(&dir, image_dir, &v.image_path) {
+            if let Some(path) = mask_candidate(&c)? {
+                chosen = Some(path);
+                break;
+            }
+        }
+        match chosen {
             Some(path) => {
+                if path.canonicalize().is_ok_and(|p| images.contains(&p)) {
+                    return Err(Error::Image {
+                        path,
+                        msg: format!(
+                            "is the mask of view {} and an image of the scene; masks and images must be different files",
+                            v.name
+                        ),
+                    });
+                }
                 v.mask = Some(MaskSource::File(path));
                 found += 1;
             }

@@ -191,13 +191,21 @@ pub fn unique_view_names<'a>(image_names: impl IntoIterator<Item = &'a str>) -> 
     }
     let mut names: Vec<String> =
         full.iter().map(|f| if count[&stem(f)] == 1 { stem(f) } else { f.clone() }).collect();
-    let mut seen: HashMap<String, usize> = HashMap::new();
+    // A name taken twice gets the first `_N` suffix no other name has (`a_2` may be a name itself).
+    let mut taken: std::collections::HashSet<String> = std::collections::HashSet::new();
+    let mut first: std::collections::HashSet<String> = std::collections::HashSet::new();
+    let originals: std::collections::HashSet<String> = names.iter().cloned().collect();
     for n in &mut names {
-        let k = seen.entry(n.clone()).or_default();
-        *k += 1;
-        if *k > 1 {
-            *n = format!("{n}_{k}");
+        if first.insert(n.clone()) {
+            taken.insert(n.clone());
+            continue;
         }
+        let mut k = 2;
+        while taken.contains(&format!("{n}_{k}")) || originals.contains(&format!("{n}_{k}")) {
+            k += 1;
+        }
+        *n = format!("{n}_{k}");
+        taken.insert(n.clone());
     }
     names
 }
@@ -227,7 +235,36 @@ impl Scene {
             SceneKind::Middlebury => (middlebury::open(path, options)?, dir.to_path_buf()),
         };
         mask::attach_masks(&mut scene, &image_dir, options.masks.as_deref())?;
+        scene.check_views()?;
         Ok(scene)
+    }
+
+    /// Checks every view before any work (done by [`Scene::open`]; a scene built otherwise should
+    /// call it): a camera that is a lens for its image
+    /// ([`crate::geometry::camera::check_camera_for_image`]: no empty image, no focal length of
+    /// 1e300, finite entries), a depth range of finite positive numbers, and view names that are
+    /// unique (outputs are named after them).
+    pub fn check_views(&self) -> Result<()> {
+        let mut names: HashMap<&str, usize> = HashMap::new();
+        for (i, v) in self.views.iter().enumerate() {
+            let bad = |msg: String| Error::Scene(format!("view {i} {:?} ({}): {msg}", v.name, v.image_path.display()));
+            crate::geometry::camera::check_camera_for_image(&v.camera, v.width, v.height).map_err(bad)?;
+            if let Some(d) = v.depth {
+                let max_ok = d.max.is_none_or(|m| m.is_finite() && m > d.min);
+                if !(d.min.is_finite() && d.min >= 0.0 && d.interval.is_finite() && d.interval > 0.0 && max_ok) {
+                    return Err(bad(format!(
+                        "the depth range (min {}, interval {}, max {:?}) is not finite, positive numbers with max > min",
+                        d.min, d.interval, d.max
+                    )));
+                }
+            }
+            if let Some(first) = names.insert(v.name.as_str(), i) {
+                return Err(bad(format!(
+                    "view {first} has the same name; view names must be unique (outputs are named after them)"
+                )));
+            }
+        }
+        Ok(())
     }
 
     /// Every file the scene was read from: the images, their mask files, then [`Scene::inputs`].
@@ -242,6 +279,30 @@ impl Scene {
         files.extend(self.inputs.iter().cloned());
         files.dedup();
         files
+    }
+
+    /// The folders of the scene's image and mask files, each once: no output folder may be one of
+    /// them ([`crate::io::outputs::check_outputs`]), as the next run would read its files as images
+    /// or masks.
+    pub fn input_folders(&self) -> Vec<PathBuf> {
+        let mut folders: Vec<PathBuf> = Vec::new();
+        let files = self.views.iter().flat_map(|v| {
+            let mask = match &v.mask {
+                Some(mask::MaskSource::File(p)) => Some(p.as_path()),
+                _ => None,
+            };
+            std::iter::once(v.image_path.as_path()).chain(mask)
+        });
+        // In-memory views name no file.
+        for f in files.filter(|f| f.is_file()) {
+            if let Some(d) = f.parent() {
+                let d = if d.as_os_str().is_empty() { Path::new(".") } else { d };
+                if !folders.iter().any(|x| x == d) {
+                    folders.push(d.to_path_buf());
+                }
+            }
+        }
+        folders
     }
 
     /// Opens an MVSNet-layout scene (`images/`, `cams/<stem>_cam.txt`, `pair.txt`); see

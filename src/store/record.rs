@@ -5,14 +5,14 @@
 //! whose record is present and names files with the recorded hashes is complete, and a view
 //! killed half-way has no record (or the previous run's, which then no longer matches).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::engine::cascade::BaseRange;
-use crate::engine::{EngineOptions, Resolution};
+use crate::engine::{BackendKind, EngineOptions, Resolution};
 use crate::error::{Error, Result};
 use crate::geometry::camera::{Camera, DepthRange};
 use crate::scene::Scene;
@@ -49,7 +49,42 @@ pub struct EstimateSettings {
     pub temperature: f64,
     /// Middlebury's bounding-box margin (it sets the depth ranges).
     pub bbox_margin: f64,
+    /// How the numbers are computed ([`computation_of`]: precision, backend, kernels, device,
+    /// warp path), one JSON field each beside the others. A field a record lacks (a store of an
+    /// earlier version) does not match, unless [`LEGACY_DEFAULTS`] names the value it had.
+    #[serde(flatten)]
+    pub computation: BTreeMap<String, String>,
 }
+
+/// The options besides the hypotheses and sizes that change the depth maps' numbers, as the
+/// record holds them. A new one is one line here (and, when stores made before it existed all had
+/// one known value, one line in [`LEGACY_DEFAULTS`]). What is left out changes no number: the
+/// thread count, `--lean-memory`, `--no-prefetch`, the device's index (`cuda:0` and `cuda:1`), the
+/// AVX-512 and AVX2 kernels (bit-identical), the library paths. Not recorded though it might: the
+/// ONNX Runtime build (`--ort-library`).
+pub fn computation_of(options: &EngineOptions) -> BTreeMap<String, String> {
+    let backend = crate::engine::resolved_backend(options);
+    let native = backend == BackendKind::Native;
+    let vector = options.cpu_level.isa().map(|isa| isa.is_vector()).unwrap_or(true);
+    let device = options.device.name();
+    let device = device.split(':').next().unwrap_or("cpu");
+    [
+        ("precision", options.precision.name().to_string()),
+        ("backend", backend.name().to_string()),
+        // The portable kernels differ from the vector ones by rounding.
+        ("kernels", (if !native { "-" } else if vector { "vector" } else { "portable" }).to_string()),
+        ("device", device.to_string()),
+        ("warp", (if options.graph_warp() { "graph" } else { "host" }).to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect()
+}
+
+/// Computation fields whose absence from a record means a known value: every store made before the
+/// field existed computed it so. Fields not listed here (precision, backend, kernels, device,
+/// warp: stores before them may have used any) make a record without them a mismatch.
+pub const LEGACY_DEFAULTS: &[(&str, &str)] = &[];
 
 impl EstimateSettings {
     /// The settings of a run with `options` on the models in `models_dir`.
@@ -71,6 +106,7 @@ impl EstimateSettings {
             resolution,
             temperature: options.temperature,
             bbox_margin,
+            computation: computation_of(options),
         })
     }
 
@@ -86,6 +122,9 @@ pub fn flag_of(field: &str) -> String {
         "models_manifest_sha256" => "--models".into(),
         "engine_version" => "the cdsmvs-run version".into(),
         "resolution" => "--size / --max-size / --pad".into(),
+        "kernels" => "--cpu-level".into(),
+        "warp" => "--warp (and --device)".into(),
+        "backend" => "--backend (auto: native where the CPU has AVX-512 or AVX2, onnx elsewhere and on GPUs)".into(),
         f => format!("--{}", f.replace('_', "-")),
     }
 }
@@ -96,11 +135,23 @@ fn differences<T: Serialize>(a: &T, b: &T) -> Vec<(String, String, String)> {
     else {
         return Vec::new();
     };
+    // A field one side lacks (a record of an earlier version) has its legacy default, else is
+    // "not recorded", which matches nothing.
+    let value = |m: &serde_json::Map<String, serde_json::Value>, k: &str| {
+        m.get(k).cloned().or_else(|| {
+            LEGACY_DEFAULTS.iter().find(|(f, _)| *f == k).map(|(_, v)| serde_json::Value::String(v.to_string()))
+        })
+    };
+    let show = |v: &Option<serde_json::Value>| match v {
+        Some(v) => v.to_string(),
+        None => "(not recorded: a store of an earlier version)".to_string(),
+    };
     let mut out = Vec::new();
-    for (k, va) in &a {
-        let vb = b.get(k).cloned().unwrap_or(serde_json::Value::Null);
-        if *va != vb {
-            out.push((k.clone(), va.to_string(), vb.to_string()));
+    let extra = b.keys().filter(|k| !a.contains_key(*k));
+    for k in a.keys().chain(extra) {
+        let (va, vb) = (value(&a, k), value(&b, k));
+        if va.is_none() || vb.is_none() || va != vb {
+            out.push((k.clone(), show(&va), show(&vb)));
         }
     }
     out
@@ -322,7 +373,61 @@ mod tests {
             resolution: "max-size 1600".into(),
             temperature: 0.01,
             bbox_margin: 0.02,
+            computation: computation_of(&EngineOptions::default()),
         }
+    }
+
+    #[test]
+    fn every_option_that_changes_the_numbers_is_recorded() {
+        let base = EngineOptions::default();
+        let here = computation_of(&base);
+        let onnx = EngineOptions { backend: BackendKind::Onnx, ..base.clone() };
+        let bf16 = EngineOptions { precision: crate::native::Precision::Bf16, ..base.clone() };
+        let portable =
+            EngineOptions { backend: BackendKind::Native, cpu_level: crate::native::CpuLevel::Portable, ..base.clone() };
+        let graph = EngineOptions { backend: BackendKind::Onnx, warp: crate::engine::WarpPath::Graph, ..base.clone() };
+        let cuda = EngineOptions { device: crate::onnx::Device::Cuda(0), ..base.clone() };
+        for (what, other, field) in [
+            ("bf16", &bf16, "precision"),
+            ("portable kernels", &portable, "kernels"),
+            ("graph warp", &graph, "warp"),
+            ("cuda", &cuda, "device"),
+        ] {
+            let diff = differences(&here, &computation_of(other));
+            assert!(diff.iter().any(|(f, _, _)| f == field), "{what}: {diff:?}");
+        }
+        if crate::engine::resolved_backend(&base) == BackendKind::Native {
+            assert!(differences(&here, &computation_of(&onnx)).iter().any(|(f, _, _)| f == "backend"));
+        }
+        // What changes no number is not recorded.
+        let same = EngineOptions {
+            threads: 1,
+            lean_memory: Some(true),
+            ort_library: Some("/x/libonnxruntime.so".into()),
+            ..base.clone()
+        };
+        assert_eq!(here, computation_of(&same));
+        let (c0, c1) = (
+            EngineOptions { device: crate::onnx::Device::Cuda(0), ..base.clone() },
+            EngineOptions { device: crate::onnx::Device::Cuda(1), ..base },
+        );
+        assert_eq!(computation_of(&c0), computation_of(&c1), "the device's index changes no number");
+    }
+
+    #[test]
+    fn a_record_without_a_computation_field_does_not_match() {
+        let now = settings();
+        let mut old = serde_json::to_value(&now).unwrap();
+        old.as_object_mut().unwrap().remove("precision");
+        let old: EstimateSettings = serde_json::from_value(old).unwrap();
+        let diff = old.differences(&now);
+        assert_eq!(diff.len(), 1, "{diff:?}");
+        assert_eq!(diff[0].0, "precision");
+        assert!(diff[0].1.contains("not recorded"), "{diff:?}");
+        assert_eq!(flag_of("precision"), "--precision");
+        // Flattened: the fields sit beside the others in the JSON.
+        let text = serde_json::to_string(&now).unwrap();
+        assert!(text.contains("\"precision\":\"fp32\""), "{text}");
     }
 
     #[test]

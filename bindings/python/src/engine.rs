@@ -7,7 +7,7 @@ use cdsmvs::engine::{
     BackendKind, DepthEstimate, Engine, EngineOptions, Resolution, StageOutput, Timings, WarpPath,
 };
 use cdsmvs::io::models::{default_models_search, ModelSet, ModelsSearch};
-use cdsmvs::io::outputs::{check_files_not_input, Inputs};
+use cdsmvs::io::outputs::{check_outputs, Inputs, Output};
 use cdsmvs::native::{CpuLevel, Precision};
 use cdsmvs::onnx::Device;
 use cdsmvs::pipeline::{depth_output_paths, reference_colors, write_depth_outputs};
@@ -200,7 +200,7 @@ impl PyEngine {
             .map_err(to_py)?;
         let name = scene.scene.views[reference].name.clone();
         let mut est = PyEstimate::new(py, est, colors, view_indices, name);
-        est.inputs = scene.scene.input_files();
+        est.inputs = cdsmvs::io::outputs::Inputs::of_scene(&scene.scene);
         Ok(est)
     }
 
@@ -283,8 +283,9 @@ pub struct PyEstimate {
     pub camera: Camera,
     pub range: BaseRange,
     timings: Timings,
-    /// The files of the scene it was estimated from, which no output may overwrite.
-    pub inputs: Vec<PathBuf>,
+    /// The files and image folders of the scene it was estimated from, which no output may
+    /// overwrite or write into.
+    pub inputs: Inputs,
 }
 
 impl PyEstimate {
@@ -313,7 +314,7 @@ impl PyEstimate {
             camera,
             range,
             timings,
-            inputs: Vec::new(),
+            inputs: Inputs::default(),
         }
     }
 
@@ -419,10 +420,11 @@ impl PyEstimate {
     fn write_depth_maps(&self, py: Python<'_>, directory: PathBuf) -> PyResult<PathBuf> {
         let (est, _) = self.to_rust(py)?;
         let name = self.name.clone();
-        let inputs = Inputs::new(&self.inputs);
+        let inputs = &self.inputs;
         let files = py
             .detach(|| -> cdsmvs::Result<_> {
-                check_files_not_input("directory", depth_output_paths(&directory, &name), &inputs)?;
+                let out = Output::files("directory", &directory, depth_output_paths(&directory, &name));
+                check_outputs(&[out], inputs)?;
                 write_depth_outputs(&directory, &name, &est)
             })
             .map_err(to_py)?;

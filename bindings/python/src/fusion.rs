@@ -6,7 +6,7 @@ use cdsmvs::fusion::{
     fuse_with_tracks, ConsistencyOptions, FusedCloud, FusionMethod, FusionView, GipumaOptions, Tracks,
 };
 use cdsmvs::io::colmap_sparse::{image_names, write_sparse_model, SparseImage, SparseModelOptions};
-use cdsmvs::io::outputs::{check_dir_not_input, check_not_input, Inputs};
+use cdsmvs::io::outputs::{check_outputs, Inputs, Output};
 use cdsmvs::io::ply::{self, PlyFormat};
 use cdsmvs::pipeline::{mask_depth, DepthMask};
 use cdsmvs::Camera;
@@ -41,8 +41,9 @@ pub struct PyCloud {
     /// What fusion did, per view (the text ``cdsmvs-run`` prints).
     #[pyo3(get)]
     summary: String,
-    /// The files of the scene it was fused from, which :meth:`write_ply` must not overwrite.
-    inputs: Vec<PathBuf>,
+    /// The files and image folders of the scene it was fused from, which the writers must not
+    /// overwrite or write into.
+    inputs: Inputs,
     #[pyo3(get)]
     track_offsets: Py<PyArray1<u64>>,
     #[pyo3(get)]
@@ -64,7 +65,7 @@ impl PyCloud {
         py: Python<'_>,
         mut cloud: FusedCloud,
         sources: Vec<(usize, Camera)>,
-        inputs: Vec<PathBuf>,
+        inputs: Inputs,
     ) -> Self {
         let summary = cloud.summary.to_string();
         let tracks = cloud.tracks.clone().unwrap_or_default();
@@ -139,7 +140,7 @@ fn format(ascii: bool) -> PlyFormat {
 fn write_points(
     py: Python<'_>,
     path: PathBuf,
-    inputs: &[PathBuf],
+    inputs: &Inputs,
     points: &Bound<'_, PyAny>,
     normals: &Bound<'_, PyAny>,
     colors: &Bound<'_, PyAny>,
@@ -148,9 +149,8 @@ fn write_points(
     let p = float_rows(points, "points")?;
     let n = float_rows(normals, "normals")?;
     let c = byte_rows(colors, "colors")?;
-    let inputs = Inputs::new(inputs);
     py.detach(|| {
-        check_not_input("path", &path, &inputs)?;
+        check_outputs(&[Output::file("path", &path)], inputs)?;
         ply::write_ply_points(&path, &p, &n, &c, format(ascii))
     })
     .map_err(to_py)
@@ -212,10 +212,9 @@ impl PyCloud {
             })
             .collect();
         let opts = SparseModelOptions { max_points };
-        let inputs = Inputs::new(&self.inputs);
         let model = py
             .detach(|| {
-                check_dir_not_input("path", &path, &inputs)?;
+                check_outputs(&[Output::tree("path", &path)], &self.inputs)?;
                 write_sparse_model(&path, &images, &self.fused, &opts)
             })
             .map_err(to_py)?;
@@ -342,10 +341,12 @@ pub fn fuse(
                 })
                 .collect();
             // Tracks leave the points as `fuse` makes them; they feed `write_sparse_model`.
-            fuse_with_tracks(&views, None, &method)
+            let cloud = fuse_with_tracks(&views, None, &method)?;
+            cdsmvs::pipeline::check_cloud_not_empty(&cloud.summary)?;
+            Ok(cloud)
         })
         .map_err(to_py)?;
-    Ok(PyCloud::new(py, cloud, sources, scene.input_files()))
+    Ok(PyCloud::new(py, cloud, sources, Inputs::of_scene(scene)))
 }
 
 /// Writes ``cloud`` (a :class:`Cloud`) as PLY; see :meth:`Cloud.write_ply`.
@@ -367,7 +368,7 @@ pub fn write_ply_points(
     colors: &Bound<'_, PyAny>,
     ascii: bool,
 ) -> PyResult<()> {
-    write_points(py, path, &[], points, normals, colors, ascii)
+    write_points(py, path, &Inputs::default(), points, normals, colors, ascii)
 }
 
 /// An error for the first of `options` (name, given) that was given: it belongs to the other

@@ -489,6 +489,7 @@ impl PyScene {
                 inputs: Vec::new(),
             })
         })?;
+        scene.check_views().map_err(to_py)?;
         if guessed {
             warn_guessed_ranges(py, &scene)?;
         }

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Result};
 use cdsmvs::engine::Engine;
-use cdsmvs::io::outputs::{check_files_not_input, Inputs};
+use cdsmvs::io::outputs::{check_outputs, Inputs, Output};
 use cdsmvs::pipeline::LoadOptions;
 use cdsmvs::store::{estimate_views, DepthStore, EstimateSettings, Shard, ViewOutcome};
 use clap::Args;
@@ -56,10 +56,10 @@ pub(crate) fn run(cmd: EstimateCmd) -> Result<()> {
     let (models_dir, models) = open_models(&cmd.engine)?;
     let settings = EstimateSettings::new(&options, &models_dir, cmd.engine.bbox_margin)?;
     // The store's own files must not be inputs (an image, a cam file, a model file).
-    let mut inputs = Inputs::new(scene.input_files());
+    let mut inputs = Inputs::of_scene(&scene);
     inputs.extend([&models_dir]);
     let own = DepthStore { root: cmd.work.clone() }.own_files();
-    check_files_not_input("--work", own, &inputs)?;
+    check_outputs(&[Output::files("--work", &cmd.work, own)], &inputs)?;
     let store = DepthStore::create(&cmd.work, &settings, cmd.restart)?;
     let engine = Engine::new(models, options)?;
 

@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use cdsmvs::fusion::streaming::{fuse_gipuma_streaming, fuse_gipuma_streaming_with_tracks, ViewSource};
 use cdsmvs::fusion::{fuse, fuse_with_tracks, FusedCloud, FusionMethod, FusionView, Tracks};
 use cdsmvs::io::colmap_sparse::{self, SparseModelOptions};
-use cdsmvs::io::outputs::{check_dir_not_input, check_not_input, Inputs};
+use cdsmvs::io::outputs::{check_outputs, Inputs, Output};
 use cdsmvs::io::ply::write_ply;
 use cdsmvs::io::ply_stream::PlyStream;
 use cdsmvs::store::{DepthStore, StoredViews};
@@ -87,12 +87,11 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     let scene = open_scene(&cmd.scene, settings.numdepth, settings.bbox_margin, cmd.masks.as_deref())?;
     let refs = parse_refs(cmd.refs.as_deref(), &scene)?;
     // The cloud must not replace an input image or cam file, or a file of the store.
-    let mut inputs = Inputs::new(scene.input_files());
+    let mut inputs = Inputs::of_scene(&scene);
     inputs.extend(store.own_files());
-    check_not_input("--out", &cmd.out, &inputs)?;
-    if let Some(dir) = &cmd.sparse_out {
-        check_dir_not_input("--sparse-out", dir, &inputs)?;
-    }
+    let mut outputs = vec![Output::file("--out", &cmd.out)];
+    outputs.extend(cmd.sparse_out.as_ref().map(|d| Output::tree("--sparse-out", d)));
+    check_outputs(&outputs, &inputs)?;
     let tracks = cmd.sparse_out.is_some();
     let stored = StoredViews::open(&store, &settings, &scene, &refs, mask)?;
     let t0 = Instant::now();
@@ -123,6 +122,7 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
                 peak_mark_mb = stats.peak_mark_bytes >> 20,
                 "streaming fusion"
             );
+            cdsmvs::pipeline::check_cloud_not_empty(&summary)?;
             (ply.finish()?, summary)
         }
         _ => {
@@ -136,6 +136,7 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
             } else {
                 fuse(&views, pairs.as_deref(), &method)?
             };
+            cdsmvs::pipeline::check_cloud_not_empty(&cloud.summary)?;
             write_ply(&cmd.out, &cloud, format)?;
             let out = (cloud.len(), cloud.summary.clone());
             kept = tracks.then_some(cloud);

@@ -11,7 +11,7 @@ use cdsmvs::io::colmap_sparse::{self, SparseModelOptions};
 use cdsmvs::io::colmap_workspace::{
     write_colmap_workspace, write_fused_with_visibility, ColmapWorkspaceOptions,
 };
-use cdsmvs::io::outputs::{check_dir_not_input, check_files_not_input, check_not_input, Inputs};
+use cdsmvs::io::outputs::{check_outputs, Inputs, Output};
 use cdsmvs::io::ply::write_ply;
 use cdsmvs::pipeline::depth_output_paths;
 use cdsmvs::pipeline::{
@@ -88,20 +88,17 @@ pub(crate) fn run(cli: RunArgs) -> Result<()> {
         .map(|&device| Engine::new(models.clone(), EngineOptions { device, ..options.clone() }))
         .collect::<cdsmvs::Result<Vec<Engine>>>()?;
     let stems = file_stems(&scene);
-    // No output may replace an input: an image, a cam file, a model file.
-    let mut inputs = Inputs::new(scene.input_files());
+    // No output may replace an input (an image, a cam file, a model file) or another output.
+    let mut inputs = Inputs::of_scene(&scene);
     inputs.extend([&models_dir]);
-    check_not_input("--out", &cli.out, &inputs)?;
+    let mut outputs = vec![Output::file("--out", &cli.out)];
     if let Some(dir) = &cli.depth_dir {
         let files = refs.iter().flat_map(|&r| depth_output_paths(dir, &stems[r]));
-        check_files_not_input("--depth-dir", files, &inputs)?;
+        outputs.push(Output::files("--depth-dir", dir, files));
     }
-    if let Some(ws) = &cli.colmap_workspace {
-        check_dir_not_input("--colmap-workspace", ws, &inputs)?;
-    }
-    if let Some(dir) = &cli.sparse_out {
-        check_dir_not_input("--sparse-out", dir, &inputs)?;
-    }
+    outputs.extend(cli.colmap_workspace.as_ref().map(|d| Output::tree("--colmap-workspace", d)));
+    outputs.extend(cli.sparse_out.as_ref().map(|d| Output::tree("--sparse-out", d)));
+    check_outputs(&outputs, &inputs)?;
 
     let t0 = Instant::now();
     let bar = progress_bar(refs.len(), cli.common.quiet, "depth maps");
@@ -170,6 +167,7 @@ pub(crate) fn run(cli: RunArgs) -> Result<()> {
     } else {
         fuse(&views, None, &method)?
     };
+    cdsmvs::pipeline::check_cloud_not_empty(&cloud.summary)?;
     write_ply(&cli.out, &cloud, ply_format(&cli.fusion))?;
     if let Some(ws) = &cli.colmap_workspace {
         let image_names = Some(colmap_sparse::image_names(&scene, &fused_refs));

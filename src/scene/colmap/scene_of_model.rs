@@ -58,6 +58,17 @@ pub fn scene_from_model(
     }
     let mut images: Vec<&ColmapImage> = model.images.values().collect();
     images.sort_by(|a, b| a.name.cmp(&b.name));
+    // Two registrations of one file would be two views of one photograph with their own poses.
+    if let Some(w) = images.windows(2).find(|w| w[0].name == w[1].name) {
+        return Err(Error::Scene(format!(
+            "{}: images {} and {} are both named {:?}: one file registered twice; remove one of them from the model \
+             (`colmap image_deleter`) or give each image its own file",
+            images_path.display(),
+            w[0].id,
+            w[1].id,
+            w[0].name
+        )));
+    }
     let names = unique_view_names(images.iter().map(|im| im.name.as_str()));
 
     let mut views = Vec::with_capacity(images.len());
