@@ -23,6 +23,10 @@ pub fn check_cloud_not_empty(summary: &crate::fusion::FusionSummary) -> Result<(
     let valid: usize = summary.views.iter().map(|v| v.valid_pixels).sum();
     let why = if views == 0 {
         "no view was fused".to_string()
+    } else if views == 1 {
+        "only one depth map was fused, and a point needs other views to confirm it; estimate more views \
+         (--refs), or take the depth map itself (--depth-dir)"
+            .to_string()
     } else if valid == 0 {
         format!(
             "none of the {views} depth maps has a depth left to fuse: every pixel is masked (the masks' 0 pixels), \

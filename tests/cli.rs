@@ -132,7 +132,7 @@ fn sixteen_bit_png_is_converted() {
     img.save(s.join("images/00000000.png")).unwrap();
     let o = bin()
         .arg(&s)
-        .args(["--size", "320x256", "--refs", "0", "--views", "3", "--num-consistent", "1", "-q"])
+        .args(["--size", "320x256", "--refs", "0,1", "--views", "3", "--num-consistent", "1", "-q"])
         .arg("--out")
         .arg(tmp.path().join("o.ply"))
         .output()

@@ -270,6 +270,7 @@ fn sparse_images(views: &[FusionView]) -> Vec<SparseImage> {
                 width: 320,
                 height: 240,
                 track_camera: v.camera.clone(),
+                lens: None,
             }
         })
         .collect()

@@ -667,7 +667,7 @@ fn cam_files_with_a_byte_order_mark_are_read() {
     let o = bin()
         .arg(&s)
         .args(QUICK)
-        .args(["--refs", "0", "--num-consistent", "1", "--out"])
+        .args(["--refs", "0,1", "--num-consistent", "1", "--out"])
         .arg(&out)
         .output()
         .unwrap();

@@ -32,7 +32,7 @@ use ndarray::{s, Array2, Array3, ArrayView2, ArrayView3};
 pub use backend::{Backend, CostLayout, PlanStage, Slab, StageFeatures, StagePlan, Work};
 pub use estimate::{DepthEstimate, StageOutput, Timings};
 pub use image_cache::ImageCache;
-pub use memory::check_memory;
+pub use memory::{check_memory, reserve};
 pub use options::{
     BackendKind, EngineOptions, Resolution, Tuning, WarpPath, DEFAULT_FEATURE_PIXELS, LEAN_PIXELS,
 };

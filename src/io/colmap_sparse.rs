@@ -2,7 +2,8 @@
 //! their cameras and initial points.
 //!
 //! ```text
-//! DIR/cameras.bin    one PINHOLE camera per image (COLMAP 3.x binary)
+//! DIR/cameras.bin    one camera per image (COLMAP 3.x binary): PINHOLE, or the image file's own
+//!                    lens model where it distorts (see [`SparseImage::lens`])
 //! DIR/images.bin     poses, image names, and per image the pixels of the tracks (points2D)
 //! DIR/points3D.bin   the fused points: position, colour, mean reprojection error, track
 //! DIR/points3D.ply   the same points with normals: float x y z nx ny nz, uchar red green blue
@@ -22,13 +23,14 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::error::{Error, Result};
 use crate::fusion::FusedCloud;
 use crate::geometry::camera::Camera;
 use crate::io::colmap_workspace::{pinhole_check, rotation_of_camera};
 use crate::io::ply::{write_atomically, write_ply_points, PlyFormat};
+use crate::scene::colmap::distortion::Distortion;
 
 /// One image of the model.
 #[derive(Debug, Clone, PartialEq)]
@@ -41,6 +43,11 @@ pub struct SparseImage {
     pub height: u32,
     /// Camera of the depth map whose pixels the cloud's tracks name (same pose as `camera`).
     pub track_camera: Camera,
+    /// The lens of the image file when it distorts (a distorted COLMAP camera, undistorted on
+    /// load: `camera` is then the undistorted view's). `cameras.bin` then holds this lens in its
+    /// own COLMAP model at the file's size, and the track pixels are the file's (distorted)
+    /// pixels, so the model matches the images it names.
+    pub lens: Option<crate::scene::colmap::undistort::LensCamera>,
 }
 
 /// How to write the model.
@@ -127,9 +134,27 @@ pub fn sparse_images_of(
         .zip(refs.iter().zip(depth_cameras))
         .map(|(name, (&r, track_camera))| {
             let v = &scene.views[r];
-            SparseImage { name, camera: v.camera.clone(), width: v.width, height: v.height, track_camera }
+            SparseImage {
+                name,
+                camera: v.camera.clone(),
+                width: v.width,
+                height: v.height,
+                track_camera,
+                lens: v.undistortion.as_ref().map(|u| u.source.clone()),
+            }
         })
         .collect()
+}
+
+/// A lens's COLMAP parameters in its model's order: the focal length(s), the principal point, then
+/// the distortion.
+fn lens_params(lens: &crate::scene::colmap::undistort::LensCamera) -> Vec<f64> {
+    let model = lens.distortion.model;
+    let single_focal = model.num_params() - Distortion::num_params(model) == 3;
+    let mut p =
+        if single_focal { vec![lens.fx, lens.cx, lens.cy] } else { vec![lens.fx, lens.fy, lens.cx, lens.cy] };
+    p.extend(&lens.distortion.params);
+    p
 }
 
 fn model_err(root: &Path, msg: impl std::fmt::Display) -> Error {
@@ -207,16 +232,27 @@ pub fn write_sparse_model(
     }
     std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
 
+    // A pixel of image `i`'s (undistorted) camera as a pixel of its file: through the lens when it
+    // distorts (COLMAP's coordinates are the pixel index plus 0.5, the lens works in them).
+    let file_px = |i: usize, (x, y): (f64, f64)| match &images[i].lens {
+        None => (x, y),
+        Some(lens) => {
+            let k = &images[i].camera.k;
+            let (u, v) = ((x + 0.5 - k[(0, 2)]) / k[(0, 0)], (y + 0.5 - k[(1, 2)]) / k[(1, 1)]);
+            let (sx, sy) = lens.world_to_image(u, v);
+            (sx - 0.5, sy - 0.5)
+        }
+    };
     // points2D of every image: (x, y, point3D id), in point order.
-    let map_px = |m: &Matrix3<f64>, x: u32, y: u32| {
-        let q = m * Vector3::new(x as f64, y as f64, 1.0);
-        (q.x / q.z, q.y / q.z)
+    let map_px = |i: usize, x: u32, y: u32| {
+        let q = maps[i] * Vector3::new(x as f64, y as f64, 1.0);
+        file_px(i, (q.x / q.z, q.y / q.z))
     };
     let mut points2d: Vec<Vec<(f64, f64, u64)>> = vec![Vec::new(); images.len()];
     let mut observations = 0usize;
     for (n, &p) in keep.iter().enumerate() {
         for e in tracks.get(p) {
-            let (x, y) = map_px(&maps[e.view as usize], e.x, e.y);
+            let (x, y) = map_px(e.view as usize, e.x, e.y);
             points2d[e.view as usize].push((x, y, n as u64 + 1));
             observations += 1;
         }
@@ -228,10 +264,14 @@ pub fn write_sparse_model(
         for (i, im) in images.iter().enumerate() {
             let k = &im.camera.k;
             w.write_all(&((i + 1) as u32).to_le_bytes())?;
-            w.write_all(&1i32.to_le_bytes())?; // PINHOLE
-            w.write_all(&(im.width as u64).to_le_bytes())?;
-            w.write_all(&(im.height as u64).to_le_bytes())?;
-            for v in [k[(0, 0)], k[(1, 1)], k[(0, 2)], k[(1, 2)]] {
+            let (model, width, height, params) = match &im.lens {
+                None => (1i32, im.width, im.height, vec![k[(0, 0)], k[(1, 1)], k[(0, 2)], k[(1, 2)]]),
+                Some(lens) => (lens.distortion.model.id(), lens.width, lens.height, lens_params(lens)),
+            };
+            w.write_all(&model.to_le_bytes())?; // 1: PINHOLE
+            w.write_all(&(width as u64).to_le_bytes())?;
+            w.write_all(&(height as u64).to_le_bytes())?;
+            for v in params {
                 w.write_all(&v.to_le_bytes())?;
             }
         }
@@ -275,8 +315,9 @@ pub fn write_sparse_model(
                 let im = &images[e.view as usize];
                 let c = im.camera.rotation() * world + im.camera.translation();
                 let u = im.camera.k * c;
-                let (x, y) = map_px(&maps[e.view as usize], e.x, e.y);
-                err += ((u.x / u.z - x).powi(2) + (u.y / u.z - y).powi(2)).sqrt();
+                let (ux, uy) = file_px(e.view as usize, (u.x / u.z, u.y / u.z));
+                let (x, y) = map_px(e.view as usize, e.x, e.y);
+                err += ((ux - x).powi(2) + (uy - y).powi(2)).sqrt();
             }
             err /= track.len().max(1) as f64;
             w.write_all(&(n as u64 + 1).to_le_bytes())?;

@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 
 fn img_err(path: &Path, e: impl std::fmt::Display) -> Error {
-    Error::Image { path: path.to_path_buf(), msg: format!("{e}; is it a readable JPEG or PNG?") }
+    Error::Image { path: path.to_path_buf(), msg: format!("{e}; is it a readable JPEG, PNG or TIFF?") }
 }
 
 /// Largest image, in pixels, the decoders accept unless [`set_max_image_pixels`] says otherwise:
@@ -32,14 +32,29 @@ pub fn max_image_pixels() -> u64 {
 /// Refuses an image whose header claims more than [`max_image_pixels`] (a decompression bomb, or
 /// garbage that would be decoded into gigabytes).
 pub fn check_image_pixels(path: &Path, width: u64, height: u64) -> Result<()> {
+    check_pixels(path, width, height, &format!("the header says {width}x{height} pixels"))
+}
+
+/// [`check_image_pixels`] for an image undistorted to `undistorted` (width, height) from a file
+/// whose header says `header`: the message names both sizes.
+pub fn check_undistorted_pixels(path: &Path, header: (u32, u32), undistorted: (u32, u32)) -> Result<()> {
+    let (w, h) = (u64::from(undistorted.0), u64::from(undistorted.1));
+    let what = format!(
+        "the header says {}x{} pixels, undistorted to {w}x{h} pixels (the undistorted view's size)",
+        header.0, header.1
+    );
+    check_pixels(path, w, h, &what)
+}
+
+fn check_pixels(path: &Path, width: u64, height: u64, what: &str) -> Result<()> {
     let limit = max_image_pixels();
     let pixels = width.saturating_mul(height);
     if pixels > limit {
         return Err(Error::Image {
             path: path.to_path_buf(),
             msg: format!(
-                "the header says {width}x{height} pixels ({:.1} MP), above the limit of {:.1} MP; if the image is real, \
-                 raise the limit with --max-image-pixels {pixels}",
+                "{what} ({:.1} MP), above the limit of {:.1} MP; if the image is real, raise the limit with \
+                 --max-image-pixels {pixels}",
                 pixels as f64 / 1e6,
                 limit as f64 / 1e6
             ),
@@ -65,7 +80,55 @@ pub(crate) fn open_image(path: &Path) -> Result<image::DynamicImage> {
     let decoder = reader(path)?.into_decoder().map_err(|e| img_err(path, e))?;
     let (w, h) = decoder.dimensions();
     check_image_pixels(path, u64::from(w), u64::from(h))?;
+    // The decoded pixels and the 8-bit RGB copy made of them.
+    let rgb = u64::from(w) * u64::from(h) * 3;
+    reserve_for(path, decoder.total_bytes().saturating_add(rgb).saturating_add(rgb))?;
     image::DynamicImage::from_decoder(decoder).map_err(|e| img_err(path, e))
+}
+
+/// Asks the system for `bytes` and gives them back at once, without touching a page, before an
+/// image of that much memory is decoded: Rust's allocations abort the process when refused (an
+/// embedding interpreter near its limit), this fails with [`Error::OutOfMemory`] instead. Memory
+/// taken by others between this call and the decoding is not covered.
+pub fn reserve_for(path: &Path, bytes: u64) -> Result<()> {
+    let fail = || {
+        Error::OutOfMemory(format!(
+            "decoding {} needs about {:.2} GiB more than the process already holds, and the system refused it \
+             (the address-space, data or control-group limit, or the machine's memory)",
+            path.display(),
+            bytes as f64 / f64::from(1u32 << 30)
+        ))
+    };
+    let len = usize::try_from(bytes).map_err(|_| fail())?;
+    if len == 0 {
+        return Ok(());
+    }
+    #[cfg(unix)]
+    {
+        // mmap directly: a program's allocator (cdsmvs-run's ends the process on a failed
+        // allocation) is not asked, and an untouched mapping costs no page.
+        // SAFETY: a fresh private anonymous mapping, unmapped before return, never accessed.
+        unsafe {
+            let p = libc::mmap(
+                std::ptr::null_mut(),
+                len,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
+                -1,
+                0,
+            );
+            if p == libc::MAP_FAILED {
+                return Err(fail());
+            }
+            libc::munmap(p, len);
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let mut probe: Vec<u8> = Vec::new();
+        probe.try_reserve_exact(len).map_err(|_| fail())?;
+    }
+    Ok(())
 }
 
 fn is_jpeg(path: &Path) -> bool {
@@ -87,6 +150,8 @@ fn decode_jpeg(path: &Path) -> Result<Array3<u8>> {
         let d = mozjpeg::Decompress::new_mem(&bytes).map_err(|e| img_err(path, e))?;
         // The header is read: refuse a bomb before libjpeg allocates its pixels.
         check_image_pixels(path, d.width() as u64, d.height() as u64)?;
+        // The scanlines and the flat copy of them.
+        reserve_for(path, d.width() as u64 * d.height() as u64 * 6)?;
         let mut img = d.rgb().map_err(|e| img_err(path, e))?;
         let (w, h) = (img.width(), img.height());
         let px: Vec<[u8; 3]> = img.read_scanlines().map_err(|e| img_err(path, e))?;

@@ -266,7 +266,11 @@ impl Output {
         Self { option, path: path.into(), kind: OutputKind::File }
     }
 
-    pub fn files(option: &'static str, dir: impl Into<PathBuf>, files: impl IntoIterator<Item = PathBuf>) -> Self {
+    pub fn files(
+        option: &'static str,
+        dir: impl Into<PathBuf>,
+        files: impl IntoIterator<Item = PathBuf>,
+    ) -> Self {
         Self { option, path: dir.into(), kind: OutputKind::Files(files.into_iter().collect()) }
     }
 
@@ -277,7 +281,15 @@ impl Output {
     /// Against the inputs: a file output is no input; a folder output is no image or mask folder,
     /// none of its files is an input, and a tree holds no input.
     fn check_inputs(&self, inputs: &Inputs) -> Result<()> {
-        if let (OutputKind::Files(_) | OutputKind::Tree, Some(folder)) = (&self.kind, inputs.folder(&self.path)) {
+        // An input it would replace first: the more direct reason.
+        match &self.kind {
+            OutputKind::File => check_not_input(self.option, &self.path, inputs)?,
+            OutputKind::Files(files) => check_files_not_input(self.option, files.iter().cloned(), inputs)?,
+            OutputKind::Tree => check_dir_not_input(self.option, &self.path, inputs)?,
+        }
+        if let (OutputKind::Files(_) | OutputKind::Tree, Some(folder)) =
+            (&self.kind, inputs.folder(&self.path))
+        {
             return Err(refuse(
                 self.option,
                 &self.path,
@@ -288,11 +300,7 @@ impl Output {
                 ),
             ));
         }
-        match &self.kind {
-            OutputKind::File => check_not_input(self.option, &self.path, inputs),
-            OutputKind::Files(files) => check_files_not_input(self.option, files.iter().cloned(), inputs),
-            OutputKind::Tree => check_dir_not_input(self.option, &self.path, inputs),
-        }
+        Ok(())
     }
 
     /// The path of this output's that `other` writes too, if any (paths resolved).
@@ -326,6 +334,19 @@ impl Output {
 pub fn check_outputs(outputs: &[Output], inputs: &Inputs) -> Result<()> {
     for o in outputs {
         o.check_inputs(inputs)?;
+        if let OutputKind::Files(files) = &o.kind {
+            let mut seen = std::collections::HashSet::new();
+            if let Some(twice) = files.iter().map(|f| resolved(f)).find(|f| !seen.insert(f.clone())) {
+                return Err(refuse(
+                    o.option,
+                    &o.path,
+                    format!(
+                        "{} would be written twice (two views whose names give the same file); rename one image",
+                        twice.display()
+                    ),
+                ));
+            }
+        }
     }
     for (i, a) in outputs.iter().enumerate() {
         for b in &outputs[i + 1..] {
@@ -430,11 +451,17 @@ mod tests {
         let bad: Vec<Vec<Output>> = vec![
             // The case: the cloud lost to the sparse model's cameras.bin.
             vec![Output::file("--out", d.join("x/cameras.bin")), Output::tree("--sparse-out", d.join("x"))],
-            vec![Output::file("--out", d.join("ws/fused.ply")), Output::tree("--colmap-workspace", d.join("ws"))],
+            vec![
+                Output::file("--out", d.join("ws/fused.ply")),
+                Output::tree("--colmap-workspace", d.join("ws")),
+            ],
             vec![Output::file("--out", d.join("dd/0.png")), depth(&d.join("dd"))],
             vec![Output::file("--out", d.join("dd")), depth(&d.join("dd"))],
             vec![Output::file("--out", d.join("a.ply")), Output::file("--report", d.join("./a.ply"))],
-            vec![Output::tree("--colmap-workspace", d.join("ws")), Output::tree("--sparse-out", d.join("ws/sparse"))],
+            vec![
+                Output::tree("--colmap-workspace", d.join("ws")),
+                Output::tree("--sparse-out", d.join("ws/sparse")),
+            ],
             vec![Output::tree("--sparse-out", d.join("s")), Output::tree("--colmap-workspace", d.join("s"))],
             vec![depth(&d.join("ws/images")), Output::tree("--colmap-workspace", d.join("ws"))],
         ];
@@ -460,7 +487,15 @@ mod tests {
         inputs.extend_folders([&images]);
         let e = check_outputs(&[depth(&images)], &inputs).unwrap_err().to_string();
         assert!(e.contains("folder of images or masks"), "{e}");
-        let e = check_outputs(&[Output::tree("--sparse-out", d.join("images/."))], &inputs).unwrap_err().to_string();
+        let e = check_outputs(&[Output::tree("--sparse-out", d.join("images/."))], &inputs)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("holds the input"), "{e}");
+        // An image folder without the image files among the inputs is still refused.
+        let mut folders_only = Inputs::default();
+        folders_only.extend_folders([&images]);
+        let e =
+            check_outputs(&[Output::tree("--sparse-out", &images)], &folders_only).unwrap_err().to_string();
         assert!(e.contains("folder of images or masks"), "{e}");
         check_outputs(&[depth(&d.join("images/depth"))], &inputs).unwrap();
     }

@@ -247,11 +247,18 @@ impl Scene {
     pub fn check_views(&self) -> Result<()> {
         let mut names: HashMap<&str, usize> = HashMap::new();
         for (i, v) in self.views.iter().enumerate() {
-            let bad = |msg: String| Error::Scene(format!("view {i} {:?} ({}): {msg}", v.name, v.image_path.display()));
+            let bad = |msg: String| {
+                Error::Scene(format!("view {i} {:?} ({}): {msg}", v.name, v.image_path.display()))
+            };
             crate::geometry::camera::check_camera_for_image(&v.camera, v.width, v.height).map_err(bad)?;
             if let Some(d) = v.depth {
                 let max_ok = d.max.is_none_or(|m| m.is_finite() && m > d.min);
-                if !(d.min.is_finite() && d.min >= 0.0 && d.interval.is_finite() && d.interval > 0.0 && max_ok) {
+                if !(d.min.is_finite()
+                    && d.min >= 0.0
+                    && d.interval.is_finite()
+                    && d.interval > 0.0
+                    && max_ok)
+                {
                     return Err(bad(format!(
                         "the depth range (min {}, interval {}, max {:?}) is not finite, positive numbers with max > min",
                         d.min, d.interval, d.max

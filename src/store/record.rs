@@ -72,7 +72,17 @@ pub fn computation_of(options: &EngineOptions) -> BTreeMap<String, String> {
         ("precision", options.precision.name().to_string()),
         ("backend", backend.name().to_string()),
         // The portable kernels differ from the vector ones by rounding.
-        ("kernels", (if !native { "-" } else if vector { "vector" } else { "portable" }).to_string()),
+        (
+            "kernels",
+            (if !native {
+                "-"
+            } else if vector {
+                "vector"
+            } else {
+                "portable"
+            })
+            .to_string(),
+        ),
         ("device", device.to_string()),
         ("warp", (if options.graph_warp() { "graph" } else { "host" }).to_string()),
     ]
@@ -124,7 +134,9 @@ pub fn flag_of(field: &str) -> String {
         "resolution" => "--size / --max-size / --pad".into(),
         "kernels" => "--cpu-level".into(),
         "warp" => "--warp (and --device)".into(),
-        "backend" => "--backend (auto: native where the CPU has AVX-512 or AVX2, onnx elsewhere and on GPUs)".into(),
+        "backend" => {
+            "--backend (auto: native where the CPU has AVX-512 or AVX2, onnx elsewhere and on GPUs)".into()
+        }
         f => format!("--{}", f.replace('_', "-")),
     }
 }
@@ -139,7 +151,10 @@ fn differences<T: Serialize>(a: &T, b: &T) -> Vec<(String, String, String)> {
     // "not recorded", which matches nothing.
     let value = |m: &serde_json::Map<String, serde_json::Value>, k: &str| {
         m.get(k).cloned().or_else(|| {
-            LEGACY_DEFAULTS.iter().find(|(f, _)| *f == k).map(|(_, v)| serde_json::Value::String(v.to_string()))
+            LEGACY_DEFAULTS
+                .iter()
+                .find(|(f, _)| *f == k)
+                .map(|(_, v)| serde_json::Value::String(v.to_string()))
         })
     };
     let show = |v: &Option<serde_json::Value>| match v {
@@ -383,9 +398,16 @@ mod tests {
         let here = computation_of(&base);
         let onnx = EngineOptions { backend: BackendKind::Onnx, ..base.clone() };
         let bf16 = EngineOptions { precision: crate::native::Precision::Bf16, ..base.clone() };
-        let portable =
-            EngineOptions { backend: BackendKind::Native, cpu_level: crate::native::CpuLevel::Portable, ..base.clone() };
-        let graph = EngineOptions { backend: BackendKind::Onnx, warp: crate::engine::WarpPath::Graph, ..base.clone() };
+        let portable = EngineOptions {
+            backend: BackendKind::Native,
+            cpu_level: crate::native::CpuLevel::Portable,
+            ..base.clone()
+        };
+        let graph = EngineOptions {
+            backend: BackendKind::Onnx,
+            warp: crate::engine::WarpPath::Graph,
+            ..base.clone()
+        };
         let cuda = EngineOptions { device: crate::onnx::Device::Cuda(0), ..base.clone() };
         for (what, other, field) in [
             ("bf16", &bf16, "precision"),

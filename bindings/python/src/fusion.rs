@@ -61,12 +61,7 @@ fn rows<T: Clone>(v: Vec<[T; 3]>) -> Array2<T> {
 }
 
 impl PyCloud {
-    fn new(
-        py: Python<'_>,
-        mut cloud: FusedCloud,
-        sources: Vec<(usize, Camera)>,
-        inputs: Inputs,
-    ) -> Self {
+    fn new(py: Python<'_>, mut cloud: FusedCloud, sources: Vec<(usize, Camera)>, inputs: Inputs) -> Self {
         let summary = cloud.summary.to_string();
         let tracks = cloud.tracks.clone().unwrap_or_default();
         let offsets = Array1::from(tracks.offsets.iter().map(|&o| o as u64).collect::<Vec<_>>());
@@ -185,7 +180,7 @@ impl PyCloud {
         py: Python<'_>,
         path: PathBuf,
         scene: &Bound<'_, PyScene>,
-        max_points: Option<usize>,
+        #[pyo3(from_py_with = number)] max_points: Option<usize>,
     ) -> PyResult<(usize, usize, usize)> {
         let scene = &scene.get().scene;
         let refs: Vec<usize> = self.sources.iter().map(|(r, _)| *r).collect();
@@ -208,6 +203,7 @@ impl PyCloud {
                     width: v.width,
                     height: v.height,
                     track_camera: cam.clone(),
+                    lens: v.undistortion.as_ref().map(|u| u.source.clone()),
                 }
             })
             .collect();
@@ -322,6 +318,10 @@ pub fn fuse(
         sources.push((est.reference, est.camera.clone()));
         inputs.push((est, colors));
     }
+    // Fusion's working memory (each view's geometry, texels, marks and the points, about 64
+    // bytes a pixel) asked of the system first: an embedder near its limit gets an error, not an abort.
+    let pixels: u64 = inputs.iter().map(|(est, _)| est.depth.len() as u64).sum();
+    cdsmvs::engine::reserve(pixels.saturating_mul(64), "fusing these depth maps").map_err(to_py)?;
     let cloud = py
         .detach(|| {
             // As `pipeline::fusion_view_masked`, from the estimates' arrays as they are now.

@@ -1,6 +1,6 @@
 //! `Scene` and `View`: a scene read from a folder, or built from numpy arrays.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use cdsmvs::engine::ImageCache;
@@ -223,6 +223,51 @@ fn view_mask(
     Ok(kept.to_owned_array())
 }
 
+/// The model files of the COLMAP model in `dir`.
+fn model_files(dir: &Path) -> Vec<PathBuf> {
+    ["cameras", "images", "points3D", "rigs", "frames"]
+        .iter()
+        .flat_map(|f| ["bin", "txt"].map(|ext| dir.join(format!("{f}.{ext}"))))
+        .filter(|p| p.is_file())
+        .collect()
+}
+
+/// The folder near `image_dir` holding the model that pycolmap wrote to `written` (the same
+/// images with the same poses and cameras, the same points), if any: the project folder (the
+/// image folder's parent or grandparent) itself, its `sparse/`, `sparse/N/` and `dense/N/sparse/`.
+fn model_folder_of(written: &Path, image_dir: &Path) -> Option<PathBuf> {
+    use cdsmvs::scene::colmap::{model_format, ColmapModel};
+    let ours = ColmapModel::read(written).ok()?;
+    let same = |m: &ColmapModel| {
+        m.cameras == ours.cameras
+            && m.images.len() == ours.images.len()
+            && m.images.iter().zip(&ours.images).all(|((i, a), (j, b))| {
+                i == j
+                    && a.name == b.name
+                    && a.qvec == b.qvec
+                    && a.tvec == b.tvec
+                    && a.camera_id == b.camera_id
+            })
+            && m.points.len() == ours.points.len()
+            && m.points.iter().zip(&ours.points).all(|((i, a), (j, b))| i == j && a.xyz == b.xyz)
+    };
+    let image_dir = image_dir.canonicalize().ok()?;
+    let mut candidates = Vec::new();
+    for project in image_dir.ancestors().skip(1).take(2) {
+        candidates.push(project.to_path_buf());
+        candidates.push(project.join("sparse"));
+        for sub in ["sparse", "dense"] {
+            let Ok(entries) = std::fs::read_dir(project.join(sub)) else { continue };
+            let mut numbered: Vec<PathBuf> = entries.flatten().map(|e| e.path()).collect();
+            numbered.sort();
+            for n in numbered {
+                candidates.push(if sub == "dense" { n.join("sparse") } else { n });
+            }
+        }
+    }
+    candidates.into_iter().find(|c| model_format(c).is_some() && ColmapModel::read(c).is_ok_and(|m| same(&m)))
+}
+
 fn type_name(obj: &Bound<'_, PyAny>) -> String {
     obj.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "an object".into())
 }
@@ -286,12 +331,12 @@ impl PyScene {
         py: Python<'_>,
         reconstruction: &Bound<'_, PyAny>,
         image_dir: PathBuf,
-        numdepth: Option<u32>,
-        max_sources: Option<usize>,
-        depth_percentile: Option<f64>,
-        depth_margin: Option<f64>,
+        #[pyo3(from_py_with = number)] numdepth: Option<u32>,
+        #[pyo3(from_py_with = number)] max_sources: Option<usize>,
+        #[pyo3(from_py_with = number)] depth_percentile: Option<f64>,
+        #[pyo3(from_py_with = number)] depth_margin: Option<f64>,
         masks: Option<PathBuf>,
-        cache_mb: usize,
+        #[pyo3(from_py_with = number)] cache_mb: usize,
     ) -> PyResult<Self> {
         if !reconstruction.hasattr("write_binary")? || !reconstruction.hasattr("images")? {
             return Err(invalid_data(format!(
@@ -308,8 +353,12 @@ impl PyScene {
         // The model goes through COLMAP's binary files, the format pycolmap and the engine share.
         let tmp = py.import("tempfile")?.call_method1("mkdtemp", ("cdsmvs-pycolmap-",))?;
         let tmp: PathBuf = tmp.extract()?;
+        let mut user_model = None;
         let result = (|| -> PyResult<Self> {
             reconstruction.call_method1("write_binary", (tmp.to_string_lossy().into_owned(),))?;
+            // The folder the reconstruction was read from, when it lies beside the images: errors
+            // name it, and no output may replace it.
+            user_model = py.detach(|| model_folder_of(&tmp, &image_dir));
             let mut scene = Self::open(
                 py,
                 tmp.clone(),
@@ -325,10 +374,27 @@ impl PyScene {
                 cache_mb,
             )?;
             scene.scene.root = image_dir.clone();
+            scene.scene.inputs = user_model.as_deref().map(model_files).unwrap_or_default();
             Ok(scene)
         })();
         let _ = std::fs::remove_dir_all(&tmp);
-        result
+        // Errors name the user's model, not the deleted temporary copy.
+        result.map_err(|e| {
+            let text = e.value(py).str().map(|s| s.to_string()).unwrap_or_default();
+            let tmp_text = tmp.display().to_string();
+            if !text.contains(&tmp_text) {
+                return e;
+            }
+            let theirs = match &user_model {
+                Some(dir) => dir.display().to_string(),
+                None => "<the pycolmap.Reconstruction>".to_string(),
+            };
+            let fixed = text.replace(&tmp_text, &theirs);
+            match e.get_type(py).call1((fixed,)) {
+                Ok(exc) => PyErr::from_value(exc),
+                Err(_) => e,
+            }
+        })
     }
 
     /// Builds a scene from images and cameras in memory; nothing is written to disk.
@@ -554,7 +620,11 @@ impl PyScene {
 
     /// View ``index``'s mask at the view's size as ``[H, W]`` uint8 (0 = masked, 1 = kept), or
     /// ``None`` when the view has none.
-    fn mask<'py>(&self, py: Python<'py>, index: usize) -> PyResult<Option<Bound<'py, PyArray2<u8>>>> {
+    fn mask<'py>(
+        &self,
+        py: Python<'py>,
+        #[pyo3(from_py_with = number)] index: usize,
+    ) -> PyResult<Option<Bound<'py, PyArray2<u8>>>> {
         let view = self.scene.views.get(index).ok_or_else(|| {
             invalid_data(format!("view index {index} is not in the scene ({} views)", self.scene.views.len()))
         })?;

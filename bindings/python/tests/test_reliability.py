@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -177,3 +178,176 @@ def test_writers_refuse_to_overwrite_the_scenes_inputs(tmp_path):
     assert {p: p.read_bytes() for p in (png_scene / "images").iterdir()} == pbefore
     assert {p: p.read_bytes() for p in scene_dir.rglob("*") if p.is_file()} == before
     cloud.write_ply(tmp_path / "fused.ply")
+
+
+# ---- issue 34 ---------------------------------------------------------------------------------
+
+
+def _pycolmap():
+    try:
+        import pycolmap
+    except ImportError:
+        pytest.skip("pycolmap is not installed (pip install pycolmap; it is in python/[dev])")
+    return pycolmap
+
+
+@pytest.fixture(scope="module")
+def sfm_project(tmp_path_factory: pytest.TempPathFactory, cli_run) -> Path:
+    """A COLMAP project as SfM leaves it: `images/` (the example's) and `sparse/0/` (a model of
+    them: conftest's `--sparse-out`)."""
+    root = tmp_path_factory.mktemp("sfm")
+    shutil.copytree(EXAMPLE / "images", root / "images")
+    shutil.copytree(cli_run.ply.parent / "sparse", root / "sparse" / "0")
+    return root
+
+
+def _files(folder) -> dict:
+    return {p: p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_from_pycolmap_outputs_never_replace_the_model_pycolmap_read(sfm_project, engine):
+    pycolmap = _pycolmap()
+    model = sfm_project / "sparse" / "0"
+    rec = pycolmap.Reconstruction(str(model))
+    scene = ce.Scene.from_pycolmap(rec, sfm_project / "images")
+    before = _files(sfm_project)
+    cloud = ce.fuse(scene, [engine.estimate(scene, i) for i in range(3)], disp_thresh=0.5)
+    # Before the fix both overwrote the SfM model.
+    with pytest.raises(ce.IoError, match="holds the input"):
+        cloud.write_sparse_model(model, scene)
+    for f in ("points3D.bin", "cameras.bin"):
+        with pytest.raises(ce.IoError, match="overwrite the input"):
+            cloud.write_ply(model / f)
+    est = engine.estimate(scene, 0)
+    with pytest.raises(ce.IoError, match="folder of images or masks"):
+        est.write_depth_maps(sfm_project / "images")
+    assert _files(sfm_project) == before
+    cloud.write_sparse_model(sfm_project / "splat" / "sparse" / "0", scene)
+
+
+def test_from_pycolmap_errors_name_the_users_model_not_a_temporary_copy(sfm_project, tmp_path):
+    pycolmap = _pycolmap()
+    project = tmp_path / "p"
+    shutil.copytree(sfm_project / "sparse", project / "sparse")
+    shutil.copytree(sfm_project / "images", project / "images")
+    rec = pycolmap.Reconstruction(str(project / "sparse" / "0"))
+    (project / "images" / "00000002.jpg").unlink()
+    with pytest.raises(ce.Error) as e:
+        ce.Scene.from_pycolmap(rec, project / "images")
+    msg = str(e.value)
+    assert "cdsmvs-pycolmap-" not in msg, msg
+    assert str(project / "sparse" / "0") in msg and "00000002.jpg" in msg, msg
+
+
+def test_the_same_view_twice_and_empty_clouds_are_refused_by_fuse(scene, engine):
+    e0, e1 = engine.estimate(scene, 0), engine.estimate(scene, 1)
+    # Before the fix the twice-given view agreed with itself: every point of it kept.
+    with pytest.raises(ce.FusionError, match="given twice"):
+        ce.fuse(scene, [e0, e1, engine.estimate(scene, 0)], disp_thresh=0.5)
+    with pytest.raises(ce.FusionError, match="no point"):
+        ce.fuse(scene, [e0, e1], disp_thresh=0.5, num_consistent=1, prob_thresholds=[1.0, 1.0, 1.0])
+
+
+def test_cameras_that_are_no_lens_are_refused_at_once():
+    ks, es = k_and_e()
+    images = [np.zeros((64, 64, 3), np.uint8)] * 2
+    for bad, says in [(1e300, "focal length"), (1e-9, "focal length")]:
+        k = ks[0].copy()
+        k[0, 0] = bad
+        with pytest.raises(ce.Error, match=says):
+            ce.Scene.from_arrays(images, [k, ks[1]], es, [(1.0, 2.0)] * 2)
+    far = es[1].copy()
+    far[0, 3] = 1e300
+    with pytest.raises(ce.Error, match="from the origin"):
+        ce.Scene.from_arrays(images, ks, [es[0], far], [(1.0, 2.0)] * 2)
+
+
+@pytest.mark.parametrize(
+    ("call", "argument"),
+    [
+        (lambda s: ce.Scene.from_pycolmap(s, EXAMPLE / "images", numdepth=2**40), "numdepth"),
+        (lambda s: ce.Scene.from_pycolmap(s, EXAMPLE / "images", cache_mb=-1), "cache_mb"),
+        (lambda s: ce.Scene.open(EXAMPLE).mask(2**64), "index"),
+    ],
+)
+def test_more_integers_out_of_range_are_invalid_option_errors(call, argument, sfm_project):
+    pycolmap = _pycolmap()
+    rec = pycolmap.Reconstruction(str(sfm_project / "sparse" / "0"))
+    with pytest.raises(ce.InvalidOptionError) as e:
+        call(rec)
+    assert "out of range" in str(e.value)
+    assert any(argument in n for n in getattr(e.value, "__notes__", [])), e.value
+
+
+def test_write_sparse_model_max_points_out_of_range(scene, engine):
+    cloud = ce.fuse(scene, [engine.estimate(scene, i) for i in range(3)], disp_thresh=0.5)
+    for bad in (-1, 2**70):
+        with pytest.raises(ce.InvalidOptionError, match="out of range"):
+            cloud.write_sparse_model("/nonexistent/sp", scene, max_points=bad)
+
+
+def test_tiff_images_of_every_layout_read_as_their_pixels(tmp_path):
+    tifffile = pytest.importorskip("tifffile")
+    rng = np.random.default_rng(4)
+    rgb8 = rng.integers(0, 256, (40, 56, 3), dtype=np.uint8)
+    ks, es = k_and_e()
+    cases = {
+        "strips_none.tif": dict(data=rgb8),
+        "strips_deflate.tif": dict(data=rgb8, compression="zlib"),
+        "tiles_none.tif": dict(data=rgb8, tile=(16, 16)),
+        "tiles_deflate.tif": dict(data=rgb8, tile=(16, 16), compression="zlib"),
+        "rgb16_tiles.tif": dict(data=rgb8.astype(np.uint16) * 257, tile=(32, 32), compression="zlib"),
+    }
+    for name, kw in cases.items():
+        folder = tmp_path / name / "images"
+        folder.mkdir(parents=True)
+        tifffile.imwrite(folder / "00000000.tif", photometric="rgb", **kw)
+        tifffile.imwrite(folder / "00000001.tif", photometric="rgb", **kw)
+        cams = tmp_path / name / "cams"
+        cams.mkdir()
+        for i in range(2):
+            e, k = es[i], ks[i]
+            text = "extrinsic\n" + "\n".join(" ".join(str(v) for v in row) for row in e)
+            text += "\n\nintrinsic\n" + "\n".join(" ".join(str(v) for v in row) for row in k) + "\n\n1 0.01\n"
+            (cams / f"{i:08}_cam.txt").write_text(text)
+        scene = ce.Scene.open(tmp_path / name)
+        assert np.array_equal(scene.image(0), rgb8), name
+
+
+def test_decoding_an_image_the_memory_cannot_hold_is_an_error_not_an_abort(tmp_path):
+    # An 8000x8000 PNG (small on disk) decoded with 150 MiB left under the address-space limit:
+    # before the fix the child died of SIGABRT (`memory allocation of N bytes failed`).
+    from PIL import Image
+
+    root = tmp_path / "big"
+    (root / "images").mkdir(parents=True)
+    (root / "cams").mkdir()
+    ks, es = k_and_e()
+    for i in range(2):
+        Image.new("RGB", (8000, 8000), (i * 40, 90, 200)).save(root / "images" / f"{i:08}.png")
+        k = ks[i].copy()
+        k[0, 0] = k[1, 1] = 8000.0
+        k[0, 2] = k[1, 2] = 4000.0
+        text = "extrinsic\n" + "\n".join(" ".join(str(v) for v in row) for row in es[i])
+        text += "\n\nintrinsic\n" + "\n".join(" ".join(str(v) for v in row) for row in k) + "\n\n1 0.01\n"
+        (root / "cams" / f"{i:08}_cam.txt").write_text(text)
+    code = f"""
+import resource
+import cdsmvs_engine as ce
+scene = ce.Scene.open({str(root)!r})
+vm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmSize:")) << 10
+soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+resource.setrlimit(resource.RLIMIT_AS, (vm + (150 << 20), hard))
+try:
+    scene.image(0)
+    print("decoded")
+except ce.Error as e:
+    print(type(e).__name__, "|", e)
+resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+print("then", scene.image(1).shape)
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"the process ended with {proc.returncode}: {proc.stderr[-2000:]}"
+    first, then = proc.stdout.splitlines()[:2]
+    assert first.startswith("OutOfMemoryError |") and "00000000.png" in first, proc.stdout
+    assert then == "then (8000, 8000, 3)", proc.stdout

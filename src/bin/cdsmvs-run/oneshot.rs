@@ -28,7 +28,9 @@ use crate::args::{
 /// The one-shot run: estimate every view in memory, then fuse against all other views.
 #[derive(Debug, Args)]
 pub(crate) struct RunArgs {
-    /// Scene folder in the MVSNet layout: images/, cams/*_cam.txt and pair.txt.
+    /// Scene folder, its kind detected: an MVSNet folder (images/, cams/*_cam.txt, optional
+    /// pair.txt), a COLMAP model (the project folder, sparse/, sparse/N/ or the model folder, with
+    /// its images) or a Middlebury set (NAME_par.txt); see docs/colmap-input.md.
     #[arg(required = true)]
     pub(crate) scene: Option<PathBuf>,
     /// Where to write the fused point cloud (PLY with normals and colours).

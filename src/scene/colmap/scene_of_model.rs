@@ -118,7 +118,11 @@ pub fn scene_from_model(
                     }
                 };
                 let t = u.target;
-                crate::io::images::check_image_pixels(&image_path, u64::from(t.width), u64::from(t.height))?;
+                crate::io::images::check_undistorted_pixels(
+                    &image_path,
+                    (width, height),
+                    (t.width, t.height),
+                )?;
                 (t.k(), Some(u), t.width, t.height)
             }
         };
