@@ -11,7 +11,7 @@ use cdsmvs::scene::colmap::{
     CameraModel, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint3D, Point2D, TrackElement,
 };
 use cdsmvs::scene::{unique_view_names, Scene, SceneOptions};
-use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Rotation3, UnitQuaternion};
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
@@ -111,7 +111,8 @@ fn degenerate_cameras_are_refused_when_the_scene_opens_by_every_command() {
     let root = tmp.path().join("p");
     let model = colmap_project(&root, &["a.png", "b.png", "c.png"]);
     Scene::open(&root, &SceneOptions::default()).unwrap();
-    let cases: [(&str, &dyn Fn(&mut ColmapModel), &str); 4] = [
+    type Change<'a> = &'a dyn Fn(&mut ColmapModel);
+    let cases: [(&str, Change, &str); 4] = [
         ("focal 1e300", &|m| m.cameras.get_mut(&2).unwrap().params[0] = 1e300, "focal length fx"),
         ("tiny focal", &|m| m.cameras.get_mut(&2).unwrap().params[1] = 1e-9, "focal length fy"),
         ("far camera", &|m| m.images.get_mut(&2).unwrap().tvec[0] = 1e300, "from the origin"),

@@ -182,7 +182,7 @@ pub fn check_camera_for_image(camera: &Camera, width: u32, height: u32) -> std::
         return Err(format!("the intrinsic matrix's last row is {bottom:?}, not [0, 0, 1]"));
     }
     let distance = camera.center().norm();
-    if !(distance <= MAX_CAMERA_DISTANCE) {
+    if distance.is_nan() || distance > MAX_CAMERA_DISTANCE {
         return Err(format!(
             "the camera is {distance:e} units from the origin (at most {MAX_CAMERA_DISTANCE:e}), where f64 keeps no \
              digit of the scene's detail; check the extrinsic's translation"
