@@ -5,8 +5,10 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+/// The binary built with these tests; `CDSMVS_RUN` runs them against another build (an older
+/// one, to see which cases it fails).
 fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
+    Command::new(std::env::var_os("CDSMVS_RUN").unwrap_or_else(|| env!("CARGO_BIN_EXE_cdsmvs-run").into()))
 }
 
 fn example() -> PathBuf {

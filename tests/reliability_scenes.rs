@@ -13,8 +13,10 @@ use cdsmvs::scene::colmap::{
 use cdsmvs::scene::{unique_view_names, Scene, SceneOptions};
 use nalgebra::{Rotation3, UnitQuaternion};
 
+/// The binary built with these tests; `CDSMVS_RUN` runs them against another build (an older
+/// one, to see which cases it fails).
 fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
+    Command::new(std::env::var_os("CDSMVS_RUN").unwrap_or_else(|| env!("CARGO_BIN_EXE_cdsmvs-run").into()))
 }
 
 fn example() -> PathBuf {
@@ -35,7 +37,9 @@ fn colmap_project(root: &Path, names: &[&str]) -> ColmapModel {
         let img = image::open(&v.image_path).unwrap();
         let path = root.join("images").join(name);
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
-        img.save(&path).unwrap();
+        // A name without an image extension (`x_0.png_2`) holds a PNG: images are read by content.
+        img.save_with_format(&path, image::ImageFormat::from_path(&path).unwrap_or(image::ImageFormat::Png))
+            .unwrap();
         let k = v.camera.k;
         let id = i as u32 + 1;
         m.cameras.insert(
@@ -412,5 +416,38 @@ fn tiff_images_in_subfolders_run_with_outputs_named_apart() {
         .collect();
     assert_eq!(pfms.len(), 3, "one depth map per view: {pfms:?}");
     assert_eq!(std::fs::read_dir(ws.join("images")).unwrap().count(), 3, "one workspace image per view");
+    assert!(out.is_file());
+}
+
+#[test]
+fn image_names_whose_unique_names_would_collide_run_to_the_end() {
+    // `x/0.png` and `x_0.png` both flatten to `x_0.png`; the second became `x_0.png_2`, the name of
+    // the third: two views of one name, and fusion failed after every depth map.
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("p");
+    colmap_project(&root, &["x/0.png", "x_0.png", "x_0.png_2"]);
+    let out = tmp.path().join("fused.ply");
+    let o = bin().arg(&root).args(QUICK).arg("-q").arg("--out").arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.is_file());
+}
+
+#[test]
+fn an_mvsnet_folder_of_tiff_images_runs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = tmp.path().join("tif");
+    for sub in ["images", "cams"] {
+        std::fs::create_dir_all(s.join(sub)).unwrap();
+    }
+    for i in 0..3 {
+        let n = format!("{i:08}");
+        let img = image::open(example().join(format!("images/{n}.jpg"))).unwrap();
+        img.save(s.join(format!("images/{n}.tif"))).unwrap();
+        std::fs::copy(example().join(format!("cams/{n}_cam.txt")), s.join(format!("cams/{n}_cam.txt")))
+            .unwrap();
+    }
+    let out = tmp.path().join("fused.ply");
+    let o = bin().arg(&s).args(QUICK).arg("-q").arg("--out").arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(out.is_file());
 }

@@ -1,4 +1,4 @@
-//! MVSNet scene layout: `images/<stem>.{jpg,jpeg,png}`, `cams/<stem>_cam.txt`, `pair.txt`.
+//! MVSNet scene layout: `images/<stem>.{jpg,jpeg,png,tif,tiff}`, `cams/<stem>_cam.txt`, `pair.txt`.
 //!
 //! Stems are usually `%08d`; any stem works as long as image and cam file share it (numeric stems
 //! also match across zero padding, e.g. `1.jpg` with `00000001_cam.txt`). When `pair.txt` is missing
@@ -18,7 +18,7 @@ use crate::io::images::image_size;
 /// Sources kept per view when ranking by geometry (as many as a DTU `pair.txt` lists).
 pub const GEOMETRIC_SOURCES: usize = 10;
 
-const IMAGE_EXTS: [&str; 3] = ["jpg", "jpeg", "png"];
+const IMAGE_EXTS: [&str; 5] = ["jpg", "jpeg", "png", "tif", "tiff"];
 
 fn list_dir(dir: &Path) -> Result<Vec<PathBuf>> {
     let rd = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
@@ -109,7 +109,7 @@ pub fn open(root: &Path) -> Result<Scene> {
         };
         let Some(img_stem) = img_stem else {
             return Err(Error::Scene(format!(
-                "{}: no image for this camera; expected {}/{stem}.jpg (or .jpeg/.png)",
+                "{}: no image for this camera; expected {}/{stem}.jpg (or .jpeg/.png/.tif/.tiff)",
                 cam_path.display(),
                 images_dir.display()
             )));
