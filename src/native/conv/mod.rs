@@ -14,6 +14,8 @@ use crate::native::isa::{Isa, Level};
 
 mod bf16;
 mod tile;
+mod winograd;
+pub use winograd::MAX_M as MAX_FAST_ROWS;
 use tile::Tile;
 
 use crate::native::isa::Bf16;
@@ -247,6 +249,8 @@ pub struct ConvWeights {
     pub relu: bool,
     /// The groups' weights as bf16 pairs (see [`ConvWeights::into_bf16`]).
     bf16: Option<Bf16Weights>,
+    /// The fast (Winograd) form, if chosen (see [`ConvWeights::use_fast`]).
+    fast: Option<Box<winograd::Fast>>,
 }
 
 /// The bf16 form of a convolution's weights: per group `[pair of planes][ky][kx][g]`, or `None`
@@ -301,7 +305,7 @@ impl ConvWeights {
             o0 += g;
         }
         let bias = bias.map_or_else(|| vec![0.0; cout], <[f32]>::to_vec);
-        Ok(Self { cin, cout, kh, kw, groups, rows, bias, relu: false, bf16: None })
+        Ok(Self { cin, cout, kh, kw, groups, rows, bias, relu: false, bf16: None, fast: None })
     }
 
     /// The same convolution in bf16 (weights and inputs rounded to bf16, fp32 accumulation): it
@@ -373,6 +377,38 @@ impl ConvWeights {
             }
         }
         self.groups = groups;
+    }
+
+    /// Runs this convolution as Winograd's F(m, kh) down its columns (`m` output rows per
+    /// tile; see `winograd`), or directly again with `m = 0`. An error for a kernel or `m` the
+    /// transforms do not cover; bf16 weights keep running in bf16.
+    pub fn use_fast(&mut self, m: usize) -> Result<()> {
+        self.fast = match m {
+            0 => None,
+            _ => Some(Box::new(winograd::Fast::new(&self.unpacked(), self.cout, self.cin, (self.kh, self.kw), m)?)),
+        };
+        Ok(())
+    }
+
+    /// Output rows per tile of the fast form (0: direct).
+    pub fn fast_rows(&self) -> usize {
+        self.fast.as_ref().map_or(0, |f| f.tf.m)
+    }
+
+    /// The weights as `[cout][cin][kh][kw]` again.
+    fn unpacked(&self) -> Vec<f32> {
+        let taps = self.kh * self.kw;
+        let mut w = vec![0f32; self.cout * self.cin * taps];
+        for (o0, g, packed) in &self.groups {
+            for i in 0..self.cin {
+                for t in 0..taps {
+                    for o in 0..*g {
+                        w[((o0 + o) * self.cin + i) * taps + t] = packed[(i * taps + t) * g + o];
+                    }
+                }
+            }
+        }
+        w
     }
 
     /// Whether this convolution runs in bf16.
@@ -481,6 +517,9 @@ fn conv_with(
     }
     if h == 0 || w == 0 {
         return Ok(());
+    }
+    if let (Some(fast), None) = (&weights.fast, bf16) {
+        return winograd::conv(isa, input, weights, fast, h, w, out, parallel);
     }
     let ptr = SendPtr(out.data.as_mut_ptr());
     let oplanes = &out.planes;

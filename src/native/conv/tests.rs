@@ -485,3 +485,81 @@ fn mixed_fp32_and_bf16_channels() {
         assert_ne!(bits(&mixed[3 * plane..]), bits(&fp[3 * plane..]), "{case:?}: bf16 channels are fp32's");
     }
 }
+
+/// The fast (Winograd) form against the direct sum: every ISA here, in parallel, serially and
+/// by bands of rows, each kernel size the network has; AVX2 and AVX-512 equal bit for bit, and
+/// run to run.
+#[test]
+fn fast_conv_matches_a_direct_sum() {
+    for &(c, cout, ks, h, w, m) in &[
+        (3, 11, 7, 9, 37, 4),
+        (8, 19, 5, 6, 16, 4),
+        (8, 11, 3, 13, 21, 4),
+        (60, 8, 3, 7, 21, 2),
+        (4, 8, 3, 1, 20, 6),
+        (3, 11, 11, 10, 23, 2),
+        (5, 7, 2, 9, 18, 4),
+    ] {
+        let first = -((ks as isize - 1) / 2);
+        let x: Vec<f32> = (0..c * h * w).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
+        let wt: Vec<f32> = (0..cout * c * ks * ks).map(|i| ((i * 13 % 29) as f32 - 14.0) / 30.0).collect();
+        let bias: Vec<f32> = (0..cout).map(|o| 0.25 * o as f32).collect();
+        let mut p = Padded::zeros(c, h, w, ks / 2);
+        p.rows_mut().for_each(|(i, y, row)| row.copy_from_slice(&x[(i * h + y) * w..(i * h + y + 1) * w]));
+        let want = reference(&x, c, h, w, &wt, cout, ks, first);
+        for relu in [false, true] {
+            let mut weights = ConvWeights::new(&wt, cout, c, ks, Some(&bias)).unwrap();
+            weights.relu = relu;
+            weights.use_fast(m).unwrap();
+            assert_eq!(weights.fast_rows(), m);
+            let planes: Vec<usize> = (0..cout).map(|o| o * h * w).collect();
+            let mut vector: Option<Vec<f32>> = None;
+            for (isa, mode) in Isa::here().into_iter().flat_map(|isa| [(isa, 0), (isa, 1), (isa, 2)]) {
+                let mut out = vec![f32::NAN; cout * h * w];
+                if mode < 2 {
+                    let o = ConvOutput { data: &mut out, planes: planes.clone(), stride: w };
+                    conv_with(isa, &p.input(first).unwrap(), &weights, h, w, o, mode == 0).unwrap();
+                } else {
+                    // Bands of 4 rows (tiles restart at each band, as `dyn_rows` calls them).
+                    for y0 in (0..h).step_by(4) {
+                        let bh = (h - y0).min(4);
+                        let o = ConvOutput {
+                            data: &mut out,
+                            planes: planes.iter().map(|p| p + y0 * w).collect(),
+                            stride: w,
+                        };
+                        conv_with(isa, &p.input_from(y0, first).unwrap(), &weights, bh, w, o, false).unwrap();
+                    }
+                }
+                for (a, b) in out.iter().zip(&want) {
+                    let b = if relu { b.max(0.0) } else { *b };
+                    assert!(
+                        (a - b).abs() < 2e-4 * (1.0 + b.abs()),
+                        "fast F({m},{ks}) {c}->{cout} {h}x{w} relu {relu} {isa} mode {mode}: {a} vs {b}"
+                    );
+                }
+                if isa.is_vector() && mode < 2 {
+                    match &vector {
+                        None => vector = Some(out),
+                        Some(v) => assert!(
+                            v.iter().zip(&out).all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "fast F({m},{ks}) {c}->{cout}: {isa} mode {mode} differs in bits from the first vector run"
+                        ),
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn fast_forms_only_for_what_the_transforms_cover() {
+    let wt = vec![0.5f32; 2 * 3 * 9];
+    let mut w = ConvWeights::new(&wt, 2, 3, 3, None).unwrap();
+    assert!(w.use_fast(MAX_FAST_ROWS + 1).is_err());
+    let mut one = ConvWeights::new(&wt[..6], 2, 3, 1, None).unwrap();
+    assert!(one.use_fast(4).is_err());
+    w.use_fast(4).unwrap();
+    w.use_fast(0).unwrap();
+    assert_eq!(w.fast_rows(), 0);
+}
