@@ -3,7 +3,8 @@
 
 ``scripts/bench_vs_pytorch.py [SCENE] [--views 5 --size 640x512 --refs 4 --threads 2 --rounds 1]
 [--device cpu|cuda[:N]|tensorrt[:N]|openvino] [--backend auto|native|onnx] [--warp auto|host|graph]
-[--cpu-level auto|avx512|avx2|portable] [--precision fp32|bf16] [--torch-device D]``
+[--cpu-level auto|avx512|avx2|portable] [--precision fp32|bf16] [--conv fast|direct|both]
+[--torch-device D]``
 
 Both sides get the same scene, reference views, weights (the published checkpoint and its ONNX
 export in ``build/official``), interval scale and thread count. Each runs as its own process under
@@ -33,6 +34,11 @@ AVX512_BF16), alternating with the reference, and prints two JSON lines from the
 one, then the bf16 one with ``speedup_vs_fp32`` (fp32 ``rust_s`` / bf16 ``rust_s``),
 ``estimate_speedup_vs_fp32``, ``rss_vs_fp32`` and ``parity_vs_fp32`` (|bf16 - fp32| depth in
 intervals). Each line has ``precision``.
+
+``--conv both`` likewise runs the engine with ``--conv direct`` and ``--conv fast`` per round and
+prints the direct line, then the fast one with ``speedup_vs_direct``, ``estimate_speedup_vs_direct``,
+``rss_vs_direct`` and ``parity_vs_direct``; ``--conv fast|direct`` passes one through. Each line
+has ``conv``.
 
 Run from the repository root (``make bench`` does); paths default relative to it.
 """
@@ -218,6 +224,12 @@ def main(argv: list[str] | None = None) -> int:
         help="bf16: also run the engine with --precision bf16 (alternating) and print both lines",
     )
     ap.add_argument(
+        "--conv",
+        choices=["fast", "direct", "both"],
+        default="fast",
+        help="the engine's --conv; both: run direct and fast (alternating) and print both lines",
+    )
+    ap.add_argument(
         "--torch-device",
         default=None,
         help="the reference's torch device (default: cuda:N for --device cuda:N/tensorrt:N, else cpu)",
@@ -290,23 +302,30 @@ def main(argv: list[str] | None = None) -> int:
         times = json.loads((tout / "timings.json").read_text())["seconds_per_view"]
         return [times[f"{r:08d}"] for r in refs], rss / 1024, wall
 
+    def conv_of(variant: str) -> str:
+        """The --conv of a variant (``fp32-direct``: direct; else --conv, fast for both)."""
+        if variant.endswith("-direct"):
+            return "direct"
+        return "fast" if a.conv == "both" else a.conv
+
     def run_rust(
-        rnd: int, precision: str
+        rnd: int, variant: str
     ) -> tuple[list[float], list[float], float, float, dict[str, list[float]]]:
-        rout = work / ("rust" if precision == "fp32" else f"rust-{precision}")
+        precision = variant.removesuffix("-direct")
+        rout = work / ("rust" if variant == "fp32" else f"rust-{variant}")
         cmd = [
             str(a.engine), str(a.scene), "--models", str(a.models), "--size", a.size,
             "--views", str(a.views), "--refs", ref_text, "--depth-dir", str(rout),
             "--out", str(work / "fused.ply"), "--interval-scale", str(a.interval_scale),
             "--threads", threads, "--device", a.device, "--backend", a.backend, "--warp", a.warp,
-            "--cpu-level", a.cpu_level, "--precision", precision, "-q",
+            "--cpu-level", a.cpu_level, "--precision", precision, "--conv", conv_of(variant), "-q",
         ]  # fmt: skip
         renv = dict(
             env,
             RUST_LOG="cdsmvs=info,cdsmvs::engine=debug,cdsmvs_run=info",
             NO_COLOR="1",
         )
-        log_path = work / f"rust-{precision}{rnd}.log"
+        log_path = work / f"rust-{variant}{rnd}.log"
         wall, rss, log = run_measured(cmd, renv, log_path)
         est, gaps = engine_view_times(log)
         if any(n not in est for n in names):
@@ -326,6 +345,9 @@ def main(argv: list[str] | None = None) -> int:
         ]
 
     precisions = ["fp32"] if a.precision == "fp32" else ["fp32", a.precision]
+    if a.conv == "both":
+        precisions = ["fp32-direct", *precisions]
+    first = precisions[0]
     sides = ["torch"] if a.only in (None, "torch") else []
     if a.only in (None, "rust"):
         sides += [f"rust-{p}" for p in precisions]
@@ -375,8 +397,8 @@ def main(argv: list[str] | None = None) -> int:
         return percentiles(np.concatenate(errs))
 
     lines: list[dict[str, object]] = []
-    for p in precisions if gg["fp32"] else []:
-        line = dict(result, precision=p)
+    for p in precisions if gg[first] else []:
+        line = dict(result, precision=p.removesuffix("-direct"), conv=conv_of(p))
         line["rust_s"] = statistics.median(after_warmup(gg[p]))
         line["rust_estimate_s"] = statistics.median(after_warmup(ee[p]))
         line["rust_per_view_s"] = gg[p]
@@ -386,12 +408,22 @@ def main(argv: list[str] | None = None) -> int:
         line["rust_rss_mb"] = rss_of[p]
         line["rust_wall_s"] = wall_of[p]
         out_dir = work / ("rust" if p == "fp32" else f"rust-{p}")
+        if a.conv == "both" and p == "fp32":
+            base = lines[0]
+            line["speedup_vs_direct"] = base["rust_s"] / line["rust_s"]  # type: ignore[operator]
+            line["estimate_speedup_vs_direct"] = (
+                base["rust_estimate_s"] / line["rust_estimate_s"]  # type: ignore[operator]
+            )
+            line["rss_vs_direct"] = line["rust_rss_mb"] / base["rust_rss_mb"]  # type: ignore[operator]
+            line["parity_vs_direct"] = depth_errors(out_dir, work / "rust-fp32-direct")
         if a.only is None:
             line["time_ratio"] = line["rust_s"] / result["torch_s"]  # type: ignore[operator]
             line["rss_ratio"] = line["rust_rss_mb"] / result["torch_rss_mb"]  # type: ignore[operator]
             line["parity"] = depth_errors(out_dir, work / "torch" / "depth_est")
-        if p != "fp32":
-            base = lines[0]
+        if p not in ("fp32", "fp32-direct"):
+            base = next(
+                x for x in lines if x["precision"] == "fp32" and x["conv"] == conv_of("fp32")
+            )
             line["speedup_vs_fp32"] = base["rust_s"] / line["rust_s"]  # type: ignore[operator]
             line["estimate_speedup_vs_fp32"] = (
                 base["rust_estimate_s"] / line["rust_estimate_s"]  # type: ignore[operator]

@@ -337,6 +337,7 @@ fn fuzz_store(
         resolution: "exact 16x8".into(),
         temperature: 0.01,
         bbox_margin: 0.02,
+        conv: "fast".into(),
     };
     let camera = cdsmvs::Camera::new(
         nalgebra::Matrix3::new(20.0, 0.0, 8.0, 0.0, 20.0, 4.0, 0.0, 0.0, 1.0),

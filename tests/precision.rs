@@ -1,12 +1,12 @@
 //! `precision = bf16` with the published weights: against fp32 and the golden fixtures, its
-//! determinism, and the option's errors.
+//! determinism, and the option's errors; likewise `conv = fast` against `conv = direct`.
 
 mod common;
 
 use cdsmvs::engine::{BackendKind, Engine, EngineOptions};
 use cdsmvs::io::models::ModelSet;
-use cdsmvs::native::{Bf16, CpuLevel, Precision};
-use common::{fixture_problem, official_models, percentile, shared_file, Npz};
+use cdsmvs::native::{Bf16, ConvAlgorithm, CpuLevel, Precision};
+use common::{assert_meets_fixture, fixture_problem, official_models, percentile, shared_file, Npz};
 
 /// The accuracy goal of docs/precision.md, in depth intervals: p99 and p99.9 of |bf16 - x|.
 const P99: f64 = 0.05;
@@ -109,4 +109,66 @@ fn precision_option_errors() {
         }
     }
     assert!(EngineOptions { cpu_level: CpuLevel::Portable, ..bf16 }.validate().is_err());
+}
+
+/// The accuracy goal of the fast convolutions (docs/precision.md), in depth intervals: p99 and
+/// p99.9 of |fast - direct|.
+const FAST_P99: f64 = 0.01;
+const FAST_P999: f64 = 0.03;
+
+fn check_fast(name: &str) {
+    let (Some(models), Some(path)) = (official_models(), shared_file(&format!("fixtures/official/{name}")))
+    else {
+        return;
+    };
+    if !cdsmvs::native::NativeBackend::available() {
+        eprintln!("skipping: no AVX-512 or AVX2 here, the native kernels are not checked");
+        return;
+    }
+    let npz = Npz::open(&path);
+    let problem = fixture_problem(&npz);
+    let iv = problem.range.interval;
+    let run = |conv: ConvAlgorithm, threads: usize| {
+        let o = EngineOptions { conv, ..options(Precision::Fp32, threads) };
+        Engine::new(ModelSet::open(&models).unwrap(), o).unwrap()
+    };
+    let direct = run(ConvAlgorithm::Direct, 2).estimate(&problem).unwrap();
+    let engine = run(ConvAlgorithm::Fast, 2);
+    let fast = engine.estimate(&problem).unwrap();
+    // Deterministic: the same bits again, and with one thread as with two.
+    assert!(engine.estimate(&problem).unwrap().depth == fast.depth, "{name}: two fast estimates differ");
+    let one = run(ConvAlgorithm::Fast, 1).estimate(&problem).unwrap();
+    assert!(one.depth == fast.depth, "{name}: fast on 1 and 2 threads differs");
+    assert!(fast.depth != direct.depth, "{name}: fast computed exactly what direct did");
+    let f = |d: &ndarray::Array2<f32>| d.iter().map(|v| f64::from(*v)).collect::<Vec<_>>();
+    let (p99, p999) = errors(f(&fast.depth).into_iter(), f(&direct.depth).into_iter(), iv);
+    eprintln!("{name}: fast vs direct refined depth p99 {p99:.4} p99.9 {p999:.4} intervals");
+    assert!(p99 <= FAST_P99 && p999 <= FAST_P999, "{name}: fast vs direct p99 {p99} p99.9 {p999}");
+    // The golden fixture at its own tolerances, as direct meets it.
+    assert_meets_fixture(&format!("{name} conv=fast"), &fast, &problem, &npz);
+}
+
+#[test]
+fn fast_conv_ref0_640x512_meets_direct_and_fixture() {
+    check_fast("dtu_scan24_ref0_640x512_v5.npz");
+}
+
+#[test]
+fn fast_conv_ref30_640x512_meets_direct_and_fixture() {
+    check_fast("dtu_scan24_ref30_640x512_v5.npz");
+}
+
+/// `conv` parses by name, defaults to fast, and an unknown name is refused on the command line.
+#[test]
+fn conv_option_parses_and_defaults_to_fast() {
+    assert_eq!(EngineOptions::default().conv, ConvAlgorithm::Fast);
+    assert_eq!("direct".parse::<ConvAlgorithm>().unwrap(), ConvAlgorithm::Direct);
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/synthetic"))
+        .args(["--out", "/nonexistent-cdsmvs/x.ply", "--conv", "fft"])
+        .output()
+        .expect("run cdsmvs-run");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && !err.contains("panicked"), "{err}");
+    assert!(err.contains("--conv") && err.contains("expected direct or fast"), "{err}");
 }

@@ -148,6 +148,9 @@ pub struct EngineOptions {
     /// The precision of the native convolutions (default fp32); bf16 needs AVX512_BF16 and
     /// the native backend (see docs/precision.md).
     pub precision: crate::native::Precision,
+    /// How the native kernels compute convolutions (default fast: Winograd in the layers where
+    /// it meets the accuracy goal, docs/performance.md); no effect on the ONNX backend.
+    pub conv: crate::native::ConvAlgorithm,
 }
 
 impl Default for EngineOptions {
@@ -168,6 +171,7 @@ impl Default for EngineOptions {
             cpu_level: crate::native::CpuLevel::Auto,
             warp: WarpPath::Auto,
             precision: crate::native::Precision::Fp32,
+            conv: crate::native::ConvAlgorithm::Fast,
         }
     }
 }

@@ -20,7 +20,7 @@ use crate::native::feature_net::{FeatureNet, Features};
 use crate::native::head;
 use crate::native::refine::RefineNet;
 use crate::native::visibility::VisNet;
-use crate::native::Isa;
+use crate::native::{ConvAlgorithm, Isa};
 use crate::onnx::runtime::{environment, graph_constants, SessionOptions};
 
 // The layers `Precision::Bf16` runs in bf16: those that met the accuracy goal (DTU depth
@@ -35,6 +35,29 @@ const BF16_FEATURE_LAYERS: &[&str] = &["inner2", "out3"];
 const BF16_BODY_LAYERS: &[usize] = &[];
 /// Whether each U-Net's `conv0` (on the cost volume) runs in bf16.
 const BF16_CONV0: bool = false;
+
+// The convolutions `ConvAlgorithm::Fast` runs as Winograd F(m, r) down the kernel's columns:
+// those that met the accuracy goal (DTU depth against direct within p99 0.01 and p99.9 0.03
+// depth intervals) and ran faster than the direct tiles, by measurement (docs/performance.md has
+// every layer's numbers, docs/precision.md the accuracy).
+// The 3x3 branches on 3 to 19 channels, `conv2` and `conv0` stay direct: their fast forms
+// ran slower (the transforms cost more than the 2x fewer multiply-adds save on so few channels).
+/// Feature network branches as `(layer, kernel size, m)`.
+const FAST_FEATURE_BRANCHES: &[(&str, usize, usize)] = &[
+    ("conv00", 7, 6),
+    ("conv00", 11, 4),
+    ("conv01", 5, 4),
+    ("conv01", 7, 6),
+    ("conv10", 5, 6),
+    ("conv11", 5, 6),
+    ("conv20", 3, 6),
+    ("conv21", 3, 6),
+    ("out1", 3, 6),
+];
+/// 3D U-Net layers `(k, m)` of every stage (`conv2`, `conv4`, `conv6`).
+const FAST_BODY_LAYERS: &[(usize, usize)] = &[(4, 4), (6, 4)];
+/// `m` of each U-Net's `conv0` (0: direct).
+const FAST_CONV0: usize = 0;
 
 /// The weights of every native kernel.
 pub struct NativeBackend {
@@ -110,7 +133,12 @@ impl NativeBackend {
             }
             body.iter_mut().for_each(|b| b.use_bf16(cpu, BF16_BODY_LAYERS));
         }
-        tracing::debug!("native kernels: {isa}, {}", options.precision);
+        if options.conv == ConvAlgorithm::Fast {
+            features.use_fast(FAST_FEATURE_BRANCHES).map_err(fix)?;
+            body.iter_mut().try_for_each(|b| b.use_fast(FAST_BODY_LAYERS))?;
+            conv0.iter_mut().try_for_each(|w| w.use_fast(FAST_CONV0))?;
+        }
+        tracing::debug!("native kernels: {isa}, {}, {} convolutions", options.precision, options.conv);
         Ok(Self { features, conv0, vis, body, refine: RefineNet::load(&map)?, isa })
     }
 }

@@ -105,6 +105,22 @@ impl Body {
         }
     }
 
+    /// Runs the stride-1 layers `conv2`, `conv4`, `conv6` listed in `layers` as `(k, m)`
+    /// through Winograd F(m, 3) down their rows (see [`ConvWeights::use_fast`]).
+    pub(crate) fn use_fast(&mut self, layers: &[(usize, usize)]) -> Result<()> {
+        for &(k, m) in layers {
+            match k {
+                2 | 4 | 6 => self.same[k / 2 - 1].use_fast(m)?,
+                _ => {
+                    return Err(Error::Model(format!(
+                        "fast convolution: U-Net layer conv{k} has no fast form"
+                    )))
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// `coarse` `[16][D/2][H/2][W/2]` from `skip` `[8][D][H][W]` (sides multiples of 8).
     pub(crate) fn coarse(
         &self,

@@ -3,6 +3,7 @@
 
 #[macro_use]
 pub(crate) mod simd;
+pub mod algorithm;
 mod backend;
 pub mod conv;
 pub(crate) mod cost_body;
@@ -17,6 +18,7 @@ pub(crate) mod vector;
 pub mod visibility;
 pub mod weights;
 
+pub use algorithm::ConvAlgorithm;
 pub use backend::NativeBackend;
 pub use isa::{Bf16, CpuLevel, Isa};
 pub use precision::Precision;

@@ -49,6 +49,13 @@ pub struct EstimateSettings {
     pub temperature: f64,
     /// Middlebury's bounding-box margin (it sets the depth ranges).
     pub bbox_margin: f64,
+    /// `--conv`: `direct` or `fast` (records from before the option were direct).
+    #[serde(default = "direct_conv")]
+    pub conv: String,
+}
+
+fn direct_conv() -> String {
+    "direct".into()
 }
 
 impl EstimateSettings {
@@ -71,6 +78,7 @@ impl EstimateSettings {
             resolution,
             temperature: options.temperature,
             bbox_margin,
+            conv: options.conv.name().into(),
         })
     }
 
@@ -322,6 +330,7 @@ mod tests {
             resolution: "max-size 1600".into(),
             temperature: 0.01,
             bbox_margin: 0.02,
+            conv: "fast".into(),
         }
     }
 
@@ -333,6 +342,18 @@ mod tests {
         assert_eq!(a.differences(&b), vec![("numdepth".to_string(), "192".to_string(), "96".to_string())]);
         assert_eq!(flag_of("numdepth"), "--numdepth");
         assert_eq!(flag_of("interval_scale"), "--interval-scale");
+        // A store made with --conv direct is not reused by --conv fast (nor one from before the
+        // option, which read as direct).
+        let c = EstimateSettings { conv: "direct".into(), ..settings() };
+        assert_eq!(
+            a.differences(&c),
+            vec![("conv".to_string(), "\"fast\"".to_string(), "\"direct\"".to_string())]
+        );
+        assert_eq!(flag_of("conv"), "--conv");
+        let mut old = serde_json::to_value(&a).unwrap();
+        old.as_object_mut().unwrap().remove("conv");
+        let old: EstimateSettings = serde_json::from_value(old).unwrap();
+        assert_eq!(old.conv, "direct");
     }
 
     #[test]

@@ -8,7 +8,7 @@ use cdsmvs::engine::{
 };
 use cdsmvs::io::models::{default_models_search, ModelSet, ModelsSearch};
 use cdsmvs::io::outputs::{check_files_not_input, Inputs};
-use cdsmvs::native::{CpuLevel, Precision};
+use cdsmvs::native::{ConvAlgorithm, CpuLevel, Precision};
 use cdsmvs::onnx::Device;
 use cdsmvs::pipeline::{depth_output_paths, reference_colors, write_depth_outputs};
 use cdsmvs::Camera;
@@ -33,7 +33,8 @@ use crate::scene::{extrinsic_array, k_array, PyScene};
 /// ``"cuda:0"``, ``"tensorrt:0"``, ``"openvino"``, ``"coreml"``: one device), ``warp``
 /// (``"auto"``, ``"host"``, ``"graph"``: where the cost volume is built), ``cpu_level``
 /// (``"auto"``, ``"avx512"``, ``"avx2"``, ``"portable"``: the native kernels' instructions), ``precision``
-/// (``"fp32"``, ``"bf16"``: the native convolutions' number format, bf16 on CPUs with AVX512_BF16); the network size is ``size=(w, h)``
+/// (``"fp32"``, ``"bf16"``: the native convolutions' number format, bf16 on CPUs with AVX512_BF16), ``conv``
+/// (``"fast"``, ``"direct"``: Winograd convolutions in the layers where they meet the accuracy goal, or none); the network size is ``size=(w, h)``
 /// (multiples of 64), else ``max_size`` (long side, rounded down to multiples of 64), with
 /// ``pad=True`` keeping the pixels and padding instead of resizing.
 ///
@@ -80,7 +81,7 @@ impl PyEngine {
     #[pyo3(signature = (models=None, *, views=None, numdepth=None, ndepths=None, ratios=None,
                         interval_scale=None, size=None, max_size=None, pad=false, threads=None,
                         temperature=None, ort_library=None, backend=None, lean_memory=None,
-                        device=None, warp=None, cpu_level=None, precision=None))]
+                        device=None, warp=None, cpu_level=None, precision=None, conv=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -102,6 +103,7 @@ impl PyEngine {
         warp: Option<&str>,
         cpu_level: Option<&str>,
         precision: Option<&str>,
+        conv: Option<&str>,
     ) -> PyResult<Self> {
         let d = EngineOptions::default();
         // The models the wheel installed (found by the Python side from the package's record).
@@ -148,6 +150,10 @@ impl PyEngine {
             precision: match precision {
                 Some(t) => t.parse::<Precision>().map_err(to_py)?,
                 None => d.precision,
+            },
+            conv: match conv {
+                Some(t) => t.parse::<ConvAlgorithm>().map_err(to_py)?,
+                None => d.conv,
             },
             ..d
         };
@@ -231,6 +237,7 @@ impl PyEngine {
         d.set_item("warp", o.warp.name())?;
         d.set_item("cpu_level", o.cpu_level.name())?;
         d.set_item("precision", o.precision.name())?;
+        d.set_item("conv", o.conv.name())?;
         Ok(d)
     }
 

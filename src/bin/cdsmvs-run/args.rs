@@ -94,6 +94,10 @@ pub(crate) struct EngineArgs {
     /// accumulation, in the layers docs/precision.md lists; CPUs with AVX512_BF16, native backend).
     #[arg(long, default_value = "fp32")]
     pub(crate) precision: cdsmvs::native::Precision,
+    /// How the native kernels compute convolutions: fast (Winograd, in the layers
+    /// docs/performance.md lists, within 0.01 depth intervals p99 of direct) or direct.
+    #[arg(long, default_value = "fast")]
+    pub(crate) conv: cdsmvs::native::ConvAlgorithm,
     /// Where the network runs: `cpu`, `cuda[:N]`, `tensorrt[:N]`, `openvino` or `coreml`; a list of GPUs
     /// (cuda:0,1) deals the reference views over them, one engine each (one-shot runs; give each
     /// `estimate` shard its own device).
@@ -209,6 +213,7 @@ pub(crate) fn engine_options(e: &EngineArgs, threads: usize) -> Result<(EngineOp
         backend: e.backend,
         cpu_level: e.cpu_level,
         precision: e.precision,
+        conv: e.conv,
         device: Device::Cpu,
         lean_memory: match e.lean_memory {
             Lean::Auto => None,

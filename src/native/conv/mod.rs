@@ -13,10 +13,11 @@ use crate::error::{Error, Result};
 use crate::native::isa::{Isa, Level};
 
 mod bf16;
+mod mix;
 mod tile;
 mod winograd;
-pub use winograd::MAX_M as MAX_FAST_ROWS;
 use tile::Tile;
+pub use winograd::MAX_M as MAX_FAST_ROWS;
 
 use crate::native::isa::Bf16;
 #[cfg(test)]
@@ -385,7 +386,13 @@ impl ConvWeights {
     pub fn use_fast(&mut self, m: usize) -> Result<()> {
         self.fast = match m {
             0 => None,
-            _ => Some(Box::new(winograd::Fast::new(&self.unpacked(), self.cout, self.cin, (self.kh, self.kw), m)?)),
+            _ => Some(Box::new(winograd::Fast::new(
+                &self.unpacked(),
+                self.cout,
+                self.cin,
+                (self.kh, self.kw),
+                m,
+            )?)),
         };
         Ok(())
     }

@@ -12,6 +12,7 @@ use std::cell::RefCell;
 
 use rayon::prelude::*;
 
+use super::mix::{mix, Mix};
 use super::{conv_with, ConvInput, ConvOutput, ConvWeights, SendPtr, MAX_ROWS};
 use crate::error::{Error, Result};
 use crate::native::Isa;
@@ -22,7 +23,7 @@ const POINTS: [f64; 14] =
     [0.0, 1.0, -1.0, 2.0, -2.0, 0.5, -0.5, 3.0, -3.0, 1.0 / 3.0, -1.0 / 3.0, 4.0, -4.0, 0.25];
 
 /// Largest output rows per tile.
-pub const MAX_M: usize = 8;
+pub const MAX_M: usize = 6;
 
 /// Bytes of transformed input and partial outputs one band of tile rows may hold.
 const BAND_BYTES: usize = 768 << 10;
@@ -109,7 +110,13 @@ pub(super) struct Fast {
 
 impl Fast {
     /// From `[cout][cin][kh][kw]` weights, `m` output rows per tile.
-    pub(super) fn new(weight: &[f32], cout: usize, cin: usize, (kh, kw): (usize, usize), m: usize) -> Result<Self> {
+    pub(super) fn new(
+        weight: &[f32],
+        cout: usize,
+        cin: usize,
+        (kh, kw): (usize, usize),
+        m: usize,
+    ) -> Result<Self> {
         let tf = Transform::new(m, kh)?;
         let parts = (0..tf.t)
             .map(|a| {
@@ -130,53 +137,18 @@ impl Fast {
 }
 
 thread_local! {
-    /// Each thread's band buffers (transformed input, then partial outputs), reused across calls.
+    /// Each thread's band buffers (transformed input, partial outputs, a zero row), reused
+    /// across calls.
     static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-}
-
-/// `dst = sum_k coef[k] * rows[k]` over the rows present (absent rows are zero), in order.
-#[inline(always)]
-fn combine(coef: &[f32], rows: &[Option<&[f32]>], dst: &mut [f32]) {
-    let n = dst.len();
-    let mut first = true;
-    for (&c, row) in coef.iter().zip(rows) {
-        let Some(row) = row else { continue };
-        if c == 0.0 {
-            continue;
-        }
-        let row = &row[..n];
-        if first {
-            for (d, &s) in dst.iter_mut().zip(row) {
-                *d = c * s;
-            }
-            first = false;
-        } else {
-            for (d, &s) in dst.iter_mut().zip(row) {
-                *d += c * s;
-            }
-        }
-    }
-    if first {
-        dst.fill(0.0);
-    }
-}
-
-/// `dst = relu?(bias + sum_a at[a] * rows[a])`.
-#[inline(always)]
-fn finish(at: &[f32], rows: &[Option<&[f32]>], bias: f32, relu: bool, dst: &mut [f32]) {
-    combine(at, rows, dst);
-    for d in dst.iter_mut() {
-        *d += bias;
-    }
-    if relu {
-        for d in dst.iter_mut() {
-            *d = d.max(0.0);
-        }
-    }
 }
 
 /// [`super::conv`] of `wt` through its fast form `fast` (checked by the caller: planes,
 /// bounds, disjoint outputs, `h, w > 0`).
+///
+/// Layouts of a band of `n` tile rows: the transformed input `[plane][row][a][cols]` (row `j`
+/// of tiles at `origin + j`, as the direct tiles read their taps from `origin` on), so one
+/// plane's `t` transformed rows are one run and part `a` reads planes with row stride
+/// `t * cols`; the parts' outputs `[o][j][a][w]` likewise.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn conv(
     isa: Isa,
@@ -192,13 +164,16 @@ pub(super) fn conv(
     let (cin, cout) = (wt.cin, wt.cout);
     let (cols, origin) = (input.cols, input.origin);
     let tiles = h.div_ceil(m);
+    // Bands of whole tiles of the parts (no phantom rows but the last band's).
+    let tr = fast.parts[0].tile_rows().max(super::tile::AVX2_ROWS);
     let per_tile_row = 4 * t * (cin * cols + cout * w);
-    let mut nb = (BAND_BYTES / per_tile_row.max(1)).clamp(1, tiles);
+    let mut nb = (BAND_BYTES / per_tile_row.max(1)) / tr * tr;
     if parallel {
         // Enough bands for both cores (results do not depend on the bands: tiles start at
         // multiples of m from row 0 either way).
-        nb = nb.min(tiles.div_ceil(4)).max(1);
+        nb = nb.min(tiles.div_ceil(4).next_multiple_of(tr));
     }
+    let nb = nb.max(tr).min(tiles);
     let ptr = SendPtr(out.data.as_mut_ptr());
     let (oplanes, ostride) = (&out.planes, out.stride);
     let band = |b: usize| -> Result<()> {
@@ -206,55 +181,80 @@ pub(super) fn conv(
         let j0 = b * nb;
         let n = nb.min(tiles - j0);
         let vrows = origin + n + MAX_ROWS - 1;
-        let plane = vrows * cols;
-        let (vlen, mlen) = (t * cin * plane, t * cout * n * w);
+        let (vlen, mlen) = (cin * vrows * t * cols, cout * n * t * w);
         SCRATCH.with(|s| -> Result<()> {
             let mut s = s.borrow_mut();
-            if s.len() < vlen + mlen {
-                s.resize(vlen + mlen, 0.0);
+            if s.len() < vlen + mlen + cols {
+                s.resize(vlen + mlen + cols, 0.0);
             }
-            let (v, mm) = s.split_at_mut(vlen);
-            let mm = &mut mm[..mlen];
-            // Rows of the transformed planes hold row j of tiles at `origin + j` (the tiles read
-            // their taps from `origin` on); rows past the input are zero.
+            let (v, rest) = s.split_at_mut(vlen);
+            let (mm, zero) = rest.split_at_mut(mlen);
+            let zero = &mut zero[..cols];
+            zero.fill(0.0);
+            let (zero, vp) = (zero.as_ptr(), v.as_mut_ptr());
+            let mut src = [std::ptr::null(); 16];
+            let mut dst = [std::ptr::null_mut(); 16];
             for i in 0..cin {
                 for j in 0..n {
-                    let rows: [Option<&[f32]>; MAX_M + 16] = std::array::from_fn(|k| {
+                    for (k, s) in src.iter_mut().enumerate().take(t) {
                         let y = (j0 + j) * m + k + origin;
-                        (k < t && y < input.rows)
-                            .then(|| &input.data[input.planes[i] + y * input.stride..][..cols])
-                    });
-                    for a in 0..t {
-                        let o = (a * cin + i) * plane + (origin + j) * cols;
-                        let coef = &fast.tf.bt[a * t..(a + 1) * t];
-                        with_simd!(isa, combine(coef, &rows[..t], &mut v[o..o + cols]));
+                        *s = if y < input.rows {
+                            input.data[input.planes[i] + y * input.stride..][..cols].as_ptr()
+                        } else {
+                            zero
+                        };
                     }
+                    let at = ((i * vrows + origin + j) * t) * cols;
+                    for (a, d) in dst.iter_mut().enumerate().take(t) {
+                        // SAFETY: inside `v` (`at + t * cols <= vlen`).
+                        *d = unsafe { vp.add(at + a * cols) };
+                    }
+                    let job = Mix {
+                        coef: &fast.tf.bt,
+                        src: &src[..t],
+                        dst: &dst[..t],
+                        len: cols,
+                        bias: 0.0,
+                        relu: false,
+                    };
+                    // SAFETY: the input rows hold `cols` values (`ConvInput::new` checked), the
+                    // rows written are distinct runs of `v`, which the input does not share.
+                    unsafe { mix(isa, &job) };
                 }
             }
             let v = &*v;
             for (a, part) in fast.parts.iter().enumerate() {
-                let planes = (0..cin).map(|i| (a * cin + i) * plane).collect();
-                let vin = ConvInput::new(v, planes, (vrows, cols, cols), origin, 0)?;
-                let planes = (0..cout).map(|o| (a * cout + o) * n * w).collect();
-                conv_with(isa, &vin, part, n, w, ConvOutput { data: mm, planes, stride: w }, false)?;
+                let planes = (0..cin).map(|i| i * vrows * t * cols + a * cols).collect();
+                let vin = ConvInput::new(v, planes, (vrows, cols, t * cols), origin, 0)?;
+                let planes = (0..cout).map(|o| (o * n * t + a) * w).collect();
+                conv_with(isa, &vin, part, n, w, ConvOutput { data: mm, planes, stride: t * w }, false)?;
             }
-            let mm = &*mm;
-            for o in 0..cout {
+            for (o, &plane) in oplanes.iter().enumerate() {
                 for j in 0..n {
-                    let rows: [Option<&[f32]>; MAX_M + 16] = std::array::from_fn(|a| {
-                        (a < t).then(|| &mm[((a * cout + o) * n + j) * w..][..w])
-                    });
-                    for k in 0..m {
+                    let at = (o * n + j) * t * w;
+                    for (a, s) in src.iter_mut().enumerate().take(t) {
+                        *s = mm[at + a * w..][..w].as_ptr();
+                    }
+                    for (k, d) in dst.iter_mut().enumerate().take(m) {
                         let y = (j0 + j) * m + k;
-                        if y >= h {
-                            break;
-                        }
                         // SAFETY: the caller checked that output planes hold their h x w pixels
                         // and do not overlap; bands write disjoint rows.
-                        let dst = unsafe { std::slice::from_raw_parts_mut(p.0.add(oplanes[o] + y * ostride), w) };
-                        let at = &fast.tf.at[k * t..(k + 1) * t];
-                        with_simd!(isa, finish(at, &rows[..t], wt.bias[o], wt.relu, dst));
+                        *d = if y < h {
+                            unsafe { p.0.add(plane + y * ostride) }
+                        } else {
+                            std::ptr::null_mut()
+                        };
                     }
+                    let job = Mix {
+                        coef: &fast.tf.at,
+                        src: &src[..t],
+                        dst: &dst[..m],
+                        len: w,
+                        bias: wt.bias[o],
+                        relu: wt.relu,
+                    };
+                    // SAFETY: as above; the output does not share the scratch.
+                    unsafe { mix(isa, &job) };
                 }
             }
             Ok(())
@@ -281,7 +281,8 @@ mod tests {
             let d: Vec<f64> = (0..t).map(|k| (k as f64 * 0.37).sin()).collect();
             let g: Vec<f64> = (0..r).map(|k| (k as f64 * 1.3 + 0.2).cos()).collect();
             let u: Vec<f64> = (0..t).map(|a| (0..r).map(|k| tf.g[a * r + k] * g[k]).sum()).collect();
-            let v: Vec<f64> = (0..t).map(|a| (0..t).map(|k| f64::from(tf.bt[a * t + k]) * d[k]).sum()).collect();
+            let v: Vec<f64> =
+                (0..t).map(|a| (0..t).map(|k| f64::from(tf.bt[a * t + k]) * d[k]).sum()).collect();
             for k in 0..m {
                 let y: f64 = (0..t).map(|a| f64::from(tf.at[k * t + a]) * u[a] * v[a]).sum();
                 let want: f64 = (0..r).map(|j| g[j] * d[k + j]).sum();

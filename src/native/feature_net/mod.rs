@@ -351,6 +351,31 @@ impl FeatureNet {
         }
     }
 
+    /// Runs the dynamic layers' branches listed in `branches` as `(layer, kernel size, m)`
+    /// (`conv00` .. `out3`; kernel sizes 3 to 11) through Winograd F(m, kernel) (see
+    /// [`ConvWeights::use_fast`]); an error names a layer or kernel size the network lacks.
+    pub fn use_fast(&mut self, branches: &[(&str, usize, usize)]) -> Result<()> {
+        for &(name, ks, m) in branches {
+            let layer = match name {
+                "conv00" => &mut self.conv00,
+                "conv01" => &mut self.conv01,
+                "conv10" => &mut self.conv10,
+                "conv11" => &mut self.conv11,
+                "conv20" => &mut self.conv20,
+                "conv21" => &mut self.conv21,
+                "out1" => &mut self.out1,
+                "out2" => &mut self.out2,
+                "out3" => &mut self.out3,
+                _ => return Err(Error::Model(format!("fast convolution: no dynamic layer {name}"))),
+            };
+            let branch = layer.merged.iter_mut().find(|b| b.kh == ks).ok_or_else(|| {
+                Error::Model(format!("fast convolution: dynamic layer {name} has no {ks}x{ks} branch"))
+            })?;
+            branch.use_fast(m)?;
+        }
+        Ok(())
+    }
+
     /// The first layer's convolutions of a half-resolution image `[3][h][w]` (`h`, `w`
     /// multiples of 4). They depend on the image alone: a reference view's is shared by its pairs.
     pub fn stem(&self, image: ArrayView3<f32>, isa: Isa, pool: &Pool) -> Result<Stem> {

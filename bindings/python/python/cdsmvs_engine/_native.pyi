@@ -170,6 +170,7 @@ class Engine:
         device: str | None = None,
         warp: Literal["auto", "host", "graph"] | None = None,
         cpu_level: Literal["auto", "avx512", "avx2", "portable"] | None = None,
+        conv: Literal["fast", "direct"] | None = None,
     ) -> None: ...
     def estimate(self, scene: Scene, reference: int | str) -> Estimate:
         """The depth map of view ``reference`` (index or name); releases the GIL."""
