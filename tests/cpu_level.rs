@@ -7,15 +7,16 @@ use std::process::Command;
 
 use cdsmvs::engine::{BackendKind, Engine, EngineOptions, Resolution};
 use cdsmvs::io::models::ModelSet;
-use cdsmvs::native::CpuLevel;
+use cdsmvs::native::{ConvAlgorithm, CpuLevel};
 use cdsmvs::scene::{Scene, SceneOptions};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn engine(level: CpuLevel) -> Engine {
+fn engine(level: CpuLevel, conv: ConvAlgorithm) -> Engine {
     let opts = EngineOptions {
+        conv,
         resolution: Resolution::MaxSize(320),
         views: 3,
         threads: 2,
@@ -28,9 +29,17 @@ fn engine(level: CpuLevel) -> Engine {
 }
 
 /// Engines at different levels live side by side in one process (the level is the engine's,
-/// not the process's); the vector levels agree bit for bit, the portable one to rounding.
+/// not the process's); the vector levels agree bit for bit, the portable one to rounding: with
+/// direct convolutions within 1e-3 intervals p99, with the fast ones (whose transforms amplify
+/// the portable tiles' unfused rounding, 1.5e-3 measured) within their accuracy goal, 0.01.
 #[test]
 fn engines_at_different_levels_in_one_process() {
+    for conv in [ConvAlgorithm::Direct, ConvAlgorithm::Fast] {
+        levels_agree(conv);
+    }
+}
+
+fn levels_agree(conv: ConvAlgorithm) {
     let scene = Scene::open(root().join("examples/synthetic"), &SceneOptions::default()).expect("scene");
     let levels: Vec<CpuLevel> = [CpuLevel::Avx512, CpuLevel::Avx2, CpuLevel::Portable]
         .into_iter()
@@ -42,7 +51,7 @@ fn engines_at_different_levels_in_one_process() {
             ok
         })
         .collect();
-    let engines: Vec<Engine> = levels.iter().map(|&l| engine(l)).collect();
+    let engines: Vec<Engine> = levels.iter().map(|&l| engine(l, conv)).collect();
     let problem = engines[0].problem(&scene, 1).expect("problem");
     let iv = problem.range.interval;
     let depths: Vec<_> = engines.iter().map(|e| e.estimate(&problem).expect("estimate").depth).collect();
@@ -52,10 +61,11 @@ fn engines_at_different_levels_in_one_process() {
             let mut err: Vec<f64> = d.iter().zip(first).map(|(a, b)| f64::from((a - b).abs()) / iv).collect();
             err.sort_by(f64::total_cmp);
             let p99 = err[err.len() * 99 / 100];
-            eprintln!("portable vs {}: p99 {p99:.2e} intervals", levels[0]);
-            assert!(p99 <= 1e-3, "portable kernels differ from {}: p99 {p99} intervals", levels[0]);
+            eprintln!("{conv}: portable vs {}: p99 {p99:.2e} intervals", levels[0]);
+            let most = if conv == ConvAlgorithm::Direct { 1e-3 } else { 0.01 };
+            assert!(p99 <= most, "{conv}: portable kernels differ from {}: p99 {p99} intervals", levels[0]);
         } else {
-            assert!(d == first, "{level} differs from {}", levels[0]);
+            assert!(d == first, "{conv}: {level} differs from {}", levels[0]);
         }
     }
 }

@@ -1,7 +1,8 @@
 //! Rows as linear combinations of rows, the transforms of [`super::winograd`]:
 //! `dst[o] = relu?(sum_k coef[o][k] * src[k] + bias)`, vectorised along the rows. Every lane
-//! takes the same fused multiply-adds in the same order at either width, so AVX-512 and AVX2
-//! agree bit for bit (the portable loop, unfused, as the portable tiles, does not).
+//! takes the same fused multiply-adds in the same order at either width and in the portable
+//! loop (`f32::mul_add`), so AVX-512 and AVX2 agree bit for bit and the portable path rounds the
+//! transforms as they do (its direct tiles, unfused, still differ by rounding).
 
 use crate::native::isa::Level;
 use crate::native::Isa;
@@ -60,7 +61,7 @@ unsafe fn scalar(j: &Mix<'_>) {
         for x in 0..j.len {
             let mut s = j.bias;
             for (c, src) in c.iter().zip(j.src) {
-                s += c * *src.add(x);
+                s = c.mul_add(*src.add(x), s);
             }
             *dst.add(x) = if j.relu { s.max(0.0) } else { s };
         }

@@ -136,6 +136,9 @@ fn fast_conv_error() {
         let rms = (a.iter().zip(&b).map(|(x, y)| f64::from(x - y).powi(2)).sum::<f64>()
             / a.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>())
         .sqrt();
-        eprintln!("{label} F({m},{ks}): max {err:.2e}, max relative {:.2e}, rms relative {rms:.2e}", err / big);
+        eprintln!(
+            "{label} F({m},{ks}): max {err:.2e}, max relative {:.2e}, rms relative {rms:.2e}",
+            err / big
+        );
     }
 }
