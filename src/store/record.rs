@@ -85,6 +85,7 @@ pub fn computation_of(options: &EngineOptions) -> BTreeMap<String, String> {
         ),
         ("device", device.to_string()),
         ("warp", (if options.graph_warp() { "graph" } else { "host" }).to_string()),
+        ("conv", options.conv.name().to_string()),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
@@ -92,9 +93,12 @@ pub fn computation_of(options: &EngineOptions) -> BTreeMap<String, String> {
 }
 
 /// Computation fields whose absence from a record means a known value: every store made before the
-/// field existed computed it so. Fields not listed here (precision, backend, kernels, device,
-/// warp: stores before them may have used any) make a record without them a mismatch.
-pub const LEGACY_DEFAULTS: &[(&str, &str)] = &[];
+/// field existed computed it so (`conv`). Fields not listed here (precision, backend, kernels,
+/// device, warp: stores before them may have used any) make a record without them a mismatch.
+pub const LEGACY_DEFAULTS: &[(&str, &str)] = &[
+    // Stores from before `--conv` computed every layer directly.
+    ("conv", "direct"),
+];
 
 impl EstimateSettings {
     /// The settings of a run with `options` on the models in `models_dir`.
@@ -460,6 +464,20 @@ mod tests {
         assert_eq!(a.differences(&b), vec![("numdepth".to_string(), "192".to_string(), "96".to_string())]);
         assert_eq!(flag_of("numdepth"), "--numdepth");
         assert_eq!(flag_of("interval_scale"), "--interval-scale");
+        // A store made with --conv direct is not reused by --conv fast; one from before the option
+        // reads as direct.
+        let mut c = settings();
+        c.computation.insert("conv".into(), "direct".into());
+        assert_eq!(
+            a.differences(&c),
+            vec![("conv".to_string(), "\"fast\"".to_string(), "\"direct\"".to_string())]
+        );
+        assert_eq!(flag_of("conv"), "--conv");
+        let mut old = serde_json::to_value(&c).unwrap();
+        old.as_object_mut().unwrap().remove("conv");
+        let old: EstimateSettings = serde_json::from_value(old).unwrap();
+        assert!(old.differences(&c).is_empty(), "{:?}", old.differences(&c));
+        assert!(!old.differences(&a).is_empty());
     }
 
     #[test]
