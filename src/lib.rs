@@ -56,6 +56,7 @@
 
 #[macro_use]
 pub mod native;
+pub mod checkpoint;
 pub mod engine;
 pub mod error;
 pub mod fusion;
@@ -64,6 +65,7 @@ pub mod io;
 pub mod limits;
 pub mod onnx;
 pub mod pipeline;
+pub mod reweight;
 pub mod scene;
 pub mod store;
 
