@@ -8,18 +8,25 @@ SHA-256 pinned below, and exports the checkpoint with the project's own exporter
 
 Downloads go to a temporary file beside the final one and are renamed only once their size and
 checksum are right, so a failed, partial or wrong download never leaves a file under the final
-name. The export is written to a temporary folder and renamed the same way.
+name. The export is written to a temporary folder and renamed the same way. Temporary names carry
+the writing process's id, and those of processes that no longer run (a killed download) are
+removed by the next run. A download is given up, with a named error, when it passes its overall
+deadline or when a window of ``WINDOW_S`` seconds brings less than ``MIN_RATE`` bytes per second
+(a server that stops sending, or trickles). What is written is readable by others (folders 0755,
+files 0644). Without torch, ``cdsmvs-run models get NAME`` makes the same set in Rust.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import os
 import shutil
 import sys
 import tempfile
+import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable
@@ -30,8 +37,11 @@ from pathlib import Path
 DEFAULT_BASE_URL = "https://raw.githubusercontent.com/TruongKhang/cds-mvsnet/main"
 DEFAULT_NAME = "both_dtu_blended"
 DEFAULT_OUT = Path("build/published")
-#: Seconds a connection may stay silent before the download is given up.
-TIMEOUT_S = 60.0
+#: Seconds one file may take in all.
+DEADLINE_S = 600.0
+#: Bytes per second each window of ``WINDOW_S`` seconds must bring (and the longest silence).
+MIN_RATE = 4096
+WINDOW_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -123,6 +133,78 @@ class ChecksumMismatchError(PublishedError):
     """The file arrived whole but its SHA-256 is not the pinned one."""
 
 
+class TooSlowError(PublishedError):
+    """The server stopped sending, trickled under the minimum rate or passed the deadline."""
+
+
+class OutputError(PublishedError):
+    """An output folder that is a file, a symbolic link or cannot be written."""
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _temp_pid(name: str) -> int | None:
+    """The writer's process id of a temporary name ``.BASE.PID.XXXX[.part]``, else None."""
+    if not name.startswith("."):
+        return None
+    parts = name[1:].removesuffix(".part").split(".")
+    if len(parts) < 3 or not parts[-2].isdigit():
+        return None
+    return int(parts[-2])
+
+
+def remove_stale_temps(folder: Path) -> list[Path]:
+    """Removes the temporary files and folders of this module's writers that no longer run."""
+    removed: list[Path] = []
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        pid = _temp_pid(p.name)
+        if pid is None or _alive(pid):
+            continue
+        with contextlib.suppress(OSError):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            removed.append(p)
+    return removed
+
+
+def output_folder(path: Path) -> Path:
+    """Creates ``path`` (0755) after checking it is not a file or a symbolic link and can be written."""
+    for p in [path, *path.parents]:
+        if p.is_symlink():
+            raise OutputError(f"{p}: is a symbolic link; give a real folder with --out")
+        if p.exists() and not p.is_dir():
+            raise OutputError(f"{p}: is a file, not a folder; give another --out")
+        if p.exists():
+            break
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot be created ({e.strerror}); give a writable --out") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise OutputError(f"{path}: cannot be written; give a writable --out")
+    return path
+
+
+def _make_readable(folder: Path) -> None:
+    os.chmod(folder, 0o755)
+    for p in folder.rglob("*"):
+        os.chmod(p, 0o755 if p.is_dir() else 0o644)
+
+
 def lookup(name: str) -> Published:
     try:
         return PUBLISHED[name]
@@ -149,21 +231,49 @@ def sha256_of(path: Path) -> str:
     return h.hexdigest()
 
 
-def download(url: str, dest: Path, pinned: PinnedFile, timeout: float = TIMEOUT_S) -> Path:
+def download(
+    url: str,
+    dest: Path,
+    pinned: PinnedFile,
+    deadline: float = DEADLINE_S,
+    min_rate: float = MIN_RATE,
+    window: float = WINDOW_S,
+) -> Path:
     """Fetch ``url`` into ``dest`` atomically, checking the pinned size and SHA-256.
 
     Nothing is left under ``dest`` (nor a temporary file beside it) unless the file is right.
     """
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".part", dir=dest.parent)
+    output_folder(dest.parent)
+    remove_stale_temps(dest.parent)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.{os.getpid()}.", suffix=".part", dir=dest.parent)
     tmp = Path(tmp_name)
     try:
         h = hashlib.sha256()
         received = 0
+        start = window_start = time.monotonic()
+        window_bytes = 0
         try:
-            with os.fdopen(fd, "wb") as out, urllib.request.urlopen(url, timeout=timeout) as resp:
+            with (
+                os.fdopen(fd, "wb") as out,
+                urllib.request.urlopen(url, timeout=min(window, deadline)) as resp,
+            ):
                 while True:
-                    chunk = resp.read(1 << 16)
+                    chunk = resp.read1(1 << 16)
+                    now = time.monotonic()
+                    if now - start > deadline:
+                        raise TooSlowError(
+                            f"{url}: not finished within the deadline of {deadline:.0f} s; try again"
+                        )
+                    window_bytes += len(chunk)
+                    if now - window_start >= window:
+                        rate = window_bytes / (now - window_start)
+                        if rate < min_rate:
+                            raise TooSlowError(
+                                f"{url}: too slow: {rate:.0f} bytes/s over the last "
+                                f"{now - window_start:.0f} s, under the minimum of {min_rate:.0f}; "
+                                "try again later or use a mirror"
+                            )
+                        window_start, window_bytes = now, 0
                     if not chunk:
                         break
                     received += len(chunk)
@@ -181,6 +291,11 @@ def download(url: str, dest: Path, pinned: PinnedFile, timeout: float = TIMEOUT_
                 f"{url}: the connection closed after {received + len(e.partial)} of {pinned.size} bytes; "
                 "run the command again (a partial download is never kept)"
             ) from None
+        except TimeoutError:
+            raise TooSlowError(
+                f"{url}: the server sent nothing for {min(window, deadline):.0f} s; "
+                "try again later or use a mirror"
+            ) from None
         except urllib.error.HTTPError as e:
             raise DownloadFailedError(
                 f"{url}: HTTP {e.code} {e.reason}; check PUBLISHED_URL (files at BASE/pretrained/NAME/FILE)"
@@ -189,6 +304,10 @@ def download(url: str, dest: Path, pinned: PinnedFile, timeout: float = TIMEOUT_
             if isinstance(e, PublishedError):
                 raise
             reason = getattr(e, "reason", e)
+            if isinstance(reason, TimeoutError):
+                raise TooSlowError(
+                    f"{url}: the server did not answer within {min(window, deadline):.0f} s; try again later"
+                ) from None
             raise DownloadFailedError(
                 f"{url}: could not download ({reason}); check the network or PUBLISHED_URL"
             ) from None
@@ -203,6 +322,7 @@ def download(url: str, dest: Path, pinned: PinnedFile, timeout: float = TIMEOUT_
                 f"{url}: SHA-256 {digest} is not the pinned {pinned.sha256}; the file is not the "
                 "published one: use the authors' repository or an unmodified mirror"
             )
+        os.chmod(tmp, 0o644)
         os.replace(tmp, dest)
         return dest
     finally:
@@ -234,13 +354,17 @@ def export(published: Published, checkpoint: Path, models_dir: Path, run: Callab
                 return models_dir
         except (OSError, ValueError):
             pass
-    models_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{models_dir.name}.", dir=models_dir.parent))
+    if models_dir.is_symlink() or (models_dir.exists() and not models_dir.is_dir()):
+        raise OutputError(f"{models_dir}: is a file or a symbolic link, not a models folder; remove it")
+    output_folder(models_dir.parent)
+    remove_stale_temps(models_dir.parent)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{models_dir.name}.{os.getpid()}.", dir=models_dir.parent))
     try:
         code = run(["--checkpoint", str(checkpoint), "--out", str(tmp)])
         if code != 0:
             raise PublishedError(f"exporting {checkpoint} failed (exit {code})")
         (tmp / _STAMP).write_text(json.dumps({"name": published.name, "sha256": pinned.sha256}) + "\n")
+        _make_readable(tmp)
         if models_dir.exists():
             shutil.rmtree(models_dir)
         os.replace(tmp, models_dir)
@@ -271,7 +395,10 @@ def get_published(
     (``out/NAME``) or, with ``download_only``, the download folder."""
     published = lookup(name)
     file_url(base_url, name, "")  # validates the base before anything is written
-    downloads = out / "downloads" / name
+    output_folder(out)
+    downloads = output_folder(out / "downloads" / name)
+    os.chmod(out / "downloads", 0o755)
+    os.chmod(downloads, 0o755)
     files = fetch(published, base_url, downloads)
     if download_only:
         return downloads
@@ -297,6 +424,9 @@ def main(argv: list[str] | None = None) -> int:
         path = get_published(a.name, a.base_url or DEFAULT_BASE_URL, a.out, a.download_only)
     except PublishedError as e:
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"error: OutputError: {e}; give a writable --out", file=sys.stderr)
         return 2
     if a.download_only:
         print(f"checked {a.name} in {path}")

@@ -156,7 +156,7 @@ def test_every_command_line_option_is_in_the_cli_page() -> None:
     exe = require_path(REPO / "target" / "release" / "cdsmvs-run", "cargo build --release")
     page = (REPO / "docs" / "cli.md").read_text(encoding="utf-8")
     missing = []
-    for command in ([], ["estimate"], ["fuse"]):
+    for command in ([], ["estimate"], ["fuse"], ["models", "get"], ["models", "list"]):
         help_text = subprocess.run(
             [str(exe), *command, "--help"], check=True, capture_output=True, text=True
         ).stdout

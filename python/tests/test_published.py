@@ -7,9 +7,11 @@ import hashlib
 import http.server
 import json
 import os
+import stat
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -46,11 +48,20 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             return
         data = path.read_bytes()
         mode = self.server.mode
+        if mode == "silent":
+            time.sleep(5)
+            return
         if mode == "corrupt":
             data = data[:100] + bytes([data[100] ^ 0xFF]) + data[101:]
         self.send_response(200)
         self.send_header("Content-Length", str(len(data)))
         self.end_headers()
+        if mode == "trickle":
+            for b in data[:50]:
+                self.wfile.write(bytes([b]))
+                self.wfile.flush()
+                time.sleep(0.2)
+            return
         if mode == "truncated":
             self.wfile.write(data[: len(data) // 2])
             self.close_connection = True
@@ -207,3 +218,100 @@ def test_make_published_models_equals_official_models(mirror: _Mirror, tmp_path:
         b = (models / entry["file"]).read_bytes()
         assert a == b, entry["file"]
     assert any(p.endswith("/pretrained/both_dtu_blended/cds_mvsnet.ckpt") for p in mirror.requests)
+
+
+@pytest.mark.parametrize(
+    ("mode", "match"), [("silent", "did not answer|sent nothing"), ("trickle", "too slow")]
+)
+def test_a_silent_or_trickling_server_is_given_up(
+    mirror: _Mirror, tmp_path: Path, mode: str, match: str
+) -> None:
+    good = pub.PUBLISHED["dtu_only"].files[0]
+    mirror.mode = mode
+    start = time.monotonic()
+    try:
+        with pytest.raises(pub.TooSlowError, match=match):
+            pub.download(
+                pub.file_url(_url(mirror), "dtu_only", good.name), tmp_path / good.name, good, window=1.0
+            )
+    finally:
+        mirror.mode = "ok"
+    assert time.monotonic() - start < 4.0
+    assert _leftovers(tmp_path) == []
+
+
+def test_the_deadline_bounds_a_download_above_the_minimum_rate(mirror: _Mirror, tmp_path: Path) -> None:
+    good = pub.PUBLISHED["dtu_only"].files[0]
+    mirror.mode = "trickle"
+    try:
+        with pytest.raises(pub.TooSlowError, match="deadline"):
+            pub.download(
+                pub.file_url(_url(mirror), "dtu_only", good.name),
+                tmp_path / good.name,
+                good,
+                deadline=1.0,
+                min_rate=0.1,
+                window=0.5,
+            )
+    finally:
+        mirror.mode = "ok"
+    assert _leftovers(tmp_path) == []
+
+
+def test_stale_part_files_of_dead_processes_are_removed(mirror: _Mirror, tmp_path: Path) -> None:
+    # A download killed midway (SIGKILL) leaves its .part file.
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
+    pid = int(dead.stdout)
+    stale = tmp_path / f".config.json.{pid}.abcd.part"
+    stale.write_bytes(b"partial")
+    mine = tmp_path / f".config.json.{os.getpid()}.efgh.part"
+    mine.write_bytes(b"being written")
+    mirror.mode = "ok"
+    good = pub.PUBLISHED["dtu_only"].files[1]
+    pub.download(pub.file_url(_url(mirror), "dtu_only", good.name), tmp_path / good.name, good)
+    assert not stale.exists() and mine.exists()
+
+
+def test_outputs_are_readable_by_others(mirror: _Mirror, tmp_path: Path) -> None:
+    mirror.mode = "ok"
+    old = os.umask(0o077)
+    try:
+        folder = pub.get_published("dtu_only", _url(mirror), tmp_path / "out", download_only=True)
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(folder.stat().st_mode) == 0o755
+    for p in folder.iterdir():
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644, p
+
+
+@pytest.mark.parametrize("kind", ["file", "symlink", "unwritable"])
+def test_a_bad_output_is_a_named_error_with_status_2(tmp_path: Path, kind: str) -> None:
+    out = tmp_path / "out"
+    if kind == "file":
+        out.write_text("x")
+    elif kind == "symlink":
+        (tmp_path / "elsewhere").mkdir()
+        out.symlink_to(tmp_path / "elsewhere")
+    else:
+        out = Path("/proc/cdsmvs-published")  # refused to everyone, root included
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cdsmvs.published",
+            "--name",
+            "dtu_only",
+            "--base-url",
+            "http://127.0.0.1:9",
+            "--out",
+            str(out),
+            "--download-only",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2, r.stderr
+    assert "OutputError" in r.stderr and "Traceback" not in r.stderr, r.stderr

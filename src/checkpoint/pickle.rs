@@ -305,7 +305,7 @@ impl<'a> Vm<'a> {
     }
 
     fn set_items(&mut self, kv: Vec<Value>) -> Result<(), CheckpointError> {
-        if kv.len() % 2 != 0 {
+        if !kv.len().is_multiple_of(2) {
             return Err(bad(self.at, "SETITEMS with an odd number of values"));
         }
         self.count(kv.len() / 2)?;

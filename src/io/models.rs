@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
@@ -63,6 +63,24 @@ pub struct Manifest {
     /// Training record of our own models (data, steps, validation metrics), when present.
     #[serde(default)]
     pub training: Option<serde_json::Value>,
+    /// Where the weights of a converted set came from (`cdsmvs-run models get`), when present.
+    #[serde(default)]
+    pub source: Option<ModelSource>,
+}
+
+/// What the manifest of a set converted from a checkpoint says about its weights.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ModelSource {
+    /// The published name (`both_dtu_blended`, ...).
+    pub name: String,
+    /// The checkpoint's file name.
+    pub file: String,
+    pub sha256: String,
+    /// Where it was fetched from.
+    #[serde(default)]
+    pub url: Option<String>,
+    pub trained_on: String,
+    pub terms: String,
 }
 
 /// A checked export folder: every graph present with the recorded checksum.
@@ -147,6 +165,11 @@ impl ModelSet {
         Ok(())
     }
 
+    /// Where the weights came from, for a set converted from a checkpoint.
+    pub fn source(&self) -> Option<&ModelSource> {
+        self.manifest.source.as_ref()
+    }
+
     /// Whether the export has graph `key` (checked by [`ModelSet::open`] when it is one the
     /// engine knows).
     pub fn has_graph(&self, key: &str) -> bool {
@@ -174,6 +197,26 @@ pub struct ModelsSearch<'a> {
     pub exe: Option<&'a Path>,
     /// The working directory.
     pub cwd: Option<&'a Path>,
+    /// The folder of fetched sets (`cdsmvs-run models get`; see [`fetched_models_root`]), where
+    /// `--models NAME` looks for `NAME`.
+    pub fetched: Option<&'a Path>,
+}
+
+/// The folder `cdsmvs-run models get` puts sets in: `$XDG_DATA_HOME/cdsmvs/models` when that is
+/// an absolute path, else `$HOME/.local/share/cdsmvs/models` (the XDG base directory rules). The
+/// caller passes the two variables; `None` when neither gives a folder.
+pub fn fetched_models_root(xdg_data_home: Option<&Path>, home: Option<&Path>) -> Option<PathBuf> {
+    let base = match xdg_data_home.filter(|p| p.is_absolute()) {
+        Some(x) => x.to_path_buf(),
+        None => home.filter(|h| h.is_absolute())?.join(".local").join("share"),
+    };
+    Some(base.join("cdsmvs").join("models"))
+}
+
+/// Whether `s` is a set's name rather than a path: no separator, not `.` or `..`.
+fn is_plain_name(s: &Path) -> bool {
+    let t = s.to_string_lossy();
+    !t.is_empty() && !t.contains('/') && !t.contains(std::path::MAIN_SEPARATOR) && t != "." && t != ".."
 }
 
 /// Folder levels above the executable's folder searched for a checkout's `models/`: a build in
@@ -201,13 +244,38 @@ pub fn default_models_candidates(search: &ModelsSearch<'_>) -> Vec<PathBuf> {
     dirs
 }
 
-/// The models folder to open: `explicit` when given (`--models`, `models=`; it is then not
-/// checked here, [`ModelSet::open`] says what is wrong with it), else the first of
-/// [`default_models_candidates`] holding a `manifest.json`, else [`Error::Model`] listing every
-/// folder tried.
+/// The models folder to open. With `explicit` (`--models`, `models=`): a path that exists is
+/// that folder (not checked here, [`ModelSet::open`] says what is wrong with it); else a plain
+/// name is a fetched set `search.fetched/NAME` (an error saying how to fetch it when it is not
+/// there); else the path as given. Without: the first of [`default_models_candidates`] holding a
+/// `manifest.json`, else [`Error::Model`] listing every folder tried.
 pub fn default_models_search(explicit: Option<&Path>, search: &ModelsSearch<'_>) -> Result<PathBuf> {
     if let Some(dir) = explicit {
-        return Ok(dir.to_path_buf());
+        if dir.exists() || !is_plain_name(dir) {
+            return Ok(dir.to_path_buf());
+        }
+        if let Some(fetched) = search.fetched.map(|f| f.join(dir)) {
+            if fetched.join("manifest.json").is_file() {
+                return Ok(fetched);
+            }
+        }
+        let name = dir.display();
+        let known = crate::published::lookup(&name.to_string()).is_some();
+        return Err(Error::Model(format!(
+            "--models {name}: no such folder{}; {}",
+            match search.fetched {
+                Some(f) => format!(" and no fetched set {}", f.join(dir).display()),
+                None => String::new(),
+            },
+            if known {
+                format!("fetch it with `cdsmvs-run models get {name}`")
+            } else {
+                format!(
+                    "give a model folder, or a published name ({}) after `cdsmvs-run models get NAME`",
+                    crate::published::names()
+                )
+            }
+        )));
     }
     let tried = default_models_candidates(search);
     if let Some(dir) = tried.iter().find(|d| d.join("manifest.json").is_file()) {
@@ -242,7 +310,7 @@ mod tests {
         let exe = t.path().join("x/prefix/bin/cdsmvs-run");
         let installed = vec![t.path().join("site/share/cdsmvs/models")];
         let cwd = t.path().join("here");
-        let search = ModelsSearch { installed: &installed, exe: Some(&exe), cwd: Some(&cwd) };
+        let search = ModelsSearch { installed: &installed, exe: Some(&exe), cwd: Some(&cwd), fetched: None };
         let want = [
             t.path().join("site/share/cdsmvs/models"),
             t.path().join("x/prefix/share/cdsmvs/models"),
@@ -259,6 +327,35 @@ mod tests {
         }
         let other = t.path().join("mine");
         assert_eq!(default_models_search(Some(&other), &search).unwrap(), other);
+    }
+
+    #[test]
+    fn a_path_then_a_fetched_name_then_an_error_saying_how_to_fetch() {
+        let t = tempfile::tempdir().unwrap();
+        let fetched = t.path().join("data/cdsmvs/models");
+        let search = ModelsSearch { fetched: Some(&fetched), ..ModelsSearch::default() };
+        let name = Path::new("both_dtu_blended");
+        let err = default_models_search(Some(name), &search).unwrap_err().to_string();
+        assert!(err.contains("cdsmvs-run models get both_dtu_blended"), "{err}");
+        let err = default_models_search(Some(Path::new("mine")), &search).unwrap_err().to_string();
+        assert!(err.contains("a published name (both_dtu_blended, dtu_only"), "{err}");
+        with_manifest(&fetched.join("both_dtu_blended"));
+        assert_eq!(default_models_search(Some(name), &search).unwrap(), fetched.join("both_dtu_blended"));
+        // A folder of that name in the working directory is a path: it wins.
+        let here = std::env::current_dir().unwrap().join("both_dtu_blended");
+        assert!(!here.exists());
+        // Paths with a separator are never names.
+        let p = Path::new("some/where");
+        assert_eq!(default_models_search(Some(p), &search).unwrap(), p);
+        assert_eq!(
+            fetched_models_root(Some(Path::new("/x")), Some(Path::new("/home/u"))).unwrap(),
+            Path::new("/x/cdsmvs/models")
+        );
+        assert_eq!(
+            fetched_models_root(Some(Path::new("rel")), Some(Path::new("/home/u"))).unwrap(),
+            Path::new("/home/u/.local/share/cdsmvs/models")
+        );
+        assert_eq!(fetched_models_root(None, None), None);
     }
 
     #[test]

@@ -11,7 +11,7 @@ pub mod onnx_patch;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
 use crate::checkpoint::{StateDict, TensorData};
@@ -35,20 +35,7 @@ pub struct Recipe {
     pub graphs: BTreeMap<String, RecipeGraph>,
 }
 
-/// What the manifest of a converted set says about where its weights came from.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct Source {
-    /// The published name (`both_dtu_blended`, ...), or the checkpoint's file stem.
-    pub name: String,
-    /// The checkpoint's file name.
-    pub file: String,
-    pub sha256: String,
-    /// Where it was fetched from, when it was.
-    #[serde(default)]
-    pub url: Option<String>,
-    pub trained_on: String,
-    pub terms: String,
-}
+pub use crate::io::models::ModelSource as Source;
 
 pub(crate) fn sha256_hex(b: &[u8]) -> String {
     Sha256::digest(b).iter().map(|x| format!("{x:02x}")).collect()

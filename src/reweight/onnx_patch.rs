@@ -30,9 +30,12 @@ fn varint(b: &[u8], at: &mut usize) -> Option<u64> {
     None
 }
 
-/// The fields of one message in `b[start..end]`: (field number, wire type, value start, value end
-/// for length-delimited fields or the varint's value).
-fn fields(b: &[u8], start: usize, end: usize) -> Option<Vec<(u64, u8, usize, usize, u64)>> {
+/// One protobuf field: number, wire type, its value's start and end in the buffer, and a varint's
+/// value.
+type Field = (u64, u8, usize, usize, u64);
+
+/// The fields of one message in `b[start..end]`.
+fn fields(b: &[u8], start: usize, end: usize) -> Option<Vec<Field>> {
     let mut out = Vec::new();
     let mut at = start;
     while at < end {

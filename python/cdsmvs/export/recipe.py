@@ -75,7 +75,9 @@ def build_recipe(template: Path, temperature: float) -> dict[str, Any]:
             for i in ours:
                 hits = sorted(pool.get(numpy_helper.to_array(i).tobytes(), []))
                 if not hits:
-                    raise SystemExit(f"{g['file']}: initializer {i.name} is no tensor of the state_dict or kernel_weights")
+                    raise SystemExit(
+                        f"{g['file']}: initializer {i.name} is no tensor of the state_dict or kernel_weights"
+                    )
                 inits.append([i.name, hits[0]])
             graphs[key] = {
                 "file": g["file"],

@@ -33,8 +33,9 @@ pub(crate) enum Fusion {
 /// Everything that changes an estimate (recorded in the depth store), and where the models are.
 #[derive(Debug, Args)]
 pub(crate) struct EngineArgs {
-    /// Folder of exported ONNX graphs with manifest.json [default: the installed models,
-    /// share/cdsmvs/models beside the command's bin/, else a checkout's models/; see docs/install.md].
+    /// Folder of exported ONNX graphs with manifest.json, or the name of a set fetched with
+    /// `cdsmvs-run models get NAME` [default: the installed models, share/cdsmvs/models beside the
+    /// command's bin/, else a checkout's models/; see docs/install.md].
     #[arg(long)]
     pub(crate) models: Option<PathBuf>,
     /// Views per depth map, the reference included.
@@ -307,7 +308,13 @@ fn onnxruntime_library(e: &EngineArgs) -> Result<PathBuf> {
 
 pub(crate) fn open_models(e: &EngineArgs) -> Result<(PathBuf, ModelSet)> {
     let (exe, cwd) = install_location();
-    let search = ModelsSearch { exe: exe.as_deref(), cwd: cwd.as_deref(), ..ModelsSearch::default() };
+    let fetched = crate::models::fetched_root();
+    let search = ModelsSearch {
+        exe: exe.as_deref(),
+        cwd: cwd.as_deref(),
+        fetched: fetched.as_deref(),
+        ..ModelsSearch::default()
+    };
     let dir = default_models_search(e.models.as_deref(), &search)?;
     let models = ModelSet::open(&dir)?;
     tracing::info!(models = %dir.display(), checkpoint = %models.manifest.checkpoint, "models");

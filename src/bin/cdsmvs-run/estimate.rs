@@ -54,6 +54,7 @@ pub(crate) fn run(cmd: EstimateCmd) -> Result<()> {
     }
     let refs = shard.select(&parse_refs(cmd.engine.refs.as_deref(), &scene)?);
     let (models_dir, models) = open_models(&cmd.engine)?;
+    crate::models::weights_notice(&cmd.scene, &scene, &models, cmd.common.quiet);
     let settings = EstimateSettings::new(&options, &models_dir, cmd.engine.bbox_margin)?;
     // The store's own files must not be inputs (an image, a cam file, a model file).
     let mut inputs = Inputs::new(scene.input_files());

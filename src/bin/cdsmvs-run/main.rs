@@ -10,6 +10,7 @@ use clap::{Parser, Subcommand};
 mod args;
 mod estimate;
 mod fuse;
+mod models;
 mod oneshot;
 mod oom;
 mod signals;
@@ -39,6 +40,8 @@ enum Command {
     Estimate(estimate::EstimateCmd),
     /// Fuse the depth maps of a depth store into one cloud, in bounded memory.
     Fuse(fuse::FuseCmd),
+    /// The paper's published weights: `models get NAME` fetches a set, `models list` shows them all.
+    Models(models::ModelsCmd),
 }
 
 fn init_logging(verbose: u8) {
@@ -63,6 +66,7 @@ fn run(cli: Cli) -> Result<()> {
         None => oneshot::run(cli.run),
         Some(Command::Estimate(cmd)) => estimate::run(cmd),
         Some(Command::Fuse(cmd)) => fuse::run(cmd),
+        Some(Command::Models(cmd)) => models::run(cmd),
     }
 }
 
@@ -74,6 +78,7 @@ fn main() -> ExitCode {
         None => cli.run.common.verbose,
         Some(Command::Estimate(c)) => c.common.verbose,
         Some(Command::Fuse(c)) => c.common.verbose,
+        Some(Command::Models(c)) => c.verbose(),
     });
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,

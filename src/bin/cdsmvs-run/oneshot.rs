@@ -83,6 +83,7 @@ pub(crate) fn run(cli: RunArgs) -> Result<()> {
     }
     let refs = parse_refs(cli.engine.refs.as_deref(), &scene)?;
     let (models_dir, models) = open_models(&cli.engine)?;
+    crate::models::weights_notice(&scene_path, &scene, &models, cli.common.quiet);
     let engines = devices
         .iter()
         .map(|&device| Engine::new(models.clone(), EngineOptions { device, ..options.clone() }))
