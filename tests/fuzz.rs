@@ -434,3 +434,73 @@ fn fuzz_store_json() {
         opened && created
     });
 }
+
+/// A zip of stored entries (what torch.save writes), with right CRCs: the pickle target's inputs
+/// go into a checkpoint whose storages are the seed's, past the archive's checks.
+fn stored_zip(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
+    let mut out = Vec::new();
+    let mut central = Vec::new();
+    for (name, data) in entries {
+        let offset = out.len() as u32;
+        let crc = cdsmvs::checkpoint::zip::crc32(data);
+        let mut head = Vec::new();
+        head.extend_from_slice(&[0x50, 0x4b, 0x03, 0x04, 20, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
+        head.extend_from_slice(&crc.to_le_bytes());
+        head.extend_from_slice(&(data.len() as u32).to_le_bytes());
+        head.extend_from_slice(&(data.len() as u32).to_le_bytes());
+        head.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        head.extend_from_slice(&[0, 0]);
+        out.extend_from_slice(&head);
+        out.extend_from_slice(name.as_bytes());
+        out.extend_from_slice(data);
+        central.extend_from_slice(&[0x50, 0x4b, 0x01, 0x02, 20, 0, 20, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
+        central.extend_from_slice(&crc.to_le_bytes());
+        central.extend_from_slice(&(data.len() as u32).to_le_bytes());
+        central.extend_from_slice(&(data.len() as u32).to_le_bytes());
+        central.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        central.extend_from_slice(&[0; 12]);
+        central.extend_from_slice(&offset.to_le_bytes());
+        central.extend_from_slice(name.as_bytes());
+    }
+    let at = out.len() as u32;
+    out.extend_from_slice(&central);
+    let n = entries.len() as u16;
+    out.extend_from_slice(&[0x50, 0x4b, 0x05, 0x06, 0, 0, 0, 0]);
+    out.extend_from_slice(&n.to_le_bytes());
+    out.extend_from_slice(&n.to_le_bytes());
+    out.extend_from_slice(&(central.len() as u32).to_le_bytes());
+    out.extend_from_slice(&at.to_le_bytes());
+    out.extend_from_slice(&[0, 0]);
+    out
+}
+
+#[test]
+#[ignore = "fuzzing: make fuzz"]
+fn fuzz_checkpoints() {
+    // Whole archives: the zip reader, then (for inputs whose CRCs still hold) the rest.
+    fuzz("checkpoint", |b| match cdsmvs::checkpoint::read_state_dict(b) {
+        Ok(sd) => cdsmvs::checkpoint::arch::check(&sd).is_ok() || !sd.is_empty(),
+        Err(_) => false,
+    });
+}
+
+#[test]
+#[ignore = "fuzzing: make fuzz"]
+fn fuzz_checkpoint_pickles() {
+    // The pickle VM, and the tensors it describes against the seed's real storages.
+    let seed =
+        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz-corpus/checkpoint/seed.ckpt"))
+            .unwrap();
+    let storages: Vec<(String, Vec<u8>)> = cdsmvs::checkpoint::zip::entries(&seed)
+        .unwrap()
+        .into_iter()
+        .filter(|e| e.name.starts_with("archive/data/"))
+        .map(|e| (e.name.clone(), seed[e.start..e.start + e.len].to_vec()))
+        .collect();
+    fuzz("pickle", |b| {
+        let loaded = cdsmvs::checkpoint::pickle::load(b).is_ok();
+        let mut entries = vec![("archive/data.pkl".to_string(), b.to_vec())];
+        entries.extend(storages.iter().cloned());
+        cdsmvs::checkpoint::read_state_dict(&stored_zip(&entries)).is_ok() || loaded
+    });
+}

@@ -35,7 +35,8 @@ fn corrupt(offset: usize, msg: impl Into<String>) -> CheckpointError {
     CheckpointError::Archive { offset, msg: msg.into() }
 }
 
-fn crc32(data: &[u8]) -> u32 {
+/// The CRC-32 of zip entries (IEEE 802.3).
+pub fn crc32(data: &[u8]) -> u32 {
     static TABLE: std::sync::OnceLock<[u32; 256]> = std::sync::OnceLock::new();
     let table = TABLE.get_or_init(|| {
         let mut t = [0u32; 256];
