@@ -288,3 +288,53 @@ fn a_good_set_is_kept_and_a_damaged_one_survives_a_failed_fetch() {
     ModelSet::open(&set).unwrap();
     only(dir.path(), &["dtu_only"]);
 }
+
+fn run_scene(scene: &Path, data: &Path, extra: &[&str]) -> Output {
+    let out = data.join("fused.ply");
+    Command::new(BIN)
+        .arg(scene)
+        .args(["--size", "320x256", "--refs", "0", "--views", "3", "--num-consistent", "1", "--out"])
+        .arg(&out)
+        .args(extra)
+        .env("XDG_DATA_HOME", data)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn models_name_runs_a_fetched_set_and_the_notice_shows_only_for_our_weights_on_photographs() {
+    let Some(official) = shared() else { return };
+    let server = Server::start(&official);
+    let data = tempfile::tempdir().unwrap();
+    let root = data.path().join("cdsmvs/models");
+    let o = Command::new(BIN)
+        .args(["models", "get", "both_dtu_blended", "--base-url", &server.url("ok"), "-q"])
+        .env("XDG_DATA_HOME", data.path())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        String::from_utf8_lossy(&o.stdout).trim(),
+        root.join("both_dtu_blended").display().to_string()
+    );
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let example = repo.join("examples/synthetic");
+    let dtu = official.join("../../data/dtu_scan24");
+    let notice = "cdsmvs-run models get both_dtu_blended";
+    // The fetched set by name: no notice, on photographs either.
+    let o = run_scene(&dtu, data.path(), &["--models", "both_dtu_blended"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stderr(&o).contains(notice), "{}", stderr(&o));
+    // Our weights on photographs: once; -q hides it; on our synthetic example: never.
+    let o = run_scene(&dtu, data.path(), &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(stderr(&o).matches(notice).count(), 1, "{}", stderr(&o));
+    assert!(stderr(&o).contains("115,793") && stderr(&o).contains("1,551,822"), "{}", stderr(&o));
+    let o = run_scene(&dtu, data.path(), &["-q"]);
+    assert!(o.status.success() && !stderr(&o).contains(notice), "{}", stderr(&o));
+    let o = run_scene(&example, data.path(), &[]);
+    assert!(o.status.success() && !stderr(&o).contains(notice), "{}", stderr(&o));
+    // A published name not fetched: the error says how to fetch it.
+    let o = run_scene(&example, data.path(), &["--models", "dtu_only"]);
+    assert!(!o.status.success() && stderr(&o).contains("cdsmvs-run models get dtu_only"), "{}", stderr(&o));
+}
