@@ -120,3 +120,16 @@ fn fine_tuning_on_blended_equals_the_torch_export() {
         &root().join("build/official_fine_tuning_on_blended"),
     );
 }
+
+#[test]
+fn the_recipe_is_for_the_shipped_graphs() {
+    // `python -m cdsmvs.export.recipe --template models` after every re-export of models/.
+    let models = root().join("models");
+    let recipe = cdsmvs::reweight::read_recipe(&models).unwrap();
+    let set = ModelSet::open(&models).unwrap();
+    assert_eq!(recipe.graphs.len(), set.manifest.graphs.len());
+    for (key, g) in &set.manifest.graphs {
+        assert_eq!(recipe.graphs[key].template_sha256, g.sha256, "{key}: recipe.json is for another export");
+    }
+    assert_eq!(recipe.temperature, set.manifest.temperature);
+}

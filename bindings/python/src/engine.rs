@@ -23,7 +23,8 @@ use crate::scene::{extrinsic_array, k_array, PyScene};
 /// CDS-MVSNet on ONNX Runtime: depth maps of the views of a :class:`Scene`.
 ///
 /// ``models`` is a folder of exported graphs with their ``manifest.json`` (``python -m
-/// cdsmvs.export --out DIR``, ``make published-models``); left out, the default models installed
+/// cdsmvs.export --out DIR``, ``make published-models``), or the name of a set fetched with
+/// :func:`get_models` (``"both_dtu_blended"``); left out, the default models installed
 /// with this package (the wheel's ``share/cdsmvs/models``). The keywords are the Rust
 /// ``EngineOptions``, those left out keep the engine's defaults: ``views`` (per depth map,
 /// reference included), ``numdepth``, ``ndepths``, ``ratios``, ``interval_scale``, ``threads``
@@ -109,7 +110,12 @@ impl PyEngine {
             Some(_) => Vec::new(),
             None => py.import("cdsmvs_engine._install")?.call_method0("installed_models")?.extract()?,
         };
-        let search = ModelsSearch { installed: &installed, ..ModelsSearch::default() };
+        // A name (`Engine("both_dtu_blended")`) is a set fetched by `get_models`, where it put it.
+        let fetched: Option<PathBuf> = match &models {
+            Some(_) => py.import("cdsmvs_engine._models")?.call_method0("fetched_root")?.extract()?,
+            None => None,
+        };
+        let search = ModelsSearch { installed: &installed, fetched: fetched.as_deref(), ..ModelsSearch::default() };
         let models = default_models_search(models.as_deref(), &search).map_err(to_py)?;
         // The Python side's search first (ORT_DYLIB_PATH, this interpreter's onnxruntime wheel).
         let ort_library = match ort_library.or(d.ort_library.clone()) {

@@ -79,16 +79,21 @@ def test_scene_from_arrays_gives_the_same_depth(engine: ce.Engine, scene: ce.Sce
     ranges = [(v.depth_range[0], v.depth_range[2]) for v in views]
     pairs = [[j for j, _ in p] for p in scene.pairs]
     memory = ce.Scene.from_arrays(
-        images, [v.K for v in views], [v.world_to_camera for v in views], ranges,
-        names=[v.name for v in views], pairs=pairs,
+        images,
+        [v.K for v in views],
+        [v.world_to_camera for v in views],
+        ranges,
+        names=[v.name for v in views],
+        pairs=pairs,
     )
     assert memory.in_memory and len(memory) == len(scene) and memory.views[0].image_path is None
     for i in (0, 4):
         est = engine.estimate(memory, i)
         assert np.array_equal(est.depth, estimates[i].depth), f"view {i}: in-memory depth differs"
     # Float K and lists work; ranges and sources come from the geometry when not given.
-    geometric = ce.Scene.from_arrays(images[:4], [v.K.tolist() for v in views[:4]],
-                                     [v.world_to_camera for v in views[:4]])
+    geometric = ce.Scene.from_arrays(
+        images[:4], [v.K.tolist() for v in views[:4]], [v.world_to_camera for v in views[:4]]
+    )
     assert all(v.depth_range is not None for v in geometric.views)
     assert all(len(p) == 3 for p in geometric.pairs)
     est = engine.estimate(geometric, "0")
@@ -192,8 +197,13 @@ def test_masks_from_arrays_and_by_path(engine: ce.Engine, scene: ce.Scene, estim
     keep = np.ones((h, w), dtype=bool)
     keep[:, : w // 2] = False  # the left half of view 0 gives no depth
     masked = ce.Scene.from_arrays(
-        images, [v.K for v in views], [v.world_to_camera for v in views], ranges,
-        names=[v.name for v in views], pairs=pairs, masks=[keep] + [None] * (len(views) - 1),
+        images,
+        [v.K for v in views],
+        [v.world_to_camera for v in views],
+        ranges,
+        names=[v.name for v in views],
+        pairs=pairs,
+        masks=[keep] + [None] * (len(views) - 1),
     )
     assert np.array_equal(masked.mask(0), keep.astype(np.uint8)) and masked.mask(1) is None
     est = engine.estimate(masked, 0)
@@ -204,8 +214,13 @@ def test_masks_from_arrays_and_by_path(engine: ce.Engine, scene: ce.Scene, estim
     assert np.array_equal(est.depth[:, right], estimates[0].depth[:, right])
     # A mask of the wrong size is a named error.
     with pytest.raises(ValueError, match=r"masks\[0\]: expected an"):
-        ce.Scene.from_arrays(images, [v.K for v in views], [v.world_to_camera for v in views], ranges,
-                             masks=[keep[1:]] + [None] * (len(views) - 1))
+        ce.Scene.from_arrays(
+            images,
+            [v.K for v in views],
+            [v.world_to_camera for v in views],
+            ranges,
+            masks=[keep[1:]] + [None] * (len(views) - 1),
+        )
     # By path: masks/ beside images/ (COLMAP's NAME.png naming), or a folder given.
     copy = tmp_path / "scene"
     shutil.copytree(EXAMPLE, copy)

@@ -120,8 +120,13 @@ def test_fusion_options(scene, estimates):
         ce.fuse(scene, estimates[:2], min_views=2)
     with pytest.raises(ce.InvalidOptionError, match="method"):
         ce.fuse(scene, estimates[:2], method="poisson")
-    other = ce.Scene.from_arrays([np.zeros((64, 64, 3), np.uint8)] * 2, [np.eye(3)] * 2, [np.eye(4)] * 2,
-                                 [(1, 2)] * 2, names=["a", "b"])
+    other = ce.Scene.from_arrays(
+        [np.zeros((64, 64, 3), np.uint8)] * 2,
+        [np.eye(3)] * 2,
+        [np.eye(4)] * 2,
+        [(1, 2)] * 2,
+        names=["a", "b"],
+    )
     with pytest.raises(ce.InvalidDataError, match="not of a view of this scene"):
         ce.fuse(other, estimates[:2])
 
@@ -152,8 +157,12 @@ def k_and_e(n: int = 2):
 )
 def test_bad_arrays(change, message):
     ks, es = k_and_e()
-    args = {"images": [np.zeros((64, 64, 3), np.uint8)] * 2, "intrinsics": ks, "extrinsics": es,
-            "depth_ranges": [(1.0, 2.0)] * 2}
+    args = {
+        "images": [np.zeros((64, 64, 3), np.uint8)] * 2,
+        "intrinsics": ks,
+        "extrinsics": es,
+        "depth_ranges": [(1.0, 2.0)] * 2,
+    }
     change(args)
     with pytest.raises(ce.InvalidDataError) as e:
         ce.Scene.from_arrays(**args)

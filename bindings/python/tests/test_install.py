@@ -229,3 +229,101 @@ def test_without_installed_models_the_error_lists_where_it_looked(installed: Ins
         assert "no default models found" in done.stdout and str(models) in done.stdout, done.stdout
     finally:
         away.rename(models)
+
+
+class _Mirror:
+    """A loopback HTTP server (a real one, python's http.server in a thread) serving
+    ../shared/weights/official in the authors' layout `pretrained/NAME/FILE`."""
+
+    def __init__(self, official: Path, root: Path) -> None:
+        import functools
+        import http.server
+        import threading
+
+        tree = root / "mirror"
+        for name in ("both_dtu_blended",):
+            (tree / "pretrained" / name).mkdir(parents=True)
+            for f in (official / name).iterdir():
+                (tree / "pretrained" / name / f.name).symlink_to(f)
+        handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(tree))
+        handler.log_message = lambda *a, **k: None  # type: ignore[method-assign]
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+
+def test_the_papers_weights_without_torch(installed: Installed):
+    """`cdsmvs-run models get` in the fresh virtualenv (no torch), then a reconstruction with
+    `--models both_dtu_blended`; `get_models` and `Engine("both_dtu_blended")` from Python."""
+    official = REPO.parent / "shared" / "weights" / "official"
+    if not official.is_dir():
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{official} is missing under CI=true")
+        pytest.skip(f"{official} is absent")
+    data = installed.root / "xdg-data"
+    env = ["env", f"XDG_DATA_HOME={data}"]
+    mirror = _Mirror(official.resolve(), installed.root)
+    try:
+        no_torch = installed.run(["python", "-c", "import torch"])
+        assert no_torch.returncode != 0, "torch is importable in the fresh virtualenv"
+        start = time.monotonic()
+        got = installed.run(
+            [*env, "cdsmvs-run", "models", "get", "both_dtu_blended", "--base-url", mirror.url]
+        )
+        fetch_s = time.monotonic() - start
+        assert got.returncode == 0, got.stderr
+        folder = data / "cdsmvs" / "models" / "both_dtu_blended"
+        assert got.stdout.strip() == str(folder)
+        done = installed.run(
+            [
+                *env,
+                "cdsmvs-run",
+                "scene",
+                *ESTIMATE,
+                "--models",
+                "both_dtu_blended",
+                "--out",
+                "paper.ply",
+                "-v",
+            ],
+        )
+        assert done.returncode == 0, done.stderr
+        assert f"models={folder}" in done.stderr, done.stderr
+        assert (installed.work / "paper.ply").stat().st_size > 1000
+        listed = installed.run([*env, "cdsmvs-run", "models", "list"])
+        assert "both_dtu_blended" in listed.stdout and "never redistributed" in listed.stdout, listed.stdout
+        script = (
+            "import cdsmvs_engine as ce\n"
+            f"p = ce.get_models('both_dtu_blended', base_url={mirror.url!r})\n"
+            f"e = ce.Engine('both_dtu_blended', views={VIEWS}, size={SIZE})\n"
+            "s = ce.Scene.open('scene')\n"
+            "print(p, e.models, e.estimate(s, 0).depth.shape)\n"
+            "try:\n    ce.get_models('nope')\n"
+            "except ce.InvalidOptionError as err:\n    print('refused:', err)\n"
+        )
+        py = installed.run([*env, "python", "-c", script])
+        assert py.returncode == 0, py.stderr
+        assert py.stdout.startswith(f"{folder} {folder} ({SIZE[1]}, {SIZE[0]})"), py.stdout
+        assert "refused: unknown published model" in py.stdout, py.stdout
+        print(f"\nmodels get both_dtu_blended from the loopback server, installed: {fetch_s:.2f} s")
+    finally:
+        mirror.close()
+
+
+def test_auditwheel_names_the_wheels_platform():
+    wheel = the_wheel()
+    try:
+        import auditwheel  # noqa: F401
+    except ImportError:
+        subprocess.run([sys.executable, "-m", "pip", "install", "-q", "auditwheel"], check=True, timeout=600)
+    shown = subprocess.run(
+        [sys.executable, "-m", "auditwheel", "show", str(wheel)], capture_output=True, text=True
+    )
+    assert shown.returncode == 0, shown.stderr
+    print("\n" + shown.stdout)
+    assert "manylinux_2_" in shown.stdout, shown.stdout

@@ -75,8 +75,10 @@ def test_pycolmap_reads_sparse_out_and_tracks_point_at_agreeing_depths(sparse_ru
             z = (r @ xyz + t)[2]
             rel.append(abs(d[py, px] - z) / z)
     rel_a = np.asarray(rel)
-    print(f"{len(rec.points3D)} points, {len(rel_a)} track elements; relative depth gap p50 "
-          f"{np.median(rel_a):.2e} p99 {np.quantile(rel_a, 0.99):.2e} max {rel_a.max():.2e}")
+    print(
+        f"{len(rec.points3D)} points, {len(rel_a)} track elements; relative depth gap p50 "
+        f"{np.median(rel_a):.2e} p99 {np.quantile(rel_a, 0.99):.2e} max {rel_a.max():.2e}"
+    )
     # The point is the mean of its track's pixels, each within 0.5 px of disparity of the reference.
     assert np.quantile(rel_a, 0.99) < 0.01
     assert rel_a.max() < 0.05

@@ -12,9 +12,11 @@ numbers as ``cdsmvs-run``::
     cloud = ce.fuse(scene, estimates, disp_thresh=0.5)
     cloud.write_ply("fused.ply")
 
-Scenes can also be built from numpy arrays (:meth:`Scene.from_arrays`). Calls that compute
-release the GIL. Errors are :class:`Error` subclasses carrying the engine's message: bad options
-and data are :class:`ValueError`, files :class:`OSError`, ONNX Runtime :class:`RuntimeError`.
+The paper's weights: ``ce.get_models("both_dtu_blended")`` fetches them (no torch), then
+``ce.Engine("both_dtu_blended")`` runs them. Scenes can also be built from numpy arrays
+(:meth:`Scene.from_arrays`). Calls that compute release the GIL. Errors are :class:`Error`
+subclasses carrying the engine's message: bad options and data are :class:`ValueError`, files
+:class:`OSError`, ONNX Runtime :class:`RuntimeError`.
 """
 
 from ._errors import (
@@ -27,6 +29,7 @@ from ._errors import (
     OnnxRuntimeError,
     OutOfMemoryError,
 )
+from ._models import FetchError, get_models
 from ._native import (
     ORT_VERSION,
     Cloud,
@@ -49,6 +52,7 @@ __all__ = [
     "Engine",
     "Error",
     "Estimate",
+    "FetchError",
     "FusionError",
     "InvalidDataError",
     "InvalidOptionError",
@@ -61,6 +65,7 @@ __all__ = [
     "enable_logging",
     "find_onnxruntime",
     "fuse",
+    "get_models",
     "write_ply",
     "write_ply_points",
 ]

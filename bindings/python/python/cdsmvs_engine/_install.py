@@ -31,4 +31,3 @@ def installed_models() -> list[str]:
         for f in _files()
         if tuple(f.parts[-len(MODELS_RECORD_SUFFIX) :]) == MODELS_RECORD_SUFFIX
     ]
-
