@@ -338,3 +338,17 @@ fn models_name_runs_a_fetched_set_and_the_notice_shows_only_for_our_weights_on_p
     let o = run_scene(&example, data.path(), &["--models", "dtu_only"]);
     assert!(!o.status.success() && stderr(&o).contains("cdsmvs-run models get dtu_only"), "{}", stderr(&o));
 }
+
+#[test]
+fn a_set_moved_aside_by_a_fetch_killed_between_its_renames_is_put_back() {
+    let Some(official) = shared() else { return };
+    let server = Server::start(&official);
+    let dir = tempfile::tempdir().unwrap();
+    assert!(get("dtu_only", &server.url("ok"), dir.path(), &[]).status.success());
+    // As `swap_in` leaves it when killed after moving the old set aside (pid 2^22: never running).
+    let aside = dir.path().join(".dtu_only.tmp.4194304.0");
+    std::fs::rename(dir.path().join("dtu_only"), &aside).unwrap();
+    let o = get("dtu_only", &server.url("ok/missing"), dir.path(), &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    only(dir.path(), &["dtu_only"]);
+}

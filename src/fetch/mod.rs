@@ -197,6 +197,7 @@ pub fn get(
         });
     }
     prepare_root(root)?;
+    recover_moved_aside(root, &target, p);
     remove_stale_staging(root);
     let start = Instant::now();
     if good_set(&target, p) {
@@ -250,6 +251,27 @@ fn build(
         .map_err(|e| FetchError::Convert(e.to_string()))?;
     ModelSet::open(staging).map_err(|e| FetchError::Convert(e.to_string()))?;
     Ok(bytes)
+}
+
+/// A fetch killed between its two renames (see [`swap_in`]) leaves the good set it moved aside
+/// under a temporary name and none at `target`: put it back before stale folders are removed.
+fn recover_moved_aside(root: &Path, target: &Path, p: &Published) {
+    if target.exists() {
+        return;
+    }
+    let Ok(rd) = std::fs::read_dir(root) else { return };
+    let prefix = format!(".{}.tmp.", p.name);
+    for e in rd.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let dead = temp_owner(&name).is_some_and(|pid| !running(pid));
+        if dead
+            && name.starts_with(&prefix)
+            && good_set(&e.path(), p)
+            && std::fs::rename(e.path(), target).is_ok()
+        {
+            return;
+        }
+    }
 }
 
 /// Renames `staging` to `target`; a set already at `target` is moved aside first and removed
