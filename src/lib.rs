@@ -56,14 +56,18 @@
 
 #[macro_use]
 pub mod native;
+pub mod checkpoint;
 pub mod engine;
 pub mod error;
+pub mod fetch;
 pub mod fusion;
 pub mod geometry;
 pub mod io;
 pub mod limits;
 pub mod onnx;
 pub mod pipeline;
+pub mod published;
+pub mod reweight;
 pub mod scene;
 pub mod store;
 
