@@ -64,8 +64,10 @@ pub mod io;
 pub mod limits;
 pub mod onnx;
 pub mod pipeline;
+pub mod report;
 pub mod scene;
 pub mod store;
+pub mod view;
 
 pub use error::{Error, Result};
 pub use geometry::camera::{Camera, DepthRange};

@@ -51,6 +51,9 @@ pub(crate) struct FuseCmd {
     /// At most this many points in --sparse-out (evenly thinned, deterministic) [default: all].
     #[arg(long)]
     pub(crate) sparse_max_points: Option<usize>,
+    /// Also write a self-contained HTML report of the fusion here (see the one-shot run's --report).
+    #[arg(long)]
+    pub(crate) report: Option<PathBuf>,
     #[command(flatten)]
     pub(crate) fusion: FusionArgs,
     #[command(flatten)]
@@ -93,6 +96,8 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     if let Some(dir) = &cmd.sparse_out {
         check_dir_not_input("--sparse-out", dir, &inputs)?;
     }
+    crate::report::check_path(cmd.report.as_deref(), &inputs)?;
+    let mut report = cmd.report.as_ref().map(|_| crate::report::fuse_report(&cmd, &scene, &settings));
     let tracks = cmd.sparse_out.is_some();
     let stored = StoredViews::open(&store, &settings, &scene, &refs, mask)?;
     let t0 = Instant::now();
@@ -109,9 +114,13 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
                 if let Some(c) = gathered.as_mut() {
                     gather(c, &p);
                 }
+                if let Some(r) = report.as_mut() {
+                    r.count_agreeing(p.track_lens.iter().map(|&l| l.saturating_sub(1)));
+                }
                 ply.write(p.points, p.normals, p.colors)
             };
-            let (summary, stats) = if tracks {
+            // The report counts the agreeing views of each point from the tracks' lengths.
+            let (summary, stats) = if tracks || cmd.report.is_some() {
                 fuse_gipuma_streaming_with_tracks(&stored, &others, opts, max_memory, sink)?
             } else {
                 fuse_gipuma_streaming(&stored, &others, opts, max_memory, sink)?
@@ -137,6 +146,9 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
                 fuse(&views, pairs.as_deref(), &method)?
             };
             write_ply(&cmd.out, &cloud, format)?;
+            if let Some(r) = report.as_mut() {
+                r.count_agreeing(cloud.origins.iter().map(|o| o.num_consistent));
+            }
             let out = (cloud.len(), cloud.summary.clone());
             kept = tracks.then_some(cloud);
             out
@@ -152,6 +164,9 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
             "sparse model written to {}",
             dir.display()
         );
+    }
+    if let (Some(path), Some(r)) = (&cmd.report, report) {
+        crate::report::finish_fuse(r, &stored, &summary, t0.elapsed().as_secs_f64(), &cmd.out, path)?;
     }
     if !cmd.common.quiet {
         eprint!("{summary}");

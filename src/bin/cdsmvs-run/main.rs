@@ -12,7 +12,9 @@ mod estimate;
 mod fuse;
 mod oneshot;
 mod oom;
+mod report;
 mod signals;
+mod view;
 
 /// Out of memory is a named error, not an abort (see [`oom`]).
 #[global_allocator]
@@ -39,6 +41,8 @@ enum Command {
     Estimate(estimate::EstimateCmd),
     /// Fuse the depth maps of a depth store into one cloud, in bounded memory.
     Fuse(fuse::FuseCmd),
+    /// Show a fused cloud, its cameras and each view's maps in the browser (or --export a static folder).
+    View(view::ViewCmd),
 }
 
 fn init_logging(verbose: u8) {
@@ -51,11 +55,12 @@ fn init_logging(verbose: u8) {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     use std::io::IsTerminal;
     let ansi = std::io::stderr().is_terminal();
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(ansi)
-        .try_init();
+    use tracing_subscriber::prelude::*;
+    let fmt =
+        tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_ansi(ansi).with_filter(filter);
+    // Every warning is also kept for --report, whatever the filter shows.
+    let warnings = report::WarningsLayer.with_filter(tracing_subscriber::filter::LevelFilter::WARN);
+    let _ = tracing_subscriber::registry().with(fmt).with(warnings).try_init();
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -63,6 +68,7 @@ fn run(cli: Cli) -> Result<()> {
         None => oneshot::run(cli.run),
         Some(Command::Estimate(cmd)) => estimate::run(cmd),
         Some(Command::Fuse(cmd)) => fuse::run(cmd),
+        Some(Command::View(cmd)) => view::run(cmd),
     }
 }
 
@@ -74,6 +80,7 @@ fn main() -> ExitCode {
         None => cli.run.common.verbose,
         Some(Command::Estimate(c)) => c.common.verbose,
         Some(Command::Fuse(c)) => c.common.verbose,
+        Some(Command::View(c)) => c.common.verbose,
     });
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,

@@ -49,6 +49,10 @@ pub(crate) struct RunArgs {
     /// At most this many points in --sparse-out (evenly thinned, deterministic) [default: all].
     #[arg(long)]
     pub(crate) sparse_max_points: Option<usize>,
+    /// Also write a self-contained HTML report of the run here (scene, options, models, per-view
+    /// depth and confidence thumbnails, histograms, points per view, time per part, warnings).
+    #[arg(long)]
+    pub(crate) report: Option<PathBuf>,
     #[command(flatten)]
     pub(crate) engine: EngineArgs,
     #[command(flatten)]
@@ -102,6 +106,15 @@ pub(crate) fn run(cli: RunArgs) -> Result<()> {
     if let Some(dir) = &cli.sparse_out {
         check_dir_not_input("--sparse-out", dir, &inputs)?;
     }
+    crate::report::check_path(cli.report.as_deref(), &inputs)?;
+    let mut report = cli.report.as_ref().map(|_| {
+        let mut r = cdsmvs::report::RunReport::new(crate::report::command_line());
+        r.scene = crate::report::scene_rows(&scene_path, &scene);
+        r.options = crate::report::engine_rows(&cli.engine);
+        r.options.extend(crate::report::fusion_rows(&cli.fusion));
+        r.models = crate::report::model_rows(&models_dir, &models);
+        r
+    });
 
     let t0 = Instant::now();
     let bar = progress_bar(refs.len(), cli.common.quiet, "depth maps");
@@ -144,6 +157,9 @@ pub(crate) fn run(cli: RunArgs) -> Result<()> {
             "depth map"
         );
         views.push(fusion_view_masked(&scene, &problem, &est, &mask));
+        if let Some(r) = report.as_mut() {
+            crate::report::add_estimate(r, &name, &est)?;
+        }
         fused_refs.push(r);
         // A closed queue means the writer stopped on an error, which is reported below.
         if cli.depth_dir.is_some() && tx.send((stems[r].clone(), est)).is_err() {
@@ -170,6 +186,7 @@ pub(crate) fn run(cli: RunArgs) -> Result<()> {
     } else {
         fuse(&views, None, &method)?
     };
+    let t_write = Instant::now();
     write_ply(&cli.out, &cloud, ply_format(&cli.fusion))?;
     if let Some(ws) = &cli.colmap_workspace {
         let image_names = Some(colmap_sparse::image_names(&scene, &fused_refs));
@@ -186,6 +203,15 @@ pub(crate) fn run(cli: RunArgs) -> Result<()> {
             "sparse model written to {}",
             dir.display()
         );
+    }
+    if let (Some(path), Some(mut r)) = (&cli.report, report) {
+        r.parts = vec![
+            ("depth maps".into(), depth_secs),
+            ("fusion".into(), cloud.summary.elapsed.as_secs_f64()),
+            ("writing the outputs".into(), t_write.elapsed().as_secs_f64()),
+        ];
+        r.count_agreeing(cloud.origins.iter().map(|o| o.num_consistent));
+        crate::report::finish(r, &cloud.summary, &cli.out, path)?;
     }
     if !cli.common.quiet {
         eprint!("{}", cloud.summary);
