@@ -424,6 +424,8 @@ async function main() {
   // Milliseconds since the navigation started (performance.now's origin), with the picture on screen.
   gl.finish();
   statusEl.dataset.firstMs = performance.now().toFixed(0);
+  // For scripts/viewer_first_picture.py, which reads the title over the DevTools /json list.
+  if (/measure/.test(location.hash)) document.title = `first-picture-ms=${statusEl.dataset.firstMs}`;
   setStatus('drawn', '');
   showCount();
   requestAnimationFrame(loop);
