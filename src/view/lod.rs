@@ -23,7 +23,7 @@ pub const FIRST_LEVEL: usize = 1 << 18;
 /// Bytes a point takes in an encoded level: position 3 x u16, colour 3 x u8, normal 3 x i8,
 /// confidence u8.
 pub const BYTES_PER_POINT: usize = 13;
-const MAGIC: &[u8; 12] = b"CDSMVS-LOD1\n";
+const MAGIC: &[u8; 12] = b"CDSMVS-LOD2\n";
 
 /// What a cached pyramid was made from: reading a cache whose key differs rebuilds it.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]

@@ -98,8 +98,11 @@ fn visit_view(points: &[[f32; 3]], grid: &Grid, v: &SupportView, conf: &[AtomicU
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
     for (x, y) in [(0.0, 0.0), (w as f64, 0.0), (0.0, h as f64), (w as f64, h as f64)] {
-        for d in [dmin, dmax] {
-            let p = v.camera.back_project(x, y, f64::from(d) * (1.0 + f64::from(AGREEMENT)));
+        // Grown by the agreement on both sides: a point that far off the depth still counts.
+        for d in
+            [f64::from(dmin) * (1.0 - f64::from(AGREEMENT)), f64::from(dmax) * (1.0 + f64::from(AGREEMENT))]
+        {
+            let p = v.camera.back_project(x, y, d);
             for k in 0..3 {
                 lo[k] = lo[k].min(p[k] as f32);
                 hi[k] = hi[k].max(p[k] as f32);
