@@ -68,8 +68,10 @@ pub mod onnx;
 pub mod pipeline;
 pub mod published;
 pub mod reweight;
+pub mod report;
 pub mod scene;
 pub mod store;
+pub mod view;
 
 pub use error::{Error, Result};
 pub use geometry::camera::{Camera, DepthRange};

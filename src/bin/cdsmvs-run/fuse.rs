@@ -58,6 +58,9 @@ pub(crate) struct FuseCmd {
     /// Merge the N parts fused with --part K/N (same options) into --out.
     #[arg(long, value_name = "N")]
     pub(crate) merge: Option<usize>,
+    /// Also write a self-contained HTML report of the fusion here (see the one-shot run's --report).
+    #[arg(long)]
+    pub(crate) report: Option<PathBuf>,
     #[command(flatten)]
     pub(crate) fusion: FusionArgs,
     #[command(flatten)]
@@ -98,7 +101,10 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     inputs.extend(store.own_files());
     let mut outputs = vec![Output::file("--out", &cmd.out)];
     outputs.extend(cmd.sparse_out.as_ref().map(|d| Output::tree("--sparse-out", d)));
+    outputs.extend(cmd.report.as_ref().map(|r| Output::file("--report", r)));
     check_outputs(&outputs, &inputs)?;
+    crate::report::check_path(cmd.report.as_deref(), &inputs)?;
+    let mut report = cmd.report.as_ref().map(|_| crate::report::fuse_report(&cmd, &scene, &settings));
     let tracks = cmd.sparse_out.is_some();
     let stored = StoredViews::open(&store, &settings, &scene, &refs, mask)?;
     if cmd.part.is_some() || cmd.merge.is_some() {
@@ -130,9 +136,13 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
                 if let Some(c) = gathered.as_mut() {
                     gather(c, &p);
                 }
+                if let Some(r) = report.as_mut() {
+                    r.count_agreeing(p.track_lens.iter().map(|&l| l.saturating_sub(1)));
+                }
                 ply.write(p.points, p.normals, p.colors)
             };
-            let (summary, stats) = if tracks {
+            // The report counts the agreeing views of each point from the tracks' lengths.
+            let (summary, stats) = if tracks || cmd.report.is_some() {
                 fuse_gipuma_streaming_with_tracks(&stored, &others, opts, max_memory, sink)?
             } else {
                 fuse_gipuma_streaming(&stored, &others, opts, max_memory, sink)?
@@ -160,6 +170,9 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
             };
             cdsmvs::pipeline::check_cloud_not_empty(&cloud.summary)?;
             write_ply(&cmd.out, &cloud, format)?;
+            if let Some(r) = report.as_mut() {
+                r.count_agreeing(cloud.origins.iter().map(|o| o.num_consistent));
+            }
             let out = (cloud.len(), cloud.summary.clone());
             kept = tracks.then_some(cloud);
             out
@@ -175,6 +188,9 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
             "sparse model written to {}",
             dir.display()
         );
+    }
+    if let (Some(path), Some(r)) = (&cmd.report, report) {
+        crate::report::finish_fuse(r, &stored, &summary, t0.elapsed().as_secs_f64(), &cmd.out, path)?;
     }
     if !cmd.common.quiet {
         eprint!("{summary}");

@@ -14,7 +14,9 @@ mod models;
 mod oneshot;
 mod oom;
 mod parts;
+mod report;
 mod signals;
+mod view;
 
 /// Out of memory is a named error, not an abort (see [`oom`]).
 #[global_allocator]
@@ -43,6 +45,8 @@ enum Command {
     Fuse(fuse::FuseCmd),
     /// The paper's published weights: `models get NAME` fetches a set, `models list` shows them all.
     Models(models::ModelsCmd),
+    /// Show a fused cloud, its cameras and each view's maps in the browser (or --export a static folder).
+    View(view::ViewCmd),
 }
 
 fn init_logging(verbose: u8) {
@@ -55,11 +59,12 @@ fn init_logging(verbose: u8) {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     use std::io::IsTerminal;
     let ansi = std::io::stderr().is_terminal();
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(ansi)
-        .try_init();
+    use tracing_subscriber::prelude::*;
+    let fmt =
+        tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_ansi(ansi).with_filter(filter);
+    // Every warning is also kept for --report, whatever the filter shows.
+    let warnings = report::WarningsLayer.with_filter(tracing_subscriber::filter::LevelFilter::WARN);
+    let _ = tracing_subscriber::registry().with(fmt).with(warnings).try_init();
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -68,6 +73,7 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::Estimate(cmd)) => estimate::run(cmd),
         Some(Command::Fuse(cmd)) => fuse::run(cmd),
         Some(Command::Models(cmd)) => models::run(cmd),
+        Some(Command::View(cmd)) => view::run(cmd),
     }
 }
 
@@ -80,6 +86,7 @@ fn main() -> ExitCode {
         Some(Command::Estimate(c)) => c.common.verbose,
         Some(Command::Fuse(c)) => c.common.verbose,
         Some(Command::Models(c)) => c.verbose(),
+        Some(Command::View(c)) => c.common.verbose,
     });
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,

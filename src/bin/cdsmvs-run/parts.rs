@@ -43,6 +43,9 @@ fn gipuma<'a>(cmd: &FuseCmd, method: &'a FusionMethod) -> Result<&'a GipumaOptio
             "--part/--merge fuse with --neighbours K (each view against its K best); leave out --all-views"
         );
     }
+    if cmd.report.is_some() {
+        bail!("--report is not written from parts yet; fuse without --part/--merge for a report");
+    }
     if cmd.sparse_out.is_some() {
         bail!("--sparse-out is not written from parts yet; fuse without --part/--merge for a sparse model");
     }
