@@ -117,7 +117,8 @@ impl PyEngine {
             Some(_) => py.import("cdsmvs_engine._models")?.call_method0("fetched_root")?.extract()?,
             None => None,
         };
-        let search = ModelsSearch { installed: &installed, fetched: fetched.as_deref(), ..ModelsSearch::default() };
+        let search =
+            ModelsSearch { installed: &installed, fetched: fetched.as_deref(), ..ModelsSearch::default() };
         let models = default_models_search(models.as_deref(), &search).map_err(to_py)?;
         // The Python side's search first (ORT_DYLIB_PATH, this interpreter's onnxruntime wheel).
         let ort_library = match ort_library.or(d.ort_library.clone()) {
