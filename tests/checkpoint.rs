@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use cdsmvs::checkpoint::{arch, pickle, read_state_dict, zip, CheckpointError, TensorData};
 
 fn seed() -> Vec<u8> {
-    std::fs::read(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz-corpus/checkpoint/seed.ckpt"))
+    std::fs::read(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz-corpus/checkpoint/seed.torch"))
         .unwrap()
 }
 

@@ -492,7 +492,7 @@ fn fuzz_checkpoints() {
 fn fuzz_checkpoint_pickles() {
     // The pickle VM, and the tensors it describes against the seed's real storages.
     let seed =
-        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz-corpus/checkpoint/seed.ckpt"))
+        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz-corpus/checkpoint/seed.torch"))
             .unwrap();
     let storages: Vec<(String, Vec<u8>)> = cdsmvs::checkpoint::zip::entries(&seed)
         .unwrap()

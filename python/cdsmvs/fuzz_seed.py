@@ -67,12 +67,12 @@ def main() -> int:
     out = Path(__file__).resolve().parents[2] / "tests" / "fuzz-corpus"
     data = seed_checkpoint()
     (out / "checkpoint").mkdir(parents=True, exist_ok=True)
-    (out / "checkpoint" / "seed.ckpt").write_bytes(data)
+    (out / "checkpoint" / "seed.torch").write_bytes(data)
     with zipfile.ZipFile(io.BytesIO(data)) as z:
         pkl = next(n for n in z.namelist() if n.endswith("/data.pkl"))
         (out / "pickle").mkdir(parents=True, exist_ok=True)
         (out / "pickle" / "seed.pkl").write_bytes(z.read(pkl))
-    print(f"wrote {out / 'checkpoint' / 'seed.ckpt'} ({len(data)} bytes) and pickle/seed.pkl")
+    print(f"wrote {out / 'checkpoint' / 'seed.torch'} ({len(data)} bytes) and pickle/seed.pkl")
     return 0
 
 
