@@ -287,8 +287,12 @@ fn memory_limits_end_in_an_error_or_complete_outputs() {
                 .arg(&depth);
             let o = cmd.output().unwrap();
             let what = format!("{backend} at {kb} KiB");
-            if o.status.success() {
-                assert!(out.is_file() && depth.join("00000000.pfm").is_file(), "{what}: outputs missing");
+            // One view fuses no point, which is its own error (issue 34) after the depth map is
+            // written: that run got through the estimate within the limit.
+            let no_point = String::from_utf8_lossy(&o.stderr).contains("the fused cloud has no point");
+            if o.status.success() || no_point {
+                assert!(depth.join("00000000.pfm").is_file(), "{what}: depth map missing");
+                assert!(o.status.success() == out.is_file(), "{what}: a cloud after an error, or none");
             } else {
                 let err = fails(&mut cmd);
                 assert!(

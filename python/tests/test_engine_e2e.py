@@ -57,7 +57,7 @@ def test_engine_from_jpegs_matches_reference(tmp_path: Path) -> None:
     require_path(EXE, "cargo build --release")
     require_path(OFFICIAL_MODELS / "manifest.json", "make official-models")
     refs = "0,30"
-    subprocess.run(
+    run = subprocess.run(
         [
             str(EXE),
             str(scene),
@@ -75,8 +75,12 @@ def test_engine_from_jpegs_matches_reference(tmp_path: Path) -> None:
             str(tmp_path / "x.ply"),
             "-q",
         ],
-        check=True,
+        capture_output=True,
+        text=True,
     )
+    # Views 0 and 30 of scan24 barely overlap: the fused cloud may be empty, which is an error
+    # (issue 34), but the depth maps this test compares are written before fusion.
+    assert run.returncode == 0 or "the fused cloud has no point" in run.stderr, run.stderr
     assert (
         reference_main(
             [

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import inspect
 from pathlib import Path
 
 import pytest
@@ -25,7 +26,10 @@ def test_stubs_and_marker_ship_with_the_module():
     assert (here / "py.typed").is_file() and (here / "_native.pyi").is_file()
     stub = (here / "_native.pyi").read_text()
     for name in ce.__all__:
-        if name not in ("find_onnxruntime",) and not name.endswith("Error") and name != "Error":
+        # Functions written in Python (find_onnxruntime, get_models) carry their types in their source.
+        if inspect.isfunction(getattr(ce, name)):
+            continue
+        if not name.endswith("Error") and name != "Error":
             assert name in stub, f"{name} has no stub"
 
 
