@@ -244,7 +244,7 @@ fn a_relative_ort_library_is_made_absolute() {
         let o = Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
             .arg("examples/synthetic")
             .args(["--max-size", "192", "--views", "3", "--threads", "1", "-q", "--backend", "onnx"])
-            .args(["--refs", "0", "--num-consistent", "1", "--device", device, "--ort-library"])
+            .args(["--refs", "0,1", "--num-consistent", "1", "--device", device, "--ort-library"])
             .arg(relative)
             .arg("--out")
             .arg(&out)

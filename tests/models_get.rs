@@ -293,7 +293,7 @@ fn run_scene(scene: &Path, data: &Path, extra: &[&str]) -> Output {
     let out = data.join("fused.ply");
     Command::new(BIN)
         .arg(scene)
-        .args(["--size", "320x256", "--refs", "0", "--views", "3", "--num-consistent", "1", "--out"])
+        .args(["--size", "320x256", "--refs", "0,1", "--views", "3", "--num-consistent", "1", "--out"])
         .arg(&out)
         .args(extra)
         .env("XDG_DATA_HOME", data)
