@@ -66,50 +66,9 @@ pub(crate) fn view_estimate(options: &EngineOptions, w: u64, h: u64) -> u64 {
 }
 
 /// Asks the system for `bytes` of memory and gives them back at once, without touching a page:
-/// whether the buffers of a depth map can be allocated now. The check against the limits
-/// ([`check_memory`]) sees the limits, not what the process already uses (an embedding
-/// interpreter's own memory, other engines); the buffers themselves are allocated as Rust
-/// allocates, which aborts the process on failure, so this asks first and fails with
-/// [`Error::OutOfMemory`] instead. Memory taken by others between this call and the allocations
-/// is not covered.
+/// whether the buffers of a depth map can be allocated now (see [`crate::limits::reserve`]).
 pub fn reserve(bytes: u64, what: &str) -> Result<()> {
-    if bytes == 0 {
-        return Ok(());
-    }
-    let fail = || {
-        Error::OutOfMemory(format!(
-            "{what} needs about {} more than the process already holds, and the system refused it \
-             (the address-space, data or control-group limit, or the machine's memory)",
-            gib(bytes)
-        ))
-    };
-    let len = usize::try_from(bytes).map_err(|_| fail())?;
-    #[cfg(unix)]
-    {
-        // mmap directly: the allocator of a program (cdsmvs-run's ends the process on a failed
-        // allocation) is not asked, and an untouched mapping costs no page.
-        // SAFETY: a fresh private anonymous mapping, unmapped before return, never accessed.
-        unsafe {
-            let p = libc::mmap(
-                std::ptr::null_mut(),
-                len,
-                libc::PROT_READ | libc::PROT_WRITE,
-                libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
-                -1,
-                0,
-            );
-            if p == libc::MAP_FAILED {
-                return Err(fail());
-            }
-            libc::munmap(p, len);
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let mut probe: Vec<u8> = Vec::new();
-        probe.try_reserve_exact(len).map_err(|_| fail())?;
-    }
-    Ok(())
+    crate::limits::reserve(bytes, what)
 }
 
 #[cfg(test)]

@@ -91,44 +91,7 @@ pub(crate) fn open_image(path: &Path) -> Result<image::DynamicImage> {
 /// embedding interpreter near its limit), this fails with [`Error::OutOfMemory`] instead. Memory
 /// taken by others between this call and the decoding is not covered.
 pub fn reserve_for(path: &Path, bytes: u64) -> Result<()> {
-    let fail = || {
-        Error::OutOfMemory(format!(
-            "decoding {} needs about {:.2} GiB more than the process already holds, and the system refused it \
-             (the address-space, data or control-group limit, or the machine's memory)",
-            path.display(),
-            bytes as f64 / f64::from(1u32 << 30)
-        ))
-    };
-    let len = usize::try_from(bytes).map_err(|_| fail())?;
-    if len == 0 {
-        return Ok(());
-    }
-    #[cfg(unix)]
-    {
-        // mmap directly: a program's allocator (cdsmvs-run's ends the process on a failed
-        // allocation) is not asked, and an untouched mapping costs no page.
-        // SAFETY: a fresh private anonymous mapping, unmapped before return, never accessed.
-        unsafe {
-            let p = libc::mmap(
-                std::ptr::null_mut(),
-                len,
-                libc::PROT_READ | libc::PROT_WRITE,
-                libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
-                -1,
-                0,
-            );
-            if p == libc::MAP_FAILED {
-                return Err(fail());
-            }
-            libc::munmap(p, len);
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let mut probe: Vec<u8> = Vec::new();
-        probe.try_reserve_exact(len).map_err(|_| fail())?;
-    }
-    Ok(())
+    crate::limits::reserve(bytes, &format!("decoding {}", path.display()))
 }
 
 fn is_jpeg(path: &Path) -> bool {
