@@ -1,15 +1,29 @@
 //! A cloud fused in parts (`fusion::parts`) is the cloud of one streamed fusion: every point once,
-//! bit for bit, in the same order once merged by origin.
+//! bit for bit, with the same track, in the same order once merged by origin.
 
 use cdsmvs::fusion::parts::{footprint, fuse_part, PartEvent, PartIndex, PartPlan};
-use cdsmvs::fusion::streaming::fuse_gipuma_streaming;
+use cdsmvs::fusion::streaming::{fuse_gipuma_streaming_with_tracks, PointsOut};
 use cdsmvs::fusion::synthetic::{
     cap_cameras, intrinsics, render_view, survey_cameras, survey_surfaces, RenderOptions, Surface,
 };
-use cdsmvs::fusion::{FusionView, GipumaOptions, PointOrigin};
+use cdsmvs::fusion::{FusionView, GipumaOptions, PointOrigin, TrackElement};
 use nalgebra::Vector3;
 
-type Point = ([f32; 3], [f32; 3], [u8; 3], PointOrigin);
+type Point = ([f32; 3], [f32; 3], [u8; 3], PointOrigin, Vec<TrackElement>);
+
+/// The points of a tile with their tracks.
+fn points_of(p: &PointsOut<'_>, out: &mut Vec<Point>) {
+    assert_eq!(p.track_lens.len(), p.points.len(), "a point without its track");
+    let mut at = 0;
+    for i in 0..p.points.len() {
+        let n = p.track_lens[i] as usize;
+        let track = p.track_elements[at..at + n].to_vec();
+        at += n;
+        assert_eq!(track[0], TrackElement { view: p.origins[i].view, x: p.origins[i].x, y: p.origins[i].y });
+        out.push((p.points[i], p.normals[i], p.colors[i], p.origins[i], track));
+    }
+    assert_eq!(at, p.track_elements.len());
+}
 
 /// The fusion order of a point: reference view, tile row, tile column, pixel row, pixel column.
 fn order(o: &PointOrigin) -> (u32, u32, u32, u32, u32) {
@@ -30,10 +44,8 @@ fn nearest(views: &[FusionView], k: usize) -> Vec<Vec<usize>> {
 
 fn whole(views: &Vec<FusionView>, others: &[Vec<usize>], opts: &GipumaOptions) -> Vec<Point> {
     let mut out = Vec::new();
-    fuse_gipuma_streaming(views, others, opts, 1 << 30, |p| {
-        for i in 0..p.points.len() {
-            out.push((p.points[i], p.normals[i], p.colors[i], p.origins[i]));
-        }
+    fuse_gipuma_streaming_with_tracks(views, others, opts, 1 << 30, |p| {
+        points_of(&p, &mut out);
         Ok(())
     })
     .unwrap();
@@ -69,11 +81,7 @@ fn in_parts(
             PartIndex { index: k, count: n },
             |e| {
                 match e {
-                    PartEvent::Points(p) => {
-                        for i in 0..p.points.len() {
-                            part.push((p.points[i], p.normals[i], p.colors[i], p.origins[i]));
-                        }
-                    }
+                    PartEvent::Points(p) => points_of(&p, &mut part),
                     PartEvent::Restart { .. } => part.clear(),
                 }
                 Ok(())

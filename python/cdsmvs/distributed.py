@@ -290,7 +290,30 @@ def fuse_store(binary: str, scene: Path, work: Path, out: Path, fuse_options: Se
 
 
 #: Options of ``fuse`` the part runner sets itself.
-PART_OWN = ("--out", "--part", "--merge", "--sparse-out", "--all-views")
+PART_OWN = ("--out", "--part", "--merge", "--all-views")
+
+#: Options of ``fuse`` (each with a value) that only the merge takes: it writes them from the
+#: parts' tracks.
+MERGE_ONLY = ("--sparse-out", "--sparse-max-points", "--colmap-workspace")
+
+
+def split_merge_options(options: Sequence[str]) -> tuple[list[str], list[str]]:
+    """``options`` as (those of every part, those of the merge alone: ``MERGE_ONLY``)."""
+    parts: list[str] = []
+    merge: list[str] = []
+    it = iter(options)
+    for o in it:
+        name = o.split("=", 1)[0]
+        if name in MERGE_ONLY:
+            merge.append(o)
+            if "=" not in o:
+                value = next(it, None)
+                if value is None:
+                    raise RunError(f"fuse options: {o} needs a value")
+                merge.append(value)
+        else:
+            parts.append(o)
+    return parts, merge
 
 
 @dataclass
@@ -349,15 +372,17 @@ def fuse_parts(
 ) -> list[PartResult]:
     """Fuse the store in ``parts`` Dask tasks (``fuse --part K/N`` on the workers), then merge the
     parts into ``out`` here (``fuse --merge N``: a streaming k-way merge, memory independent of the
-    cloud). A task whose worker dies is run again by the scheduler; a part that finished is skipped."""
+    cloud; it also writes ``--sparse-out`` and ``--colmap-workspace`` when the options hold them).
+    A task whose worker dies is run again by the scheduler; a part that finished is skipped."""
     from distributed import as_completed
 
     for own in PART_OWN:
         if any(o == own or o.startswith(own + "=") for o in fuse_options):
             raise RunError(f"fuse options: {own} is set by --fuse-parts (or not available with it); drop it")
+    part_options, merge_only = split_merge_options(fuse_options)
     futures = [
         client.submit(  # type: ignore[attr-defined]
-            run_part, binary, str(scene), str(work), k, parts, list(fuse_options),
+            run_part, binary, str(scene), str(work), k, parts, part_options,
             key=f"cdsmvs-fuse-part-{k}-of-{parts}-{work.name}", pure=False,
         )
         for k in range(parts)
@@ -370,7 +395,7 @@ def fuse_parts(
             on_done(res, len(done), parts)
     exe = resolve_binary(binary) or binary
     merge = ["--merge", str(parts), "--out", str(out)]
-    cmd = [exe, "fuse", str(scene), "--work", str(work), *merge, *fuse_options]
+    cmd = [exe, "fuse", str(scene), "--work", str(work), *merge, *part_options, *merge_only]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise RunError(f"merge: {error_line(proc.stderr, f'exit status {proc.returncode}')}")

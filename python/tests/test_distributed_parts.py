@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import threading
@@ -94,7 +95,8 @@ def test_merge_names_a_missing_or_stale_part(store: tuple[Path, bytes], tmp_path
     assert stale.returncode == 1 and "part 0/3 is stale" in stale.stderr, stale.stderr
     # A part file changed after it was fused.
     rec = json.loads((work / "parts" / "part-2-of-3.json").read_text())
-    Path(rec["file"]).write_bytes(Path(rec["file"]).read_bytes()[:-39])
+    part = work / rec["file"]  # relative to the store
+    part.write_bytes(part.read_bytes()[:-39])
     bad = subprocess.run([*base, "--merge", "3", "--out", str(out)], capture_output=True, text=True)
     assert bad.returncode == 1 and "part 2/3" in bad.stderr and "differs from its record" in bad.stderr, (
         bad.stderr
@@ -120,3 +122,56 @@ def test_command_line_fuses_in_parts(tmp_path: Path, capsys: pytest.CaptureFixtu
     one = tmp_path / "one.ply"
     fuse_store(str(EXE), SCENE, work, one, [*FUSE, "-q"])
     assert out.read_bytes() == one.read_bytes()
+
+
+def tree_bytes(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_merge_writes_the_sparse_model_and_workspace_of_one_fuse(
+    store: tuple[Path, bytes], tmp_path: Path
+) -> None:
+    """The merge's --sparse-out and --colmap-workspace (fused.ply.vis included) are one fuse's,
+    file for file; the parts run on Dask without those options. A moved store still merges; a part
+    of an older format is refused by name."""
+    work, want = store
+    extra = ["--sparse-out", str(tmp_path / "sp-one"), "--sparse-max-points", "2000",
+             "--colmap-workspace", str(tmp_path / "ws-one")]  # fmt: skip
+    fuse_store(str(EXE), SCENE, work, tmp_path / "one.ply", [*FUSE, *extra, "-q"])
+    merged = ["--sparse-out", str(tmp_path / "sp"), "--sparse-max-points=2000",
+              "--colmap-workspace", str(tmp_path / "ws")]  # fmt: skip
+    with (
+        distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        ) as cluster,
+        distributed.Client(cluster) as client,
+    ):
+        fuse_parts(client, str(EXE), SCENE, work, tmp_path / "m.ply", 3, [*FUSE, *merged])
+    assert (tmp_path / "m.ply").read_bytes() == want
+    for one, got in [("sp-one", "sp"), ("ws-one", "ws")]:
+        a, b = tree_bytes(tmp_path / one), tree_bytes(tmp_path / got)
+        assert sorted(a) == sorted(b), (sorted(a), sorted(b))
+        assert len(a) >= 4 and "fused.ply.vis" in tree_bytes(tmp_path / "ws")
+        for name in a:
+            assert a[name] == b[name], f"{got}/{name} differs from one fuse's"
+    # The store moved (records name part files relative to it): the merge still finds the parts.
+    moved = tmp_path / "moved"
+    shutil.copytree(work, moved)
+    base = [str(EXE), "fuse", str(SCENE), "--work", str(moved), *FUSE, "-q"]
+    subprocess.run([*base, "--merge", "3", "--out", str(tmp_path / "mv.ply")], check=True)
+    assert (tmp_path / "mv.ply").read_bytes() == want
+    # A part file or record of the first part format (no tracks) is named, with what to do.
+    rec_path = moved / "parts" / "part-1-of-3.json"
+    rec = json.loads(rec_path.read_text())
+    rec_path.write_text(json.dumps({**rec, "format": 1}))
+    old = subprocess.run(
+        [*base, "--merge", "3", "--out", str(tmp_path / "x.ply")], capture_output=True, text=True
+    )
+    named = "part 1/3 was fused by another cdsmvs (part format 1"
+    assert old.returncode == 1 and named in old.stderr, old.stderr
+    # --part refuses what only the merge writes.
+    refused = subprocess.run(
+        [*base, "--part", "0/3", "--out", str(tmp_path / "p.ply"), "--sparse-out", str(tmp_path / "s")],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert refused.returncode == 1 and "give it to `fuse --merge N`" in refused.stderr, refused.stderr

@@ -413,7 +413,10 @@ pub(super) fn fuse_tile(
         out.push_mean(sums, refv.normal(idx_of(k)), origin);
     }
     if params.record_tracks {
-        record_tracks(r, tile, links, s, &mut out, keep);
+        let sums = &s.sums;
+        record_tracks(r, tile, links, &s.active, sums, &s.agree, &mut s.track_at, &mut out, |k| {
+            keep(&sums[k])
+        });
     }
     for (li, link) in links.iter().enumerate() {
         for &(k, q) in &s.agree[li] {
@@ -443,14 +446,16 @@ fn finish_part_tile(
     let w = refv.width;
     let idx_of = |k: usize| (tile.y0 + k / tw) * w + tile.x0 + k % tw;
     let keep = |sums: &Sums| (sums.pixels as usize - 1) >= params.num_consistent;
+    // Output: kept, owned and sure.
+    let owned = |k: usize| {
+        let a = s.pos[k][pp.axis];
+        a >= pp.own_lo && a < pp.own_hi
+    };
+    let emit = |k: usize| keep(&s.sums[k]) && owned(k) && !s.unsure[k];
     for &k in &s.active {
         let k = k as usize;
         let sums = &s.sums[k];
-        if !keep(sums) {
-            continue;
-        }
-        let a = s.pos[k][pp.axis];
-        if !(a >= pp.own_lo && a < pp.own_hi) {
+        if !keep(sums) || !owned(k) {
             continue;
         }
         if s.unsure[k] {
@@ -461,6 +466,9 @@ fn finish_part_tile(
         let origin =
             PointOrigin { view: r as u32, x: x as u32, y: y as u32, num_consistent: sums.pixels - 1 };
         out.push_mean(sums, refv.normal(idx_of(k)), origin);
+    }
+    if params.record_tracks {
+        record_tracks(r, tile, links, &s.active, &s.sums, &s.agree, &mut s.track_at, &mut out, emit);
     }
     for (li, link) in links.iter().enumerate() {
         for &(k, q) in &s.agree[li] {
@@ -477,37 +485,42 @@ fn finish_part_tile(
     out
 }
 
-/// The tracks of the tile's kept points, in the order the points were pushed: the reference pixel,
-/// then each agreeing pixel in link order (the pixels [`Sums::add`] averaged).
+/// The tracks of the tile's points (candidates `k` with `emit(k)`), in the order the points were
+/// pushed: the reference pixel, then each agreeing pixel in link order (the pixels [`Sums::add`]
+/// averaged).
+#[allow(clippy::too_many_arguments)]
 fn record_tracks(
     r: usize,
     tile: Tile,
     links: &[Link<'_>],
-    s: &mut Scratch,
+    active: &[u16],
+    sums: &[Sums],
+    agree: &[Vec<(u16, u32)>],
+    track_at: &mut Vec<u32>,
     out: &mut PointBatch,
-    keep: impl Fn(&Sums) -> bool,
+    emit: impl Fn(usize) -> bool,
 ) {
     let tw = tile.x1 - tile.x0;
-    s.track_at.resize(TILE, 0);
+    track_at.resize(TILE, 0);
     let base = out.track_elements.len();
     let mut total = 0u32;
-    for &k in &s.active {
-        let sums = &s.sums[k as usize];
-        if keep(sums) {
-            let (x, y) = (tile.x0 + k as usize % tw, tile.y0 + k as usize / tw);
-            out.track_lens.push(sums.pixels);
+    for &k in active {
+        let k = k as usize;
+        if emit(k) {
+            let n = sums[k].pixels;
+            let (x, y) = (tile.x0 + k % tw, tile.y0 + k / tw);
+            out.track_lens.push(n);
             out.track_elements.push(TrackElement { view: r as u32, x: x as u32, y: y as u32 });
-            out.track_elements
-                .resize(out.track_elements.len() + sums.pixels as usize - 1, TrackElement::default());
-            s.track_at[k as usize] = total + 1;
-            total += sums.pixels;
+            out.track_elements.resize(out.track_elements.len() + n as usize - 1, TrackElement::default());
+            track_at[k] = total + 1;
+            total += n;
         }
     }
     for (li, link) in links.iter().enumerate() {
         let w = link.other.width as u32;
-        for &(k, q) in &s.agree[li] {
-            if keep(&s.sums[k as usize]) {
-                let at = &mut s.track_at[k as usize];
+        for &(k, q) in &agree[li] {
+            if emit(k as usize) {
+                let at = &mut track_at[k as usize];
                 out.track_elements[base + *at as usize] =
                     TrackElement { view: link.view, x: q % w, y: q / w };
                 *at += 1;

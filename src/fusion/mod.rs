@@ -54,7 +54,7 @@ pub struct FusionView {
 }
 
 /// Where a fused point came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
 pub struct PointOrigin {
     /// Index of the reference view.
     pub view: u32,

@@ -192,7 +192,7 @@ impl std::str::FromStr for PartIndex {
 
 /// What [`fuse_part`] hands its sink.
 pub enum PartEvent<'a> {
-    /// Points of the part, in the whole run's order.
+    /// Points of the part with their tracks, in the whole run's order.
     Points(PointsOut<'a>),
     /// The margin was too narrow: forget every point so far, the part starts again.
     Restart { margin: f64 },

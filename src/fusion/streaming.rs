@@ -157,7 +157,8 @@ pub(super) struct PartScope {
     pub fb_min: Vec<f64>,
 }
 
-/// A part's streamed fusion: [`fuse_gipuma_streaming`] restricted to `scope`.
+/// A part's streamed fusion: [`fuse_gipuma_streaming_with_tracks`] restricted to `scope` (a part
+/// file keeps each point's track, for the merge's visibility file and sparse model).
 pub(super) fn fuse_part_streaming(
     source: &dyn ViewSource,
     others: &[Vec<usize>],
@@ -166,7 +167,7 @@ pub(super) fn fuse_part_streaming(
     scope: &PartScope,
     sink: impl FnMut(PointsOut<'_>) -> Result<()>,
 ) -> Result<(FusionSummary, StreamStats)> {
-    streaming_impl(source, others, opts, max_memory, false, Some(scope), sink)
+    streaming_impl(source, others, opts, max_memory, true, Some(scope), sink)
 }
 
 fn streaming_impl(

@@ -148,7 +148,7 @@ pub fn sparse_images_of(
 
 /// A lens's COLMAP parameters in its model's order: the focal length(s), the principal point, then
 /// the distortion.
-fn lens_params(lens: &crate::scene::colmap::undistort::LensCamera) -> Vec<f64> {
+pub(crate) fn lens_params(lens: &crate::scene::colmap::undistort::LensCamera) -> Vec<f64> {
     let model = lens.distortion.model;
     let single_focal = model.num_params() - Distortion::num_params(model) == 3;
     let mut p =

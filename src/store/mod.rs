@@ -32,6 +32,7 @@ pub mod estimate;
 pub mod fuse;
 pub mod lock;
 pub mod parts;
+pub mod parts_outputs;
 pub mod record;
 pub mod shard;
 

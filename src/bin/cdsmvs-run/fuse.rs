@@ -8,6 +8,9 @@ use anyhow::{bail, Context, Result};
 use cdsmvs::fusion::streaming::{fuse_gipuma_streaming, fuse_gipuma_streaming_with_tracks, ViewSource};
 use cdsmvs::fusion::{fuse, fuse_with_tracks, FusedCloud, FusionMethod, FusionView, Tracks};
 use cdsmvs::io::colmap_sparse::{self, SparseModelOptions};
+use cdsmvs::io::colmap_workspace::{
+    write_colmap_workspace, write_fused_with_visibility, ColmapWorkspaceOptions,
+};
 use cdsmvs::io::outputs::{check_outputs, Inputs, Output};
 use cdsmvs::io::ply::write_ply;
 use cdsmvs::io::ply_stream::PlyStream;
@@ -51,6 +54,11 @@ pub(crate) struct FuseCmd {
     /// At most this many points in --sparse-out (evenly thinned, deterministic) [default: all].
     #[arg(long)]
     pub(crate) sparse_max_points: Option<usize>,
+    /// Also write a COLMAP dense workspace here (images, sparse model, depth and normal maps,
+    /// fused.ply with fused.ply.vis for COLMAP's meshers), as the one-shot run's; its depth and
+    /// normal maps need every view in memory at once.
+    #[arg(long)]
+    pub(crate) colmap_workspace: Option<PathBuf>,
     /// Fuse only part K of N (K from 0, as --shard): the points whose reference back-projection
     /// lies in slab K of the scene; `--merge N` joins the N parts into the cloud one fuse writes.
     #[arg(long, value_name = "K/N", conflicts_with = "merge")]
@@ -72,7 +80,7 @@ pub(crate) const DEFAULT_NEIGHBOURS: usize = 24;
 
 pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     // The store's estimates have the cascade's three stages.
-    let (method, _, mask) = fusion_settings(&cmd.fusion, 3)?;
+    let (method, prob_thresholds, mask) = fusion_settings(&cmd.fusion, 3)?;
     if cmd.neighbours == 0 && !cmd.all_views {
         bail!("--neighbours 0: each view needs at least one neighbour to be checked against (default {DEFAULT_NEIGHBOURS})");
     }
@@ -90,6 +98,9 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     if let Some(dir) = &cmd.sparse_out {
         cdsmvs::io::outputs::check_output_dir("--sparse-out", dir)?;
     }
+    if let Some(dir) = &cmd.colmap_workspace {
+        cdsmvs::io::outputs::check_output_dir("--colmap-workspace", dir)?;
+    }
     // Views come and go from the cache: hand their buffers back to the system when freed, so the
     // process's memory stays that of the cache (glibc would otherwise keep them in its heaps).
     cdsmvs::onnx::runtime::release_large_frees(1 << 20);
@@ -101,11 +112,12 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     inputs.extend(store.own_files());
     let mut outputs = vec![Output::file("--out", &cmd.out)];
     outputs.extend(cmd.sparse_out.as_ref().map(|d| Output::tree("--sparse-out", d)));
+    outputs.extend(cmd.colmap_workspace.as_ref().map(|d| Output::tree("--colmap-workspace", d)));
     outputs.extend(cmd.report.as_ref().map(|r| Output::file("--report", r)));
     check_outputs(&outputs, &inputs)?;
     crate::report::check_path(cmd.report.as_deref(), &inputs)?;
     let mut report = cmd.report.as_ref().map(|_| crate::report::fuse_report(&cmd, &scene, &settings));
-    let tracks = cmd.sparse_out.is_some();
+    let tracks = cmd.sparse_out.is_some() || cmd.colmap_workspace.is_some();
     let stored = StoredViews::open(&store, &settings, &scene, &refs, mask)?;
     if cmd.part.is_some() || cmd.merge.is_some() {
         let setup = crate::parts::PartSetup {
@@ -115,6 +127,7 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
             method: &method,
             mask,
             max_memory,
+            prob_thresholds: &prob_thresholds,
         };
         return match (&cmd.part, cmd.merge) {
             (Some(p), _) => crate::parts::run_part(&cmd, p, &setup),
@@ -125,7 +138,8 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
     let t0 = Instant::now();
     let format = ply_format(&cmd.fusion);
     let neighbours = (!cmd.all_views).then_some(cmd.neighbours);
-    // With --sparse-out the points and their tracks are also gathered (the depth maps still stream).
+    // With --sparse-out or --colmap-workspace the points and their tracks are also gathered (the
+    // depth maps still stream).
     let kept: Option<FusedCloud>;
     let (points, summary) = match (&method, neighbours) {
         (FusionMethod::Gipuma(opts), Some(_)) => {
@@ -178,6 +192,16 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
             out
         }
     };
+    if let (Some(ws), Some(cloud)) = (&cmd.colmap_workspace, &kept) {
+        write_workspace_views(
+            ws,
+            &stored,
+            &scene,
+            neighbours.map(|_| stored.neighbours(&scene, neighbours)),
+            &prob_thresholds,
+        )?;
+        write_fused_with_visibility(ws, cloud, stored.len(), format)?;
+    }
     if let (Some(dir), Some(cloud)) = (&cmd.sparse_out, &kept) {
         let cameras = stored.outputs.iter().map(|o| o.camera.camera());
         let images = colmap_sparse::sparse_images_of(&scene, &stored.scene_index, cameras);
@@ -201,6 +225,28 @@ pub(crate) fn run(cmd: FuseCmd) -> Result<()> {
             cmd.out.display()
         );
     }
+    Ok(())
+}
+
+/// The views' part of a COLMAP workspace (`--colmap-workspace`: images, sparse model, depth and
+/// normal maps, the .cfg files; not fused.ply), every stored view loaded; `pairs`: each view's
+/// source views for patch-match.cfg (the fusion's neighbour lists; `None`: all other views).
+pub(crate) fn write_workspace_views(
+    ws: &std::path::Path,
+    stored: &StoredViews<'_>,
+    scene: &cdsmvs::scene::Scene,
+    pairs: Option<Vec<Vec<usize>>>,
+    prob_thresholds: &[f32],
+) -> Result<()> {
+    let views: Vec<FusionView> = (0..stored.len()).map(|i| stored.load(i)).collect::<cdsmvs::Result<_>>()?;
+    let image_names = Some(colmap_sparse::image_names(scene, &stored.scene_index));
+    let opts = ColmapWorkspaceOptions {
+        prob_thresholds: prob_thresholds.to_vec(),
+        pairs,
+        image_names,
+        ..Default::default()
+    };
+    write_colmap_workspace(ws, &views, &opts)?;
     Ok(())
 }
 

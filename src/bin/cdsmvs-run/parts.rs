@@ -7,9 +7,13 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use cdsmvs::fusion::parts::{fuse_part, PartEvent, PartIndex, PartPlan};
 use cdsmvs::fusion::{FusionMethod, GipumaOptions};
+use cdsmvs::io::colmap_sparse::{self, SparseModelOptions};
 use cdsmvs::pipeline::DepthMask;
 use cdsmvs::scene::Scene;
-use cdsmvs::store::parts::{merge_parts, part_key, sha256_of_file, PartRecord, PartWriter, PART_FORMAT};
+use cdsmvs::store::parts::{
+    merge_parts, part_key, sha256_of_file, PartRecord, PartWriter, PlySink, PART_FORMAT,
+};
+use cdsmvs::store::parts_outputs::{SparseSink, VisSink};
 use cdsmvs::store::{DepthStore, StoredViews};
 
 use crate::args::ply_format;
@@ -35,6 +39,7 @@ pub(crate) struct PartSetup<'a> {
     pub(crate) method: &'a FusionMethod,
     pub(crate) mask: DepthMask,
     pub(crate) max_memory: usize,
+    pub(crate) prob_thresholds: &'a [f32],
 }
 
 fn gipuma<'a>(cmd: &FuseCmd, method: &'a FusionMethod) -> Result<&'a GipumaOptions> {
@@ -45,9 +50,6 @@ fn gipuma<'a>(cmd: &FuseCmd, method: &'a FusionMethod) -> Result<&'a GipumaOptio
     }
     if cmd.report.is_some() {
         bail!("--report is not written from parts yet; fuse without --part/--merge for a report");
-    }
-    if cmd.sparse_out.is_some() {
-        bail!("--sparse-out is not written from parts yet; fuse without --part/--merge for a sparse model");
     }
     match method {
         FusionMethod::Gipuma(o) => Ok(o),
@@ -87,10 +89,21 @@ fn absolute(p: &Path) -> Result<PathBuf> {
 pub(crate) fn run_part(cmd: &FuseCmd, part: &str, s: &PartSetup<'_>) -> Result<()> {
     let part: PartIndex = part.parse()?;
     let opts = gipuma(cmd, s.method)?;
+    for (name, given) in [
+        ("--sparse-out", cmd.sparse_out.is_some()),
+        ("--sparse-max-points", cmd.sparse_max_points.is_some()),
+        ("--colmap-workspace", cmd.colmap_workspace.is_some()),
+    ] {
+        if given {
+            bail!(
+                "{name} is written by the merge from the parts' tracks: give it to `fuse --merge N`, not to --part"
+            );
+        }
+    }
     let t0 = Instant::now();
     let (plan, others, key) = plan_and_key(cmd, s, part.count)?;
     let out = absolute(&cmd.out)?;
-    let file = out.to_string_lossy().into_owned();
+    let file = s.store.part_file_name(&out)?;
     if let Ok(rec) = s.store.part_status(part.index, part.count, &key) {
         if rec.file == file {
             if !cmd.common.quiet {
@@ -168,9 +181,13 @@ pub(crate) fn run_merge(cmd: &FuseCmd, count: usize, s: &PartSetup<'_>) -> Resul
     let t0 = Instant::now();
     let (_, _, key) = plan_and_key(cmd, s, count)?;
     let mut files = Vec::with_capacity(count);
+    let mut total = 0usize;
     for k in 0..count {
         match s.store.part_status(k, count, &key) {
-            Ok(rec) => files.push(PathBuf::from(rec.file)),
+            Ok(rec) => {
+                total += rec.points;
+                files.push(s.store.part_file(&rec));
+            }
             Err(why) => bail!(
                 "{why}; run `cdsmvs-run fuse SCENE --work {} --part {k}/{count} --out PART.ply` with this merge's \
                  options (--neighbours and the fusion options), then merge again",
@@ -178,7 +195,57 @@ pub(crate) fn run_merge(cmd: &FuseCmd, count: usize, s: &PartSetup<'_>) -> Resul
             ),
         }
     }
-    let points = merge_parts(&files, &cmd.out, ply_format(&cmd.fusion))?;
+    let format = ply_format(&cmd.fusion);
+    let mut ply = PlySink::create(&cmd.out, format)?;
+    // The workspace's fused.ply and fused.ply.vis, and the sparse model, from the same stream.
+    let mut ws = match &cmd.colmap_workspace {
+        Some(dir) => {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            Some((
+                PlySink::create(&dir.join("fused.ply"), format)?,
+                VisSink::create(&dir.join("fused.ply.vis"), s.stored.names.len())?,
+            ))
+        }
+        None => None,
+    };
+    let mut sparse = match &cmd.sparse_out {
+        Some(dir) => {
+            let images = colmap_sparse::sparse_images_of(s.scene, &s.stored.scene_index, s.stored.cameras());
+            let opts = SparseModelOptions { max_points: cmd.sparse_max_points };
+            Some(SparseSink::create(dir, images, &opts, total, s.max_memory)?)
+        }
+        None => None,
+    };
+    let points = merge_parts(&files, |h| {
+        ply.push(h)?;
+        if let Some((p, v)) = ws.as_mut() {
+            p.push(h)?;
+            v.push(h)?;
+        }
+        if let Some(m) = sparse.as_mut() {
+            m.push(h)?;
+        }
+        Ok(())
+    })?;
+    if points != total {
+        bail!("the parts hold {points} points, their records {total}; fuse the parts again");
+    }
+    ply.finish()?;
+    if let (Some((p, v)), Some(dir)) = (ws, &cmd.colmap_workspace) {
+        p.finish()?;
+        v.finish()?;
+        let pairs = s.stored.neighbours(s.scene, Some(cmd.neighbours));
+        crate::fuse::write_workspace_views(dir, s.stored, s.scene, Some(pairs), s.prob_thresholds)?;
+    }
+    if let (Some(m), Some(dir)) = (sparse, &cmd.sparse_out) {
+        let model = m.finish()?;
+        tracing::info!(
+            points = model.num_points,
+            bytes = model.bytes,
+            "sparse model written to {}",
+            dir.display()
+        );
+    }
     if !cmd.common.quiet {
         eprintln!(
             "{count} parts merged in {:.1} s, {points} points written to {}",
