@@ -52,7 +52,9 @@ fn main() -> Result<(), Box<dyn Error>> {
         let stem = format!("{i:08}");
         let img = image::GrayImage::from_pixel(THUMB.0, THUMB.1, image::Luma([(i % 256) as u8]));
         img.save(scene_dir.join(format!("images/{stem}.png")))?;
-        let k = c.k * scale;
+        // The thumbnail's K: the first two rows scaled, the last one kept ([0, 0, 1]).
+        let mut k = c.k * scale;
+        k.set_row(2, &c.k.row(2));
         let mut text = String::from("extrinsic\n");
         for r in 0..4 {
             let e = &c.extrinsic;

@@ -79,6 +79,7 @@ struct Loaded {
     bytes: usize,
 }
 
+/// The view as the cache holds it: its colours live in the texels alone (fusion reads them there).
 fn into_static(p: PreparedView<'_>) -> PreparedView<'static> {
     PreparedView {
         geom: p.geom,
@@ -86,7 +87,7 @@ fn into_static(p: PreparedView<'_>) -> PreparedView<'static> {
         height: p.height,
         depth: std::borrow::Cow::Owned(p.depth.into_owned()),
         normals: p.normals.map(|n| std::borrow::Cow::Owned(n.into_owned())),
-        colors: std::borrow::Cow::Owned(p.colors.into_owned()),
+        colors: std::borrow::Cow::Owned(Vec::new()),
     }
 }
 
@@ -222,6 +223,19 @@ fn streaming_impl(
     let mut warned = false;
     let mut summaries = Vec::with_capacity(n);
     let mut num_points = 0usize;
+    // A view as the cache holds it (its texels pack depth and colour).
+    let load = |i: usize| -> Result<(usize, Loaded)> {
+        let view = source.load(i)?;
+        let prep = prepare_view(i, &view, &opts.prob_thresholds, precompute_normals)?;
+        let texels = pack_texels(&prep);
+        let prep = into_static(prep);
+        let px = prep.width * prep.height;
+        let bytes = px * (4 + 8) + prep.normals.as_ref().map_or(0, |n| n.len() * 4);
+        Ok((i, Loaded { name: view.name.clone(), prep, texels, bytes }))
+    };
+    // The views of the next reference view not cached yet, loaded while this one is fused (the
+    // loads of one view are serial, so the other threads would wait).
+    let mut prefetched: Vec<Result<(usize, Loaded)>> = Vec::new();
 
     for r in 0..n {
         if !is_ref(r) {
@@ -232,26 +246,38 @@ fn streaming_impl(
         let t0 = Instant::now();
         let mut needed = vec![r];
         needed.extend(&others[r]);
-        let missing: Vec<usize> = needed.iter().copied().filter(|i| !cache.entries.contains_key(i)).collect();
-        cache.make_room(&needed, missing.len() * cache.largest, max_memory);
-        let loaded: Vec<Result<(usize, Loaded)>> = missing
-            .par_iter()
-            .map(|&i| {
-                let view = source.load(i)?;
-                let prep = into_static(prepare_view(i, &view, &opts.prob_thresholds, precompute_normals)?);
-                let texels = pack_texels(&prep);
-                let px = prep.width * prep.height;
-                let bytes = px * (4 + 3 + 8) + prep.normals.as_ref().map_or(0, |n| n.len() * 4);
-                Ok((i, Loaded { name: view.name.clone(), prep, texels, bytes }))
-            })
-            .collect();
-        for l in loaded {
+        let mut insert = |cache: &mut Cache, l: Result<(usize, Loaded)>| -> Result<()> {
             let (i, l) = l?;
             stats.loads += 1;
             cache.bytes += l.bytes;
             cache.largest = cache.largest.max(l.bytes);
             cache.entries.insert(i, (Arc::new(l), 0));
+            Ok(())
+        };
+        for l in std::mem::take(&mut prefetched) {
+            insert(&mut cache, l)?;
         }
+        let missing: Vec<usize> = needed.iter().copied().filter(|i| !cache.entries.contains_key(i)).collect();
+        cache.make_room(&needed, missing.len() * cache.largest, max_memory);
+        let loaded: Vec<Result<(usize, Loaded)>> = missing.par_iter().map(|&i| load(i)).collect();
+        for l in loaded {
+            insert(&mut cache, l)?;
+        }
+        let next_missing: Vec<usize> = match (r + 1..n).find(|&q| is_ref(q)) {
+            Some(q) => {
+                let mut m: Vec<usize> = std::iter::once(q)
+                    .chain(others[q].iter().copied())
+                    .filter(|i| !cache.entries.contains_key(i))
+                    .collect();
+                m.sort_unstable();
+                m.dedup();
+                let mut keep = needed.clone();
+                keep.extend(std::iter::once(q).chain(others[q].iter().copied()));
+                cache.make_room(&keep, m.len() * cache.largest, max_memory);
+                m
+            }
+            None => Vec::new(),
+        };
         cache.clock += 1;
         for i in &needed {
             if let Some(e) = cache.entries.get_mut(i) {
@@ -345,25 +371,31 @@ fn streaming_impl(
                 }),
                 None => None,
             };
-            tiles(refv.prep.width, refv.prep.height)
-                .into_par_iter()
-                .map_init(
-                    || Scratch::new(links.len()),
-                    |scratch, tile| {
-                        fuse_tile(
-                            r,
-                            &refv.prep,
-                            &refv.texels,
-                            used_r,
-                            &links,
-                            tile,
-                            &params,
-                            pass.as_ref(),
-                            scratch,
-                        )
-                    },
-                )
-                .collect::<Vec<_>>()
+            let fuse_tiles = || {
+                tiles(refv.prep.width, refv.prep.height)
+                    .into_par_iter()
+                    .map_init(
+                        || Scratch::new(links.len()),
+                        |scratch, tile| {
+                            fuse_tile(
+                                r,
+                                &refv.prep,
+                                &refv.texels,
+                                used_r,
+                                &links,
+                                tile,
+                                &params,
+                                pass.as_ref(),
+                                scratch,
+                            )
+                        },
+                    )
+                    .collect::<Vec<_>>()
+            };
+            let (parts, next) =
+                rayon::join(fuse_tiles, || next_missing.par_iter().map(|&i| load(i)).collect::<Vec<_>>());
+            prefetched = next;
+            parts
         };
         if let Some(m) = marks[r].take() {
             mark_bytes -= m.len();

@@ -474,7 +474,17 @@ impl DepthStore {
 /// `c` resized (nearest) to `[h, w]`, as [`DepthEstimate::confidence_full`] does.
 fn upsample_nearest(c: &Array2<f32>, h: usize, w: usize) -> Array2<f32> {
     let (ch, cw) = c.dim();
-    Array2::from_shape_fn((h, w), |(y, x)| c[[(y * ch / h).min(ch - 1), (x * cw / w).min(cw - 1)]])
+    // Row by row, each column's source computed once (the same values, without two divisions a
+    // pixel: this ran for every pixel of every stage of every view fusion loads).
+    let cols: Vec<usize> = (0..w).map(|x| (x * cw / w).min(cw - 1)).collect();
+    let mut out = Array2::zeros((h, w));
+    for (y, mut row) in out.rows_mut().into_iter().enumerate() {
+        let src = c.row((y * ch / h).min(ch - 1));
+        for (o, &x) in row.iter_mut().zip(&cols) {
+            *o = src[x];
+        }
+    }
+    out
 }
 
 fn write_colors_png(path: &Path, colors: &Array3<u8>) -> Result<()> {
