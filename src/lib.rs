@@ -45,7 +45,7 @@
 //!     let problem = engine.problem(&scene, reference)?;
 //!     let estimate = engine.estimate(&problem)?;
 //!     assert_eq!(estimate.depth.dim(), (256, 320));
-//!     views.push(fusion_view(&scene, &problem, &estimate));
+//!     views.push(fusion_view(&scene, &problem, &estimate)?);
 //! }
 //! let options = GipumaOptions { num_consistent: 1, ..Default::default() };
 //! let cloud = fuse(&views, None, &FusionMethod::Gipuma(options))?;

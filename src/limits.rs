@@ -198,13 +198,7 @@ pub fn reserve(bytes: u64, what: &str) -> Result<()> {
     if bytes == 0 {
         return Ok(());
     }
-    let fail = || {
-        Error::OutOfMemory(format!(
-            "{what} needs about {} more than the process already holds, and the system refused it \
-             (the address-space, data or control-group limit, or the machine's memory)",
-            gib(bytes)
-        ))
-    };
+    let fail = || refused(bytes, what);
     let len = usize::try_from(bytes).map_err(|_| fail())?;
     #[cfg(unix)]
     {
@@ -234,9 +228,112 @@ pub fn reserve(bytes: u64, what: &str) -> Result<()> {
     Ok(())
 }
 
+/// The error of `bytes` for `what` that the system refused.
+fn refused(bytes: u64, what: &str) -> Error {
+    Error::OutOfMemory(format!(
+        "{what} needs about {} more than the process already holds, and the system refused it \
+         (the address-space, data or control-group limit, or the machine's memory)",
+        human_bytes(bytes)
+    ))
+}
+
+/// `e` with `context` (the view, the file) before its message when it is
+/// [`Error::OutOfMemory`]; other errors name their thing already.
+pub fn in_context(e: Error, context: &str) -> Error {
+    match e {
+        Error::OutOfMemory(m) => Error::OutOfMemory(format!("{context}: {m}")),
+        e => e,
+    }
+}
+
+/// `bytes` as MiB below a GiB, else as GiB with one decimal.
+pub(crate) fn human_bytes(bytes: u64) -> String {
+    if bytes < 1 << 30 {
+        format!("{} MiB", bytes.div_ceil(1 << 20))
+    } else {
+        gib(bytes)
+    }
+}
+
+/// Allocations from this size on are asked of the system first ([`reserve`]): in `cdsmvs-run`
+/// a refused allocation ends the process (its allocator's choice), so the probe is what lets the
+/// library name what was being allocated there too.
+const PROBE_FROM: usize = 1 << 20;
+
+/// An empty `Vec` with room for `n` elements, or [`Error::OutOfMemory`] naming `what()` and the
+/// bytes (Rust's `Vec::with_capacity` aborts the process when the system refuses: an
+/// embedding interpreter with it).
+pub fn try_with_capacity<T>(n: usize, what: impl FnOnce() -> String) -> Result<Vec<T>> {
+    let bytes = n.saturating_mul(std::mem::size_of::<T>());
+    let mut v = Vec::new();
+    if bytes >= PROBE_FROM {
+        let what = what();
+        reserve(bytes as u64, &what)?;
+        v.try_reserve_exact(n).map_err(|_| refused(bytes as u64, &what))?;
+    } else if v.try_reserve_exact(n).is_err() {
+        return Err(refused(bytes as u64, &what()));
+    }
+    Ok(v)
+}
+
+/// `n` copies of `value`, allocated as [`try_with_capacity`] does.
+pub fn try_filled<T: Clone>(n: usize, value: T, what: impl FnOnce() -> String) -> Result<Vec<T>> {
+    let mut v = try_with_capacity(n, what)?;
+    v.resize(n, value);
+    Ok(v)
+}
+
+/// `n` values made by `f`, allocated as [`try_with_capacity`] does (for values that are not
+/// `Clone`: atomics).
+pub fn try_from_fn<T>(n: usize, f: impl FnMut() -> T, what: impl FnOnce() -> String) -> Result<Vec<T>> {
+    let mut v = try_with_capacity(n, what)?;
+    v.extend(std::iter::repeat_with(f).take(n));
+    Ok(v)
+}
+
+/// An array of `shape` filled with `value`, allocated as [`try_with_capacity`] does.
+pub fn try_array<A: Clone, D: ndarray::Dimension>(
+    shape: D,
+    value: A,
+    what: impl FnOnce() -> String,
+) -> Result<ndarray::Array<A, D>> {
+    let Some(n) = shape.size_checked() else { return Err(refused(u64::MAX, &what())) };
+    let v = try_filled(n, value, what)?;
+    ndarray::Array::from_shape_vec(shape, v).map_err(|e| Error::Shape(e.to_string()))
+}
+
+/// A copy of `a` in standard layout, allocated as [`try_with_capacity`] does.
+pub fn try_copy<A: Clone, D: ndarray::Dimension>(
+    a: ndarray::ArrayView<'_, A, D>,
+    what: impl FnOnce() -> String,
+) -> Result<ndarray::Array<A, D>> {
+    let mut v = try_with_capacity(a.len(), what)?;
+    v.extend(a.iter().cloned());
+    ndarray::Array::from_shape_vec(a.raw_dim(), v).map_err(|e| Error::Shape(e.to_string()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Allocations the system refuses are the named error with the bytes; ones it grants hold
+    /// what was asked.
+    #[test]
+    fn fallible_allocations() {
+        let a = try_array(ndarray::Ix2(3, 4), 1.5f32, || "a test".into()).unwrap();
+        assert_eq!(a.dim(), (3, 4));
+        assert!(a.iter().all(|&v| v == 1.5));
+        let c = try_copy(a.t(), || "a copy".into()).unwrap();
+        assert_eq!(c, a.t());
+        for n in [usize::MAX / 8, 1 << 61] {
+            let e = try_filled(n, 0u64, || "resizing a test image".into()).unwrap_err().to_string();
+            assert!(e.starts_with("out of memory: resizing a test image needs about"), "{e}");
+        }
+        let e = try_array(ndarray::Ix3(1 << 40, 1 << 40, 3), 0u8, || "huge".into()).unwrap_err();
+        assert!(e.to_string().contains("huge needs about"), "{e}");
+        assert_eq!(human_bytes(3 << 20), "3 MiB");
+        assert_eq!(human_bytes(3 << 30), "3.0 GiB");
+    }
 
     #[test]
     fn thread_counts() {

@@ -46,9 +46,15 @@ pub fn check_cloud_not_empty(summary: &crate::fusion::FusionSummary) -> Result<(
 
 /// Colours of the problem's reference image (`[3, H, W]` in `[0, 1]`) as `[H, W, 3]` bytes,
 /// cropped to `(h, w)`.
-pub fn reference_colors(problem: &DepthProblem, h: usize, w: usize) -> Array3<u8> {
+/// [`Error::OutOfMemory`] when the system refuses the bytes.
+pub fn reference_colors(problem: &DepthProblem, h: usize, w: usize) -> Result<Array3<u8>> {
     let img = &problem.images[0];
-    Array3::from_shape_fn((h, w, 3), |(y, x, c)| (img[[c, y, x]] * 255.0).round().clamp(0.0, 255.0) as u8)
+    let mut out = crate::limits::try_array(ndarray::Ix3(h, w, 3), 0u8, || {
+        format!("the colours of view {} at {w}x{h}", problem.reference)
+    })?;
+    out.indexed_iter_mut()
+        .for_each(|((y, x, c), o)| *o = (img[[c, y, x]] * 255.0).round().clamp(0.0, 255.0) as u8);
+    Ok(out)
 }
 
 /// Which estimated depths are dropped (set to 0) before fusion, whatever the fusion settings.
@@ -142,8 +148,9 @@ pub fn mask_depth(
 }
 
 /// The fusion input of one estimate: refined depth, its camera, the stage confidences at the
-/// depth's resolution and the reference colours, with the default [`DepthMask`] applied.
-pub fn fusion_view(scene: &Scene, problem: &DepthProblem, est: &DepthEstimate) -> FusionView {
+/// depth's resolution and the reference colours, with the default [`DepthMask`] applied;
+/// [`Error::OutOfMemory`] when the system refuses their copies.
+pub fn fusion_view(scene: &Scene, problem: &DepthProblem, est: &DepthEstimate) -> Result<FusionView> {
     fusion_view_masked(scene, problem, est, &DepthMask::default())
 }
 
@@ -153,10 +160,11 @@ pub fn fusion_view_masked(
     problem: &DepthProblem,
     est: &DepthEstimate,
     mask: &DepthMask,
-) -> FusionView {
+) -> Result<FusionView> {
     let (h, w) = est.depth.dim();
     let name = scene.views[est.reference].name.clone();
-    let mut depth = est.depth.clone();
+    let mut depth =
+        crate::limits::try_copy(est.depth.view(), || format!("the depth map of view {name} at {w}x{h}"))?;
     let counts = mask_depth(&mut depth, &est.camera, &est.range, scene.volume.as_ref(), mask);
     tracing::debug!(
         view = %name,
@@ -164,14 +172,14 @@ pub fn fusion_view_masked(
         outside_volume = counts.outside_volume,
         "depths dropped before fusion"
     );
-    FusionView {
+    Ok(FusionView {
         camera: est.camera.clone(),
         depth,
-        confidence: (0..est.stages.len()).map(|s| est.confidence_full(s)).collect(),
-        colors: reference_colors(problem, h, w),
+        confidence: (0..est.stages.len()).map(|s| est.confidence_full(s)).collect::<Result<_>>()?,
+        colors: reference_colors(problem, h, w)?,
         normals: None,
         name,
-    }
+    })
 }
 
 /// Files written for one view by [`write_depth_outputs`].

@@ -261,7 +261,7 @@ fn run_engine(scene: &Path, models: &Path, refs: &str, out: &Path, depth_dir: &P
 
 /// The reference image as the engine feeds it (bilinear to `h x w`), grey in [0, 1].
 fn grey(path: &Path, h: usize, w: usize) -> Array2<f64> {
-    let img = resize_bilinear(&load_rgb(path).unwrap(), h, w);
+    let img = resize_bilinear(&load_rgb(path).unwrap(), h, w).unwrap();
     Array2::from_shape_fn((h, w), |(y, x)| (0..3).map(|c| f64::from(img[[c, y, x]])).sum::<f64>() / 3.0)
 }
 

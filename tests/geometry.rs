@@ -54,7 +54,7 @@ fn resize_matches_naive_implementation() {
     let mut rng = Lcg(7);
     let img = Array3::from_shape_fn((3, 37, 53), |_| rng.next() as f32);
     for (oh, ow) in [(37, 53), (12, 20), (64, 128), (25, 11), (1, 1), (74, 106)] {
-        let a = resize_bilinear(&img, oh, ow);
+        let a = resize_bilinear(&img, oh, ow).unwrap();
         let b = naive_resize(&img, oh, ow);
         let err = a.iter().zip(b.iter()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         assert!(err < 2e-6, "{oh}x{ow}: {err}");
@@ -69,7 +69,7 @@ fn resize_of_dtu_image_matches_fixture_input() {
     let want = npz.f32("images");
     let img = load_rgb(&img).unwrap();
     assert_eq!(img.dim(), (3, 1200, 1600));
-    let got = resize_bilinear(&img, 256, 320);
+    let got = resize_bilinear(&img, 256, 320).unwrap();
     let mut max = 0.0f32;
     let mut sum = 0.0f64;
     for ((c, y, x), v) in got.indexed_iter() {

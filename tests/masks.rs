@@ -93,7 +93,7 @@ fn masked_pixels_give_no_depth_and_no_points() {
         assert!(pp.mask.is_none());
         assert_eq!(pp.images, mp.images, "view {r}: the network sees the whole image");
         let (h, w) = me.depth.dim();
-        let m = masked.views[r].load_mask().unwrap().map(|m| resize_mask(&m, h, w));
+        let m = masked.views[r].load_mask().unwrap().map(|m| resize_mask(&m, h, w).unwrap());
         assert_eq!(mp.mask, m);
         match &m {
             None => assert_eq!(me.depth, pe.depth, "view {r}: unmasked views are unchanged"),
@@ -110,8 +110,8 @@ fn masked_pixels_give_no_depth_and_no_points() {
             }
         }
         masks.push(m);
-        views[0].push(fusion_view(&plain, &pp, &pe));
-        views[1].push(fusion_view(&masked, &mp, &me));
+        views[0].push(fusion_view(&plain, &pp, &pe).unwrap());
+        views[1].push(fusion_view(&masked, &mp, &me).unwrap());
     }
     let clouds: Vec<_> = views.iter().map(|v| fuse(v, None, &method).unwrap()).collect();
     // Points that project into the mask of their own view.

@@ -8,19 +8,10 @@ use std::time::{Duration, Instant};
 
 use nalgebra::{Matrix3, UnitQuaternion};
 
+#[path = "common/cli.rs"]
+mod cli;
 mod common;
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
-}
-
-fn example() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/synthetic")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+use cli::{assert_no_temp_files, bin, example, failed_cleanly, files, scene_copy, stderr};
 
 /// Runs the binary and checks it failed cleanly (an exit code, not a signal; one error line; no
 /// panic) and quickly; returns its stderr.
@@ -29,61 +20,6 @@ fn fails(cmd: &mut Command) -> String {
     let o = cmd.output().expect("run cdsmvs-run");
     assert!(t.elapsed() < Duration::from_secs(60), "took {:?}:\n{}", t.elapsed(), stderr(&o));
     failed_cleanly(&o)
-}
-
-/// Checks that a finished run failed cleanly (see [`fails`]); returns its stderr.
-fn failed_cleanly(o: &Output) -> String {
-    let err = stderr(o);
-    assert!(
-        o.status.code().is_some_and(|c| c != 0),
-        "expected an exit code != 0, got {:?}:\n{err}",
-        o.status
-    );
-    assert!(!err.contains("panicked"), "panic:\n{err}");
-    let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
-    assert_eq!(lines.len(), 1, "expected one error line:\n{err}");
-    err
-}
-
-/// Every file under `dir`, recursively.
-fn files(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    let mut todo = vec![dir.to_path_buf()];
-    while let Some(d) = todo.pop() {
-        let Ok(entries) = std::fs::read_dir(&d) else { continue };
-        for e in entries.flatten() {
-            if e.file_type().unwrap().is_dir() {
-                todo.push(e.path());
-            } else {
-                out.push(e.path());
-            }
-        }
-    }
-    out.sort();
-    out
-}
-
-fn assert_no_temp_files(dir: &Path) {
-    let temps: Vec<PathBuf> = files(dir)
-        .into_iter()
-        .filter(|p| p.file_name().unwrap().to_string_lossy().contains(".tmp"))
-        .collect();
-    assert!(temps.is_empty(), "temporary files left: {temps:?}");
-}
-
-/// A copy of the example scene with its first `n` views.
-fn scene_copy(dir: &Path, n: usize) -> PathBuf {
-    let s = dir.join("scene");
-    std::fs::create_dir_all(s.join("images")).unwrap();
-    std::fs::create_dir_all(s.join("cams")).unwrap();
-    for i in 0..n {
-        let name = format!("{i:08}");
-        std::fs::copy(example().join(format!("images/{name}.jpg")), s.join(format!("images/{name}.jpg")))
-            .unwrap();
-        std::fs::copy(example().join(format!("cams/{name}_cam.txt")), s.join(format!("cams/{name}_cam.txt")))
-            .unwrap();
-    }
-    s
 }
 
 /// The quick options every estimate here runs with.

@@ -3,73 +3,17 @@
 //! (non-zero exit, one `error:` line, no panic) before any work, with nothing written.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-/// The binary built with these tests; `CDSMVS_RUN` runs them against another build (an older
-/// one, to see which cases it fails).
-fn bin() -> Command {
-    Command::new(std::env::var_os("CDSMVS_RUN").unwrap_or_else(|| env!("CARGO_BIN_EXE_cdsmvs-run").into()))
-}
+#[path = "common/cli.rs"]
+mod cli;
+use cli::{bin, fails, files, ok};
 
-fn example() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/synthetic")
+fn scene_copy(dir: &Path) -> PathBuf {
+    cli::scene_copy(dir, 3)
 }
 
 /// The quick options every run here uses (three views, small images, one thread).
 const QUICK: [&str; 8] = ["--size", "320x256", "--views", "3", "--refs", "0,1,2", "--threads", "1"];
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-/// Runs and checks a clean failure (an exit code, one `error:` line, no panic); returns stderr.
-fn fails(cmd: &mut Command) -> String {
-    let o = cmd.output().expect("run cdsmvs-run");
-    let err = stderr(&o);
-    assert!(o.status.code().is_some_and(|c| c != 0), "expected a failure, got {:?}:\n{err}", o.status);
-    assert!(!err.contains("panicked"), "panic:\n{err}");
-    assert_eq!(err.lines().filter(|l| l.starts_with("error:")).count(), 1, "one error line:\n{err}");
-    err
-}
-
-fn ok(cmd: &mut Command) -> String {
-    let o = cmd.output().expect("run cdsmvs-run");
-    assert!(o.status.success(), "failed:\n{}", stderr(&o));
-    stderr(&o)
-}
-
-/// Every file under `dir`, recursively, sorted.
-fn files(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    let mut todo = vec![dir.to_path_buf()];
-    while let Some(d) = todo.pop() {
-        let Ok(entries) = std::fs::read_dir(&d) else { continue };
-        for e in entries.flatten() {
-            if e.file_type().unwrap().is_dir() {
-                todo.push(e.path());
-            } else {
-                out.push(e.path());
-            }
-        }
-    }
-    out.sort();
-    out
-}
-
-/// A copy of the example scene (its first 3 views) in `dir/scene`.
-fn scene_copy(dir: &Path) -> PathBuf {
-    let s = dir.join("scene");
-    for sub in ["images", "cams"] {
-        std::fs::create_dir_all(s.join(sub)).unwrap();
-    }
-    for i in 0..3 {
-        let n = format!("{i:08}");
-        std::fs::copy(example().join(format!("images/{n}.jpg")), s.join(format!("images/{n}.jpg"))).unwrap();
-        std::fs::copy(example().join(format!("cams/{n}_cam.txt")), s.join(format!("cams/{n}_cam.txt")))
-            .unwrap();
-    }
-    s
-}
 
 /// Masks for the copied views, every pixel set to `value` (0: masked).
 fn write_masks(scene: &Path, value: u8) -> PathBuf {

@@ -121,13 +121,15 @@ pub fn refined_hypotheses(
     half_w: usize,
     out_h: usize,
     out_w: usize,
-) -> Array3<f32> {
+) -> Result<Array3<f32>> {
     let cur = resize_bilinear_align_false(prev_depth, half_h, half_w);
     let iv = base.hypothesis_interval() * ratio;
     let (lo, hi) = (base.min_f32(), base.max_f32());
     // The published order: start = cur - half * iv, then start + k * iv.
     let half = ((num.max(1) - 1) / 2) as f32;
-    let mut out = Array3::<f32>::zeros((num, out_h, out_w));
+    let mut out = crate::limits::try_array(ndarray::Ix3(num, out_h, out_w), 0.0f32, || {
+        format!("{num} depth hypotheses at {out_w}x{out_h}")
+    })?;
     out.outer_iter_mut().into_par_iter().enumerate().for_each(|(k, mut plane)| {
         let hyp = cur.mapv(|c| ((c - half * iv) + k as f32 * iv).clamp(lo, hi));
         let hyp = if (half_h, half_w) == (out_h, out_w) {
@@ -137,7 +139,7 @@ pub fn refined_hypotheses(
         };
         plane.assign(&hyp);
     });
-    out
+    Ok(out)
 }
 
 /// Hypotheses of stage `stage` (1, 2 or 3) for a network input of `net_h x net_w` with the
@@ -170,7 +172,7 @@ pub fn stage_hypotheses(
     let prev = prev_depth.ok_or_else(|| {
         Error::Shape(format!("stage {stage} hypotheses need the depth of stage {}", stage - 1))
     })?;
-    Ok(refined_hypotheses(base, prev, num, ratio, net_h / 2, net_w / 2, h, w))
+    refined_hypotheses(base, prev, num, ratio, net_h / 2, net_w / 2, h, w)
 }
 
 /// Bilinear resize with PyTorch `interpolate(..., mode="bilinear", align_corners=False)` semantics
@@ -256,7 +258,7 @@ mod tests {
     fn refined_constant_depth() {
         let b = dtu();
         let prev = Array2::from_elem((4, 5), 600.0f32);
-        let h = refined_hypotheses(&b, prev.view(), 8, 0.75, 16, 20, 16, 20);
+        let h = refined_hypotheses(&b, prev.view(), 8, 0.75, 16, 20, 16, 20).unwrap();
         let iv = b.hypothesis_interval() * 0.75;
         assert!((h[[0, 3, 3]] - (600.0 - 3.0 * iv)).abs() < 1e-3);
         assert!((h[[7, 3, 3]] - (600.0 + 4.0 * iv)).abs() < 1e-3);

@@ -39,11 +39,19 @@ pub struct DepthEstimate {
 }
 
 impl DepthEstimate {
-    /// Stage `s` confidence resized (nearest) to the refined depth's grid.
-    pub fn confidence_full(&self, s: usize) -> Array2<f32> {
+    /// Stage `s` confidence resized (nearest) to the refined depth's grid;
+    /// [`crate::Error::OutOfMemory`] when the system refuses it.
+    pub fn confidence_full(&self, s: usize) -> crate::Result<Array2<f32>> {
         let (h, w) = self.depth.dim();
         let c = &self.stages[s].confidence;
         let (ch, cw) = c.dim();
-        Array2::from_shape_fn((h, w), |(y, x)| c[[(y * ch / h).min(ch - 1), (x * cw / w).min(cw - 1)]])
+        let mut out = crate::limits::try_array(ndarray::Ix2(h, w), 0.0f32, || {
+            format!("the stage {} confidence of view {} at {w}x{h}", s + 1, self.reference)
+        })?;
+        if ch > 0 && cw > 0 {
+            out.indexed_iter_mut()
+                .for_each(|((y, x), o)| *o = c[[(y * ch / h).min(ch - 1), (x * cw / w).min(cw - 1)]]);
+        }
+        Ok(out)
     }
 }

@@ -194,7 +194,7 @@ impl Engine {
         )?;
         timings.refine += t.elapsed().as_secs_f64();
 
-        let (mut depth, stages) = crop_to_content(problem, refined, stages);
+        let (mut depth, stages) = crop_to_content(problem, refined, stages)?;
         if let Some(mask) = &problem.mask {
             if mask.dim() != depth.dim() {
                 return Err(Error::Shape(format!(
@@ -439,17 +439,20 @@ fn crop_to_content(
     problem: &DepthProblem,
     refined: Array2<f32>,
     stages: Vec<StageOutput>,
-) -> (Array2<f32>, Vec<StageOutput>) {
-    let Some((cw, ch)) = problem.content_size else { return (refined, stages) };
+) -> Result<(Array2<f32>, Vec<StageOutput>)> {
+    let Some((cw, ch)) = problem.content_size else { return Ok((refined, stages)) };
     let crop = |a: &Array2<f32>, f: usize| {
-        a.slice(s![..ch.div_ceil(f).min(a.nrows()), ..cw.div_ceil(f).min(a.ncols())]).to_owned()
+        let part = a.slice(s![..ch.div_ceil(f).min(a.nrows()), ..cw.div_ceil(f).min(a.ncols())]);
+        crate::limits::try_copy(part, || {
+            format!("the output of view {} cropped to {}x{}", problem.reference, part.ncols(), part.nrows())
+        })
     };
     let st = stages
         .iter()
         .zip([8usize, 4, 2])
-        .map(|(o, f)| StageOutput { depth: crop(&o.depth, f), confidence: crop(&o.confidence, f) })
-        .collect();
-    (crop(&refined, 1), st)
+        .map(|(o, f)| Ok(StageOutput { depth: crop(&o.depth, f)?, confidence: crop(&o.confidence, f)? }))
+        .collect::<Result<_>>()?;
+    Ok((crop(&refined, 1)?, st))
 }
 
 /// Shape of a view (for tests and callers that build problems by hand).

@@ -120,8 +120,9 @@ pub(crate) fn load_problem(
                 None => Arc::new(scene.views[i].load_rgb8()?),
             };
             let (h0, w0, _) = rgb.dim();
-            let img = resize_rgb8(&rgb, th, tw);
-            let img = if pad { pad_to_multiple(&img, 64) } else { img };
+            let of_view = |e| crate::limits::in_context(e, &format!("view {}", scene.views[i].name));
+            let img = resize_rgb8(&rgb, th, tw).map_err(of_view)?;
+            let img = if pad { pad_to_multiple(&img, 64).map_err(of_view)? } else { img };
             Ok(((img, (h0, w0)), Some(rgb)))
         })
         .collect();
@@ -156,6 +157,12 @@ pub(crate) fn load_problem(
         seconds = t_load.elapsed().as_secs_f64(),
         "problem"
     );
-    let mask = ref_view.load_mask()?.map(|m| crate::scene::mask::resize_mask(&m, th, tw));
+    let mask = match ref_view.load_mask()? {
+        Some(m) => Some(
+            crate::scene::mask::resize_mask(&m, th, tw)
+                .map_err(|e| crate::limits::in_context(e, &format!("view {}", ref_view.name)))?,
+        ),
+        None => None,
+    };
     Ok(DepthProblem { images, cameras, range, reference, view_indices: indices, content_size, mask })
 }

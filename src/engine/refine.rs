@@ -30,7 +30,8 @@ pub(crate) fn refine(
         return Err(Error::Shape(format!("stage 3 depth is {h}x{w} for a {hh}x{ww} image")));
     }
     let rows = (band_pixels / ww.max(1)).max(2 * REFINE_MARGIN) / 2 * 2;
-    let mut res = Array2::<f32>::zeros((hh, ww));
+    let mut res =
+        crate::limits::try_array(ndarray::Ix2(hh, ww), 0.0f32, || format!("the refined depth at {ww}x{hh}"))?;
     for y0 in (0..hh).step_by(rows) {
         let y1 = (y0 + rows).min(hh);
         let (ya, yb) = (y0.saturating_sub(REFINE_MARGIN), (y1 + REFINE_MARGIN).min(hh));

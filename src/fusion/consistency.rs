@@ -88,7 +88,7 @@ pub(super) fn fuse_consistency_impl(
         for part in parts {
             summary.valid_pixels += part.valid;
             summary.kept += part.points.len();
-            cloud.append(part);
+            cloud.append(part)?;
         }
         tracing::debug!(view = r, name = %summary.name, valid = summary.valid_pixels, kept = summary.kept, "consistency: view fused");
         summaries.push(summary);

@@ -73,8 +73,10 @@ pub(super) struct Link<'a> {
 
 /// Depth (f32 bits, low 32 bits) and RGB (bits 32..56) of every pixel, so that a check reads one
 /// cache line of the other view instead of two.
-pub(super) fn pack_texels(v: &PreparedView<'_>) -> Vec<u64> {
-    let mut out = vec![0u64; v.width * v.height];
+pub(super) fn pack_texels(v: &PreparedView<'_>) -> Result<Vec<u64>> {
+    let mut out = crate::limits::try_filled(v.width * v.height, 0u64, || {
+        format!("fusing a depth map of {}x{}: its packed depths and colours", v.width, v.height)
+    })?;
     out.par_chunks_mut(v.width).enumerate().for_each(|(y, row)| {
         for (x, t) in row.iter_mut().enumerate() {
             let i = y * v.width + x;
@@ -83,7 +85,16 @@ pub(super) fn pack_texels(v: &PreparedView<'_>) -> Vec<u64> {
                 v.depth[i].to_bits() as u64 | (c[0] as u64) << 32 | (c[1] as u64) << 40 | (c[2] as u64) << 48;
         }
     });
-    out
+    Ok(out)
+}
+
+/// The used-marks of view `view`, one per pixel of its `pixels`.
+pub(super) fn used_marks(pixels: usize, view: usize) -> Result<Vec<AtomicBool>> {
+    crate::limits::try_from_fn(
+        pixels,
+        || AtomicBool::new(false),
+        || format!("the used-marks of view {view} ({pixels} pixels)"),
+    )
 }
 
 #[inline(always)]
@@ -128,11 +139,9 @@ pub(super) fn fuse_gipuma_impl(
         );
     }
     let params = Params::new(opts, record_tracks);
-    let texels: Vec<Vec<u64>> = prepared.iter().map(pack_texels).collect();
-    let used: Vec<Vec<AtomicBool>> = prepared
-        .iter()
-        .map(|p| (0..p.width * p.height).into_par_iter().map(|_| AtomicBool::new(false)).collect())
-        .collect();
+    let texels: Vec<Vec<u64>> = prepared.iter().map(pack_texels).collect::<Result<_>>()?;
+    let used: Vec<Vec<AtomicBool>> =
+        prepared.iter().enumerate().map(|(i, p)| used_marks(p.width * p.height, i)).collect::<Result<_>>()?;
 
     let mut cloud = FusedCloud::empty("gipuma");
     if record_tracks {
@@ -166,7 +175,7 @@ pub(super) fn fuse_gipuma_impl(
             summary.valid_pixels += part.valid;
             summary.skipped_used += part.skipped_used;
             summary.kept += part.points.len();
-            cloud.append(part);
+            cloud.append(part)?;
         }
         tracing::debug!(
             view = r,

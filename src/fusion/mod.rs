@@ -209,7 +209,23 @@ impl FusedCloud {
         }
     }
 
-    pub(crate) fn append(&mut self, part: PointBatch) {
+    /// Adds `part`; [`Error::OutOfMemory`] when the system refuses the room for it.
+    pub(crate) fn append(&mut self, part: PointBatch) -> Result<()> {
+        let n = part.points.len();
+        let total = self.points.len() + n;
+        let room = |bytes: usize| {
+            Error::OutOfMemory(format!(
+                "the fused cloud of {total} points needs {} MiB more (fuse fewer views or depth maps of a \
+                 smaller --max-size, or fuse with `cdsmvs-run fuse`, which streams the points to the file)",
+                bytes.div_ceil(1 << 20)
+            ))
+        };
+        self.points.try_reserve(n).map_err(|_| room(n * 12))?;
+        self.normals.try_reserve(part.normals.len()).map_err(|_| room(n * 12))?;
+        self.colors.try_reserve(part.colors.len()).map_err(|_| room(n * 3))?;
+        self.origins
+            .try_reserve(part.origins.len())
+            .map_err(|_| room(n * std::mem::size_of::<PointOrigin>()))?;
         self.points.extend(part.points);
         self.normals.extend(part.normals);
         self.colors.extend(part.colors);
@@ -217,6 +233,7 @@ impl FusedCloud {
         if let Some(t) = self.tracks.as_mut() {
             t.extend(&part.track_lens, &part.track_elements);
         }
+        Ok(())
     }
 
     pub(crate) fn finish(&mut self, views: Vec<ViewSummary>, elapsed: Duration) {
@@ -439,7 +456,10 @@ pub(crate) fn prepare_view<'a>(
     let depth: Cow<'_, [f32]> = if needs_copy {
         let confs: Vec<Cow<'_, [f32]>> =
             if filter { v.confidence.iter().map(contiguous).collect() } else { Vec::new() };
-        let mut d: Vec<f32> = raw.into_owned();
+        let mut d = crate::limits::try_with_capacity(raw.len(), || {
+            format!("fusing view {i} ({}): a copy of its depth map at {w}x{h}", v.name)
+        })?;
+        d.extend_from_slice(&raw);
         d.par_iter_mut().enumerate().for_each(|(idx, value)| {
             let mut keep = is_valid(*value);
             if keep && filter {
@@ -464,6 +484,8 @@ pub(crate) fn prepare_view<'a>(
     let normals = match &v.normals {
         Some(n) => Some(contiguous(n)),
         None if precompute_normals => {
+            let what = format!("fusing view {i} ({}): its normals at {w}x{h}", v.name);
+            crate::limits::reserve((w * h * 12) as u64, &what)?;
             Some(Cow::Owned(crate::geometry::normals::normals_from_slice(&geom, &depth, w, h)))
         }
         None => None,

@@ -17,7 +17,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use super::gipuma::{fuse_tile, pack_texels, Link, Params, PartPass, Scratch};
+use super::gipuma::{fuse_tile, pack_texels, used_marks, Link, Params, PartPass, Scratch};
 use super::options::GipumaOptions;
 use super::{prepare_view, resolve_others, tiles, FusionSummary, FusionView, PreparedView, ViewSummary};
 use crate::error::{Error, Result};
@@ -238,7 +238,7 @@ fn streaming_impl(
             .map(|&i| {
                 let view = source.load(i)?;
                 let prep = into_static(prepare_view(i, &view, &opts.prob_thresholds, precompute_normals)?);
-                let texels = pack_texels(&prep);
+                let texels = pack_texels(&prep)?;
                 let px = prep.width * prep.height;
                 let bytes = px * (4 + 3 + 8) + prep.normals.as_ref().map_or(0, |n| n.len() * 4);
                 Ok((i, Loaded { name: view.name.clone(), prep, texels, bytes }))
@@ -284,10 +284,10 @@ fn streaming_impl(
                     let l = &linked[others[r].iter().position(|&j| j == i).unwrap_or(0)];
                     l.prep.width * l.prep.height
                 };
-                marks[i] = Some((0..px).into_par_iter().map(|_| AtomicBool::new(false)).collect());
+                marks[i] = Some(used_marks(px, i)?);
                 mark_bytes += px;
                 if scope.is_some() {
-                    unsure[i] = Some((0..px).into_par_iter().map(|_| AtomicBool::new(false)).collect());
+                    unsure[i] = Some(used_marks(px, i)?);
                     mark_bytes += px;
                 }
             }
@@ -301,9 +301,9 @@ fn streaming_impl(
             .max()
             .unwrap_or(0);
         if sink_marks.len() < sink_px {
-            sink_marks = (0..sink_px).map(|_| AtomicBool::new(false)).collect();
+            sink_marks = used_marks(sink_px, r)?;
             if scope.is_some() {
-                sink_unsure = (0..sink_px).map(|_| AtomicBool::new(false)).collect();
+                sink_unsure = used_marks(sink_px, r)?;
             }
         }
         let parts = {

@@ -164,24 +164,33 @@ pub fn load_rgb8(path: &Path) -> Result<Array3<u8>> {
 
 /// Loads an image as float RGB `[3, H, W]` with values `v / 255` (see [`load_rgb8`]).
 pub fn load_rgb(path: &Path) -> Result<Array3<f32>> {
-    Ok(rgb8_to_chw(&load_rgb8(path)?))
+    rgb8_to_chw(&load_rgb8(path)?)
 }
 
-/// `[H, W, 3]` bytes to `[3, H, W]` floats `v / 255`.
-pub fn rgb8_to_chw(img: &Array3<u8>) -> Array3<f32> {
+/// `[H, W, 3]` bytes to `[3, H, W]` floats `v / 255`; [`crate::Error::OutOfMemory`] when the
+/// system refuses the floats.
+pub fn rgb8_to_chw(img: &Array3<u8>) -> Result<Array3<f32>> {
     let (h, w, c) = img.dim();
-    let mut out = Array3::<f32>::zeros((c, h, w));
+    let mut out = float_image((c, h, w), "converting")?;
     for k in 0..c {
         let src = img.index_axis(Axis(2), k);
         out.index_axis_mut(Axis(0), k).zip_mut_with(&src, |o, &v| *o = f32::from(v) / 255.0);
     }
-    out
+    Ok(out)
+}
+
+/// A zeroed float image `[c, h, w]` for `doing` (resizing, padding), allocated fallibly.
+fn float_image((c, h, w): (usize, usize, usize), doing: &str) -> Result<Array3<f32>> {
+    crate::limits::try_array(ndarray::Ix3(c, h, w), 0.0f32, || {
+        format!("{doing} an image to {w}x{h} ({c} float channels)")
+    })
 }
 
 /// Bilinear resize of `[C, H, W]` to `[C, out_h, out_w]` with OpenCV `INTER_LINEAR` semantics on
 /// float images: half-pixel centres (`src = (dst + 0.5) * in / out - 0.5`), no antialiasing,
 /// coordinates clamped to the first and last pixel. Horizontal pass first, then vertical, like OpenCV.
-pub fn resize_bilinear(img: &Array3<f32>, out_h: usize, out_w: usize) -> Array3<f32> {
+/// [`crate::Error::OutOfMemory`] when the system refuses the output.
+pub fn resize_bilinear(img: &Array3<f32>, out_h: usize, out_w: usize) -> Result<Array3<f32>> {
     let (c, h, w) = img.dim();
     let src = img.as_standard_layout();
     let src = src.as_slice().unwrap_or(&[]);
@@ -195,13 +204,13 @@ pub fn resize_bilinear(img: &Array3<f32>, out_h: usize, out_w: usize) -> Array3<
 }
 
 /// [`resize_bilinear`] of [`rgb8_to_chw`]`(img)`, bit for bit, without the full-size float copy.
-pub fn resize_rgb8(img: &Array3<u8>, out_h: usize, out_w: usize) -> Array3<f32> {
+pub fn resize_rgb8(img: &Array3<u8>, out_h: usize, out_w: usize) -> Result<Array3<f32>> {
     let (h, w, c) = img.dim();
     if (h, w) == (out_h, out_w) {
         return rgb8_to_chw(img);
     }
     if c != 3 {
-        return resize_bilinear(&rgb8_to_chw(img), out_h, out_w);
+        return resize_bilinear(&rgb8_to_chw(img)?, out_h, out_w);
     }
     let lut: Vec<f32> = (0..=255u8).map(|v| f32::from(v) / 255.0).collect();
     let src = img.as_standard_layout();
@@ -224,10 +233,10 @@ fn resize_rows<'a, T: Sync + 'a>(
     step: usize,
     row: impl Fn(usize, usize) -> &'a [T] + Sync,
     px: impl Fn(&[T]) -> f32 + Sync,
-) -> Array3<f32> {
-    let mut out = Array3::<f32>::zeros((c, out_h, out_w));
+) -> Result<Array3<f32>> {
+    let mut out = float_image((c, out_h, out_w), "resizing")?;
     if c == 0 || h == 0 || w == 0 || out_h == 0 || out_w == 0 {
-        return out;
+        return Ok(out);
     }
     let xt = cv_taps(w, out_w);
     let yt = cv_taps(h, out_h);
@@ -244,7 +253,7 @@ fn resize_rows<'a, T: Sync + 'a>(
             *o = h0 * b0 + h1 * b1;
         }
     });
-    out
+    Ok(out)
 }
 
 /// OpenCV's linear taps: (left index, right index, weight of the right one).
@@ -283,13 +292,13 @@ pub fn nearest_half(img: &Array3<f32>) -> ndarray::ArrayView3<'_, f32> {
 }
 
 /// Zero-pads `[C, H, W]` at the bottom and right up to multiples of `m` (intrinsics unchanged).
-pub fn pad_to_multiple(img: &Array3<f32>, m: usize) -> Array3<f32> {
+pub fn pad_to_multiple(img: &Array3<f32>, m: usize) -> Result<Array3<f32>> {
     let m = m.max(1);
     let (c, h, w) = img.dim();
     let (ph, pw) = (h.div_ceil(m) * m, w.div_ceil(m) * m);
-    let mut out = Array3::<f32>::zeros((c, ph, pw));
+    let mut out = float_image((c, ph, pw), "padding")?;
     out.slice_mut(ndarray::s![.., ..h, ..w]).assign(img);
-    out
+    Ok(out)
 }
 
 /// The network input size for an image and the factors its intrinsics are scaled by.
@@ -374,11 +383,11 @@ mod tests {
     #[test]
     fn resize_identity_and_2x() {
         let img = Array3::from_shape_fn((2, 4, 6), |(c, y, x)| (c * 100 + y * 10 + x) as f32);
-        assert_eq!(resize_bilinear(&img, 4, 6), img);
-        let half = resize_bilinear(&img, 2, 3);
+        assert_eq!(resize_bilinear(&img, 4, 6).unwrap(), img);
+        let half = resize_bilinear(&img, 2, 3).unwrap();
         // A 2x downscale averages 2x2 blocks.
         assert_eq!(half[[1, 1, 2]], 129.5);
-        let up = resize_bilinear(&img, 8, 12);
+        let up = resize_bilinear(&img, 8, 12).unwrap();
         assert_eq!(up[[0, 0, 0]], 0.0);
         assert_eq!(up[[0, 7, 11]], 35.0);
     }
@@ -387,8 +396,8 @@ mod tests {
     fn resize_of_bytes_equals_resize_of_floats() {
         let img = Array3::from_shape_fn((7, 9, 3), |(y, x, c)| ((y * 37 + x * 11 + c * 71) % 256) as u8);
         for (oh, ow) in [(7, 9), (3, 4), (5, 8), (14, 20), (1, 1)] {
-            let want = resize_bilinear(&rgb8_to_chw(&img), oh, ow);
-            assert_eq!(resize_rgb8(&img, oh, ow), want, "{oh}x{ow}");
+            let want = resize_bilinear(&rgb8_to_chw(&img).unwrap(), oh, ow).unwrap();
+            assert_eq!(resize_rgb8(&img, oh, ow).unwrap(), want, "{oh}x{ow}");
         }
     }
 
@@ -397,7 +406,7 @@ mod tests {
         let img = Array3::from_shape_fn((1, 4, 4), |(_, y, x)| (y * 4 + x) as f32);
         let d = downsample_nearest2(&img);
         assert_eq!(d.as_slice().unwrap(), &[0.0, 2.0, 8.0, 10.0]);
-        let p = pad_to_multiple(&img, 3);
+        let p = pad_to_multiple(&img, 3).unwrap();
         assert_eq!(p.dim(), (1, 6, 6));
         assert_eq!(p[[0, 3, 3]], 15.0);
         assert_eq!(p[[0, 5, 5]], 0.0);

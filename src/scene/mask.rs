@@ -244,16 +244,24 @@ impl View {
 
 /// `mask` (`[H, W]`, `true` = masked) resized by nearest neighbour to `[h, w]`: output pixel `(x, y)`
 /// takes the input pixel its centre falls in.
-pub fn resize_mask(mask: &Array2<bool>, h: usize, w: usize) -> Array2<bool> {
+/// [`crate::Error::OutOfMemory`] when the system refuses the output.
+pub fn resize_mask(mask: &Array2<bool>, h: usize, w: usize) -> crate::Result<Array2<bool>> {
     let (h0, w0) = mask.dim();
+    let mut out =
+        crate::limits::try_array(ndarray::Ix2(h, w), false, || format!("resizing a mask to {w}x{h}"))?;
     if (h0, w0) == (h, w) {
-        return mask.clone();
+        out.assign(mask);
+        return Ok(out);
     }
-    Array2::from_shape_fn((h, w), |(y, x)| {
+    if h0 == 0 || w0 == 0 {
+        return Ok(out);
+    }
+    out.indexed_iter_mut().for_each(|((y, x), o)| {
         let sy = (((y as f64 + 0.5) * h0 as f64 / h as f64) as usize).min(h0 - 1);
         let sx = (((x as f64 + 0.5) * w0 as f64 / w as f64) as usize).min(w0 - 1);
-        mask[[sy, sx]]
-    })
+        *o = mask[[sy, sx]];
+    });
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -273,10 +281,10 @@ mod tests {
     #[test]
     fn nearest_resize_takes_the_pixel_under_each_centre() {
         let m = Array2::from_shape_fn((4, 6), |(y, x)| x >= 3 && y < 2);
-        let half = resize_mask(&m, 2, 3);
+        let half = resize_mask(&m, 2, 3).unwrap();
         assert_eq!(half, Array2::from_shape_fn((2, 3), |(y, x)| x >= 1 && y == 0));
-        assert_eq!(resize_mask(&m, 4, 6), m);
-        let up = resize_mask(&m, 8, 12);
+        assert_eq!(resize_mask(&m, 4, 6).unwrap(), m);
+        let up = resize_mask(&m, 8, 12).unwrap();
         assert_eq!(up.iter().filter(|&&v| v).count(), 4 * m.iter().filter(|&&v| v).count());
     }
 }

@@ -355,7 +355,7 @@ impl DepthStore {
             camera: &est.camera,
             range: &est.range,
             confidences: &confidences,
-            colors: &reference_colors(problem, h, w),
+            colors: &reference_colors(problem, h, w)?,
         };
         self.write_parts(stem, settings, inputs, &parts)
     }

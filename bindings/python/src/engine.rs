@@ -207,7 +207,7 @@ impl PyEngine {
                     scene.images.with_cache(|cache| engine.problem_cached(&scene.scene, reference, cache))?;
                 let est = engine.estimate(&problem)?;
                 let (h, w) = est.depth.dim();
-                let colors = reference_colors(&problem, h, w);
+                let colors = reference_colors(&problem, h, w)?;
                 Ok((est, colors, problem.view_indices))
             })
             .map_err(to_py)?;
@@ -334,9 +334,22 @@ impl PyEstimate {
 
     /// The library's estimate rebuilt from the arrays as they are now (copied), checked.
     pub fn to_rust(&self, py: Python<'_>) -> PyResult<(DepthEstimate, Array3<u8>)> {
-        let depth = self.depth.bind(py).to_owned_array();
+        // Copies the system may refuse: the named error, not an abort (numpy's `to_owned_array`
+        // allocates infallibly).
+        let copy = |what: &str, a: &Py<PyArray2<f32>>| -> PyResult<Array2<f32>> {
+            let a = a.bind(py).readonly();
+            cdsmvs::limits::try_copy(a.as_array(), || {
+                format!("the {what} of the estimate of view {}", self.name)
+            })
+            .map_err(to_py)
+        };
+        let depth = copy("depth", &self.depth)?;
         let (h, w) = depth.dim();
-        let colors = self.colors.bind(py).to_owned_array();
+        let colors = self.colors.bind(py).readonly();
+        let colors = cdsmvs::limits::try_copy(colors.as_array(), || {
+            format!("the colours of the estimate of view {}", self.name)
+        })
+        .map_err(to_py)?;
         if colors.dim() != (h, w, 3) {
             return Err(invalid_data(format!(
                 "estimate of view {}: colors are {:?} but the depth is {h}x{w}; they must match ([H, W, 3])",
@@ -346,7 +359,7 @@ impl PyEstimate {
         }
         let mut stages = Vec::with_capacity(self.confidences.len());
         for (s, (d, c)) in self.stage_depths.iter().zip(&self.confidences).enumerate() {
-            let confidence = c.bind(py).to_owned_array();
+            let confidence = copy("confidence", c)?;
             if confidence.is_empty() {
                 return Err(invalid_data(format!(
                     "estimate of view {}: stage {} confidence is empty",
@@ -354,7 +367,7 @@ impl PyEstimate {
                     s + 1
                 )));
             }
-            stages.push(StageOutput { depth: d.bind(py).to_owned_array(), confidence });
+            stages.push(StageOutput { depth: copy("stage depth", d)?, confidence });
         }
         let est = DepthEstimate {
             depth,
@@ -424,7 +437,7 @@ impl PyEstimate {
             return Err(invalid_option("stage", stage, &format!("the estimate has stages 0..{n}")));
         }
         let (est, _) = self.to_rust(py)?;
-        let full: Array2<f32> = py.detach(|| est.confidence_full(stage));
+        let full: Array2<f32> = py.detach(|| est.confidence_full(stage)).map_err(to_py)?;
         Ok(PyArray2::from_owned_array(py, full))
     }
 

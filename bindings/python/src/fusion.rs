@@ -318,28 +318,32 @@ pub fn fuse(
         sources.push((est.reference, est.camera.clone()));
         inputs.push((est, colors));
     }
-    // Fusion's working memory (each view's geometry, texels, marks and the points, about 64
-    // bytes a pixel) asked of the system first: an embedder near its limit gets an error, not an abort.
-    let pixels: u64 = inputs.iter().map(|(est, _)| est.depth.len() as u64).sum();
-    cdsmvs::engine::reserve(pixels.saturating_mul(64), "fusing these depth maps").map_err(to_py)?;
+    // Fusion's working memory (its copies of the depth maps, the texels, the marks, the points)
+    // is allocated fallibly by the library: an embedder near its limit gets the error naming
+    // what was refused, not an abort.
     let cloud = py
         .detach(|| {
             // As `pipeline::fusion_view_masked`, from the estimates' arrays as they are now.
             let views: Vec<FusionView> = inputs
                 .into_iter()
                 .map(|(est, colors)| {
-                    let mut depth = est.depth.clone();
+                    let name = scene.views[est.reference].name.clone();
+                    let mut depth = cdsmvs::limits::try_copy(est.depth.view(), || {
+                        format!("the depth map of view {name} for fusion")
+                    })?;
                     mask_depth(&mut depth, &est.camera, &est.range, scene.volume.as_ref(), &mask);
-                    FusionView {
+                    Ok(FusionView {
                         camera: est.camera.clone(),
                         depth,
-                        confidence: (0..est.stages.len()).map(|s| est.confidence_full(s)).collect(),
+                        confidence: (0..est.stages.len())
+                            .map(|s| est.confidence_full(s))
+                            .collect::<cdsmvs::Result<_>>()?,
                         colors,
                         normals: None,
-                        name: scene.views[est.reference].name.clone(),
-                    }
+                        name,
+                    })
                 })
-                .collect();
+                .collect::<cdsmvs::Result<_>>()?;
             // Tracks leave the points as `fuse` makes them; they feed `write_sparse_model`.
             let cloud = fuse_with_tracks(&views, None, &method)?;
             cdsmvs::pipeline::check_cloud_not_empty(&cloud.summary)?;

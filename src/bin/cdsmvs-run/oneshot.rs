@@ -157,7 +157,7 @@ pub(crate) fn run(cli: RunArgs) -> Result<()> {
             median_depth = median_depth(&est.depth).unwrap_or(0.0),
             "depth map"
         );
-        views.push(fusion_view_masked(&scene, &problem, &est, &mask));
+        views.push(fusion_view_masked(&scene, &problem, &est, &mask)?);
         if let Some(r) = report.as_mut() {
             crate::report::add_estimate(r, &name, &est)?;
         }
