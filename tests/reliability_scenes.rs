@@ -173,18 +173,81 @@ fn view_names_are_unique_whatever_the_image_names() {
         state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         (state >> 33) % n
     };
-    let parts = ["a", "b", "_", ".", "/", "2", ".png", "_2"];
+    let parts = ["a", "A", "b", "_", ".", "/", "2", ".png", "_2"];
     for _ in 0..2000 {
         let n = 2 + next(6) as usize;
         let raw: Vec<String> = (0..n)
             .map(|_| (0..1 + next(4)).map(|_| parts[next(parts.len() as u64) as usize]).collect::<String>())
             .collect();
         let names = unique_view_names(raw.iter().map(String::as_str));
-        let mut sorted = names.clone();
+        // Unique letter case aside: one file per name on a case-insensitive file system too.
+        let mut sorted: Vec<String> = names.iter().map(|n| n.to_lowercase()).collect();
         sorted.sort();
         sorted.dedup();
         assert_eq!(sorted.len(), names.len(), "{raw:?} -> {names:?}");
     }
+    assert_eq!(unique_view_names(["A.jpg", "a.jpg", "a_2.jpg"]), ["A", "a_3", "a_2"]);
+}
+
+/// Names of the files under `dir` (not recursive), lower-cased, sorted.
+fn folded_names(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_lowercase())
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn images_whose_names_differ_only_in_case_get_outputs_named_apart() {
+    // `A.png` and `a.png`: on a case-insensitive file system (macOS, Windows) their depth maps,
+    // workspace images and store files were one file each, the second view's replacing the first's.
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("p");
+    colmap_project(&root, &["A.png", "a.png", "b.png"]);
+    let (out, depth, ws, work) =
+        (tmp.path().join("o.ply"), tmp.path().join("depth"), tmp.path().join("ws"), tmp.path().join("work"));
+    let o = bin()
+        .arg(&root)
+        .args(QUICK)
+        .args(["-q", "--refs", "0,1,2", "--out"])
+        .arg(&out)
+        .arg("--depth-dir")
+        .arg(&depth)
+        .arg("--colmap-workspace")
+        .arg(&ws)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let pfms: Vec<String> =
+        folded_names(&depth).into_iter().filter(|n| n.ends_with(".pfm") && !n.contains("_conf")).collect();
+    let mut unique = pfms.clone();
+    unique.dedup();
+    assert_eq!((pfms.len(), unique.len()), (3, 3), "{pfms:?}");
+    let images = folded_names(&ws.join("images"));
+    let mut unique = images.clone();
+    unique.dedup();
+    assert_eq!((images.len(), unique.len()), (3, 3), "{images:?}");
+    let o = bin().arg("estimate").arg(&root).arg("--work").arg(&work).args(QUICK).arg("-q").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let records = folded_names(&work.join("records"));
+    let mut unique = records.clone();
+    unique.dedup();
+    assert_eq!((records.len(), unique.len()), (3, 3), "{records:?}");
+}
+
+#[test]
+fn store_stems_whose_files_collide_are_refused_before_any_work() {
+    // View `a`'s stage-1 confidence is `depth/a_conf1.pfm`, the depth map of view `a_conf1`: the
+    // store kept whichever was written last and read it back as the other.
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("p");
+    colmap_project(&root, &["a.png", "a_conf1.png", "b.png"]);
+    let work = tmp.path().join("work");
+    let err = fails(bin().arg("estimate").arg(&root).arg("--work").arg(&work).args(QUICK));
+    assert!(err.contains("--work") && err.contains("a_conf1.pfm would be written twice"), "{err}");
+    assert!(!work.join("depth").exists(), "the store was written to");
 }
 
 #[test]

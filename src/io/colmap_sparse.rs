@@ -94,7 +94,8 @@ pub fn image_names(scene: &crate::Scene, refs: &[usize]) -> Vec<String> {
             p.is_file().then(|| p.file_name().map(|n| n.to_string_lossy().into_owned())).flatten()
         })
         .collect();
-    let mut sorted: Vec<&String> = own.iter().flatten().collect();
+    // Unique letter case aside: `A.jpg` and `a.jpg` are one file on a case-insensitive file system.
+    let mut sorted: Vec<String> = own.iter().flatten().map(|n| n.to_lowercase()).collect();
     sorted.sort();
     let unique = own.iter().all(Option::is_some) && sorted.windows(2).all(|w| w[0] != w[1]);
     if unique {

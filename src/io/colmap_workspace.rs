@@ -267,10 +267,15 @@ fn check_image_names(names: &[String], views: usize) -> Result<()> {
             )));
         }
     }
-    let mut sorted: Vec<&String> = names.iter().collect();
+    // Names that differ only in letter case are one file on a case-insensitive file system.
+    let mut sorted: Vec<(String, &String)> = names.iter().map(|n| (n.to_lowercase(), n)).collect();
     sorted.sort();
-    if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
-        return Err(Error::Fusion(format!("two views map to the COLMAP image name {}", w[0])));
+    if let Some(w) = sorted.windows(2).find(|w| w[0].0 == w[1].0) {
+        return Err(Error::Fusion(format!(
+            "two views map to the COLMAP image name {} ({}): one would replace the other (letter case aside, \
+             as on a case-insensitive file system); rename one image",
+            w[0].1, w[1].1
+        )));
     }
     Ok(())
 }
@@ -380,6 +385,21 @@ fn out_err(path: &Path, e: impl std::fmt::Display) -> Error {
 
 fn write_bin(path: &Path, bytes: &[u8]) -> Result<()> {
     write_atomically(path, |w| w.write_all(bytes))
+}
+
+/// The files of the workspace under `dir` named after each of `image_names` (its image, depth
+/// map and normal map), for the check of the outputs before any work.
+pub fn workspace_view_files(dir: &Path, image_names: &[String]) -> Vec<PathBuf> {
+    image_names
+        .iter()
+        .flat_map(|n| {
+            [
+                dir.join("images").join(n),
+                dir.join("stereo/depth_maps").join(format!("{n}.geometric.bin")),
+                dir.join("stereo/normal_maps").join(format!("{n}.geometric.bin")),
+            ]
+        })
+        .collect()
 }
 
 /// Write a COLMAP 3.8 dense workspace of `views` under `dir` (see the module documentation).

@@ -327,6 +327,32 @@ impl Output {
     }
 }
 
+/// No file of a `Files` output is written twice, nor two that differ only in letter case: those
+/// are one file on a case-insensitive file system (macOS, Windows, a FAT or exFAT disk), where one
+/// view's outputs would silently replace another's.
+fn check_files_apart(o: &Output, files: &[PathBuf]) -> Result<()> {
+    let mut seen: std::collections::HashMap<String, PathBuf> = std::collections::HashMap::new();
+    for f in files.iter().map(|f| resolved(f)) {
+        let folded = f.to_string_lossy().to_lowercase();
+        let Some(other) = seen.insert(folded, f.clone()) else { continue };
+        let msg = if other == f {
+            format!(
+                "{} would be written twice (two views whose names give the same file); rename one image",
+                f.display()
+            )
+        } else {
+            format!(
+                "{} and {} differ only in letter case: on a case-insensitive file system (macOS, Windows, FAT) \
+                 they are one file and one view's output would replace the other's; rename one image",
+                other.display(),
+                f.display()
+            )
+        };
+        return Err(refuse(o.option, &o.path, msg));
+    }
+    Ok(())
+}
+
 /// Checks a run's outputs before any work: none is or lies in an input (see [`Output::check_inputs`]
 /// and [`check_not_input`]), and none writes a path another writes (`--out X/cameras.bin
 /// --sparse-out X`, `--out WS/fused.ply --colmap-workspace WS`). A new output of a command is one
@@ -335,17 +361,7 @@ pub fn check_outputs(outputs: &[Output], inputs: &Inputs) -> Result<()> {
     for o in outputs {
         o.check_inputs(inputs)?;
         if let OutputKind::Files(files) = &o.kind {
-            let mut seen = std::collections::HashSet::new();
-            if let Some(twice) = files.iter().map(|f| resolved(f)).find(|f| !seen.insert(f.clone())) {
-                return Err(refuse(
-                    o.option,
-                    &o.path,
-                    format!(
-                        "{} would be written twice (two views whose names give the same file); rename one image",
-                        twice.display()
-                    ),
-                ));
-            }
+            check_files_apart(o, files)?;
         }
     }
     for (i, a) in outputs.iter().enumerate() {
@@ -400,6 +416,17 @@ mod tests {
                 .collect();
             assert_eq!(left, [".b.ply.body.tmp.999999999.1"], "another output's are left");
         }
+    }
+
+    #[test]
+    fn files_that_differ_only_in_letter_case_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().join("depth");
+        let out = Output::files("--depth-dir", &d, [d.join("A.pfm"), d.join("b.pfm"), d.join("a.pfm")]);
+        let e = check_outputs(&[out], &Inputs::default()).unwrap_err().to_string();
+        assert!(e.contains("A.pfm and") && e.contains("a.pfm differ only in letter case"), "{e}");
+        let out = Output::files("--depth-dir", &d, [d.join("A.pfm"), d.join("B.pfm")]);
+        check_outputs(&[out], &Inputs::default()).unwrap();
     }
 
     #[test]

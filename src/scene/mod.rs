@@ -192,20 +192,23 @@ pub fn unique_view_names<'a>(image_names: impl IntoIterator<Item = &'a str>) -> 
     let mut names: Vec<String> =
         full.iter().map(|f| if count[&stem(f)] == 1 { stem(f) } else { f.clone() }).collect();
     // A name taken twice gets the first `_N` suffix no other name has (`a_2` may be a name itself).
+    // Names are compared ignoring letter case: `A` and `a` name one file on a case-insensitive
+    // file system (macOS, Windows), where the outputs named after them would replace each other.
+    let fold = |s: &str| s.to_lowercase();
     let mut taken: std::collections::HashSet<String> = std::collections::HashSet::new();
     let mut first: std::collections::HashSet<String> = std::collections::HashSet::new();
-    let originals: std::collections::HashSet<String> = names.iter().cloned().collect();
+    let originals: std::collections::HashSet<String> = names.iter().map(|n| fold(n)).collect();
     for n in &mut names {
-        if first.insert(n.clone()) {
-            taken.insert(n.clone());
+        if first.insert(fold(n)) {
+            taken.insert(fold(n));
             continue;
         }
         let mut k = 2;
-        while taken.contains(&format!("{n}_{k}")) || originals.contains(&format!("{n}_{k}")) {
+        while taken.contains(&fold(&format!("{n}_{k}"))) || originals.contains(&fold(&format!("{n}_{k}"))) {
             k += 1;
         }
         *n = format!("{n}_{k}");
-        taken.insert(n.clone());
+        taken.insert(fold(n));
     }
     names
 }

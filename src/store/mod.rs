@@ -62,7 +62,8 @@ pub fn file_stems(scene: &Scene) -> Vec<String> {
                 .unwrap_or_else(|| v.name.clone())
         })
         .collect();
-    let mut sorted = stems.clone();
+    // Stems that differ only in letter case name one file on a case-insensitive file system.
+    let mut sorted: Vec<String> = stems.iter().map(|s| s.to_lowercase()).collect();
     sorted.sort();
     sorted.dedup();
     if sorted.len() == stems.len() && stems.iter().all(|s| !s.is_empty() && !s.starts_with('.')) {
@@ -204,6 +205,16 @@ impl DepthStore {
 
     /// The store's own files and folders (`store.json`, `depth/`, `records/`, `locks/`): inputs
     /// that no output of a run may be or lie in ([`crate::io::outputs::check_not_input`]).
+    /// Every file the store holds for view `stem`: its record, depth map, confidences, colours
+    /// and lock. Two views whose lists share a file (stems `a` and `a_conf1`) would replace each
+    /// other's files: [`crate::io::outputs::check_outputs`] refuses such a store's list.
+    pub fn view_files(&self, stem: &str) -> Vec<PathBuf> {
+        let mut v =
+            vec![self.record_path(stem), self.depth_path(stem), self.colors_path(stem), self.lock_path(stem)];
+        v.extend((0..3).map(|s| self.confidence_path(stem, s)));
+        v
+    }
+
     pub fn own_files(&self) -> Vec<PathBuf> {
         vec![
             self.manifest_path(),

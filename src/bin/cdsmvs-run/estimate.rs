@@ -59,7 +59,9 @@ pub(crate) fn run(cmd: EstimateCmd) -> Result<()> {
     // The store's own files must not be inputs (an image, a cam file, a model file).
     let mut inputs = Inputs::of_scene(&scene);
     inputs.extend([&models_dir]);
-    let own = DepthStore { root: cmd.work.clone() }.own_files();
+    let target = DepthStore { root: cmd.work.clone() };
+    let mut own = target.own_files();
+    own.extend(cdsmvs::store::file_stems(&scene).iter().flat_map(|s| target.view_files(s)));
     check_outputs(&[Output::files("--work", &cmd.work, own)], &inputs)?;
     let store = DepthStore::create(&cmd.work, &settings, cmd.restart)?;
     let engine = Engine::new(models, options)?;

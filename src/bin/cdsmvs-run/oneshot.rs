@@ -107,6 +107,12 @@ pub(crate) fn run(cli: RunArgs) -> Result<()> {
     outputs.extend(cli.sparse_out.as_ref().map(|d| Output::tree("--sparse-out", d)));
     outputs.extend(cli.report.as_ref().map(|r| Output::file("--report", r)));
     check_outputs(&outputs, &inputs)?;
+    if let Some(ws) = &cli.colmap_workspace {
+        // The workspace's files named after the views: none twice, letter case aside.
+        let names = colmap_sparse::image_names(&scene, &refs);
+        let files = cdsmvs::io::colmap_workspace::workspace_view_files(ws, &names);
+        check_outputs(&[Output::files("--colmap-workspace", ws, files)], &inputs)?;
+    }
     crate::report::check_path(cli.report.as_deref(), &inputs)?;
     let mut report = cli.report.as_ref().map(|_| {
         let mut r = cdsmvs::report::RunReport::new(crate::report::command_line());
