@@ -363,6 +363,21 @@ pub fn resolved_backend(options: &EngineOptions) -> BackendKind {
     }
 }
 
+/// The ONNX Runtime build this process loaded (`commit 6af1a93`, with the release branch where
+/// the build names one, from the library's build information), or `None` before one is loaded: the store
+/// records it for ONNX runs, whose numbers another build may change.
+pub fn onnxruntime_build() -> Option<String> {
+    crate::onnx::runtime::loaded_library()?;
+    let info = ort::info();
+    let field = |key: &str| info.split(',').find_map(|p| p.trim().split_once(key).map(|(_, v)| v.trim()));
+    Some(match (field("git-branch="), field("git-commit-id=")) {
+        // pip's builds name no branch (`HEAD`): the commit alone identifies the build.
+        (Some("HEAD"), Some(commit)) => format!("commit {commit}"),
+        (Some(branch), Some(commit)) => format!("{branch} commit {commit}"),
+        _ => info.chars().take(200).collect(),
+    })
+}
+
 /// The backend `options` asks for (see [`resolved_backend`]).
 fn open_backend(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Box<dyn Backend>> {
     Ok(match resolved_backend(options) {

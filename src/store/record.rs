@@ -60,8 +60,8 @@ pub struct EstimateSettings {
 /// record holds them. A new one is one line here (and, when stores made before it existed all had
 /// one known value, one line in [`LEGACY_DEFAULTS`]). What is left out changes no number: the
 /// thread count, `--lean-memory`, `--no-prefetch`, the device's index (`cuda:0` and `cuda:1`), the
-/// AVX-512 and AVX2 kernels (bit-identical), the library paths. Not recorded though it might: the
-/// ONNX Runtime build (`--ort-library`).
+/// AVX-512 and AVX2 kernels (bit-identical), the library paths. The ONNX Runtime build is known
+/// only once the engine is open: [`EstimateSettings::with_onnxruntime`] adds it.
 pub fn computation_of(options: &EngineOptions) -> BTreeMap<String, String> {
     let backend = crate::engine::resolved_backend(options);
     let native = backend == BackendKind::Native;
@@ -98,6 +98,9 @@ pub fn computation_of(options: &EngineOptions) -> BTreeMap<String, String> {
 pub const LEGACY_DEFAULTS: &[(&str, &str)] = &[
     // Stores from before `--conv` computed every layer directly.
     ("conv", "direct"),
+    // Stores from before the ONNX Runtime build was recorded: native ones did not use it; ONNX
+    // ones may have used any build, and do not match.
+    ("onnxruntime", "-"),
 ];
 
 impl EstimateSettings {
@@ -124,6 +127,16 @@ impl EstimateSettings {
         })
     }
 
+    /// These settings with the ONNX Runtime build that computes them (field `onnxruntime`): `build`
+    /// ([`crate::engine::onnxruntime_build`], once the engine is open) for the ONNX backend, `-` for
+    /// the native one, whose numbers do not depend on it.
+    pub fn with_onnxruntime(mut self, build: Option<String>) -> Self {
+        let onnx = self.computation.get("backend").is_some_and(|b| b == "onnx");
+        let value = if onnx { build.unwrap_or_else(|| "not loaded".into()) } else { "-".into() };
+        self.computation.insert("onnxruntime".into(), value);
+        self
+    }
+
     /// `(field, value here, value in other)` for every field that differs, in field order.
     pub fn differences(&self, other: &Self) -> Vec<(String, String, String)> {
         differences(self, other)
@@ -137,6 +150,7 @@ pub fn flag_of(field: &str) -> String {
         "engine_version" => "the cdsmvs-run version".into(),
         "resolution" => "--size / --max-size / --pad".into(),
         "kernels" => "--cpu-level".into(),
+        "onnxruntime" => "--ort-library (the ONNX Runtime build loaded)".into(),
         "warp" => "--warp (and --device)".into(),
         "backend" => {
             "--backend (auto: native where the CPU has AVX-512 or AVX2, onnx elsewhere and on GPUs)".into()
@@ -438,6 +452,56 @@ mod tests {
             EngineOptions { device: crate::onnx::Device::Cuda(1), ..base },
         );
         assert_eq!(computation_of(&c0), computation_of(&c1), "the device's index changes no number");
+    }
+
+    #[test]
+    fn the_onnxruntime_build_and_the_model_set_are_recorded() {
+        let onnx = |b: &str| {
+            let mut s = settings();
+            s.computation.insert("backend".into(), "onnx".into());
+            s.with_onnxruntime(Some(b.into()))
+        };
+        let diff = onnx("commit 6af1a93").differences(&onnx("commit 0000000"));
+        assert_eq!(diff.len(), 1, "{diff:?}");
+        assert_eq!(diff[0].0, "onnxruntime");
+        assert!(flag_of("onnxruntime").contains("--ort-library"));
+        // The native backend does not use it: any build matches, and so does a record without it.
+        let mut native = settings();
+        native.computation.insert("backend".into(), "native".into());
+        let native = native.with_onnxruntime(Some("commit 6af1a93".into()));
+        assert_eq!(native.computation["onnxruntime"], "-");
+        let mut old = serde_json::to_value(&native).unwrap();
+        old.as_object_mut().unwrap().remove("onnxruntime");
+        let old: EstimateSettings = serde_json::from_value(old).unwrap();
+        assert!(old.differences(&native).is_empty());
+        // An ONNX record from before the field matches no build.
+        let mut old = serde_json::to_value(onnx("commit 6af1a93")).unwrap();
+        old.as_object_mut().unwrap().remove("onnxruntime");
+        let old: EstimateSettings = serde_json::from_value(old).unwrap();
+        assert_eq!(old.differences(&onnx("commit 6af1a93")).len(), 1);
+        // Model sets are told apart by their manifest, which holds every graph's SHA-256 (checked at
+        // load) and a fetched set's source SHA-256: `--models NAME` and `--models DIR` alike.
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        for (d, text) in
+            [(&a, r#"{"graphs": {"x": {"sha256": "1"}}}"#), (&b, r#"{"graphs": {"x": {"sha256": "2"}}}"#)]
+        {
+            std::fs::create_dir_all(d).unwrap();
+            std::fs::write(d.join("manifest.json"), text).unwrap();
+        }
+        let o = EngineOptions::default();
+        let diff = EstimateSettings::new(&o, &a, 0.02)
+            .unwrap()
+            .differences(&EstimateSettings::new(&o, &b, 0.02).unwrap());
+        assert_eq!(
+            diff.iter().map(|d| d.0.as_str()).collect::<Vec<_>>(),
+            ["models_manifest_sha256"],
+            "{diff:?}"
+        );
+        // `--conv` is recorded: direct and fast (Winograd) convolutions round differently.
+        let direct = EngineOptions { conv: crate::native::ConvAlgorithm::Direct, ..o.clone() };
+        let fast = EngineOptions { conv: crate::native::ConvAlgorithm::Fast, ..o };
+        assert!(differences(&computation_of(&direct), &computation_of(&fast)).iter().any(|d| d.0 == "conv"));
     }
 
     #[test]

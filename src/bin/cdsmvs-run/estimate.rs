@@ -63,8 +63,10 @@ pub(crate) fn run(cmd: EstimateCmd) -> Result<()> {
     let mut own = target.own_files();
     own.extend(cdsmvs::store::file_stems(&scene).iter().flat_map(|s| target.view_files(s)));
     check_outputs(&[Output::files("--work", &cmd.work, own)], &inputs)?;
-    let store = DepthStore::create(&cmd.work, &settings, cmd.restart)?;
+    // Open first: the ONNX Runtime build the record holds is the one loaded.
     let engine = Engine::new(models, options)?;
+    let settings = settings.with_onnxruntime(cdsmvs::engine::onnxruntime_build());
+    let store = DepthStore::create(&cmd.work, &settings, cmd.restart)?;
 
     let t0 = Instant::now();
     let bar = progress_bar(refs.len(), cmd.common.quiet, &format!("shard {shard}"));
