@@ -194,7 +194,7 @@ impl Engine {
         )?;
         timings.refine += t.elapsed().as_secs_f64();
 
-        let (mut depth, stages) = crop_to_content(problem, refined, stages);
+        let (mut depth, stages) = crop_to_content(problem, refined, stages)?;
         if let Some(mask) = &problem.mask {
             if mask.dim() != depth.dim() {
                 return Err(Error::Shape(format!(
@@ -363,6 +363,21 @@ pub fn resolved_backend(options: &EngineOptions) -> BackendKind {
     }
 }
 
+/// The ONNX Runtime build this process loaded (`commit 6af1a93`, with the release branch where
+/// the build names one, from the library's build information), or `None` before one is loaded: the store
+/// records it for ONNX runs, whose numbers another build may change.
+pub fn onnxruntime_build() -> Option<String> {
+    crate::onnx::runtime::loaded_library()?;
+    let info = ort::info();
+    let field = |key: &str| info.split(',').find_map(|p| p.trim().split_once(key).map(|(_, v)| v.trim()));
+    Some(match (field("git-branch="), field("git-commit-id=")) {
+        // pip's builds name no branch (`HEAD`): the commit alone identifies the build.
+        (Some("HEAD"), Some(commit)) => format!("commit {commit}"),
+        (Some(branch), Some(commit)) => format!("{branch} commit {commit}"),
+        _ => info.chars().take(200).collect(),
+    })
+}
+
 /// The backend `options` asks for (see [`resolved_backend`]).
 fn open_backend(models: &ModelSet, options: &EngineOptions, tuning: &Tuning) -> Result<Box<dyn Backend>> {
     Ok(match resolved_backend(options) {
@@ -439,17 +454,20 @@ fn crop_to_content(
     problem: &DepthProblem,
     refined: Array2<f32>,
     stages: Vec<StageOutput>,
-) -> (Array2<f32>, Vec<StageOutput>) {
-    let Some((cw, ch)) = problem.content_size else { return (refined, stages) };
+) -> Result<(Array2<f32>, Vec<StageOutput>)> {
+    let Some((cw, ch)) = problem.content_size else { return Ok((refined, stages)) };
     let crop = |a: &Array2<f32>, f: usize| {
-        a.slice(s![..ch.div_ceil(f).min(a.nrows()), ..cw.div_ceil(f).min(a.ncols())]).to_owned()
+        let part = a.slice(s![..ch.div_ceil(f).min(a.nrows()), ..cw.div_ceil(f).min(a.ncols())]);
+        crate::limits::try_copy(part, || {
+            format!("the output of view {} cropped to {}x{}", problem.reference, part.ncols(), part.nrows())
+        })
     };
     let st = stages
         .iter()
         .zip([8usize, 4, 2])
-        .map(|(o, f)| StageOutput { depth: crop(&o.depth, f), confidence: crop(&o.confidence, f) })
-        .collect();
-    (crop(&refined, 1), st)
+        .map(|(o, f)| Ok(StageOutput { depth: crop(&o.depth, f)?, confidence: crop(&o.confidence, f)? }))
+        .collect::<Result<_>>()?;
+    Ok((crop(&refined, 1)?, st))
 }
 
 /// Shape of a view (for tests and callers that build problems by hand).
