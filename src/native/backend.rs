@@ -58,6 +58,15 @@ const FAST_FEATURE_BRANCHES: &[(&str, usize, usize)] = &[
 const FAST_BODY_LAYERS: &[(usize, usize)] = &[(4, 4), (6, 4)];
 /// `m` of each U-Net's `conv0` (0: direct).
 const FAST_CONV0: usize = 0;
+// The 3x3x3 convolutions `ConvAlgorithm::Fast` runs as 3D Winograd F(2x2x2, 3x3x3), before
+// any 1D form above: none yet. Measured layer by layer (`same_speed`, `winograd3d_speed`; see
+// docs/performance.md), its input transform (memory-bound on the source rows) made it slower
+// than the direct tiles at AVX-512 and than F(4, 3) down the rows at both levels, in every
+// layer; conv6 at stage 3 (one slice deep) wastes half its tiles.
+/// 3D U-Net layers `k` of every stage (`conv2`, `conv4`, `conv6`).
+const WINOGRAD3D_BODY_LAYERS: &[usize] = &[];
+/// Whether each U-Net's `conv0` runs as 3D Winograd.
+const WINOGRAD3D_CONV0: bool = false;
 
 /// The weights of every native kernel.
 pub struct NativeBackend {
@@ -137,6 +146,8 @@ impl NativeBackend {
             features.use_fast(FAST_FEATURE_BRANCHES).map_err(fix)?;
             body.iter_mut().try_for_each(|b| b.use_fast(FAST_BODY_LAYERS))?;
             conv0.iter_mut().try_for_each(|w| w.use_fast(FAST_CONV0))?;
+            body.iter_mut().try_for_each(|b| b.use_winograd3d(WINOGRAD3D_BODY_LAYERS))?;
+            conv0.iter_mut().try_for_each(|w| w.use_winograd3d(WINOGRAD3D_CONV0))?;
         }
         tracing::debug!("native kernels: {isa}, {}, {} convolutions", options.precision, options.conv);
         Ok(Self { features, conv0, vis, body, refine: RefineNet::load(&map)?, isa })

@@ -18,6 +18,7 @@ use crate::error::{Error, Result};
 use crate::native::conv::{self, ConvInput, ConvOutput, ConvWeights, Padded};
 use crate::native::feature_net::polyphase_weights;
 use crate::native::weights::{tensor, TensorMap};
+use crate::native::winograd3d::{self, Sink, Source};
 use crate::native::{Bf16, Isa};
 
 /// Bytes of polyphase planes the stride-2 convolutions hold at once (at least three slices).
@@ -114,6 +115,22 @@ impl Body {
                 _ => {
                     return Err(Error::Model(format!(
                         "fast convolution: U-Net layer conv{k} has no fast form"
+                    )))
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs the stride-1 layers `conv2`, `conv4`, `conv6` listed in `layers` as Winograd
+    /// F(2x2x2, 3x3x3) (see [`ConvWeights::use_winograd3d`]; before any 1D fast form).
+    pub(crate) fn use_winograd3d(&mut self, layers: &[usize]) -> Result<()> {
+        for &k in layers {
+            match k {
+                2 | 4 | 6 => self.same[k / 2 - 1].use_winograd3d(true)?,
+                _ => {
+                    return Err(Error::Model(format!(
+                        "3D Winograd: U-Net layer conv{k} is not a stride-1 3x3x3"
                     )))
                 }
             }
@@ -226,6 +243,19 @@ fn same(src: &Vol, wt: &ConvWeights, isa: Isa, pool: &Pool) -> Result<Vol> {
     let (d, h, w) = src.dims();
     let cin = src.c;
     let mut dst = Vol::new(pool, wt.cout, (d, h, w));
+    if let Some(fast) = wt.winograd3d() {
+        let sp = &src.p;
+        let (c, rows, stride) = (dst.c, dst.p.rows, dst.p.stride);
+        let src_at = |ci: usize, s: usize, y: usize| {
+            (s < d + 2 && y < sp.rows).then(|| sp.plane_offset(s * cin + ci) + y * sp.stride)
+        };
+        let out_at =
+            |co: usize, s: usize, y: usize| ((s + 1) * c + co) * rows * stride + (y + 1) * stride + 1;
+        let source = Source { data: &sp.data, at: &src_at };
+        let out_at: &(dyn Fn(usize, usize, usize) -> usize + Sync) = &out_at;
+        winograd3d::conv3(isa, &source, fast, (d, h, w), Sink { data: &mut dst.p.data, at: out_at })?;
+        return Ok(dst);
+    }
     let (planes, stride, n) = (dst.out_planes(), dst.p.stride, dst.slice_len());
     dst.slices_mut().par_chunks_mut(n).enumerate().try_for_each(|(od, out)| {
         let inp = (0..cin).flat_map(|ci| (0..3).map(move |kd| src.p.plane_offset((od + kd) * cin + ci)));
@@ -451,6 +481,10 @@ mod tests {
             let cw = ConvWeights::new(&wt, cout, cin * 3, 3, Some(&b)).unwrap().with_relu();
             let got = same(&vol(&pool, &x, cin, (d, h, w)), &cw, isa, &pool).unwrap().to_dense(&pool);
             close(&got, &conv3d(&x, cin, (d, h, w), &wt, &b, 1), &format!("{isa} same"));
+            let mut fast = cw.clone();
+            fast.use_winograd3d(true).unwrap();
+            let got = same(&vol(&pool, &x, cin, (d, h, w)), &fast, isa, &pool).unwrap().to_dense(&pool);
+            close(&got, &conv3d(&x, cin, (d, h, w), &wt, &b, 1), &format!("{isa} same, 3D Winograd"));
             // Stride 2.
             let cw = ConvWeights::rect(&polyphase(&wt, cout, cin), cout, cin * 12, (2, 2), Some(&b))
                 .unwrap()
@@ -487,11 +521,67 @@ mod tests {
 mod speed {
     use super::*;
 
-    /// Each layer's time on random weights, at the 640x512 stage 3 (`d, h, w` below).
+    /// The stride-1 layers alone, direct and 3D Winograd alternating, on one thread, best of
+    /// 9 rounds (ignored; `cargo test --release --lib same_speed -- --ignored --nocapture`).
+    #[test]
+    #[ignore]
+    fn same_speed() {
+        let pool = Pool::default();
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        // conv2, conv4, conv6 at 640x512 stage 3 and conv2 at stage 1.
+        for (c, dims) in [(16, (4, 256, 320)), (32, (2, 128, 160)), (64, (1, 64, 80)), (16, (24, 64, 80))] {
+            let (d, h, w) = dims;
+            let x: Vec<f32> = (0..c * d * h * w).map(|i| ((i * 7) % 13) as f32 * 0.1 - 0.6).collect();
+            let wt: Vec<f32> = (0..c * c * 27).map(|i| ((i * 5) % 11) as f32 * 0.01 - 0.05).collect();
+            let direct = ConvWeights::new(&wt, c, c * 3, 3, Some(&vec![0.1; c])).unwrap().with_relu();
+            let mut fast = direct.clone();
+            fast.use_winograd3d(true).unwrap();
+            let mut rows = direct.clone();
+            rows.use_fast(4).unwrap();
+            let src = tests_vol(&pool, &x, c, dims);
+            for isa in Isa::here().into_iter().filter(|i| i.is_vector()) {
+                let mut best = [f64::INFINITY; 3];
+                for _ in 0..9 {
+                    for (k, wts) in [&direct, &fast, &rows].into_iter().enumerate() {
+                        let t = std::time::Instant::now();
+                        let v = one.install(|| same(&src, wts, isa, &pool)).unwrap();
+                        best[k] = best[k].min(t.elapsed().as_secs_f64());
+                        v.recycle(&pool);
+                    }
+                }
+                eprintln!(
+                    "{isa} {c}->{c} {d}x{h}x{w}: direct {:.2} ms, 3D Winograd {:.2} ms ({:.2}x), F(4,3) rows {:.2} ms ({:.2}x)",
+                    best[0] * 1e3,
+                    best[1] * 1e3,
+                    best[0] / best[1],
+                    best[2] * 1e3,
+                    best[0] / best[2]
+                );
+            }
+        }
+    }
+
+    /// `x` `[c][d][h][w]` as a [`Vol`].
+    fn tests_vol(pool: &Pool, x: &[f32], c: usize, (d, h, w): (usize, usize, usize)) -> Vol {
+        let mut v = Vol::new(pool, c, (d, h, w));
+        v.p.rows_mut().for_each(|(pl, y, row)| {
+            let (s, ch) = (pl / c, pl % c);
+            if (1..=d).contains(&s) {
+                row.copy_from_slice(&x[((ch * d + s - 1) * h + y) * w..][..w]);
+            }
+        });
+        v
+    }
+
+    /// Each layer's time on random weights, at the 640x512 stage 3 (`d, h, w` below; other
+    /// sides from `CDSMVS_BODY_DHW=d,h,w`, a test-only knob).
     #[test]
     #[ignore]
     fn body_speed() {
-        let (d, h, w) = (8, 256, 320);
+        let dims: Vec<usize> = std::env::var("CDSMVS_BODY_DHW")
+            .map(|v| v.split(',').filter_map(|x| x.parse().ok()).collect())
+            .unwrap_or_default();
+        let (d, h, w) = if dims.len() == 3 { (dims[0], dims[1], dims[2]) } else { (8, 256, 320) };
         let mut st = 5u32;
         let mut rnd = |n: usize| {
             (0..n)
@@ -519,7 +609,11 @@ mod speed {
         map.insert("stage1.head".into(), (vec![head::HEAD_LEN], rnd(head::HEAD_LEN)));
         let fp32 = Body::load(&map, 1).unwrap();
         let mut bf16 = Body::load(&map, 1).unwrap();
-        let mut runs = vec![("fp32", &fp32)];
+        let mut wino1 = Body::load(&map, 1).unwrap();
+        wino1.use_fast(&[(4, 4), (6, 4)]).unwrap();
+        let mut wino3 = Body::load(&map, 1).unwrap();
+        wino3.use_winograd3d(&[2, 4, 6]).unwrap();
+        let mut runs = vec![("fp32", &fp32), ("fast1d", &wino1), ("wino3d", &wino3)];
         if let Some(cpu) = crate::native::Bf16::here() {
             bf16.use_bf16(cpu, &[1, 2, 3, 4, 5, 6, 7, 9, 11]);
             runs.push(("bf16", &bf16));
@@ -530,7 +624,7 @@ mod speed {
         let cases = (0..3).flat_map(|_| {
             Isa::here().into_iter().flat_map(|isa| runs.iter().map(move |r| (isa, *r))).collect::<Vec<_>>()
         });
-        for (isa, (name, body)) in cases.filter(|(isa, (name, _))| *name == "fp32" || *isa == Isa::best()) {
+        for (isa, (name, body)) in cases.filter(|(isa, (name, _))| *name != "bf16" || *isa == Isa::best()) {
             let t = std::time::Instant::now();
             let dense = |c: usize, s: usize, y: usize| &skip[((c * d + s) * h + y) * w..][..w];
             let c1 = down(dense, (d, h, w), &body.down[0], isa, &pool).unwrap();

@@ -17,6 +17,7 @@ pub mod refine;
 pub(crate) mod vector;
 pub mod visibility;
 pub mod weights;
+pub(crate) mod winograd3d;
 
 pub use algorithm::ConvAlgorithm;
 pub use backend::NativeBackend;

@@ -11,6 +11,7 @@ use rayon::prelude::*;
 use crate::engine::buffers::Pool;
 use crate::error::{Error, Result};
 use crate::native::isa::{Isa, Level};
+use crate::native::winograd3d::Wino3;
 
 mod bf16;
 mod mix;
@@ -252,6 +253,8 @@ pub struct ConvWeights {
     bf16: Option<Bf16Weights>,
     /// The fast (Winograd) form, if chosen (see [`ConvWeights::use_fast`]).
     fast: Option<Box<winograd::Fast>>,
+    /// The 3D Winograd form of a 3x3x3 convolution, if chosen (see [`ConvWeights::use_winograd3d`]).
+    wino3: Option<Box<Wino3>>,
 }
 
 /// The bf16 form of a convolution's weights: per group `[pair of planes][ky][kx][g]`, or `None`
@@ -306,7 +309,7 @@ impl ConvWeights {
             o0 += g;
         }
         let bias = bias.map_or_else(|| vec![0.0; cout], <[f32]>::to_vec);
-        Ok(Self { cin, cout, kh, kw, groups, rows, bias, relu: false, bf16: None, fast: None })
+        Ok(Self { cin, cout, kh, kw, groups, rows, bias, relu: false, bf16: None, fast: None, wino3: None })
     }
 
     /// The same convolution in bf16 (weights and inputs rounded to bf16, fp32 accumulation): it
@@ -395,6 +398,31 @@ impl ConvWeights {
             )?)),
         };
         Ok(())
+    }
+
+    /// Runs this convolution, a 3x3x3 one over planes `(channel, depth tap)` (as
+    /// [`ConvWeights::new`] takes a Conv3d), as Winograd F(2x2x2, 3x3x3) where its caller has a
+    /// volume to give ([`crate::native::winograd3d`]), or not (`on = false`). An error for
+    /// another kernel. The ReLU is taken as it is when this is called.
+    pub fn use_winograd3d(&mut self, on: bool) -> Result<()> {
+        if !on {
+            self.wino3 = None;
+            return Ok(());
+        }
+        if (self.kh, self.kw) != (3, 3) || !self.cin.is_multiple_of(3) {
+            return Err(Error::Model(format!(
+                "3D Winograd needs a 3x3x3 kernel, not {} planes of {}x{}",
+                self.cin, self.kh, self.kw
+            )));
+        }
+        let w = Wino3::new(&self.unpacked(), self.cout, self.cin / 3, &self.bias, self.relu)?;
+        self.wino3 = Some(Box::new(w));
+        Ok(())
+    }
+
+    /// The 3D Winograd form, where chosen and the weights are not bf16.
+    pub(crate) fn winograd3d(&self) -> Option<&Wino3> {
+        self.wino3.as_deref().filter(|_| self.bf16.is_none())
     }
 
     /// Output rows per tile of the fast form (0: direct).
