@@ -541,13 +541,30 @@ mod speed {
             let src = tests_vol(&pool, &x, c, dims);
             for isa in Isa::here().into_iter().filter(|i| i.is_vector()) {
                 let mut best = [f64::INFINITY; 3];
-                for _ in 0..9 {
+                let mut outs: Vec<Vec<f32>> = Vec::new();
+                for round in 0..9 {
                     for (k, wts) in [&direct, &fast, &rows].into_iter().enumerate() {
                         let t = std::time::Instant::now();
                         let v = one.install(|| same(&src, wts, isa, &pool)).unwrap();
                         best[k] = best[k].min(t.elapsed().as_secs_f64());
+                        if round == 0 {
+                            outs.push(v.to_dense(&pool));
+                        }
                         v.recycle(&pool);
                     }
+                }
+                // Each fast form's error against direct, relative to direct's largest value.
+                let top = outs[0].iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
+                for (name, o) in [("3D Winograd", &outs[1]), ("F(4,3) rows", &outs[2])] {
+                    let diff: Vec<f64> =
+                        o.iter().zip(&outs[0]).map(|(a, b)| f64::from(a - b).abs()).collect();
+                    let max = diff.iter().fold(0f64, |m, v| m.max(*v));
+                    let rms = (diff.iter().map(|v| v * v).sum::<f64>() / diff.len() as f64).sqrt();
+                    eprintln!(
+                        "  {name} vs direct: max {:.2e}, rms {:.2e} of the largest output",
+                        max / top,
+                        rms / top
+                    );
                 }
                 eprintln!(
                     "{isa} {c}->{c} {d}x{h}x{w}: direct {:.2} ms, 3D Winograd {:.2} ms ({:.2}x), F(4,3) rows {:.2} ms ({:.2}x)",

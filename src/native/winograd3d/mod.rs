@@ -230,6 +230,21 @@ fn rows4(buf: &[f32], r0: usize, step: usize, n: usize) -> [&[f32]; 4] {
     std::array::from_fn(|k| &buf[(r0 + k * step) * n..(r0 + k * step + 1) * n])
 }
 
+/// Fetches the cache lines of the first `n` values of `v` towards L1 (never faults).
+#[inline(always)]
+fn prefetch(v: &[f32], n: usize) {
+    #[cfg(target_arch = "x86_64")]
+    for k in (0..n.min(v.len())).step_by(16) {
+        // SAFETY: prefetching has no effect on memory and `v[k]` is in bounds.
+        #[allow(unused_unsafe)]
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                v.as_ptr().add(k) as *const i8
+            )
+        };
+    }
+}
+
 /// Values of scratch [`input_transform`] and [`output_transform`] need for band `b`.
 fn scratch_len(b: Band) -> usize {
     let (nt, t) = (b.nt, b.nty * b.nt);
@@ -268,6 +283,12 @@ fn input_transform(
             let s = 2 * b.zb + k;
             for r in 0..2 * half {
                 let yp = 2 * b.ty0 + r;
+                // The same row of the next channel, a stream the hardware cannot guess.
+                if let Some(o) =
+                    (ci + 1 < cin && yp < h + 2 && s < d + 2).then(|| (src.at)(ci + 1, s, yp)).flatten()
+                {
+                    prefetch(&src.data[(o + x0).min(src.data.len())..], valid);
+                }
                 let row: &[f32] = match (yp < h + 2 && s < d + 2).then(|| (src.at)(ci, s, yp)).flatten() {
                     Some(o) if valid == cols => &src.data[o + x0..o + x0 + cols],
                     Some(o) => {
