@@ -4,6 +4,8 @@
 # per checkpoint and backend, how many depth values are bit-identical and the largest and 99th
 # percentile difference in units of the depth interval.
 #   scripts/compare_published.sh [BINARY] [OUT_DIR]
+# With BASELINE=build/old_official (a prefix: BASELINE_dtu_only...), the torch exports are also
+# compared with that earlier export of the same checkpoints (how far a re-export moved).
 # Torch exports: build/official (both_dtu_blended, `make official-models`) and
 # build/official_NAME (`.venv/bin/python -m cdsmvs.export --checkpoint ... --out build/official_NAME`).
 set -euo pipefail
@@ -21,13 +23,16 @@ for n in both_dtu_blended dtu_only fine_tuning_on_blended; do
   torch_dir="$root/build/official_$n"; [ $n = both_dtu_blended ] && torch_dir="$root/build/official"
   [ -f "$torch_dir/manifest.json" ] || { echo "$n: skipped, no torch export in $torch_dir"; continue; }
   "$bin" models get $n --base-url "file://$mirror" --dir "$out/fetched" -q >/dev/null
+  base_dir="${BASELINE:-}"; [ -n "$base_dir" ] && [ $n != both_dtu_blended ] && base_dir="${BASELINE}_$n"
+  sides="torch fetched"; [ -n "$base_dir" ] && sides="torch fetched baseline"
   for be in native onnx; do
-    for side in torch fetched; do
-      m="$torch_dir"; [ $side = fetched ] && m="$out/fetched/$n"
+    for side in $sides; do
+      m="$torch_dir"; [ $side = fetched ] && m="$out/fetched/$n"; [ $side = baseline ] && m="$base_dir"
       "$bin" "$shared/data/dtu_scan24" --models "$m" --size 640x512 --interval-scale 1.06 --refs 0,1,2 \
         --backend $be --out "$out/$n-$be-$side.ply" --depth-dir "$out/$n-$be-$side" -q
     done
-    "$py" - "$out/$n-$be-torch" "$out/$n-$be-fetched" "$n $be" <<'PY'
+    for other in ${sides#torch }; do
+    "$py" - "$out/$n-$be-torch" "$out/$n-$be-$other" "$n $be torch vs $other" <<'PY'
 import sys, pathlib, numpy as np
 def pfm(p):
     with open(p, "rb") as f:
@@ -45,6 +50,7 @@ d = np.concatenate([t.ravel() for t in diffs])
 print(f"{tag}: {same} of {total} depth values bit-identical; |diff|/interval max {d.max():.3g}, "
       f"p99 {np.percentile(d, 99):.3g}, p99.9 {np.percentile(d, 99.9):.3g}")
 PY
+    done
   done
 done
 echo "outputs in $out"

@@ -62,13 +62,7 @@ fn compare(name: &str, file: &str, torch_export: &Path) {
     let ours = ModelSet::open(out.path()).unwrap();
     let theirs = ModelSet::open(torch_export).unwrap();
     assert_eq!(ours.manifest.graphs.len(), theirs.manifest.graphs.len());
-    let recipe = cdsmvs::reweight::read_recipe(&root().join("models")).unwrap();
-    let raw_sources: std::collections::HashSet<String> = recipe
-        .graphs
-        .values()
-        .flat_map(|g| g.initializers.iter().filter(|(_, s)| s.starts_with("sd:")).map(|(n, _)| n.clone()))
-        .collect();
-    let (mut differing, mut total) = (0usize, 0usize);
+    let mut total = 0usize;
     for (key, g) in &theirs.manifest.graphs {
         let a = raw_initializers(&out.path().join(&g.file));
         let b = raw_initializers(&torch_export.join(&g.file));
@@ -76,26 +70,17 @@ fn compare(name: &str, file: &str, torch_export: &Path) {
         for ((na, va), (nb, vb)) in a.iter().zip(&b) {
             assert_eq!(na, nb, "{key}");
             assert_eq!(va.len(), vb.len(), "{key}: {na}");
-            let (x, y) = (floats(va), floats(vb));
-            for (i, (&p, &q)) in x.iter().zip(&y).enumerate() {
-                if p.to_bits() != q.to_bits() {
-                    differing += 1;
-                }
-                // torch's float32 sqrt (MKL's vsSqrt, high-accuracy mode) is off by one unit in
-                // the last place for about 1 value in 6; the folds inherit that (cancelling in a batch
-                // norm shift `beta - mean * scale`, hence the absolute floor).
-                let tol = 4.0 * f32::EPSILON * p.abs().max(q.abs()).max(1.0);
-                assert!((p - q).abs() <= tol, "{name}: {key}: {na}[{i}] is {p}, the torch export has {q}");
+            // The exporter folds batch norms with IEEE float32 operations (export/fold.py), as
+            // reweight::fold does: every value equal bit for bit, the first difference named.
+            if let Some((i, (p, q))) =
+                floats(va).into_iter().zip(floats(vb)).enumerate().find(|(_, (p, q))| p.to_bits() != q.to_bits())
+            {
+                panic!("{name}: {key}: {na}[{i}] is {p:e}, the torch export has {q:e}");
             }
-            total += x.len();
-            if raw_sources.contains(na.as_str()) || key == "feature_stem" {
-                assert!(va == vb, "{name}: {key}: {na} is a tensor of the checkpoint, copied, yet differs");
-            }
+            total += va.len() / 4;
         }
     }
-    eprintln!(
-        "{name}: {differing} of {total} initializer values differ from the torch export in the last bits"
-    );
+    eprintln!("{name}: all {total} initializer values equal the torch export's bit for bit");
 }
 
 fn floats(b: &[u8]) -> Vec<f32> {

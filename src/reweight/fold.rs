@@ -1,7 +1,10 @@
 //! The folded tensors of the export's `kernel_weights` (python/cdsmvs/export/weights.py), computed
-//! from a state_dict with the same float32 operations in the same order as torch does them, so
-//! that each value is bit for bit the exporter's: `scale = gamma / sqrt(var + eps)`,
-//! `weight * scale`, `beta - mean * scale`, `weight / T`.
+//! from a state_dict with the same float32 operations in the same order as the exporter does them,
+//! so that each value is bit for bit the exporter's: `scale = gamma / sqrt(var + eps)`,
+//! `weight * scale`, `beta - mean * scale`, `weight / T`. Every operation is IEEE float32 and
+//! correctly rounded on both sides (the exporter takes its square root from numpy, not from
+//! torch, whose vector `sqrt` is not correctly rounded: python/cdsmvs/export/fold.py), and Rust
+//! never contracts `a - b * c` into a fused multiply-add.
 
 use std::collections::BTreeMap;
 

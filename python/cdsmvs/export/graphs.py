@@ -9,6 +9,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..model import CDSMVSNet, CostRegNet, DynamicConv, direction_field
+from .fold import bn_fold
 
 
 class FeatureGraph(nn.Module):
@@ -56,11 +57,11 @@ class FastDynamicConv(nn.Module):
                 m.bias.copy_(bias)
             self.merged.append(m)
         first, bn, _, last = dc.att_weights
-        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        scale, shift = bn_fold(bn)
         self.hidden = nn.Conv2d(self.k, 4, 1, bias=True)
         with torch.no_grad():
             self.hidden.weight.copy_(first.weight * scale.view(4, 1, 1, 1))
-            self.hidden.bias.copy_(bn.bias - bn.running_mean * scale)
+            self.hidden.bias.copy_(shift)
         w = last.weight.detach() / temperature  # [K, 4, 1, 1]
         if self.k == 2:
             # softmax of two logits: w0 = sigmoid(l0 - l1)
@@ -274,9 +275,7 @@ class CostRestGraph(nn.Module):
     def __init__(self, model: CDSMVSNet, stage: int) -> None:
         super().__init__()
         self.reg: CostRegNet = model.cost_regularization[stage]
-        bn = self.reg.conv11.bn
-        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-        shift = bn.bias - bn.running_mean * scale
+        scale, shift = bn_fold(self.reg.conv11.bn)
         head = torch.cat(
             [self.reg.conv11.conv.weight.flatten(), scale, shift, self.reg.prob.weight.flatten()]
         ).detach()

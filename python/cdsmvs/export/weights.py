@@ -9,6 +9,7 @@ import onnx
 import torch
 
 from ..model import CDSMVSNet, DynamicConv
+from .fold import bn_fold
 from .format import IR_VERSION, OPSET
 from .graphs import CostRestGraph, FastDynamicConv
 
@@ -50,35 +51,32 @@ def kernel_weights(model: CDSMVSNet, temperature: float) -> dict[str, torch.Tens
     out["inner1.weight"] = f.inner1.conv.weight.flatten(1)
     out["inner2.weight"] = f.inner2.conv.weight.flatten(1)
     for s, reg in enumerate(model.cost_regularization):
-        bn = reg.conv0.bn
-        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        scale, shift = bn_fold(reg.conv0.bn)
         out[f"stage{s + 1}.conv0.weight"] = reg.conv0.conv.weight * scale.view(-1, 1, 1, 1, 1)
-        out[f"stage{s + 1}.conv0.bias"] = bn.bias - bn.running_mean * scale
+        out[f"stage{s + 1}.conv0.bias"] = shift
         for k in (1, 2, 3, 4, 5, 6, 7, 9):
             layer = getattr(reg, f"conv{k}")
-            bn = layer.bn
-            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+            scale, shift = bn_fold(layer.bn)
             # ConvTranspose3d weights are [in, out, kd, kh, kw]: the scale runs along dim 1.
             view = (1, -1, 1, 1, 1) if k in (7, 9) else (-1, 1, 1, 1, 1)
             out[f"stage{s + 1}.conv{k}.weight"] = layer.conv.weight * scale.view(*view)
-            out[f"stage{s + 1}.conv{k}.bias"] = bn.bias - bn.running_mean * scale
+            out[f"stage{s + 1}.conv{k}.bias"] = shift
         out[f"stage{s + 1}.head"] = CostRestGraph(model, s).head
         vis = model.stage_net.vis[s]
         for k in range(3):
-            bn = vis[k].bn
-            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+            scale, shift = bn_fold(vis[k].bn)
             out[f"stage{s + 1}.vis{k}.weight"] = vis[k].conv.weight * scale.view(-1, 1, 1, 1)
-            out[f"stage{s + 1}.vis{k}.bias"] = bn.bias - bn.running_mean * scale
+            out[f"stage{s + 1}.vis{k}.bias"] = shift
         out[f"stage{s + 1}.vis3.weight"] = vis[3].weight
         out[f"stage{s + 1}.vis3.bias"] = vis[3].bias
     r = model.refine_network
     for name, layer in (("conv0", r.conv0), ("conv1", r.conv1), ("conv2", r.conv2), ("conv3", r.conv3)):
-        scale = layer.bn.weight / torch.sqrt(layer.bn.running_var + layer.bn.eps)
+        scale, shift = bn_fold(layer.bn)
         out[f"refine.{name}.weight"] = layer.conv.weight * scale.view(-1, 1, 1, 1)
-        out[f"refine.{name}.bias"] = layer.bn.bias - layer.bn.running_mean * scale
-    scale = r.bn.weight / torch.sqrt(r.bn.running_var + r.bn.eps)
+        out[f"refine.{name}.bias"] = shift
+    scale, shift = bn_fold(r.bn)
     out["refine.deconv.weight"] = r.deconv.weight * scale.view(1, -1, 1, 1)
-    out["refine.deconv.bias"] = r.bn.bias - r.bn.running_mean * scale
+    out["refine.deconv.bias"] = shift
     out["refine.res.weight"] = r.res.weight
     return {k: v.detach().float().contiguous() for k, v in out.items()}
 

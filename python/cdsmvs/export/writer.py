@@ -13,9 +13,11 @@ from typing import Any
 import onnx
 import torch
 import torch.nn as nn
+from onnx import numpy_helper
 
 from ..model import DEFAULT_TEMPERATURE, CDSMVSNet
 from .device_graphs import StageRegulariseGraph, StageVolumeGraph
+from .fold import Folds, fusion_folds, ieee_fold
 from .format import CHANNELS, DEVICE_GRAPHS, IR_VERSION, MANIFEST_VERSION, NDEPTHS, OPSET, RATIOS
 from .graphs import (
     Conv0Graph,
@@ -43,6 +45,7 @@ def _export(
     inputs: list[str],
     outputs: list[str],
     axes: dict[str, dict[int, str]],
+    folds: Folds,
 ) -> None:
     module.eval()
     tmp = path.with_name(path.name + ".tmp.onnx")
@@ -60,6 +63,12 @@ def _export(
             dynamo=False,
         )
     proto = onnx.load(str(tmp))
+    # torch.onnx's Conv+BatchNorm fusion folds with torch's float32 sqrt, which is not correctly
+    # rounded (and differs between builds and CPUs): the folds it made get their IEEE values.
+    for init in proto.graph.initializer:
+        if init.name.startswith("onnx::") and init.data_type == onnx.TensorProto.FLOAT:
+            where = f"{path.name}: initializer {init.name}"
+            init.raw_data = ieee_fold(numpy_helper.to_array(init).tobytes(), folds, where)
     # An output that is a constant keeps its initializer's name: give it the requested one.
     for out_vi, name in zip(proto.graph.output, outputs, strict=True):
         if out_vi.name != name:
@@ -95,6 +104,7 @@ def export_all(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     model.eval()
+    folds = fusion_folds(model)
     h, w = 64, 80
     graphs: dict[str, dict[str, Any]] = {}
 
@@ -112,6 +122,7 @@ def export_all(
         ["image"],
         ["branch0", "branch1", "branch2"],
         {"image": {0: "N", 2: "H", 3: "W"}, **{f"branch{k}": {0: "N", 2: "H", 3: "W"} for k in range(3)}},
+        folds,
     )
     record("feature_stem", "feature_stem.onnx")
     branches = stem(img)
@@ -127,6 +138,7 @@ def export_all(
             **{f"feature{s}": {0: "N", 2: f"H{s}", 3: f"W{s}"} for s in (1, 2, 3)},
             **{f"curvature{s}": {0: "N", 2: f"H{s}", 3: f"W{s}"} for s in (1, 2, 3)},
         },
+        folds,
     )
     record("feature_tail", "feature_tail.onnx")
     for s in range(3):
@@ -142,6 +154,7 @@ def export_all(
             ["entropy", "ref_curvature"],
             ["vis"],
             {"entropy": img_axes, "ref_curvature": img_axes, "vis": img_axes},
+            folds,
         )
         record(f"stage{s + 1}_vis", name)
         name = f"stage{s + 1}_conv0.onnx"
@@ -152,6 +165,7 @@ def export_all(
             ["cost"],
             ["skip"],
             {"cost": vol_axes, "skip": vol_axes},
+            folds,
         )
         record(f"stage{s + 1}_conv0", name)
         name = f"stage{s + 1}_cost_rest.onnx"
@@ -162,6 +176,7 @@ def export_all(
             ["skip"],
             ["coarse", "head"],
             {"skip": vol_axes, "coarse": vol_axes},
+            folds,
         )
         record(f"stage{s + 1}_cost_rest", name)
     refine_args = (
@@ -182,12 +197,13 @@ def export_all(
                 "depth_range": {0: "N"},
                 output: {0: "N", 1: "H", 2: "W"},
             },
+            folds,
         )
         record(key, f"{key}.onnx")
 
     _export_constants(kernel_weights(model, temperature), out / "kernel_weights.onnx")
     record("kernel_weights", "kernel_weights.onnx")
-    _export_device_graphs(model, out, record)
+    _export_device_graphs(model, out, record, folds)
 
     manifest: dict[str, Any] = {
         "format": "cdsmvs-onnx",
@@ -215,8 +231,9 @@ def export_all(
     return manifest
 
 
-def _export_device_graphs(model: CDSMVSNet, out: Path, record: Any) -> None:
+def _export_device_graphs(model: CDSMVSNet, out: Path, record: Any, folds: Folds | None = None) -> None:
     """The device path's graphs per stage (see :mod:`.device_graphs`), after every other graph."""
+    folds = fusion_folds(model) if folds is None else folds
     gen = torch.Generator().manual_seed(15)
     for s in range(3):
         c, d = CHANNELS[s], NDEPTHS[s]
@@ -245,6 +262,7 @@ def _export_device_graphs(model: CDSMVSNet, out: Path, record: Any) -> None:
                 "hypotheses": {0: "D", 1: "H", 2: "W"},
                 "cost": {2: "D", 3: "H", 4: "W"},
             },
+            folds,
         )
         record(name, f"{name}.onnx")
         name = f"stage{s + 1}_regularise"
@@ -260,6 +278,7 @@ def _export_device_graphs(model: CDSMVSNet, out: Path, record: Any) -> None:
                 "depth": {1: "H", 2: "W"},
                 "confidence": {1: "H", 2: "W"},
             },
+            folds,
         )
         record(name, f"{name}.onnx")
 
