@@ -629,7 +629,7 @@ def _run_job(job: _Job) -> tuple[int, float]:
     t0 = time.perf_counter()
     lib = PhotoLibrary(paths=[Path(p) for p in job.photos])
     render = render_photo_scene(job.seed, job.index, lib, job.size, job.views, job.kinds)
-    write_scene(Path(job.out) / f"scene_{job.index:04d}", render)
+    write_scene(Path(job.out) / f"scene_{job.index:04d}", render, generator="cdsmvs.synth_photo")
     return job.index, time.perf_counter() - t0
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -43,6 +44,8 @@ def test_tiny_cli_layout(tmp_path: Path) -> None:
             assert dmin < valid.min() and valid.max() < dmax  # base hypotheses cover the visible depths
             assert 0.5 < valid.min() and valid.max() < 15.0
             assert img.std() > 0.05  # textured, not blank
+        # The marker that keeps cdsmvs-run from suggesting the published weights for our scenes.
+        assert json.loads((d / "synthetic.json").read_text())["generator"] == "cdsmvs.synth"
 
 
 def test_deterministic_for_seed(tmp_path: Path) -> None:

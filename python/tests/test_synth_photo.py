@@ -3,6 +3,7 @@ cameras, the command line; and the trainer's photo-scene share."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +94,7 @@ def test_cli_layout_and_errors(tmp_path: Path) -> None:
         assert load_image(d / "images" / f"{v:08d}.jpg").shape == (64, 96, 3)
         assert read_pfm(d / "depths" / f"{v:08d}.pfm").shape == (64, 96)
         assert read_cam(d / "cams" / f"{v:08d}_cam.txt").num_depth == 192
+    assert json.loads((d / "synthetic.json").read_text())["generator"] == "cdsmvs.synth_photo"
     assert main([*args, "--photos", str(tmp_path / "missing"), "-q"]) == 2
     assert main([*args, "--photos", str(folder), "--kinds", "moon", "-q"]) == 2
     assert main([*args, "-q"]) == 2  # no photographs at all

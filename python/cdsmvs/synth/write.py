@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -11,10 +12,27 @@ from ..io import Cam, atomic_write_bytes, write_cam, write_pair, write_pfm
 from .render import SceneRender
 
 NUM_DEPTH = 192
+# The marker of a scene rendered here: `cdsmvs-run` tells a user running the project's weights on
+# photographs that the published ones do better, and stays quiet on a scene carrying this file.
+MARKER = "synthetic.json"
 
 
-def write_scene(scene_dir: Path, render: SceneRender, ext: str = "jpg", jpeg_quality: int = 95) -> None:
-    """Write a rendered scene in the MVSNet training layout under ``scene_dir``."""
+def write_marker(scene_dir: Path, generator: str) -> None:
+    """``scene_dir/synthetic.json``: which of our generators rendered the scene."""
+    what = "a procedurally rendered scene (not photographs): cdsmvs-run does not suggest other weights for it"
+    text = json.dumps({"generator": generator, "what": what}, indent=2) + "\n"
+    atomic_write_bytes(scene_dir / MARKER, text.encode())
+
+
+def write_scene(
+    scene_dir: Path,
+    render: SceneRender,
+    ext: str = "jpg",
+    jpeg_quality: int = 95,
+    generator: str = "cdsmvs.synth",
+) -> None:
+    """Write a rendered scene in the MVSNet training layout under ``scene_dir``, with the marker
+    naming ``generator``."""
     for sub in ("images", "cams", "depths"):
         (scene_dir / sub).mkdir(parents=True, exist_ok=True)
     for v, (img, depth, cam, (dmin, dmax)) in enumerate(
@@ -44,3 +62,4 @@ def write_scene(scene_dir: Path, render: SceneRender, ext: str = "jpg", jpeg_qua
             ),
         )
     write_pair(scene_dir / "pair.txt", render.pairs)
+    write_marker(scene_dir, generator)
