@@ -79,19 +79,24 @@ $(VENV)/.engine: $(VENV)/.runtime wheel
 	touch $@
 
 ## make wheel: one wheel in dist/ with the Python module, the cdsmvs-run command and the default models
-# maturin builds the module in target/ (reusing the engine's compiled dependencies); the command is
-# the one `build` makes, copied in with its line tables stripped (as maturin strips the module), and
-# the models are models/. The wheel is for the interpreter $(PY) (CPython X.Y) and this machine's
-# glibc; see docs/install.md.
+# One wheel for CPython 3.9 and later (abi3) and glibc 2.28 and later (manylinux_2_28: RHEL/Rocky 8,
+# Ubuntu 20.04, Debian 11): the command and the module are linked by zig against glibc 2.28's
+# symbols (cargo-zigbuild, maturin --zig), in target/$(WHEEL_TRIPLE)/, reusing the compiled
+# dependencies between the two; the command is copied in with its line tables stripped (as maturin
+# strips the module), the models are models/. See docs/install.md.
 WHEEL_DATA := bindings/python/cdsmvs_engine._native.data
+WHEEL_TRIPLE := x86_64-unknown-linux-gnu
+WHEEL_GLIBC := 2.28
+WHEEL_TOOLS := PATH=$(abspath $(VENV))/bin:$$PATH CARGO_TARGET_DIR=$(CURDIR)/target
 wheel: build $(VENV)/.runtime
-	$(PIP) install -q 'maturin>=1.9,<2'
+	$(PIP) install -q 'maturin>=1.9,<2' 'ziglang==0.17.1' 'cargo-zigbuild==0.24.1'
+	$(WHEEL_TOOLS) cargo zigbuild $(CARGO_FLAGS) --bin cdsmvs-run --target $(WHEEL_TRIPLE).$(WHEEL_GLIBC)
 	rm -rf $(WHEEL_DATA) && mkdir -p $(WHEEL_DATA)/scripts $(WHEEL_DATA)/data/share/cdsmvs
-	objcopy --strip-debug target/release/cdsmvs-run $(WHEEL_DATA)/scripts/cdsmvs-run
+	objcopy --strip-debug target/$(WHEEL_TRIPLE)/release/cdsmvs-run $(WHEEL_DATA)/scripts/cdsmvs-run
 	cp -r models $(WHEEL_DATA)/data/share/cdsmvs/models
 	rm -f dist/cdsmvs_engine-*.whl
-	cd bindings/python && CARGO_TARGET_DIR=$(CURDIR)/target $(abspath $(VENV))/bin/maturin build -q \
-		--release --interpreter $(abspath $(PY)) --out $(CURDIR)/dist
+	cd bindings/python && $(WHEEL_TOOLS) maturin build -q --release --zig --target $(WHEEL_TRIPLE) \
+		--compatibility manylinux_$(subst .,_,$(WHEEL_GLIBC)) --interpreter $(abspath $(PY)) --out $(CURDIR)/dist
 	rm -rf $(WHEEL_DATA)
 	@ls -l dist/cdsmvs_engine-*.whl
 

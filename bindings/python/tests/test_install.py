@@ -29,6 +29,9 @@ import pytest
 from conftest import DISP_THRESH, EXAMPLE, REPO, SIZE, VIEWS, CliRun, cdsmvs_run, read_pfm
 
 DIST = REPO / "dist"
+# What `make wheel` builds the wheel's command as: linked against glibc 2.28 (cargo zigbuild).
+WHEEL_COMMAND = REPO / "target" / "x86_64-unknown-linux-gnu" / "release" / "cdsmvs-run"
+GLIBC_FLOOR = (2, 28)
 ESTIMATE = ["--views", str(VIEWS), "--size", f"{SIZE[0]}x{SIZE[1]}"]
 # The store's comparison as in python/tests/test_distributed.py: one thread per task.
 STORE = [*ESTIMATE, "--threads", "1"]
@@ -135,14 +138,17 @@ def test_wheel_holds_module_command_and_models():
     for g in manifest["graphs"].values():
         assert f"{data}/data/share/cdsmvs/models/{g['file']}" in names, g["file"]
     assert "Requires-Dist: onnxruntime==1.31.1" in metadata
-    tag = next(line.split(": ", 1)[1] for line in tags.splitlines() if line.startswith("Tag: "))
-    assert tag.split("-")[-1].startswith("manylinux_2_") and tag.endswith("_x86_64"), tag
+    tags_of = [line.split(": ", 1)[1] for line in tags.splitlines() if line.startswith("Tag: ")]
+    # One wheel for CPython 3.9 and later, glibc 2.28 and later.
+    assert tags_of == ["cp39-abi3-manylinux_2_28_x86_64"], tags_of
+    assert "Requires-Python: >=3.9" in metadata
 
 
 def test_installed_command_is_the_checkout_build(installed: Installed, tmp_path: Path):
-    """The wheel's command is `cargo build --release`'s, less its line tables (objcopy --strip-debug)."""
+    """The wheel's command is `cargo zigbuild --release`'s (glibc 2.28), less its line tables
+    (objcopy --strip-debug); the tests below compare what it computes with `cargo build --release`'s."""
     stripped = tmp_path / "cdsmvs-run"
-    subprocess.run(["objcopy", "--strip-debug", str(cdsmvs_run()), str(stripped)], check=True)
+    subprocess.run(["objcopy", "--strip-debug", str(WHEEL_COMMAND), str(stripped)], check=True)
     assert (installed.bin / "cdsmvs-run").read_bytes() == stripped.read_bytes()
 
 
@@ -315,6 +321,29 @@ def test_the_papers_weights_without_torch(installed: Installed):
         mirror.close()
 
 
+def _glibc_versions(elf: Path) -> set[tuple[int, ...]]:
+    """The GLIBC_x.y symbol versions `elf` needs (its dynamic symbol table, `objdump -T`)."""
+    dump = subprocess.run(["objdump", "-T", str(elf)], capture_output=True, text=True, check=True).stdout
+    found = set()
+    for word in dump.split():
+        ver = word.strip("()")
+        if ver.startswith("GLIBC_") and ver[6:].replace(".", "").isdigit():
+            found.add(tuple(int(x) for x in ver[6:].split(".")))
+    return found
+
+
+def test_the_wheels_binaries_need_glibc_2_28_at_most(tmp_path: Path):
+    """The command and the module, as the wheel holds them, need no symbol newer than glibc 2.28."""
+    with zipfile.ZipFile(the_wheel()) as z:
+        names = [n for n in z.namelist() if n.endswith("/scripts/cdsmvs-run") or n.endswith(".abi3.so")]
+        assert len(names) == 2, names
+        for n in names:
+            path = Path(z.extract(n, tmp_path))
+            versions = _glibc_versions(path)
+            assert versions, f"{n}: no GLIBC symbol versions (not dynamically linked against glibc?)"
+            assert max(versions) <= GLIBC_FLOOR, f"{n} needs GLIBC_{'.'.join(map(str, max(versions)))}"
+
+
 def test_auditwheel_names_the_wheels_platform():
     wheel = the_wheel()
     try:
@@ -326,4 +355,4 @@ def test_auditwheel_names_the_wheels_platform():
     )
     assert shown.returncode == 0, shown.stderr
     print("\n" + shown.stdout)
-    assert "manylinux_2_" in shown.stdout, shown.stdout
+    assert "manylinux_2_28_x86_64" in shown.stdout, shown.stdout
