@@ -72,8 +72,11 @@ fn compare(name: &str, file: &str, torch_export: &Path) {
             assert_eq!(va.len(), vb.len(), "{key}: {na}");
             // The exporter folds batch norms with IEEE float32 operations (export/fold.py), as
             // reweight::fold does: every value equal bit for bit, the first difference named.
-            if let Some((i, (p, q))) =
-                floats(va).into_iter().zip(floats(vb)).enumerate().find(|(_, (p, q))| p.to_bits() != q.to_bits())
+            if let Some((i, (p, q))) = floats(va)
+                .into_iter()
+                .zip(floats(vb))
+                .enumerate()
+                .find(|(_, (p, q))| p.to_bits() != q.to_bits())
             {
                 panic!("{name}: {key}: {na}[{i}] is {p:e}, the torch export has {q:e}");
             }
