@@ -81,18 +81,20 @@ $(VENV)/.engine: $(VENV)/.runtime wheel
 ## make wheel: one wheel in dist/ with the Python module, the cdsmvs-run command and the default models
 # One wheel for CPython 3.9 and later (abi3) and glibc 2.28 and later (manylinux_2_28: RHEL/Rocky 8,
 # Ubuntu 20.04, Debian 11): the command and the module are linked by zig against glibc 2.28's
-# symbols (cargo-zigbuild, maturin --zig), in target/$(WHEEL_TRIPLE)/, reusing the compiled
-# dependencies between the two; the command is copied in with its line tables stripped (as maturin
+# symbols (cargo-zigbuild, maturin --zig). Each has its own target folder (target/wheel-command/ and
+# target/$(WHEEL_TRIPLE)/): their zig linker wrappers differ, so in one folder each build would
+# invalidate the other's compiled dependencies and every `make wheel` would rebuild both. The command is copied in with its line tables stripped (as maturin
 # strips the module), the models are models/. See docs/install.md.
 WHEEL_DATA := bindings/python/cdsmvs_engine._native.data
 WHEEL_TRIPLE := x86_64-unknown-linux-gnu
 WHEEL_GLIBC := 2.28
+WHEEL_COMMAND_TARGET := $(CURDIR)/target/wheel-command
 WHEEL_TOOLS := PATH=$(abspath $(VENV))/bin:$$PATH CARGO_TARGET_DIR=$(CURDIR)/target
 wheel: build $(VENV)/.runtime
 	$(PIP) install -q 'maturin>=1.9,<2' 'ziglang==0.17.1' 'cargo-zigbuild==0.24.1'
-	$(WHEEL_TOOLS) cargo zigbuild $(CARGO_FLAGS) --bin cdsmvs-run --target $(WHEEL_TRIPLE).$(WHEEL_GLIBC)
+	$(WHEEL_TOOLS) CARGO_TARGET_DIR=$(WHEEL_COMMAND_TARGET) cargo zigbuild $(CARGO_FLAGS) --bin cdsmvs-run --target $(WHEEL_TRIPLE).$(WHEEL_GLIBC)
 	rm -rf $(WHEEL_DATA) && mkdir -p $(WHEEL_DATA)/scripts $(WHEEL_DATA)/data/share/cdsmvs
-	objcopy --strip-debug target/$(WHEEL_TRIPLE)/release/cdsmvs-run $(WHEEL_DATA)/scripts/cdsmvs-run
+	objcopy --strip-debug $(WHEEL_COMMAND_TARGET)/$(WHEEL_TRIPLE)/release/cdsmvs-run $(WHEEL_DATA)/scripts/cdsmvs-run
 	cp -r models $(WHEEL_DATA)/data/share/cdsmvs/models
 	rm -f dist/cdsmvs_engine-*.whl
 	cd bindings/python && $(WHEEL_TOOLS) maturin build -q --release --zig --target $(WHEEL_TRIPLE) \

@@ -30,7 +30,7 @@ from conftest import DISP_THRESH, EXAMPLE, REPO, SIZE, VIEWS, CliRun, cdsmvs_run
 
 DIST = REPO / "dist"
 # What `make wheel` builds the wheel's command as: linked against glibc 2.28 (cargo zigbuild).
-WHEEL_COMMAND = REPO / "target" / "x86_64-unknown-linux-gnu" / "release" / "cdsmvs-run"
+WHEEL_COMMAND = REPO / "target" / "wheel-command" / "x86_64-unknown-linux-gnu" / "release" / "cdsmvs-run"
 GLIBC_FLOOR = (2, 28)
 ESTIMATE = ["--views", str(VIEWS), "--size", f"{SIZE[0]}x{SIZE[1]}"]
 # The store's comparison as in python/tests/test_distributed.py: one thread per task.
