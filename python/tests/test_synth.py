@@ -54,7 +54,7 @@ def test_deterministic_for_seed(tmp_path: Path) -> None:
     generate(b, 1, seed=11, size=(96, 80), views=3, workers=1)
     generate(c, 1, seed=12, size=(96, 80), views=3, workers=1)
     fa, fb, fc = _files(a), _files(b), _files(c)
-    assert len(fa) == 1 + 3 * 3
+    assert len(fa) == 2 + 3 * 3  # pair.txt and synthetic.json, 3 files a view
     assert fa == fb
     assert fa["scene_0000/images/00000000.jpg"] != fc["scene_0000/images/00000000.jpg"]
     # a scene depends only on (seed, index): rendering index 1 alone equals index 1 of a 2-scene run
