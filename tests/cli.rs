@@ -1,49 +1,14 @@
 //! `cdsmvs-run` end to end on the bundled example scene, and its answers to bad input:
 //! a non-zero exit and one line naming the problem, never a panic.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+#[path = "common/cli.rs"]
+mod cli;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_cdsmvs-run"))
-}
+use cli::{bin, example, fails, scene_copy, stderr};
+use std::path::PathBuf;
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn example() -> PathBuf {
-    repo().join("examples/synthetic")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-/// Runs the binary and checks it failed cleanly; returns its stderr.
-fn fails(cmd: &mut Command) -> String {
-    let o = cmd.output().expect("run cdsmvs-run");
-    let err = stderr(&o);
-    assert!(!o.status.success(), "expected failure, got success; stderr:\n{err}");
-    assert!(!err.contains("panicked"), "panic:\n{err}");
-    let error_lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
-    assert_eq!(error_lines.len(), 1, "expected one error line:\n{err}");
-    err
-}
-
-/// A copy of the example scene with only the first `n` views, for breaking things.
-fn scene_copy(dir: &Path, n: usize) -> PathBuf {
-    let s = dir.join("scene");
-    std::fs::create_dir_all(s.join("images")).unwrap();
-    std::fs::create_dir_all(s.join("cams")).unwrap();
-    for i in 0..n {
-        let name = format!("{i:08}");
-        std::fs::copy(example().join(format!("images/{name}.jpg")), s.join(format!("images/{name}.jpg")))
-            .unwrap();
-        std::fs::copy(example().join(format!("cams/{name}_cam.txt")), s.join(format!("cams/{name}_cam.txt")))
-            .unwrap();
-    }
-    s
 }
 
 #[test]
