@@ -248,6 +248,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     if not refs:
         raise SystemExit("error: --refs names no view")
+    if len(refs) < 3:
+        # The engine's run fuses its depth maps too, and with fewer than 3 views the default fusion
+        # (--num-consistent 2) keeps no point, which cdsmvs-run reports as an error.
+        raise SystemExit("error: --refs needs 3 or more views (the engine's run fuses them; give e.g. --refs 3)")
     ref_text = ",".join(str(r) for r in refs)
     for p, what in ((a.scene / "pair.txt", "scene"), (a.checkpoint, "checkpoint")):
         if not p.is_file():
