@@ -590,15 +590,12 @@ mod speed {
         v
     }
 
-    /// Each layer's time on random weights, at the 640x512 stage 3 (`d, h, w` below; other
-    /// sides from `CDSMVS_BODY_DHW=d,h,w`, a test-only knob).
+    /// Each layer's time on random weights, at the 640x512 stage 3 (`d, h, w` below; edit them
+    /// for other sides: the library and its tests read no environment).
     #[test]
     #[ignore]
     fn body_speed() {
-        let dims: Vec<usize> = std::env::var("CDSMVS_BODY_DHW")
-            .map(|v| v.split(',').filter_map(|x| x.parse().ok()).collect())
-            .unwrap_or_default();
-        let (d, h, w) = if dims.len() == 3 { (dims[0], dims[1], dims[2]) } else { (8, 256, 320) };
+        let (d, h, w) = (8, 256, 320);
         let mut st = 5u32;
         let mut rnd = |n: usize| {
             (0..n)
