@@ -3,6 +3,8 @@
 
 use std::path::PathBuf;
 
+mod common;
+
 use cdsmvs::checkpoint::{arch, pickle, read_state_dict, zip, CheckpointError, TensorData};
 
 fn seed() -> Vec<u8> {
@@ -74,48 +76,12 @@ fn pickle_in_zip(seed: &[u8], pkl: &[u8]) -> Result<cdsmvs::checkpoint::StateDic
             if e.name.ends_with("data.pkl") { pkl.to_vec() } else { seed[e.start..e.start + e.len].to_vec() };
         entries.push((e.name, data));
     }
-    read_state_dict(&rebuild(&entries))
-}
-
-fn rebuild(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
-    let mut out = Vec::new();
-    let mut central = Vec::new();
-    for (name, data) in entries {
-        let offset = out.len() as u32;
-        let crc = zip::crc32(data);
-        let sizes = [crc.to_le_bytes(), (data.len() as u32).to_le_bytes(), (data.len() as u32).to_le_bytes()]
-            .concat();
-        out.extend_from_slice(&[0x50, 0x4b, 0x03, 0x04, 20, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
-        out.extend_from_slice(&sizes);
-        out.extend_from_slice(&(name.len() as u16).to_le_bytes());
-        out.extend_from_slice(&[0, 0]);
-        out.extend_from_slice(name.as_bytes());
-        out.extend_from_slice(data);
-        central.extend_from_slice(&[0x50, 0x4b, 0x01, 0x02, 20, 0, 20, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
-        central.extend_from_slice(&sizes);
-        central.extend_from_slice(&(name.len() as u16).to_le_bytes());
-        central.extend_from_slice(&[0; 12]);
-        central.extend_from_slice(&offset.to_le_bytes());
-        central.extend_from_slice(name.as_bytes());
-    }
-    let at = out.len() as u32;
-    out.extend_from_slice(&central);
-    let n = (entries.len() as u16).to_le_bytes();
-    out.extend_from_slice(&[0x50, 0x4b, 0x05, 0x06, 0, 0, 0, 0, n[0], n[1], n[0], n[1]]);
-    out.extend_from_slice(&(central.len() as u32).to_le_bytes());
-    out.extend_from_slice(&at.to_le_bytes());
-    out.extend_from_slice(&[0, 0]);
-    out
+    read_state_dict(&common::stored_zip(&entries))
 }
 
 #[test]
 fn the_published_checkpoints_read_whole() {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/weights/official");
-    if !root.is_dir() {
-        assert!(std::env::var("CI").as_deref() != Ok("true"), "{} is missing under CI=true", root.display());
-        eprintln!("skipped: {} is absent", root.display());
-        return;
-    }
+    let Some(root) = common::shared_file("weights/official") else { return };
     for (name, file) in [
         ("both_dtu_blended", "cds_mvsnet.ckpt"),
         ("dtu_only", "checkpoint-epoch24.pth"),

@@ -15,6 +15,8 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+mod common;
+
 use cdsmvs::io::depth_maps::parse_pfm;
 use cdsmvs::io::ply::parse_ply_bytes;
 use cdsmvs::scene::cam_file::parse_cam;
@@ -438,45 +440,6 @@ fn fuzz_store_json() {
     });
 }
 
-/// A zip of stored entries (what torch.save writes), with right CRCs: the pickle target's inputs
-/// go into a checkpoint whose storages are the seed's, past the archive's checks.
-fn stored_zip(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
-    let mut out = Vec::new();
-    let mut central = Vec::new();
-    for (name, data) in entries {
-        let offset = out.len() as u32;
-        let crc = cdsmvs::checkpoint::zip::crc32(data);
-        let mut head = Vec::new();
-        head.extend_from_slice(&[0x50, 0x4b, 0x03, 0x04, 20, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
-        head.extend_from_slice(&crc.to_le_bytes());
-        head.extend_from_slice(&(data.len() as u32).to_le_bytes());
-        head.extend_from_slice(&(data.len() as u32).to_le_bytes());
-        head.extend_from_slice(&(name.len() as u16).to_le_bytes());
-        head.extend_from_slice(&[0, 0]);
-        out.extend_from_slice(&head);
-        out.extend_from_slice(name.as_bytes());
-        out.extend_from_slice(data);
-        central.extend_from_slice(&[0x50, 0x4b, 0x01, 0x02, 20, 0, 20, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
-        central.extend_from_slice(&crc.to_le_bytes());
-        central.extend_from_slice(&(data.len() as u32).to_le_bytes());
-        central.extend_from_slice(&(data.len() as u32).to_le_bytes());
-        central.extend_from_slice(&(name.len() as u16).to_le_bytes());
-        central.extend_from_slice(&[0; 12]);
-        central.extend_from_slice(&offset.to_le_bytes());
-        central.extend_from_slice(name.as_bytes());
-    }
-    let at = out.len() as u32;
-    out.extend_from_slice(&central);
-    let n = entries.len() as u16;
-    out.extend_from_slice(&[0x50, 0x4b, 0x05, 0x06, 0, 0, 0, 0]);
-    out.extend_from_slice(&n.to_le_bytes());
-    out.extend_from_slice(&n.to_le_bytes());
-    out.extend_from_slice(&(central.len() as u32).to_le_bytes());
-    out.extend_from_slice(&at.to_le_bytes());
-    out.extend_from_slice(&[0, 0]);
-    out
-}
-
 #[test]
 #[ignore = "fuzzing: make fuzz"]
 fn fuzz_checkpoints() {
@@ -504,6 +467,6 @@ fn fuzz_checkpoint_pickles() {
         let loaded = cdsmvs::checkpoint::pickle::load(b).is_ok();
         let mut entries = vec![("archive/data.pkl".to_string(), b.to_vec())];
         entries.extend(storages.iter().cloned());
-        cdsmvs::checkpoint::read_state_dict(&stored_zip(&entries)).is_ok() || loaded
+        cdsmvs::checkpoint::read_state_dict(&common::stored_zip(&entries)).is_ok() || loaded
     });
 }

@@ -93,15 +93,16 @@ fn line_with(child: &mut Child, marker: &str) -> String {
     panic!("the process ended without printing {marker:?}");
 }
 
-fn serve(extra: &[&str]) -> Served {
+/// `cdsmvs-run view` of the shared run's cloud with its scene and depth maps.
+fn view_of_run() -> Command {
     let r = run();
-    let mut child = bin()
-        .arg("view")
-        .arg(r.ply())
-        .arg("--scene")
-        .arg(example())
-        .arg("--depth-dir")
-        .arg(r.depth())
+    let mut cmd = bin();
+    cmd.arg("view").arg(r.ply()).arg("--scene").arg(example()).arg("--depth-dir").arg(r.depth());
+    cmd
+}
+
+fn serve(extra: &[&str]) -> Served {
+    let mut child = view_of_run()
         .args(["--port", "0"])
         .args(extra)
         .stdout(Stdio::piped())
@@ -249,17 +250,7 @@ fn pyramid_is_cached_beside_the_cloud_and_export_refuses_inputs() {
     let o = view(&["--export", tmp.path().join("site3").to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("built in"));
     // The export may not write into what it shows.
-    let o = bin()
-        .arg("view")
-        .arg(r.ply())
-        .arg("--scene")
-        .arg(example())
-        .arg("--depth-dir")
-        .arg(r.depth())
-        .arg("--export")
-        .arg(r.depth().join("site"))
-        .output()
-        .unwrap();
+    let o = view_of_run().arg("--export").arg(r.depth().join("site")).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("--export"), "{err}");
     // Depth maps without their scene have no cameras: a named error.
@@ -356,20 +347,9 @@ fn browser_draws_the_export_from_a_static_server() {
         eprintln!("skipped: no Chromium installed (apt-get install chromium; .ci/run installs it)");
         return;
     };
-    let r = run();
     let tmp = tempfile::tempdir().unwrap();
     let site = tmp.path().join("site");
-    let o = bin()
-        .arg("view")
-        .arg(r.ply())
-        .arg("--scene")
-        .arg(example())
-        .arg("--depth-dir")
-        .arg(r.depth())
-        .arg("--export")
-        .arg(&site)
-        .output()
-        .unwrap();
+    let o = view_of_run().arg("--export").arg(&site).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let child = Command::new("python3")
         .args(["-u", "-m", "http.server", "0", "--bind", "127.0.0.1", "--directory"])

@@ -12,6 +12,7 @@ Conventions (see ``shared/docs/cds-mvsnet-spec.md`` section 1):
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from collections.abc import Sequence
@@ -36,6 +37,7 @@ __all__ = [
     "write_pair",
     "write_pfm",
     "atomic_write_bytes",
+    "atomic_write_json",
 ]
 
 
@@ -45,13 +47,15 @@ __all__ = [
 
 
 def atomic_write_bytes(path: PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same directory and ``os.replace``."""
+    """Write ``data`` to ``path`` through a temporary file in the same directory and ``os.replace``;
+    the file is readable by others (0644), as a plain write makes it (``mkstemp`` gives 0600)."""
     path = Path(path)
     directory = path.parent if str(path.parent) else Path(".")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -63,6 +67,11 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> None:
 
 def _atomic_write_text(path: PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: PathLike, obj: object, indent: int = 2) -> None:
+    """``obj`` as indented JSON with a final newline, written as :func:`atomic_write_bytes` does."""
+    _atomic_write_text(path, json.dumps(obj, indent=indent) + "\n")
 
 
 # ----------------------------------------------------------------------------------------------------------

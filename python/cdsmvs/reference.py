@@ -9,10 +9,7 @@ and ``DIR/timings.json`` (seconds per view and the settings used).
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +18,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_model
-from .io import base_depth_range, load_image, read_cam, read_pair, resize_image, write_pfm
+from .io import atomic_write_json, base_depth_range, load_image, read_cam, read_pair, resize_image, write_pfm
 from .model import DEFAULT_TEMPERATURE, CascadeConfig, CDSMVSNet
 from .pipeline import CascadeResult, run_cascade
 
@@ -100,14 +97,6 @@ def estimate(model: CDSMVSNet, inputs: ViewInputs, config: CascadeConfig) -> Cas
             config,
         )
 
-
-def _write_json(path: Path, obj: object) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=2)
-        fh.write("\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -189,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         for s, st in enumerate(res.stages):
             write_pfm(a.out / "confidence" / f"{ref:08d}_stage{s + 1}.pfm", st.confidence[0].cpu().numpy())
         print(f"view {ref:08d}: {dt:.2f} s", file=sys.stderr)
-    _write_json(
+    atomic_write_json(
         a.out / "timings.json",
         {
             "seconds_per_view": timings,

@@ -23,10 +23,10 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 use crate::error::{Error, Result};
-use crate::fusion::FusedCloud;
+use crate::fusion::{FusedCloud, TrackElement};
 use crate::geometry::camera::Camera;
 use crate::io::colmap_workspace::{pinhole_check, rotation_of_camera};
 use crate::io::ply::{write_atomically, write_ply_points, PlyFormat};
@@ -149,7 +149,7 @@ pub fn sparse_images_of(
 
 /// A lens's COLMAP parameters in its model's order: the focal length(s), the principal point, then
 /// the distortion.
-pub(crate) fn lens_params(lens: &crate::scene::colmap::undistort::LensCamera) -> Vec<f64> {
+fn lens_params(lens: &crate::scene::colmap::undistort::LensCamera) -> Vec<f64> {
     let model = lens.distortion.model;
     let single_focal = model.num_params() - Distortion::num_params(model) == 3;
     let mut p =
@@ -170,6 +170,175 @@ pub fn subsample_indices(len: usize, max: Option<usize>) -> Vec<usize> {
     }
 }
 
+/// The images of a model, checked, with what writing their records needs: per image the map from
+/// depth-map pixels to image pixels (`K_image K_depth^-1`) and the rotation as a quaternion. One
+/// home for the byte layout of `cameras.bin`, the `images.bin` records and the `points3D.bin`
+/// records, used by [`write_sparse_model`] (the cloud in memory) and the merge's streamed writer
+/// ([`crate::store::parts_outputs::SparseSink`]), which write the same bytes.
+pub(crate) struct ModelImages {
+    pub(crate) images: Vec<SparseImage>,
+    maps: Vec<Matrix3<f64>>,
+    quats: Vec<UnitQuaternion<f64>>,
+}
+
+impl ModelImages {
+    /// Checks `images` (names, sizes, lenses, poses) for a model written into `root`.
+    pub(crate) fn check(root: &Path, images: Vec<SparseImage>) -> Result<Self> {
+        if images.is_empty() {
+            return Err(model_err(root, "no images"));
+        }
+        let mut names: Vec<&str> = images.iter().map(|i| i.name.as_str()).collect();
+        names.sort_unstable();
+        if let Some(w) = names.windows(2).find(|w| w[0] == w[1]) {
+            return Err(model_err(
+                root,
+                format!("two images are named {}; image names must be unique", w[0]),
+            ));
+        }
+        let mut maps = Vec::with_capacity(images.len());
+        let mut quats = Vec::with_capacity(images.len());
+        for (i, im) in images.iter().enumerate() {
+            if im.name.is_empty() || im.name.contains('\0') {
+                return Err(model_err(
+                    root,
+                    format!("image {i}: name {:?} is empty or holds a NUL", im.name),
+                ));
+            }
+            if im.width == 0 || im.height == 0 {
+                return Err(model_err(
+                    root,
+                    format!("image {} has no pixels ({}x{})", im.name, im.width, im.height),
+                ));
+            }
+            pinhole_check(i, &im.name, &im.camera, im.height as usize)?;
+            let rot = rotation_of_camera(i, &im.name, &im.camera)?;
+            let pose_gap = (im.camera.extrinsic - im.track_camera.extrinsic).abs().max();
+            if pose_gap >= 1e-6 * (1.0 + im.camera.translation().norm()) {
+                return Err(model_err(
+                    root,
+                    format!("image {}: the depth map's camera has another pose than the image's", im.name),
+                ));
+            }
+            let inv = im.track_camera.k.try_inverse().ok_or_else(|| {
+                model_err(root, format!("image {}: the depth map's intrinsics are singular", im.name))
+            })?;
+            maps.push(im.camera.k * inv);
+            quats.push(UnitQuaternion::from_rotation_matrix(&rot));
+        }
+        Ok(Self { images, maps, quats })
+    }
+
+    pub(crate) fn len(&self) -> usize {
+        self.images.len()
+    }
+
+    /// A pixel of image `i`'s (undistorted) camera as a pixel of its file: through the lens when it
+    /// distorts (COLMAP's coordinates are the pixel index plus 0.5, the lens works in them).
+    fn file_px(&self, i: usize, (x, y): (f64, f64)) -> (f64, f64) {
+        match &self.images[i].lens {
+            None => (x, y),
+            Some(lens) => {
+                let k = &self.images[i].camera.k;
+                let (u, v) = ((x + 0.5 - k[(0, 2)]) / k[(0, 0)], (y + 0.5 - k[(1, 2)]) / k[(1, 1)]);
+                let (sx, sy) = lens.world_to_image(u, v);
+                (sx - 0.5, sy - 0.5)
+            }
+        }
+    }
+
+    /// A track element's depth-map pixel as a pixel of its image's file.
+    pub(crate) fn track_px(&self, e: &TrackElement) -> (f64, f64) {
+        let i = e.view as usize;
+        let q = self.maps[i] * Vector3::new(e.x as f64, e.y as f64, 1.0);
+        self.file_px(i, (q.x / q.z, q.y / q.z))
+    }
+
+    /// `cameras.bin`.
+    pub(crate) fn write_cameras(&self, path: &Path) -> Result<()> {
+        write_atomically(path, |w| {
+            w.write_all(&(self.images.len() as u64).to_le_bytes())?;
+            for (i, im) in self.images.iter().enumerate() {
+                let k = &im.camera.k;
+                w.write_all(&((i + 1) as u32).to_le_bytes())?;
+                let (model, width, height, params) = match &im.lens {
+                    None => (1i32, im.width, im.height, vec![k[(0, 0)], k[(1, 1)], k[(0, 2)], k[(1, 2)]]),
+                    Some(lens) => (lens.distortion.model.id(), lens.width, lens.height, lens_params(lens)),
+                };
+                w.write_all(&model.to_le_bytes())?; // 1: PINHOLE
+                w.write_all(&(width as u64).to_le_bytes())?;
+                w.write_all(&(height as u64).to_le_bytes())?;
+                for v in params {
+                    w.write_all(&v.to_le_bytes())?;
+                }
+            }
+            Ok(())
+        })
+    }
+
+    /// Image `i`'s record of `images.bin` up to its points2D count; the `points2d` entries follow
+    /// (x, y as f64, the point3D id as u64).
+    pub(crate) fn image_header(&self, i: usize, points2d: u64, buf: &mut Vec<u8>) {
+        let (im, q) = (&self.images[i], &self.quats[i]);
+        let t = im.camera.translation();
+        buf.extend_from_slice(&((i + 1) as u32).to_le_bytes());
+        for c in [q.w, q.i, q.j, q.k, t.x, t.y, t.z] {
+            buf.extend_from_slice(&c.to_le_bytes());
+        }
+        buf.extend_from_slice(&((i + 1) as u32).to_le_bytes());
+        buf.extend_from_slice(im.name.as_bytes());
+        buf.push(0);
+        buf.extend_from_slice(&points2d.to_le_bytes());
+    }
+
+    /// A point's record of `points3D.bin` (id from 1): position, colour, mean reprojection error
+    /// and its track, each element naming its image's next points2D entry (`next2d`, counted on).
+    pub(crate) fn point_record(
+        &self,
+        id: u64,
+        point: [f32; 3],
+        color: [u8; 3],
+        track: &[TrackElement],
+        next2d: &mut [u32],
+        buf: &mut Vec<u8>,
+    ) {
+        let world = Vector3::new(point[0] as f64, point[1] as f64, point[2] as f64);
+        let mut err = 0.0;
+        for e in track {
+            let im = &self.images[e.view as usize];
+            let c = im.camera.rotation() * world + im.camera.translation();
+            let u = im.camera.k * c;
+            let (ux, uy) = self.file_px(e.view as usize, (u.x / u.z, u.y / u.z));
+            let (x, y) = self.track_px(e);
+            err += ((ux - x).powi(2) + (uy - y).powi(2)).sqrt();
+        }
+        err /= track.len().max(1) as f64;
+        buf.extend_from_slice(&id.to_le_bytes());
+        for c in [world.x, world.y, world.z] {
+            buf.extend_from_slice(&c.to_le_bytes());
+        }
+        buf.extend_from_slice(&color);
+        buf.extend_from_slice(&err.to_le_bytes());
+        buf.extend_from_slice(&(track.len() as u64).to_le_bytes());
+        for e in track {
+            let j = e.view as usize;
+            buf.extend_from_slice(&((j + 1) as u32).to_le_bytes());
+            buf.extend_from_slice(&next2d[j].to_le_bytes());
+            next2d[j] += 1;
+        }
+    }
+
+    /// The error for a point whose track names an image the model does not have.
+    pub(crate) fn check_track(&self, root: &Path, p: usize, track: &[TrackElement]) -> Result<()> {
+        match track.iter().find(|e| e.view as usize >= self.images.len()) {
+            Some(e) => Err(model_err(
+                root,
+                format!("point {p} names view {} but there are {} images", e.view, self.images.len()),
+            )),
+            None => Ok(()),
+        }
+    }
+}
+
 /// Write `cloud` (fused with tracks, [`crate::fusion::fuse_with_tracks`]) as a COLMAP sparse
 /// model of `images` (one per fusion view, in the views' order) into `dir`.
 pub fn write_sparse_model(
@@ -186,118 +355,40 @@ pub fn write_sparse_model(
     if tracks.len() != cloud.len() {
         return Err(model_err(&root, format!("{} tracks for {} points", tracks.len(), cloud.len())));
     }
-    if images.is_empty() {
-        return Err(model_err(&root, "no images"));
-    }
-    let mut names: Vec<&str> = images.iter().map(|i| i.name.as_str()).collect();
-    names.sort_unstable();
-    if let Some(w) = names.windows(2).find(|w| w[0] == w[1]) {
-        return Err(model_err(&root, format!("two images are named {}; image names must be unique", w[0])));
-    }
-    let mut maps = Vec::with_capacity(images.len());
-    let mut quats = Vec::with_capacity(images.len());
-    for (i, im) in images.iter().enumerate() {
-        if im.name.is_empty() || im.name.contains('\0') {
-            return Err(model_err(&root, format!("image {i}: name {:?} is empty or holds a NUL", im.name)));
-        }
-        if im.width == 0 || im.height == 0 {
-            return Err(model_err(
-                &root,
-                format!("image {} has no pixels ({}x{})", im.name, im.width, im.height),
-            ));
-        }
-        pinhole_check(i, &im.name, &im.camera, im.height as usize)?;
-        let rot = rotation_of_camera(i, &im.name, &im.camera)?;
-        let pose_gap = (im.camera.extrinsic - im.track_camera.extrinsic).abs().max();
-        let same_pose = pose_gap < 1e-6 * (1.0 + im.camera.translation().norm());
-        if !same_pose {
-            return Err(model_err(
-                &root,
-                format!("image {}: the depth map's camera has another pose than the image's", im.name),
-            ));
-        }
-        let inv = im.track_camera.k.try_inverse().ok_or_else(|| {
-            model_err(&root, format!("image {}: the depth map's intrinsics are singular", im.name))
-        })?;
-        maps.push(im.camera.k * inv);
-        quats.push(UnitQuaternion::from_rotation_matrix(&rot));
-    }
+    let model = ModelImages::check(&root, images.to_vec())?;
     let keep = subsample_indices(cloud.len(), opts.max_points);
     for &p in &keep {
-        if let Some(e) = tracks.get(p).iter().find(|e| e.view as usize >= images.len()) {
-            return Err(model_err(
-                &root,
-                format!("point {p} names view {} but there are {} images", e.view, images.len()),
-            ));
-        }
+        model.check_track(&root, p, tracks.get(p))?;
     }
     std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
 
-    // A pixel of image `i`'s (undistorted) camera as a pixel of its file: through the lens when it
-    // distorts (COLMAP's coordinates are the pixel index plus 0.5, the lens works in them).
-    let file_px = |i: usize, (x, y): (f64, f64)| match &images[i].lens {
-        None => (x, y),
-        Some(lens) => {
-            let k = &images[i].camera.k;
-            let (u, v) = ((x + 0.5 - k[(0, 2)]) / k[(0, 0)], (y + 0.5 - k[(1, 2)]) / k[(1, 1)]);
-            let (sx, sy) = lens.world_to_image(u, v);
-            (sx - 0.5, sy - 0.5)
-        }
-    };
     // points2D of every image: (x, y, point3D id), in point order.
-    let map_px = |i: usize, x: u32, y: u32| {
-        let q = maps[i] * Vector3::new(x as f64, y as f64, 1.0);
-        file_px(i, (q.x / q.z, q.y / q.z))
-    };
     let mut points2d: Vec<Vec<(f64, f64, u64)>> = vec![Vec::new(); images.len()];
     let mut observations = 0usize;
     for (n, &p) in keep.iter().enumerate() {
         for e in tracks.get(p) {
-            let (x, y) = map_px(e.view as usize, e.x, e.y);
+            let (x, y) = model.track_px(e);
             points2d[e.view as usize].push((x, y, n as u64 + 1));
             observations += 1;
         }
     }
 
     let cameras_path = root.join("cameras.bin");
-    write_atomically(&cameras_path, |w| {
-        w.write_all(&(images.len() as u64).to_le_bytes())?;
-        for (i, im) in images.iter().enumerate() {
-            let k = &im.camera.k;
-            w.write_all(&((i + 1) as u32).to_le_bytes())?;
-            let (model, width, height, params) = match &im.lens {
-                None => (1i32, im.width, im.height, vec![k[(0, 0)], k[(1, 1)], k[(0, 2)], k[(1, 2)]]),
-                Some(lens) => (lens.distortion.model.id(), lens.width, lens.height, lens_params(lens)),
-            };
-            w.write_all(&model.to_le_bytes())?; // 1: PINHOLE
-            w.write_all(&(width as u64).to_le_bytes())?;
-            w.write_all(&(height as u64).to_le_bytes())?;
-            for v in params {
-                w.write_all(&v.to_le_bytes())?;
-            }
-        }
-        Ok(())
-    })?;
+    model.write_cameras(&cameras_path)?;
 
     let images_path = root.join("images.bin");
     write_atomically(&images_path, |w| {
         w.write_all(&(images.len() as u64).to_le_bytes())?;
-        for (i, im) in images.iter().enumerate() {
-            let q = &quats[i];
-            let t = im.camera.translation();
-            w.write_all(&((i + 1) as u32).to_le_bytes())?;
-            for c in [q.w, q.i, q.j, q.k, t.x, t.y, t.z] {
-                w.write_all(&c.to_le_bytes())?;
+        let mut buf = Vec::new();
+        for (i, pixels) in points2d.iter().enumerate() {
+            buf.clear();
+            model.image_header(i, pixels.len() as u64, &mut buf);
+            for &(x, y, id) in pixels {
+                buf.extend_from_slice(&x.to_le_bytes());
+                buf.extend_from_slice(&y.to_le_bytes());
+                buf.extend_from_slice(&id.to_le_bytes());
             }
-            w.write_all(&((i + 1) as u32).to_le_bytes())?;
-            w.write_all(im.name.as_bytes())?;
-            w.write_all(&[0])?;
-            w.write_all(&(points2d[i].len() as u64).to_le_bytes())?;
-            for &(x, y, id) in &points2d[i] {
-                w.write_all(&x.to_le_bytes())?;
-                w.write_all(&y.to_le_bytes())?;
-                w.write_all(&id.to_le_bytes())?;
-            }
+            w.write_all(&buf)?;
         }
         Ok(())
     })?;
@@ -307,33 +398,18 @@ pub fn write_sparse_model(
     let mut next2d = vec![0u32; images.len()];
     write_atomically(&points_path, |w| {
         w.write_all(&(keep.len() as u64).to_le_bytes())?;
+        let mut buf = Vec::new();
         for (n, &p) in keep.iter().enumerate() {
-            let xyz = cloud.points[p];
-            let world = Vector3::new(xyz[0] as f64, xyz[1] as f64, xyz[2] as f64);
-            let track = tracks.get(p);
-            let mut err = 0.0;
-            for e in track {
-                let im = &images[e.view as usize];
-                let c = im.camera.rotation() * world + im.camera.translation();
-                let u = im.camera.k * c;
-                let (ux, uy) = file_px(e.view as usize, (u.x / u.z, u.y / u.z));
-                let (x, y) = map_px(e.view as usize, e.x, e.y);
-                err += ((ux - x).powi(2) + (uy - y).powi(2)).sqrt();
-            }
-            err /= track.len().max(1) as f64;
-            w.write_all(&(n as u64 + 1).to_le_bytes())?;
-            for c in [world.x, world.y, world.z] {
-                w.write_all(&c.to_le_bytes())?;
-            }
-            w.write_all(&cloud.colors[p])?;
-            w.write_all(&err.to_le_bytes())?;
-            w.write_all(&(track.len() as u64).to_le_bytes())?;
-            for e in track {
-                let j = e.view as usize;
-                w.write_all(&((j + 1) as u32).to_le_bytes())?;
-                w.write_all(&next2d[j].to_le_bytes())?;
-                next2d[j] += 1;
-            }
+            buf.clear();
+            model.point_record(
+                n as u64 + 1,
+                cloud.points[p],
+                cloud.colors[p],
+                tracks.get(p),
+                &mut next2d,
+                &mut buf,
+            );
+            w.write_all(&buf)?;
         }
         Ok(())
     })?;
@@ -349,25 +425,34 @@ pub fn write_sparse_model(
         PlyFormat::BinaryLittleEndian,
     )?;
 
-    let mut bytes = 0;
-    for p in [&cameras_path, &images_path, &points_path, &ply_path] {
-        bytes += std::fs::metadata(p).map_err(|e| Error::io(p, e))?.len();
-    }
-    tracing::info!(
-        root = %root.display(),
-        points = keep.len(),
-        of = cloud.len(),
-        observations,
-        bytes,
-        "COLMAP sparse model written"
-    );
-    Ok(SparseModel {
+    let model = SparseModel {
         root,
         num_images: images.len(),
         num_points: keep.len(),
         num_observations: observations,
-        bytes,
-    })
+        bytes: 0,
+    };
+    model.counted(cloud.len())
+}
+
+impl SparseModel {
+    /// The model with its files' total size, logged (`of`: the points of the cloud).
+    pub(crate) fn counted(mut self, of: usize) -> Result<Self> {
+        self.bytes = 0;
+        for name in ["cameras.bin", "images.bin", "points3D.bin", "points3D.ply"] {
+            let p = self.root.join(name);
+            self.bytes += std::fs::metadata(&p).map_err(|e| Error::io(&p, e))?.len();
+        }
+        tracing::info!(
+            root = %self.root.display(),
+            points = self.num_points,
+            of,
+            observations = self.num_observations,
+            bytes = self.bytes,
+            "COLMAP sparse model written"
+        );
+        Ok(self)
+    }
 }
 
 #[cfg(test)]

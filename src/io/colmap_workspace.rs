@@ -48,7 +48,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::fusion::geometry::nearest_pixel;
-use crate::fusion::{prepare_views, resolve_others, FusedCloud, FusionView, PreparedView};
+use crate::fusion::{prepare_views, resolve_others, FusedCloud, FusionView, PreparedView, TrackElement};
 use crate::geometry::camera::Camera;
 use crate::io::ply::{write_atomically, write_ply, PlyFormat};
 
@@ -334,22 +334,30 @@ pub fn write_fused_with_visibility(
     write_ply(&ply, cloud, format)?;
     write_atomically(&vis, |w| {
         w.write_all(&(tracks.len() as u64).to_le_bytes())?;
-        let mut seen: Vec<u32> = Vec::new();
+        let (mut seen, mut buf) = (Vec::new(), Vec::new());
         for i in 0..tracks.len() {
-            seen.clear();
-            for e in tracks.get(i) {
-                if !seen.contains(&e.view) {
-                    seen.push(e.view);
-                }
-            }
-            w.write_all(&(seen.len() as u32).to_le_bytes())?;
-            for v in &seen {
-                w.write_all(&v.to_le_bytes())?;
-            }
+            buf.clear();
+            visibility_record(tracks.get(i), &mut seen, &mut buf);
+            w.write_all(&buf)?;
         }
         Ok(())
     })?;
     Ok((ply, vis))
+}
+
+/// A point's record of `fused.ply.vis`: the count and the distinct views of its track, in track
+/// order (`seen`: scratch).
+pub(crate) fn visibility_record(track: &[TrackElement], seen: &mut Vec<u32>, buf: &mut Vec<u8>) {
+    seen.clear();
+    for e in track {
+        if !seen.contains(&e.view) {
+            seen.push(e.view);
+        }
+    }
+    buf.extend_from_slice(&(seen.len() as u32).to_le_bytes());
+    for v in seen.iter() {
+        buf.extend_from_slice(&v.to_le_bytes());
+    }
 }
 
 /// Reads a `fused.ply.vis` file: per point, its image indices.

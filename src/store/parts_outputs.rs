@@ -13,14 +13,12 @@ use std::fs::File;
 use std::io::{BufReader, BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
-
 use super::parts::{PartPoint, PlySink};
 use crate::error::{Error, Result};
 use crate::io::atomic::{temp_path, track, untrack};
-use crate::io::colmap_sparse::{lens_params, SparseImage, SparseModel, SparseModelOptions};
-use crate::io::colmap_workspace::{pinhole_check, rotation_of_camera};
-use crate::io::ply::{write_atomically, PlyFormat};
+use crate::io::colmap_sparse::{ModelImages, SparseImage, SparseModel, SparseModelOptions};
+use crate::io::colmap_workspace::visibility_record;
+use crate::io::ply::PlyFormat;
 
 /// A file written front to back into a temporary file beside `path`, renamed by
 /// [`TempOut::finish`] (dropped unfinished, the temporary file is removed).
@@ -104,17 +102,8 @@ impl VisSink {
                 msg: format!("a track names view {} of a {}-image workspace", e.view, self.num_images),
             });
         }
-        self.seen.clear();
-        for e in &h.track {
-            if !self.seen.contains(&e.view) {
-                self.seen.push(e.view);
-            }
-        }
         self.buf.clear();
-        self.buf.extend_from_slice(&(self.seen.len() as u32).to_le_bytes());
-        for v in &self.seen {
-            self.buf.extend_from_slice(&v.to_le_bytes());
-        }
+        visibility_record(&h.track, &mut self.seen, &mut self.buf);
         self.out.write(&self.buf)?;
         self.count += 1;
         Ok(())
@@ -132,10 +121,7 @@ const SPILL: usize = 4 + 8 + 8 + 8;
 /// The COLMAP sparse model of the merged cloud (`--sparse-out`), point by point.
 pub struct SparseSink {
     root: PathBuf,
-    images: Vec<SparseImage>,
-    /// Per image: depth-map pixel to image pixel (`K_image K_depth^-1`).
-    maps: Vec<Matrix3<f64>>,
-    quats: Vec<UnitQuaternion<f64>>,
+    model: ModelImages,
     /// Points of the cloud, points kept, points seen, points written.
     len: usize,
     keep: usize,
@@ -164,52 +150,17 @@ impl SparseSink {
     ) -> Result<Self> {
         opts.validate()?;
         let root = dir.to_path_buf();
-        let err = |msg: String| Error::Output { path: root.clone(), msg };
-        if images.is_empty() {
-            return Err(err("no images".into()));
-        }
-        let mut names: Vec<&str> = images.iter().map(|i| i.name.as_str()).collect();
-        names.sort_unstable();
-        if let Some(w) = names.windows(2).find(|w| w[0] == w[1]) {
-            return Err(err(format!("two images are named {}; image names must be unique", w[0])));
-        }
-        let mut maps = Vec::with_capacity(images.len());
-        let mut quats = Vec::with_capacity(images.len());
-        for (i, im) in images.iter().enumerate() {
-            if im.name.is_empty() || im.name.contains('\0') {
-                return Err(err(format!("image {i}: name {:?} is empty or holds a NUL", im.name)));
-            }
-            if im.width == 0 || im.height == 0 {
-                return Err(err(format!("image {} has no pixels ({}x{})", im.name, im.width, im.height)));
-            }
-            pinhole_check(i, &im.name, &im.camera, im.height as usize)?;
-            let rot = rotation_of_camera(i, &im.name, &im.camera)?;
-            let pose_gap = (im.camera.extrinsic - im.track_camera.extrinsic).abs().max();
-            if pose_gap >= 1e-6 * (1.0 + im.camera.translation().norm()) {
-                return Err(err(format!(
-                    "image {}: the depth map's camera has another pose than the image's",
-                    im.name
-                )));
-            }
-            let inv =
-                im.track_camera.k.try_inverse().ok_or_else(|| {
-                    err(format!("image {}: the depth map's intrinsics are singular", im.name))
-                })?;
-            maps.push(im.camera.k * inv);
-            quats.push(UnitQuaternion::from_rotation_matrix(&rot));
-        }
+        let model = ModelImages::check(&root, images)?;
         let keep = opts.max_points.map_or(len, |m| m.min(len));
         std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
         let mut points3d = TempOut::create(&root.join("points3D.bin"))?;
         points3d.write(&(keep as u64).to_le_bytes())?;
         let ply = PlySink::create(&root.join("points3D.ply"), PlyFormat::BinaryLittleEndian)?;
         let spill = TempOut::create(&root.join("points2D.spill"))?;
-        let n = images.len();
+        let n = model.len();
         Ok(Self {
             root,
-            images,
-            maps,
-            quats,
+            model,
             len,
             keep,
             seen: 0,
@@ -234,41 +185,18 @@ impl SparseSink {
         }
     }
 
-    /// A pixel of image `i`'s (undistorted) camera as a pixel of its file.
-    fn file_px(&self, i: usize, (x, y): (f64, f64)) -> (f64, f64) {
-        match &self.images[i].lens {
-            None => (x, y),
-            Some(lens) => {
-                let k = &self.images[i].camera.k;
-                let (u, v) = ((x + 0.5 - k[(0, 2)]) / k[(0, 0)], (y + 0.5 - k[(1, 2)]) / k[(1, 1)]);
-                let (sx, sy) = lens.world_to_image(u, v);
-                (sx - 0.5, sy - 0.5)
-            }
-        }
-    }
-
-    fn map_px(&self, i: usize, x: u32, y: u32) -> (f64, f64) {
-        let q = self.maps[i] * Vector3::new(x as f64, y as f64, 1.0);
-        self.file_px(i, (q.x / q.z, q.y / q.z))
-    }
-
     pub fn push(&mut self, h: &PartPoint) -> Result<()> {
         let p = self.seen;
         self.seen += 1;
         if self.written >= self.keep || self.kept_index(self.written) != p {
             return Ok(());
         }
-        if let Some(e) = h.track.iter().find(|e| e.view as usize >= self.images.len()) {
-            return Err(Error::Output {
-                path: self.root.clone(),
-                msg: format!("point {p} names view {} but there are {} images", e.view, self.images.len()),
-            });
-        }
+        self.model.check_track(&self.root, p, &h.track)?;
         let id = self.written as u64 + 1;
         self.written += 1;
         self.buf.clear();
         for e in &h.track {
-            let (x, y) = self.map_px(e.view as usize, e.x, e.y);
+            let (x, y) = self.model.track_px(e);
             self.buf.extend_from_slice(&e.view.to_le_bytes());
             self.buf.extend_from_slice(&x.to_le_bytes());
             self.buf.extend_from_slice(&y.to_le_bytes());
@@ -277,32 +205,8 @@ impl SparseSink {
             self.observations += 1;
         }
         self.spill.write(&self.buf)?;
-
-        let world = Vector3::new(h.point[0] as f64, h.point[1] as f64, h.point[2] as f64);
-        let mut err = 0.0;
-        for e in &h.track {
-            let im = &self.images[e.view as usize];
-            let c = im.camera.rotation() * world + im.camera.translation();
-            let u = im.camera.k * c;
-            let (ux, uy) = self.file_px(e.view as usize, (u.x / u.z, u.y / u.z));
-            let (x, y) = self.map_px(e.view as usize, e.x, e.y);
-            err += ((ux - x).powi(2) + (uy - y).powi(2)).sqrt();
-        }
-        err /= h.track.len().max(1) as f64;
         self.buf.clear();
-        self.buf.extend_from_slice(&id.to_le_bytes());
-        for c in [world.x, world.y, world.z] {
-            self.buf.extend_from_slice(&c.to_le_bytes());
-        }
-        self.buf.extend_from_slice(&h.color);
-        self.buf.extend_from_slice(&err.to_le_bytes());
-        self.buf.extend_from_slice(&(h.track.len() as u64).to_le_bytes());
-        for e in &h.track {
-            let j = e.view as usize;
-            self.buf.extend_from_slice(&((j + 1) as u32).to_le_bytes());
-            self.buf.extend_from_slice(&self.next2d[j].to_le_bytes());
-            self.next2d[j] += 1;
-        }
+        self.model.point_record(id, h.point, h.color, &h.track, &mut self.next2d, &mut self.buf);
         self.points3d.write(&self.buf)?;
         self.ply.push(h)
     }
@@ -318,52 +222,27 @@ impl SparseSink {
                 ),
             });
         }
-        let cameras_path = self.root.join("cameras.bin");
-        write_atomically(&cameras_path, |w| {
-            w.write_all(&(self.images.len() as u64).to_le_bytes())?;
-            for (i, im) in self.images.iter().enumerate() {
-                let k = &im.camera.k;
-                w.write_all(&((i + 1) as u32).to_le_bytes())?;
-                let (model, width, height, params) = match &im.lens {
-                    None => (1i32, im.width, im.height, vec![k[(0, 0)], k[(1, 1)], k[(0, 2)], k[(1, 2)]]),
-                    Some(lens) => (lens.distortion.model.id(), lens.width, lens.height, lens_params(lens)),
-                };
-                w.write_all(&model.to_le_bytes())?;
-                w.write_all(&(width as u64).to_le_bytes())?;
-                w.write_all(&(height as u64).to_le_bytes())?;
-                for v in params {
-                    w.write_all(&v.to_le_bytes())?;
-                }
-            }
-            Ok(())
-        })?;
+        self.model.write_cameras(&self.root.join("cameras.bin"))?;
         self.write_images()?;
-        let points_path = self.root.join("points3D.bin");
-        let ply_path = self.root.join("points3D.ply");
-        let Self { points3d, ply, root, images, observations, keep, .. } = self;
+        let Self { points3d, ply, root, model, observations, keep, len, .. } = self;
         points3d.finish(None)?;
         ply.finish()?;
-        let images_path = root.join("images.bin");
-        let mut bytes = 0;
-        for p in [&cameras_path, &images_path, &points_path, &ply_path] {
-            bytes += std::fs::metadata(p).map_err(|e| Error::io(p, e))?.len();
-        }
-        tracing::info!(root = %root.display(), points = keep, observations, bytes, "COLMAP sparse model written");
-        Ok(SparseModel {
+        let model = SparseModel {
             root,
-            num_images: images.len(),
+            num_images: model.len(),
             num_points: keep,
             num_observations: observations,
-            bytes,
-        })
+            bytes: 0,
+        };
+        model.counted(len)
     }
 
     /// `images.bin`: image after image, each with its track pixels in point order, gathered from
     /// the spill file batch by batch of images (an image alone in its batch is copied through).
     fn write_images(&mut self) -> Result<()> {
         let mut out = TempOut::create(&self.root.join("images.bin"))?;
-        out.write(&(self.images.len() as u64).to_le_bytes())?;
-        let n = self.images.len();
+        let n = self.model.len();
+        out.write(&(n as u64).to_le_bytes())?;
         let mut a = 0;
         while a < n {
             let mut b = a + 1;
@@ -419,17 +298,8 @@ impl SparseSink {
 
     /// An image's record up to its points2D count.
     fn image_header(&self, out: &mut TempOut, i: usize) -> Result<()> {
-        let (im, q) = (&self.images[i], &self.quats[i]);
-        let t = im.camera.translation();
-        let mut buf = Vec::with_capacity(64 + im.name.len());
-        buf.extend_from_slice(&((i + 1) as u32).to_le_bytes());
-        for c in [q.w, q.i, q.j, q.k, t.x, t.y, t.z] {
-            buf.extend_from_slice(&c.to_le_bytes());
-        }
-        buf.extend_from_slice(&((i + 1) as u32).to_le_bytes());
-        buf.extend_from_slice(im.name.as_bytes());
-        buf.push(0);
-        buf.extend_from_slice(&self.per_image[i].to_le_bytes());
+        let mut buf = Vec::with_capacity(64 + self.model.images[i].name.len());
+        self.model.image_header(i, self.per_image[i], &mut buf);
         out.write(&buf)
     }
 }

@@ -115,7 +115,8 @@ pub fn shuffle_order(n: usize) -> Vec<u32> {
     order
 }
 
-fn bbox(points: &[[f32; 3]]) -> ([f32; 3], [f32; 3]) {
+/// The box of the finite points (zero for none).
+pub(super) fn bbox(points: &[[f32; 3]]) -> ([f32; 3], [f32; 3]) {
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
     for p in points.iter().filter(|p| p.iter().all(|v| v.is_finite())) {

@@ -47,14 +47,7 @@ struct Grid {
 
 impl Grid {
     fn new(points: &[[f32; 3]]) -> Self {
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
-        for p in points.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
-            for k in 0..3 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
+        let (lo, hi) = super::lod::bbox(points);
         let cell = std::array::from_fn(|k| if hi[k] > lo[k] { (hi[k] - lo[k]) / GRID as f32 } else { 1.0 });
         let mut g = Self { lo, cell, start: vec![0; GRID * GRID * GRID + 1], ids: Vec::new() };
         let cells: Vec<Option<usize>> = points.iter().map(|p| g.cell_of(p)).collect();

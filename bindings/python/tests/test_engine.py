@@ -72,20 +72,25 @@ def test_edited_depth_is_fused_as_edited(scene, estimates):
     assert not np.any(cut.origins[:, 0] == 0)
 
 
+def _in_memory(scene: ce.Scene, images: list[np.ndarray], **extra: object) -> ce.Scene:
+    """``scene`` again through ``Scene.from_arrays``: its cameras, depth ranges, names and pairs."""
+    views = scene.views
+    return ce.Scene.from_arrays(
+        images,
+        [v.K for v in views],
+        [v.world_to_camera for v in views],
+        [(v.depth_range[0], v.depth_range[2]) for v in views],
+        names=[v.name for v in views],
+        pairs=[[j for j, _ in p] for p in scene.pairs],
+        **extra,
+    )
+
+
 def test_scene_from_arrays_gives_the_same_depth(engine: ce.Engine, scene: ce.Scene, estimates):
     views = scene.views
     images = [scene.image(i) for i in range(len(scene))]
     assert images[0].shape == (views[0].height, views[0].width, 3) and images[0].dtype == np.uint8
-    ranges = [(v.depth_range[0], v.depth_range[2]) for v in views]
-    pairs = [[j for j, _ in p] for p in scene.pairs]
-    memory = ce.Scene.from_arrays(
-        images,
-        [v.K for v in views],
-        [v.world_to_camera for v in views],
-        ranges,
-        names=[v.name for v in views],
-        pairs=pairs,
-    )
+    memory = _in_memory(scene, images)
     assert memory.in_memory and len(memory) == len(scene) and memory.views[0].image_path is None
     for i in (0, 4):
         est = engine.estimate(memory, i)
@@ -192,19 +197,9 @@ def test_masks_from_arrays_and_by_path(engine: ce.Engine, scene: ce.Scene, estim
     views = scene.views
     images = [scene.image(i) for i in range(len(scene))]
     h, w = images[0].shape[:2]
-    ranges = [(v.depth_range[0], v.depth_range[2]) for v in views]
-    pairs = [[j for j, _ in p] for p in scene.pairs]
     keep = np.ones((h, w), dtype=bool)
     keep[:, : w // 2] = False  # the left half of view 0 gives no depth
-    masked = ce.Scene.from_arrays(
-        images,
-        [v.K for v in views],
-        [v.world_to_camera for v in views],
-        ranges,
-        names=[v.name for v in views],
-        pairs=pairs,
-        masks=[keep] + [None] * (len(views) - 1),
-    )
+    masked = _in_memory(scene, images, masks=[keep] + [None] * (len(views) - 1))
     assert np.array_equal(masked.mask(0), keep.astype(np.uint8)) and masked.mask(1) is None
     est = engine.estimate(masked, 0)
     dh, dw = est.depth.shape
@@ -214,13 +209,7 @@ def test_masks_from_arrays_and_by_path(engine: ce.Engine, scene: ce.Scene, estim
     assert np.array_equal(est.depth[:, right], estimates[0].depth[:, right])
     # A mask of the wrong size is a named error.
     with pytest.raises(ValueError, match=r"masks\[0\]: expected an"):
-        ce.Scene.from_arrays(
-            images,
-            [v.K for v in views],
-            [v.world_to_camera for v in views],
-            ranges,
-            masks=[keep[1:]] + [None] * (len(views) - 1),
-        )
+        _in_memory(scene, images, masks=[keep[1:]] + [None] * (len(views) - 1))
     # By path: masks/ beside images/ (COLMAP's NAME.png naming), or a folder given.
     copy = tmp_path / "scene"
     shutil.copytree(EXAMPLE, copy)

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ import onnx
 import torch
 from onnx import numpy_helper
 
+from ..io import atomic_write_json
 from ..model import CDSMVSNet
 from .weights import kernel_weights
 from .writer import export_all
@@ -96,12 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     temperature = float(json.loads((template / "manifest.json").read_text())["temperature"])
     recipe = build_recipe(template, temperature)
     out = Path(a.out) if a.out else template / "recipe.json"
-    fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".json.tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(recipe, fh, indent=1)
-        fh.write("\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, out)
+    atomic_write_json(out, recipe, indent=1)
     n = sum(len(g["initializers"]) for g in recipe["graphs"].values())
     print(f"wrote {out}: {n} initializers of {len(recipe['graphs'])} graphs")
     return 0

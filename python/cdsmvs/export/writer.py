@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -15,6 +14,7 @@ import torch
 import torch.nn as nn
 from onnx import numpy_helper
 
+from ..io import atomic_write_json
 from ..model import DEFAULT_TEMPERATURE, CDSMVSNet
 from .device_graphs import StageRegulariseGraph, StageVolumeGraph
 from .fold import Folds, fusion_folds, ieee_fold
@@ -222,12 +222,7 @@ def export_all(
     }
     if extra:
         manifest.update(extra)
-    fd, tmp = tempfile.mkstemp(dir=out, suffix=".json.tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(manifest, fh, indent=2)
-        fh.write("\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, out / "manifest.json")
+    atomic_write_json(out / "manifest.json", manifest)
     return manifest
 
 
