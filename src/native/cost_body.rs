@@ -528,17 +528,31 @@ mod speed {
     fn same_speed() {
         let pool = Pool::default();
         let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-        // conv2, conv4, conv6 at 640x512 stage 3 and conv2 at stage 1.
-        for (c, dims) in [(16, (4, 256, 320)), (32, (2, 128, 160)), (64, (1, 64, 80)), (16, (24, 64, 80))] {
+        // conv0 (8, 16, 32 -> 8 on the cost volume), conv2, conv4, conv6 at 640x512, stages 3,
+        // 2 and 1 (1/1, 1/2 and 1/4 of the sides).
+        for (cin, c, dims) in [
+            (8, 8, (8, 512, 640)),
+            (16, 8, (32, 256, 320)),
+            (32, 8, (48, 128, 160)),
+            (16, 16, (4, 256, 320)),
+            (16, 16, (16, 128, 160)),
+            (16, 16, (24, 64, 80)),
+            (32, 32, (2, 128, 160)),
+            (32, 32, (8, 64, 80)),
+            (32, 32, (12, 32, 40)),
+            (64, 64, (1, 64, 80)),
+            (64, 64, (4, 32, 40)),
+            (64, 64, (6, 16, 20)),
+        ] {
             let (d, h, w) = dims;
-            let x: Vec<f32> = (0..c * d * h * w).map(|i| ((i * 7) % 13) as f32 * 0.1 - 0.6).collect();
-            let wt: Vec<f32> = (0..c * c * 27).map(|i| ((i * 5) % 11) as f32 * 0.01 - 0.05).collect();
-            let direct = ConvWeights::new(&wt, c, c * 3, 3, Some(&vec![0.1; c])).unwrap().with_relu();
+            let x: Vec<f32> = (0..cin * d * h * w).map(|i| ((i * 7) % 13) as f32 * 0.1 - 0.6).collect();
+            let wt: Vec<f32> = (0..c * cin * 27).map(|i| ((i * 5) % 11) as f32 * 0.01 - 0.05).collect();
+            let direct = ConvWeights::new(&wt, c, cin * 3, 3, Some(&vec![0.1; c])).unwrap().with_relu();
             let mut fast = direct.clone();
             fast.use_winograd3d(true).unwrap();
             let mut rows = direct.clone();
             rows.use_fast(4).unwrap();
-            let src = tests_vol(&pool, &x, c, dims);
+            let src = tests_vol(&pool, &x, cin, dims);
             for isa in Isa::here().into_iter().filter(|i| i.is_vector()) {
                 let mut best = [f64::INFINITY; 3];
                 let mut outs: Vec<Vec<f32>> = Vec::new();
@@ -567,7 +581,7 @@ mod speed {
                     );
                 }
                 eprintln!(
-                    "{isa} {c}->{c} {d}x{h}x{w}: direct {:.2} ms, 3D Winograd {:.2} ms ({:.2}x), F(4,3) rows {:.2} ms ({:.2}x)",
+                    "{isa} {cin}->{c} {d}x{h}x{w}: direct {:.2} ms, 3D Winograd {:.2} ms ({:.2}x), F(4,3) rows {:.2} ms ({:.2}x)",
                     best[0] * 1e3,
                     best[1] * 1e3,
                     best[0] / best[1],

@@ -20,8 +20,27 @@ use gemm::{gemm, Gemm, TILE_ALIGN};
 
 /// Transformed positions of a tile.
 const P: usize = 64;
-/// Bytes of transformed inputs and products one band of tiles may hold (within L2).
+/// Bytes of transformed inputs, products and kept slices one band of tiles may hold (about L2).
 const BAND_BYTES: usize = 2 << 20;
+/// Values per tile and input channel kept from one depth pair to the next: two slices through
+/// the column and row transforms (16 each).
+const KEPT: usize = 32;
+/// Tile rows a strip aims for, so that its `2 * nty + 2` source rows are few more than the
+/// `2 * nty` it outputs (the columns are split into narrower strips to afford them).
+const ROWS_AIM: usize = 4;
+
+/// Tiles per row `nt` and tile rows `nty` of a strip for these channels and sides: within
+/// `band_bytes`, about [`ROWS_AIM`] tile rows deep, the tile columns split evenly.
+fn band_shape(cin: usize, cout: usize, (h, w): (usize, usize), band_bytes: usize) -> (usize, usize) {
+    let tiles_x = w.div_ceil(2).div_ceil(TILE_ALIGN) * TILE_ALIGN;
+    let budget = (band_bytes / (4 * (P * (cin + cout) + KEPT * cin))).max(TILE_ALIGN);
+    let rows_all = h.div_ceil(2);
+    let aim = (budget / TILE_ALIGN).clamp(1, ROWS_AIM.min(rows_all));
+    let per_row = (budget / aim / TILE_ALIGN * TILE_ALIGN).max(TILE_ALIGN);
+    let strips = tiles_x.div_ceil(per_row);
+    let nt = (tiles_x / TILE_ALIGN).div_ceil(strips) * TILE_ALIGN;
+    (nt, (budget / nt).clamp(1, rows_all))
+}
 
 /// `G` of F(2, 3): a 3-tap kernel to its 4 transformed taps.
 const G: [[f64; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
@@ -109,8 +128,20 @@ pub(crate) fn conv3(
     isa: Isa,
     src: &Source<'_>,
     wt: &Wino3,
+    dims: (usize, usize, usize),
+    out: Sink<'_>,
+) -> Result<()> {
+    conv3_in(isa, src, wt, dims, out, BAND_BYTES)
+}
+
+/// [`conv3`] with strips sized for `band_bytes` (the results do not depend on it).
+fn conv3_in(
+    isa: Isa,
+    src: &Source<'_>,
+    wt: &Wino3,
     (d, h, w): (usize, usize, usize),
     out: Sink<'_>,
+    band_bytes: usize,
 ) -> Result<()> {
     if d == 0 || h == 0 || w == 0 {
         return Ok(());
@@ -133,57 +164,59 @@ pub(crate) fn conv3(
         return Err(Error::Model("3D Winograd: output rows overlap or leave their buffer".into()));
     }
     let (cin, cout) = (wt.cin, wt.cout);
+    let (nt, nty) = band_shape(cin, cout, (h, w), band_bytes);
     let tiles_x = w.div_ceil(2).div_ceil(TILE_ALIGN) * TILE_ALIGN;
-    let budget = (BAND_BYTES / (4 * P * (cin + cout))).max(TILE_ALIGN);
-    let nt = tiles_x.min(budget / TILE_ALIGN * TILE_ALIGN);
-    let nty = (budget / nt).clamp(1, h.div_ceil(2));
-    let mut bands = Vec::new();
-    for zb in 0..d.div_ceil(2) {
-        for ty0 in (0..h.div_ceil(2)).step_by(nty) {
-            for tx0 in (0..tiles_x).step_by(nt) {
-                bands.push(Band {
-                    zb,
-                    ty0,
-                    nty: nty.min(h.div_ceil(2) - ty0),
-                    tx0,
-                    nt: nt.min(tiles_x - tx0),
-                });
-            }
+    let mut strips = Vec::new();
+    for ty0 in (0..h.div_ceil(2)).step_by(nty) {
+        for tx0 in (0..tiles_x).step_by(nt) {
+            strips.push(Band {
+                zb: 0,
+                ty0,
+                nty: nty.min(h.div_ceil(2) - ty0),
+                tx0,
+                nt: nt.min(tiles_x - tx0),
+            });
         }
     }
     let ptr = SendPtr(out.data.as_mut_ptr());
     let at = out.at;
-    bands.par_iter().for_each(|&b| {
+    // A strip runs its depth pairs in order on one thread: the two slices a pair shares with
+    // the next stay transformed (`kept`), so every source row is read once per strip.
+    strips.par_iter().for_each(|&strip| {
         SCRATCH.with(|s| {
             let mut s = s.borrow_mut();
-            let t = b.nty * b.nt;
-            let need = P * (cin + cout) * t + scratch_len(b);
+            let t = strip.nty * strip.nt;
+            let need = (P * (cin + cout) + KEPT * cin) * t + scratch_len(strip);
             if s.len() < need {
                 s.resize(need, 0.0);
             }
             let (v, rest) = s.split_at_mut(P * cin * t);
             let (m, rest) = rest.split_at_mut(P * cout * t);
-            levels::input(isa, src, b, (d, h, w), cin, v, rest);
-            for p in 0..P {
-                let mut g = Gemm {
-                    u: &wt.u[p * cin * cout..(p + 1) * cin * cout],
-                    v: &v[p * cin * t..(p + 1) * cin * t],
-                    m: &mut m[p * cout * t..(p + 1) * cout * t],
-                    cin,
-                    cout,
-                    tiles: t,
-                };
-                gemm(isa, &mut g);
-            }
-            let p = ptr;
-            let x0 = 2 * b.tx0;
-            levels::output(isa, m, wt, b, (d, h, w), rest, &|co, s, y, vals| {
-                // SAFETY: rows in bounds and disjoint (checked above), `x0 + vals.len() <= w`;
-                // bands cover disjoint tiles.
-                unsafe {
-                    std::ptr::copy_nonoverlapping(vals.as_ptr(), p.0.add(at(co, s, y) + x0), vals.len())
+            let (kept, rest) = rest.split_at_mut(KEPT * cin * t);
+            for zb in 0..d.div_ceil(2) {
+                let b = Band { zb, ..strip };
+                levels::input(isa, src, b, (d, h, w), cin, v, kept, rest);
+                for p in 0..P {
+                    let mut g = Gemm {
+                        u: &wt.u[p * cin * cout..(p + 1) * cin * cout],
+                        v: &v[p * cin * t..(p + 1) * cin * t],
+                        m: &mut m[p * cout * t..(p + 1) * cout * t],
+                        cin,
+                        cout,
+                        tiles: t,
+                    };
+                    gemm(isa, &mut g);
                 }
-            });
+                let p = ptr;
+                let x0 = 2 * b.tx0;
+                levels::output(isa, m, wt, b, (d, h, w), rest, &|co, s, y, vals| {
+                    // SAFETY: rows in bounds and disjoint (checked above), `x0 + vals.len() <= w`;
+                    // strips cover disjoint tiles.
+                    unsafe {
+                        std::ptr::copy_nonoverlapping(vals.as_ptr(), p.0.add(at(co, s, y) + x0), vals.len())
+                    }
+                });
+            }
         })
     });
     Ok(())
@@ -248,13 +281,15 @@ fn prefetch(v: &[f32], n: usize) {
 /// Values of scratch [`input_transform`] and [`output_transform`] need for band `b`.
 fn scratch_len(b: Band) -> usize {
     let (nt, t) = (b.nt, b.nty * b.nt);
-    let input = (2 * nt + 2) + 2 * (nt + 1) + 4 * 4 * (2 * b.nty + 2) * nt + 64 * t;
+    let input = (2 * nt + 2) + 2 * (nt + 1) + 4 * (2 * b.nty + 2) * nt + 64 * t;
     input.max(32 * t + 16 * t + 2 * t + 2 * nt)
 }
 
-/// The band's transformed inputs `v` `[P][cin][nty * nt]`: columns first (each padded row
-/// split into even and odd columns, so tile `j` is lane `j`), then rows, then depth, each a
-/// pass over whole rows of tiles.
+/// The band's transformed inputs `v` `[P][cin][nty * nt]`: per slice columns first (each
+/// padded row split into even and odd columns, so tile `j` is lane `j`), then rows, each a pass
+/// over whole rows of tiles, then depth. The band's first two slices come from `kept`
+/// `[cin][2][16][nty * nt]` unless it is a strip's first depth pair (`zb == 0`); its last two go
+/// there for the next pair.
 #[inline(always)]
 fn input_transform(
     src: &Source<'_>,
@@ -262,6 +297,7 @@ fn input_transform(
     (d, h, w): (usize, usize, usize),
     cin: usize,
     v: &mut [f32],
+    kept: &mut [f32],
     scratch: &mut [f32],
 ) {
     let (nt, nty) = (b.nt, b.nty);
@@ -271,15 +307,16 @@ fn input_transform(
     let half = nty + 1;
     let (raw, rest) = scratch.split_at_mut(cols);
     let (eo, rest) = rest.split_at_mut(2 * (nt + 1));
-    // xt[k][c][par][i][j]: column transform c of row 2i + par of slice k.
-    let (xt, rest) = rest.split_at_mut(4 * 4 * 2 * half * nt);
-    // yt[k][bb][c][ty][j].
+    // xt[c][par][i][j]: column transform c of row 2i + par of one slice.
+    let (xt, rest) = rest.split_at_mut(4 * 2 * half * nt);
+    // yt[k][bb][c][ty][j] of slice 2 zb + k.
     let yt = &mut rest[..64 * t];
     let x0 = 2 * b.tx0;
     // Columns of the padded row this band reads (beyond `w + 2` is zero).
     let valid = (w + 2).saturating_sub(x0).min(cols);
+    let fresh = b.zb == 0;
     for ci in 0..cin {
-        for k in 0..4 {
+        for k in if fresh { 0 } else { 2 }..4 {
             let s = 2 * b.zb + k;
             for r in 0..2 * half {
                 let yp = 2 * b.ty0 + r;
@@ -309,28 +346,33 @@ fn input_transform(
                     o[j] = row[2 * j + 1];
                 }
                 // Tile j reads columns 2j .. 2j + 3 = e[j], o[j], e[j + 1], o[j + 1].
-                let r0 = (k * 4 * 2 + r % 2) * half + r / 2;
-                let out = rows_mut::<4>(xt, r0, 2 * half, nt);
+                let out = rows_mut::<4>(xt, (r % 2) * half + r / 2, 2 * half, nt);
                 bt_rows([&e[..nt], &o[..nt], &e[1..], &o[1..]], out);
             }
-        }
-        // Rows: tile row ty reads rows 2ty .. 2ty + 3 = even[ty], odd[ty], even[ty + 1], odd[ty + 1].
-        for k in 0..4 {
+            // Rows: tile row ty reads rows 2ty .. 2ty + 3 = even[ty], odd[ty], even[ty + 1], odd[ty + 1].
             for c in 0..4 {
-                let base = (k * 4 + c) * 2 * half * nt;
+                let base = c * 2 * half * nt;
                 let (ev, od) = (&xt[base..base + half * nt], &xt[base + half * nt..base + 2 * half * nt]);
                 let out = rows_mut::<4>(yt, k * 16 + c, 4, t);
                 bt_rows([&ev[..t], &od[..t], &ev[nt..], &od[nt..]], out);
             }
         }
         // Depth, into v[(a * 16 + q)][ci][..].
+        let kept = &mut kept[ci * KEPT * t..(ci + 1) * KEPT * t];
+        let (lo, hi) = yt.split_at(32 * t);
+        let lo: &[f32] = if fresh { lo } else { kept };
         for q in 0..16 {
-            let dd = rows4(yt, q, 16, t);
+            let dd =
+                [&lo[q * t..][..t], &lo[(16 + q) * t..][..t], &hi[q * t..][..t], &hi[(16 + q) * t..][..t]];
             let o0 = (q * cin + ci) * t;
             let out = v
                 .get_disjoint_mut(std::array::from_fn(|a| o0 + a * 16 * cin * t..o0 + a * 16 * cin * t + t))
                 .expect("disjoint rows");
             bt_rows(dd, out);
+        }
+        // Slices 2 zb + 2 and 2 zb + 3 open the next pair.
+        if 2 * b.zb + 2 < d {
+            kept.copy_from_slice(hi);
         }
     }
 }
@@ -407,6 +449,7 @@ mod levels {
     use super::*;
     use crate::native::isa::Level;
 
+    #[allow(clippy::too_many_arguments)]
     pub(super) fn input(
         isa: Isa,
         src: &Source<'_>,
@@ -414,6 +457,7 @@ mod levels {
         dims: (usize, usize, usize),
         cin: usize,
         v: &mut [f32],
+        kept: &mut [f32],
         scratch: &mut [f32],
     ) {
         #[cfg(target_arch = "x86_64")]
@@ -425,9 +469,10 @@ mod levels {
                 dims: (usize, usize, usize),
                 cin: usize,
                 v: &mut [f32],
+                kept: &mut [f32],
                 s: &mut [f32],
             ) {
-                input_transform(src, b, dims, cin, v, s)
+                input_transform(src, b, dims, cin, v, kept, s)
             }
             #[target_feature(enable = "avx2,fma")]
             unsafe fn x256(
@@ -436,18 +481,19 @@ mod levels {
                 dims: (usize, usize, usize),
                 cin: usize,
                 v: &mut [f32],
+                kept: &mut [f32],
                 s: &mut [f32],
             ) {
-                input_transform(src, b, dims, cin, v, s)
+                input_transform(src, b, dims, cin, v, kept, s)
             }
             // SAFETY: `isa` is a level this CPU has.
             match isa.level() {
-                Level::Avx512 => return unsafe { x512(src, b, dims, cin, v, scratch) },
-                Level::Avx2 => return unsafe { x256(src, b, dims, cin, v, scratch) },
+                Level::Avx512 => return unsafe { x512(src, b, dims, cin, v, kept, scratch) },
+                Level::Avx2 => return unsafe { x256(src, b, dims, cin, v, kept, scratch) },
                 Level::Portable => {}
             }
         }
-        input_transform(src, b, dims, cin, v, scratch)
+        input_transform(src, b, dims, cin, v, kept, scratch)
     }
 
     pub(super) fn output(

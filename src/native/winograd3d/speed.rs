@@ -1,4 +1,4 @@
-//! Time per phase of one band, on one thread (ignored; run by hand:
+//! Time per phase of one strip (every depth pair of one block of tile rows and columns), on one thread (ignored; run by hand:
 //! `cargo test --release --lib winograd3d_speed -- --ignored --nocapture`): the U-Nets' layers
 //! at 640x512, best of rounds alternating the levels.
 
@@ -20,49 +20,56 @@ fn winograd3d_speed() {
         let at = move |ci: usize, s: usize, y: usize| Some(((ci * (d + 2) + s) * (h + 2) + y) * (w + 2));
         let src = Source { data: &x, at: &at };
         let tiles_x = w.div_ceil(2).div_ceil(TILE_ALIGN) * TILE_ALIGN;
-        let budget = (BAND_BYTES / (4 * P * (cin + cout))).max(TILE_ALIGN);
-        let nt = tiles_x.min(budget / TILE_ALIGN * TILE_ALIGN);
-        let nty = (budget / nt).clamp(1, h.div_ceil(2));
-        let b = Band { zb: 0, ty0: 0, nty, tx0: 0, nt };
+        let (nt, nty) = band_shape(cin, cout, (h, w), BAND_BYTES);
+        let strip = Band { zb: 0, ty0: 0, nty, tx0: 0, nt };
         let t = nty * nt;
         let mut v = vec![0f32; P * cin * t];
         let mut m = vec![0f32; P * cout * t];
-        let mut scratch = vec![0f32; scratch_len(b)];
-        let bands = (d.div_ceil(2) * h.div_ceil(2) * tiles_x) as f64 / t as f64;
+        let mut kept = vec![0f32; KEPT * cin * t];
+        let mut scratch = vec![0f32; scratch_len(strip)];
+        // Strips per layer (one strip runs every depth pair).
+        let strips = (h.div_ceil(2) * tiles_x) as f64 / t as f64;
         for isa in Isa::here().into_iter().filter(|i| i.is_vector()) {
             let mut best = [f64::INFINITY; 3];
             for _ in 0..5 {
-                let t0 = std::time::Instant::now();
-                levels::input(isa, &src, b, (d, h, w), cin, &mut v, &mut scratch);
-                let t1 = t0.elapsed().as_secs_f64();
-                for p in 0..P {
-                    let mut g = Gemm {
-                        u: &wt.u[p * cin * cout..(p + 1) * cin * cout],
-                        v: &v[p * cin * t..(p + 1) * cin * t],
-                        m: &mut m[p * cout * t..(p + 1) * cout * t],
-                        cin,
-                        cout,
-                        tiles: t,
-                    };
-                    gemm(isa, &mut g);
+                let mut round = [0f64; 3];
+                for zb in 0..d.div_ceil(2) {
+                    let b = Band { zb, ..strip };
+                    let t0 = std::time::Instant::now();
+                    levels::input(isa, &src, b, (d, h, w), cin, &mut v, &mut kept, &mut scratch);
+                    let t1 = t0.elapsed().as_secs_f64();
+                    for p in 0..P {
+                        let mut g = Gemm {
+                            u: &wt.u[p * cin * cout..(p + 1) * cin * cout],
+                            v: &v[p * cin * t..(p + 1) * cin * t],
+                            m: &mut m[p * cout * t..(p + 1) * cout * t],
+                            cin,
+                            cout,
+                            tiles: t,
+                        };
+                        gemm(isa, &mut g);
+                    }
+                    let t2 = t0.elapsed().as_secs_f64();
+                    levels::output(isa, &m, &wt, b, (d, h, w), &mut scratch, &|_, _, _, vals| {
+                        std::hint::black_box(vals);
+                    });
+                    let t3 = t0.elapsed().as_secs_f64();
+                    for (r, v) in round.iter_mut().zip([t1, t2 - t1, t3 - t2]) {
+                        *r += v;
+                    }
                 }
-                let t2 = t0.elapsed().as_secs_f64();
-                levels::output(isa, &m, &wt, b, (d, h, w), &mut scratch, &|_, _, _, vals| {
-                    std::hint::black_box(vals);
-                });
-                let t3 = t0.elapsed().as_secs_f64();
-                for (bst, v) in best.iter_mut().zip([t1, t2 - t1, t3 - t2]) {
-                    *bst = bst.min(v);
+                for (bst, r) in best.iter_mut().zip(round) {
+                    *bst = bst.min(r);
                 }
             }
             // Direct: 27 * cin * cout FMAs per output at 2 x LANES per cycle is the bound.
-            let macs = (P * cin * cout * t) as f64;
+            let macs = (P * cin * cout * t * d.div_ceil(2)) as f64;
             eprintln!(
-                "{isa} {cin}->{cout} {d}x{h}x{w}: band {nty}x{nt} tiles; per layer on one thread: input {:.1} gemm {:.1} ({:.1} GFMA/s) output {:.1} ms",
-                best[0] * bands * 1e3,
-                best[1] * bands * 1e3,
+                "{isa} {cin}->{cout} {d}x{h}x{w}: strip {nty}x{nt} tiles; per layer on one thread: input {:.1} gemm {:.1} ({:.1} GFMA/s) output {:.1} ms",
+                best[0] * strips * 1e3,
+                best[1] * strips * 1e3,
                 macs / best[1] * 1e-9,
-                best[2] * bands * 1e3
+                best[2] * strips * 1e3
             );
         }
     }

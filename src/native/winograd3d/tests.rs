@@ -59,6 +59,18 @@ fn reference(
 }
 
 fn run(isa: Isa, x: &[f32], cin: usize, dims: (usize, usize, usize), wt: &Wino3) -> Vec<f32> {
+    run_in(isa, x, cin, dims, wt, BAND_BYTES)
+}
+
+/// [`run`] with strips sized for `band_bytes`.
+fn run_in(
+    isa: Isa,
+    x: &[f32],
+    cin: usize,
+    dims: (usize, usize, usize),
+    wt: &Wino3,
+    band_bytes: usize,
+) -> Vec<f32> {
     let (d, h, w) = dims;
     let p = padded(x, cin, dims);
     let src_at = move |ci: usize, s: usize, y: usize| Some(((ci * (d + 2) + s) * (h + 2) + y) * (w + 2));
@@ -67,7 +79,7 @@ fn run(isa: Isa, x: &[f32], cin: usize, dims: (usize, usize, usize), wt: &Wino3)
     let ws = w + 3;
     let mut out = vec![f32::NAN; wt.cout * d * h * ws];
     let out_at = move |co: usize, s: usize, y: usize| ((co * d + s) * h + y) * ws;
-    conv3(isa, &src, wt, dims, Sink { data: &mut out, at: &out_at }).unwrap();
+    conv3_in(isa, &src, wt, dims, Sink { data: &mut out, at: &out_at }, band_bytes).unwrap();
     let mut dense = Vec::with_capacity(wt.cout * d * h * w);
     for row in out.chunks(ws) {
         assert!(row[w..].iter().all(|v| v.is_nan()), "wrote past a row");
@@ -77,7 +89,8 @@ fn run(isa: Isa, x: &[f32], cin: usize, dims: (usize, usize, usize), wt: &Wino3)
 }
 
 /// Every level against the f64 sum, and every level bit for bit the portable loop, on odd and
-/// even sides, channel counts off the register blocks, one and several bands.
+/// even sides, channel counts off the register blocks, one and several strips (across rows,
+/// columns and depth pairs, down to strips of one tile row of 16 tiles), one thread or several.
 #[test]
 fn winograd3d_matches_the_definition_at_every_level() {
     let mut st = 7u32;
@@ -88,6 +101,7 @@ fn winograd3d_matches_the_definition_at_every_level() {
         (16, 7, (5, 9, 40), false),
         (13, 17, (2, 3, 70), true),
         (64, 64, (2, 4, 80), true),
+        (5, 6, (7, 11, 50), true),
     ] {
         let (d, h, w) = dims;
         let x = random(cin * d * h * w, &mut st);
@@ -110,6 +124,18 @@ fn winograd3d_matches_the_definition_at_every_level() {
             let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
             let serial = one.install(|| run(isa, &x, cin, dims, &wt));
             assert!(got.iter().zip(&serial).all(|(a, b)| a.to_bits() == b.to_bits()), "{isa} threads");
+            // Narrow and shallow strips: each strip carries its kept slices through more depth
+            // pairs from fewer rows and columns.
+            let per_tile = 4 * (P * (cin + cout) + KEPT * cin);
+            for band_bytes in [1, 40 * per_tile] {
+                let (nt, nty) = band_shape(cin, cout, (dims.1, dims.2), band_bytes);
+                assert!(nt >= TILE_ALIGN && nt % TILE_ALIGN == 0 && nty >= 1, "{nt}x{nty}");
+                let narrow = run_in(isa, &x, cin, dims, &wt, band_bytes);
+                assert!(
+                    narrow.iter().zip(&portable).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{isa} strips of {nty}x{nt} tiles differ for {cin}->{cout} {dims:?}"
+                );
+            }
         }
     }
 }
