@@ -59,10 +59,11 @@ const FAST_BODY_LAYERS: &[(usize, usize)] = &[(4, 4), (6, 4)];
 /// `m` of each U-Net's `conv0` (0: direct).
 const FAST_CONV0: usize = 0;
 // The 3x3x3 convolutions `ConvAlgorithm::Fast` runs as 3D Winograd F(2x2x2, 3x3x3), before
-// any 1D form above: none yet. Measured layer by layer (`same_speed`, `winograd3d_speed`; see
-// docs/performance.md), its input transform (memory-bound on the source rows) made it slower
-// than the direct tiles at AVX-512 and than F(4, 3) down the rows at both levels, in every
-// layer; conv6 at stage 3 (one slice deep) wastes half its tiles.
+// any 1D form above: none yet. Measured layer by layer at three stages (`same_speed`,
+// `winograd3d_speed`; see docs/performance.md), its input transform (the 64 transformed values
+// per tile and channel, 8x the source, through memory) kept it slower than the current choice
+// at AVX-512 in every layer but conv6 at stage 1 (within the noise, and slower there at AVX2);
+// an AVX2-only list (conv2 gains there) would end the engine's bit-equal AVX2 and AVX-512 maps.
 /// 3D U-Net layers `k` of every stage (`conv2`, `conv4`, `conv6`).
 const WINOGRAD3D_BODY_LAYERS: &[usize] = &[];
 /// Whether each U-Net's `conv0` runs as 3D Winograd.
