@@ -39,6 +39,37 @@ fn reference(
     out
 }
 
+/// `weights` over `p` by every tile kernel this CPU runs: in parallel (mode 0), serially (1), and
+/// serially by bands of `band` rows from `input_from` (2); `check` sees each output.
+fn each_way(
+    p: &Padded,
+    first: isize,
+    weights: &ConvWeights,
+    (cout, h, w): (usize, usize, usize),
+    band: usize,
+    mut check: impl FnMut(Isa, usize, &[f32]),
+) {
+    let planes: Vec<usize> = (0..cout).map(|o| o * h * w).collect();
+    for (isa, mode) in Isa::here().into_iter().flat_map(|isa| [(isa, 0), (isa, 1), (isa, 2)]) {
+        let mut out = vec![f32::NAN; cout * h * w];
+        if mode < 2 {
+            let o = ConvOutput { data: &mut out, planes: planes.clone(), stride: w };
+            conv_with(isa, &p.input(first).unwrap(), weights, h, w, o, mode == 0).unwrap();
+        } else {
+            for y0 in (0..h).step_by(band) {
+                let bh = (h - y0).min(band);
+                let o = ConvOutput {
+                    data: &mut out,
+                    planes: planes.iter().map(|p| p + y0 * w).collect(),
+                    stride: w,
+                };
+                conv_with(isa, &p.input_from(y0, first).unwrap(), weights, bh, w, o, false).unwrap();
+            }
+        }
+        check(isa, mode, &out);
+    }
+}
+
 #[test]
 fn conv_matches_a_direct_sum() {
     // 60 planes take two passes over the input (see `L1_LINES`).
@@ -55,26 +86,7 @@ fn conv_matches_a_direct_sum() {
         for relu in [false, true] {
             let mut weights = ConvWeights::new(&wt, cout, c, ks, Some(&bias)).unwrap();
             weights.relu = relu;
-            let mut out = vec![f32::NAN; cout * h * w];
-            let planes: Vec<usize> = (0..cout).map(|o| o * h * w).collect();
-            // Every tile kernel this CPU runs, in parallel, serially, and serially by bands of 2
-            // rows from `input_from`.
-            for (isa, mode) in Isa::here().into_iter().flat_map(|isa| [(isa, 0), (isa, 1), (isa, 2)]) {
-                out.fill(f32::NAN);
-                if mode < 2 {
-                    let o = ConvOutput { data: &mut out, planes: planes.clone(), stride: w };
-                    conv_with(isa, &p.input(first).unwrap(), &weights, h, w, o, mode == 0).unwrap();
-                } else {
-                    for y0 in (0..h).step_by(2) {
-                        let bh = (h - y0).min(2);
-                        let o = ConvOutput {
-                            data: &mut out,
-                            planes: planes.iter().map(|p| p + y0 * w).collect(),
-                            stride: w,
-                        };
-                        conv_with(isa, &p.input_from(y0, first).unwrap(), &weights, bh, w, o, false).unwrap();
-                    }
-                }
+            each_way(&p, first, &weights, (cout, h, w), 2, |isa, mode, out| {
                 for (a, b) in out.iter().zip(&want) {
                     let b = if relu { b.max(0.0) } else { *b };
                     assert!(
@@ -82,7 +94,7 @@ fn conv_matches_a_direct_sum() {
                         "{c}->{cout} k{ks} {h}x{w} relu {relu} {isa} mode {mode}: {a} vs {b}"
                     );
                 }
-            }
+            });
         }
     }
 }
@@ -512,25 +524,9 @@ fn fast_conv_matches_a_direct_sum() {
             weights.relu = relu;
             weights.use_fast(m).unwrap();
             assert_eq!(weights.fast_rows(), m);
-            let planes: Vec<usize> = (0..cout).map(|o| o * h * w).collect();
             let mut vector: Option<Vec<f32>> = None;
-            for (isa, mode) in Isa::here().into_iter().flat_map(|isa| [(isa, 0), (isa, 1), (isa, 2)]) {
-                let mut out = vec![f32::NAN; cout * h * w];
-                if mode < 2 {
-                    let o = ConvOutput { data: &mut out, planes: planes.clone(), stride: w };
-                    conv_with(isa, &p.input(first).unwrap(), &weights, h, w, o, mode == 0).unwrap();
-                } else {
-                    // Bands of 4 rows (tiles restart at each band, as `dyn_rows` calls them).
-                    for y0 in (0..h).step_by(4) {
-                        let bh = (h - y0).min(4);
-                        let o = ConvOutput {
-                            data: &mut out,
-                            planes: planes.iter().map(|p| p + y0 * w).collect(),
-                            stride: w,
-                        };
-                        conv_with(isa, &p.input_from(y0, first).unwrap(), &weights, bh, w, o, false).unwrap();
-                    }
-                }
+            // Bands of 4 rows: tiles restart at each band, as `dyn_rows` calls them.
+            each_way(&p, first, &weights, (cout, h, w), 4, |isa, mode, out| {
                 for (a, b) in out.iter().zip(&want) {
                     let b = if relu { b.max(0.0) } else { *b };
                     assert!(
@@ -540,14 +536,14 @@ fn fast_conv_matches_a_direct_sum() {
                 }
                 if isa.is_vector() && mode < 2 {
                     match &vector {
-                        None => vector = Some(out),
+                        None => vector = Some(out.to_vec()),
                         Some(v) => assert!(
-                            v.iter().zip(&out).all(|(a, b)| a.to_bits() == b.to_bits()),
+                            v.iter().zip(out).all(|(a, b)| a.to_bits() == b.to_bits()),
                             "fast F({m},{ks}) {c}->{cout}: {isa} mode {mode} differs in bits from the first vector run"
                         ),
                     }
                 }
-            }
+            });
         }
     }
 }

@@ -196,17 +196,7 @@ fn conv3_in(
             for zb in 0..d.div_ceil(2) {
                 let b = Band { zb, ..strip };
                 levels::input(isa, src, b, (d, h, w), cin, v, kept, rest);
-                for p in 0..P {
-                    let mut g = Gemm {
-                        u: &wt.u[p * cin * cout..(p + 1) * cin * cout],
-                        v: &v[p * cin * t..(p + 1) * cin * t],
-                        m: &mut m[p * cout * t..(p + 1) * cout * t],
-                        cin,
-                        cout,
-                        tiles: t,
-                    };
-                    gemm(isa, &mut g);
-                }
+                products(isa, wt, v, m, t);
                 let p = ptr;
                 let x0 = 2 * b.tx0;
                 levels::output(isa, m, wt, b, (d, h, w), rest, &|co, s, y, vals| {
@@ -443,11 +433,27 @@ fn output_transform(
     }
 }
 
+/// For each of the `P` transformed positions, `[cout x cin] x [cin x t]`: the transformed weights
+/// times the band's `t` transformed input tiles `v`, into `m`.
+fn products(isa: Isa, wt: &Wino3, v: &[f32], m: &mut [f32], t: usize) {
+    let (cin, cout) = (wt.cin, wt.cout);
+    for p in 0..P {
+        let mut g = Gemm {
+            u: &wt.u[p * cin * cout..(p + 1) * cin * cout],
+            v: &v[p * cin * t..(p + 1) * cin * t],
+            m: &mut m[p * cout * t..(p + 1) * cout * t],
+            cin,
+            cout,
+            tiles: t,
+        };
+        gemm(isa, &mut g);
+    }
+}
+
 /// [`input_transform`] and [`output_transform`] compiled for `isa`'s vectors (additions only,
 /// so every width rounds them alike).
 mod levels {
     use super::*;
-    use crate::native::isa::Level;
 
     #[allow(clippy::too_many_arguments)]
     pub(super) fn input(
@@ -460,40 +466,7 @@ mod levels {
         kept: &mut [f32],
         scratch: &mut [f32],
     ) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            #[target_feature(enable = "avx512f")]
-            unsafe fn x512(
-                src: &Source<'_>,
-                b: Band,
-                dims: (usize, usize, usize),
-                cin: usize,
-                v: &mut [f32],
-                kept: &mut [f32],
-                s: &mut [f32],
-            ) {
-                input_transform(src, b, dims, cin, v, kept, s)
-            }
-            #[target_feature(enable = "avx2,fma")]
-            unsafe fn x256(
-                src: &Source<'_>,
-                b: Band,
-                dims: (usize, usize, usize),
-                cin: usize,
-                v: &mut [f32],
-                kept: &mut [f32],
-                s: &mut [f32],
-            ) {
-                input_transform(src, b, dims, cin, v, kept, s)
-            }
-            // SAFETY: `isa` is a level this CPU has.
-            match isa.level() {
-                Level::Avx512 => return unsafe { x512(src, b, dims, cin, v, kept, scratch) },
-                Level::Avx2 => return unsafe { x256(src, b, dims, cin, v, kept, scratch) },
-                Level::Portable => {}
-            }
-        }
-        input_transform(src, b, dims, cin, v, kept, scratch)
+        with_simd!(isa, input_transform(src, b, dims, cin, v, kept, scratch))
     }
 
     pub(super) fn output(
@@ -505,38 +478,7 @@ mod levels {
         scratch: &mut [f32],
         put: Put<'_>,
     ) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            #[target_feature(enable = "avx512f")]
-            unsafe fn x512(
-                m: &[f32],
-                wt: &Wino3,
-                b: Band,
-                dims: (usize, usize, usize),
-                s: &mut [f32],
-                put: Put<'_>,
-            ) {
-                output_transform(m, wt, b, dims, s, put)
-            }
-            #[target_feature(enable = "avx2,fma")]
-            unsafe fn x256(
-                m: &[f32],
-                wt: &Wino3,
-                b: Band,
-                dims: (usize, usize, usize),
-                s: &mut [f32],
-                put: Put<'_>,
-            ) {
-                output_transform(m, wt, b, dims, s, put)
-            }
-            // SAFETY: `isa` is a level this CPU has.
-            match isa.level() {
-                Level::Avx512 => return unsafe { x512(m, wt, b, dims, scratch, put) },
-                Level::Avx2 => return unsafe { x256(m, wt, b, dims, scratch, put) },
-                Level::Portable => {}
-            }
-        }
-        output_transform(m, wt, b, dims, scratch, put)
+        with_simd!(isa, output_transform(m, wt, b, dims, scratch, put))
     }
 }
 

@@ -52,17 +52,7 @@ fn winograd3d_speed() {
                         let t0 = std::time::Instant::now();
                         levels::input(isa, &src, b, (d, h, w), cin, &mut v, &mut kept, &mut scratch);
                         let t1 = t0.elapsed().as_secs_f64();
-                        for p in 0..P {
-                            let mut g = Gemm {
-                                u: &wt.u[p * cin * cout..(p + 1) * cin * cout],
-                                v: &v[p * cin * t..(p + 1) * cin * t],
-                                m: &mut m[p * cout * t..(p + 1) * cout * t],
-                                cin,
-                                cout,
-                                tiles: t,
-                            };
-                            gemm(isa, &mut g);
-                        }
+                        products(isa, &wt, &v, &mut m, t);
                         let t2 = t0.elapsed().as_secs_f64();
                         levels::output(isa, &m, &wt, b, (d, h, w), &mut scratch, &|_, _, _, vals| {
                             std::hint::black_box(vals);
