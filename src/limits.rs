@@ -276,6 +276,22 @@ pub fn try_with_capacity<T>(n: usize, what: impl FnOnce() -> String) -> Result<V
     Ok(v)
 }
 
+/// Room in `v` for `more` elements beyond its length, or [`Error::OutOfMemory`] naming `what()`
+/// (a `Vec` that grows by `extend` aborts the process when the system refuses).
+pub fn try_reserve<T>(v: &mut Vec<T>, more: usize, what: impl FnOnce() -> String) -> Result<()> {
+    if v.capacity() - v.len() >= more {
+        return Ok(());
+    }
+    let bytes = v.len().saturating_add(more).saturating_mul(std::mem::size_of::<T>());
+    if bytes >= PROBE_FROM {
+        let what = what();
+        reserve(bytes as u64, &what)?;
+        v.try_reserve(more).map_err(|_| refused(bytes as u64, &what))
+    } else {
+        v.try_reserve(more).map_err(|_| refused(bytes as u64, &what()))
+    }
+}
+
 /// `n` copies of `value`, allocated as [`try_with_capacity`] does.
 pub fn try_filled<T: Clone>(n: usize, value: T, what: impl FnOnce() -> String) -> Result<Vec<T>> {
     let mut v = try_with_capacity(n, what)?;
@@ -289,6 +305,20 @@ pub fn try_from_fn<T>(n: usize, f: impl FnMut() -> T, what: impl FnOnce() -> Str
     let mut v = try_with_capacity(n, what)?;
     v.extend(std::iter::repeat_with(f).take(n));
     Ok(v)
+}
+
+/// The bytes of the file at `path`, in a buffer allocated as [`try_with_capacity`] does (a
+/// file's whole size at once: `std::fs::read` aborts the process when the system refuses it); a
+/// refusal is [`Error::OutOfMemory`] naming the file and its size.
+pub fn read_file(path: &Path) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let len = file.metadata().map_err(|e| Error::io(path, e))?.len();
+    let what = || format!("reading {} ({len} bytes)", path.display());
+    let n = usize::try_from(len).map_err(|_| refused(len, &what()))?;
+    let mut bytes = try_with_capacity(n, what)?;
+    file.read_to_end(&mut bytes).map_err(|e| Error::io(path, e))?;
+    Ok(bytes)
 }
 
 /// An array of `shape` filled with `value`, allocated as [`try_with_capacity`] does.

@@ -484,9 +484,9 @@ pub(crate) fn prepare_view<'a>(
     let normals = match &v.normals {
         Some(n) => Some(contiguous(n)),
         None if precompute_normals => {
-            let what = format!("fusing view {i} ({}): its normals at {w}x{h}", v.name);
-            crate::limits::reserve((w * h * 12) as u64, &what)?;
-            Some(Cow::Owned(crate::geometry::normals::normals_from_slice(&geom, &depth, w, h)))
+            let normals = crate::geometry::normals::normals_from_slice(&geom, &depth, w, h)
+                .map_err(|e| crate::limits::in_context(e, &format!("fusing view {i} ({})", v.name)))?;
+            Some(Cow::Owned(normals))
         }
         None => None,
     };

@@ -24,7 +24,7 @@ pub fn estimate_normals(camera: &Camera, depth: &Array2<f32>) -> Result<Array3<f
     let slice = std
         .as_slice()
         .ok_or_else(|| Error::Fusion("normal estimation: depth map is not contiguous".into()))?;
-    let data = normals_from_slice(&geom, slice, w, h);
+    let data = normals_from_slice(&geom, slice, w, h)?;
     Array3::from_shape_vec((h, w, 3), data).map_err(|e| Error::Fusion(format!("normal estimation: {e}")))
 }
 
@@ -50,11 +50,14 @@ fn valid(d: f32) -> bool {
     d > 0.0 && d.is_finite()
 }
 
-/// Row-major `[h * w * 3]` normals of a row-major `[h * w]` depth slice (rows in parallel).
-pub(crate) fn normals_from_slice(geom: &ViewGeometry, depth: &[f32], w: usize, h: usize) -> Vec<f32> {
-    let mut out = vec![0.0f32; w * h * 3];
+/// Row-major `[h * w * 3]` normals of a row-major `[h * w]` depth slice (rows in parallel). The
+/// output is allocated fallibly: [`Error::OutOfMemory`] naming it when the system refuses.
+pub(crate) fn normals_from_slice(geom: &ViewGeometry, depth: &[f32], w: usize, h: usize) -> Result<Vec<f32>> {
+    let mut out = crate::limits::try_filled(w.saturating_mul(h).saturating_mul(3), 0.0f32, || {
+        format!("the normals of a {w}x{h} depth map")
+    })?;
     if w == 0 || h == 0 {
-        return out;
+        return Ok(out);
     }
     out.par_chunks_mut(w * 3).enumerate().for_each(|(y, row)| {
         for x in 0..w {
@@ -62,7 +65,7 @@ pub(crate) fn normals_from_slice(geom: &ViewGeometry, depth: &[f32], w: usize, h
             row[x * 3..x * 3 + 3].copy_from_slice(&n);
         }
     });
-    out
+    Ok(out)
 }
 
 /// Pick the neighbour offset (`+1` first, `-1` as the fallback or when closer in depth).

@@ -143,7 +143,7 @@ pub fn write_colmap_array(
 /// Read a COLMAP array file.
 pub fn read_colmap_array(path: impl AsRef<Path>) -> Result<ColmapArray> {
     let path = path.as_ref();
-    let bytes = fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::limits::read_file(path)?;
     let bad = |msg: String| Error::parse(path, 1, msg);
     let mut fields = [0usize; 3];
     let mut pos = 0;
@@ -170,7 +170,10 @@ pub fn read_colmap_array(path: impl AsRef<Path>) -> Result<ColmapArray> {
             bytes.len() - pos
         )));
     }
-    let data = bytes[pos..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let mut data = crate::limits::try_with_capacity(n, || {
+        format!("reading {} ({width}x{height}x{channels})", path.display())
+    })?;
+    data.extend(bytes[pos..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])));
     Ok(ColmapArray { width, height, channels, data })
 }
 
@@ -355,7 +358,7 @@ pub fn write_fused_with_visibility(
 /// Reads a `fused.ply.vis` file: per point, its image indices.
 pub fn read_visibility(path: impl AsRef<Path>) -> Result<Vec<Vec<u32>>> {
     let path = path.as_ref();
-    let bytes = fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::limits::read_file(path)?;
     let bad = |msg: String| Error::parse(path, 1, msg);
     let mut pos = 0usize;
     let mut take = |n: usize| -> Result<&[u8]> {
@@ -456,7 +459,9 @@ pub fn write_colmap_workspace(
         )?;
         let r = rotations[i].matrix();
         let plane = w * h;
-        let mut nm = vec![0.0f32; plane * 3];
+        let mut nm = crate::limits::try_filled(plane * 3, 0.0f32, || {
+            format!("the COLMAP normal map of {name} ({w}x{h}, camera frame)")
+        })?;
         for idx in 0..plane {
             let n = p.normal(idx);
             let c = r * Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);

@@ -18,7 +18,7 @@ fn bad(path: &Path, msg: impl Into<String>) -> Error {
 /// Reads a single-channel PFM (`Pf`). Little- and big-endian files are accepted (the sign of the
 /// scale says which); rows are stored bottom to top. Returns `[H, W]`.
 pub fn read_pfm(path: &Path) -> Result<Array2<f32>> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::limits::read_file(path)?;
     parse_pfm(&bytes, path)
 }
 
@@ -69,7 +69,9 @@ pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<Array2<f32>> {
             format!("PFM data truncated: {w}x{h} needs {need} bytes, the file has {}", data.len()),
         ));
     }
-    let mut out = Array2::<f32>::zeros((h, w));
+    let mut out = crate::limits::try_array(ndarray::Ix2(h, w), 0.0f32, || {
+        format!("reading the depth map {} ({w}x{h})", path.display())
+    })?;
     for (row_from_bottom, chunk) in data[..need].chunks_exact(w * 4).enumerate() {
         let y = h - 1 - row_from_bottom;
         for (x, b) in chunk.chunks_exact(4).enumerate() {
@@ -112,7 +114,10 @@ pub enum ExrChannel {
 pub fn write_exr(path: &Path, depth: ArrayView2<f32>, channel: ExrChannel) -> Result<()> {
     use exr::prelude::*;
     let (h, w) = depth.dim();
-    let samples: Vec<f32> = depth.iter().copied().collect();
+    let mut samples = crate::limits::try_with_capacity(depth.len(), || {
+        format!("writing {}: a copy of the {w}x{h} depth map", path.display())
+    })?;
+    samples.extend(depth.iter().copied());
     let name = match channel {
         ExrChannel::Y => "Y",
         ExrChannel::Z => "Z",
@@ -161,7 +166,9 @@ pub fn write_depth_png16(path: &Path, depth: ArrayView2<f32>, scale: f32) -> Res
         });
     }
     let (h, w) = depth.dim();
-    let mut bytes = Vec::with_capacity(w * h * 2);
+    let mut bytes = crate::limits::try_with_capacity(w * h * 2, || {
+        format!("writing {}: its {w}x{h} 16-bit pixels", path.display())
+    })?;
     for &d in depth.iter() {
         let v = if valid(d) { (d * scale).round().clamp(1.0, 65535.0) as u16 } else { 0 };
         bytes.extend_from_slice(&v.to_ne_bytes());
@@ -196,20 +203,31 @@ pub fn viridis(t: f32) -> [u8; 3] {
 }
 
 /// Colourises depth with viridis (near dark, far bright) as `[H, W, 3]`. `range` defaults to the
-/// 2nd and 98th percentiles of the valid depths; invalid pixels are black.
-pub fn colourise_depth(depth: ArrayView2<f32>, range: Option<(f32, f32)>) -> Array3<u8> {
+/// 2nd and 98th percentiles of the valid depths; invalid pixels are black. The image and the
+/// sorted depths are allocated fallibly ([`Error::OutOfMemory`] naming them).
+pub fn colourise_depth(depth: ArrayView2<f32>, range: Option<(f32, f32)>) -> Result<Array3<u8>> {
     let (h, w) = depth.dim();
-    let (lo, hi) = range.unwrap_or_else(|| {
-        let mut v: Vec<f32> = depth.iter().copied().filter(|&d| valid(d)).collect();
-        if v.is_empty() {
-            return (0.0, 1.0);
+    let (lo, hi) = match range {
+        Some(r) => r,
+        None => {
+            let n = depth.iter().filter(|&&d| valid(d)).count();
+            let mut v = crate::limits::try_with_capacity(n, || {
+                format!("colouring a {w}x{h} depth map: its {n} valid depths, sorted")
+            })?;
+            v.extend(depth.iter().copied().filter(|&d| valid(d)));
+            if v.is_empty() {
+                (0.0, 1.0)
+            } else {
+                v.sort_unstable_by(f32::total_cmp);
+                let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+                (at(0.02), at(0.98))
+            }
         }
-        v.sort_unstable_by(f32::total_cmp);
-        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-        (at(0.02), at(0.98))
-    });
+    };
     let span = if hi > lo { hi - lo } else { 1.0 };
-    let mut out = Array3::<u8>::zeros((h, w, 3));
+    let mut out = crate::limits::try_array(ndarray::Ix3(h, w, 3), 0u8, || {
+        format!("colouring a {w}x{h} depth map: its RGB image")
+    })?;
     for ((y, x), &d) in depth.indexed_iter() {
         if valid(d) {
             let c = viridis((d - lo) / span);
@@ -218,24 +236,33 @@ pub fn colourise_depth(depth: ArrayView2<f32>, range: Option<(f32, f32)>) -> Arr
             }
         }
     }
-    out
+    Ok(out)
 }
 
 /// Writes a colourised 8-bit RGB depth PNG (see [`colourise_depth`]).
 pub fn write_depth_colour_png(path: &Path, depth: ArrayView2<f32>, range: Option<(f32, f32)>) -> Result<()> {
-    let rgb = colourise_depth(depth, range);
+    let rgb = colourise_depth(depth, range)
+        .map_err(|e| crate::limits::in_context(e, &format!("writing {}", path.display())))?;
     let (h, w, _) = rgb.dim();
-    let bytes: Vec<u8> = rgb.iter().copied().collect();
-    write_png(path, &bytes, w, h, image::ExtendedColorType::Rgb8)
+    // Standard layout (made so above): its pixels are the PNG's bytes, no copy.
+    let bytes =
+        rgb.as_slice().ok_or_else(|| Error::Shape("the colourised depth is not contiguous".into()))?;
+    write_png(path, bytes, w, h, image::ExtendedColorType::Rgb8)
 }
 
 /// Writes a confidence map in `[0, 1]` as an 8-bit greyscale PNG (`round(c * 255)`, NaN as 0).
 pub fn write_confidence_png(path: &Path, confidence: ArrayView2<f32>) -> Result<()> {
     let (h, w) = confidence.dim();
-    let bytes: Vec<u8> = confidence
-        .iter()
-        .map(|&c| if c.is_finite() { (c.clamp(0.0, 1.0) * 255.0).round() as u8 } else { 0 })
-        .collect();
+    let mut bytes = crate::limits::try_with_capacity(w * h, || {
+        format!("writing {}: its {w}x{h} pixels", path.display())
+    })?;
+    bytes.extend(confidence.iter().map(|&c| {
+        if c.is_finite() {
+            (c.clamp(0.0, 1.0) * 255.0).round() as u8
+        } else {
+            0
+        }
+    }));
     write_png(path, &bytes, w, h, image::ExtendedColorType::L8)
 }
 

@@ -103,7 +103,7 @@ fn is_jpeg(path: &Path) -> bool {
 /// JPEG through libjpeg-turbo's decoder (as bundled by mozjpeg): the decoder OpenCV and PIL use,
 /// so our pixels equal the reference pipeline's bit for bit (zune-jpeg differs by up to 4 levels).
 fn decode_jpeg(path: &Path) -> Result<Array3<u8>> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::limits::read_file(path)?;
     // libjpeg fills a truncated file with grey and only warns; a missing end marker is an error here.
     let tail = &bytes[bytes.len().saturating_sub(4096)..];
     if !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
@@ -281,8 +281,12 @@ fn cv_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
 }
 
 /// Nearest 2x downsampling `[C, H, W]` to `[C, H/2, W/2]`: output pixel `(i, j)` is input `(2i, 2j)`.
-pub fn downsample_nearest2(img: &Array3<f32>) -> Array3<f32> {
-    nearest_half(img).to_owned()
+/// The copy is allocated fallibly ([`Error::OutOfMemory`] naming it); [`nearest_half`] is the
+/// same without a copy.
+pub fn downsample_nearest2(img: &Array3<f32>) -> Result<Array3<f32>> {
+    let half = nearest_half(img);
+    let (c, h, w) = half.dim();
+    crate::limits::try_copy(half, || format!("halving an image to {w}x{h} ({c} float channels)"))
 }
 
 /// [`downsample_nearest2`] as a view into `img` (no copy).
@@ -404,7 +408,7 @@ mod tests {
     #[test]
     fn nearest_and_pad() {
         let img = Array3::from_shape_fn((1, 4, 4), |(_, y, x)| (y * 4 + x) as f32);
-        let d = downsample_nearest2(&img);
+        let d = downsample_nearest2(&img).unwrap();
         assert_eq!(d.as_slice().unwrap(), &[0.0, 2.0, 8.0, 10.0]);
         let p = pad_to_multiple(&img, 3).unwrap();
         assert_eq!(p.dim(), (1, 6, 6));

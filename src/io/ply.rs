@@ -193,7 +193,7 @@ struct Element {
 /// Read the vertices of a PLY file (see the module documentation for what is supported).
 pub fn read_ply(path: impl AsRef<Path>) -> Result<PlyData> {
     let path = path.as_ref();
-    let bytes = fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::limits::read_file(path)?;
     parse_ply_bytes(&bytes, path)
 }
 
@@ -283,10 +283,17 @@ fn parse_ply(bytes: &[u8]) -> std::result::Result<PlyData, (usize, String)> {
 
     let n = vertex.count;
     let mut values = vec![0.0f64; vertex.props.len()];
+    // Room for the vertices the rest of the file can hold, not for what the header says: a
+    // header of `element vertex 4000000000` in a small file asked for 450 MiB up front.
+    let record = match encoding {
+        Encoding::Ascii => 2 * vertex.props.len(),
+        _ => vertex.props.iter().map(|(_, t)| t.size()).sum(),
+    };
+    let room = n.min((bytes.len() - pos) / record.max(1)).min(1 << 24);
     let mut out = PlyData {
-        points: Vec::with_capacity(n.min(1 << 24)),
-        normals: nidx.map(|_| Vec::with_capacity(n.min(1 << 24))),
-        colors: cidx.map(|_| Vec::with_capacity(n.min(1 << 24))),
+        points: Vec::with_capacity(room),
+        normals: nidx.map(|_| Vec::with_capacity(room)),
+        colors: cidx.map(|_| Vec::with_capacity(room)),
     };
     let emit = |values: &[f64], out: &mut PlyData| {
         out.points.push([values[ix] as f32, values[iy] as f32, values[iz] as f32]);

@@ -5,7 +5,7 @@
 
 use std::sync::Mutex;
 
-use ndarray::{Array2, Array4, ArrayD, ArrayView2, ArrayView3, ArrayView4, ArrayViewD, Axis};
+use ndarray::{Array2, ArrayD, ArrayView2, ArrayView3, ArrayView4, ArrayViewD, Axis};
 use ort::session::{RunOptions, Session};
 use ort::value::{DynValue, TensorRef};
 
@@ -16,7 +16,7 @@ use crate::engine::warp::{pixel_major, PaddedPixels, WarpMatrix};
 use crate::engine::{StageOutput, Timings};
 use crate::error::{Error, Result};
 use crate::geometry::epipole::EpipolePair;
-use crate::io::images::downsample_nearest2;
+use crate::io::images::{downsample_nearest2, nearest_half};
 use crate::io::models::ModelSet;
 use crate::native::head;
 use crate::native::isa::Isa;
@@ -158,7 +158,7 @@ impl OnnxBackend {
         branches: &[DynValue],
         epipoles: ArrayView2<f32>,
         last: bool,
-        mut take: impl FnMut(usize, ArrayView4<f32>, ArrayView4<f32>),
+        mut take: impl FnMut(usize, ArrayView4<f32>, ArrayView4<f32>) -> Result<()>,
     ) -> Result<()> {
         let n = epipoles.nrows();
         let mut sess = lock(&self.feature_tail);
@@ -188,7 +188,7 @@ impl OnnxBackend {
                     c.dim()
                 )));
             }
-            take(s, f, c);
+            take(s, f, c)?;
         }
         Ok(())
     }
@@ -208,7 +208,7 @@ impl Backend for OnnxBackend {
         work: Work<'_>,
     ) -> Result<Vec<StageFeatures>> {
         let npairs = problem.images.len() - 1;
-        let ref_half = downsample_nearest2(&problem.images[0]);
+        let ref_half = downsample_nearest2(&problem.images[0])?;
         let (_, h, w) = ref_half.dim();
         let chunk = match self.feature_pixels {
             0 => npairs,
@@ -225,18 +225,24 @@ impl Backend for OnnxBackend {
             self.run_tail(&ref_branches, ep.view(), false, |s, f, c| {
                 let st = &mut stages[s];
                 st.size = (f.dim().2, f.dim().3);
+                crate::limits::try_reserve(&mut st.curvature, c.len(), || {
+                    format!("the stage {} curvatures of {n} pair(s) at {}x{}", s + 1, f.dim().3, f.dim().2)
+                })?;
                 for j in 0..n {
                     st.refs.push(pixel_major(f.index_axis(Axis(0), j)));
                     st.curvature.extend(c.index_axis(Axis(0), j).iter().copied());
                 }
+                Ok(())
             })?;
         }
         drop(ref_branches);
         for first in (0..npairs).step_by(chunk) {
             let n = chunk.min(npairs - first);
-            let mut srcs = Array4::<f32>::zeros((n, 3, h, w));
+            let mut srcs = crate::limits::try_array(ndarray::Ix4(n, 3, h, w), 0.0f32, || {
+                format!("the feature input of {n} source image(s) at {w}x{h}")
+            })?;
             for j in 0..n {
-                srcs.index_axis_mut(Axis(0), j).assign(&downsample_nearest2(&problem.images[first + j + 1]));
+                srcs.index_axis_mut(Axis(0), j).assign(&nearest_half(&problem.images[first + j + 1]));
             }
             let branches = self.run_stem(srcs.view())?;
             drop(srcs);
@@ -245,6 +251,7 @@ impl Backend for OnnxBackend {
                 for j in 0..n {
                     stages[s].srcs.push(PaddedPixels::from_chw(f.index_axis(Axis(0), j)));
                 }
+                Ok(())
             })?;
         }
         Ok(stages)
@@ -263,7 +270,9 @@ impl Backend for OnnxBackend {
     ) -> Result<Vec<f32>> {
         let hw = hs * ws;
         let per_call = if work.lean { 1 } else { npairs };
-        let mut vis: Vec<f32> = Vec::with_capacity(npairs * hw);
+        let mut vis: Vec<f32> = crate::limits::try_with_capacity(npairs * hw, || {
+            format!("the stage {} visibility of {npairs} pair(s) at {ws}x{hs}", stage + 1)
+        })?;
         for first in (0..npairs).step_by(per_call) {
             let n = per_call.min(npairs - first);
             let mut sess = lock(&self.host()?.vis[stage]);
@@ -405,7 +414,11 @@ impl Backend for OnnxBackend {
                 res.shape()
             )));
         }
-        Ok(res.iter().copied().collect())
+        let mut out = crate::limits::try_with_capacity(rows * ww, || {
+            format!("the refined depth's residual at {ww}x{rows}")
+        })?;
+        out.extend(res.iter().copied());
+        Ok(out)
     }
 }
 

@@ -20,7 +20,7 @@ use crate::engine::warp::WarpMatrix;
 use crate::engine::{StageOutput, Timings};
 use crate::error::{Error, Result};
 use crate::geometry::epipole::EpipolePair;
-use crate::io::images::downsample_nearest2;
+use crate::io::images::{downsample_nearest2, nearest_half};
 use crate::io::models::ModelSet;
 use crate::onnx::device::Device;
 use crate::onnx::runtime::{lock, ort_err};
@@ -154,7 +154,9 @@ fn host_map(v: &DynValue, (h, w): (usize, usize), what: &str) -> Result<Array2<f
     if data.len() != h * w {
         return Err(Error::Model(format!("{what}: {} values, expected {h}x{w}", data.len())));
     }
-    Array2::from_shape_vec((h, w), data.to_vec()).map_err(|e| Error::Shape(e.to_string()))
+    let mut copy = crate::limits::try_with_capacity(h * w, || format!("{what} at {w}x{h}"))?;
+    copy.extend_from_slice(data);
+    Array2::from_shape_vec((h, w), copy).map_err(|e| Error::Shape(e.to_string()))
 }
 
 /// The per-source homographies as the `warp [P, 3, 4]` input.
@@ -234,14 +236,16 @@ pub(crate) fn cascade(
     let (memory, host) = (g.device_memory()?, host_memory()?);
     let t = Instant::now();
     let npairs = problem.images.len() - 1;
-    let ref_half = downsample_nearest2(&problem.images[0]).insert_axis(Axis(0));
+    let ref_half = downsample_nearest2(&problem.images[0])?.insert_axis(Axis(0));
     let (_, _, h, w) = ref_half.dim();
     let ep =
         |f: &dyn Fn(&EpipolePair) -> [f32; 3]| Array2::from_shape_fn((npairs, 3), |(j, k)| f(&epis[j])[k]);
     let refs = device_features(backend, ref_half, ep(&|e| e.reference.to_f32()), true, &memory)?;
-    let mut srcs = Array4::<f32>::zeros((npairs, 3, h, w));
+    let mut srcs = crate::limits::try_array(ndarray::Ix4(npairs, 3, h, w), 0.0f32, || {
+        format!("the feature input of {npairs} source image(s) at {w}x{h}")
+    })?;
     for j in 0..npairs {
-        srcs.index_axis_mut(Axis(0), j).assign(&downsample_nearest2(&problem.images[j + 1]));
+        srcs.index_axis_mut(Axis(0), j).assign(&nearest_half(&problem.images[j + 1]));
     }
     let sources = device_features(backend, srcs, ep(&|e| e.source.to_f32()), false, &memory)?;
     timings.features += t.elapsed().as_secs_f64();
@@ -308,16 +312,17 @@ pub(crate) fn stage_volume(
     hyp: ArrayView3<'_, f32>,
 ) -> Result<ArrayD<f32>> {
     let sess = g.volume.get(stage).ok_or_else(|| Error::Model(format!("no stage {}", stage + 1)))?;
+    let what = |input: &str| format!("the stage {} volume's {input} input", stage + 1);
     let inputs = [
-        host_tensor(ref_features.to_owned(), "stage input")?,
-        host_tensor(ref_curvature.to_owned(), "stage input")?,
-        host_tensor(src_features.to_owned(), "stage input")?,
+        host_tensor(crate::limits::try_copy(ref_features, || what("reference features"))?, "stage input")?,
+        host_tensor(crate::limits::try_copy(ref_curvature, || what("curvature"))?, "stage input")?,
+        host_tensor(crate::limits::try_copy(src_features, || what("source features"))?, "stage input")?,
         host_tensor(warp_tensor(warps), "stage input")?,
-        host_tensor(hyp.to_owned(), "stage input")?,
+        host_tensor(crate::limits::try_copy(hyp, || what("hypotheses"))?, "stage input")?,
     ];
     let names = ["ref_feature", "ref_curvature", "src_feature", "warp", "hypotheses"];
     let bound: Vec<(&str, &DynValue)> = names.iter().copied().zip(inputs.iter()).collect();
     let out = run_bound(sess, &bound, &["cost"], &host_memory()?, "stage volume graph")?;
     let cost = out[0].try_extract_array::<f32>().map_err(ort_err("stage volume output"))?;
-    Ok(cost.to_owned())
+    crate::limits::try_copy(cost, || format!("the stage {} cost volume copied out", stage + 1))
 }

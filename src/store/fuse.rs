@@ -167,7 +167,7 @@ impl StoredViews<'_> {
         self.store.footprints(&keys, |i| {
             let o = &self.outputs[i];
             let path = self.store.root.join("depth").join(&o.depth.file);
-            let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+            let bytes = crate::limits::read_file(&path)?;
             if super::record::sha256_hex(&bytes) != o.depth.sha256 {
                 return Err(Error::Store {
                     path: path.clone(),

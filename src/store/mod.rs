@@ -286,11 +286,12 @@ impl DepthStore {
     pub fn verify_files(&self, outputs: &ViewOutputs) -> Result<()> {
         for f in outputs.files() {
             let path = self.root.join("depth").join(&f.file);
-            let bytes = std::fs::read(&path).map_err(|e| {
-                self.err(format!(
-                    "{} is missing or unreadable ({e}); run `cdsmvs-run estimate` again, it recomputes the view",
+            let bytes = crate::limits::read_file(&path).map_err(|e| match e {
+                Error::Io { error, .. } => self.err(format!(
+                    "{} is missing or unreadable ({error}); run `cdsmvs-run estimate` again, it recomputes the view",
                     path.display()
-                ))
+                )),
+                e => e,
             })?;
             self.check_hash(&path, &bytes, &f.sha256)?;
         }
@@ -450,11 +451,12 @@ impl DepthStore {
     ) -> Result<FusionView> {
         let read = |f: &record::StoredFile| -> Result<(PathBuf, Vec<u8>)> {
             let path = self.root.join("depth").join(&f.file);
-            let bytes = std::fs::read(&path).map_err(|e| {
-                self.err(format!(
-                    "{} is missing or unreadable ({e}); run `cdsmvs-run estimate` again, it recomputes the view",
+            let bytes = crate::limits::read_file(&path).map_err(|e| match e {
+                Error::Io { error, .. } => self.err(format!(
+                    "{} is missing or unreadable ({error}); run `cdsmvs-run estimate` again, it recomputes the view",
                     path.display()
-                ))
+                )),
+                e => e,
             })?;
             self.check_hash(&path, &bytes, &f.sha256)?;
             Ok((path, bytes))
@@ -474,7 +476,7 @@ impl DepthStore {
             if c.is_empty() {
                 return Err(self.err(format!("{}: empty confidence map", path.display())));
             }
-            confidence.push(upsample_nearest(&c, h, w));
+            confidence.push(upsample_nearest(&c, h, w, &path)?);
         }
         let (path, bytes) = read(&outputs.colors)?;
         let colors = decode_colors_png(&path, &bytes, h, w)?;
@@ -483,25 +485,30 @@ impl DepthStore {
 }
 
 /// `c` resized (nearest) to `[h, w]`, as [`DepthEstimate::confidence_full`] does.
-fn upsample_nearest(c: &Array2<f32>, h: usize, w: usize) -> Array2<f32> {
+fn upsample_nearest(c: &Array2<f32>, h: usize, w: usize, path: &Path) -> Result<Array2<f32>> {
     let (ch, cw) = c.dim();
     // Row by row, each column's source computed once (the same values, without two divisions a
     // pixel: this ran for every pixel of every stage of every view fusion loads).
     let cols: Vec<usize> = (0..w).map(|x| (x * cw / w).min(cw - 1)).collect();
-    let mut out = Array2::zeros((h, w));
+    let mut out = crate::limits::try_array(ndarray::Ix2(h, w), 0.0f32, || {
+        format!("{} resized to {w}x{h}", path.display())
+    })?;
     for (y, mut row) in out.rows_mut().into_iter().enumerate() {
         let src = c.row((y * ch / h).min(ch - 1));
         for (o, &x) in row.iter_mut().zip(&cols) {
             *o = src[x];
         }
     }
-    out
+    Ok(out)
 }
 
 fn write_colors_png(path: &Path, colors: &Array3<u8>) -> Result<()> {
     use image::ImageEncoder;
     let (h, w, _) = colors.dim();
-    let bytes: Vec<u8> = colors.iter().copied().collect();
+    let mut bytes = crate::limits::try_with_capacity(colors.len(), || {
+        format!("writing {}: its {w}x{h} colours", path.display())
+    })?;
+    bytes.extend(colors.iter().copied());
     let (w32, h32) = (w as u32, h as u32);
     write_atomic(path, |f| {
         image::codecs::png::PngEncoder::new(f)
@@ -511,6 +518,9 @@ fn write_colors_png(path: &Path, colors: &Array3<u8>) -> Result<()> {
 }
 
 fn decode_colors_png(path: &Path, bytes: &[u8], h: usize, w: usize) -> Result<Array3<u8>> {
+    // The decoder's pixels and the RGB copy, asked of the system first (the decoder allocates
+    // as Rust does, which aborts when refused).
+    crate::io::images::reserve_for(path, (h as u64).saturating_mul(w as u64).saturating_mul(6))?;
     let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
         .map_err(|e| Error::Image { path: path.to_path_buf(), msg: e.to_string() })?
         .to_rgb8();
