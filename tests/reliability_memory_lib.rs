@@ -69,8 +69,11 @@ fn attempt<T>(label: &str, margin: u64, call: impl FnOnce() -> cdsmvs::error::Re
 /// Runs the ignored test `name` in a child and returns its `@` lines, or how it ended when it
 /// did not exit 0 (a signal, SIGABRT, is the failure this file is about).
 fn run_child(name: &str) -> Result<Vec<String>, String> {
+    // One malloc arena, as a Python process's main thread has: a thread's own arena reserves
+    // 64 MiB of address space up front, from which it would serve a block the limit refuses.
     let o = Command::new(std::env::current_exe().unwrap())
         .args(["--exact", name, "--ignored", "--nocapture", "--test-threads", "1"])
+        .env("GLIBC_TUNABLES", "glibc.malloc.arena_max=1")
         .output()
         .unwrap();
     let out = String::from_utf8_lossy(&o.stdout).into_owned();
@@ -116,8 +119,16 @@ fn check_cases(cases: &[(&str, &str, &[&str])]) {
     assert!(failed.is_empty(), "{} case(s) failed:\n{}", failed.len(), failed.join("\n"));
 }
 
-/// Starts rayon's pool before any limit (its threads' stacks are mapped once).
+/// Starts rayon's pool before any limit (its threads' stacks are mapped once), and fixes glibc's
+/// mmap threshold at 128 KiB: large blocks are then mapped and unmapped each time, as in a
+/// process that has not freed one of that size yet (glibc raises the threshold to the largest
+/// block freed, then serves the next from its heap, already mapped, and no limit is reached).
 fn warm_rayon() {
+    #[cfg(target_env = "gnu")]
+    // SAFETY: mallopt only changes the allocator's parameters.
+    unsafe {
+        assert_eq!(libc::mallopt(libc::M_MMAP_THRESHOLD, 128 << 10), 1);
+    }
     use rayon::prelude::*;
     let s: u64 = (0..1000u64).into_par_iter().sum();
     assert_eq!(s, 499_500);
@@ -286,6 +297,7 @@ fn child_read_colmap_array() {
 #[test]
 #[ignore = "a child of normals_halving_and_readers_near_the_limit_are_named_errors"]
 fn child_read_ply_false_header() {
+    warm_rayon();
     // A PLY whose header claims four billion vertices, in 300 bytes: read as the truncated file
     // it is, without first making room for what the header claims (450 MiB before).
     let tmp = tempfile::tempdir().unwrap();
