@@ -459,6 +459,37 @@ fn unusable_outputs_and_fusion_options_fail_before_any_depth_map() {
     assert_no_temp_files(tmp.path());
 }
 
+/// `--conv direct` on ONNX Runtime (backend onnx, the device path, a GPU) is refused like
+/// `--precision bf16`, before any depth map: it chose the native kernels' convolutions and was
+/// accepted and ignored, and recorded in a store as if it had changed the numbers.
+#[test]
+fn conv_direct_where_the_native_kernels_do_not_run_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let depth = tmp.path().join("depth");
+    for extra in [&["--backend", "onnx"][..], &["--warp", "graph"][..]] {
+        let t = Instant::now();
+        let err = fails(
+            bin()
+                .arg(example())
+                .args(QUICK)
+                .args(["--conv", "direct"])
+                .args(extra)
+                .arg("--depth-dir")
+                .arg(&depth),
+        );
+        assert!(err.contains("conv = direct") && err.contains("--backend native"), "{extra:?}: {err}");
+        assert!(files(&depth).is_empty(), "{extra:?}: depth maps were computed first");
+        assert!(t.elapsed() < Duration::from_secs(5), "{extra:?}: {:?}", t.elapsed());
+    }
+    let err = fails(bin().arg("estimate").arg(example()).arg("--work").arg(tmp.path().join("w")).args([
+        "--backend",
+        "onnx",
+        "--conv",
+        "direct",
+    ]));
+    assert!(err.contains("conv = direct"), "{err}");
+}
+
 // ---- 9. full disks and killed runs ----------------------------------------------------------
 
 /// `bin` under a per-file size limit of `kb` KiB (RLIMIT_FSIZE), with SIGXFSZ ignored so a write

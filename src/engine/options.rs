@@ -253,6 +253,17 @@ impl EngineOptions {
             }
             self.precision.bf16_for(isa)?;
         }
+        // Like bf16, the direct convolutions are the native kernels' own: elsewhere the option
+        // was accepted and ignored (and recorded in the store as if it had changed the numbers).
+        if self.conv == crate::native::ConvAlgorithm::Direct
+            && (self.backend == BackendKind::Onnx || self.warp == WarpPath::Graph || !self.device.is_cpu())
+        {
+            return Err(invalid(
+                "conv",
+                self.conv,
+                "direct selects how the native kernels compute convolutions; ONNX Runtime computes                  its own. Use --backend native (or auto) on the CPU, or drop --conv",
+            ));
+        }
         if self.warp == WarpPath::Graph && self.backend == BackendKind::Native {
             return Err(invalid(
                 "warp",

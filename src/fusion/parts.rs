@@ -99,6 +99,10 @@ pub struct PartPlan {
     pub margin: f64,
 }
 
+/// At most this many parts (`--part K/N`, `--merge N`): each part is one `fuse` run, and a plan
+/// holds a cut per part (`--part 0/99999999999` asked for 745 GiB of cuts, an abort).
+pub const MAX_PARTS: usize = 1 << 16;
+
 impl PartPlan {
     /// Cuts balancing the candidates: at the quantiles `1/N, 2/N, ..` of all views' quantiles
     /// weighted by their pixel counts, along the axis where the parts read the fewest views. The
@@ -109,6 +113,13 @@ impl PartPlan {
                 name: "--part",
                 value: "K/0".into(),
                 msg: "N must be at least 1".into(),
+            });
+        }
+        if count > MAX_PARTS {
+            return Err(Error::InvalidOption {
+                name: "--part",
+                value: format!("K/{count}"),
+                msg: format!("N must be at most {MAX_PARTS} (each part is one fuse run)"),
             });
         }
         let fps: Vec<&Footprint> = footprints.iter().flatten().collect();
@@ -182,6 +193,9 @@ impl std::str::FromStr for PartIndex {
         let n: usize = n.trim().parse().map_err(|_| bad("N is not a whole number"))?;
         if n == 0 {
             return Err(bad("N must be at least 1"));
+        }
+        if n > MAX_PARTS {
+            return Err(bad(&format!("N must be at most {MAX_PARTS} (each part is one fuse run)")));
         }
         if k >= n {
             return Err(bad(&format!("K must be below N: parts are numbered 0 to {}", n - 1)));
