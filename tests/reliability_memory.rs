@@ -1,8 +1,10 @@
 //! Issue 34, item 8 on the command line: under any address-space limit (`ulimit -v`) a run ends
 //! in its complete outputs or in one `error: out of memory` line (exit status 1, no signal),
 //! with no temporary file and the earlier output left as it was. The library's allocations of
-//! resizing, of the estimate's outputs and of fusion are fallible and name what was refused; the
-//! Python side of the same item is bindings/python/tests/test_reliability_memory.py.
+//! resizing, of the estimate's outputs, of fusion and of the store's reads are fallible and name
+//! what was refused; the Python side of the same item is
+//! bindings/python/tests/test_reliability_memory.py, the library's readers and writers
+//! tests/reliability_memory_lib.rs.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -73,6 +75,7 @@ fn fusion_under_address_limits_ends_in_a_cloud_or_a_named_error() {
     let work = store(tmp.path());
     let out = tmp.path().join("o.ply");
     let mut named = Vec::new();
+    let mut reads = Vec::new();
     let mut outcomes = Vec::new();
     for mode in [None, Some("--all-views")] {
         for mib in (20..=200).step_by(10) {
@@ -87,12 +90,19 @@ fn fusion_under_address_limits_ends_in_a_cloud_or_a_named_error() {
                 if ["fusing", "the used-marks", "the fused cloud"].iter().any(|s| l.contains(s)) {
                     named.push(format!("{what}: {l}"));
                 }
+                // The store's reads: a file (`reading .../depth/0.pfm (1310734 bytes)`), its
+                // depth map, a confidence resized, the colours decoded.
+                if [".pfm (", "resized to", "_colors.png needs"].iter().any(|s| l.contains(s)) {
+                    reads.push(format!("{what}: {l}"));
+                }
             }
             outcomes.push(line.is_none());
         }
     }
     assert!(outcomes.iter().any(|&s| s) && outcomes.iter().any(|&s| !s), "{outcomes:?}");
     assert!(!named.is_empty(), "no limit landed in fusion's named allocations");
+    // Before the store's reads were fallible, these limits ended in "an allocation of 2 MiB failed".
+    assert!(!reads.is_empty(), "no limit landed in the store's named reads");
     let last = ok(bin().arg("fuse").arg(example()).arg("--work").arg(&work).arg("--out").arg(&out).arg("-q"));
     assert!(!last.contains("error"), "{last}");
 }
