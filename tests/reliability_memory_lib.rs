@@ -299,7 +299,7 @@ fn child_read_colmap_array() {
 fn child_read_ply_false_header() {
     warm_rayon();
     // A PLY whose header claims four billion vertices, in 300 bytes: read as the truncated file
-    // it is, without first making room for what the header claims (450 MiB before).
+    // it is, without first making room for what the header claims (432 MiB before).
     let tmp = tempfile::tempdir().unwrap();
     let ply = tmp.path().join("claims.ply");
     std::fs::write(

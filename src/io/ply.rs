@@ -284,7 +284,7 @@ fn parse_ply(bytes: &[u8]) -> std::result::Result<PlyData, (usize, String)> {
     let n = vertex.count;
     let mut values = vec![0.0f64; vertex.props.len()];
     // Room for the vertices the rest of the file can hold, not for what the header says: a
-    // header of `element vertex 4000000000` in a small file asked for 450 MiB up front.
+    // header of `element vertex 4000000000` in a small file asked for 432 MiB up front.
     let record = match encoding {
         Encoding::Ascii => 2 * vertex.props.len(),
         _ => vertex.props.iter().map(|(_, t)| t.size()).sum(),
