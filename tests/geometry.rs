@@ -83,7 +83,7 @@ fn resize_of_dtu_image_matches_fixture_input() {
     assert!(max < 1e-6 && mean < 1e-7, "max {max} mean {mean}");
     // The fixture's half-resolution image is the nearest downsample of its input.
     let input = Array3::from_shape_fn((3, 256, 320), |(c, y, x)| want[[0, c, y, x]]);
-    let half = downsample_nearest2(&input);
+    let half = downsample_nearest2(&input).unwrap();
     let want_half = npz.f32("half_res_ref_image");
     assert!(half.iter().zip(want_half.iter()).all(|(a, b)| a == b));
 }
