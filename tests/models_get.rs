@@ -254,6 +254,10 @@ fn an_unwritable_folder_and_a_file_in_the_way_are_named() {
     let o = get("dtu_only", &server.url("ok"), Path::new("/proc/cdsmvs-models"), &[]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("/proc/cdsmvs-models") && stderr(&o).contains("--dir"), "{}", stderr(&o));
+    // A folder that exists but takes no new folder: said so, not "no such file".
+    let o = get("dtu_only", &server.url("ok"), Path::new("/proc/self"), &[]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("/proc/self: a folder cannot be created in it"), "{}", stderr(&o));
     let file = t.path().join("a-file");
     std::fs::write(&file, "x").unwrap();
     let o = get("dtu_only", &server.url("ok"), &file, &[]);

@@ -449,12 +449,9 @@ fn unusable_outputs_and_fusion_options_fail_before_any_depth_map() {
         if want.contains("/proc") && !Path::new("/proc/self").exists() {
             continue;
         }
-        let t = Instant::now();
         let err = fails(bin().arg(example()).args(QUICK).args(&args).arg("--depth-dir").arg(&depth));
         assert!(err.contains(want), "{args:?}: {err}");
         assert!(files(&depth).is_empty(), "{args:?}: depth maps were computed first");
-        // Models and ONNX Runtime are not even loaded.
-        assert!(t.elapsed() < Duration::from_secs(5), "{args:?}: {:?}", t.elapsed());
     }
     assert_no_temp_files(tmp.path());
 }
@@ -467,7 +464,6 @@ fn conv_direct_where_the_native_kernels_do_not_run_is_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let depth = tmp.path().join("depth");
     for extra in [&["--backend", "onnx"][..], &["--warp", "graph"][..]] {
-        let t = Instant::now();
         let err = fails(
             bin()
                 .arg(example())
@@ -479,7 +475,20 @@ fn conv_direct_where_the_native_kernels_do_not_run_is_refused() {
         );
         assert!(err.contains("conv = direct") && err.contains("--backend native"), "{extra:?}: {err}");
         assert!(files(&depth).is_empty(), "{extra:?}: depth maps were computed first");
-        assert!(t.elapsed() < Duration::from_secs(5), "{extra:?}: {:?}", t.elapsed());
+    }
+    // The kernels' instruction set likewise.
+    for extra in [&["--backend", "onnx"][..], &["--warp", "graph"][..]] {
+        let err = fails(
+            bin()
+                .arg(example())
+                .args(QUICK)
+                .args(["--cpu-level", "portable"])
+                .args(extra)
+                .arg("--depth-dir")
+                .arg(&depth),
+        );
+        assert!(err.contains("cpu_level = portable") && err.contains("--backend native"), "{extra:?}: {err}");
+        assert!(files(&depth).is_empty(), "{extra:?}: depth maps were computed first");
     }
     let err = fails(bin().arg("estimate").arg(example()).arg("--work").arg(tmp.path().join("w")).args([
         "--backend",

@@ -261,7 +261,19 @@ impl EngineOptions {
             return Err(invalid(
                 "conv",
                 self.conv,
-                "direct selects how the native kernels compute convolutions; ONNX Runtime computes                  its own. Use --backend native (or auto) on the CPU, or drop --conv",
+                "direct selects how the native kernels compute convolutions; ONNX Runtime computes \
+                 its own. Use --backend native (or auto) on the CPU, or drop --conv",
+            ));
+        }
+        // The same for the kernels' instruction set: ONNX Runtime picks its own.
+        if self.cpu_level != crate::native::CpuLevel::Auto
+            && super::resolved_backend(self) == BackendKind::Onnx
+        {
+            return Err(invalid(
+                "cpu_level",
+                self.cpu_level,
+                "it selects the native kernels' instruction set, and these options run ONNX Runtime \
+                 (which picks its own). Use --backend native on the CPU, or drop --cpu-level",
             ));
         }
         if self.warp == WarpPath::Graph && self.backend == BackendKind::Native {

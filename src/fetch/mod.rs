@@ -204,7 +204,11 @@ pub fn get(
         return Ok(Fetched { dir: target, already: true, bytes: 0, seconds: 0.0 });
     }
     let staging = temp_path(&target);
-    std::fs::create_dir(&staging).map_err(|e| FetchError::output(root, e))?;
+    // Name what could not be made: the folder itself may exist (`/proc/self`).
+    std::fs::create_dir(&staging).map_err(|e| FetchError::Output {
+        path: root.to_path_buf(),
+        msg: format!("a folder cannot be created in it ({e}); choose a writable folder with --dir"),
+    })?;
     let result = build(p, &staging, template, opts, progress);
     let result = result.and_then(|bytes| {
         make_readable(&staging)?;
