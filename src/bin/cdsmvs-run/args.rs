@@ -88,7 +88,7 @@ pub(crate) struct EngineArgs {
     #[arg(long, default_value = "auto")]
     pub(crate) backend: BackendKind,
     /// Instruction set of the native kernels: auto (the best the CPU has), avx512, avx2 or
-    /// portable; one the CPU lacks is an error.
+    /// portable; one the CPU lacks is an error, and so is any but auto where ONNX Runtime runs.
     #[arg(long, default_value = "auto")]
     pub(crate) cpu_level: cdsmvs::native::CpuLevel,
     /// Precision of the native convolutions: fp32, or bf16 (bf16 weights and inputs, fp32
