@@ -26,10 +26,22 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     digest.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Hex SHA-256 of a file's bytes.
+/// Hex SHA-256 of a file's bytes, read in blocks of 1 MiB (an image of any size is hashed in the
+/// same memory; reading it whole could ask for hundreds of MiB at once).
 pub fn sha256_file(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    Ok(sha256_hex(&bytes))
+    use std::io::Read;
+    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut hash = Sha256::new();
+    let mut block = vec![0u8; 1 << 20];
+    loop {
+        match file.read(&mut block) {
+            Ok(0) => break,
+            Ok(n) => hash.update(&block[..n]),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(Error::io(path, e)),
+        }
+    }
+    Ok(hash.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
 /// Every setting that changes an estimate, with the engine version and the models' manifest.
@@ -393,6 +405,19 @@ impl InputHasher {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_file_hashed_in_blocks_is_hashed_as_its_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        for len in [0usize, 1, (1 << 20) - 1, 1 << 20, (5 << 19) + 7] {
+            let bytes: Vec<u8> = (0..len).map(|i| (i * 31 % 251) as u8).collect();
+            let path = dir.path().join(format!("f{len}"));
+            std::fs::write(&path, &bytes).unwrap();
+            assert_eq!(sha256_file(&path).unwrap(), sha256_hex(&bytes), "{len} bytes");
+        }
+        let e = sha256_file(dir.path()).unwrap_err().to_string();
+        assert!(e.contains(&dir.path().display().to_string()), "{e}");
+    }
 
     fn settings() -> EstimateSettings {
         EstimateSettings {
