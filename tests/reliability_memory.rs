@@ -134,36 +134,26 @@ fn one_shot_runs_under_address_limits_end_in_a_cloud_or_a_named_error() {
 /// `fuse --part 0/N` and `--merge N` with an absurd N: a named error before any work. The plan
 /// held a cut per part: `--part 0/99999999999` was `out of memory: an allocation of 762940 MiB
 /// failed`, naming nothing.
+/// `cdsmvs-run fuse` of the example's store `work` into `out`.
+fn fuse(work: &Path, out: &Path) -> Command {
+    let mut cmd = bin();
+    cmd.arg("fuse").arg(example()).arg("--work").arg(work).arg("--out").arg(out);
+    cmd
+}
+
 #[test]
 fn absurd_part_counts_are_named_errors_not_allocations() {
     let tmp = tempfile::tempdir().unwrap();
     let work = store(tmp.path());
     let out = tmp.path().join("o.ply");
     for args in [&["--part", "0/99999999999"][..], &["--merge", "99999999999"], &["--part", "3/65537"]] {
-        let o = bin()
-            .arg("fuse")
-            .arg(example())
-            .arg("--work")
-            .arg(&work)
-            .arg("--out")
-            .arg(&out)
-            .args(args)
-            .arg("-q")
-            .output()
-            .unwrap();
+        let o = fuse(&work, &out).args(args).arg("-q").output().unwrap();
         let err = failed_cleanly(&o);
         assert!(err.contains("--part") && err.contains("N must be at most 65536"), "{args:?}: {err}");
         assert!(!err.contains("out of memory"), "{args:?}: {err}");
         assert!(!out.exists(), "{args:?}");
     }
     // The largest N is accepted (and fuses a part: most parts of a small scene are empty).
-    ok(bin()
-        .arg("fuse")
-        .arg(example())
-        .arg("--work")
-        .arg(&work)
-        .arg("--out")
-        .arg(&out)
-        .args(["--part", "0/65536", "-q"]));
+    ok(fuse(&work, &out).args(["--part", "0/65536", "-q"]));
     assert!(out.exists());
 }

@@ -29,6 +29,25 @@ const KEPT: usize = 32;
 /// `2 * nty` it outputs (the columns are split into narrower strips to afford them).
 const ROWS_AIM: usize = 4;
 
+/// The strips of `nty` tile rows by `nt` tile columns that cover an `h x w` plane's 2x2 tiles
+/// (the columns padded to [`TILE_ALIGN`]), row of strips after row.
+fn strips_of((h, w): (usize, usize), (nt, nty): (usize, usize)) -> Vec<Band> {
+    let tiles_x = w.div_ceil(2).div_ceil(TILE_ALIGN) * TILE_ALIGN;
+    let mut strips = Vec::new();
+    for ty0 in (0..h.div_ceil(2)).step_by(nty) {
+        for tx0 in (0..tiles_x).step_by(nt) {
+            strips.push(Band {
+                zb: 0,
+                ty0,
+                nty: nty.min(h.div_ceil(2) - ty0),
+                tx0,
+                nt: nt.min(tiles_x - tx0),
+            });
+        }
+    }
+    strips
+}
+
 /// Tiles per row `nt` and tile rows `nty` of a strip for these channels and sides: within
 /// `band_bytes`, about [`ROWS_AIM`] tile rows deep, the tile columns split evenly.
 fn band_shape(cin: usize, cout: usize, (h, w): (usize, usize), band_bytes: usize) -> (usize, usize) {
@@ -165,19 +184,7 @@ fn conv3_in(
     }
     let (cin, cout) = (wt.cin, wt.cout);
     let (nt, nty) = band_shape(cin, cout, (h, w), band_bytes);
-    let tiles_x = w.div_ceil(2).div_ceil(TILE_ALIGN) * TILE_ALIGN;
-    let mut strips = Vec::new();
-    for ty0 in (0..h.div_ceil(2)).step_by(nty) {
-        for tx0 in (0..tiles_x).step_by(nt) {
-            strips.push(Band {
-                zb: 0,
-                ty0,
-                nty: nty.min(h.div_ceil(2) - ty0),
-                tx0,
-                nt: nt.min(tiles_x - tx0),
-            });
-        }
-    }
+    let strips = strips_of((h, w), (nt, nty));
     let ptr = SendPtr(out.data.as_mut_ptr());
     let at = out.at;
     // A strip runs its depth pairs in order on one thread: the two slices a pair shares with

@@ -29,18 +29,7 @@ fn winograd3d_speed() {
             let mut m = vec![0f32; P * cout * t];
             let mut kept = vec![0f32; KEPT * cin * t];
             let mut scratch = vec![0f32; scratch_len(Band { zb: 0, ty0: 0, nty, tx0: 0, nt })];
-            let mut strips = Vec::new();
-            for ty0 in (0..h.div_ceil(2)).step_by(nty) {
-                for tx0 in (0..tiles_x).step_by(nt) {
-                    strips.push(Band {
-                        zb: 0,
-                        ty0,
-                        nty: nty.min(h.div_ceil(2) - ty0),
-                        tx0,
-                        nt: nt.min(tiles_x - tx0),
-                    });
-                }
-            }
+            let strips = strips_of((h, w), (nt, nty));
             for isa in Isa::here().into_iter().filter(|i| i.is_vector()) {
                 let mut best = [f64::INFINITY; 3];
                 for _ in 0..5 {
