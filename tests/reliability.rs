@@ -463,32 +463,17 @@ fn unusable_outputs_and_fusion_options_fail_before_any_depth_map() {
 fn conv_direct_where_the_native_kernels_do_not_run_is_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let depth = tmp.path().join("depth");
-    for extra in [&["--backend", "onnx"][..], &["--warp", "graph"][..]] {
-        let err = fails(
-            bin()
-                .arg(example())
-                .args(QUICK)
-                .args(["--conv", "direct"])
-                .args(extra)
-                .arg("--depth-dir")
-                .arg(&depth),
-        );
-        assert!(err.contains("conv = direct") && err.contains("--backend native"), "{extra:?}: {err}");
-        assert!(files(&depth).is_empty(), "{extra:?}: depth maps were computed first");
-    }
-    // The kernels' instruction set likewise.
-    for extra in [&["--backend", "onnx"][..], &["--warp", "graph"][..]] {
-        let err = fails(
-            bin()
-                .arg(example())
-                .args(QUICK)
-                .args(["--cpu-level", "portable"])
-                .args(extra)
-                .arg("--depth-dir")
-                .arg(&depth),
-        );
-        assert!(err.contains("cpu_level = portable") && err.contains("--backend native"), "{extra:?}: {err}");
-        assert!(files(&depth).is_empty(), "{extra:?}: depth maps were computed first");
+    // The convolution algorithm and the kernels' instruction set are both the native kernels' own.
+    let options =
+        [(["--conv", "direct"], "conv = direct"), (["--cpu-level", "portable"], "cpu_level = portable")];
+    for (option, said) in options {
+        for extra in [&["--backend", "onnx"][..], &["--warp", "graph"][..]] {
+            let err = fails(
+                bin().arg(example()).args(QUICK).args(option).args(extra).arg("--depth-dir").arg(&depth),
+            );
+            assert!(err.contains(said) && err.contains("--backend native"), "{option:?} {extra:?}: {err}");
+            assert!(files(&depth).is_empty(), "{option:?} {extra:?}: depth maps were computed first");
+        }
     }
     let err = fails(bin().arg("estimate").arg(example()).arg("--work").arg(tmp.path().join("w")).args([
         "--backend",

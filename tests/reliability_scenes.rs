@@ -190,6 +190,25 @@ fn view_names_are_unique_whatever_the_image_names() {
 }
 
 /// Names of the files under `dir` (not recursive), lower-cased, sorted.
+/// The one-shot run of `root` (quiet, with `extra`) into a cloud, depth maps and a COLMAP workspace;
+/// it must succeed.
+fn run_to_workspace(root: &Path, extra: &[&str], out: &Path, depth: &Path, ws: &Path) {
+    let o = bin()
+        .arg(root)
+        .args(QUICK)
+        .arg("-q")
+        .args(extra)
+        .arg("--out")
+        .arg(out)
+        .arg("--depth-dir")
+        .arg(depth)
+        .arg("--colmap-workspace")
+        .arg(ws)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 fn folded_names(dir: &Path) -> Vec<String> {
     let mut v: Vec<String> = std::fs::read_dir(dir)
         .unwrap()
@@ -208,18 +227,7 @@ fn images_whose_names_differ_only_in_case_get_outputs_named_apart() {
     colmap_project(&root, &["A.png", "a.png", "b.png"]);
     let (out, depth, ws, work) =
         (tmp.path().join("o.ply"), tmp.path().join("depth"), tmp.path().join("ws"), tmp.path().join("work"));
-    let o = bin()
-        .arg(&root)
-        .args(QUICK)
-        .args(["-q", "--refs", "0,1,2", "--out"])
-        .arg(&out)
-        .arg("--depth-dir")
-        .arg(&depth)
-        .arg("--colmap-workspace")
-        .arg(&ws)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    run_to_workspace(&root, &["--refs", "0,1,2"], &out, &depth, &ws);
     let pfms: Vec<String> =
         folded_names(&depth).into_iter().filter(|n| n.ends_with(".pfm") && !n.contains("_conf")).collect();
     let mut unique = pfms.clone();
@@ -459,19 +467,7 @@ fn tiff_images_in_subfolders_run_with_outputs_named_apart() {
     let out = tmp.path().join("fused.ply");
     let depth = tmp.path().join("depth");
     let ws = tmp.path().join("ws");
-    let o = bin()
-        .arg(&root)
-        .args(QUICK)
-        .arg("-q")
-        .arg("--out")
-        .arg(&out)
-        .arg("--depth-dir")
-        .arg(&depth)
-        .arg("--colmap-workspace")
-        .arg(&ws)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    run_to_workspace(&root, &[], &out, &depth, &ws);
     let pfms: Vec<String> = std::fs::read_dir(&depth)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
